@@ -1,0 +1,1 @@
+"""Small, tested geometric kernels (closest points, rigid fits, rotations)."""

@@ -1,0 +1,52 @@
+"""Optimal rigid transforms (Horn / Kabsch), mass-weighted, never a reflection."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def kabsch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None,
+           scale: bool = False) -> np.ndarray:
+    """The 4x4 transform ``T`` minimising ``sum_i w_i |T src_i - dst_i|^2``.
+
+    ``R = U diag(1, 1, det(U V^T)) V^T`` from the SVD of the weighted
+    cross-covariance ``sum w (dst - d̄)(src - s̄)^T = U S V^T``; det R = +1 always.
+    With ``scale=True`` the similarity (Umeyama) scale is included.
+    Points in mm; ``src`` and ``dst`` shape (n, 3).
+    """
+    src = np.asarray(src, dtype=float).reshape(-1, 3)
+    dst = np.asarray(dst, dtype=float).reshape(-1, 3)
+    w = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=float)
+    W = w.sum()
+    T = np.eye(4)
+    if len(src) == 0 or W <= 0:
+        return T
+    cs = (w[:, None] * src).sum(0) / W
+    cd = (w[:, None] * dst).sum(0) / W
+    a, b = src - cs, dst - cd
+    H = (w[:, None] * b).T @ a
+    U, S, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(U @ Vt)) or 1.0
+    D = np.array([1.0, 1.0, d])
+    R = (U * D) @ Vt
+    s = 1.0
+    if scale:
+        var = (w * (a * a).sum(1)).sum()
+        s = float((S * D).sum() / var) if var > 0 else 1.0
+    T[:3, :3] = s * R
+    T[:3, 3] = cd - s * R @ cs
+    return T
+
+
+def apply(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a 4x4 transform to (n, 3) points."""
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+def invert(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid 4x4 transform."""
+    out = np.eye(4)
+    R = T[:3, :3]
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ T[:3, 3]
+    return out
