@@ -1,0 +1,30 @@
+"""Shared fixtures. Real-data tests read ``../shared/data`` beside the project.
+
+They skip when it is absent, except under CI (``SKELMORPH_REQUIRE_SHARED=1``, set by
+``.ci/run``), where a missing data folder is an error.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("SKELMORPH_SHARED", ROOT.parent / "shared")) / "data"
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    """Path of ``../shared/data``; skips (or fails under CI) when it is missing."""
+    if not SHARED.is_dir():
+        if os.environ.get("SKELMORPH_REQUIRE_SHARED") == "1":
+            pytest.fail(f"real test data missing: {SHARED} (CI requires ../shared/data)")
+        pytest.skip(f"real test data not found at {SHARED}")
+    return SHARED
+
+
+@pytest.fixture(scope="session")
+def lowerlimb(shared_data: Path) -> Path:
+    return shared_data / "lowerlimb"
