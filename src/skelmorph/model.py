@@ -310,27 +310,22 @@ class Template:
         return np.stack([p.min(axis=0), p.max(axis=0)])
 
     # ------------------------------------------------------------------ changes
-    def with_positions(self, rest: np.ndarray, move_frames: bool = True) -> Template:
-        """A copy whose reference positions are ``rest``; frames follow each bone rigidly.
+    def with_positions(self, rest: np.ndarray, move_frames: bool = True,
+                       locality: float = 0.35) -> Template:
+        """A copy whose reference positions are ``rest``; frames follow their bones.
 
-        Each bone's frames move by the mass-weighted optimal rigid transform
-        (Horn/Kabsch) from the bone's old to its new reference vertices.
+        Frames move by a local similarity fit to their bone's vertices
+        (:func:`skelmorph.frames.carry_frames`; ``locality=inf`` is the paper's rigid
+        Horn/Kabsch update of the whole bone).
         """
-        from .geometry.rigid import kabsch
+        from .frames import carry_frames
 
         out = self.copy()
         out.rest = np.ascontiguousarray(rest, dtype=float).reshape(-1, 3)
         out.current = out.rest.copy()
         if move_frames and out.frames:
-            m = self.vertex_masses()
-            for b, name in enumerate(self.bone_names):
-                fr = out.frames_of(name)
-                if not fr:
-                    continue
-                vid = self.vertex_bone == b
-                T = kabsch(self.rest[vid], out.rest[vid], m[vid])
-                for f in fr:
-                    f.matrix = T @ f.matrix
+            for name, matrix in carry_frames(self, out.rest, locality=locality).items():
+                out.frames[name].matrix = matrix
         return out
 
     # ------------------------------------------------------------------ checks

@@ -50,3 +50,26 @@ def invert(T: np.ndarray) -> np.ndarray:
     out[:3, :3] = R.T
     out[:3, 3] = -R.T @ T[:3, 3]
     return out
+
+
+def per_label_kabsch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray,
+                     labels: np.ndarray, n_labels: int) -> np.ndarray:
+    """(L, 4, 4) optimal rigid transforms ``src -> dst`` of each label group at once.
+
+    Moments per group by ``np.bincount`` (no loop over points): ``M = sum w``,
+    ``sum w src``, ``sum w dst``, ``C = sum w dst src^T``; then batched SVDs.
+    """
+    from .rotations import kabsch_from_moments
+
+    w = np.asarray(weights, dtype=float)
+    M = np.bincount(labels, weights=w, minlength=n_labels)
+    ss = np.stack([np.bincount(labels, weights=w * src[:, k], minlength=n_labels)
+                   for k in range(3)], axis=1)
+    sd = np.stack([np.bincount(labels, weights=w * dst[:, k], minlength=n_labels)
+                   for k in range(3)], axis=1)
+    C = np.empty((n_labels, 3, 3))
+    for i in range(3):
+        for j in range(3):
+            C[:, i, j] = np.bincount(labels, weights=w * dst[:, i] * src[:, j],
+                                     minlength=n_labels)
+    return kabsch_from_moments(M, ss, sd, C)

@@ -1,0 +1,115 @@
+"""Initial alignment of a whole template onto a target surface (method.md section 7).
+
+Subjects sit in different scanner frames, so registration starts by finding one
+similarity transform ``x -> s R x + t`` of the whole skeleton:
+
+1. area-weighted centroids and principal axes of inertia of both surfaces;
+2. the sign flips of the axes: 4 proper rotations (det +1), and the 4 reflections
+   only on request (a right limb must not become a left one);
+3. each candidate refined by a short similarity ICP with closest points both ways;
+4. the candidate with the smallest symmetric mean distance wins.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+from .geometry.closest import TriangleBVH
+from .geometry.mesh import face_areas
+from .geometry.rigid import apply, kabsch
+
+
+@dataclass
+class Alignment:
+    """A similarity transform (4x4, rotation part scaled) and its residual (mm)."""
+
+    matrix: np.ndarray
+    residual: float
+    candidates: list[float]
+
+
+def surface_moments(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Area-weighted centroid (3,) and covariance (3, 3) of a triangle surface (mm, mm^2)."""
+    tri = vertices[faces]
+    area = face_areas(vertices, faces)
+    w = area / area.sum()
+    c = tri.mean(axis=1)
+    centroid = w @ c
+    d = tri - centroid
+    # Exact second moment of a triangle: (sum_i d_i d_i^T + (sum d)(sum d)^T) / 12.
+    s = d.sum(axis=1)
+    cov = (np.einsum("f,fij,fik->jk", w, d, d) + np.einsum("f,fj,fk->jk", w, s, s)) / 12.0
+    return centroid, cov
+
+
+def inertia_candidates(
+    src_v: np.ndarray, src_f: np.ndarray, dst_v: np.ndarray, dst_f: np.ndarray,
+    *, allow_reflection: bool = False, scale: bool = True,
+) -> list[np.ndarray]:
+    """Similarity transforms that map the source's inertia axes onto the target's."""
+    cs, Cs = surface_moments(src_v, src_f)
+    cd, Cd = surface_moments(dst_v, dst_f)
+    es, Vs = np.linalg.eigh(Cs)
+    ed, Vd = np.linalg.eigh(Cd)
+    s = float(np.sqrt(ed.sum() / es.sum())) if scale else 1.0
+    out = []
+    for signs in itertools.product((1.0, -1.0), repeat=3):
+        R = (Vd * np.array(signs)) @ Vs.T
+        if np.linalg.det(R) < 0 and not allow_reflection:
+            continue
+        T = np.eye(4)
+        T[:3, :3] = s * R
+        T[:3, 3] = cd - s * R @ cs
+        out.append(T)
+    return out
+
+
+def similarity_icp(
+    src_v: np.ndarray, src_f: np.ndarray, dst_bvh: TriangleBVH, dst_v: np.ndarray,
+    start: np.ndarray, *, iterations: int = 15, scale: bool = True, trim: float = 0.9,
+) -> Alignment:
+    """Refine a similarity transform with closest points both ways (trimmed)."""
+    T = start.copy()
+    src_bvh = None
+    for _ in range(max(1, iterations)):
+        x = apply(T, src_v)
+        fwd = dst_bvh.query(x)
+        if src_bvh is None:
+            src_bvh = TriangleBVH(x, src_f)
+        else:
+            src_bvh.refit(x)
+        bwd = src_bvh.query(dst_v)
+        # Pairs (template point -> target point): forward and backward, trimmed.
+        a_src = np.concatenate([x, bwd.points])
+        a_dst = np.concatenate([fwd.points, dst_v])
+        d = np.concatenate([fwd.distance, bwd.distance])
+        keep = d <= np.quantile(d, trim)
+        step = kabsch(a_src[keep], a_dst[keep], scale=scale)
+        T = step @ T
+    x = apply(T, src_v)
+    src_bvh.refit(x)
+    residual = 0.5 * (dst_bvh.query(x).distance.mean() + src_bvh.query(dst_v).distance.mean())
+    return Alignment(T, float(residual), [])
+
+
+def align_skeleton(
+    src_v: np.ndarray, src_f: np.ndarray, dst_v: np.ndarray, dst_f: np.ndarray,
+    *, allow_reflection: bool = False, scale: bool = True, iterations: int = 15,
+    dst_bvh: TriangleBVH | None = None,
+) -> Alignment:
+    """Best similarity transform of the whole template onto the target (see module doc)."""
+    bvh = dst_bvh or TriangleBVH(dst_v, dst_f)
+    best: Alignment | None = None
+    scores = []
+    for T0 in inertia_candidates(src_v, src_f, dst_v, dst_f,
+                                 allow_reflection=allow_reflection, scale=scale):
+        a = similarity_icp(src_v, src_f, bvh, dst_v, T0, iterations=iterations, scale=scale)
+        scores.append(a.residual)
+        if best is None or a.residual < best.residual:
+            best = a
+    assert best is not None
+    best.candidates = scores
+    return best

@@ -1,0 +1,543 @@
+"""Image correspondences: local intensity features and a search along vertex normals.
+
+A reference image in which the template has been registered gives each vertex a feature
+vector ``a_i`` (:meth:`reference`). In a new image, :meth:`search` samples ``n_samples``
+candidates ``p = x_i + t n_i``, ``t`` in ``[-range_mm, +range_mm]`` (inside and outside),
+scores each against ``a_i`` and keeps the best when its similarity exceeds ``threshold``;
+otherwise vertex ``i`` gets no correspondence. The result, like surface correspondences,
+is a displacement ``(N, 3)`` mm and a validity mask ``(N,)``. All vertices x samples are
+evaluated in one interpolation call (no Python loop over vertices).
+
+Two features share that driver (the :class:`ImageFeatures` protocol):
+
+* :class:`HistogramMomentFeatures` (the paper, section 3.2): histogram moments in balls of
+  radii ``s_k = (1, 2.5, 4.5) * sigma0`` around ``p``; similarity
+  ``A_i(p) = prod_j (1 - |a_ij - a_j(p)|)`` over the nine features in [0, 1].
+* :class:`IntensityProfileFeatures` (SOFA's choice): intensities sampled along the normal,
+  compared by normalised cross-correlation (in [-1, 1]).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+from numba import njit, prange
+from scipy import fft as sfft
+from scipy import ndimage
+
+from ..formats.images import ImageError, Volume
+
+RADIUS_FACTORS = (1.0, 2.5, 4.5)
+N_FEATURES = 3 * len(RADIUS_FACTORS)
+
+
+@dataclass
+class ImageMatches:
+    """Image correspondences: ``displacement`` (N, 3) mm (zero where invalid), ``valid``
+    (N,) bool, ``similarity`` (N,) of the chosen candidate (NaN where none was defined)."""
+
+    displacement: np.ndarray
+    valid: np.ndarray
+    similarity: np.ndarray
+
+
+@runtime_checkable
+class ImageFeatures(Protocol):
+    """What the registration schedule needs from an image feature."""
+
+    def reference(self, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        """Feature vectors (N, F) at template vertices registered in a reference image."""
+        ...
+
+    def search(self, positions: np.ndarray, normals: np.ndarray,
+               reference_features: np.ndarray, *, range_mm: float, n_samples: int = 20,
+               threshold: float = 0.2) -> ImageMatches:
+        """Best candidate along each normal within +-range_mm (see module docstring)."""
+        ...
+
+
+# ---------------------------------------------------------------------------------------
+# Interpolation kernel (all channels of all points in one call)
+# ---------------------------------------------------------------------------------------
+
+
+@njit(inline="always")
+def _interpolate(stack, x, y, z, out, row):
+    """Trilinear value of every channel at continuous index (x, y, z) into ``out[row]``."""
+    n_i, n_j, n_k, n_c = stack.shape
+    if not (0.0 <= x <= n_i - 1 and 0.0 <= y <= n_j - 1 and 0.0 <= z <= n_k - 1):
+        for c in range(n_c):
+            out[row, c] = np.nan
+        return
+    i0 = min(int(x), n_i - 2)
+    j0 = min(int(y), n_j - 2)
+    k0 = min(int(z), n_k - 2)
+    fx, fy, fz = x - i0, y - j0, z - k0
+    gx, gy, gz = 1.0 - fx, 1.0 - fy, 1.0 - fz
+    w000, w001, w010, w011 = gx * gy * gz, gx * gy * fz, gx * fy * gz, gx * fy * fz
+    w100, w101, w110, w111 = fx * gy * gz, fx * gy * fz, fx * fy * gz, fx * fy * fz
+    for c in range(n_c):
+        out[row, c] = (w000 * stack[i0, j0, k0, c] + w001 * stack[i0, j0, k0 + 1, c]
+                       + w010 * stack[i0, j0 + 1, k0, c] + w011 * stack[i0, j0 + 1, k0 + 1, c]
+                       + w100 * stack[i0 + 1, j0, k0, c] + w101 * stack[i0 + 1, j0, k0 + 1, c]
+                       + w110 * stack[i0 + 1, j0 + 1, k0, c]
+                       + w111 * stack[i0 + 1, j0 + 1, k0 + 1, c])
+
+
+@njit(parallel=True, cache=True)
+def _sample_lines_kernel(stack, inv, positions, directions, offsets, out):
+    """``out[n * T + t] = stack(inv @ (positions[n] + offsets[t] * directions[n]))``."""
+    n_t = offsets.shape[0]
+    for n in prange(positions.shape[0]):
+        for t in range(n_t):
+            px = positions[n, 0] + offsets[t] * directions[n, 0]
+            py = positions[n, 1] + offsets[t] * directions[n, 1]
+            pz = positions[n, 2] + offsets[t] * directions[n, 2]
+            x = inv[0, 0] * px + inv[0, 1] * py + inv[0, 2] * pz + inv[0, 3]
+            y = inv[1, 0] * px + inv[1, 1] * py + inv[1, 2] * pz + inv[1, 3]
+            z = inv[2, 0] * px + inv[2, 1] * py + inv[2, 2] * pz + inv[2, 3]
+            _interpolate(stack, x, y, z, out, n * n_t + t)
+
+
+def sample_lines(stack: np.ndarray, world_to_index: np.ndarray, positions: np.ndarray,
+                 directions: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Trilinear samples of a channel-last stack (I, J, K, C) along lines, in one call.
+
+    Sample ``(n, t)`` is at ``positions[n] + offsets[t] * directions[n]`` (mm), mapped to a
+    continuous index by the 4x4 ``world_to_index``. Returns (N, T, C) float64, NaN outside
+    the voxel-centre box ``[0, n-1]``.
+    """
+    positions = np.ascontiguousarray(positions, dtype=np.float64).reshape(-1, 3)
+    directions = np.ascontiguousarray(directions, dtype=np.float64).reshape(-1, 3)
+    offsets = np.ascontiguousarray(offsets, dtype=np.float64).ravel()
+    inv = np.ascontiguousarray(world_to_index, dtype=np.float64)
+    out = np.empty((len(positions) * len(offsets), stack.shape[3]), dtype=np.float64)
+    _sample_lines_kernel(stack, inv, positions, directions, offsets, out)
+    return out.reshape(len(positions), len(offsets), stack.shape[3])
+
+
+def trilinear(stack: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """Trilinear values of a channel-last stack (I, J, K, C) at continuous indices (P, 3).
+
+    Returns (P, C) float64; NaN outside the voxel-centre box ``[0, n-1]``.
+    """
+    index = np.asarray(index, dtype=np.float64).reshape(-1, 3)
+    return sample_lines(stack, np.eye(4), index, np.zeros_like(index), np.zeros(1))[:, 0, :]
+
+
+@njit(inline="always")
+def _line_index(inv, positions, directions, n, t):
+    px = positions[n, 0] + t * directions[n, 0]
+    py = positions[n, 1] + t * directions[n, 1]
+    pz = positions[n, 2] + t * directions[n, 2]
+    return (inv[0, 0] * px + inv[0, 1] * py + inv[0, 2] * pz + inv[0, 3],
+            inv[1, 0] * px + inv[1, 1] * py + inv[1, 2] * pz + inv[1, 3],
+            inv[2, 0] * px + inv[2, 1] * py + inv[2, 2] * pz + inv[2, 3])
+
+
+@njit(parallel=True, cache=True)
+def _moment_similarity_kernel(stack, inv, positions, normals, offsets, ref, lo, scale, shift,
+                              out):
+    """Fused ``prod_j (1 - |ref_nj - clip((f_j(p) - lo_j) * scale_j, 0, 1)|)`` per candidate."""
+    n_r = stack.shape[3] // 2
+    for n in prange(positions.shape[0]):
+        means = np.empty((1, stack.shape[3]))
+        for s in range(offsets.shape[0]):
+            x, y, z = _line_index(inv, positions, normals, n, offsets[s])
+            _interpolate(stack, x, y, z, means, 0)
+            mu0 = means[0, 0]
+            sim = 1.0
+            for k in range(n_r):
+                m1 = means[0, 2 * k]
+                m2 = means[0, 2 * k + 1]
+                for order in range(3):
+                    if order == 0:
+                        f = m1 + shift
+                    elif order == 1:
+                        f = m1 - mu0
+                    else:
+                        f = m2 - 2.0 * mu0 * m1 + mu0 * mu0
+                    j = 3 * k + order
+                    v = min(max((f - lo[j]) * scale[j], 0.0), 1.0)
+                    sim *= 1.0 - abs(ref[n, j] - v)
+            out[n, s] = np.nan if np.isnan(mu0) else sim
+
+
+@njit(parallel=True, cache=True)
+def _profile_ncc_kernel(stack, inv, positions, normals, offsets, profile_offsets, ref_unit,
+                        ref_norm, out):
+    """Fused NCC of the profile at each candidate with a centred, unit reference profile."""
+    n_l = profile_offsets.shape[0]
+    for n in prange(positions.shape[0]):
+        vals = np.empty((n_l, 1))
+        for s in range(offsets.shape[0]):
+            for m in range(n_l):
+                x, y, z = _line_index(inv, positions, normals, n, offsets[s] + profile_offsets[m])
+                _interpolate(stack, x, y, z, vals, m)
+            mean = 0.0
+            for m in range(n_l):
+                mean += vals[m, 0]
+            mean /= n_l
+            num = 0.0
+            sq = 0.0
+            for m in range(n_l):
+                d = vals[m, 0] - mean
+                num += d * ref_unit[n, m]
+                sq += d * d
+            den = np.sqrt(sq) * ref_norm[n]
+            if np.isnan(den) or np.isnan(num):
+                out[n, s] = np.nan
+            elif den > 1e-12:
+                out[n, s] = num * ref_norm[n] / den
+            else:
+                out[n, s] = 0.0
+
+
+def _as_points(x: np.ndarray, what: str) -> np.ndarray:
+    arr = np.asarray(x, dtype=float)
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ImageError(f"{what} must have shape (N, 3), got {arr.shape}")
+    return arr
+
+
+def search_offsets(range_mm: float, n_samples: int) -> np.ndarray:
+    """Candidate offsets (mm) along the normal: ``n_samples`` evenly over ``[-r, r]``, plus
+    0 (stay) when an even count leaves it out; sorted."""
+    if not (np.isfinite(range_mm) and range_mm >= 0) or int(n_samples) < 1:
+        raise ImageError(f"search needs range_mm >= 0 and n_samples >= 1 "
+                         f"(got {range_mm}, {n_samples})")
+    t = np.linspace(-range_mm, range_mm, int(n_samples)) if n_samples > 1 else np.zeros(1)
+    if not np.any(np.isclose(t, 0.0, atol=1e-12)):
+        t = np.sort(np.append(t, 0.0))
+    return t
+
+
+class _NormalSearch:
+    """The shared driver: subclasses give ``_similarities(positions, normals, t, ref)``."""
+
+    volume: Volume
+
+    def _similarities(self, positions: np.ndarray, normals: np.ndarray, offsets: np.ndarray,
+                      reference_features: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def search(self, positions: np.ndarray, normals: np.ndarray,
+               reference_features: np.ndarray, *, range_mm: float, n_samples: int = 20,
+               threshold: float = 0.2) -> ImageMatches:
+        """Best candidate along each unit normal within ``+-range_mm``, if above threshold.
+
+        ``positions``, ``normals`` (N, 3) mm / any length (zero normals are invalid);
+        ``reference_features`` (N, F) from :meth:`reference`. Ties go to the smallest
+        ``|t|``. Vectorised over all N x S candidates.
+        """
+        positions = _as_points(positions, "positions")
+        normals = _as_points(normals, "normals")
+        ref = np.asarray(reference_features, dtype=float)
+        if normals.shape != positions.shape or ref.ndim != 2 or len(ref) != len(positions):
+            raise ImageError(f"search: positions {positions.shape}, normals {normals.shape} and "
+                             f"reference_features {ref.shape} must have the same N")
+        length = np.linalg.norm(normals, axis=1)
+        ok = length > 1e-12
+        unit = normals / np.where(ok, length, 1.0)[:, None]
+        offsets = search_offsets(range_mm, n_samples)
+        sim = self._similarities(positions, unit, offsets, ref)
+        sim = np.where(np.isfinite(sim) & ok[:, None], sim, -np.inf)
+        order = np.argsort(np.abs(offsets), kind="stable")
+        best = order[np.argmax(sim[:, order], axis=1)]
+        rows = np.arange(len(positions))
+        best_sim = sim[rows, best]
+        valid = best_sim > threshold
+        displacement = np.where(valid[:, None], offsets[best][:, None] * unit, 0.0)
+        similarity = np.where(np.isfinite(best_sim), best_sim, np.nan)
+        return ImageMatches(displacement, valid, similarity)
+
+
+# ---------------------------------------------------------------------------------------
+# Histogram moments
+# ---------------------------------------------------------------------------------------
+
+
+def ball_offsets(radius_mm: float, spacing: np.ndarray) -> np.ndarray:
+    """Integer voxel offsets (M, 3) whose centres lie within ``radius_mm`` (anisotropic)."""
+    spacing = np.asarray(spacing, dtype=float)
+    h = np.floor(radius_mm / spacing + 1e-9).astype(int)
+    grids = np.meshgrid(*[np.arange(-n, n + 1) for n in h], indexing="ij")
+    off = np.stack([g.ravel() for g in grids], axis=1)
+    keep = np.linalg.norm(off * spacing, axis=1) <= radius_mm * (1 + 1e-9)
+    return off[keep]
+
+
+def _ball_kernel(radius_mm: float, spacing: np.ndarray) -> np.ndarray:
+    off = ball_offsets(radius_mm, spacing)
+    h = np.abs(off).max(0)
+    kernel = np.zeros(tuple(2 * h + 1))
+    kernel[tuple((off + h).T)] = 1.0
+    return kernel / kernel.sum()
+
+
+def _ball_means_fft(x: np.ndarray, spacing: np.ndarray, radii: list[float]) -> list[np.ndarray]:
+    """Means of ``x`` and ``x**2`` over each ball (edge-replicated borders), by FFT.
+
+    The volume is padded once, transformed twice (x and x^2), multiplied by each ball's
+    spectrum and transformed back: 2 + 3 forward and 6 inverse real FFTs in all.
+    """
+    kernels = [_ball_kernel(r, spacing) for r in radii]
+    n = np.array(x.shape)
+    h = np.max([np.array(k.shape) // 2 for k in kernels], axis=0)
+    shape = [sfft.next_fast_len(int(n[a] + 2 * h[a]), real=True) for a in range(3)]
+    pad = [(int(h[a]), int(shape[a] - n[a] - h[a])) for a in range(3)]
+    padded = np.pad(x, pad, mode="edge")
+    spectra = [sfft.rfftn(padded, workers=-1), sfft.rfftn(padded * padded, workers=-1)]
+    del padded
+    crop = tuple(slice(int(h[a]), int(h[a] + n[a])) for a in range(3))
+    out = []
+    for kernel in kernels:
+        full = np.zeros(shape)
+        kh = np.array(kernel.shape) // 2
+        full[: kernel.shape[0], : kernel.shape[1], : kernel.shape[2]] = kernel
+        full = np.roll(full, tuple(-kh), axis=(0, 1, 2))  # centre the ball on index 0
+        k_spec = sfft.rfftn(full, workers=-1)
+        for spec in spectra:
+            out.append(sfft.irfftn(spec * k_spec, s=shape, workers=-1)[crop].astype(np.float32))
+    return out
+
+
+def _ball_means_gaussian(x: np.ndarray, spacing: np.ndarray,
+                         radii: list[float]) -> list[np.ndarray]:
+    """Separable approximation: a Gaussian with the ball's per-axis variance ``r^2 / 5``."""
+    out = []
+    sq = x * x
+    for r in radii:
+        sigma = r / np.sqrt(5.0) / spacing
+        for arr in (x, sq):
+            out.append(ndimage.gaussian_filter(arr, sigma, mode="nearest").astype(np.float32))
+    return out
+
+
+def moments_from_means(means: np.ndarray) -> np.ndarray:
+    """Raw features (..., 9) from ball means (..., 6) ``[E0[I], E0[I^2], E1[I], ...]``.
+
+    For radius ``k``, with ``mu0 = E0[I]`` the smallest ball's mean: order 0 ``E_k[I]``,
+    order 1 ``E_k[I] - mu0`` (gradient-like), order 2 ``E_k[(I - mu0)^2]``.
+    """
+    m1 = means[..., 0::2]
+    m2 = means[..., 1::2]
+    mu0 = m1[..., :1]
+    feats = np.stack([m1, m1 - mu0, m2 - 2.0 * mu0 * m1 + mu0 * mu0], axis=-1)
+    return feats.reshape(*means.shape[:-1], N_FEATURES)
+
+
+def histogram_moments_reference(volume: Volume, point: np.ndarray,
+                                sigma0_mm: float = 1.0) -> np.ndarray:
+    """Slow, explicit reference: raw features (9,) from the intensity histogram of the voxels
+    whose centres lie within each ball around ``point`` (indices clamped at the borders).
+
+    ``m(s, n) = sum_i (i - mu0)^n h_s(i) / N_s`` for n = 1, 2, and ``m(s, 0)`` = the ball's
+    mean intensity ``sum_i i h_s(i) / N_s``; ``mu0`` is the smallest ball's mean.
+    """
+    c = volume.world_to_index(np.asarray(point, float).reshape(1, 3))[0]
+    spacing = volume.spacing
+    shape = np.array(volume.shape)
+    feats, mu0 = [], None
+    for factor in RADIUS_FACTORS:
+        r = factor * sigma0_mm
+        h = np.ceil(r / spacing).astype(int) + 1
+        base = np.round(c).astype(int)
+        grids = np.meshgrid(*[np.arange(base[a] - h[a], base[a] + h[a] + 1) for a in range(3)],
+                            indexing="ij")
+        idx = np.stack([g.ravel() for g in grids], axis=1)
+        inside = np.linalg.norm((idx - c) * spacing, axis=1) <= r * (1 + 1e-9)
+        idx = np.clip(idx[inside], 0, shape - 1)
+        values = volume.data[idx[:, 0], idx[:, 1], idx[:, 2]].astype(np.float64)
+        levels, counts = np.unique(values, return_counts=True)  # the histogram h_s(i)
+        n_vox = counts.sum()
+        mean = float((levels * counts).sum() / n_vox)
+        if mu0 is None:
+            mu0 = mean
+        feats += [mean, float(((levels - mu0) * counts).sum() / n_vox),
+                  float(((levels - mu0) ** 2 * counts).sum() / n_vox)]
+    return np.array(feats)
+
+
+class HistogramMomentFeatures(_NormalSearch):
+    """Histogram moments of orders 0-2 in balls of radii ``(1, 2.5, 4.5) * sigma0_mm``.
+
+    Precomputation (once per image): ball means of ``I`` and ``I^2`` at three radii (six
+    convolutions; ``method="fft"`` exact balls, ``"gaussian"`` a separable approximation
+    with the ball's second moment), stored as a (I, J, K, 6) float32 stack. A point's
+    features are then one trilinear interpolation of the stack plus
+    :func:`moments_from_means`; feature ``3k + n`` is order ``n`` at radius ``k``.
+
+    Normalisation to [0, 1]: ``clip((f - lo) / (hi - lo), 0, 1)`` per feature, ``lo``/``hi``
+    the 0.5th / 99.5th percentiles of that feature over the volume's voxels (a regular
+    subsample of at most ``max_voxels``); a feature constant over the volume (order 1 at the
+    smallest radius is 0 by construction) maps to 0. Pass ``ranges`` (9, 2) — e.g. the
+    reference image's ``.ranges`` — to normalise a target image the same way.
+    """
+
+    def __init__(self, volume: Volume, sigma0_mm: float = 1.0, *, method: str = "fft",
+                 ranges: np.ndarray | None = None, max_voxels: int = 2_000_000) -> None:
+        if not isinstance(volume, Volume):
+            raise ImageError(f"HistogramMomentFeatures needs a Volume, got {type(volume)}")
+        if not (np.isfinite(sigma0_mm) and sigma0_mm > 0):
+            raise ImageError(f"sigma0_mm must be > 0 mm, got {sigma0_mm}")
+        self.volume = volume
+        self.sigma0_mm = float(sigma0_mm)
+        self.radii_mm = [f * self.sigma0_mm for f in RADIUS_FACTORS]
+        data = volume.data.astype(np.float64)
+        self._shift = float(data.mean())  # centring keeps E[I^2] well conditioned
+        x = data - self._shift
+        if method == "fft":
+            means = _ball_means_fft(x, volume.spacing, self.radii_mm)
+        elif method == "gaussian":
+            means = _ball_means_gaussian(x, volume.spacing, self.radii_mm)
+        else:
+            raise ImageError(f"unknown method {method!r}; use 'fft' or 'gaussian'")
+        self.method = method
+        self.stack = np.ascontiguousarray(np.stack(means, axis=-1))
+        self._inv = np.linalg.inv(volume.affine)
+        del means
+        if ranges is None:
+            flat = self.stack.reshape(-1, 6)
+            step = max(1, len(flat) // int(max_voxels))
+            raw = moments_from_means(flat[::step].astype(np.float64))
+            raw[:, 0::3] += self._shift
+            ranges = np.stack([np.percentile(raw, 0.5, axis=0),
+                               np.percentile(raw, 99.5, axis=0)], axis=1)
+        ranges = np.asarray(ranges, dtype=float)
+        if ranges.shape != (N_FEATURES, 2):
+            raise ImageError(f"ranges must have shape ({N_FEATURES}, 2), got {ranges.shape}")
+        self.ranges = ranges
+
+    def raw_at(self, points: np.ndarray) -> np.ndarray:
+        """Unnormalised features (P, 9) at LPS points (P, 3) mm; NaN outside the volume."""
+        points = _as_points(points, "points")
+        means = sample_lines(self.stack, self._inv, points, np.zeros_like(points), np.zeros(1))
+        return self._raw(means[:, 0, :])
+
+    def _raw(self, means: np.ndarray) -> np.ndarray:
+        feats = moments_from_means(means)
+        feats[..., 0::3] += self._shift
+        return feats
+
+    def normalise(self, raw: np.ndarray) -> np.ndarray:
+        """Raw features (..., 9) -> [0, 1] with this image's ``ranges`` (NaN stays NaN)."""
+        lo, hi = self.ranges[:, 0], self.ranges[:, 1]
+        width = hi - lo
+        scaled = (raw - lo) / np.where(width > 1e-12 * (1 + np.abs(hi)), width, np.inf)
+        return np.clip(scaled, 0.0, 1.0)
+
+    def at(self, points: np.ndarray) -> np.ndarray:
+        """Features (P, 9) in [0, 1] at LPS points (P, 3) mm; NaN rows outside the volume."""
+        return self.normalise(self.raw_at(points))
+
+    def reference(self, points: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
+        """Reference feature vectors (N, 9); rotation invariant, so ``normals`` is unused."""
+        return self.at(points)
+
+    def _check(self, ref: np.ndarray) -> None:
+        if ref.shape[1] != N_FEATURES:
+            raise ImageError(f"histogram-moment reference features must be (N, {N_FEATURES}), "
+                             f"got {ref.shape}")
+
+    def _similarities(self, positions, normals, offsets, ref):
+        """(N, S) similarities, one fused numba pass (interpolate, features, product)."""
+        self._check(ref)
+        lo, hi = self.ranges[:, 0], self.ranges[:, 1]
+        width = hi - lo
+        scale = np.where(width > 1e-12 * (1 + np.abs(hi)), 1.0 / np.where(width > 0, width, 1),
+                         0.0)
+        out = np.empty((len(positions), len(offsets)))
+        _moment_similarity_kernel(self.stack, self._inv, np.ascontiguousarray(positions),
+                                  np.ascontiguousarray(normals), np.ascontiguousarray(offsets),
+                                  np.ascontiguousarray(ref), np.ascontiguousarray(lo), scale,
+                                  self._shift, out)
+        return out
+
+    def similarities_reference(self, positions, normals, offsets, ref):
+        """Slow reference of the fused kernel: :meth:`at` at every candidate, then the product."""
+        self._check(ref)
+        cand = positions[:, None, :] + np.asarray(offsets)[None, :, None] * normals[:, None, :]
+        feats = self.at(cand.reshape(-1, 3)).reshape(len(positions), len(offsets), N_FEATURES)
+        return np.prod(1.0 - np.abs(ref[:, None, :] - feats), axis=2)
+
+
+# ---------------------------------------------------------------------------------------
+# Intensity profiles
+# ---------------------------------------------------------------------------------------
+
+
+def normalised_cross_correlation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """NCC over the last axis (broadcasting): ``<a - ā, b - b̄> / (|a - ā| |b - b̄|)``.
+
+    0 where either profile is flat; NaN propagates.
+    """
+    a = a - a.mean(axis=-1, keepdims=True)
+    b = b - b.mean(axis=-1, keepdims=True)
+    num = (a * b).sum(axis=-1)
+    den = np.sqrt((a * a).sum(axis=-1) * (b * b).sum(axis=-1))
+    ncc = np.where(den > 1e-12, num / np.where(den > 1e-12, den, 1.0), 0.0)
+    return np.where(np.isnan(num) | np.isnan(den), np.nan, ncc)
+
+
+class IntensityProfileFeatures(_NormalSearch):
+    """Intensities at ``n_samples`` points evenly spread over ``length_mm`` along the normal,
+    centred on the point (from inside, ``-n``, to outside, ``+n``), compared by NCC.
+
+    ``sigma_mm`` > 0 pre-smooths the volume with a Gaussian (mm, per axis) once.
+    """
+
+    def __init__(self, volume: Volume, n_samples: int = 11, length_mm: float = 10.0, *,
+                 sigma_mm: float = 0.0) -> None:
+        if not isinstance(volume, Volume):
+            raise ImageError(f"IntensityProfileFeatures needs a Volume, got {type(volume)}")
+        if int(n_samples) < 3 or not (length_mm > 0):
+            raise ImageError(f"profiles need n_samples >= 3 and length_mm > 0 "
+                             f"(got {n_samples}, {length_mm})")
+        self.volume = volume
+        self.n_samples = int(n_samples)
+        self.length_mm = float(length_mm)
+        self.profile_offsets = np.linspace(-length_mm / 2, length_mm / 2, self.n_samples)
+        data = volume.data.astype(np.float32)
+        if sigma_mm > 0:
+            data = ndimage.gaussian_filter(data, sigma_mm / volume.spacing, mode="nearest")
+        self.stack = np.ascontiguousarray(data[..., None])
+        self._inv = np.linalg.inv(volume.affine)
+
+    def _profiles(self, points: np.ndarray, normals: np.ndarray, offsets: np.ndarray):
+        """Profiles (N, S, L) for candidate offsets (S,) along unit normals."""
+        t = offsets[:, None] + self.profile_offsets[None, :]  # (S, L)
+        vals = sample_lines(self.stack, self._inv, points, normals, t.ravel())
+        return vals.reshape(len(points), len(offsets), self.n_samples)
+
+    def reference(self, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        """Reference profiles (N, n_samples); NaN where a sample falls outside the volume."""
+        points = _as_points(points, "points")
+        normals = _as_points(normals, "normals")
+        unit = normals / np.maximum(np.linalg.norm(normals, axis=1), 1e-12)[:, None]
+        return self._profiles(points, unit, np.zeros(1))[:, 0, :]
+
+    def _check(self, ref: np.ndarray) -> None:
+        if ref.shape[1] != self.n_samples:
+            raise ImageError(f"profile reference features must be (N, {self.n_samples}), "
+                             f"got {ref.shape}")
+
+    def _similarities(self, positions, normals, offsets, ref):
+        """(N, S) NCC, one fused numba pass (sample the profile, correlate)."""
+        self._check(ref)
+        centred = ref - ref.mean(axis=1, keepdims=True)
+        norm = np.sqrt((centred * centred).sum(axis=1))
+        unit = centred / np.where(norm > 0, norm, 1.0)[:, None]
+        out = np.empty((len(positions), len(offsets)))
+        _profile_ncc_kernel(self.stack, self._inv, np.ascontiguousarray(positions),
+                            np.ascontiguousarray(normals), np.ascontiguousarray(offsets),
+                            self.profile_offsets, np.ascontiguousarray(unit), norm, out)
+        return out
+
+    def similarities_reference(self, positions, normals, offsets, ref):
+        """Slow reference of the fused kernel: sample all profiles, then NumPy NCC."""
+        self._check(ref)
+        return normalised_cross_correlation(ref[:, None, :],
+                                            self._profiles(positions, normals, offsets))

@@ -1,0 +1,228 @@
+"""Real skeleton models shipped by installed packages, as templates (mm).
+
+* :func:`myohand` -- the MyoHand right forearm and hand (``myo-sim==0.2.4``): 29 bones,
+  23 limited hinges.
+* :func:`dog` -- the dm_control dog (``dm_control/suite/dog.xml``): 160 bones, with its
+  skin as a :class:`~skelmorph.model.Surface`.
+
+Both are built once per process and cached; every call returns a fresh copy.
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from .model import Surface, Template, TemplateError
+
+__all__ = ["dog", "dog_model_path", "myohand", "myohand_keyframes", "myohand_model"]
+
+MYOHAND_HINT = (
+    "MyoHand needs myo-sim: pip install 'skelmorph[models]' (myo-sim==0.2.4, mujoco>=3.4,<4)"
+)
+DOG_HINT = "the dog needs dm_control: pip install 'skelmorph[models]' (dm-control>=1.0.20)"
+
+
+# ------------------------------------------------------------------------------ MyoHand
+def myohand_model():
+    """The compiled MyoHand ``mujoco.MjModel`` (whole ``myohand_r`` spec: torso to fingers)."""
+    try:
+        from myo_sim.build.compose import build_spec
+    except ImportError:
+        raise TemplateError(MYOHAND_HINT) from None
+    import mujoco
+
+    # myo-sim's composer triggers a harmless MuJoCo warning ("Attaching a spec with an
+    # empty prefix ..."); catch it so that MuJoCo does not append it to MUJOCO_LOG.TXT
+    # in the working directory.
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(lambda message: None)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return build_spec("myohand_r").compile()
+    except Exception as exc:  # noqa: BLE001 - report any build failure in one line
+        msg = " ".join(str(exc).split())
+        raise TemplateError(f"cannot build MyoHand ({msg}); {MYOHAND_HINT}") from None
+    finally:
+        mujoco.set_mju_user_warning(previous)
+
+
+@functools.lru_cache(maxsize=1)
+def _myohand() -> Template:
+    from .formats.mjcf import load_mjcf
+
+    t = load_mjcf(myohand_model(), roots=["ulna_r"])
+    t.metadata["source"] = "myo_sim.build.compose.build_spec('myohand_r') (myo-sim 0.2.4)"
+    t.metadata["name"] = "myohand_r"
+    return t.validate()
+
+
+def myohand() -> Template:
+    """The MyoHand forearm and hand: 29 bones (radius, ulna, 8 carpals, 5 metacarpals,
+    14 phalanges), 23 limited hinge DoFs, in mm at the model's reference pose.
+
+    Built from ``myo_sim.build.compose.build_spec('myohand_r')`` with the subtree of
+    ``ulna_r`` kept (see :func:`skelmorph.formats.mjcf.load_mjcf`). Cached; returns a copy.
+    """
+    return _myohand().copy()
+
+
+def myohand_keyframes() -> dict[str, list[float]]:
+    """Keyframes (name -> qpos) of the MyoHand model; myo-sim 0.2.4 ships none (empty dict)."""
+    return dict(_myohand().metadata["keyframes"])
+
+
+# ------------------------------------------------------------------------------ dog
+def dog_model_path() -> Path:
+    """Path of dm_control's ``suite/dog.xml``."""
+    try:
+        import importlib.resources as resources
+
+        root = resources.files("dm_control") / "suite" / "dog.xml"
+        path = Path(str(root))
+    except (ImportError, ModuleNotFoundError):
+        raise TemplateError(DOG_HINT) from None
+    if not path.is_file():
+        raise TemplateError(f"dm_control has no suite/dog.xml at {path}; {DOG_HINT}")
+    return path
+
+
+def dog(target_vertices: int | None = 35_000, skin: bool = True) -> Template:
+    """The dm_control dog's skeleton in mm at its reference pose (``qpos0``).
+
+    160 bones (all mesh geoms of ``dog.xml`` but the two eyes) and 159 joints (a tree:
+    73 limited hinge DoFs; bodies with several meshes have the extras welded to the
+    largest, see :func:`skelmorph.formats.mjcf.load_mjcf`). The root's free joint is
+    ignored.
+
+    Parameters
+    ----------
+    target_vertices : total vertex count to decimate to (about; quadric decimation per
+        bone with ``fast_simplification``, budget proportional to each bone's vertex
+        count, at least ``MIN_BONE_VERTICES`` per bone; a closed bone stays closed).
+        ``None`` keeps the full resolution (151,726 vertices).
+    skin : add the dog's skin (``dog_assets/SKINbody.stl``, a closed surface already in
+        the model's world frame at the reference pose, metres -> mm) as
+        ``Surface('skin', ...)``.
+
+    Cached per ``(target_vertices, skin)``; returns a copy.
+    """
+    if target_vertices is not None and int(target_vertices) < 1:
+        raise TemplateError(
+            f"target_vertices must be a positive vertex count or None (got {target_vertices})"
+        )
+    t = _dog_bones(None if target_vertices is None else int(target_vertices)).copy()
+    if skin:
+        t.surfaces.append(copy.deepcopy(_dog_skin()))
+    return t
+
+
+MIN_BONE_VERTICES = 30
+
+
+@functools.lru_cache(maxsize=1)
+def _dog_full() -> Template:
+    from .formats.mjcf import load_mjcf
+
+    t = load_mjcf(dog_model_path(), skip_meshes=r"(?i)^eye_")
+    t.metadata["name"] = "dog"
+    t.metadata["source"] = str(dog_model_path())
+    return t
+
+
+def _is_closed(faces: np.ndarray) -> bool:
+    """Every undirected edge is shared by exactly two triangles."""
+    if len(faces) == 0:
+        return False
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    key = np.sort(e[:, 0] * (int(faces.max()) + 1) + e[:, 1])
+    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1], True])
+    return bool(np.all(np.diff(starts) == 2))
+
+
+def _decimate_bone(v: np.ndarray, f: np.ndarray, n_target: int,
+                   closed: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Quadric decimation of one bone to about ``n_target`` vertices (closed stays closed)."""
+    import fast_simplification
+
+    if n_target >= len(v):
+        return v, f
+    face_target = int(round(len(f) * n_target / len(v)))
+    for _ in range(4):
+        if face_target >= len(f):
+            return v, f
+        v2, f2 = fast_simplification.simplify(v, f.astype(np.int32), target_count=face_target)
+        f2 = np.asarray(f2, dtype=np.int64)
+        used = np.unique(f2)
+        if len(used) < len(v2):  # drop vertices no triangle uses
+            remap = np.full(len(v2), -1, dtype=np.int64)
+            remap[used] = np.arange(len(used))
+            v2, f2 = v2[used], remap[f2]
+        if len(f2) and (not closed or _is_closed(f2)):
+            return np.asarray(v2, dtype=float), f2
+        face_target = int(face_target * 1.5) + 4  # gentler decimation keeps it closed
+    return v, f
+
+
+def decimate(template: Template, target_vertices: int,
+             min_bone_vertices: int = MIN_BONE_VERTICES) -> Template:
+    """A copy of ``template`` with every bone decimated, about ``target_vertices`` in total.
+
+    Bone ``b`` with ``V_b`` vertices gets ``max(min_bone_vertices, s * V_b)`` vertices, the
+    scale ``s`` chosen so the budgets add up to ``target_vertices``; one correction pass
+    rescales when the result misses the target by more than 3 %. Frames, joints, surfaces
+    and metadata are kept (frames are in world coordinates, so they stay valid).
+    """
+    sizes = np.bincount(template.vertex_bone, minlength=template.n_bones).astype(float)
+    meshes = [template.bone_mesh(b) for b in range(template.n_bones)]
+    closed = [_is_closed(f) for _, f in meshes]
+
+    def budgets(target: float) -> np.ndarray:
+        lo, hi = 0.0, 1.0
+        for _ in range(60):  # bisection on the scale s
+            s = 0.5 * (lo + hi)
+            total = np.minimum(sizes, np.maximum(min_bone_vertices, s * sizes)).sum()
+            lo, hi = (s, hi) if total < target else (lo, s)
+        return np.minimum(sizes, np.maximum(min_bone_vertices, hi * sizes)).round().astype(int)
+
+    target = float(target_vertices)
+    out: list = [None] * len(meshes)
+    done: dict[tuple[int, int], tuple] = {}
+    for _ in range(4):
+        n = budgets(target)
+        for b, ((v, f), k) in enumerate(zip(meshes, n, strict=True)):
+            if (b, int(k)) not in done:
+                done[b, int(k)] = _decimate_bone(v, f, int(k), closed[b])
+            out[b] = done[b, int(k)]
+        got = sum(len(v) for v, _ in out)
+        if abs(got - target_vertices) <= 0.03 * target_vertices:
+            break
+        target *= target_vertices / max(got, 1)
+    bones = [(name, v, f) for name, (v, f) in zip(template.bone_names, out, strict=True)]
+    t = Template.from_bones(bones, frames=[fr for fr in template.copy().frames.values()],
+                            joints=template.copy().joints, surfaces=list(template.surfaces),
+                            metadata=dict(template.metadata))
+    t.metadata["decimated_to"] = int(target_vertices)
+    return t
+
+
+@functools.lru_cache(maxsize=4)
+def _dog_bones(target_vertices: int | None) -> Template:
+    t = _dog_full() if target_vertices is None else decimate(_dog_full(), target_vertices)
+    return t.validate()
+
+
+@functools.lru_cache(maxsize=1)
+def _dog_skin(length_scale: float = 1000.0) -> Surface:
+    import trimesh
+
+    path = dog_model_path().parent / "dog_assets" / "SKINbody.stl"
+    if not path.is_file():
+        raise TemplateError(f"the dog's skin mesh is missing: {path}; reinstall dm_control")
+    mesh = trimesh.load(str(path), force="mesh", process=True)
+    return Surface("skin", np.asarray(mesh.vertices) * length_scale, np.asarray(mesh.faces))

@@ -1,0 +1,136 @@
+"""What a registration leaves on disk, written all at once (no half-written folder).
+
+::
+
+    OUT/
+      model/            the subject-specific template (native format, frames moved)
+      meshes/           one PLY per registered bone
+      metrics.json      distances to the target per bone, pose validity, timings
+                        (+ errors against the ground truth when it is known)
+      history.json      one row per iteration (step times, displacement, residual)
+      before_after.png  template vs target before and after, per-vertex error map (mm)
+      convergence.png   residual and displacement per iteration, levels marked
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .geometry.closest import TriangleBVH
+from .geometry.rigid import apply
+from .model import TemplateError
+
+
+def _default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    raise TypeError(type(o))
+
+
+def registration_metrics(result, target, truth=None) -> dict:
+    """Distances (mm) of the result to the target per bone; truth errors when known.
+
+    ``truth`` is an object with ``truth_positions`` (N,3) and ``joint_rotvecs`` (J,3)
+    (e.g. a :class:`skelmorph.simulate.SyntheticSubject`).
+    """
+    from .metrics import joint_angle_errors, vertex_errors
+
+    tv, tf = np.asarray(target[0], float), np.asarray(target[1], np.int64)
+    t = result.template
+    d = TriangleBVH(tv, tf).query(t.rest).distance
+    back = TriangleBVH(t.rest, t.faces).query(tv).distance
+    bones = []
+    for b, name in enumerate(t.bone_names):
+        db = d[t.vertex_bone == b]
+        bones.append({"bone": name, "mean_mm": float(db.mean()),
+                      "p95_mm": float(np.percentile(db, 95))})
+    out = {
+        "to_target_mean_mm": float(d.mean()),
+        "to_target_p95_mm": float(np.percentile(d, 95)),
+        "target_to_result_mean_mm": float(back.mean()),
+        "bones": bones,
+        "joints_within_limits": None if result.pose is None else bool(np.all(result.pose.valid)),
+        "timings": result.timings,
+        "iterations": len(result.history),
+    }
+    if truth is not None:
+        err = vertex_errors(t.rest, truth.truth_positions, t.vertex_bone, t.bone_names)
+        out["truth"] = {"vertex_errors": err}
+        allv = np.linalg.norm(t.rest - truth.truth_positions, axis=1)
+        out["truth"]["vertex_error_mean_mm"] = float(allv.mean())
+        out["truth"]["vertex_error_p95_mm"] = float(np.percentile(allv, 95))
+        if result.pose is not None and getattr(truth, "joint_rotvecs", None) is not None:
+            from .pose import joint_state
+
+            T = result.bone_transforms
+            _, rv = joint_state(result.source, T)
+            _, rv_true = joint_state(result.source, truth.bone_transforms)
+            e = joint_angle_errors(rv, rv_true)
+            out["truth"]["joint_angle_error_median_deg"] = float(np.median(e))
+            out["truth"]["joint_angle_error_max_deg"] = float(np.max(e))
+    return out
+
+
+def write_registration(result, target, out: str | Path, truth=None) -> dict:
+    """Write the folder described in the module docstring; returns the metrics."""
+    from .formats.meshes import save_bones
+    from .formats.native import save_native
+    from .report import plot_convergence, render_registration
+
+    out = Path(out)
+    if out.exists() and any(out.iterdir()) and not (out / "metrics.json").exists():
+        raise TemplateError(f"{out} exists and is not a skelmorph result: choose another folder")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        metrics = registration_metrics(result, target, truth)
+        save_native(result.template, tmp / "model")
+        save_bones(result.template, tmp / "meshes")
+        (tmp / "metrics.json").write_text(json.dumps(metrics, indent=1, default=_default))
+        (tmp / "history.json").write_text(json.dumps(result.history, indent=0, default=_default))
+        t = result.template
+        err = TriangleBVH(np.asarray(target[0], float), np.asarray(target[1], np.int64)).query(
+            t.rest).distance
+        before = apply(result.initial_transform, result.source.rest)
+        render_registration(before, t.rest, t.faces, target[0], target[1], err,
+                             tmp / "before_after.png", title="skelmorph registration")
+        plot_convergence(result.history, tmp / "convergence.png")
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return metrics
+
+
+def print_summary(result, metrics: dict) -> None:
+    """A short table of per-bone distances and per-step timings."""
+    h = result.history
+    print(f"iterations {len(h)}  levels {len({r['level'] for r in h})}  "
+          f"total {result.timings['total_s']:.2f} s")
+    if h:
+        c = np.median([r["correspondences_ms"] for r in h])
+        d = np.median([r["deformation_ms"] for r in h])
+        print(f"per iteration (median): correspondences {c:.1f} ms, deformation {d:.1f} ms")
+    print(f"result -> target: mean {metrics['to_target_mean_mm']:.3f} mm, "
+          f"p95 {metrics['to_target_p95_mm']:.3f} mm; target -> result mean "
+          f"{metrics['target_to_result_mean_mm']:.3f} mm")
+    if metrics.get("joints_within_limits") is not None:
+        print(f"all joints within limits: {metrics['joints_within_limits']}")
+    if "truth" in metrics:
+        tr = metrics["truth"]
+        print(f"vs ground truth: vertex error mean {tr['vertex_error_mean_mm']:.3f} mm, "
+              f"p95 {tr['vertex_error_p95_mm']:.3f} mm", end="")
+        if "joint_angle_error_median_deg" in tr:
+            print(f"; joint angle error median {tr['joint_angle_error_median_deg']:.2f} deg, "
+                  f"max {tr['joint_angle_error_max_deg']:.2f} deg")
+        else:
+            print()

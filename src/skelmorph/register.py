@@ -1,0 +1,424 @@
+"""The registration schedule: coarse to fine, with plasticity and the pose step.
+
+``register(template, target)`` warps a template onto a target surface (method.md
+section 7):
+
+1. initial alignment of the whole skeleton (:mod:`skelmorph.align`);
+2. levels, coarse to fine (``[[levels]]`` of the configuration): the whole skeleton
+   as one similarity-transformed body, then one rigid transform per bone, then shape
+   matching on clusters of decreasing size. At each level iterate
+
+       v = correspondences(x)            (skelmorph.correspond)
+       x = shape_match(x + v)             (skelmorph.deform, paper eq. 1)
+
+   until the mean displacement ``mean |x_new - x|`` falls below ``tolerance`` (mm);
+3. after each level: plasticity ``xr <- xr + p (x - xr)`` and the constrained skeleton
+   pose (:mod:`skelmorph.pose`), which moves each bone rigidly so that every joint is
+   within its limits;
+4. the result: the subject-specific template, with its frames carried along by each
+   bone's optimal rigid motion (method.md section 4).
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from . import deform, pose
+from .align import align_skeleton
+from .correspond.surface import CorrespondenceOptions, SurfaceCorrespondences
+from .geometry.mesh import connected_components, face_areas
+from .geometry.rigid import apply, kabsch, per_label_kabsch
+from .model import Template, TemplateError
+
+# ---------------------------------------------------------------------- configuration
+
+
+def default_config_path() -> Path:
+    return Path(str(resources.files("skelmorph") / "data" / "default_config.toml"))
+
+
+def load_config(config: str | Path | dict | None = None) -> dict[str, Any]:
+    """The schedule as a dict: the defaults, updated by a TOML file or a dict.
+
+    Sections are merged key by key; a given ``levels`` list replaces the default one.
+    Unknown sections or keys raise a one-line :class:`TemplateError`.
+    """
+    with open(default_config_path(), "rb") as fh:
+        cfg = tomllib.load(fh)
+    if config is None:
+        return cfg
+    if isinstance(config, (str, Path)):
+        path = Path(config)
+        if not path.is_file():
+            raise TemplateError(f"configuration file not found: {path}")
+        try:
+            with open(path, "rb") as fh:
+                user = tomllib.load(fh)
+        except tomllib.TOMLDecodeError as exc:
+            raise TemplateError(f"configuration {path} is not valid TOML: {exc}") from None
+    else:
+        user = copy.deepcopy(config)
+    for section, values in user.items():
+        if section not in cfg:
+            raise TemplateError(
+                f"unknown configuration section [{section}]; known: {', '.join(cfg)}"
+            )
+        if section == "levels":
+            cfg["levels"] = list(values)
+            continue
+        for key, value in values.items():
+            if key not in cfg[section]:
+                raise TemplateError(
+                    f"unknown key {key!r} in [{section}]; known: {', '.join(cfg[section])}"
+                )
+            cfg[section][key] = value
+    for level in cfg["levels"]:
+        kind = level.get("kind")
+        if kind not in ("skeleton", "bones", "clusters"):
+            raise TemplateError(
+                f"level kind {kind!r} unknown: use 'skeleton', 'bones' or 'clusters'"
+            )
+        if kind == "clusters" and not (level.get("cluster_size_relative", 0) > 0):
+            raise TemplateError("a 'clusters' level needs cluster_size_relative > 0")
+    return cfg
+
+
+# ---------------------------------------------------------------------- result
+
+
+@dataclass
+class RegistrationResult:
+    """What :func:`register` returns.
+
+    Attributes
+    ----------
+    template : the subject-specific template (rest = registered positions, frames moved).
+    source : the input template (unchanged).
+    bone_transforms : (B, 4, 4) each bone's optimal rigid (similarity for the initial
+        alignment included) transform from the source's rest to the result.
+    initial_transform : (4, 4) the initial whole-skeleton similarity transform.
+    history : one dict per iteration: level, iteration, times (ms) of each step,
+        mean displacement (mm), residual (mean template -> target distance, mm).
+    pose : the last constrained-pose result (joint angles, shifts, validity).
+    config : the configuration used.
+    """
+
+    template: Template
+    source: Template
+    bone_transforms: np.ndarray
+    initial_transform: np.ndarray
+    history: list[dict] = field(default_factory=list)
+    pose: Any = None
+    config: dict = field(default_factory=dict)
+    timings: dict = field(default_factory=dict)
+
+    @property
+    def positions(self) -> np.ndarray:
+        return self.template.rest
+
+    def map_points(self, points: np.ndarray, *, k: int = 8) -> np.ndarray:
+        """Carry other points (landmarks, soft tissue; mm) through the fitted deformation.
+
+        Each point moves by the rigid transform of the bone of its nearest template
+        vertex, plus the inverse-distance-weighted non-rigid residual
+        ``x_i - T_b(i) xr_i`` of its ``k`` nearest template vertices.
+        """
+        pts = np.asarray(points, dtype=float).reshape(-1, 3)
+        src = self.source.rest
+        tree = cKDTree(src)
+        k = min(k, len(src))
+        d, idx = tree.query(pts, k=k)
+        d, idx = d.reshape(len(pts), k), idx.reshape(len(pts), k)
+        vb = self.source.vertex_bone
+        T = self.bone_transforms
+        rigid_v = np.einsum("nij,nj->ni", T[vb, :3, :3], src) + T[vb, :3, 3]
+        residual = self.positions - rigid_v
+        w = 1.0 / np.maximum(d, 1e-9) ** 2
+        w /= w.sum(axis=1, keepdims=True)
+        bone = vb[idx[:, 0]]
+        moved = np.einsum("nij,nj->ni", T[bone, :3, :3], pts) + T[bone, :3, 3]
+        return moved + np.einsum("nk,nkj->nj", w, residual[idx])
+
+    def summary(self) -> dict:
+        h = self.history
+        return {
+            "iterations": len(h),
+            "levels": len({r["level"] for r in h}),
+            "final_residual_mm": h[-1]["residual"] if h else None,
+            "joints_valid": None if self.pose is None else bool(np.all(self.pose.valid)),
+            **self.timings,
+        }
+
+
+# ---------------------------------------------------------------------- checks
+
+
+def bone_scale(template: Template) -> float:
+    """Median over bones of the bounding-box diagonal of each bone (mm)."""
+    vb = template.vertex_bone
+    lo = np.full((template.n_bones, 3), np.inf)
+    hi = np.full((template.n_bones, 3), -np.inf)
+    np.minimum.at(lo, vb, template.rest)
+    np.maximum.at(hi, vb, template.rest)
+    return float(np.median(np.linalg.norm(hi - lo, axis=1)))
+
+
+def prepare_target(
+    vertices: np.ndarray, faces: np.ndarray, template: Template, *, min_area_share: float = 1e-4
+) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Check a target surface and drop specks; raise one-line errors for bad input.
+
+    Components whose area is below ``min_area_share`` of the total (CT noise specks)
+    are removed. Returns (vertices, faces, report).
+    """
+    v = np.asarray(vertices, dtype=float)
+    f = np.asarray(faces, dtype=np.int64)
+    if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0 or f.ndim != 2 or len(f) == 0:
+        raise TemplateError("the target surface is empty: give a mesh with vertices and triangles")
+    if not np.all(np.isfinite(v)):
+        raise TemplateError(
+            f"the target has {int((~np.isfinite(v).all(1)).sum())} non-finite (NaN/inf) "
+            "vertices: repair the mesh"
+        )
+    if f.min() < 0 or f.max() >= len(v):
+        raise TemplateError("a target triangle indexes a vertex that does not exist")
+    area = face_areas(v, f)
+    if area.sum() <= 0:
+        raise TemplateError("the target surface has zero area: check the mesh")
+    ratio = float(np.ptp(v, axis=0).max() / np.ptp(template.rest, axis=0).max())
+    if ratio < 1 / 200 or ratio > 200:
+        guess = "metres (multiply by 1000)" if ratio < 1 else "micrometres or mm x1000"
+        raise TemplateError(
+            f"target and template differ in size by x{ratio:.3g}: the target looks like "
+            f"{guess}; skelmorph works in millimetres"
+        )
+    comp = connected_components(f, len(v))
+    comp_area = np.bincount(comp[f[:, 0]], weights=area, minlength=comp.max() + 1)
+    keep_comp = comp_area >= min_area_share * area.sum()
+    n_comp = int((comp_area > 0).sum())
+    kept = int(keep_comp.sum())
+    if kept > 20 * max(template.n_bones, 1) + 50:
+        raise TemplateError(
+            f"the target has {kept} sizeable separate pieces for a {template.n_bones}-bone "
+            "template: it looks like noise or a point cloud; smooth or clean it first"
+        )
+    keep_face = keep_comp[comp[f[:, 0]]]
+    f = f[keep_face]
+    used = np.zeros(len(v), dtype=bool)
+    used[f.ravel()] = True
+    remap = np.cumsum(used) - 1
+    report = {"components": n_comp, "components_kept": kept,
+              "vertices": int(used.sum()), "faces": int(len(f))}
+    return v[used], remap[f], report
+
+
+# ---------------------------------------------------------------------- schedule
+
+
+def _apply_per_bone(T: np.ndarray, vertex_bone: np.ndarray, x: np.ndarray) -> np.ndarray:
+    return np.einsum("nij,nj->ni", T[vertex_bone, :3, :3], x) + T[vertex_bone, :3, 3]
+
+
+def _pose_step(template: Template, x: np.ndarray, masses: np.ndarray):
+    """Constrained pose on the current positions; returns (corrected x, PoseResult).
+
+    Each bone's correction ``D_b = T_constrained T_fit^-1`` is applied to its current
+    (deformed) vertices, so the elastic shape is kept and only the pose changes.
+    """
+    fit = per_label_kabsch(template.rest, x, masses, template.vertex_bone, template.n_bones)
+    res = pose.constrain_pose(template, x, masses=masses)
+    D = res.bone_transforms @ np.linalg.inv(fit)
+    return _apply_per_bone(D, template.vertex_bone, x), res
+
+
+def register(
+    template: Template,
+    target: tuple[np.ndarray, np.ndarray] | Any,
+    config: str | Path | dict | None = None,
+    *,
+    target_labels: np.ndarray | None = None,
+    initial_transform: np.ndarray | None = None,
+    progress: bool | Callable[[dict], None] = False,
+) -> RegistrationResult:
+    """Warp ``template`` onto a target surface and return a :class:`RegistrationResult`.
+
+    Parameters
+    ----------
+    template : the generic skeleton (mm), validated first.
+    target : ``(vertices (M,3) mm, faces (K,3))`` or any object with ``vertices`` and
+        ``faces`` attributes (trimesh.Trimesh, a synthetic subject).
+    config : a TOML path or dict overriding the defaults (see ``default_config.toml``).
+    target_labels : optional (M,) template bone index per target vertex (-1 = unknown).
+    initial_transform : optional 4x4 similarity to use instead of the automatic start.
+    progress : True for a progress bar, or a callable receiving each history row.
+    """
+    t_start = time.perf_counter()
+    cfg = load_config(config)
+    template.validate()
+    if hasattr(target, "target_vertices"):
+        target = (target.target_vertices, target.target_faces)
+    elif hasattr(target, "vertices") and hasattr(target, "faces"):
+        target = (np.asarray(target.vertices), np.asarray(target.faces))
+    tv, tf, target_report = prepare_target(target[0], target[1], template)
+    if target_labels is not None:
+        labels = np.asarray(target_labels)
+        if len(labels) != len(target[0]):
+            raise TemplateError("target_labels needs one label per target vertex")
+        target_labels = _remap_labels(labels, target[0], tv)
+
+    corr = SurfaceCorrespondences(
+        tv, tf, template.faces, template.vertex_bone, target_labels=target_labels,
+        options=CorrespondenceOptions(**cfg["correspondences"]),
+    )
+    masses = template.vertex_masses()
+    sched = cfg["schedule"]
+    scale_mm = bone_scale(template)
+
+    # 1. initial alignment
+    t0 = time.perf_counter()
+    init = cfg["initial"]
+    if initial_transform is not None:
+        T0 = np.asarray(initial_transform, dtype=float).reshape(4, 4)
+    elif init["method"] == "inertia":
+        T0 = align_skeleton(
+            template.rest, template.faces, tv, tf,
+            allow_reflection=init["allow_reflection"], scale=init["scale"],
+            iterations=init["icp_iterations"], dst_bvh=corr.target_bvh,
+        ).matrix
+    elif init["method"] == "none":
+        lo = np.maximum(template.rest.min(0), tv.min(0))
+        hi = np.minimum(template.rest.max(0), tv.max(0))
+        if np.any(lo > hi):
+            raise TemplateError(
+                "template and target do not overlap (their bounding boxes are disjoint): "
+                "use initial.method = 'inertia' or give an initial transform"
+            )
+        T0 = np.eye(4)
+    else:
+        raise TemplateError(f"initial.method {init['method']!r} unknown: use 'inertia' or 'none'")
+    t_init = time.perf_counter() - t0
+
+    # The template, similarity-aligned: its rest positions and frames are the new reference.
+    work = template.with_positions(apply(T0, template.rest))
+    masses = work.vertex_masses()
+    x = work.rest.copy()
+    xr = work.rest.copy()
+    history: list[dict] = []
+    pose_result = None
+    report = _progress_reporter(progress, cfg)
+    t_levels = time.perf_counter()
+
+    for li, level in enumerate(cfg["levels"]):
+        kind = level["kind"]
+        matcher = None
+        t_build = time.perf_counter()
+        if kind == "clusters":
+            size = float(level["cluster_size_relative"]) * scale_mm
+            clusters = deform.build_clusters(
+                xr, work.vertex_bone, size, metric=sched["cluster_metric"], faces=work.faces
+            )
+            matcher = deform.ShapeMatcher(xr, masses, clusters, method=sched["shape_matching"])
+        build_ms = 1e3 * (time.perf_counter() - t_build)
+        for it in range(int(sched["max_iterations"])):
+            tc = time.perf_counter()
+            m = corr(x)
+            tc = time.perf_counter() - tc
+            goals = x + m.displacement
+            td = time.perf_counter()
+            if kind == "skeleton":
+                w = masses * m.valid
+                S = kabsch(x, goals, w, scale=init["scale"])
+                new_x = apply(S, x)
+            elif kind == "bones":
+                w = masses * m.valid + 1e-9 * masses
+                new_x = _apply_per_bone(
+                    per_label_kabsch(x, goals, w, work.vertex_bone, work.n_bones),
+                    work.vertex_bone, x)
+            else:
+                new_x = matcher.match(goals)
+            td = time.perf_counter() - td
+            disp = float(np.linalg.norm(new_x - x, axis=1).mean())
+            x = new_x
+            fv = m.forward_valid
+            row = {
+                "level": li, "kind": kind, "iteration": it,
+                "correspondences_ms": 1e3 * tc, "deformation_ms": 1e3 * td,
+                "mean_displacement": disp,
+                "residual": float(m.forward_distance[fv].mean()) if fv.any() else np.inf,
+                "valid_share": float(m.valid.mean()),
+            }
+            if it == 0:
+                row["cluster_build_ms"] = build_ms
+            history.append(row)
+            report(row)
+            if disp < sched["tolerance"]:
+                break
+        # end of level: plasticity, then the constrained pose
+        if kind == "skeleton":
+            xr = x.copy()
+            work = work.with_positions(xr)
+            masses = work.vertex_masses()
+            continue
+        if sched["pose"] and work.joints:
+            tp = time.perf_counter()
+            x, pose_result = _pose_step(work, x, masses)
+            history[-1]["pose_ms"] = 1e3 * (time.perf_counter() - tp)
+            history[-1]["joints_valid"] = bool(np.all(pose_result.valid))
+        xr = xr + float(sched["plasticity"]) * (x - xr)
+    report(None)
+
+    result_template = template.with_positions(x)
+    result_template.metadata = dict(template.metadata)
+    result_template.metadata["registration"] = {"target": target_report}
+    bone_T = per_label_kabsch(template.rest, x, template.vertex_masses(),
+                              template.vertex_bone, template.n_bones)
+    final_pose = pose.constrain_pose(result_template, result_template.rest) if \
+        template.joints else None
+    timings = {
+        "initial_alignment_s": t_init,
+        "levels_s": time.perf_counter() - t_levels,
+        "total_s": time.perf_counter() - t_start,
+    }
+    return RegistrationResult(
+        template=result_template, source=template, bone_transforms=bone_T,
+        initial_transform=T0, history=history, pose=final_pose or pose_result,
+        config=cfg, timings=timings,
+    )
+
+
+def _remap_labels(labels, vertices, kept_vertices):
+    """Labels of the vertices kept by :func:`prepare_target` (same coordinates)."""
+    tree = cKDTree(np.asarray(vertices, dtype=float))
+    _, idx = tree.query(kept_vertices)
+    return np.asarray(labels)[idx]
+
+
+def _progress_reporter(progress, cfg):
+    if callable(progress):
+        return lambda row: row is not None and progress(row)
+    if not progress:
+        return lambda row: None
+    from tqdm import tqdm
+
+    total = len(cfg["levels"]) * int(cfg["schedule"]["max_iterations"])
+    bar = tqdm(total=total, unit="it", desc="registering", leave=False)
+
+    def report(row):
+        if row is None:
+            bar.close()
+            return
+        bar.set_postfix(level=row["level"], disp=f"{row['mean_displacement']:.3f}",
+                        res=f"{row['residual']:.3f}")
+        bar.update(1)
+
+    return report

@@ -1,0 +1,222 @@
+"""Image features (histogram moments, intensity profiles) and the search along normals."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from scipy import ndimage
+
+from skelmorph.correspond.image import (
+    N_FEATURES,
+    HistogramMomentFeatures,
+    ImageFeatures,
+    IntensityProfileFeatures,
+    histogram_moments_reference,
+    normalised_cross_correlation,
+    sample_lines,
+    search_offsets,
+    trilinear,
+)
+from skelmorph.formats.images import ImageError, Volume, load_image
+from skelmorph.simulate.phantom import ct_phantom
+
+
+@pytest.fixture(scope="module")
+def patella(lowerlimb: Path):
+    mesh = trimesh.load(lowerlimb / "automatic_ICL_MRI_Geometries" / "patella_r.obj")
+    return np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64)
+
+
+@pytest.fixture(scope="module")
+def phantoms(patella):
+    """A reference CT phantom and a target phantom of the same bone, moved rigidly on the
+    grid (a different sub-voxel placement) and with independent noise."""
+    v, f = patella
+    shift = np.array([0.37, -0.61, 0.23])
+    reference, _ = ct_phantom([(v, f)], spacing=1.0, seed=0)
+    target, _ = ct_phantom([(v + shift, f)], spacing=1.0, seed=1)
+    normals = trimesh.Trimesh(v, f, process=False).vertex_normals
+    return reference, target, v, v + shift, normals
+
+
+def _noisy_volume(shape=(18, 15, 12), spacing=(0.7, 0.9, 1.3), seed=0) -> Volume:
+    rng = np.random.default_rng(seed)
+    data = ndimage.gaussian_filter(rng.normal(0, 300, shape), 1.0) + rng.normal(0, 30, shape)
+    A = np.eye(4)
+    A[:3, :3] = np.diag(spacing)[:, [1, 0, 2]] * [1, -1, 1]  # a permuted, flipped frame
+    A[:3, 3] = [5.0, -3.0, 12.0]
+    return Volume(np.rint(data).astype(np.int16), A)
+
+
+# --------------------------------------------------------------------------------------
+# Fast kernels against slow references
+# --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("sigma0", [1.0, 1.6])
+def test_moments_fft_match_explicit_histograms(sigma0: float):
+    vol = _noisy_volume()
+    feats = HistogramMomentFeatures(vol, sigma0)
+    rng = np.random.default_rng(1)
+    idx = np.concatenate([rng.integers(0, vol.shape, (25, 3)),
+                          [[0, 0, 0], [17, 14, 11], [0, 14, 5]]])  # borders: edge values
+    pts = vol.index_to_world(idx.astype(float))
+    fast = feats.raw_at(pts)
+    slow = np.array([histogram_moments_reference(vol, p, sigma0) for p in pts])
+    scale = np.abs(slow).max(0) + 1.0
+    assert np.all(np.abs(fast - slow) <= 1e-5 * scale)
+    assert np.abs(slow[:, 1]).max() < 1e-9 * scale[0]  # order 1 about its own mean: 0
+
+
+def test_moments_on_real_ct(real_ct_path: Path):
+    vol = load_image(real_ct_path)
+    feats = HistogramMomentFeatures(vol, 3.0)  # 3 mm voxels: radii 3, 7.5, 13.5 mm
+    rng = np.random.default_rng(2)
+    pts = vol.index_to_world(rng.integers(5, np.array(vol.shape) - 5, (6, 3)).astype(float))
+    slow = np.array([histogram_moments_reference(vol, p, 3.0) for p in pts])
+    assert np.all(np.abs(feats.raw_at(pts) - slow) <= 1e-5 * (np.abs(slow).max(0) + 1.0))
+    inside = vol.index_to_world(rng.uniform(0, np.array(vol.shape) - 1, (500, 3)))
+    values = feats.at(inside)
+    assert values.shape == (500, N_FEATURES)
+    assert np.all((values >= 0) & (values <= 1))
+    assert values[:, 0].std() > 0.1  # intensity varies across the abdomen
+
+
+def test_gaussian_approximation_is_close_to_balls(phantoms):
+    reference = phantoms[0]
+    exact = HistogramMomentFeatures(reference, 1.0)
+    approx = HistogramMomentFeatures(reference, 1.0, method="gaussian", ranges=exact.ranges)
+    pts = phantoms[2]
+    assert np.abs(exact.at(pts) - approx.at(pts)).mean() < 0.05
+
+
+def test_trilinear_matches_map_coordinates():
+    vol = _noisy_volume()
+    stack = np.ascontiguousarray(np.stack([vol.data, 2 * vol.data + 1], -1).astype(np.float32))
+    rng = np.random.default_rng(3)
+    idx = rng.uniform(0, np.array(vol.shape) - 1, (400, 3))
+    idx[:5] = np.array(vol.shape) - 1  # the far corner is inside
+    ours = trilinear(stack, idx)
+    for c in range(2):
+        ref = ndimage.map_coordinates(stack[..., c].astype(float), idx.T, order=1)
+        assert np.allclose(ours[:, c], ref, rtol=1e-6, atol=1e-3)
+    outside = trilinear(stack, np.array([[-0.1, 1, 1], [1, 1, 11.5], [np.nan, 1, 1]]))
+    assert np.all(np.isnan(outside))
+    # along lines in world mm, through the volume's (permuted, flipped) affine
+    lo, hi = vol.bounds()
+    pos = rng.uniform(lo + 2.0, hi - 2.0, (30, 3))
+    dirs = rng.normal(size=(30, 3))
+    t = np.linspace(-1.5, 1.5, 7)
+    lines = sample_lines(stack, np.linalg.inv(vol.affine), pos, dirs, t)
+    pts = pos[:, None, :] + t[None, :, None] * dirs[:, None, :]
+    expected = vol.sample(pts, fill=np.nan)
+    assert np.isfinite(expected).mean() > 0.5
+    assert np.allclose(lines[..., 0], expected, rtol=1e-6, atol=1e-3, equal_nan=True)
+
+
+# --------------------------------------------------------------------------------------
+# Features and search
+# --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("kind", ["moments", "profiles"])
+def test_fused_similarity_kernels_match_numpy(phantoms, kind: str):
+    reference, target, surface, _, normals = phantoms
+    rng = np.random.default_rng(6)
+    pick = rng.choice(len(surface), 300, replace=False)
+    pos = surface[pick] + rng.normal(0, 2.0, (300, 3))
+    pos[:5] = reference.bounds()[1] + 3.0  # candidates outside the volume: NaN
+    dirs = normals[pick]
+    if kind == "moments":
+        feats = HistogramMomentFeatures(target, 1.0)
+    else:
+        feats = IntensityProfileFeatures(target, 9, 8.0, sigma_mm=0.5)
+    ref = feats.reference(surface[pick], dirs)
+    ref[5:8] = ref[5:8].mean()  # flat reference rows
+    t = search_offsets(6.0, 20)
+    fast = feats._similarities(pos, dirs, t, ref)
+    slow = feats.similarities_reference(pos, dirs, t, ref)
+    assert np.isnan(fast[:5]).all() and np.isfinite(fast[8:]).mean() > 0.95
+    assert np.allclose(fast, slow, rtol=1e-9, atol=1e-9, equal_nan=True)
+
+
+def test_features_normalised_and_nan_outside(phantoms):
+    reference = phantoms[0]
+    feats = HistogramMomentFeatures(reference, 1.0)
+    assert isinstance(feats, ImageFeatures)
+    lo, hi = reference.bounds()
+    rng = np.random.default_rng(4)
+    values = feats.at(rng.uniform(lo, hi, (2000, 3)))
+    assert np.all((values >= 0) & (values <= 1))
+    assert np.all(values[:, 1] == 0)  # order 1 at the smallest radius: constant 0
+    assert np.all(values.std(0)[[0, 2, 3, 4, 5, 6, 7, 8]] > 0.05)
+    assert np.all(np.isnan(feats.at(np.array([hi + 5.0]))))
+
+
+def _displaced(surface: np.ndarray, normals: np.ndarray, mm: float, seed: int = 5):
+    sign = np.where(np.random.default_rng(seed).random(len(surface)) < 0.5, -1.0, 1.0)
+    return surface + mm * sign[:, None] * normals
+
+
+@pytest.mark.parametrize("kind", ["moments", "profiles"])
+def test_search_recovers_the_surface(phantoms, kind: str):
+    reference, target, surface_ref, surface_target, normals = phantoms
+    if kind == "moments":
+        ref_feats = HistogramMomentFeatures(reference, 1.0)
+        tgt_feats = HistogramMomentFeatures(target, 1.0, ranges=ref_feats.ranges)
+    else:
+        ref_feats = IntensityProfileFeatures(reference, 11, 10.0)
+        tgt_feats = IntensityProfileFeatures(target, 11, 10.0)
+    a = ref_feats.reference(surface_ref, normals)
+    start = _displaced(surface_target, normals, 3.0)
+    before = np.round(np.linalg.norm(start - surface_target, axis=1).mean(), 9)
+    for range_mm in (5.0, 8.0):
+        m = tgt_feats.search(start, normals, a, range_mm=range_mm, n_samples=20, threshold=0.2)
+        assert m.displacement.shape == start.shape and m.valid.dtype == bool
+        assert m.valid.mean() > 0.9
+        residual = np.linalg.norm(start + m.displacement - surface_target, axis=1)[m.valid]
+        # candidates are 2 r / 19 apart: the best one is within half a step (<= 0.42 mm)
+        assert np.median(residual) < 0.45 and residual.mean() < 0.5 and before == 3.0
+        assert np.all(m.similarity[m.valid] > 0.2)
+        assert np.all(m.displacement[~m.valid] == 0)
+
+
+def test_search_rules():
+    vol = Volume(np.full((12, 12, 12), 100.0, np.float32), np.eye(4))
+    feats = HistogramMomentFeatures(vol, 1.0)
+    pts = np.array([[5.0, 5, 5], [6, 6, 6], [5, 6, 5]])
+    normals = np.array([[1.0, 0, 0], [0, 0, 2.0], [0, 0, 0]])
+    ref = feats.reference(pts, normals)
+    m = feats.search(pts, normals, ref, range_mm=3.0)
+    # a flat image: every candidate ties, the smallest offset (0) wins; zero normal: invalid
+    assert np.array_equal(m.valid, [True, True, False])
+    assert np.all(m.displacement == 0)
+    none = feats.search(pts, normals, ref, range_mm=3.0, threshold=1.0)
+    assert not none.valid.any()
+    with pytest.raises(ImageError, match="same N"):
+        feats.search(pts, normals[:2], ref, range_mm=3.0)
+    with pytest.raises(ImageError, match=r"\(N, 9\)"):
+        feats.search(pts, normals, ref[:, :4], range_mm=3.0)
+    t = search_offsets(5.0, 20)
+    assert len(t) == 21 and 0.0 in t and t[0] == -5.0 and t[-1] == 5.0
+    assert len(search_offsets(5.0, 21)) == 21
+
+
+def test_profiles_and_ncc():
+    a = np.array([[1.0, 2.0, 3.0, 4.0]])
+    assert normalised_cross_correlation(a, 3 * a + 7)[0] == pytest.approx(1.0)
+    assert normalised_cross_correlation(a, -a)[0] == pytest.approx(-1.0)
+    assert normalised_cross_correlation(a, np.ones((1, 4)))[0] == 0.0
+    ijk = np.stack(np.meshgrid(*[np.arange(10)] * 3, indexing="ij"), -1)
+    vol = Volume((10.0 * ijk[..., 0]).astype(np.float32), np.eye(4))
+    prof = IntensityProfileFeatures(vol, 5, 4.0)
+    p = prof.reference(np.array([[4.0, 4, 4]]), np.array([[2.0, 0, 0]]))
+    assert np.allclose(p, [[20.0, 30.0, 40.0, 50.0, 60.0]])  # inside -> outside
+
+
+@pytest.fixture(scope="module")
+def real_ct_path(shared_data: Path) -> Path:
+    return shared_data / "ct" / "example_ct.nii.gz"
