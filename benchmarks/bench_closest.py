@@ -14,7 +14,8 @@ smooth bend plus noise (as during registration: near the surface, not on it). Hi
 the previous answer's faces for slightly moved points (registration iteration coherence).
 
 Run ``python benchmarks/bench_closest.py`` for a table of median milliseconds; import
-:func:`run` for the numbers.
+:func:`run` for the numbers. Wall-clock medians: on a shared 2-core machine the parallel
+numbers suffer most from other load, so ``bvh_1thread`` is printed too.
 """
 
 from __future__ import annotations
@@ -60,18 +61,29 @@ def _placed_meshes(model, keep) -> tuple[np.ndarray, np.ndarray]:
 
 def hand_bones() -> tuple[np.ndarray, np.ndarray]:
     """MyoHand's 27 carpal, metacarpal and phalanx bones, placed, in mm (~120k faces)."""
-    from myo_sim.build.compose import build_spec
+    import warnings
 
-    model = build_spec("myohand_r").compile()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # MjSpec prefix / no-display notices
+        from myo_sim.build.compose import build_spec
+
+        model = build_spec("myohand_r").compile()
     return _placed_meshes(model, lambda name: name.removesuffix("_r") in HAND_BONES)
 
 
 def dog_skeleton() -> tuple[np.ndarray, np.ndarray]:
     """dm_control's dog: 160 placed bones (no eyes), in mm (~300k faces)."""
-    import mujoco
-    from dm_control import suite
+    import importlib.util
+    import warnings
 
-    xml = Path(suite.__file__).parent / "dog.xml"
+    import mujoco
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # no-display notices
+        spec = importlib.util.find_spec("dm_control.suite")
+    if spec is None or spec.origin is None:
+        raise RuntimeError("dm_control is not installed: pip install dm-control")
+    xml = Path(spec.origin).parent / "dog.xml"
     model = mujoco.MjModel.from_xml_path(str(xml))
     return _placed_meshes(model, lambda name: not name.startswith("eye_"))
 
@@ -135,6 +147,7 @@ def _median_ms(fn, repeats: int) -> float:
 
 
 def _bench_case(c: dict, repeats: int, slow_repeats: int, with_trimesh: bool) -> dict:
+    import numba
     from scipy.spatial import cKDTree
 
     from skelmorph.geometry.closest import TriangleBVH
@@ -166,6 +179,13 @@ def _bench_case(c: dict, repeats: int, slow_repeats: int, with_trimesh: bool) ->
 
     res["bvh"] = _median_ms(q_plain, repeats)
     res["bvh_hint"] = _median_ms(q_hint, repeats)
+    threads = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        res["bvh_1thread"] = _median_ms(q_plain, repeats)
+    finally:
+        numba.set_num_threads(threads)
+    res["threads"] = threads
     if deforming:
         res["ckdtree_vertices"] = _median_ms(lambda: cKDTree(V_q).query(P_next), repeats)
     else:
@@ -191,7 +211,8 @@ def run(repeats: int = 5, slow_repeats: int = 2, with_trimesh: bool = True) -> d
 
     Returns ``{case: {"n_points", "n_faces", "n_vertices", method: ms, ...}}`` with methods
     ``bvh_build``, ``bvh_refit`` (deforming case), ``bvh`` (query; for the deforming case
-    refit + query), ``bvh_hint`` (same with last iteration's faces as hints),
+    refit + query), ``bvh_hint`` (same with last iteration's faces as hints), ``bvh_1thread``
+    (``bvh`` on one numba thread; ``threads`` says how many the others used),
     ``ckdtree_vertices`` (inexact; the deforming case includes the rebuild) and ``trimesh``
     (rtree; rebuilt for the deforming case), the last timed ``slow_repeats`` times.
     """
@@ -207,7 +228,8 @@ def run(repeats: int = 5, slow_repeats: int = 2, with_trimesh: bool = True) -> d
 
 
 def _print_table(results: dict) -> None:
-    cols = ["bvh_build", "bvh_refit", "bvh", "bvh_hint", "ckdtree_vertices", "trimesh"]
+    cols = ["bvh_build", "bvh_refit", "bvh", "bvh_hint", "bvh_1thread", "ckdtree_vertices"]
+    cols.append("trimesh")
     print(f"{'case':14s} {'points':>7s} {'faces':>7s} " + " ".join(f"{c:>16s}" for c in cols))
     for name, r in results.items():
         vals = " ".join(f"{r[c]:16.2f}" if c in r else f"{'-':>16s}" for c in cols)

@@ -23,10 +23,35 @@ import numpy as np
 from skelmorph.deform import ShapeMatcher, build_clusters, summation_plan
 
 HAND_BONES = [
-    "radius", "ulna", "scaphoid", "lunate", "triquetrum", "pisiform", "trapezium",
-    "trapezoid", "capitate", "hamate", "1mc", "2mc", "3mc", "4mc", "5mc", "thumbprox",
-    "thumbdist", "2proxph", "2midph", "2distph", "3proxph", "3midph", "3distph", "4proxph",
-    "4midph", "4distph", "5proxph", "5midph", "5distph",
+    "radius",
+    "ulna",
+    "scaphoid",
+    "lunate",
+    "triquetrum",
+    "pisiform",
+    "trapezium",
+    "trapezoid",
+    "capitate",
+    "hamate",
+    "1mc",
+    "2mc",
+    "3mc",
+    "4mc",
+    "5mc",
+    "thumbprox",
+    "thumbdist",
+    "2proxph",
+    "2midph",
+    "2distph",
+    "3proxph",
+    "3midph",
+    "3distph",
+    "4proxph",
+    "4midph",
+    "4distph",
+    "5proxph",
+    "5midph",
+    "5distph",
 ]
 
 
@@ -87,9 +112,7 @@ def size_for_members(V: np.ndarray, L: np.ndarray, members: float, sample: int =
     trees = {b: cKDTree(V[L == b]) for b in np.unique(L)}
 
     def mean_members(S: float) -> float:
-        return float(
-            np.mean([len(trees[L[i]].query_ball_point(V[i], S)) for i in q])
-        )
+        return float(np.mean([len(trees[L[i]].query_ball_point(V[i], S)) for i in q]))
 
     lo, hi = 1e-3, float(np.ptp(V, axis=0).max())
     for _ in range(40):
@@ -115,14 +138,16 @@ def rigid_goals(V: np.ndarray, L: np.ndarray, seed: int = 0) -> np.ndarray:
     return g + rng.normal(scale=0.3, size=V.shape)
 
 
-def _time(fn, repeats: int) -> tuple[float, float]:
+def _time(fn, repeats: int) -> tuple[float, float, float]:
+    """Median and best wall ms, and best CPU ms (all threads; robust to a busy machine)."""
     fn()  # warm (compilation, caches)
-    ts = []
+    ts, cpu = [], []
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         fn()
         ts.append(time.perf_counter() - t)
-    return 1e3 * float(np.median(ts)), 1e3 * float(np.min(ts))
+        cpu.append(time.process_time() - c)
+    return 1e3 * float(np.median(ts)), 1e3 * float(np.min(ts)), 1e3 * float(np.min(cpu))
 
 
 def run(repeats: int = 5, methods: tuple[str, ...] = ("fast", "direct", "sparse")) -> dict:
@@ -152,9 +177,10 @@ def run(repeats: int = 5, methods: tuple[str, ...] = ("fast", "direct", "sparse"
             }
             for meth in methods:
                 sm = ShapeMatcher(V, m, cl, method=meth, plan=plan)
-                med, best = _time(lambda sm=sm, g=g: sm.match(g), repeats)
+                med, best, cpu = _time(lambda sm=sm, g=g: sm.match(g), repeats)
                 row[f"{meth}_ms"] = med
                 row[f"{meth}_best_ms"] = best
+                row[f"{meth}_cpu_ms"] = cpu
             results[f"{model} ~{members}"] = row
     return results
 
@@ -165,19 +191,21 @@ def main() -> None:
     res = run(repeats=15)
     print(f"shape matching per match() call, numba threads = {numba.get_num_threads()}")
     print(
-        f"{'case':<15}{'N':>7}{'S mm':>7}{'|ζ|':>7}{'clusters s':>11}{'plan s':>8}"
-        f"{'saved':>7}{'fast ms':>14}{'direct ms':>14}{'sparse ms':>14}"
+        f"{'case':<15}{'N':>7}{'S mm':>7}{'|ζ|':>6}{'clust s':>8}{'plan s':>7}{'saved':>6}"
+        f"{'fast ms':>20}{'direct ms':>20}{'sparse ms':>20}"
     )
     for case, r in res.items():
         cells = "".join(
-            f"{r[k + '_ms']:>8.1f} ({r[k + '_best_ms']:.1f})" if k + "_ms" in r else f"{'-':>14}"
+            f"{r[k + '_ms']:>7.1f} ({r[k + '_best_ms']:.1f}, {r[k + '_cpu_ms']:.1f})".rjust(20)
+            if k + "_ms" in r
+            else f"{'-':>20}"
             for k in ("fast", "direct", "sparse")
         )
         print(
-            f"{case:<15}{r['vertices']:>7}{r['size_mm']:>7.2f}{r['mean_members']:>7.0f}"
-            f"{r['clusters_s']:>11.2f}{r['plan_s']:>8.2f}{100 * r['terms_saved']:>6.0f}%{cells}"
+            f"{case:<15}{r['vertices']:>7}{r['size_mm']:>7.2f}{r['mean_members']:>6.0f}"
+            f"{r['clusters_s']:>8.2f}{r['plan_s']:>7.2f}{100 * r['terms_saved']:>5.0f}%{cells}"
         )
-    print("ms: median (best) of 15 calls")
+    print("ms: median wall (best wall, best CPU time of all threads) of 15 calls")
 
 
 if __name__ == "__main__":

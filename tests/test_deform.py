@@ -26,8 +26,19 @@ from skelmorph.deform import (
 from skelmorph.geometry.rigid import apply, kabsch
 from skelmorph.model import TemplateError
 
-HAND = ["radius", "ulna", "scaphoid", "lunate", "capitate", "hamate", "2mc", "3mc",
-        "2proxph", "2midph", "2distph"]
+HAND = [
+    "radius",
+    "ulna",
+    "scaphoid",
+    "lunate",
+    "capitate",
+    "hamate",
+    "2mc",
+    "3mc",
+    "2proxph",
+    "2midph",
+    "2distph",
+]
 LOWERLIMB = ["pelvis_no_sacrum", "femur_r", "tibia_r", "patella_r", "talus_r", "calcn_r"]
 METHODS = ("fast", "direct", "sparse")
 
@@ -139,8 +150,13 @@ def test_clusters_never_span_bones_even_when_bones_overlap(hand):
         assert np.all(L2[cl.indices] == cl.bone[rows])
         assert np.all(L2[cl.centres] == cl.bone)
     # validate() refuses a hand-made cluster that spans two bones
-    bad = Clusters(np.array([0, 2]), np.array([0, int(np.flatnonzero(L2 == 1)[0])]),
-                   np.array([0]), np.array([0]), L2)
+    bad = Clusters(
+        np.array([0, 2]),
+        np.array([0, int(np.flatnonzero(L2 == 1)[0])]),
+        np.array([0]),
+        np.array([0]),
+        L2,
+    )
     with pytest.raises(TemplateError, match="spans two bones"):
         bad.validate()
 
@@ -189,8 +205,8 @@ def test_plan_is_exact_and_saves_terms(hand):
         assert np.all(chunk[par_pos] == chunk[np.flatnonzero(has)])
         for p in rng.choice(plan.n_sets, 50, replace=False):
             i, k = plan.order[p], plan.parent[p]
-            add = plan.add_idx[plan.add_ptr[p]: plan.add_ptr[p + 1]]
-            rem = plan.rem_idx[plan.rem_ptr[p]: plan.rem_ptr[p + 1]]
+            add = plan.add_idx[plan.add_ptr[p] : plan.add_ptr[p + 1]]
+            rem = plan.rem_idx[plan.rem_ptr[p] : plan.rem_ptr[p + 1]]
             mi = cl.members(i)
             mk = cl.members(k) if k >= 0 else np.zeros(0, dtype=np.int64)
             assert np.array_equal(add, np.setdiff1d(mi, mk))
@@ -204,8 +220,14 @@ def test_plan_is_exact_and_saves_terms(hand):
 
 # ---------------------------------------------------------------------- matching
 @pytest.mark.parametrize(
-    "size,metric", [(3.0, "euclidean"), (7.0, "euclidean"), (15.0, "euclidean"),
-                    (4.0, "geodesic"), (10.0, "geodesic")]
+    "size,metric",
+    [
+        (3.0, "euclidean"),
+        (7.0, "euclidean"),
+        (15.0, "euclidean"),
+        (4.0, "geodesic"),
+        (10.0, "geodesic"),
+    ],
 )
 def test_methods_equal_reference_hand(hand, size, metric):
     V, F, L, m = hand
@@ -240,8 +262,13 @@ def test_subsampled_centres_equal_reference(hand):
 
 
 @pytest.mark.parametrize(
-    "kw", [{"size": 5.0}, {"size": 12.0}, {"size": 6.0, "metric": "geodesic"},
-           {"size": 10.0, "centre_spacing": 4.0}]
+    "kw",
+    [
+        {"size": 5.0},
+        {"size": 12.0},
+        {"size": 6.0, "metric": "geodesic"},
+        {"size": 10.0, "centre_spacing": 4.0},
+    ],
 )
 def test_rigid_motion_per_bone_is_reproduced(hand, limb, kw):
     for V, F, L, m in (hand, limb):

@@ -12,6 +12,7 @@ from scipy import ndimage
 from skelmorph.correspond.image import (
     N_FEATURES,
     HistogramMomentFeatures,
+    ImageCorrespondences,
     ImageFeatures,
     IntensityProfileFeatures,
     histogram_moments_reference,
@@ -182,6 +183,25 @@ def test_search_recovers_the_surface(phantoms, kind: str):
         assert np.median(residual) < 0.45 and residual.mean() < 0.5 and before == 3.0
         assert np.all(m.similarity[m.valid] > 0.2)
         assert np.all(m.displacement[~m.valid] == 0)
+
+
+def test_registration_adapter(phantoms, patella):
+    reference, target, surface_ref, surface_target, normals = phantoms
+    ref_feats = HistogramMomentFeatures(reference, 1.0)
+    tgt_feats = HistogramMomentFeatures(target, 1.0, ranges=ref_feats.ranges)
+    corr = ImageCorrespondences(tgt_feats, ref_feats.reference(surface_ref), patella[1])
+    assert corr.range_at(0.0) == 20.0 and corr.range_at(1.0) == 5.0
+    assert corr.range_at(0.5) == pytest.approx(12.5)
+    # a rigidly offset template: every vertex moves 2 mm along x; late (5 mm) search
+    start = surface_target + [2.0, 0.0, 0.0]
+    m = corr(start, progress=1.0)
+    assert m.valid.mean() > 0.9 and np.isfinite(m.residual)
+    # along-normal search recovers the normal part of the offset: the distance to the
+    # true surface (not to the corresponding vertex) shrinks
+    truth = trimesh.Trimesh(surface_target, patella[1], process=False)
+    before = trimesh.proximity.closest_point(truth, start)[1]
+    after = trimesh.proximity.closest_point(truth, start + m.displacement)[1]
+    assert after[m.valid].mean() < 0.4 * before.mean()
 
 
 def test_search_rules():

@@ -7,7 +7,6 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from skelmorph.geometry.closest import closest_points_brute
-from skelmorph.model import Template, TemplateError
 from skelmorph.metrics import (
     axis_angle_error,
     frame_errors,
@@ -21,6 +20,7 @@ from skelmorph.metrics import (
     vertex_error_summary,
     vertex_errors,
 )
+from skelmorph.model import Template, TemplateError
 
 
 @pytest.fixture(scope="module")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from skelmorph.geometry.closest import closest_points_brute
 from skelmorph.geometry.rigid import kabsch
@@ -83,13 +84,15 @@ def test_fuse_surfaces_merges_touching_bones_only(hand):
     width = np.ptp(v, axis=0)
     touching = [(v, f), (v + [0.8 * width[0], 0, 0], f)]
     apart = [(v, f), (v + [3.0 * width[0], 0, 0], f)]
-    for meshes, expected in ((touching, 1), (apart, 2)):
+    fused = {}
+    for key, meshes, expected in (("touching", touching, 1), ("apart", apart, 2)):
         tv, tf = fuse_surfaces(meshes, 0.75, target_vertices=3000)
         assert _open_edge_count(tf) == 0
         assert _face_components(len(tv), tf)[0] == expected
+        fused[key] = (tv, tf)
     # deterministic, and close to the input surface (union of the two apart copies)
+    tv, tf = fused["apart"]
     tv2, tf2 = fuse_surfaces(apart, 0.75, target_vertices=3000)
-    tv, tf = fuse_surfaces(apart, 0.75, target_vertices=3000)
     assert np.array_equal(tv, tv2) and np.array_equal(tf, tf2)
     union_v = np.concatenate([m[0] for m in apart])
     union_f = np.concatenate([apart[0][1], apart[1][1] + len(v)])
@@ -198,6 +201,25 @@ def test_truth_is_morphed_then_posed_template(hand, subject):
         moved0 = hand.rest[vid] @ R0[:3, :3].T + R0[:3, 3]
         shape_change.append(np.linalg.norm(moved0 - subject.truth_positions[vid], axis=1).mean())
     assert np.median(shape_change) > 0.3
+    # the truth's frames are what a perfect registration carries: the template's frames
+    # moved to the true positions (frames.carry_frames is equivariant under rigid motion)
+    perfect = hand.with_positions(subject.truth_positions)
+    for name, fr in perfect.frames.items():
+        assert np.allclose(fr.matrix, subject.truth.frames[name].matrix, atol=1e-6)
+    masses = hand.vertex_masses()
+    for b in range(hand.n_bones):
+        vid = hand.vertex_bone == b
+        fit = kabsch(hand.rest[vid], subject.truth_positions[vid], masses[vid])
+        assert np.allclose(subject.template_transforms[b], fit, atol=1e-9)
+    shifts, rotvecs = subject.truth_joint_state()
+    from skelmorph.geometry.rigid import invert
+
+    for j, joint in enumerate(hand.joints):
+        J = invert(subject.truth.frames[joint.parent_frame].matrix) @ subject.truth.frames[
+            joint.child_frame].matrix
+        assert np.allclose(shifts[j], J[:3, 3], atol=1e-9)
+        R = Rotation.from_rotvec(rotvecs[j]).as_matrix()
+        assert np.allclose(R, J[:3, :3], atol=1e-9)
 
 
 def test_fused_target_is_closed_close_and_merged(hand, subject):

@@ -430,8 +430,17 @@ class SummationPlan:
         """``out[s] = Σ_{t in set s} values[t]``, ``values`` (n_items, C) -> (n_sets, C)."""
         v = np.ascontiguousarray(values, dtype=np.float64)
         out = np.empty((self.n_sets, v.shape[1]))
-        _plan_sum(self.order, self.parent, self.add_ptr, self.add_idx, self.rem_ptr,
-                  self.rem_idx, self.chunk_ptr, v, out)
+        _plan_sum(
+            self.order,
+            self.parent,
+            self.add_ptr,
+            self.add_idx,
+            self.rem_ptr,
+            self.rem_idx,
+            self.chunk_ptr,
+            v,
+            out,
+        )
         return out
 
 
@@ -712,8 +721,15 @@ def summation_plan(
         pos[:, 0] = clusters.centres
     else:
         pos = _as_points(rest, "rest")[clusters.centres]
-    plan = _build_plan(clusters.indptr, clusters.indices, clusters.n_vertices, pos,
-                       clusters.bone, n_candidates=n_candidates, max_tree=max_tree)
+    plan = _build_plan(
+        clusters.indptr,
+        clusters.indices,
+        clusters.n_vertices,
+        pos,
+        clusters.bone,
+        n_candidates=n_candidates,
+        max_tree=max_tree,
+    )
     if default and rest is not None:
         clusters._plan = plan
     return plan
@@ -793,13 +809,26 @@ def _blend_back(B, xr, inv_count, cg, vb, x):
             x[j, r] = v * inv_count[j] + cg[b, r]
 
 
+@njit(cache=True)
+def _bone_means_kernel(points, labels, out):
+    cnt = np.zeros(out.shape[0])
+    out[:] = 0.0
+    for j in range(points.shape[0]):
+        b = labels[j]
+        cnt[b] += 1.0
+        for r in range(3):
+            out[b, r] += points[j, r]
+    for b in range(out.shape[0]):
+        if cnt[b] > 0:
+            for r in range(3):
+                out[b, r] /= cnt[b]
+
+
 def _bone_means(points: np.ndarray, labels: np.ndarray, n_labels: int) -> np.ndarray:
-    cnt = np.bincount(labels, minlength=n_labels).astype(np.float64)
-    cnt[cnt == 0] = 1.0
-    return np.stack(
-        [np.bincount(labels, weights=points[:, k], minlength=n_labels) / cnt for k in range(3)],
-        axis=1,
-    )
+    """Per-bone mean of ``points`` (n_labels, 3); labels in ``[0, n_labels)``."""
+    out = np.empty((n_labels, 3))
+    _bone_means_kernel(points, labels, out)
+    return out
 
 
 class ShapeMatcher:
@@ -815,8 +844,12 @@ class ShapeMatcher:
 
         * ``'fast'`` (default): the fast-summation plan (:func:`summation_plan`) in numba,
           for the cluster sums and for the back-sum over the clusters containing each
-          vertex. Fastest on this 2-core machine for every size measured (hand 7.2k /
-          rat-size 35k vertices, ~30 / ~300 members): see ``benchmarks/bench_deform.py``.
+          vertex. The default because it was the fastest for every case measured
+          (``benchmarks/bench_deform.py``, single-thread CPU ms per call, fast / direct /
+          sparse: hand 7.2k vertices ~30 members 1.7 / 2.6 / 4.3, ~300 members
+          1.0 / 19 / 21; rat-size 35k ~30 members 13 / 18 / 22, ~300 members
+          15 / 107 / 111): it sums 77-99% fewer terms, and its cost barely grows with
+          the cluster size.
         * ``'direct'``: plain CSR sums in a parallel numba loop (no plan).
         * ``'sparse'``: scipy sparse (cluster x vertex) products, the baseline.
 
@@ -889,8 +922,11 @@ class ShapeMatcher:
                 self.back_plan = self.plan
             else:
                 self.back_plan = _build_plan(
-                    PT.indptr.astype(np.int64), PT.indices.astype(np.int64),
-                    clusters.n_clusters, xr, clusters.vertex_bone,
+                    PT.indptr.astype(np.int64),
+                    PT.indices.astype(np.int64),
+                    clusters.n_clusters,
+                    xr,
+                    clusters.vertex_bone,
                 )
         K = clusters.n_clusters
         self._Abuf = np.empty((K, 3, 3))
@@ -914,8 +950,9 @@ class ShapeMatcher:
             return self.back_plan.sum(values)
         if self.method == "direct":
             out = np.empty((self.clusters.n_vertices, values.shape[1]))
-            _csr_sum(self._PT.indptr.astype(np.int64), self._PT.indices.astype(np.int64),
-                     values, out)
+            _csr_sum(
+                self._PT.indptr.astype(np.int64), self._PT.indices.astype(np.int64), values, out
+            )
             return out
         return np.asarray(self._PT @ values)
 
@@ -970,8 +1007,9 @@ class ShapeMatcher:
         t1 = time.perf_counter()
         _cluster_matrices(S, self._M, self._Sx, self._Abuf)
         _cluster_polar(self._Abuf, self._Rbuf, self._newton)
-        _cluster_finish(S, self._M, self._Sx, self._Abuf, self._Rbuf, self._Apinv,
-                        self.affine_ratio, self._V)
+        _cluster_finish(
+            S, self._M, self._Sx, self._Abuf, self._Rbuf, self._Apinv, self.affine_ratio, self._V
+        )
         t2 = time.perf_counter()
         B = np.ascontiguousarray(self._sum_back(self._V))
         x = np.empty_like(g)

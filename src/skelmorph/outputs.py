@@ -66,12 +66,12 @@ def registration_metrics(result, target, truth=None) -> dict:
         allv = np.linalg.norm(t.rest - truth.truth_positions, axis=1)
         out["truth"]["vertex_error_mean_mm"] = float(allv.mean())
         out["truth"]["vertex_error_p95_mm"] = float(np.percentile(allv, 95))
-        if result.pose is not None and getattr(truth, "joint_rotvecs", None) is not None:
+        if t.joints and hasattr(truth, "truth_joint_state"):
             from .pose import joint_state
 
-            T = result.bone_transforms
-            _, rv = joint_state(result.source, T)
-            _, rv_true = joint_state(result.source, truth.bone_transforms)
+            # Joint rotations J = pT^-1 cT of the result's frames vs the true frames.
+            _, rv = joint_state(t, np.tile(np.eye(4), (t.n_bones, 1, 1)))
+            _, rv_true = truth.truth_joint_state()
             e = joint_angle_errors(rv, rv_true)
             out["truth"]["joint_angle_error_median_deg"] = float(np.median(e))
             out["truth"]["joint_angle_error_max_deg"] = float(np.max(e))

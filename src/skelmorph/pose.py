@@ -35,22 +35,44 @@ of ``R(p)^T R(r)`` (the smaller rotation change; ties keep ``r``'s).
 
 Constrained pose (method.md section 5)
 --------------------------------------
-Everything after the per-vertex moments works on per-bone sufficient statistics
-``M_b = sum m``, ``S_b = sum m xr``, ``Y_b = sum m y``, ``C_b = sum m y xr^T``: the squared
-error ``sum m |R xr + t - y|^2`` of any rigid transform of a bone, and every optimal
-transform below, is a closed-form function of them, so each per-joint step is O(1). For
-each invalid joint, in the order of ``template.joints``, sweeping until all are valid:
+Everything after the per-vertex moments works on per-bone sufficient statistics (mass,
+centroids of ``xr`` and ``y``, centred cross-covariance ``sum m (y - ybar)(xr - xbar)^T`` and
+``sum m (xr - xbar)(xr - xbar)^T``): the squared error ``sum m |R xr + t - y|^2`` of any rigid
+transform of a bone and every optimal transform below are closed-form functions of them,
+so no step touches a vertex. Per-bone fits first; then sweeps over ``template.joints`` in
+order; each invalid joint is corrected by
 
-a. translation: ``d = ct - pt``; if ``|d| > t_max`` the parent moves by
-   ``M_c/(M_p+M_c) (1 - t_max/|d|) d`` and the child by ``-M_p/(M_p+M_c) (1 - t_max/|d|) d``;
-b. rotation: each bone takes its optimal rotation about its joint centre (``pt`` for the
+a. translation: ``d = ct - pt``; if ``|d| > t_max`` the parent side moves by
+   ``M_c/(M_p+M_c) (1 - t_max/|d|) d`` and the child side by ``-M_p/(M_p+M_c) (1 - t_max/|d|) d``;
+b. rotation: each side takes its optimal rotation about its joint centre (``pt`` for the
    parent, ``ct`` for the child: the shift's length is kept); if the joint's rotation is
-   still outside the limits it is replaced by its projection and the **lighter bone**
-   (smaller ``M``; the child on ties) is re-placed: rotated about its own joint centre so
-   that the joint takes the projected rotation (the lighter bone's targets cost least);
-c. global: the optimal rigid transform of the two bones as one body (the joint stays).
+   still outside the limits it is replaced by its projection and the **lighter side**
+   (the child's on ties) is re-placed, turned about its own joint centre so that the joint
+   takes the projected rotation (the lighter side's targets cost least);
+c. global: the optimal rigid transform of both sides as one body (the joint stays).
 
-Nothing assumes a tree: the sweep runs over joints, cycles included.
+Choices beyond the paper, each because the literal scheme did not converge here:
+
+* **Rigid groups.** Within a sweep, the bones joined by the joints already visited form
+  rigid groups ("sides"); steps a-c move whole groups, so a later correction never undoes
+  an earlier one. On a tree one sweep makes every joint valid. With the paper's pairwise
+  moves, a pair's global fit re-breaks the neighbouring joints and, on the MyoHand with
+  fingers bent past their limits, 100 sweeps still left 10-degree violations. A joint whose
+  two bones are already in one group closes a cycle; it moves its two bones alone.
+* **Minimal change after the first sweep.** The first ``target_sweeps`` sweeps (default
+  1) minimise the error to the targets, as the paper; later sweeps replace the targets by
+  the bones' positions just before each correction, so each correction is the smallest
+  (mass-weighted) change that makes its joint valid, i.e. alternating projections onto
+  the joints' constraint sets. With the targets in every sweep the corrections of a cycle
+  undo one another forever.
+* **Margin.** Corrections aim ``margin`` (default 1e-3, relative) inside the limits
+  (``t_max (1 - margin)``, maxima ``(1 - margin) a``) so that the small moves of
+  neighbouring corrections do not re-violate a joint; validity is tested against the
+  limits themselves (plus ``tol``).
+
+Cycles converge at a linear rate; a nearly jammed cycle (limits that leave it almost no
+freedom) may need more than ``max_sweeps``: :attr:`PoseResult.valid` says which joints
+are still outside.
 
 Forward kinematics
 ------------------
@@ -366,23 +388,46 @@ def _side_mass_nb(side, M):
 
 
 @njit(cache=True)
-def _current_centroid_nb(T, b, Xc):
-    """``zbar_b = R_b xbar_b + t_b``: where bone ``b``'s rest centroid is now."""
-    out = np.empty(3)
+def _current_centroid_nb(T, b, Xc, out):
+    """``out = zbar_b = R_b xbar_b + t_b``: where bone ``b``'s rest centroid is now."""
     for k in range(3):
         out[k] = (T[b, k, 0] * Xc[b, 0] + T[b, k, 1] * Xc[b, 1] + T[b, k, 2] * Xc[b, 2]
                   + T[b, k, 3])
-    return out
+
+
+@njit(cache=True)
+def _apply_to_side_nb(T, side, G):
+    """``T_b <- G T_b`` for each bone of ``side`` (``G`` a 4x4 rigid transform)."""
+    tmp = np.empty((3, 4))
+    for b in side:
+        for i in range(3):
+            for j in range(4):
+                tmp[i, j] = G[i, 0] * T[b, 0, j] + G[i, 1] * T[b, 1, j] + G[i, 2] * T[b, 2, j]
+            tmp[i, 3] += G[i, 3]
+        for i in range(3):
+            for j in range(4):
+                T[b, i, j] = tmp[i, j]
 
 
 @njit(cache=True)
 def _turn_side_nb(T, side, W, centre):
-    """Left-compose each bone's transform with the rotation ``W`` about world ``centre``."""
-    for b in side:
-        R = W @ np.ascontiguousarray(T[b, :3, :3])
-        t = W @ (T[b, :3, 3] - centre) + centre
-        T[b, :3, :3] = R
-        T[b, :3, 3] = t
+    """Rotate each bone of ``side`` by ``W`` about the world point ``centre``."""
+    G = np.eye(4)
+    for i in range(3):
+        G[i, :3] = W[i]
+        G[i, 3] = centre[i] - (W[i, 0] * centre[0] + W[i, 1] * centre[1] + W[i, 2] * centre[2])
+    _apply_to_side_nb(T, side, G)
+
+
+@njit(cache=True)
+def _accumulate_nb(H, T, b, Xc, Yc, Cc, M, ref_y, ref_z, zb):
+    """``H += Cc_b R_b^T + M_b (ybar_b - ref_y)(zbar_b - ref_z)^T`` (``zb``: scratch (3,))."""
+    _current_centroid_nb(T, b, Xc, zb)
+    for i in range(3):
+        dy = M[b] * (Yc[b, i] - ref_y[i])
+        for j in range(3):
+            H[i, j] += (Cc[b, i, 0] * T[b, j, 0] + Cc[b, i, 1] * T[b, j, 1]
+                        + Cc[b, i, 2] * T[b, j, 2] + dy * (zb[j] - ref_z[j]))
 
 
 @njit(cache=True)
@@ -394,12 +439,10 @@ def _rotate_side_nb(T, side, centre, M, Xc, Yc, Cc):
     (zbar_b - centre)^T]``, since ``z - zbar_b = R_b (xr - xbar_b)``.
     """
     H = np.zeros((3, 3))
+    zb = np.empty(3)
     for b in side:
-        if M[b] <= 0.0:
-            continue
-        R = np.ascontiguousarray(T[b, :3, :3])
-        zb = _current_centroid_nb(T, b, Xc)
-        H += Cc[b] @ R.T + M[b] * np.outer(Yc[b] - centre, zb - centre)
+        if M[b] > 0.0:
+            _accumulate_nb(H, T, b, Xc, Yc, Cc, M, centre, centre, zb)
     if np.abs(H).max() == 0.0:
         return
     _turn_side_nb(T, side, _polar_nb(H), centre)
@@ -415,28 +458,29 @@ def _fit_group_nb(T, side, M, Xc, Yc, Cc):
     Mt = 0.0
     zbar = np.zeros(3)
     ybar = np.zeros(3)
+    zb = np.empty(3)
     for b in side:
         Mt += M[b]
-        zbar += M[b] * _current_centroid_nb(T, b, Xc)
-        ybar += M[b] * Yc[b]
+        _current_centroid_nb(T, b, Xc, zb)
+        for k in range(3):
+            zbar[k] += M[b] * zb[k]
+            ybar[k] += M[b] * Yc[b, k]
     if Mt <= 0.0:
         return
     zbar /= Mt
     ybar /= Mt
     H = np.zeros((3, 3))
     for b in side:
-        R = np.ascontiguousarray(T[b, :3, :3])
-        H += Cc[b] @ R.T + M[b] * np.outer(Yc[b] - ybar, _current_centroid_nb(T, b, Xc) - zbar)
+        _accumulate_nb(H, T, b, Xc, Yc, Cc, M, ybar, zbar, zb)
     R = _polar_nb(H)
     G = np.eye(4)
     G[:3, :3] = R
     G[:3, 3] = ybar - R @ zbar
-    for b in side:
-        T[b] = G @ T[b]
+    _apply_to_side_nb(T, side, G)
 
 
 @njit(cache=True)
-def _correct_joint_nb(T, p, c, sp, sc, Fp, Fc, ang, tmax, M, Xc, Yc, Cc):
+def _correct_joint_nb(T, p, c, sp, sc, Fp, Fc, ang, tmax, M, Xc, Yc, Cc, margin):
     """Steps (a) translation, (b) rotations + projection, (c) global fit for one joint.
 
     ``sp`` and ``sc`` are the rigid groups moved with the parent and the child bone.
@@ -448,7 +492,7 @@ def _correct_joint_nb(T, p, c, sp, sc, Fp, Fc, ang, tmax, M, Xc, Yc, Cc):
     dn = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
     # (a) translation, split by the masses
     if dn > tmax:
-        k = 1.0 - tmax / dn
+        k = 1.0 - (1.0 - margin) * tmax / dn
         mt = Mp + Mc
         wp = Mc / mt if mt > 0.0 else 0.5
         for b in sp:
@@ -463,14 +507,16 @@ def _correct_joint_nb(T, p, c, sp, sc, Fp, Fc, ang, tmax, M, Xc, Yc, Cc):
     _rotate_side_nb(T, sc, Q[:3, 3].copy(), M, Xc, Yc, Cc)
     P, Q, Rj = _joint_state_nb(T, p, c, Fp, Fc)
     r, val = _rotation_value_nb(Rj, ang)
-    if val > 1.0:
-        Rs = _rotvec_to_mat_nb(_project_rotation_nb(r, ang))
+    if val > (1.0 - margin) ** 2:
+        Rs = _rotvec_to_mat_nb(_project_rotation_nb(r, ang * (1.0 - margin)))
         pR = np.ascontiguousarray(P[:3, :3])
         cR = np.ascontiguousarray(Q[:3, :3])
-        if Mc <= Mp:  # re-place the lighter side so that the joint takes the projection
-            _turn_side_nb(T, sc, (pR @ Rs) @ cR.T, Q[:3, 3].copy())
+        # re-place the lighter side so that the joint takes the projection; W is made an
+        # exact rotation (polar) so that rounding in pR, cR is not amplified sweep by sweep
+        if Mc <= Mp:
+            _turn_side_nb(T, sc, _polar_nb((pR @ Rs) @ cR.T), Q[:3, 3].copy())
         else:
-            _turn_side_nb(T, sp, (cR @ Rs.T) @ pR.T, P[:3, 3].copy())
+            _turn_side_nb(T, sp, _polar_nb((cR @ Rs.T) @ pR.T), P[:3, 3].copy())
     # (c) both sides as one rigid body
     both = np.concatenate((sp, sc))
     _fit_group_nb(T, both, M, Xc, Yc, Cc)
@@ -482,14 +528,19 @@ def _anchor_nb(T, side, Xc, XXc, Ya, Ca):
 
     ``ybar = R xbar + t`` and ``Cc = sum m (z - zbar)(xr - xbar)^T = R XXc``.
     """
+    zb = np.empty(3)
     for b in side:
-        Ya[b] = _current_centroid_nb(T, b, Xc)
-        Ca[b] = np.ascontiguousarray(T[b, :3, :3]) @ XXc[b]
+        _current_centroid_nb(T, b, Xc, zb)
+        for i in range(3):
+            Ya[b, i] = zb[i]
+            for j in range(3):
+                Ca[b, i, j] = (T[b, i, 0] * XXc[b, 0, j] + T[b, i, 1] * XXc[b, 1, j]
+                               + T[b, i, 2] * XXc[b, 2, j])
 
 
 @njit(cache=True)
 def _sweeps_nb(T, M, Xc, Yc, Cc, XXc, jp, jc, Fp, Fc, ang, tmax, tol, max_sweeps,
-               target_sweeps):
+               target_sweeps, margin):
     """Sequential correction of invalid joints (in place on ``T``); returns the sweeps used.
 
     Within a sweep, the bones joined by joints already visited form rigid groups (union by
@@ -525,12 +576,12 @@ def _sweeps_nb(T, M, Xc, Yc, Cc, XXc, jp, jc, Fp, Fc, ang, tmax, tol, max_sweeps
                     sc = _members_nb(label, label[c])
                 if sweep < target_sweeps:
                     _correct_joint_nb(T, p, c, sp, sc, Fp[j], Fc[j], ang[j], tmax[j],
-                                      M, Xc, Yc, Cc)
+                                      M, Xc, Yc, Cc, margin)
                 else:
                     _anchor_nb(T, sp, Xc, XXc, Ya, Ca)
                     _anchor_nb(T, sc, Xc, XXc, Ya, Ca)
                     _correct_joint_nb(T, p, c, sp, sc, Fp[j], Fc[j], ang[j], tmax[j],
-                                      M, Xc, Ya, Ca)
+                                      M, Xc, Ya, Ca, margin)
             if not same:
                 old = label[c]
                 new = label[p]
@@ -964,20 +1015,33 @@ def _validity(template: Template, T: np.ndarray, ang: np.ndarray, tmax: np.ndarr
 
 def constrain_pose(template: Template, targets: np.ndarray, *, masses: np.ndarray | None = None,
                    max_sweeps: int = 20, tol: float = 1e-6,
-                   target_sweeps: int = 1) -> PoseResult:
+                   target_sweeps: int = 1, margin: float = 1e-3) -> PoseResult:
     """Per-bone rigid transforms that fit ``targets`` (N, 3) within the joint limits (mm).
 
-    Method.md section 5 (module docstring): per-bone mass-weighted rigid fits, then
-    sweeps over the joints in order correcting each invalid one by (a) the mass-split
-    translation, (b) optimal rotations about the joint centres and projection of the joint
-    rotation (the lighter bone re-placed), (c) the pair's optimal rigid transform; until
-    every joint is valid or ``max_sweeps``. A joint is valid when ``f(r) <= 1 + tol`` for
-    ``r`` or ``r'`` and ``|t| <= t_max + tol`` (mm). Works on cyclic skeletons.
+    Method.md section 5 with the choices of the module docstring: per-bone mass-weighted
+    rigid fits, then sweeps over the joints in order correcting each invalid one by
+    (a) the mass-split translation, (b) optimal rotations about the joint centres and
+    projection of the joint rotation (the lighter side re-placed), (c) the optimal rigid
+    transform of both sides as one body; until every joint is valid or ``max_sweeps``.
+
+    Parameters
+    ----------
+    template : the skeleton; its joints' frames are at rest.
+    targets : (N, 3) goal positions of ``template.rest`` (mm).
+    masses : (N,) vertex weights (default: lumped areas, :meth:`Template.vertex_masses`).
+    max_sweeps : at most this many sweeps over the joints.
+    tol : a joint is valid when ``f(r) <= 1 + tol`` (for ``r`` or ``r'``) and
+        ``|t| <= t_max + tol`` (mm).
+    target_sweeps : sweeps that minimise the error to the targets; later ones make minimal
+        changes (alternating projections).
+    margin : corrections aim this far (relative) inside the limits.
     """
     if max_sweeps < 0:
         raise TemplateError(f"max_sweeps must be >= 0, got {max_sweeps}")
     if not tol >= 0:
         raise TemplateError(f"tol must be >= 0, got {tol}")
+    if not 0 <= margin < 1:
+        raise TemplateError(f"margin must lie in [0, 1), got {margin}")
     mo = bone_moments(template, targets, masses)
     T0 = mo.fit()
     T = np.ascontiguousarray(T0.copy())
@@ -987,7 +1051,8 @@ def constrain_pose(template: Template, targets: np.ndarray, *, masses: np.ndarra
         jp, jc, Fp, Fc, ang, tmax = _joint_arrays(template)
         sweeps = int(_sweeps_nb(T, mo.mass, mo.rest_centroid, mo.target_centroid, mo.cross,
                                 mo.rest_cross, jp, jc, Fp, Fc, ang, tmax,
-                                float(tol), int(max_sweeps), int(target_sweeps)))
+                                float(tol), int(max_sweeps), int(target_sweeps),
+                                float(margin)))
         shifts, rotvecs, values, valid = _validity(template, T, ang, tmax, tol)
     else:
         shifts = rotvecs = np.zeros((0, 3))

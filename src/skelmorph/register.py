@@ -243,11 +243,13 @@ def _pose_step(template: Template, x: np.ndarray, masses: np.ndarray):
 
 def register(
     template: Template,
-    target: tuple[np.ndarray, np.ndarray] | Any,
+    target: tuple[np.ndarray, np.ndarray] | Any = None,
     config: str | Path | dict | None = None,
     *,
+    correspondences: Callable | None = None,
     target_labels: np.ndarray | None = None,
     initial_transform: np.ndarray | None = None,
+    shape_model: Any = None,
     progress: bool | Callable[[dict], None] = False,
 ) -> RegistrationResult:
     """Warp ``template`` onto a target surface and return a :class:`RegistrationResult`.
@@ -256,30 +258,44 @@ def register(
     ----------
     template : the generic skeleton (mm), validated first.
     target : ``(vertices (M,3) mm, faces (K,3))`` or any object with ``vertices`` and
-        ``faces`` attributes (trimesh.Trimesh, a synthetic subject).
+        ``faces`` attributes (trimesh.Trimesh, a synthetic subject). May be None when
+        ``correspondences`` is given.
+    correspondences : instead of a surface, any callable ``(positions (N,3), progress
+        in [0, 1]) -> matches`` with ``displacement (N,3)``, ``valid (N,)`` and
+        ``residual`` (mm), e.g. image correspondences along normals
+        (:mod:`skelmorph.correspond.image`). The initial alignment is then ``none``
+        (physical coordinates) unless ``initial_transform`` is given.
     config : a TOML path or dict overriding the defaults (see ``default_config.toml``).
     target_labels : optional (M,) template bone index per target vertex (-1 = unknown).
     initial_transform : optional 4x4 similarity to use instead of the automatic start.
+    shape_model : a :class:`skelmorph.statistics.ShapeModel` of this template: its
+        projection regularises the goals (configuration section ``[statistics]``).
     progress : True for a progress bar, or a callable receiving each history row.
     """
     t_start = time.perf_counter()
     cfg = load_config(config)
     template.validate()
-    if hasattr(target, "target_vertices"):
-        target = (target.target_vertices, target.target_faces)
-    elif hasattr(target, "vertices") and hasattr(target, "faces"):
-        target = (np.asarray(target.vertices), np.asarray(target.faces))
-    tv, tf, target_report = prepare_target(target[0], target[1], template)
-    if target_labels is not None:
-        labels = np.asarray(target_labels)
-        if len(labels) != len(target[0]):
-            raise TemplateError("target_labels needs one label per target vertex")
-        target_labels = _remap_labels(labels, target[0], tv)
-
-    corr = SurfaceCorrespondences(
-        tv, tf, template.faces, template.vertex_bone, target_labels=target_labels,
-        options=CorrespondenceOptions(**cfg["correspondences"]),
-    )
+    if correspondences is None:
+        if target is None:
+            raise TemplateError("register needs a target surface or a correspondences object")
+        if hasattr(target, "target_vertices"):
+            target = (target.target_vertices, target.target_faces)
+        elif hasattr(target, "vertices") and hasattr(target, "faces"):
+            target = (np.asarray(target.vertices), np.asarray(target.faces))
+        tv, tf, target_report = prepare_target(target[0], target[1], template)
+        if target_labels is not None:
+            labels = np.asarray(target_labels)
+            if len(labels) != len(target[0]):
+                raise TemplateError("target_labels needs one label per target vertex")
+            target_labels = _remap_labels(labels, target[0], tv)
+        corr = SurfaceCorrespondences(
+            tv, tf, template.faces, template.vertex_bone, target_labels=target_labels,
+            options=CorrespondenceOptions(**cfg["correspondences"]),
+        )
+    else:
+        corr, tv, tf, target_report = correspondences, None, None, {"kind": "custom"}
+        if initial_transform is None:
+            cfg["initial"]["method"] = "identity"
     masses = template.vertex_masses()
     sched = cfg["schedule"]
     scale_mm = bone_scale(template)
@@ -295,6 +311,8 @@ def register(
             allow_reflection=init["allow_reflection"], scale=init["scale"],
             iterations=init["icp_iterations"], dst_bvh=corr.target_bvh,
         ).matrix
+    elif init["method"] == "identity":
+        T0 = np.eye(4)
     elif init["method"] == "none":
         lo = np.maximum(template.rest.min(0), tv.min(0))
         hi = np.minimum(template.rest.max(0), tv.max(0))
@@ -331,9 +349,14 @@ def register(
         build_ms = 1e3 * (time.perf_counter() - t_build)
         for it in range(int(sched["max_iterations"])):
             tc = time.perf_counter()
-            m = corr(x)
+            m = corr(x, (li + it / float(sched["max_iterations"])) / len(cfg["levels"]))
             tc = time.perf_counter() - tc
             goals = x + m.displacement
+            ts = 0.0
+            if shape_model is not None and kind != "skeleton":
+                ts = time.perf_counter()
+                goals = _project_goals(shape_model, goals, cfg["statistics"])
+                ts = time.perf_counter() - ts
             td = time.perf_counter()
             if kind == "skeleton":
                 w = masses * m.valid
@@ -349,12 +372,12 @@ def register(
             td = time.perf_counter() - td
             disp = float(np.linalg.norm(new_x - x, axis=1).mean())
             x = new_x
-            fv = m.forward_valid
             row = {
                 "level": li, "kind": kind, "iteration": it,
                 "correspondences_ms": 1e3 * tc, "deformation_ms": 1e3 * td,
+                "statistics_ms": 1e3 * ts,
                 "mean_displacement": disp,
-                "residual": float(m.forward_distance[fv].mean()) if fv.any() else np.inf,
+                "residual": float(m.residual),
                 "valid_share": float(m.valid.mean()),
             }
             if it == 0:
@@ -363,18 +386,18 @@ def register(
             report(row)
             if disp < sched["tolerance"]:
                 break
-        # end of level: plasticity, then the constrained pose
-        if kind == "skeleton":
-            xr = x.copy()
-            work = work.with_positions(xr)
-            masses = work.vertex_masses()
-            continue
-        if sched["pose"] and work.joints:
+        # End of level (method.md sections 2, 4, 5): plasticity xr <- xr + p (x - xr), the
+        # frames follow xr, then the constrained pose moves bones rigidly into the limits.
+        rate = 1.0 if kind == "skeleton" else float(sched["plasticity"])
+        xr = xr + rate * (x - xr)
+        work = work.with_positions(xr)
+        if kind != "skeleton" and sched["pose"] and work.joints:
             tp = time.perf_counter()
             x, pose_result = _pose_step(work, x, masses)
+            xr = xr + rate * (x - xr)
+            work = work.with_positions(xr)
             history[-1]["pose_ms"] = 1e3 * (time.perf_counter() - tp)
             history[-1]["joints_valid"] = bool(np.all(pose_result.valid))
-        xr = xr + float(sched["plasticity"]) * (x - xr)
     report(None)
 
     result_template = template.with_positions(x)
@@ -382,8 +405,6 @@ def register(
     result_template.metadata["registration"] = {"target": target_report}
     bone_T = per_label_kabsch(template.rest, x, template.vertex_masses(),
                               template.vertex_bone, template.n_bones)
-    final_pose = pose.constrain_pose(result_template, result_template.rest) if \
-        template.joints else None
     timings = {
         "initial_alignment_s": t_init,
         "levels_s": time.perf_counter() - t_levels,
@@ -391,9 +412,19 @@ def register(
     }
     return RegistrationResult(
         template=result_template, source=template, bone_transforms=bone_T,
-        initial_transform=T0, history=history, pose=final_pose or pose_result,
+        initial_transform=T0, history=history, pose=pose_result,
         config=cfg, timings=timings,
     )
+
+
+def _project_goals(model, goals: np.ndarray, opts: dict) -> np.ndarray:
+    """Goals regularised by the shape model (configuration ``[statistics]``)."""
+    from .statistics import project
+
+    k = int(opts["modes"]) or None
+    proj = project(model, goals, n_modes=k, clamp=float(opts["clamp"]))
+    w = float(opts["weight"])
+    return proj if w >= 1.0 else (1.0 - w) * goals + w * proj
 
 
 def _remap_labels(labels, vertices, kept_vertices):

@@ -6,7 +6,8 @@ candidates ``p = x_i + t n_i``, ``t`` in ``[-range_mm, +range_mm]`` (inside and 
 scores each against ``a_i`` and keeps the best when its similarity exceeds ``threshold``;
 otherwise vertex ``i`` gets no correspondence. The result, like surface correspondences,
 is a displacement ``(N, 3)`` mm and a validity mask ``(N,)``. All vertices x samples are
-evaluated in one interpolation call (no Python loop over vertices).
+evaluated in one fused numba pass (interpolation, features and similarity; no Python loop
+over vertices); each class's ``similarities_reference`` is the plain NumPy version of it.
 
 Two features share that driver (the :class:`ImageFeatures` protocol):
 
@@ -41,6 +42,12 @@ class ImageMatches:
     displacement: np.ndarray
     valid: np.ndarray
     similarity: np.ndarray
+
+    @property
+    def residual(self) -> float:
+        """Mean length (mm) of the accepted displacements (inf when none is accepted)."""
+        d = np.linalg.norm(self.displacement[self.valid], axis=1)
+        return float(d.mean()) if len(d) else float("inf")
 
 
 @runtime_checkable
@@ -86,18 +93,23 @@ def _interpolate(stack, x, y, z, out, row):
                        + w111 * stack[i0 + 1, j0 + 1, k0 + 1, c])
 
 
+@njit(inline="always")
+def _line_index(inv, positions, directions, n, t):
+    px = positions[n, 0] + t * directions[n, 0]
+    py = positions[n, 1] + t * directions[n, 1]
+    pz = positions[n, 2] + t * directions[n, 2]
+    return (inv[0, 0] * px + inv[0, 1] * py + inv[0, 2] * pz + inv[0, 3],
+            inv[1, 0] * px + inv[1, 1] * py + inv[1, 2] * pz + inv[1, 3],
+            inv[2, 0] * px + inv[2, 1] * py + inv[2, 2] * pz + inv[2, 3])
+
+
 @njit(parallel=True, cache=True)
 def _sample_lines_kernel(stack, inv, positions, directions, offsets, out):
     """``out[n * T + t] = stack(inv @ (positions[n] + offsets[t] * directions[n]))``."""
     n_t = offsets.shape[0]
     for n in prange(positions.shape[0]):
         for t in range(n_t):
-            px = positions[n, 0] + offsets[t] * directions[n, 0]
-            py = positions[n, 1] + offsets[t] * directions[n, 1]
-            pz = positions[n, 2] + offsets[t] * directions[n, 2]
-            x = inv[0, 0] * px + inv[0, 1] * py + inv[0, 2] * pz + inv[0, 3]
-            y = inv[1, 0] * px + inv[1, 1] * py + inv[1, 2] * pz + inv[1, 3]
-            z = inv[2, 0] * px + inv[2, 1] * py + inv[2, 2] * pz + inv[2, 3]
+            x, y, z = _line_index(inv, positions, directions, n, offsets[t])
             _interpolate(stack, x, y, z, out, n * n_t + t)
 
 
@@ -125,16 +137,6 @@ def trilinear(stack: np.ndarray, index: np.ndarray) -> np.ndarray:
     """
     index = np.asarray(index, dtype=np.float64).reshape(-1, 3)
     return sample_lines(stack, np.eye(4), index, np.zeros_like(index), np.zeros(1))[:, 0, :]
-
-
-@njit(inline="always")
-def _line_index(inv, positions, directions, n, t):
-    px = positions[n, 0] + t * directions[n, 0]
-    py = positions[n, 1] + t * directions[n, 1]
-    pz = positions[n, 2] + t * directions[n, 2]
-    return (inv[0, 0] * px + inv[0, 1] * py + inv[0, 2] * pz + inv[0, 3],
-            inv[1, 0] * px + inv[1, 1] * py + inv[1, 2] * pz + inv[1, 3],
-            inv[2, 0] * px + inv[2, 1] * py + inv[2, 2] * pz + inv[2, 3])
 
 
 @njit(parallel=True, cache=True)
@@ -368,17 +370,20 @@ class HistogramMomentFeatures(_NormalSearch):
     convolutions; ``method="fft"`` exact balls, ``"gaussian"`` a separable approximation
     with the ball's second moment), stored as a (I, J, K, 6) float32 stack. A point's
     features are then one trilinear interpolation of the stack plus
-    :func:`moments_from_means`; feature ``3k + n`` is order ``n`` at radius ``k``.
+    :func:`moments_from_means`; feature ``3k + n`` is order ``n`` at radius ``k``. Order 0 is
+    read as the ball's mean intensity (the paper's ``m(p_s, 0) / N``; a zeroth moment proper
+    would be the constant ``N``); orders 1, 2 are about the smallest ball's mean
+    (method.md section 6, **(choice)**).
 
     Normalisation to [0, 1]: ``clip((f - lo) / (hi - lo), 0, 1)`` per feature, ``lo``/``hi``
-    the 0.5th / 99.5th percentiles of that feature over the volume's voxels (a regular
-    subsample of at most ``max_voxels``); a feature constant over the volume (order 1 at the
+    the 0.5th / 99.5th percentiles of that feature over the volume's voxels (a fixed random
+    subsample of ``max_voxels`` when larger); a feature constant over the volume (order 1 at the
     smallest radius is 0 by construction) maps to 0. Pass ``ranges`` (9, 2) — e.g. the
     reference image's ``.ranges`` — to normalise a target image the same way.
     """
 
     def __init__(self, volume: Volume, sigma0_mm: float = 1.0, *, method: str = "fft",
-                 ranges: np.ndarray | None = None, max_voxels: int = 2_000_000) -> None:
+                 ranges: np.ndarray | None = None, max_voxels: int = 250_000) -> None:
         if not isinstance(volume, Volume):
             raise ImageError(f"HistogramMomentFeatures needs a Volume, got {type(volume)}")
         if not (np.isfinite(sigma0_mm) and sigma0_mm > 0):
@@ -400,9 +405,10 @@ class HistogramMomentFeatures(_NormalSearch):
         self._inv = np.linalg.inv(volume.affine)
         del means
         if ranges is None:
-            flat = self.stack.reshape(-1, 6)
-            step = max(1, len(flat) // int(max_voxels))
-            raw = moments_from_means(flat[::step].astype(np.float64))
+            flat = self.stack.reshape(-1, self.stack.shape[-1])
+            if len(flat) > max_voxels:  # a fixed random subsample (no aliasing with the grid)
+                flat = flat[np.random.default_rng(0).integers(0, len(flat), int(max_voxels))]
+            raw = moments_from_means(flat.astype(np.float64))
             raw[:, 0::3] += self._shift
             ranges = np.stack([np.percentile(raw, 0.5, axis=0),
                                np.percentile(raw, 99.5, axis=0)], axis=1)
@@ -541,3 +547,38 @@ class IntensityProfileFeatures(_NormalSearch):
         self._check(ref)
         return normalised_cross_correlation(ref[:, None, :],
                                             self._profiles(positions, normals, offsets))
+
+
+class ImageCorrespondences:
+    """The registration's ``correspondences`` callable for an image target.
+
+    ``__call__(positions (N, 3), progress in [0, 1]) -> ImageMatches``: vertex normals of
+    the current template surface (``faces``), then :meth:`ImageFeatures.search` with a
+    range shrinking linearly from ``range_start_mm`` to ``range_end_mm`` as ``progress``
+    goes from 0 to 1 (paper, section 4.3: 20 samples, 20 mm down to 5 mm).
+    """
+
+    def __init__(self, features: ImageFeatures, reference_features: np.ndarray,
+                 faces: np.ndarray, *, range_start_mm: float = 20.0, range_end_mm: float = 5.0,
+                 n_samples: int = 20, threshold: float = 0.2) -> None:
+        self.features = features
+        self.reference_features = np.asarray(reference_features, dtype=float)
+        self.faces = np.asarray(faces, dtype=np.int64)
+        self.range_start_mm = float(range_start_mm)
+        self.range_end_mm = float(range_end_mm)
+        self.n_samples = int(n_samples)
+        self.threshold = float(threshold)
+
+    def range_at(self, progress: float) -> float:
+        """Search half-range (mm) at ``progress`` in [0, 1]."""
+        p = min(max(float(progress), 0.0), 1.0)
+        return self.range_start_mm + p * (self.range_end_mm - self.range_start_mm)
+
+    def __call__(self, positions: np.ndarray, progress: float = 0.0) -> ImageMatches:
+        from ..geometry.mesh import vertex_normals
+
+        positions = _as_points(positions, "positions")
+        normals = vertex_normals(positions, self.faces)
+        return self.features.search(positions, normals, self.reference_features,
+                                    range_mm=self.range_at(progress), n_samples=self.n_samples,
+                                    threshold=self.threshold)

@@ -37,6 +37,12 @@ class SurfaceMatches:
     forward_valid: np.ndarray  # (N,) bool
     backward_valid: np.ndarray  # (M,) bool
 
+    @property
+    def residual(self) -> float:
+        """Mean distance (mm) of the accepted template vertices to the target."""
+        d = self.forward_distance[self.forward_valid]
+        return float(d.mean()) if len(d) else float("inf")
+
 
 @dataclass
 class CorrespondenceOptions:
@@ -150,7 +156,8 @@ class SurfaceCorrespondences:
         return hit, ok
 
     # -------------------------------------------------------------- blended
-    def __call__(self, positions: np.ndarray) -> SurfaceMatches:
+    def __call__(self, positions: np.ndarray, progress: float = 0.0) -> SurfaceMatches:
+        """Blended displacements for the template at ``positions`` (``progress`` unused)."""
         positions = np.ascontiguousarray(positions, dtype=float)
         n = len(positions)
         normals = vertex_normals(positions, self.template_faces)

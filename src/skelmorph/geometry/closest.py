@@ -4,10 +4,17 @@ For a query point ``p`` and a mesh with triangles ``(a_f, b_f, c_f)`` the answer
 
     f* = argmin_f  min_{q in T_f} |p - q|,    q* = u a + v b + w c,   u + v + w = 1, u, v, w >= 0,
 
-found by Ericson's region method (Real-Time Collision Detection, 5.1.5) with an explicit
-fallback to the three edges for degenerate (zero-area, collinear, duplicate-vertex)
-triangles, so real meshes with slivers are handled. Distances are in the units of the
-input (mm in skelmorph). Everything is float64.
+The tree (binned-SAH AABB hierarchy, leaves of ``leaf_size`` triangles, children stored
+side by side) is traversed per point with an explicit stack, nearer child first, pruning
+every box farther than the best squared distance so far. Inside the search, a nearly
+branch-free kernel gives each triangle's squared distance as the minimum over its three
+clamped edge projections and (when inside and non-degenerate) its plane projection:
+every candidate is a point of the triangle, so it never under-estimates. The winning
+triangle is then evaluated once more with Ericson's region method (Real-Time Collision
+Detection, 5.1.5), with an explicit fallback to the three edges for degenerate
+(zero-area, collinear, duplicate-vertex) triangles, which gives the reported point,
+distance and barycentrics. Distances are in the units of the input (mm in skelmorph).
+Everything is float64; the queries run in parallel over points (numba ``prange``).
 
 The tree is built once per topology and *refit* (bounds recomputed, O(m)) when vertices
 move, which is what the backward query onto a deforming template needs every iteration.
@@ -493,10 +500,13 @@ _TRI_COLS = 16  # a(3), e0 = b - a (3), e1 = c - a (3), 1/|e0|^2, 1/|e1|^2, 1/|c
 
 
 @nb.njit(cache=True)
-def _refit(vertices, faces, order, left, first, count, n_nodes, tri, box):
+def _refit(vertices, faces, order, left, first, count, n_nodes, leaves, tri, box):
     """Fill leaf-ordered per-triangle search data ``tri`` and recompute node boxes ``box``.
 
     ``tri[i]`` describes face ``order[i]`` (see ``_TRI_COLS``); ``box[j] = (min, max)``.
+    Triangles and leaves first, then inner nodes children-first (children follow parents).
+    Serial on purpose: ~0.3 ms for 14k faces, less than a parallel region costs on a busy
+    2-core machine.
     """
     m = order.shape[0]
     for i in range(m):
@@ -541,41 +551,42 @@ def _refit(vertices, faces, order, left, first, count, n_nodes, tri, box):
         tri[i, 13] = d00
         tri[i, 14] = d01
         tri[i, 15] = d11
-    for node in range(n_nodes - 1, -1, -1):
+    for k in range(leaves.shape[0]):
+        node = leaves[k]
         c = count[node]
-        if c > 0 or left[node] < 0:
-            lo0 = np.inf
-            lo1 = np.inf
-            lo2 = np.inf
-            hi0 = -np.inf
-            hi1 = -np.inf
-            hi2 = -np.inf
-            s0 = first[node]
-            for i in range(s0, s0 + c):
-                f = order[i]
-                for k in range(3):
-                    vi = faces[f, k]
-                    x = vertices[vi, 0]
-                    y = vertices[vi, 1]
-                    z = vertices[vi, 2]
-                    lo0 = min(lo0, x)
-                    lo1 = min(lo1, y)
-                    lo2 = min(lo2, z)
-                    hi0 = max(hi0, x)
-                    hi1 = max(hi1, y)
-                    hi2 = max(hi2, z)
-            box[node, 0] = lo0
-            box[node, 1] = lo1
-            box[node, 2] = lo2
-            box[node, 3] = hi0
-            box[node, 4] = hi1
-            box[node, 5] = hi2
-        else:
+        lo0 = np.inf
+        lo1 = np.inf
+        lo2 = np.inf
+        hi0 = -np.inf
+        hi1 = -np.inf
+        hi2 = -np.inf
+        s0 = first[node]
+        for i in range(s0, s0 + c):
+            f = order[i]
+            for j in range(3):
+                vi = faces[f, j]
+                x = vertices[vi, 0]
+                y = vertices[vi, 1]
+                z = vertices[vi, 2]
+                lo0 = min(lo0, x)
+                lo1 = min(lo1, y)
+                lo2 = min(lo2, z)
+                hi0 = max(hi0, x)
+                hi1 = max(hi1, y)
+                hi2 = max(hi2, z)
+        box[node, 0] = lo0
+        box[node, 1] = lo1
+        box[node, 2] = lo2
+        box[node, 3] = hi0
+        box[node, 4] = hi1
+        box[node, 5] = hi2
+    for node in range(n_nodes - 1, -1, -1):
+        if count[node] == 0:
             a = left[node]
             b = a + 1
-            for k in range(3):
-                box[node, k] = min(box[a, k], box[b, k])
-                box[node, 3 + k] = max(box[a, 3 + k], box[b, 3 + k])
+            for j in range(3):
+                box[node, j] = min(box[a, j], box[b, j])
+                box[node, 3 + j] = max(box[a, 3 + j], box[b, 3 + j])
 
 
 # --------------------------------------------------------------------------------------
@@ -585,30 +596,11 @@ def _refit(vertices, faces, order, left, first, count, n_nodes, tri, box):
 
 @nb.njit(cache=True, inline="always")
 def _box_d2(box, node, px, py, pz):
-    """Squared distance from p to the box of ``node`` (0 inside)."""
-    d = 0.0
-    t = box[node, 0] - px
-    if t > 0.0:
-        d += t * t
-    else:
-        t = px - box[node, 3]
-        if t > 0.0:
-            d += t * t
-    t = box[node, 1] - py
-    if t > 0.0:
-        d += t * t
-    else:
-        t = py - box[node, 4]
-        if t > 0.0:
-            d += t * t
-    t = box[node, 2] - pz
-    if t > 0.0:
-        d += t * t
-    else:
-        t = pz - box[node, 5]
-        if t > 0.0:
-            d += t * t
-    return d
+    """Squared distance from p to the box of ``node`` (0 inside); branch-free."""
+    t0 = max(box[node, 0] - px, px - box[node, 3], 0.0)
+    t1 = max(box[node, 1] - py, py - box[node, 4], 0.0)
+    t2 = max(box[node, 2] - pz, pz - box[node, 5], 0.0)
+    return t0 * t0 + t1 * t1 + t2 * t2
 
 
 @nb.njit(cache=True, inline="always")
@@ -663,13 +655,20 @@ def _search_d2(px, py, pz, tri, i):
 
 
 @nb.njit(cache=True, parallel=True)
-def _query(points, tri, inv_order, box, left, first, count, depth, max_d2, hints, use_hints):
-    """Nearest leaf triangle per point: iterative depth-first traversal, nearer child first.
+def _query(
+    points, tri, order, inv_order, box, left, first, count, depth, max_d2, hints, use_hints,
+    faces, vertices,
+):  # fmt: skip
+    """Nearest triangle per point: iterative depth-first traversal, nearer child first.
 
-    Returns the leaf-order index of the nearest triangle (-1 when none within max_d2).
+    Returns (closest points, distance, face, barycentric); face -1 (distance inf, nan
+    elsewhere) when no triangle lies within ``max_d2``.
     """
     n = points.shape[0]
     out_face = np.full(n, -1, dtype=np.int64)
+    q = np.full((n, 3), np.nan)
+    bary = np.full((n, 3), np.nan)
+    dist = np.full(n, np.inf)
     n_blocks = (n + _BLOCK - 1) // _BLOCK
     stack_size = depth + 4
     m = tri.shape[0]
@@ -730,40 +729,31 @@ def _query(points, tri, inv_order, box, left, first, count, depth, max_d2, hints
                     if st_d2[top] < best:
                         node = st_node[top]
                         break
-            out_face[p] = bf
-    return out_face
-
-
-@nb.njit(cache=True, parallel=True)
-def _finish(points, leaf_face, order, faces, vertices):
-    """For each point's nearest face: exact closest point by Ericson's regions."""
-    n = points.shape[0]
-    out_face = np.full(n, -1, dtype=np.int64)
-    q = np.full((n, 3), np.nan)
-    bary = np.full((n, 3), np.nan)
-    dist = np.full(n, np.inf)
-    for p in nb.prange(n):
-        lf = leaf_face[p]
-        if lf < 0:
-            continue
-        f = order[lf]
-        out_face[p] = f
-        a = faces[f, 0]
-        b = faces[f, 1]
-        c = faces[f, 2]
-        d2, u, v, w = _triangle_closest(
-            points[p, 0], points[p, 1], points[p, 2],
-            vertices[a, 0], vertices[a, 1], vertices[a, 2],
-            vertices[b, 0], vertices[b, 1], vertices[b, 2],
-            vertices[c, 0], vertices[c, 1], vertices[c, 2],
-        )  # fmt: skip
-        bary[p, 0] = u
-        bary[p, 1] = v
-        bary[p, 2] = w
-        for k in range(3):
-            q[p, k] = u * vertices[a, k] + v * vertices[b, k] + w * vertices[c, k]
-        dist[p] = np.sqrt(d2)
+            if bf >= 0:
+                f = order[bf]
+                out_face[p] = f
+                _finish_point(p, points, f, faces, vertices, q, dist, bary)
     return q, dist, out_face, bary
+
+
+@nb.njit(cache=True, inline="always")
+def _finish_point(p, points, f, faces, vertices, q, dist, bary):
+    """Exact closest point of face ``f`` to point ``p`` by Ericson's regions, into the outputs."""
+    a = faces[f, 0]
+    b = faces[f, 1]
+    c = faces[f, 2]
+    d2, u, v, w = _triangle_closest(
+        points[p, 0], points[p, 1], points[p, 2],
+        vertices[a, 0], vertices[a, 1], vertices[a, 2],
+        vertices[b, 0], vertices[b, 1], vertices[b, 2],
+        vertices[c, 0], vertices[c, 1], vertices[c, 2],
+    )  # fmt: skip
+    bary[p, 0] = u
+    bary[p, 1] = v
+    bary[p, 2] = w
+    for k in range(3):
+        q[p, k] = u * vertices[a, k] + v * vertices[b, k] + w * vertices[c, k]
+    dist[p] = np.sqrt(d2)
 
 
 def _as_vertices(vertices: np.ndarray, what: str) -> np.ndarray:
@@ -851,6 +841,7 @@ class TriangleBVH:
         self._first = first[:n_nodes].copy()
         self._count = count[:n_nodes].copy()
         self.n_nodes = int(n_nodes)
+        self._leaves = np.flatnonzero(self._count > 0).astype(np.int64)
         self.depth = int(depth)
         self._tri = np.empty((len(f), _TRI_COLS))
         self._box = np.empty((self.n_nodes, 6))
@@ -860,7 +851,7 @@ class TriangleBVH:
     def _refit_arrays(self) -> None:
         _refit(
             self.vertices, self.faces, self._order, self._left, self._first, self._count,
-            self.n_nodes, self._tri, self._box,
+            self.n_nodes, self._leaves, self._tri, self._box,
         )  # fmt: skip
         diag2 = float(np.sum((self._box[0, 3:] - self._box[0, :3]) ** 2))
         self._slack2 = 1e-12 * diag2 + 1e-300
@@ -890,8 +881,9 @@ class TriangleBVH:
         """Exact closest points of the mesh to ``points`` (P, 3).
 
         ``max_distance`` (mm): points with no surface within it get distance inf, face -1.
-        ``hint_faces`` (P,) int: a face per point (e.g. last iteration's answer; -1 for none)
-        whose distance seeds the search bound. It never changes the answer, only the time.
+        ``hint_faces`` (P,) int: a face per point (e.g. last iteration's answer; -1 or any
+        out-of-range index for none) whose distance seeds the search bound. It never changes
+        the distance found, only the time (~10% fewer nodes visited on coherent iterations).
         """
         p = _as_points(points, "TriangleBVH.query")
         max_distance = float(max_distance)
@@ -913,11 +905,10 @@ class TriangleBVH:
                     f"TriangleBVH.query: hint_faces has {len(hints)} entries for {len(p)} points"
                 )
             use = True
-        leaf_face = _query(
-            p, self._tri, self._inv_order, self._box, self._left, self._first, self._count,
-            self.depth, max_d2, hints, use,
+        q, dist, face, bary = _query(
+            p, self._tri, self._order, self._inv_order, self._box, self._left, self._first,
+            self._count, self.depth, max_d2, hints, use, self.faces, self.vertices,
         )  # fmt: skip
-        q, dist, face, bary = _finish(p, leaf_face, self._order, self.faces, self.vertices)
         if np.isfinite(max_distance):
             out = dist > max_distance
             if out.any():
@@ -993,9 +984,10 @@ def closest_points_brute(
 ) -> ClosestPoints:
     """Reference closest points by testing every point against every triangle (numpy).
 
-    A different algorithm from the tree's kernels: the closest point of a triangle is either
-    the orthogonal projection onto its plane (if inside, barycentrics >= 0) or the closest
-    point of one of its three edges; zero-area triangles use their edges only. O(P m);
+    Independent of the tree and of Ericson's kernel: the closest point of a triangle is
+    either the orthogonal projection onto its plane (if inside: barycentrics from signed
+    sub-triangle areas all >= 0) or the closest point of one of its three edges; zero-area
+    triangles use their edges only. O(P m);
     ``chunk`` bounds the point-face pairs held in memory at once.
     """
     p = _as_points(points, "closest_points_brute")

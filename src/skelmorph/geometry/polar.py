@@ -214,14 +214,26 @@ def polar_rotation_3x3(A: np.ndarray, out: np.ndarray) -> bool:
         if not det > 0.0:
             break
         nx = (
-            x00 * x00 + x01 * x01 + x02 * x02
-            + x10 * x10 + x11 * x11 + x12 * x12
-            + x20 * x20 + x21 * x21 + x22 * x22
+            x00 * x00
+            + x01 * x01
+            + x02 * x02
+            + x10 * x10
+            + x11 * x11
+            + x12 * x12
+            + x20 * x20
+            + x21 * x21
+            + x22 * x22
         )
         nc = (
-            c00 * c00 + c01 * c01 + c02 * c02
-            + c10 * c10 + c11 * c11 + c12 * c12
-            + c20 * c20 + c21 * c21 + c22 * c22
+            c00 * c00
+            + c01 * c01
+            + c02 * c02
+            + c10 * c10
+            + c11 * c11
+            + c12 * c12
+            + c20 * c20
+            + c21 * c21
+            + c22 * c22
         )
         # |X^{-1}|_F = |C|_F / det
         g = np.sqrt(np.sqrt(nc / nx) / det)
@@ -237,9 +249,15 @@ def polar_rotation_3x3(A: np.ndarray, out: np.ndarray) -> bool:
         y21 = a * x21 + b * c21
         y22 = a * x22 + b * c22
         delta = (
-            (y00 - x00) ** 2 + (y01 - x01) ** 2 + (y02 - x02) ** 2
-            + (y10 - x10) ** 2 + (y11 - x11) ** 2 + (y12 - x12) ** 2
-            + (y20 - x20) ** 2 + (y21 - x21) ** 2 + (y22 - x22) ** 2
+            (y00 - x00) ** 2
+            + (y01 - x01) ** 2
+            + (y02 - x02) ** 2
+            + (y10 - x10) ** 2
+            + (y11 - x11) ** 2
+            + (y12 - x12) ** 2
+            + (y20 - x20) ** 2
+            + (y21 - x21) ** 2
+            + (y22 - x22) ** 2
         )
         x00, x01, x02 = y00, y01, y02
         x10, x11, x12 = y10, y11, y12
@@ -266,8 +284,9 @@ _BLOCK = 64
 
 
 @njit(cache=True, error_model="numpy")
-def polar_rotations_block(A: np.ndarray, out: np.ndarray, newton: np.ndarray, start: int,
-                          stop: int) -> None:
+def polar_rotations_block(
+    A: np.ndarray, out: np.ndarray, newton: np.ndarray, start: int, stop: int
+) -> None:
     """Rotation factors of ``A[start:stop]`` into ``out``, the same answers as
     :func:`polar_rotation_3x3` (numba-callable).
 

@@ -4,7 +4,7 @@ Each bone mesh (closed, mm, LPS world) is rasterised on an axis-aligned grid
 (:func:`skelmorph.formats.images.rasterize_labels`); tissue classes come from two Euclidean
 distance transforms (in mm, anisotropic voxels honoured):
 
-* **cortical** bone: bone voxels within ``cortical_mm`` of the bone's boundary voxels
+* **cortical** bone: voxels of bone ``b`` within ``cortical_mm`` of ``b``'s boundary voxels
   (a voxel whose 6-neighbours carry another label), so touching bones keep their shells;
 * **trabecular** bone / marrow: the rest of each bone;
 * **soft tissue**: non-bone voxels within ``soft_tissue_mm`` of any bone;
@@ -64,8 +64,9 @@ def phantom_tissues(bones: Sequence[tuple[np.ndarray, np.ndarray]], *, spacing=(
     labels = rasterize_labels(vertices, faces, vertex_bone, grid)
     lab = labels.data.astype(np.int32)
     bone = lab > 0
-    for b in range(len(bones)):
-        if not np.any(lab == b + 1):
+    boxes = ndimage.find_objects(lab, max_label=len(bones))
+    for b, box in enumerate(boxes):
+        if box is None:
             raise ImageError(f"bone {b} covers no voxel at spacing {grid.spacing.tolist()} mm; "
                              "use finer spacing or check that the mesh is closed")
     boundary = np.zeros_like(bone)
@@ -77,17 +78,18 @@ def phantom_tissues(bones: Sequence[tuple[np.ndarray, np.ndarray]], *, spacing=(
             boundary |= bone & (neighbour != core)
     sampling = grid.spacing
     classes = np.full(grid.shape, AIR, dtype=np.uint8)
-    # distance transforms on crops: every bone voxel lies in the bone box, and no voxel
-    # outside the box grown by soft_tissue_mm is within soft_tissue_mm of bone
-    box = ndimage.find_objects(bone.astype(np.uint8))[0]
-    grow = np.ceil(soft_tissue_mm / sampling).astype(int) + 1
-    wide = tuple(slice(max(0, s.start - g), min(n, s.stop + g))
-                 for s, g, n in zip(box, grow, grid.shape, strict=True))
-    outside = ndimage.distance_transform_edt(~bone[wide], sampling=sampling)
-    classes[wide][(~bone[wide]) & (outside <= soft_tissue_mm)] = SOFT
-    depth = ndimage.distance_transform_edt(~boundary[box], sampling=sampling)
     classes[bone] = TRABECULAR
-    classes[box][bone[box] & (depth < cortical_mm)] = CORTICAL
+    # distance transforms per bone, on crops: bone b lies in its box, and no voxel outside
+    # the box grown by soft_tissue_mm is within soft_tissue_mm of bone b
+    grow = np.ceil(soft_tissue_mm / sampling).astype(int) + 1
+    for b, box in enumerate(boxes):
+        wide = tuple(slice(max(0, s.start - g), min(n, s.stop + g))
+                     for s, g, n in zip(box, grow, grid.shape, strict=True))
+        near = ndimage.distance_transform_edt(lab[wide] != b + 1, sampling=sampling)
+        classes[wide][(~bone[wide]) & (near <= soft_tissue_mm)] = SOFT
+        own = lab[box] == b + 1
+        depth = ndimage.distance_transform_edt(~(boundary[box] & own), sampling=sampling)
+        classes[box][own & (depth < cortical_mm)] = CORTICAL
     return grid.like(classes), labels
 
 

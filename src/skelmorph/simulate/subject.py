@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage, sparse
 
+from ..geometry.rigid import kabsch
 from ..model import Template, TemplateError
 
 __all__ = [
@@ -58,10 +59,18 @@ class SyntheticSubject:
     truth : Template
         The template with ``rest = truth_positions`` and its frames moved.
     joint_rotvecs : (J, 3)
-        The joint rotation vectors (rad) applied by forward kinematics, in the order
-        of ``template.joints``.
+        The joint rotation vectors (rad) given to forward kinematics, in the order of
+        ``template.joints``, relative to the morphed rest pose (``J = J_rest R(r)``).
     bone_transforms : (B, 4, 4)
-        Rest-to-posed rigid transform of every bone of the *morphed* skeleton.
+        Rest-to-posed rigid transform of every bone of the *morphed* skeleton (the
+        forward kinematics output).
+    template_transforms : (B, 4, 4)
+        Per bone, the mass-weighted rigid fit (Kabsch) from the *template's* rest bone to
+        the true bone (``bone_transforms[b] @ K_b``, ``K_b`` the rigid fit of the
+        morphology): comparable with a registration's per-bone rigid transforms.
+        The true frames are ``truth.frames``: they equal the template's frames carried to
+        ``truth_positions`` by :meth:`Template.with_positions` (what a perfect
+        registration yields); :meth:`truth_joint_state` gives their joint states.
     params : dict
         Every random draw and setting, plus step timings (s).
     """
@@ -72,7 +81,15 @@ class SyntheticSubject:
     truth: Template
     joint_rotvecs: np.ndarray
     bone_transforms: np.ndarray
+    template_transforms: np.ndarray | None = None
     params: dict = field(default_factory=dict)
+
+    def truth_joint_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """True joint shifts (J, 3) mm and rotation vectors (J, 3) rad: ``J = pT^-1 cT`` of
+        ``truth.frames`` (:func:`skelmorph.pose.joint_state` with identity transforms)."""
+        from ..pose import joint_state
+
+        return joint_state(self.truth, np.tile(np.eye(4), (self.truth.n_bones, 1, 1)))
 
     def truth_bones(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """The true bone surfaces ``{name: (vertices, faces)}`` (for the surface metrics)."""
@@ -706,6 +723,9 @@ def synthetic_subject(
     morphed_rest, morph_info = _morph(template, rng, scale_range, smooth_amplitude_mm,
                                       bumps_per_bone)
     morphed = template.with_positions(morphed_rest)
+    masses = template.vertex_masses()
+    K = np.stack([kabsch(template.rest[vid], morphed_rest[vid], masses[vid]) for vid in
+                  (template.vertex_bone == b for b in range(template.n_bones))])
     timings["morph_s"] = time.perf_counter() - t0
 
     t = time.perf_counter()
@@ -757,5 +777,6 @@ def synthetic_subject(
     }
     return SyntheticSubject(
         target_vertices=tv, target_faces=tf, truth_positions=truth_positions, truth=truth,
-        joint_rotvecs=rotvecs, bone_transforms=transforms, params=params,
+        joint_rotvecs=rotvecs, bone_transforms=transforms, template_transforms=transforms @ K,
+        params=params,
     )

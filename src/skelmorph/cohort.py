@@ -1,0 +1,677 @@
+"""Register one template to many subjects in parallel (Dask), and build a shape model.
+
+::
+
+    OUT/
+      template/          the template every subject was registered from (native format)
+      <subject>/         one folder per subject, written by
+                         :func:`skelmorph.outputs.write_registration` (model/, meshes/,
+                         metrics.json, history.json, pictures), or holding only
+                         ``error.txt`` (the error and its traceback) when it failed
+      summary.csv        one row per subject: status, time, distances, joints valid
+      summary.json       the same rows (per-bone distances as a mapping)
+
+* **Parallel**: :func:`register_cohort` runs one task per subject on ``dask.distributed``:
+  a ``LocalCluster`` of processes (one thread each, ``n_workers <= cores``) by default,
+  or an existing cluster (``scheduler="tcp://host:8786"``; its workers must import
+  skelmorph and see ``OUT`` and the target files at the same paths).
+  ``scheduler="inline"`` runs the subjects one after the other in this process.
+* **Resumable**: a subject whose folder already holds ``metrics.json`` (written last and
+  atomically, so a complete result) is not redone; a failed one (``error.txt`` only) is
+  retried.
+* **Robust**: one failing subject (unreadable mesh, NaN coordinates, a crash of its
+  worker) is reported in the summary and in ``<subject>/error.txt``; the others go on.
+
+:func:`build_from_cohort` loads the registered instances (``<subject>/model``) and builds
+a :class:`skelmorph.statistics.ShapeModel`. :func:`add_cli` adds the ``cohort`` and
+``ssm build | show | sample`` subcommands.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import re
+import time
+import traceback
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .model import Template, TemplateError
+
+__all__ = [
+    "CohortResult",
+    "add_cli",
+    "build_from_cohort",
+    "cohort_instances",
+    "register_cohort",
+    "sample_shapes",
+    "select_bones",
+]
+
+TEMPLATE_DIR = "template"
+SUMMARY_CSV = "summary.csv"
+SUMMARY_JSON = "summary.json"
+ERROR_FILE = "error.txt"
+_RESERVED = {TEMPLATE_DIR, SUMMARY_CSV, SUMMARY_JSON}
+_SAFE = re.compile(r"[^A-Za-z0-9._-]+")
+
+
+# ---------------------------------------------------------------------------- helpers
+def select_bones(template: Template, bones: Sequence[str]) -> Template:
+    """A copy of ``template`` with only ``bones`` (in that order), their frames and the
+    joints between two kept bones. Unknown names raise :class:`TemplateError`."""
+    idx = [template.bone_index(b) for b in bones]
+    meshes = [(template.bone_names[b],) + template.bone_mesh(b) for b in idx]
+    kept = set(bones)
+    frames = [f for f in template.copy().frames.values() if f.bone in kept]
+    joints = [j for j in template.copy().joints if j.parent in kept and j.child in kept]
+    t = Template.from_bones(meshes, frames, joints, metadata=dict(template.metadata))
+    surfaces = list(template.surfaces)
+    t.surfaces = surfaces
+    t.metadata["bones_selected"] = list(bones)
+    return t
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(type(o))
+
+
+def _subject_names(targets) -> list[tuple[str, Any]]:
+    """``[(folder name, target)]``: file stems, ``subject_000``... for arrays; unique."""
+    if isinstance(targets, Mapping):
+        items = [(str(k), v) for k, v in targets.items()]
+    else:
+        items = []
+        for i, t in enumerate(targets):
+            if isinstance(t, (str, Path)):
+                p = Path(t)
+                name = p.name if p.is_dir() else p.stem
+            else:
+                name = f"subject_{i:03d}"
+            items.append((name, t))
+    out, taken = [], set(_RESERVED)
+    for name, t in items:
+        base = _SAFE.sub("_", name).strip("._") or "subject"
+        cand, k = base, 2
+        while cand in taken:
+            cand, k = f"{base}_{k}", k + 1
+        taken.add(cand)
+        out.append((cand, t))
+    return out
+
+
+def _target_spec(target):
+    """What travels to a worker: a path (read there) or a (V, F) pair."""
+    if isinstance(target, (str, Path)):
+        return str(target)
+    if hasattr(target, "target_vertices"):
+        return (np.asarray(target.target_vertices, float), np.asarray(target.target_faces))
+    if hasattr(target, "vertices") and hasattr(target, "faces"):
+        return (np.asarray(target.vertices, float), np.asarray(target.faces))
+    if isinstance(target, (tuple, list)) and len(target) == 2:
+        return (np.asarray(target[0], dtype=float), np.asarray(target[1]))
+    raise TemplateError(
+        f"cohort target of type {type(target).__name__} not understood: give a mesh or model "
+        "path, or a (vertices (M,3), faces (K,3)) pair"
+    )
+
+
+def _load_target(spec) -> tuple[np.ndarray, np.ndarray]:
+    if isinstance(spec, str):
+        from .cli import load_target
+
+        v, f = load_target(spec)
+    else:
+        v, f = spec
+    v = np.asarray(v, dtype=float)
+    f = np.asarray(f)
+    if v.ndim != 2 or v.shape[-1] != 3 or f.ndim != 2 or f.shape[-1] != 3:
+        raise TemplateError(
+            f"target arrays have shapes {v.shape} and {f.shape}: give vertices (M, 3) and "
+            "triangles (K, 3)"
+        )
+    return v, f.astype(np.int64)
+
+
+def _row_from_metrics(name: str, status: str, metrics: dict, wall_s: float | None) -> dict:
+    truth = metrics.get("truth") or {}
+    return {
+        "subject": name,
+        "status": status,
+        "time_s": (metrics.get("timings") or {}).get("total_s"),
+        "wall_s": wall_s,
+        "to_target_mean_mm": metrics.get("to_target_mean_mm"),
+        "to_target_p95_mm": metrics.get("to_target_p95_mm"),
+        "target_to_result_mean_mm": metrics.get("target_to_result_mean_mm"),
+        "joints_within_limits": metrics.get("joints_within_limits"),
+        "iterations": metrics.get("iterations"),
+        "truth_vertex_error_mean_mm": truth.get("vertex_error_mean_mm"),
+        "bones": {b["bone"]: b["mean_mm"] for b in metrics.get("bones", [])},
+        "error": "",
+    }
+
+
+def _failed_row(name: str, error: str, wall_s: float | None) -> dict:
+    return {
+        "subject": name, "status": "failed", "time_s": None, "wall_s": wall_s,
+        "to_target_mean_mm": None, "to_target_p95_mm": None,
+        "target_to_result_mean_mm": None, "joints_within_limits": None, "iterations": None,
+        "truth_vertex_error_mean_mm": None, "bones": {}, "error": error,
+    }
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0] if text else ''}".strip()
+
+
+def _write_error(folder: Path, exc_text: str, tb: str) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    _write_atomic(folder / ERROR_FILE, exc_text + "\n\n" + tb)
+
+
+def _register_subject(template: Template, spec, folder: str, config: dict, truth=None,
+                      name: str = "") -> dict:
+    """One subject on a worker: register, write its folder; never raises (returns a row)."""
+    t0 = time.perf_counter()
+    out = Path(folder)
+    try:
+        from .outputs import write_registration
+        from .register import register
+
+        (out / ERROR_FILE).unlink(missing_ok=True)  # a retry of a failed subject
+        if out.is_dir() and not any(out.iterdir()):
+            out.rmdir()
+        target = _load_target(spec)
+        result = register(template, target, config, progress=False)
+        metrics = write_registration(result, target, out, truth=truth)
+        return _row_from_metrics(name, "done", metrics, time.perf_counter() - t0)
+    except Exception as exc:  # noqa: BLE001 - any failure of one subject is reported
+        msg = _one_line(exc)
+        try:
+            _write_error(out, msg, traceback.format_exc())
+        except OSError:
+            pass
+        return _failed_row(name, msg, time.perf_counter() - t0)
+
+
+# ---------------------------------------------------------------------------- result
+@dataclass
+class CohortResult:
+    """What :func:`register_cohort` returns.
+
+    Attributes
+    ----------
+    out_dir : the cohort folder (see the module docstring).
+    rows : one dict per subject, in the order given: ``subject``, ``status`` ("done":
+        registered now, "resumed": a complete result was already there, "failed"),
+        ``time_s`` (registration time, s), ``wall_s`` (task wall time this run, s; None
+        when resumed), ``to_target_mean_mm``, ``to_target_p95_mm``,
+        ``target_to_result_mean_mm``, ``joints_within_limits``, ``iterations``,
+        ``truth_vertex_error_mean_mm`` (when truths were given), ``bones``
+        (``{bone: mean distance to the target, mm}``), ``error`` (one line).
+    wall_s : wall time of the whole call (s).
+    """
+
+    out_dir: Path
+    rows: list[dict] = field(default_factory=list)
+    wall_s: float = 0.0
+
+    @property
+    def succeeded(self) -> list[str]:
+        return [r["subject"] for r in self.rows if r["status"] in ("done", "resumed")]
+
+    @property
+    def failed(self) -> list[str]:
+        return [r["subject"] for r in self.rows if r["status"] == "failed"]
+
+    @property
+    def instance_dirs(self) -> list[Path]:
+        """The registered subjects' ``model`` folders (native templates)."""
+        return [self.out_dir / s / "model" for s in self.succeeded]
+
+    def table(self) -> str:
+        """A plain-text summary table."""
+        from .cli import _fmt_table
+
+        def f(x, fmt="{:.3f}"):
+            return "-" if x is None else fmt.format(x)
+
+        rows = [[r["subject"], r["status"], f(r["time_s"], "{:.1f}"),
+                 f(r["to_target_mean_mm"]), f(r["to_target_p95_mm"]),
+                 "-" if r["joints_within_limits"] is None else str(r["joints_within_limits"]),
+                 r["error"][:60]] for r in self.rows]
+        return _fmt_table(rows, ["subject", "status", "time s", "mean mm", "p95 mm",
+                                 "joints ok", "error"])
+
+
+def _write_summary(out_dir: Path, rows: list[dict]) -> None:
+    bones: list[str] = []
+    for r in rows:
+        for b in r["bones"]:
+            if b not in bones:
+                bones.append(b)
+    keys = [k for k in rows[0] if k != "bones"] if rows else []
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(keys + [f"{b}_mean_mm" for b in bones])
+    for r in rows:
+        w.writerow(["" if r[k] is None else r[k] for k in keys]
+                   + ["" if r["bones"].get(b) is None else r["bones"][b] for b in bones])
+    _write_atomic(out_dir / SUMMARY_CSV, buf.getvalue())
+    _write_atomic(out_dir / SUMMARY_JSON, json.dumps(rows, indent=1, default=_json_default))
+
+
+def _prepare_template_dir(template: Template, out_dir: Path) -> None:
+    """Save the template once; refuse a folder made from a different template."""
+    from .formats.native import is_native, load_native, save_native
+
+    tdir = out_dir / TEMPLATE_DIR
+    if is_native(tdir):
+        old = load_native(tdir)
+        if (old.n_vertices != template.n_vertices or old.bone_names != template.bone_names
+                or not np.array_equal(old.faces, template.faces)
+                or not np.allclose(old.rest, template.rest, atol=1e-6)):
+            raise TemplateError(
+                f"{out_dir} holds a cohort registered from another template "
+                f"({old.n_vertices} vertices, bones {', '.join(old.bone_names[:4])}...): "
+                "choose another output folder"
+            )
+        return
+    save_native(template, tdir)
+
+
+# ---------------------------------------------------------------------------- run
+def _start_client(scheduler: str | None, n_workers: int | None, n_tasks: int):
+    from dask.distributed import Client, LocalCluster
+
+    if scheduler:
+        try:
+            return Client(scheduler, timeout="20s"), None
+        except OSError as exc:
+            raise TemplateError(
+                f"cannot connect to the Dask scheduler {scheduler!r} ({exc}): start it "
+                "(`dask scheduler`) or leave --scheduler out for a local cluster"
+            ) from None
+    cores = os.cpu_count() or 1
+    n = max(1, min(int(n_workers or cores), cores, n_tasks))
+    cluster = LocalCluster(
+        n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+        env={"NUMBA_NUM_THREADS": str(max(1, cores // n))},
+    )
+    return Client(cluster), cluster
+
+
+def register_cohort(
+    template: str | Path | Template,
+    targets: Sequence[Any] | Mapping[str, Any],
+    out_dir: str | Path,
+    *,
+    config: str | Path | dict | None = None,
+    scheduler: str | None = None,
+    n_workers: int | None = None,
+    progress: bool = True,
+    truths: Sequence[Any] | None = None,
+    resume: bool = True,
+) -> CohortResult:
+    """Register ``template`` to every target in parallel; write ``out_dir`` (module doc).
+
+    Parameters
+    ----------
+    template : a Template or anything :func:`skelmorph.formats.load` reads (mm).
+    targets : mesh or model paths (read on the workers with
+        :func:`skelmorph.cli.load_target`: a model's bones are merged), ``(V, F)`` arrays,
+        objects with ``target_vertices``/``target_faces`` (synthetic subjects), or a
+        mapping ``{subject name: target}``. Subject folders are named after the file
+        stems (``subject_000``... for arrays), made unique.
+    out_dir : the cohort folder (created).
+    config : registration schedule for every subject (path or dict, see
+        :func:`skelmorph.register.load_config`); checked here before anything runs.
+    scheduler : None for a new ``LocalCluster`` (processes, one thread per worker,
+        closed at the end); an address ``"tcp://host:port"`` to use a running cluster;
+        ``"inline"`` to run in this process without Dask.
+    n_workers : local cluster size (default and maximum: the number of cores; never more
+        than the subjects to do).
+    progress : a bar over the subjects as they complete (tqdm).
+    truths : optional ground truth per target (objects with ``truth_positions``,
+        e.g. :class:`skelmorph.simulate.SyntheticSubject`), for truth errors in metrics.
+    resume : skip subjects whose folder has a complete result (``metrics.json``).
+
+    Returns
+    -------
+    CohortResult
+        One row per subject; ``summary.csv`` and ``summary.json`` hold the same.
+    """
+    from .formats import load as load_model
+    from .register import load_config
+
+    t_start = time.perf_counter()
+    if not isinstance(template, Template):
+        template = load_model(template)
+    template.validate()
+    cfg = load_config(config)
+    subjects = _subject_names(targets)
+    if not subjects:
+        raise TemplateError("register_cohort got no targets: give at least one subject")
+    if truths is not None and len(truths) != len(subjects):
+        raise TemplateError(f"{len(truths)} truths for {len(subjects)} targets: give one each")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    _prepare_template_dir(template, out_dir)
+
+    rows: dict[str, dict] = {}
+    todo = []
+    for k, (name, target) in enumerate(subjects):
+        folder = out_dir / name
+        metrics_path = folder / "metrics.json"
+        if resume and metrics_path.is_file():
+            try:
+                metrics = json.loads(metrics_path.read_text(encoding="utf-8"))
+                rows[name] = _row_from_metrics(name, "resumed", metrics, None)
+                continue
+            except (json.JSONDecodeError, OSError):
+                pass  # unreadable: redo it
+        if folder.is_dir() and not metrics_path.is_file():
+            foreign = [p.name for p in folder.iterdir() if p.name != ERROR_FILE]
+            if foreign:
+                rows[name] = _failed_row(
+                    name, f"{folder} exists and is not a skelmorph result (holds "
+                    f"{foreign[0]!r}): move it away", None)
+                continue
+        try:
+            spec = _target_spec(target)
+        except TemplateError as exc:
+            rows[name] = _failed_row(name, _one_line(exc), None)
+            _write_error(folder, _one_line(exc), "")
+            continue
+        todo.append((name, spec, None if truths is None else truths[k]))
+
+    bar = None
+    if progress and todo:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(todo), unit="subject", desc="cohort")
+
+    def finished(row: dict) -> None:
+        rows[row["subject"]] = row
+        if bar is not None:
+            if row["status"] == "failed":
+                bar.write(f"{row['subject']}: failed: {row['error']}")
+            bar.update(1)
+
+    try:
+        if todo and scheduler == "inline":
+            for name, spec, truth in todo:
+                finished(_register_subject(template, spec, str(out_dir / name), cfg, truth,
+                                           name))
+        elif todo:
+            _run_dask(template, todo, out_dir, cfg, scheduler, n_workers, finished)
+    finally:
+        if bar is not None:
+            bar.close()
+        ordered = [rows[name] for name, _ in subjects if name in rows]
+        _write_summary(out_dir, ordered)
+    return CohortResult(out_dir=out_dir, rows=ordered, wall_s=time.perf_counter() - t_start)
+
+
+def _run_dask(template, todo, out_dir: Path, cfg: dict, scheduler, n_workers, finished) -> None:
+    from dask.distributed import as_completed
+
+    client, cluster = _start_client(scheduler, n_workers, len(todo))
+    try:
+        [template_future] = client.scatter([template], broadcast=True)
+        futures = {}
+        for name, spec, truth in todo:
+            if not isinstance(spec, str):  # arrays travel once, not inside the graph
+                [spec] = client.scatter([spec])
+            fut = client.submit(
+                _register_subject, template_future, spec, str(out_dir / name), cfg, truth,
+                name, pure=False, key=f"skelmorph-register-{name}-{time.time_ns()}",
+            )
+            futures[fut] = name
+        for fut in as_completed(list(futures)):
+            name = futures[fut]
+            try:
+                row = fut.result()
+            except Exception as exc:  # noqa: BLE001 - a worker died on this subject
+                msg = _one_line(exc)
+                _write_error(out_dir / name, msg, "".join(traceback.format_exception(exc)))
+                row = _failed_row(name, msg, None)
+            finished(row)
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+# ---------------------------------------------------------------------------- model
+def cohort_instances(out_dir: str | Path, subjects: Sequence[str] | None = None,
+                     exclude: Sequence[str] = ()) -> tuple[Template, dict[str, Template]]:
+    """The cohort's template and its registered instances ``{subject: Template}``.
+
+    Subjects are the folders with a complete result (``metrics.json`` and ``model/``),
+    sorted by name, or ``subjects`` in that order; ``exclude`` drops some (leave-one-out).
+    """
+    from .formats.native import is_native, load_native
+
+    out_dir = Path(out_dir)
+    if not out_dir.is_dir():
+        raise TemplateError(f"cohort folder not found: {out_dir}")
+    tdir = out_dir / TEMPLATE_DIR
+    if not is_native(tdir):
+        raise TemplateError(
+            f"{out_dir} is not a cohort folder (no {TEMPLATE_DIR}/ model): make it with "
+            "`skelmorph cohort` or register_cohort"
+        )
+    template = load_native(tdir)
+    if subjects is None:
+        subjects = sorted(p.name for p in out_dir.iterdir()
+                          if p.is_dir() and (p / "metrics.json").is_file()
+                          and is_native(p / "model"))
+    instances = {}
+    for s in subjects:
+        if s in exclude:
+            continue
+        mdir = out_dir / s / "model"
+        if not is_native(mdir):
+            raise TemplateError(f"subject {s!r} has no registered model in {mdir}")
+        inst = load_native(mdir)
+        if (inst.n_vertices != template.n_vertices or inst.bone_names != template.bone_names
+                or not np.array_equal(inst.faces, template.faces)):
+            raise TemplateError(
+                f"subject {s!r} is not a registration of the cohort's template "
+                f"({inst.n_vertices} vs {template.n_vertices} vertices)"
+            )
+        instances[s] = inst
+    return template, instances
+
+
+def build_from_cohort(
+    out_dir: str | Path,
+    *,
+    scale: bool = False,
+    n_modes: int | None = None,
+    subjects: Sequence[str] | None = None,
+    exclude: Sequence[str] = (),
+    include_template: bool = False,
+):
+    """A :class:`~skelmorph.statistics.ShapeModel` of the cohort's registered instances.
+
+    The instances are the subjects' ``model/`` rest positions (mm), the gauge and the
+    vertex masses come from ``out_dir/template``; ``include_template`` adds the
+    template itself as one more training shape. ``scale`` and ``n_modes`` are passed to
+    :func:`~skelmorph.statistics.build_shape_model`.
+    """
+    from .statistics import build_shape_model
+
+    template, instances = cohort_instances(out_dir, subjects, exclude)
+    shapes = [t.rest for t in instances.values()]
+    if include_template:
+        shapes.append(template.rest)
+    return build_shape_model(shapes, template, scale=scale, n_modes=n_modes)
+
+
+def sample_shapes(model, template: Template, coefficients: Sequence[Sequence[float]]
+                  ) -> list[Template]:
+    """Templates of synthesised shapes ``mean + Σ c_k σ_k φ_k`` (coefficients in σ).
+
+    Each shape is put in the template's rest pose with its joints connected
+    (:func:`skelmorph.statistics.pose_like_template`), then the template's frames are
+    carried onto it (:meth:`Template.with_positions`).
+    """
+    from .statistics import ShapeModelError, pose_like_template, synthesise
+
+    if template.n_vertices != model.n_vertices or template.bone_names != model.bone_names:
+        raise ShapeModelError(
+            f"template has {template.n_vertices} vertices and {template.n_bones} bones, the "
+            f"model {model.n_vertices} and {model.n_bones}: give the template the model was "
+            "built from"
+        )
+    shapes = [synthesise(model, c) for c in coefficients]
+    posed = pose_like_template(model, template, shapes)
+    out = []
+    for c, p in zip(coefficients, posed, strict=True):
+        t = template.with_positions(p)
+        t.metadata = dict(template.metadata)
+        t.metadata["shape_model_coefficients_sigma"] = [float(x) for x in c]
+        out.append(t)
+    return out
+
+
+# ---------------------------------------------------------------------------- CLI
+def _parse_coefficients(text: str) -> list[float]:
+    try:
+        vals = [float(x) for x in text.replace(" ", "").split(",") if x != ""]
+    except ValueError:
+        raise TemplateError(
+            f"--coefficients {text!r}: give comma-separated numbers in sigmas, e.g. 1.5,-0.5"
+        ) from None
+    return vals
+
+
+def _cmd_cohort(args) -> int:
+    res = register_cohort(
+        args.template, args.targets, args.output, config=args.config,
+        scheduler=args.scheduler, n_workers=args.workers, progress=not args.quiet,
+    )
+    print(res.table())
+    n_fail = len(res.failed)
+    print(f"{len(res.succeeded)} registered, {n_fail} failed, {res.wall_s:.1f} s; "
+          f"summary in {Path(args.output) / SUMMARY_CSV}")
+    return 1 if n_fail else 0
+
+
+def _cmd_ssm_build(args) -> int:
+    model = build_from_cohort(args.cohort, scale=args.scale, n_modes=args.modes,
+                              include_template=args.include_template)
+    model.save(args.output)
+    ratios = ", ".join(f"{r:.3f}" for r in model.explained_variance_ratio[:5])
+    print(f"shape model: {model.n_training} instances, {model.n_modes} modes, "
+          f"{model.n_vertices} vertices, {model.n_bones} bones")
+    print("sigma (mm): " + ", ".join(f"{s:.3g}" for s in model.sigma[:5]) +
+          f"; explained variance: {ratios}")
+    print(f"wrote {args.output}")
+    return 0
+
+
+def _load_model_and_template(args):
+    from .formats import load as load_model
+    from .statistics import ShapeModel
+
+    return ShapeModel.load(args.model), load_model(args.template)
+
+
+def _cmd_ssm_show(args) -> int:
+    from .statistics import render_modes
+
+    model, template = _load_model_and_template(args)
+    render_modes(model, template, args.output, modes=args.modes, extent=args.extent)
+    print(f"wrote {args.output}")
+    return 0
+
+
+def _cmd_ssm_sample(args) -> int:
+    from .formats.native import save_native
+
+    model, template = _load_model_and_template(args)
+    out = Path(args.output)
+    if args.random is not None:
+        if args.random < 1:
+            raise TemplateError(f"--random {args.random}: give a number of samples >= 1")
+        rng = np.random.default_rng(args.seed)
+        coeffs = [list(c) for c in rng.standard_normal((args.random, model.n_modes))]
+        folders = [out / f"sample_{i:03d}" for i in range(args.random)]
+    else:
+        coeffs = [_parse_coefficients(args.coefficients) if args.coefficients else []]
+        folders = [out]
+    for folder, shape in zip(folders, sample_shapes(model, template, coeffs), strict=True):
+        save_native(shape, folder)
+    if args.random is not None:
+        _write_atomic(out / "coefficients.json", json.dumps(
+            {f.name: c for f, c in zip(folders, coeffs, strict=True)}, indent=1,
+            default=_json_default))
+    print(f"wrote {len(folders)} model folder(s) under {out}")
+    return 0
+
+
+def add_cli(subparsers) -> None:
+    """Add ``cohort`` and ``ssm {build,show,sample}`` to the skelmorph command line."""
+    s = subparsers.add_parser("cohort", help="register a template to many subjects (Dask)")
+    s.add_argument("template", help="model folder, .osim, MJCF .xml, mesh(es), or myohand/dog")
+    s.add_argument("targets", nargs="+", metavar="TARGET",
+                   help="mesh files or models (their bones merged), one per subject")
+    s.add_argument("-o", "--output", required=True, help="cohort folder (resumable)")
+    s.add_argument("--scheduler", help="address of a running Dask scheduler "
+                   "(default: a local cluster; 'inline': no Dask)")
+    s.add_argument("--workers", type=int, help="local cluster workers (default: cores)")
+    s.add_argument("--config", help="TOML schedule (see `skelmorph config`)")
+    s.add_argument("-q", "--quiet", action="store_true")
+    s.set_defaults(func=_cmd_cohort)
+
+    s = subparsers.add_parser("ssm", help="statistical shape model of a cohort")
+    ssm = s.add_subparsers(dest="ssm_command", required=True)
+    b = ssm.add_parser("build", help="build a shape model from a cohort folder")
+    b.add_argument("cohort", help="folder written by `skelmorph cohort`")
+    b.add_argument("-o", "--output", required=True, help="model file (.npz)")
+    b.add_argument("--scale", action="store_true", help="remove each bone's scale too")
+    b.add_argument("--modes", type=int, help="keep the first K modes")
+    b.add_argument("--include-template", action="store_true",
+                   help="add the template as one more training shape")
+    b.set_defaults(func=_cmd_ssm_build)
+
+    b = ssm.add_parser("show", help="draw the first modes (-/+ extent sigma) to a PNG")
+    b.add_argument("model", help="shape model (.npz)")
+    b.add_argument("--template", required=True, help="the template the model was built on")
+    b.add_argument("-o", "--output", required=True, help="PNG file")
+    b.add_argument("--modes", type=int, default=3)
+    b.add_argument("--extent", type=float, default=3.0, help="in sigmas")
+    b.set_defaults(func=_cmd_ssm_show)
+
+    b = ssm.add_parser("sample", help="write synthesised shapes as native model folders")
+    b.add_argument("model", help="shape model (.npz)")
+    b.add_argument("--template", required=True, help="the template the model was built on")
+    b.add_argument("-o", "--output", required=True, help="output folder")
+    g = b.add_mutually_exclusive_group()
+    g.add_argument("--coefficients", help="c1,c2,... in sigmas (default: the mean)")
+    g.add_argument("--random", type=int, help="N random shapes (coefficients ~ N(0, 1))")
+    b.add_argument("--seed", type=int, default=0)
+    b.set_defaults(func=_cmd_ssm_sample)
