@@ -13,16 +13,26 @@ import time
 from pathlib import Path
 
 
+#: Template resolution: the paper's hand had 7,218 vertices; MyoHand has 57k.
+DEMO_VERTICES = 7200
+#: Subject pose: this fraction of a random pose on the joint-limit surface.
+DEMO_POSE_FRACTION = 0.3
+
+
 def run_demo(output: str | Path = "skelmorph-demo", *, seed: int = 0, quiet: bool = False):
     """Run the demo; returns (result, metrics)."""
+    import numpy as np
+
     from . import datasets
     from .outputs import print_summary, write_registration
     from .register import register
     from .simulate import synthetic_subject
+    from .simulate.subject import random_joint_rotvecs
 
     t0 = time.perf_counter()
-    template = datasets.myohand()
-    subject = synthetic_subject(template, seed=seed)
+    template = datasets.decimate(datasets.myohand(), DEMO_VERTICES)
+    pose = DEMO_POSE_FRACTION * random_joint_rotvecs(template, np.random.default_rng(seed))
+    subject = synthetic_subject(template, seed=seed, pose=pose)
     t1 = time.perf_counter()
     if not quiet:
         print(f"template: MyoHand, {template.n_bones} bones, {template.n_vertices} vertices, "

@@ -52,14 +52,15 @@ def _png(path: Path) -> str | None:
 
 
 def _mesh_layer(name: str, v: np.ndarray, f: np.ndarray, values: np.ndarray | None,
-                colour: tuple[float, float, float], alpha: float, max_faces: int) -> dict:
+                colour: tuple[float, float, float], alpha: float, max_faces: int,
+                visible: bool = True) -> dict:
     from .report import _decimate_for_drawing
 
     V, Fd, _, src = _decimate_for_drawing(np.asarray(v, float), np.asarray(f, np.int64),
                                           np.zeros(len(f), dtype=np.int64), max_faces)
     layer = {"name": name, "positions": _b64(V, "<f4"), "faces": _b64(Fd, "<u4"),
              "n_vertices": int(len(V)), "n_faces": int(len(Fd)),
-             "colour": list(colour), "alpha": alpha}
+             "colour": list(colour), "alpha": alpha, "visible": visible}
     if values is not None:
         layer["values"] = _b64(np.asarray(values, float)[src], "<f4")
     return layer
@@ -132,7 +133,8 @@ def report_data(result_dir, *, max_faces: int = 30_000) -> dict:
     if is_native(d / "source"):
         source = load_native(d / "source")
         layers.append(_mesh_layer("template", source.rest, source.faces, None,
-                                  (0.95, 0.55, 0.15), 0.5, max_faces))
+                                  (0.95, 0.55, 0.15), 0.5, max_faces,
+                                  visible=False))
     scale = bone_scale(model)
     frames = []
     for j in model.joints:
@@ -193,8 +195,7 @@ def _svg_convergence(history: list[dict], width: int = 640, height: int = 260) -
             parts.append(f'<text x="{x + 3:.1f}" y="{T + 11}" font-size="10" fill="#666">'
                          f'{html.escape(str(r.get("kind", r.get("level"))))}</text>')
             last = r.get("level")
-    for values, colour, label in ((res, "#c0392b", "residual (mm)"),
-                                  (disp, "#2471a3", "mean displacement (mm)")):
+    for values, colour in ((res, "#c0392b"), (disp, "#2471a3")):
         pts = " ".join(f"{x:.1f},{y:.1f}" for x, y in (xy(i, v) for i, v in enumerate(values)
                                                         if np.isfinite(v)))
         parts.append(f'<polyline fill="none" stroke="{colour}" stroke-width="1.6" '
@@ -254,7 +255,7 @@ function viridis(t){ t = Math.min(1, Math.max(0, t));
   return [0,1,2].map(k => c[i][k] + f * (c[i+1][k] - c[i][k])); }
 const layers = DATA.layers.map(L => ({name: L.name, P: dec(L.positions, Float32Array),
   F: dec(L.faces, Uint32Array), V: L.values ? dec(L.values, Float32Array) : null,
-  colour: L.colour, alpha: L.alpha, visible: true}));
+  colour: L.colour, alpha: L.alpha, visible: L.visible}));
 const canvas = document.getElementById('view'), ctx = canvas.getContext('2d');
 // centre and size from all layers
 let lo = [Infinity, Infinity, Infinity], hi = [-Infinity, -Infinity, -Infinity];
@@ -263,7 +264,8 @@ for (const L of layers) for (let i = 0; i < L.P.length; i += 3) for (let k = 0; 
 const centre = [0,1,2].map(k => 0.5 * (lo[k] + hi[k]));
 const radius = 0.5 * Math.hypot(hi[0]-lo[0], hi[1]-lo[1], hi[2]-lo[2]) || 1;
 let yaw = 0.6, pitch = -0.35, zoom = 1.0, showFrames = true;
-function rot(){ const cy = Math.cos(yaw), sy = Math.sin(yaw), cp = Math.cos(pitch), sp = Math.sin(pitch);
+function rot(){ const cy = Math.cos(yaw), sy = Math.sin(yaw);
+  const cp = Math.cos(pitch), sp = Math.sin(pitch);
   // rows of the view rotation: turn about world z (up), then tilt about screen x
   return [[cy, -sy, 0], [sy*sp, cy*sp, cp], [sy*cp, cy*cp, -sp]]; }
 function draw(){
@@ -273,7 +275,8 @@ function draw(){
   const light = [0.3, -0.5, 0.8], ln = Math.hypot(...light);
   for (const L of layers) { if (!L.visible) continue;
     const n = L.P.length / 3, X = new Float32Array(n*3);
-    for (let i = 0; i < n; i++) { const p = [L.P[3*i]-centre[0], L.P[3*i+1]-centre[1], L.P[3*i+2]-centre[2]];
+    for (let i = 0; i < n; i++) {
+      const p = [L.P[3*i]-centre[0], L.P[3*i+1]-centre[1], L.P[3*i+2]-centre[2]];
       for (let k = 0; k < 3; k++) X[3*i+k] = R[k][0]*p[0] + R[k][1]*p[1] + R[k][2]*p[2]; }
     for (let f = 0; f < L.F.length; f += 3) { const a = L.F[f], b = L.F[f+1], c = L.F[f+2];
       const ux = X[3*b]-X[3*a], uy = X[3*b+1]-X[3*a+1], uz = X[3*b+2]-X[3*a+2];
@@ -293,24 +296,32 @@ function draw(){
   if (showFrames) { const cols = ['#d62728', '#2ca02c', '#1f77b4'];
     for (const fr of DATA.frames) { const o = fr.origin.map((x, k) => x - centre[k]);
       const po = [0,1].map(k => R[k][0]*o[0] + R[k][1]*o[1] + R[k][2]*o[2]);
-      for (let a = 0; a < 3; a++) { const e = fr.axes[a].map((x, k) => o[k] + DATA.axis_length * x);
+      for (let a = 0; a < 3; a++) {
+        const e = fr.axes[a].map((x, k) => o[k] + DATA.axis_length * x);
         const pe = [0,1].map(k => R[k][0]*e[0] + R[k][1]*e[1] + R[k][2]*e[2]);
-        ctx.beginPath(); ctx.moveTo(W/2 + s*po[0], H/2 - s*po[1]); ctx.lineTo(W/2 + s*pe[0], H/2 - s*pe[1]);
+        ctx.beginPath(); ctx.moveTo(W/2 + s*po[0], H/2 - s*po[1]);
+        ctx.lineTo(W/2 + s*pe[0], H/2 - s*pe[1]);
         ctx.strokeStyle = cols[a]; ctx.lineWidth = 1.5; ctx.stroke(); } } }
   // sampled count of non-background pixels, for tests
   const img = ctx.getImageData(0, 0, W, H).data; let drawn = 0;
-  for (let i = 0; i < img.length; i += 4 * 7) if (img[i] < 250 || img[i+1] < 250 || img[i+2] < 250) drawn++;
+  for (let i = 0; i < img.length; i += 4 * 7)
+    if (img[i] < 250 || img[i+1] < 250 || img[i+2] < 250) drawn++;
   document.body.dataset.drawn = String(drawn);
 }
 let drag = null;
-canvas.addEventListener('pointerdown', e => { drag = [e.clientX, e.clientY]; canvas.setPointerCapture(e.pointerId); });
+canvas.addEventListener('pointerdown', e => {
+  drag = [e.clientX, e.clientY]; canvas.setPointerCapture(e.pointerId); });
 canvas.addEventListener('pointermove', e => { if (!drag) return; yaw += 0.01*(e.clientX-drag[0]);
-  pitch = Math.max(-1.57, Math.min(1.57, pitch + 0.01*(e.clientY-drag[1]))); drag = [e.clientX, e.clientY]; draw(); });
+  pitch = Math.max(-1.57, Math.min(1.57, pitch + 0.01*(e.clientY-drag[1])));
+  drag = [e.clientX, e.clientY]; draw(); });
 canvas.addEventListener('pointerup', () => { drag = null; });
-canvas.addEventListener('wheel', e => { e.preventDefault(); zoom *= Math.exp(-0.001*e.deltaY); draw(); }, {passive: false});
-for (const box of document.querySelectorAll('input[data-layer]')) box.addEventListener('change', () => {
+canvas.addEventListener('wheel', e => {
+  e.preventDefault(); zoom *= Math.exp(-0.001*e.deltaY); draw(); }, {passive: false});
+for (const box of document.querySelectorAll('input[data-layer]'))
+  box.addEventListener('change', () => {
   for (const L of layers) if (L.name === box.dataset.layer) L.visible = box.checked; draw(); });
-document.getElementById('frames-box').addEventListener('change', e => { showFrames = e.target.checked; draw(); });
+document.getElementById('frames-box').addEventListener('change', e => {
+  showFrames = e.target.checked; draw(); });
 // colour bar
 const bar = document.getElementById('colourbar'), bc = bar.getContext('2d');
 for (let x = 0; x < bar.width; x++) { const c = viridis(x / (bar.width - 1));
@@ -354,7 +365,8 @@ def _page(data: dict) -> str:
             joint_table = joint_table.replace(f"<tr><td>{esc(j['joint'])}</td>",
                                               f'<tr class="bad"><td>{esc(j["joint"])}</td>', 1)
     boxes = "".join(
-        f'<label><input type="checkbox" data-layer="{esc(L["name"])}" checked> {esc(L["name"])}'
+        f'<label><input type="checkbox" data-layer="{esc(L["name"])}"'
+        f'{" checked" if L["visible"] else ""}> {esc(L["name"])}'
         f" ({L['n_faces']} triangles)</label>" for L in data["layers"])
     images = "".join(f'<h3>{esc(k.replace("_", " "))}.png</h3><img alt="{esc(k)}" src="{v}">'
                      for k, v in data["images"].items())

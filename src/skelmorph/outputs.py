@@ -40,7 +40,7 @@ def registration_metrics(result, target, truth=None) -> dict:
     ``truth`` is an object with ``truth_positions`` (N,3) and ``joint_rotvecs`` (J,3)
     (e.g. a :class:`skelmorph.simulate.SyntheticSubject`).
     """
-    from .metrics import joint_angle_errors, vertex_errors
+    from .metrics import joint_angle_errors, per_bone_surface_metrics, summarise, vertex_errors
 
     tv, tf = np.asarray(target[0], float), np.asarray(target[1], np.int64)
     t = result.template
@@ -66,6 +66,10 @@ def registration_metrics(result, target, truth=None) -> dict:
         allv = np.linalg.norm(t.rest - truth.truth_positions, axis=1)
         out["truth"]["vertex_error_mean_mm"] = float(allv.mean())
         out["truth"]["vertex_error_p95_mm"] = float(np.percentile(allv, 95))
+        if hasattr(truth, "truth_bones"):
+            rows = per_bone_surface_metrics(t.rest, t, truth.truth_bones(), n_samples=2000)
+            out["truth"]["surface"] = rows
+            out["truth"]["surface_summary"] = summarise(rows)
         if t.joints and hasattr(truth, "truth_joint_state"):
             from .pose import joint_state
 
@@ -127,6 +131,11 @@ def print_summary(result, metrics: dict) -> None:
         print(f"all joints within limits: {metrics['joints_within_limits']}")
     if "truth" in metrics:
         tr = metrics["truth"]
+        if "surface_summary" in tr:
+            sm = tr["surface_summary"]
+            print(f"vs true bones: symmetric surface distance {sm['mean']:.3f} mm (mean over "
+                  f"bones), worst p95 {sm['p95_worst']:.3f} mm, worst mislabelled "
+                  f"{100 * sm['mislabelled_worst']:.1f} %")
         print(f"vs ground truth: vertex error mean {tr['vertex_error_mean_mm']:.3f} mm, "
               f"p95 {tr['vertex_error_p95_mm']:.3f} mm", end="")
         if "joint_angle_error_median_deg" in tr:

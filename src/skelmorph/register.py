@@ -442,7 +442,7 @@ def _progress_reporter(progress, cfg):
     from tqdm import tqdm
 
     total = len(cfg["levels"]) * int(cfg["schedule"]["max_iterations"])
-    bar = tqdm(total=total, unit="it", desc="registering", leave=False)
+    bar = tqdm(total=total, unit="it", desc="registering", leave=False, disable=None)
 
     def report(row):
         if row is None:
