@@ -152,7 +152,17 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("-q", "--quiet", action="store_true")
     s.set_defaults(func=_cmd_demo)
+
+    # Subcommands that live beside their capability (each module's add_cli).
+    from importlib import import_module
+
+    for module in PLUGIN_MODULES:
+        import_module(f"skelmorph.{module}").add_cli(sub)
     return p
+
+
+#: Modules that add their own subcommands: cohort/ssm, transfer/export, report, segment.
+PLUGIN_MODULES = ("cohort", "transfer", "html_report")
 
 
 def _default_config_text() -> str:

@@ -263,8 +263,8 @@ class Template:
         Isolated vertices get the smallest positive mass so that no weight is 0.
         """
         area = self.face_areas(positions)
-        m = np.zeros(self.n_vertices)
-        np.add.at(m, self.faces.ravel(), np.repeat(area / 3.0, 3))
+        m = np.bincount(self.faces.ravel(), weights=np.repeat(area / 3.0, 3),
+                        minlength=self.n_vertices)
         pos = m[m > 0]
         m[m <= 0] = pos.min() * 1e-3 if len(pos) else 1.0
         return m

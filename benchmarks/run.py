@@ -1,0 +1,174 @@
+"""One command for the README's performance and accuracy tables.
+
+    python benchmarks/run.py [--quick] [--skip lowerlimb,image,...] [--json FILE]
+
+Sections (each also runs alone: ``python benchmarks/<name>.py``):
+
+* ``registration`` — per-iteration step timings of whole registrations at the paper's
+  two sizes (hand: MyoHand decimated to 7.2k vertices onto a 20k-vertex fused synthetic
+  subject; rat-size: the dm_control dog decimated to 35k onto a 50k-vertex subject),
+  median over iterations, end-to-end seconds with a warm numba cache, peak memory;
+  beside the paper's Table 1, and beside a peer timed in the same run (trimesh's
+  closest-point query on the same hand case);
+* ``closest``, ``deform``, ``pose``, ``statistics``, ``image`` — the kernels, each with
+  its baseline measured in the same run;
+* ``demo`` — the demo's accuracy against its known ground truth, over seeds;
+* ``fig2`` — the paper's Fig. 2 comparison (independent bones / one body / skelmorph);
+* ``lowerlimb`` — leave-one-out on the four real lower-limb subjects against peers.
+
+Numbers are medians of this run on this machine; the README quotes them with the machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+PAPER_TABLE1 = {  # ms per iteration, C code on a 2.4 GHz quad-core (2010)
+    "hand": {"vertices": 7218, "target": 20000, "deformation": 20, "pose": 7, "pca": 7,
+             "correspondences": 500, "image_correspondences": 350},
+    "rat": {"vertices": 34817, "target": 50000, "deformation": 150, "pose": 40,
+            "correspondences": 3000},
+}
+
+
+def _median(history, key):
+    vals = [r[key] for r in history if key in r]
+    return float(np.median(vals)) if vals else None
+
+
+def registration(quick: bool = False) -> dict:
+    """Per-step timings of whole registrations at hand and rat size."""
+    from skelmorph import datasets
+    from skelmorph.register import load_config, register
+    from skelmorph.simulate import synthetic_subject
+    from skelmorph.simulate.subject import random_joint_rotvecs
+
+    out = {}
+    cases = [("hand", lambda: datasets.decimate(datasets.myohand(), 7200), 20_000)]
+    if not quick:
+        cases.append(("rat-size (dog)", lambda: datasets.dog(target_vertices=35_000), 50_000))
+    for name, make, n_target in cases:
+        template = make()
+        rng = np.random.default_rng(0)
+        pose = 0.3 * random_joint_rotvecs(template, rng)
+        t0 = time.perf_counter()
+        subject = synthetic_subject(template, seed=0, pose=pose, target_vertices=n_target,
+                                    voxel_mm=0.75 if name == "hand" else 1.5)
+        t_subject = time.perf_counter() - t0
+        cfg = load_config()
+        if name != "hand":
+            cfg["schedule"]["max_iterations"] = 8  # timing, not accuracy, at this size
+        register(template, subject, cfg)  # warm numba's cache and the OS caches
+        t0 = time.perf_counter()
+        res = register(template, subject, cfg)
+        total = time.perf_counter() - t0
+        h = res.history
+        corr = _median(h, "correspondences_ms")
+        deform = _median([r for r in h if r["kind"] == "clusters"], "deformation_ms")
+        out[name] = {
+            "template_vertices": template.n_vertices, "bones": template.n_bones,
+            "joints": len(template.joints), "target_vertices": len(subject.target_vertices),
+            "iterations": len(h), "correspondences_ms": corr, "deformation_ms": deform,
+            "pose_ms": _median(h, "pose_ms"),
+            "per_iteration_ms": (corr or 0) + (deform or 0),
+            "initial_alignment_s": res.timings["initial_alignment_s"],
+            "total_s": total, "subject_s": t_subject,
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        }
+    return out
+
+
+def demo_accuracy(seeds=(0, 1, 2)) -> dict:
+    """The demo's accuracy vs its ground truth, per seed."""
+    import tempfile
+
+    from skelmorph.demo import run_demo
+
+    rows = []
+    for seed in seeds:
+        with tempfile.TemporaryDirectory() as tmp:
+            res, m = run_demo(Path(tmp) / "out", seed=seed, quiet=True)
+        tr = m["truth"]
+        rows.append({"seed": seed, "surface_mean_mm": tr["surface_summary"]["mean"],
+                     "surface_p95_worst_mm": tr["surface_summary"]["p95_worst"],
+                     "mislabelled_worst": tr["surface_summary"]["mislabelled_worst"],
+                     "vertex_error_mean_mm": tr["vertex_error_mean_mm"],
+                     "joint_angle_median_deg": tr.get("joint_angle_error_median_deg"),
+                     "joints_valid": m["joints_within_limits"],
+                     "total_s": res.timings["total_s"]})
+    return {"seeds": rows}
+
+
+def _section(name: str, quick: bool):
+    if name == "registration":
+        return registration(quick)
+    if name == "demo":
+        return demo_accuracy((0,) if quick else (0, 1, 2))
+    if name == "lowerlimb":
+        import lowerlimb
+
+        return lowerlimb.run(pairs=2 if quick else "all", verbose=False)
+    module = __import__({"closest": "bench_closest", "deform": "bench_deform",
+                         "pose": "bench_pose", "statistics": "bench_statistics",
+                         "image": "bench_image", "fig2": "fig2"}[name])
+    return module.run(repeats=3 if quick else 5) if name != "fig2" else module.run()
+
+
+SECTIONS = ("registration", "closest", "deform", "pose", "statistics", "image", "demo",
+            "fig2", "lowerlimb")
+
+
+def _print_registration(r: dict) -> None:
+    print("\nPer iteration, median ms (this run) vs the paper's Table 1 (2010, quad-core C):")
+    print(f"{'case':16s} {'verts':>6s} {'target':>7s} {'corresp.':>9s} {'deform':>7s} "
+          f"{'pose':>6s} {'paper corr.':>11s} {'paper def.':>10s} {'total s':>8s} "
+          f"{'peak MB':>8s}")
+    for name, v in r.items():
+        p = PAPER_TABLE1["hand" if name == "hand" else "rat"]
+        print(f"{name:16s} {v['template_vertices']:6d} {v['target_vertices']:7d} "
+              f"{v['correspondences_ms']:9.1f} {v['deformation_ms'] or 0:7.1f} "
+              f"{v['pose_ms'] or 0:6.1f} {p['correspondences']:11d} {p['deformation']:10d} "
+              f"{v['total_s']:8.1f} {v['peak_rss_mb']:8.0f}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer repeats, smaller cases")
+    ap.add_argument("--only", help="comma-separated sections: " + ",".join(SECTIONS))
+    ap.add_argument("--skip", default="", help="comma-separated sections to skip")
+    ap.add_argument("--json", default=str(HERE / "results" / "benchmark.json"))
+    args = ap.parse_args(argv)
+    names = args.only.split(",") if args.only else [s for s in SECTIONS
+                                                   if s not in args.skip.split(",")]
+    results = {"machine": {"python": platform.python_version(), "cpu": platform.processor(),
+                           "cores": __import__("os").cpu_count(),
+                           "date": time.strftime("%Y-%m-%d %H:%M")}}
+    for name in names:
+        t0 = time.perf_counter()
+        print(f"\n=== {name} ===", flush=True)
+        results[name] = _section(name, args.quick)
+        results[name + "_seconds"] = time.perf_counter() - t0
+        if name == "registration":
+            _print_registration(results[name])
+        else:
+            print(json.dumps(results[name], indent=1, default=float)[:4000])
+    out = Path(args.json)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=1, default=float))
+    print(f"\nwrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
