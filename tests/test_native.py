@@ -70,6 +70,6 @@ def test_errors(hand, tmp_path):
     # A folder that is not a model is never overwritten.
     (tmp_path / "keep").mkdir()
     (tmp_path / "keep" / "precious.txt").write_text("data")
-    with pytest.raises(TemplateError, match="not a skelmorph model folder"):
+    with pytest.raises(TemplateError, match="not an earlier skelmorph output"):
         save_native(hand, tmp_path / "keep")
     assert (tmp_path / "keep" / "precious.txt").read_text() == "data"

@@ -131,15 +131,15 @@ def test_track_poses_recovers_hand_joint_angles():
     targets = [(posed_positions(t, forward_kinematics(t, r)), t.faces) for r in truth]
     tr = track_poses(t, targets)
     assert tr.joint_rotvecs.shape == truth.shape and np.all(tr.joints_valid)
-    assert np.all(tr.residual < 0.1)  # mm, the targets are the posed bones themselves
+    assert np.all(tr.residual < 0.05)  # mm, the targets are the posed bones themselves
     # the joint angles (DoF axes) vs the truth
     dof = np.array([[d is not None for d in j.dofs] for j in t.joints])
     err = np.degrees(np.abs(tr.joint_rotvecs - truth))[:, dof]
     moved = np.degrees(np.abs(truth[-1]))[dof].max()
     assert moved > 5.0
-    assert np.median(err) < 0.3
-    assert np.percentile(err, 90) < 1.5
-    assert err.max() < 0.5 * moved
+    assert np.median(err) < 0.1
+    assert np.percentile(err, 90) < 0.5
+    assert err.max() < 2.0
     m = tr.motion(t)
     assert np.allclose(play_motion(t, m), tr.bone_transforms, atol=1e-6)
 

@@ -6,7 +6,6 @@ Every foreseeable bad input ends in one line ``skelmorph: error: ...`` and exit 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -185,18 +184,6 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("skelmorph: interrupted", file=sys.stderr)
         return 130
-
-
-def _json_default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    raise TypeError(type(o))
-
-
-def dump_json(obj, path: Path) -> None:
-    path.write_text(json.dumps(obj, indent=1, default=_json_default))
 
 
 if __name__ == "__main__":

@@ -338,7 +338,9 @@ class Template:
             )
         n = self.n_vertices
         if n == 0 or len(self.faces) == 0:
-            raise TemplateError("the template has no vertices or no triangles: check the input mesh")
+            raise TemplateError(
+                "the template has no vertices or no triangles: check the input mesh"
+            )
         if not np.all(np.isfinite(self.rest)) or not np.all(np.isfinite(self.current)):
             bad = int(np.sum(~np.isfinite(self.rest).all(axis=1)))
             raise TemplateError(

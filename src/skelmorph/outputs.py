@@ -15,15 +15,13 @@
 from __future__ import annotations
 
 import json
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from .fsutil import atomic_directory
 from .geometry.closest import TriangleBVH
 from .geometry.rigid import apply
-from .model import TemplateError
 
 
 def _default(o):
@@ -88,12 +86,7 @@ def write_registration(result, target, out: str | Path, truth=None) -> dict:
     from .formats.native import save_native
     from .report import plot_convergence, render_registration
 
-    out = Path(out)
-    if out.exists() and any(out.iterdir()) and not (out / "metrics.json").exists():
-        raise TemplateError(f"{out} exists and is not a skelmorph result: choose another folder")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    with atomic_directory(out, marker="metrics.json") as tmp:
         metrics = registration_metrics(result, target, truth)
         save_native(result.template, tmp / "model")
         save_bones(result.template, tmp / "meshes")
@@ -106,12 +99,6 @@ def write_registration(result, target, out: str | Path, truth=None) -> dict:
         render_registration(before, t.rest, t.faces, target[0], target[1], err,
                              tmp / "before_after.png", title="skelmorph registration")
         plot_convergence(result.history, tmp / "convergence.png")
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return metrics
 
 

@@ -331,6 +331,11 @@ class TrackingResult:
                                 "root_bone": template.bone_names[root]})
 
 
+TRACKING_KAPPA = 6.0  # reject pairs beyond mean + 6 std (not 2.5): once most bones fit,
+# the spread is tiny and small bones' (fingertips') pairs would all be rejected
+TRACKING_TOLERANCE_MM = 0.002
+
+
 def _merge(base: dict, extra: dict | None) -> dict:
     out = copy.deepcopy(base)
     for section, values in (extra or {}).items():
@@ -351,7 +356,9 @@ def track_poses(subject: Template, targets: Sequence, config: dict | None = None
         in the subject's frame, ordered in time (small changes from frame to frame).
     config : extra configuration sections merged onto the tracking schedule (e.g.
         ``{"schedule": {"max_iterations": 60}}``); its ``levels`` are ignored (the levels
-        are fixed: ``skeleton`` + ``bones`` for frame 0, ``bones`` afterwards).
+        are fixed: ``skeleton`` + ``bones`` for frame 0, ``bones`` afterwards). Tracking
+        defaults: no initial alignment and no scale, correspondence rejection at
+        ``kappa = 6`` std, level tolerance 0.002 mm.
     """
     import time
 
@@ -363,7 +370,9 @@ def track_poses(subject: Template, targets: Sequence, config: dict | None = None
     targets = list(targets)
     if not targets:
         raise TemplateError("track_poses needs at least one target surface")
-    base = {"initial": {"method": "identity", "scale": False}}
+    base = {"initial": {"method": "identity", "scale": False},
+            "correspondences": {"kappa": TRACKING_KAPPA},
+            "schedule": {"tolerance": TRACKING_TOLERANCE_MM}}
     first = _merge(base, config)
     first["levels"] = [{"kind": "skeleton"}, {"kind": "bones"}]
     later = _merge(base, config)

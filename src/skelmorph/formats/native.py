@@ -32,12 +32,11 @@ from __future__ import annotations
 
 import json
 import re
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from ..fsutil import atomic_directory
 from ..model import FORMAT_VERSION, Frame, Joint, JointLimits, Surface, Template, TemplateError
 from .meshes import load_mesh, save_mesh
 
@@ -73,12 +72,7 @@ def is_native(path: str | Path) -> bool:
 def save_native(template: Template, path: str | Path) -> Path:
     """Write ``template`` as a native model folder (atomically: all or nothing)."""
     template.validate()
-    out = Path(path)
-    if out.exists() and not is_native(out) and any(out.iterdir()):
-        raise TemplateError(f"{out} exists and is not a skelmorph model folder: choose another path")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    with atomic_directory(path, marker=DESCRIPTION) as tmp:
         bones, surfaces = [], []
         write_current = not np.array_equal(template.current, template.rest)
         for b, name in enumerate(template.bone_names):
@@ -113,13 +107,7 @@ def save_native(template: Template, path: str | Path) -> Path:
                "bones": bones, "frames": frames, "joints": joints, "surfaces": surfaces,
                "metadata": _jsonable(template.metadata)}
         (tmp / DESCRIPTION).write_text(json.dumps(doc, indent=1), encoding="utf-8")
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return out
+    return Path(path)
 
 
 def load_native(path: str | Path) -> Template:
@@ -147,7 +135,8 @@ def load_native(path: str | Path) -> Template:
         v, f = load_mesh(folder / entry["mesh"], clean=False, check_units=False)
         bones.append((entry["name"], v, f))
         if "current_mesh" in entry:
-            currents.append(load_mesh(folder / entry["current_mesh"], clean=False, check_units=False)[0])
+            cur, _ = load_mesh(folder / entry["current_mesh"], clean=False, check_units=False)
+            currents.append(cur)
     frames = []
     for fr in doc.get("frames", []):
         M = np.eye(4)

@@ -1,0 +1,77 @@
+"""The command line on real models: info, convert, render, register, clear errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from skelmorph import datasets, formats
+from skelmorph.cli import main
+
+
+def test_info_myohand(capsys):
+    assert main(["info", "myohand"]) == 0
+    out = capsys.readouterr().out
+    assert "bones      29" in out and "joints     28" in out and "units      mm" in out
+    assert "pro_sup_r" in out  # DoF names and limits in degrees are listed
+    assert "90/90" in out
+
+
+def test_convert_and_render(tmp_path, capsys, lowerlimb):
+    src = lowerlimb / "automatic_ICL_MRI.osim"
+    assert main(["convert", str(src), str(tmp_path / "icl")]) == 0
+    a, b = formats.load(src), formats.load(tmp_path / "icl")
+    np.testing.assert_array_equal(a.rest, b.rest)
+    assert [j.name for j in a.joints] == [j.name for j in b.joints]
+    assert main(["convert", str(tmp_path / "icl"), str(tmp_path / "icl.xml")]) == 0
+    assert main(["render", str(tmp_path / "icl"), "-o", str(tmp_path / "icl.png")]) == 0
+    assert (tmp_path / "icl.png").stat().st_size > 10_000
+
+
+def test_register_cli_end_to_end(tmp_path, capsys):
+    hand = datasets.decimate(datasets.myohand(), 1500)
+    formats.save(hand, tmp_path / "hand")
+    from skelmorph.formats.meshes import save_mesh
+
+    # Target: the same hand, moved and slightly scaled (one merged, unlabelled surface).
+    rot = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    save_mesh(tmp_path / "target.ply", 1.05 * hand.rest @ rot.T + 20.0, hand.faces)
+    cfg = tmp_path / "quick.toml"
+    cfg.write_text('[schedule]\nmax_iterations = 8\n[[levels]]\nkind = "skeleton"\n'
+                   '[[levels]]\nkind = "bones"\n')
+    rc = main(["register", str(tmp_path / "hand"), str(tmp_path / "target.ply"), "-o",
+               str(tmp_path / "out"), "--config", str(cfg), "-q"])
+    assert rc == 0
+    m = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert m["to_target_mean_mm"] < 0.5
+    for name in ("model/skeleton.json", "before_after.png", "convergence.png",
+                 "history.json"):
+        assert (tmp_path / "out" / name).exists()
+    assert len(list((tmp_path / "out" / "meshes").iterdir())) == hand.n_bones
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["info", "/no/such/model.osim"], "does not exist"),
+        (["register", "myohand", "/no/target.stl", "-o", "x"], "does not exist"),
+    ],
+)
+def test_errors_are_one_line(args, message, capsys):
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and "\n" not in err and err.startswith("skelmorph: error:")
+
+
+def test_metre_target_is_refused(tmp_path, capsys):
+    hand = datasets.decimate(datasets.myohand(), 1500)
+    from skelmorph.formats.meshes import save_mesh
+
+    save_mesh(tmp_path / "metres.ply", hand.rest / 1000.0, hand.faces)
+    out = tmp_path / "out"
+    assert main(["register", "myohand", str(tmp_path / "metres.ply"), "-o", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "metres" in err
+    assert not out.exists()
