@@ -156,12 +156,18 @@ def build_parser() -> argparse.ArgumentParser:
     from importlib import import_module
 
     for module in PLUGIN_MODULES:
-        import_module(f"skelmorph.{module}").add_cli(sub)
+        try:
+            mod = import_module(f"skelmorph.{module}")
+        except ModuleNotFoundError as exc:  # an optional extra is not installed
+            if exc.name and exc.name.startswith("skelmorph"):
+                raise
+            continue
+        mod.add_cli(sub)
     return p
 
 
 #: Modules that add their own subcommands: cohort/ssm, transfer/export, report, segment.
-PLUGIN_MODULES = ("cohort", "transfer", "html_report")
+PLUGIN_MODULES = ("cohort", "transfer", "html_report", "segment")
 
 
 def _default_config_text() -> str:

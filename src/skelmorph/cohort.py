@@ -317,7 +317,7 @@ def _start_client(scheduler: str | None, n_workers: int | None, n_tasks: int):
     cores = os.cpu_count() or 1
     n = max(1, min(int(n_workers or cores), cores, n_tasks))
     cluster = LocalCluster(
-        n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+        n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
         env={"NUMBA_NUM_THREADS": str(max(1, cores // n))},
     )
     return Client(cluster), cluster

@@ -258,18 +258,29 @@ const layers = DATA.layers.map(L => ({name: L.name, P: dec(L.positions, Float32A
   colour: L.colour, alpha: L.alpha, visible: L.visible}));
 const canvas = document.getElementById('view'), ctx = canvas.getContext('2d');
 // centre and size from all layers
+// centre on the layers shown at first (the result and the target)
 let lo = [Infinity, Infinity, Infinity], hi = [-Infinity, -Infinity, -Infinity];
-for (const L of layers) for (let i = 0; i < L.P.length; i += 3) for (let k = 0; k < 3; k++) {
-  lo[k] = Math.min(lo[k], L.P[i+k]); hi[k] = Math.max(hi[k], L.P[i+k]); }
+for (const L of layers) { if (!L.visible) continue;
+  for (let i = 0; i < L.P.length; i += 3) for (let k = 0; k < 3; k++) {
+    lo[k] = Math.min(lo[k], L.P[i+k]); hi[k] = Math.max(hi[k], L.P[i+k]); } }
 const centre = [0,1,2].map(k => 0.5 * (lo[k] + hi[k]));
-const radius = 0.5 * Math.hypot(hi[0]-lo[0], hi[1]-lo[1], hi[2]-lo[2]) || 1;
-let yaw = 0.6, pitch = -0.35, zoom = 1.0, showFrames = true;
+let yaw = 0.6, pitch = -0.35, zoom = 1.0, showFrames = true, fit = 0;
+function autofit(R){ // pixels per mm so that the shown layers fill 90% of the canvas
+  let ex = 1e-9, ey = 1e-9;
+  for (const L of layers) { if (!L.visible) continue;
+    for (let i = 0; i < L.P.length; i += 3) {
+      const p = [L.P[i]-centre[0], L.P[i+1]-centre[1], L.P[i+2]-centre[2]];
+      ex = Math.max(ex, Math.abs(R[0][0]*p[0] + R[0][1]*p[1] + R[0][2]*p[2]));
+      ey = Math.max(ey, Math.abs(R[1][0]*p[0] + R[1][1]*p[1] + R[1][2]*p[2])); } }
+  return 0.45 * Math.min(canvas.width / ex, canvas.height / ey); }
 function rot(){ const cy = Math.cos(yaw), sy = Math.sin(yaw);
   const cp = Math.cos(pitch), sp = Math.sin(pitch);
   // rows of the view rotation: turn about world z (up), then tilt about screen x
   return [[cy, -sy, 0], [sy*sp, cy*sp, cp], [sy*cp, cy*cp, -sp]]; }
 function draw(){
-  const W = canvas.width, H = canvas.height, R = rot(), s = zoom * 0.46 * Math.min(W, H) / radius;
+  const W = canvas.width, H = canvas.height, R = rot();
+  if (!fit) fit = autofit(R);
+  const s = zoom * fit;
   ctx.fillStyle = '#ffffff'; ctx.fillRect(0, 0, W, H);
   const tris = [];
   const light = [0.3, -0.5, 0.8], ln = Math.hypot(...light);

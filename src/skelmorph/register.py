@@ -364,9 +364,15 @@ def register(
                 new_x = apply(S, x)
             elif kind == "bones":
                 w = masses * m.valid + 1e-9 * masses
-                new_x = _apply_per_bone(
-                    per_label_kabsch(x, goals, w, work.vertex_bone, work.n_bones),
-                    work.vertex_bone, x)
+                if sched["pose_every_iteration"] and sched["pose"] and work.joints:
+                    # Articulated ICP: the per-bone fits to the goals, kept within the joint
+                    # limits at every iteration (x = T_b xr, rigid per bone at this level).
+                    pose_result = pose.constrain_pose(work, goals, masses=w)
+                    new_x = pose_result.positions
+                else:
+                    new_x = _apply_per_bone(
+                        per_label_kabsch(x, goals, w, work.vertex_bone, work.n_bones),
+                        work.vertex_bone, x)
             else:
                 new_x = matcher.match(goals)
             td = time.perf_counter() - td

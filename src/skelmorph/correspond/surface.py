@@ -53,6 +53,8 @@ class CorrespondenceOptions:
     normal_min: float = 0.5  # reject when n_template . n_target < normal_min
     reject_borders: bool = True
     use_labels: bool = True  # reject pairs whose bone labels differ (labelled targets)
+    bone_aware: bool = True  # unlabelled target: reject forward pairs to target points
+    #                          whose nearest template bone is another bone
     max_distance: float = np.inf  # absolute cap (mm)
 
 
@@ -155,6 +157,23 @@ class SurfaceCorrespondences:
             ok &= (self.target_labels < 0) | (self.target_labels == bone)
         return hit, ok
 
+    def _claimed_by_own_bone(self, fwd: ClosestPoints, bwd: ClosestPoints) -> np.ndarray:
+        """Bone-aware forward pairs: True where the target point a template vertex hits is
+        nearest (backward closest point) to a triangle of that vertex's own bone.
+
+        Each target vertex ``k`` gets the label ``l_k`` of the bone of the template
+        triangle its backward closest point ``z_k`` lies on (labels inferred from the
+        current template); a forward hit takes the label of the hit triangle's corner
+        with the largest barycentric weight. A vertex of bone ``b`` hitting a target point
+        labelled ``l != b`` would slide toward the place another bone already occupies.
+        """
+        bf = np.where(bwd.face >= 0, bwd.face, 0)
+        corner = self.template_faces[bf, np.argmax(bwd.barycentric, axis=1)]
+        label = self.vertex_bone[corner]
+        ff = np.where(fwd.face >= 0, fwd.face, 0)
+        hit_vertex = self.target_faces[ff, np.argmax(fwd.barycentric, axis=1)]
+        return label[hit_vertex] == self.vertex_bone
+
     # -------------------------------------------------------------- blended
     def __call__(self, positions: np.ndarray, progress: float = 0.0) -> SurfaceMatches:
         """Blended displacements for the template at ``positions`` (``progress`` unused)."""
@@ -163,6 +182,8 @@ class SurfaceCorrespondences:
         normals = vertex_normals(positions, self.template_faces)
         fwd, fok = self.forward(positions, normals)
         bwd, bok = self.backward(positions)
+        if self.options.bone_aware and self.target_labels is None:
+            fok &= self._claimed_by_own_bone(fwd, bwd)
 
         # Backward vectors y_k - z_k spread to the hit triangle's corners with weights w.
         vec = self.target_vertices[bok] - bwd.points[bok]
