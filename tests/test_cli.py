@@ -75,3 +75,12 @@ def test_metre_target_is_refused(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "metres" in err
     assert not out.exists()
+
+
+def test_every_plugin_subcommand_is_available(capsys):
+    from skelmorph.cli import PLUGIN_MODULES, build_parser
+
+    parser = build_parser()
+    names = set(parser._subparsers._group_actions[0].choices)
+    for command in ("cohort", "ssm", "transfer", "export", "report", "segment"):
+        assert command in names, f"subcommand {command} missing (plugins {PLUGIN_MODULES})"

@@ -80,7 +80,8 @@ def test_gltf_round_trip_with_pygltflib_and_trimesh(tmp_path):
     assert np.allclose(times, motion.times, atol=1e-6)
     tracks = {}
     for ch in anim.channels:
-        tracks[ch.target.node, ch.target.path] = _accessor(g, blob, anim.samplers[ch.sampler].output)
+        output = anim.samplers[ch.sampler].output
+        tracks[ch.target.node, ch.target.path] = _accessor(g, blob, output)
     U = _local(g.nodes[0], translation=[0, 0, 0])
 
     def world(i, f=None):

@@ -171,3 +171,34 @@ def test_read_mot_coordinates_of_an_opensim_model(tmp_path, lowerlimb):
     assert np.allclose(r, m.joint_rotvecs[3], atol=1e-10)
     assert np.allclose(forward_kinematics(t, r, s, root_transform=T[3, 0])[1:], T[3, 1:],
                        atol=1e-8)
+
+
+def test_hinge_anchors_off_the_frame_origin_dog():
+    """The dog's scapula hinges turn about anchors away from the joint frame's origin: with
+    ``anchor_in_frame`` in the records (added here from MuJoCo; ``load_mjcf`` does not write
+    it yet) the product of exponentials is exact, root free joint included."""
+    import mujoco
+
+    t = datasets.dog(target_vertices=8000, skin=False)
+    model = mujoco.MjModel.from_xml_path(str(datasets.dog_model_path()))
+    d = mujoco.MjData(model)
+    d.qpos[:] = model.qpos0
+    mujoco.mj_kinematics(model, d)
+    rng = np.random.default_rng(0)
+    q = np.tile(model.qpos0, (3, 1))
+    for j in range(model.njnt):
+        if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE:
+            lo, hi = model.jnt_range[j]
+            q[1:, model.jnt_qposadr[j]] = rng.uniform(0.5 * lo, 0.5 * hi, 2)
+    q[2, :3] += [0.1, 0.2, 0.05]
+    bare = mo.motion_from_qpos(t, q)
+    assert any("scapula" in n for n in bare.metadata["anchors_assumed_at_frame_origin"])
+    for rec in t.metadata["mujoco_joints"]:
+        if rec["joint"] is not None and rec["type"] == "hinge":
+            j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, rec["name"])
+            F = t.frames[t.joint(rec["joint"]).parent_frame].matrix
+            rec["anchor_in_frame"] = (F[:3, :3].T @ (d.xanchor[j] * 1000 - F[:3, 3])).tolist()
+    m = mo.motion_from_qpos(t, q)
+    assert m.metadata["anchors_assumed_at_frame_origin"] == [] and m.shifts is not None
+    W = _mujoco_bone_transforms(model, t, q)
+    assert np.abs(play_motion(t, m) - W).max() < 1e-8

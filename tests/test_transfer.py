@@ -180,6 +180,7 @@ def test_mjcf_export_plays_a_transferred_motion(tmp_path):
         assert np.abs(poses() @ np.linalg.inv(W0) - T[f]).max() < 1e-6
 
 
+@pytest.mark.filterwarnings("ignore:save_osim. joint 'tibia_r_patella_r_weld'")
 def test_registered_lower_limb_exports_to_opensim_and_plays(tmp_path, lowerlimb):
     opensim = pytest.importorskip("opensim")
     from skelmorph.formats.opensim import load_osim, save_osim

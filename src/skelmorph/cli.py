@@ -159,7 +159,7 @@ def build_parser() -> argparse.ArgumentParser:
         try:
             mod = import_module(f"skelmorph.{module}")
         except ModuleNotFoundError as exc:  # an optional extra is not installed
-            if exc.name and exc.name.startswith("skelmorph"):
+            if exc.name and exc.name.startswith("skelmorph") and exc.name != f"skelmorph.{module}":
                 raise
             continue
         mod.add_cli(sub)

@@ -153,6 +153,7 @@ def _decimate_bone(v: np.ndarray, f: np.ndarray, n_target: int,
     if n_target >= len(v):
         return v, f
     face_target = int(round(len(f) * n_target / len(v)))
+    fallback = None
     for _ in range(4):
         if face_target >= len(f):
             return v, f
@@ -165,8 +166,12 @@ def _decimate_bone(v: np.ndarray, f: np.ndarray, n_target: int,
             v2, f2 = v2[used], remap[f2]
         if len(f2) and (not closed or _is_closed(f2)):
             return np.asarray(v2, dtype=float), f2
+        if len(f2):
+            fallback = (np.asarray(v2, dtype=float), f2)
         face_target = int(face_target * 1.5) + 4  # gentler decimation keeps it closed
-    return v, f
+    # Could not stay closed: keep the (slightly open) decimated bone rather than the
+    # full-resolution one, so the vertex budget holds.
+    return fallback if fallback is not None else (v, f)
 
 
 def decimate(template: Template, target_vertices: int,

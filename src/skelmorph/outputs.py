@@ -4,6 +4,8 @@
 
     OUT/
       model/            the subject-specific template (native format, frames moved)
+      source/           the input template (native format), for reports and transfer
+      target.ply        the target surface as registered against (mm)
       meshes/           one PLY per registered bone
       metrics.json      distances to the target per bone, pose validity, timings
                         (+ errors against the ground truth when it is known)
@@ -82,13 +84,17 @@ def registration_metrics(result, target, truth=None) -> dict:
 
 def write_registration(result, target, out: str | Path, truth=None) -> dict:
     """Write the folder described in the module docstring; returns the metrics."""
-    from .formats.meshes import save_bones
+    from .formats.meshes import save_bones, save_mesh
     from .formats.native import save_native
     from .report import plot_convergence, render_registration
 
     with atomic_directory(out, marker="metrics.json") as tmp:
         metrics = registration_metrics(result, target, truth)
         save_native(result.template, tmp / "model")
+        save_native(result.source, tmp / "source")
+        if target is not None:
+            save_mesh(tmp / "target.ply", np.asarray(target[0], float),
+                      np.asarray(target[1], np.int64))
         save_bones(result.template, tmp / "meshes")
         (tmp / "metrics.json").write_text(json.dumps(metrics, indent=1, default=_default))
         (tmp / "history.json").write_text(json.dumps(result.history, indent=0, default=_default))

@@ -8,8 +8,13 @@ label, so that :func:`skelmorph.deform.build_clusters` builds Euclidean clusters
 ``ζ_i = {j : |xr_j - xr_i| < S}`` that span bone and soft tissue (and, near a joint,
 several bones: the tissue around a joint is pulled by both). Bone vertices farther than
 the largest cluster size from every soft-tissue vertex are left out: every cluster they
-could join holds only fixed bone vertices. Rest positions ``xr`` are the source
-template's; masses are lumped triangle areas (mm^2). Starting from the soft tissue moved
+could join holds only fixed bone vertices. The remaining bone vertices are thinned to one
+per cubic voxel of side ``bone_spacing_relative * S`` carrying the summed mass of its
+voxel (they only carry the bones' motion), and clusters are centred on a greedy subsample
+with spacing ``centre_spacing_relative * S`` (``None``: one cluster per vertex, as the
+paper); both only cut the work (the dog: 51k bone + 17k skin vertices). Rest positions
+``xr`` are the source template's; masses are lumped triangle areas (mm^2). Starting from
+the soft tissue moved
 rigidly with the bone of its nearest bone vertex (or from a given guess), iterate
 
     g_j = y_j (subject position) for bone vertices,   g_j = x_j for soft tissue,
@@ -164,6 +169,9 @@ def transfer_surfaces(
     levels : cluster sizes ``S * 2^(levels-1) ... S``, coarse to fine.
     iterations : at most this many shape-matching iterations per level.
     tolerance : a level stops when the mean soft-tissue displacement (mm) is below it.
+    bone_spacing_relative, centre_spacing_relative : thinning of the bone vertices and
+        spacing of the cluster centres, fractions of the final cluster size (module doc).
+    method : summation method of :class:`skelmorph.deform.ShapeMatcher`.
     initial : a function mapping the source soft-tissue points to a first guess
         (default: rigid with the nearest bone; :func:`transfer_geometry` passes
         ``RegistrationResult.map_points``).

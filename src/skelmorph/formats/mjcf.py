@@ -368,7 +368,7 @@ def load_mjcf(
                 angles[:] = np.pi
                 shift = np.inf
                 qpos_map[jname] = (child_name, None)
-            mj_joints.append(_joint_record(m, data, j, child_name, axis, T))
+            mj_joints.append(_joint_record(m, data, j, child_name, axis, T, length_scale))
         add_joint(child_name, parent_name, child_name, T,
                   JointLimits(angles=angles, shift=shift), dofs)
 
@@ -514,8 +514,12 @@ def _stored_info(m) -> dict:
 
 
 def _joint_record(m, data, j: int, joint: str | None, axis: int | None,
-                  T: np.ndarray | None) -> dict:
-    """Metadata of one MuJoCo joint: how its qpos maps onto the template."""
+                  T: np.ndarray | None, length_scale: float = 1000.0) -> dict:
+    """Metadata of one MuJoCo joint: how its qpos maps onto the template.
+
+    ``anchor_in_frame`` is the joint's pivot in the template joint frame (mm): hinges of
+    one body may pivot away from the frame origin (the dog's scapulae, 30-70 mm).
+    """
     types = {0: "free", 1: "ball", 2: "slide", 3: "hinge"}
     world_axis = np.asarray(data.xaxis[j], dtype=float)
     return {
@@ -526,6 +530,9 @@ def _joint_record(m, data, j: int, joint: str | None, axis: int | None,
         "axis": axis,
         "axis_in_frame": (None if T is None or int(m.jnt_type[j]) in (0, 1)
                           else (T[:3, :3].T @ world_axis).tolist()),
+        "anchor_in_frame": (None if T is None else
+                            (T[:3, :3].T @ (np.asarray(data.xanchor[j]) * length_scale
+                                            - T[:3, 3])).tolist()),
         "range": [float(r) for r in m.jnt_range[j]],
         "limited": bool(m.jnt_limited[j]),
     }

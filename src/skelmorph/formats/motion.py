@@ -18,7 +18,10 @@ Readers
   ``axis_in_frame``): ``X = E_1 ... E_k`` with ``E = [[R(a, q - q0), p - R p], [0, 1]]``
   for a hinge through the anchor ``p`` (``anchor_in_frame`` when recorded, else the frame
   origin, which :func:`~skelmorph.formats.mjcf.load_mjcf` puts on the first hinge's
-  anchor), ``E = [[I, a (q - q0) s], [0, 1]]`` for a slide (``s`` = length scale, mm per
+  anchor: exact for MyoHand, whose hinges of one joint share an anchor, not for the dog's
+  scapulae; the hinges for which it was assumed are listed in
+  ``metadata['anchors_assumed_at_frame_origin']``), ``E = [[I, a (q - q0) s], [0, 1]]``
+  for a slide (``s`` = length scale, mm per
   model unit) and the quaternion's rotation for a ball; then ``r = log R_X``,
   ``t = t_X``. A free joint on the root gives the root transform
   ``P(q) P(q0)^-1`` (``P`` = position and quaternion of the body, mm).
@@ -233,7 +236,8 @@ def motion_from_qpos(template: Template, qpos, *, times=None, fps: float = 30.0,
     index = {j.name: k for k, j in enumerate(template.joints)}
     X = np.tile(np.eye(4), (len(template.joints), F, 1, 1))  # (J, F, 4, 4)
     root_T = None
-    ignored = []
+    ignored: list[str] = []
+    assumed: list[str] = []
     for rec in records:
         adr = int(rec["qposadr"])
         kind = rec["type"]
@@ -257,6 +261,8 @@ def motion_from_qpos(template: Template, qpos, *, times=None, fps: float = 30.0,
         if kind == "hinge":
             a = np.asarray(rec["axis_in_frame"], dtype=float)
             R = _axis_rotations(a, q[:, adr] - q0[adr])
+            if rec.get("anchor_in_frame") is None:
+                assumed.append(rec["name"])
             p = np.asarray(rec.get("anchor_in_frame") or np.zeros(3), dtype=float)
             E[:, :3, :3] = R
             E[:, :3, 3] = p - R @ p
@@ -282,6 +288,7 @@ def motion_from_qpos(template: Template, qpos, *, times=None, fps: float = 30.0,
                   shifts=shifts if np.abs(shifts).max(initial=0) > 1e-12 else None,
                   root_transforms=root_T, joint_names=[j.name for j in template.joints],
                   metadata={"source": source, "fps": fps, "ignored_joints": ignored,
+                            "anchors_assumed_at_frame_origin": assumed,
                             "root_bone": _root_bone(template)})
 
 

@@ -1,0 +1,141 @@
+"""Shape-model studies on real data, small versions of ``benchmarks/bench_cohort.py``.
+
+* the four real lower-limb subjects registered as a cohort on Dask, then leave-one-out
+  reconstruction of each held-out subject (slow: real meshes);
+* MyoHand's index finger deformed by three known modes and posed, registered as a
+  cohort (2 Dask workers): the model's dominant mode is the dominant generating one.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from skelmorph.cohort import (
+    build_from_cohort,
+    cohort_instances,
+    principal_angles,
+    register_cohort,
+    select_bones,
+    without_bone_motion,
+)
+from skelmorph.statistics import build_shape_model, project, reconstruction_error
+
+distributed = pytest.importorskip("dask.distributed")
+
+LL_BONES = ["femur_r", "tibia_r", "patella_r", "talus_r", "calcn_r"]
+LL_SUBJECTS = ["ICL_MRI", "JIA_MRI", "LHDL_CT", "TLEM2_CT"]
+FINGER = ["2mc_r", "2proxph_r", "2midph_r", "2distph_r"]
+QUICK = {
+    "initial": {"icp_iterations": 8},
+    "levels": [{"kind": "skeleton"}, {"kind": "bones"},
+               {"kind": "clusters", "cluster_size_relative": 0.4}],
+    "schedule": {"max_iterations": 12},
+}
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    c = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                 dashboard_address=":0")
+    yield c
+    c.close()
+
+
+def _w_rms(model, a, b) -> float:
+    return float(np.sqrt(np.sum(model.weights * np.sum((a - b) ** 2, axis=1))))
+
+
+@pytest.mark.slow
+def test_lower_limb_cohort_leave_one_out(lowerlimb: Path, cluster, tmp_path):
+    from skelmorph import datasets
+    from skelmorph.formats.opensim import load_osim
+
+    def subject(name):
+        t = load_osim(lowerlimb / f"automatic_{name}.osim", missing_geometry="skip")
+        return select_bones(t, LL_BONES)
+
+    template = datasets.decimate(subject("ICL_MRI"), 1500)
+    assert template.bone_names == LL_BONES and len(template.joints) == 4
+    targets = {}
+    for name in LL_SUBJECTS:
+        t = subject(name)
+        targets[name] = (t.rest, t.faces)  # the five bones merged, unlabelled
+    res = register_cohort(template, targets, tmp_path / "ll", config=QUICK,
+                          scheduler=cluster.scheduler_address, progress=False)
+    assert res.failed == [], res.rows
+    for r in res.rows:
+        # real bones of four people with a short schedule: measured 0.9-1.8 mm
+        assert r["to_target_mean_mm"] < 3.0, r
+        assert r["joints_within_limits"] is True
+    _, instances = cohort_instances(tmp_path / "ll")
+    assert sorted(instances) == sorted(LL_SUBJECTS)
+    for held, inst in instances.items():
+        model = build_from_cohort(tmp_path / "ll", exclude=[held], include_template=True)
+        assert model.n_training == 4 and model.n_modes == 3
+        P = inst.rest
+        err0 = reconstruction_error(model, P, 0)
+        err_all = reconstruction_error(model, P, None)
+        assert err0.shape == (5,) and np.all(np.isfinite(err_all))
+        # the projection is W-optimal in the aligned space: more modes, never worse
+        rms = [_w_rms(model, project(model, P, n_modes=k, clamp=np.inf), P)
+               for k in range(model.n_modes + 1)]
+        assert all(b <= a + 1e-9 for a, b in zip(rms, rms[1:], strict=False)), rms
+        assert np.all(err_all < 15.0), (held, err_all)  # bone sizes 40-450 mm
+
+
+def _finger_modes(template):
+    """Elongation, thickening (per bone) and a smooth field: (3, N, 3) mm."""
+    from skelmorph.simulate.subject import smooth_field
+
+    x, vb = template.rest, template.vertex_bone
+    along, across = np.zeros_like(x), np.zeros_like(x)
+    for b in range(template.n_bones):
+        idx = vb == b
+        r = x[idx] - x[idx].mean(axis=0)
+        a = np.linalg.svd(r, full_matrices=False)[2][0]
+        along[idx] = (r @ a)[:, None] * a
+        across[idx] = r - along[idx]
+    rng = np.random.default_rng(0)
+    pick = rng.choice(len(x), 4, replace=False)
+    disp = rng.normal(size=(4, 3))
+    disp *= 2.0 / np.linalg.norm(disp, axis=1, keepdims=True)
+    smooth = smooth_field(x, x[pick], np.full(4, 0.3 * np.ptp(x, axis=0).max()), disp)
+    return np.stack([along, across, smooth])
+
+
+def test_synthetic_finger_cohort_recovers_the_dominant_mode(cluster, tmp_path):
+    pytest.importorskip("myo_sim")
+    from skelmorph import datasets
+    from skelmorph.simulate import synthetic_subject
+    from skelmorph.simulate.subject import random_joint_rotvecs
+
+    template = select_bones(datasets.decimate(datasets.myohand(), 3000), FINGER)
+    fields = _finger_modes(template)
+    rng = np.random.default_rng(1)
+    amplitudes = np.array([0.1, 0.05, 1.0])  # 10 % longer bones dominate
+    subjects = []
+    for s in range(6):
+        c = rng.normal(size=3) * amplitudes
+        shaped = template.with_positions(template.rest + np.tensordot(c, fields, 1))
+        pose = 0.3 * random_joint_rotvecs(template, rng, "within")
+        subjects.append(synthetic_subject(shaped, seed=10 + s, pose=pose, fuse=False,
+                                          scale_range=(1.0, 1.0), smooth_amplitude_mm=0.0,
+                                          noise_mm=0.05))
+    res = register_cohort(template, {f"f{s}": x for s, x in enumerate(subjects)},
+                          tmp_path / "finger", truths=subjects,
+                          scheduler=cluster.scheduler_address, progress=False)
+    assert res.failed == []
+    model = build_from_cohort(tmp_path / "finger")
+    truth_model = build_shape_model([s.truth_positions for s in subjects], template)
+    w = template.vertex_masses()
+    rigid_free = without_bone_motion(fields, template.rest, template.vertex_bone, w)
+    # sanity: perfect registrations span the generating modes (per-bone pose removed)
+    assert np.all(principal_angles(truth_model.modes[:3], rigid_free, w) < 3.0)
+    # the registered cohort's first mode is the elongation (measured 6-12 degrees)
+    assert principal_angles(model.modes[:1], rigid_free[:1], w)[0] < 25.0
+    assert principal_angles(model.modes[:3], rigid_free, w)[0] < 20.0
+    # and its spread is that of the truth within a factor of two (measured 0.9-1.1)
+    assert 0.5 < model.sigma[0] / truth_model.sigma[0] < 2.0
