@@ -176,7 +176,14 @@ def _default_config_text() -> str:
     return default_config_path().read_text()
 
 
+def _one_line_warning(message, category, filename, lineno, line=None) -> str:
+    return f"skelmorph: warning: {message}\n"
+
+
 def main(argv: list[str] | None = None) -> int:
+    import warnings
+
+    warnings.formatwarning = _one_line_warning
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

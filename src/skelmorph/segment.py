@@ -210,7 +210,7 @@ def threshold_start(positions: np.ndarray, faces: np.ndarray, image: Volume, lev
     """4x4 similarity taking the template (``positions``, mm) onto ``image``'s iso-surface.
 
     The target's own bone surface (marching cubes at ``level``, e.g. 200 HU for CT; a
-    2-voxel stride when the image is large), then :func:`skelmorph.align.align_skeleton`
+    2-voxel stride above 1e6 voxels: a start needs no sub-voxel detail), then :func:`skelmorph.align.align_skeleton`
     (inertia axes + similarity ICP). With ``reference_image`` the *reference* image's
     iso-surface at the same level is aligned instead and the template follows it, so both
     sides of the alignment are iso-surfaces of the same kind. Uses no ground truth.
@@ -218,7 +218,7 @@ def threshold_start(positions: np.ndarray, faces: np.ndarray, image: Volume, lev
     from .align import align_skeleton
 
     def surf(img: Volume):
-        step = 2 if np.prod(img.shape) > 2e7 else 1
+        step = 2 if np.prod(img.shape) > 1e6 else 1
         return isosurface(img, level, step=step)
 
     tv, tf = surf(image)

@@ -48,6 +48,9 @@ def load(path: str | Path, **kwargs) -> Template:
     if suffix == ".osim":
         from .opensim import load_osim
 
+        # Real .osim files often list geometry that was never shipped (soft tissue):
+        # warn and go on, unless the caller asks for an error.
+        kwargs.setdefault("missing_geometry", "warn")
         return load_osim(p, **kwargs)
     from . import meshes
 
