@@ -14,7 +14,10 @@ ground-truth label volume, Dice per bone and surface distances.
 
 Schedule for images (:data:`IMAGE_LEVELS`, **(choice)**): a whole-skeleton similarity level
 (fixes residual global scale / placement of the start), one rigid transform per bone (with
-the constrained pose), then shape matching on clusters of 0.6, 0.35, 0.2 x bone scale. The
+the constrained pose), then shape matching on clusters of 0.6, 0.35, 0.2, 0.12, 0.07 x bone
+scale, 30 iterations at most per level (the image matches are noisy, so levels rarely reach
+the 0.02 mm tolerance; the two finest levels took the lower-limb CT phantom from 1.60 to
+1.46 mm mean surface distance). The
 start is the identity (both images in one physical frame), a given 4x4 similarity, or
 ``"threshold"``: the template is similarity-aligned (:func:`skelmorph.align.align_skeleton`)
 onto the target image's own iso-surface at ``start_threshold`` (marching cubes of the image
@@ -57,9 +60,10 @@ SEGMENT_DEFAULTS: dict[str, Any] = {
     "profile_length_mm": 10.0,    # profiles: length along the normal
     "profile_sigma_mm": 0.0,      # profiles: Gaussian pre-smoothing of the image
     "range_start_mm": 20.0,       # search half-range at the start of the schedule
-    "range_end_mm": 5.0,          # ... and at its end (paper: 20 -> 5 mm)
+    "range_end_mm": 2.5,          # ... and at its end (paper: 20 -> 5 mm; 2.5 measured better)
     "n_samples": 20,              # candidates along each normal
     "threshold": 0.2,             # minimal similarity of an accepted candidate
+    "kappa": 0.0,                 # > 0: reject displacements longer than mean + kappa * std
     "start": "identity",          # "identity" or "threshold" (see module docstring)
     "start_threshold": None,      # iso-level of the target image for start = "threshold"
     "start_scale": True,          # the threshold start may scale the template
@@ -73,13 +77,15 @@ IMAGE_LEVELS: list[dict] = [
     {"kind": "clusters", "cluster_size_relative": 0.6},
     {"kind": "clusters", "cluster_size_relative": 0.35},
     {"kind": "clusters", "cluster_size_relative": 0.2},
+    {"kind": "clusters", "cluster_size_relative": 0.12},
+    {"kind": "clusters", "cluster_size_relative": 0.07},
 ]
 
 
 def image_config(config: str | Path | Mapping | None = None) -> tuple[dict, dict]:
     """(registration configuration, segment options) from a TOML path, a dict or None.
 
-    The image defaults (levels :data:`IMAGE_LEVELS`, ``max_iterations = 20``) are applied
+    The image defaults (levels :data:`IMAGE_LEVELS`, ``max_iterations = 30``) are applied
     first, then the user's sections; ``[segment]`` goes to the segment options.
     """
     from .register import load_config
@@ -108,7 +114,7 @@ def image_config(config: str | Path | Mapping | None = None) -> tuple[dict, dict
         raise TemplateError(f"unknown feature {seg['feature']!r}; use 'moments' or 'profiles'")
     if seg["start"] not in ("identity", "threshold"):
         raise TemplateError(f"unknown start {seg['start']!r}; use 'identity' or 'threshold'")
-    base = {"levels": copy.deepcopy(IMAGE_LEVELS), "schedule": {"max_iterations": 20}}
+    base = {"levels": copy.deepcopy(IMAGE_LEVELS), "schedule": {"max_iterations": 30}}
     merged = load_config(base)
     for section, values in user.items():
         if section == "levels":
@@ -206,32 +212,20 @@ def isosurface(image: Volume, level: float, *, step: int = 1
 
 
 def threshold_start(positions: np.ndarray, faces: np.ndarray, image: Volume, level: float, *,
-                    scale: bool = True, reference_image: Volume | None = None) -> np.ndarray:
+                    scale: bool = True) -> np.ndarray:
     """4x4 similarity taking the template (``positions``, mm) onto ``image``'s iso-surface.
 
-    The target's own bone surface (marching cubes at ``level``, e.g. 200 HU for CT; a
-    2-voxel stride above 1e6 voxels: a start needs no sub-voxel detail), then :func:`skelmorph.align.align_skeleton`
-    (inertia axes + similarity ICP). With ``reference_image`` the *reference* image's
-    iso-surface at the same level is aligned instead and the template follows it, so both
-    sides of the alignment are iso-surfaces of the same kind. Uses no ground truth.
+    The target's own bone surface: marching cubes of the image at ``level`` (e.g. 200 HU
+    for CT), with a 2-voxel stride above 2e5 voxels (a start needs no sub-voxel detail);
+    then :func:`skelmorph.align.align_skeleton` (inertia axes + similarity ICP). Uses no
+    ground truth.
     """
     from .align import align_skeleton
 
-    def surf(img: Volume):
-        step = 2 if np.prod(img.shape) > 1e6 else 1
-        return isosurface(img, level, step=step)
-
-    tv, tf = surf(image)
-    if reference_image is not None:
-        sv, sf = surf(reference_image)
-        lo, hi = positions.min(0) - 10.0, positions.max(0) + 10.0
-        keep = np.all((sv >= lo) & (sv <= hi), axis=1)
-        fk = keep[sf].all(axis=1)
-        remap = np.cumsum(keep) - 1
-        sv, sf = sv[keep], remap[sf[fk]]
-    else:
-        sv, sf = np.asarray(positions, float), np.asarray(faces, np.int64)
-    return align_skeleton(sv, sf, tv, tf, scale=scale).matrix
+    step = 2 if np.prod(image.shape) > 2e5 else 1
+    tv, tf = isosurface(image, level, step=step)
+    return align_skeleton(np.asarray(positions, float), np.asarray(faces, np.int64), tv, tf,
+                          scale=scale).matrix
 
 
 def make_features(image: Volume, options: Mapping, ranges: np.ndarray | None = None):
@@ -291,6 +285,29 @@ def evaluate(template: Template, positions: np.ndarray, labels: Volume, truth: V
     return metrics, meshes, truth_b
 
 
+class RobustCorrespondences:
+    """Wrap a correspondences callable: reject accepted displacements whose length exceeds
+    ``mean + kappa * std`` of the accepted lengths (one pass), like the surface pairs'
+    rejection (method.md section 6). Matches keep ``displacement``, ``valid``, ``residual``.
+    """
+
+    def __init__(self, inner, kappa: float = 2.5) -> None:
+        self.inner = inner
+        self.kappa = float(kappa)
+
+    def __call__(self, positions: np.ndarray, progress: float = 0.0):
+        from .correspond.image import ImageMatches
+
+        m = self.inner(positions, progress)
+        length = np.linalg.norm(m.displacement, axis=1)
+        ok = m.valid.copy()
+        if ok.sum() > 2:
+            d = length[ok]
+            ok &= length <= d.mean() + self.kappa * d.std() + 1e-9
+        return ImageMatches(np.where(ok[:, None], m.displacement, 0.0), ok,
+                            np.asarray(m.similarity))
+
+
 # ---------------------------------------------------------------------------- segment
 
 
@@ -337,6 +354,24 @@ def segment(template: Template, reference_image: Volume | str | Path,
     if ref_pos.shape != template.rest.shape:
         raise TemplateError(f"reference_positions must have shape {template.rest.shape} (one "
                             f"row per template vertex), got {ref_pos.shape}")
+    truth = ids = None
+    if ground_truth is not None:  # checked before the (long) registration
+        truth = _volume(ground_truth, "ground truth")
+        ids = ({b + 1: name for b, name in enumerate(template.bone_names)} if truth_ids is None
+               else {int(k): str(v) for k, v in truth_ids.items()})
+        unknown = [n for n in ids.values() if n not in template.bone_names]
+        if unknown:
+            raise TemplateError(f"truth ids name bones the template lacks: {unknown[:3]}; "
+                                f"the template's bones: {', '.join(template.bone_names[:6])}")
+        present = set(np.unique(np.asarray(truth.data)).tolist())
+        for label, name in ids.items():
+            if label not in present:
+                raise ImageError(f"ground truth: label {label} (bone {name!r}) is empty; "
+                                 "check the label ids (--truth-ids) or drop that bone")
+        if not _same_grid(tgt_img, truth):
+            raise ImageError(f"ground truth grid {truth.shape} differs from the target "
+                             f"image's {tgt_img.shape} (or its affine); give labels on the "
+                             "target grid")
     min_inside = float(opts["min_inside"])
     _check_inside(ref_pos, ref_img, "reference image", min_inside)
 
@@ -377,6 +412,8 @@ def segment(template: Template, reference_image: Volume | str | Path,
                                 range_end_mm=float(opts["range_end_mm"]),
                                 n_samples=int(opts["n_samples"]),
                                 threshold=float(opts["threshold"]))
+    if float(opts["kappa"]) > 0:
+        corr = RobustCorrespondences(corr, float(opts["kappa"]))
     t0 = time.perf_counter()
     reg = register(template, None, cfg, correspondences=corr, initial_transform=T0,
                    progress=progress)
@@ -397,15 +434,8 @@ def segment(template: Template, reference_image: Volume | str | Path,
         "target_shape": list(tgt_img.shape), "target_spacing_mm": tgt_img.spacing.tolist(),
     }
     truth_meshes = truth_b = None
-    if ground_truth is not None:
+    if truth is not None:
         t0 = time.perf_counter()
-        truth = _volume(ground_truth, "ground truth")
-        ids = ({b + 1: name for b, name in enumerate(template.bone_names)} if truth_ids is None
-               else {int(k): str(v) for k, v in truth_ids.items()})
-        unknown = [n for n in ids.values() if n not in template.bone_names]
-        if unknown:
-            raise TemplateError(f"truth ids name bones the template lacks: {unknown[:3]}; "
-                                f"the template's bones: {', '.join(template.bone_names[:6])}")
         extra, truth_meshes, truth_b = evaluate(result_t, result_t.rest, labels, truth, ids)
         metrics.update(extra)
         times["metrics_s"] = time.perf_counter() - t0

@@ -1,0 +1,193 @@
+"""Image segmentation by template registration (``skelmorph.segment``): accuracy and speed.
+
+Cases (real bone geometry from ``../shared/data``; the phantoms' truth is exact):
+
+* **ct_lowerlimb**: reference = 1 mm CT phantom of ICL_MRI's tibia, talus, calcaneus with
+  its own bones (decimated to 7,200 vertices, the paper's hand size) as the template;
+  target = 1 mm CT phantom of LHDL_CT's same bones (another subject, another scanner
+  frame). Start: the template similarity-aligned onto the target image's own 200 HU
+  iso-surface (``start = "threshold"``, no ground truth used). Per bone: symmetric mean
+  / p95 surface distance to LHDL_CT's true meshes, Dice against the phantom labels,
+  mislabelled share; image correspondences per iteration (ms) and total time.
+* **mri_lowerlimb**: the same with T1-like MRI phantoms of talus + calcaneus at
+  0.5 x 0.5 x 1.0 mm (start: the marrow iso-surface at 525).
+* **real_ct_vertebrae**: TotalSegmentator's real CT (3 mm voxels) and its vertebra labels
+  S1..T11 (ids 26-33): the label surfaces are the template (no joints), perturbed by a
+  known rigid motion per vertebra (3 deg, 2 mm) plus a global shift of (3, -2, 4) mm,
+  and brought back by image registration with reference = the same scan (features learnt
+  at the label surfaces). Distances to the label surfaces before / after.
+
+Run ``python benchmarks/bench_segment.py [--json OUT] [--cases a,b]``; ``run() -> dict``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("SKELMORPH_SHARED", ROOT.parent / "shared")) / "data"
+LOWERLIMB = SHARED / "lowerlimb"
+OSIM = "automatic_{}.osim"
+
+
+def _subject(name: str, bones):
+    from skelmorph.cohort import select_bones
+    from skelmorph.formats.opensim import load_osim
+
+    return select_bones(load_osim(LOWERLIMB / OSIM.format(name), missing_geometry="skip"),
+                        list(bones))
+
+
+def _meshes(t):
+    return [t.bone_mesh(b) for b in range(t.n_bones)]
+
+
+def _rows(result, start_rows=None) -> list[dict]:
+    out = []
+    start = {r["bone"]: r["mean"] for r in (start_rows or [])}
+    for r in result.metrics["bones"]:
+        row = {k: (round(float(r[k]), 3) if isinstance(r[k], float) else r[k])
+               for k in ("bone", "mean", "p95", "dice", "mislabelled")}
+        if r["bone"] in start:
+            row["start_mean"] = round(float(start[r["bone"]]), 3)
+        out.append(row)
+    return out
+
+
+def _summary(result, case: dict) -> dict:
+    from skelmorph.metrics import per_bone_surface_metrics
+
+    hist = result.registration.history
+    start_rows = per_bone_surface_metrics(result.start_positions, result.registration.source,
+                                          result.truth_meshes)
+    case.update({
+        "bones": _rows(result, start_rows),
+        "mean_distance_mm": round(result.metrics["mean_distance"], 3),
+        "start_mean_distance_mm": round(float(np.mean([r["mean"] for r in start_rows])), 3),
+        "mean_dice": round(result.metrics["mean_dice"], 3),
+        "iterations": len(hist),
+        "correspondences_ms_median": round(float(np.median(
+            [h["correspondences_ms"] for h in hist])), 1),
+        "deformation_ms_median": round(float(np.median(
+            [h["deformation_ms"] for h in hist])), 1),
+        "timings_s": {k: round(v, 2) for k, v in result.timings.items()},
+    })
+    return case
+
+
+def ct_lowerlimb(reference="ICL_MRI", target="LHDL_CT", bones=("tibia_r", "talus_r", "calcn_r"),
+                 spacing=1.0, n_vertices=7200) -> dict:
+    from skelmorph.datasets import decimate
+    from skelmorph.segment import segment
+    from skelmorph.simulate.phantom import ct_phantom
+
+    ref, tgt = _subject(reference, bones), _subject(target, bones)
+    template = decimate(ref, n_vertices) if n_vertices < ref.n_vertices else ref
+    t0 = time.perf_counter()
+    ref_img, _ = ct_phantom(_meshes(ref), spacing=spacing, seed=1)
+    tgt_img, tgt_lab = ct_phantom(_meshes(tgt), spacing=spacing, seed=2)
+    phantom_s = time.perf_counter() - t0
+    cfg = {"segment": {"start": "threshold", "start_threshold": 200.0}}
+    result = segment(template, ref_img, tgt_img, config=cfg, ground_truth=tgt_lab)
+    return _summary(result, {
+        "case": "ct_lowerlimb", "reference": reference, "target": target,
+        "spacing_mm": spacing, "n_vertices": template.n_vertices,
+        "target_shape": list(tgt_img.shape), "phantoms_s": round(phantom_s, 1)})
+
+
+def mri_lowerlimb(reference="ICL_MRI", target="LHDL_CT", bones=("talus_r", "calcn_r"),
+                  spacing=(0.5, 0.5, 1.0), n_vertices=4000) -> dict:
+    from skelmorph.datasets import decimate
+    from skelmorph.segment import segment
+    from skelmorph.simulate.phantom import mri_phantom
+
+    ref, tgt = _subject(reference, bones), _subject(target, bones)
+    template = decimate(ref, n_vertices) if n_vertices < ref.n_vertices else ref
+    t0 = time.perf_counter()
+    ref_img, _ = mri_phantom(_meshes(ref), spacing=spacing, seed=1)
+    tgt_img, tgt_lab = mri_phantom(_meshes(tgt), spacing=spacing, seed=2)
+    phantom_s = time.perf_counter() - t0
+    cfg = {"segment": {"start": "threshold", "start_threshold": 525.0}}
+    result = segment(template, ref_img, tgt_img, config=cfg, ground_truth=tgt_lab)
+    return _summary(result, {
+        "case": "mri_lowerlimb", "reference": reference, "target": target,
+        "spacing_mm": list(spacing), "n_vertices": template.n_vertices,
+        "target_shape": list(tgt_img.shape), "phantoms_s": round(phantom_s, 1)})
+
+
+VERTEBRAE = {26: "vertebrae_S1", 27: "vertebrae_L5", 28: "vertebrae_L4", 29: "vertebrae_L3",
+             30: "vertebrae_L2", 31: "vertebrae_L1", 32: "vertebrae_T12", 33: "vertebrae_T11"}
+
+
+def perturbed_vertebrae(labels, ids=VERTEBRAE, *, angle_deg=3.0, shift_mm=2.0,
+                        global_shift=(3.0, -2.0, 4.0), seed=0):
+    """(template with perturbed rest, unperturbed positions): label surfaces as bones,
+    each moved rigidly (rotation ``angle_deg`` about a random axis through its centroid,
+    translation of ``shift_mm`` in a random direction), then all shifted by ``global_shift``."""
+    from skelmorph.formats.images import labels_to_meshes
+    from skelmorph.geometry.rotations import rotvec_to_matrix
+    from skelmorph.model import Template
+
+    meshes = labels_to_meshes(labels, ids)
+    truth = Template.from_bones([(n, v, f) for n, (v, f) in meshes.items()])
+    rng = np.random.default_rng(seed)
+    moved = truth.rest.copy()
+    for b in range(truth.n_bones):
+        idx = truth.vertex_bone == b
+        c = moved[idx].mean(0)
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        R = rotvec_to_matrix(np.radians(angle_deg) * axis)
+        d = rng.normal(size=3)
+        moved[idx] = (moved[idx] - c) @ R.T + c + shift_mm * d / np.linalg.norm(d)
+    moved += np.asarray(global_shift)
+    return truth.with_positions(moved), truth.rest
+
+
+def real_ct_vertebrae(feature="moments") -> dict:
+    from skelmorph.formats.images import load_image
+    from skelmorph.segment import segment
+
+    image = load_image(SHARED / "ct" / "example_ct.nii.gz")
+    labels = load_image(SHARED / "ct" / "example_ct_totalseg.nii.gz")
+    template, reference = perturbed_vertebrae(labels)
+    cfg = {"segment": {"sigma0_mm": 3.0}}
+    result = segment(template, image, image, reference_positions=reference, feature=feature,
+                     config=cfg, ground_truth=labels, truth_ids=VERTEBRAE)
+    return _summary(result, {"case": f"real_ct_vertebrae_{feature}",
+                             "n_vertices": template.n_vertices,
+                             "spacing_mm": image.spacing.tolist()})
+
+
+CASES = {"ct_lowerlimb": ct_lowerlimb, "mri_lowerlimb": mri_lowerlimb,
+         "real_ct_vertebrae": real_ct_vertebrae}
+
+
+def run(cases=tuple(CASES)) -> dict:
+    """Run the chosen cases; ``{case name: summary dict}``."""
+    out = {}
+    for name in cases:
+        t0 = time.perf_counter()
+        out[name] = CASES[name]()
+        out[name]["wall_s"] = round(time.perf_counter() - t0, 1)
+        print(json.dumps(out[name]), file=sys.stderr, flush=True)
+    return out
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--cases", default=",".join(CASES))
+    args = parser.parse_args()
+    res = run(tuple(c for c in args.cases.split(",") if c))
+    text = json.dumps(res, indent=1)
+    if args.json:
+        args.json.write_text(text)
+    print(text)

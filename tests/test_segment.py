@@ -1,0 +1,205 @@
+"""``skelmorph segment``: template registration into CT images with image correspondences."""
+
+from __future__ import annotations
+
+import json
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from skelmorph.cli import main as cli_main
+from skelmorph.formats.images import ImageError, Volume, labels_to_meshes, load_image
+from skelmorph.formats.native import save_native
+from skelmorph.metrics import per_bone_surface_metrics
+from skelmorph.model import Template, TemplateError
+from skelmorph.segment import (
+    IMAGE_LEVELS,
+    RobustCorrespondences,
+    image_config,
+    segment,
+    write_segmentation,
+)
+
+BONES = ("talus_r", "calcn_r")
+
+
+def _subject(lowerlimb: Path, name: str) -> Template:
+    from skelmorph.cohort import select_bones
+    from skelmorph.formats.opensim import load_osim
+
+    t = load_osim(lowerlimb / f"automatic_{name}.osim", missing_geometry="skip")
+    return select_bones(t, list(BONES))
+
+
+@pytest.fixture(scope="module")
+def phantoms(lowerlimb: Path):
+    """Template = ICL_MRI talus + calcaneus (decimated) in its 1.5 mm CT phantom; target =
+    LHDL_CT's (another subject, another scanner frame) with its exact labels."""
+    from skelmorph.datasets import decimate
+    from skelmorph.simulate.phantom import ct_phantom
+
+    ref, tgt = _subject(lowerlimb, "ICL_MRI"), _subject(lowerlimb, "LHDL_CT")
+    template = decimate(ref, 1500)
+    ref_img, _ = ct_phantom([ref.bone_mesh(b) for b in range(2)], spacing=1.5, seed=1)
+    tgt_img, tgt_lab = ct_phantom([tgt.bone_mesh(b) for b in range(2)], spacing=1.5, seed=2)
+    return template, ref_img, tgt_img, tgt_lab, tgt
+
+
+def test_phantom_segmentation_other_subject(phantoms, tmp_path: Path):
+    template, ref_img, tgt_img, tgt_lab, tgt = phantoms
+    cfg = {"segment": {"start": "threshold", "start_threshold": 200.0},
+           "schedule": {"max_iterations": 6}}
+    result = segment(template, ref_img, tgt_img, config=cfg, ground_truth=tgt_lab)
+    truth = {n: tgt.bone_mesh(n) for n in BONES}  # the true meshes (not label surfaces)
+    start = per_bone_surface_metrics(result.start_positions, template, truth)
+    after = per_bone_surface_metrics(result.template.rest, template, truth)
+    start_mean = np.mean([r["mean"] for r in start])
+    after_mean = np.mean([r["mean"] for r in after])
+    # the threshold start is a few mm off; image registration must clearly improve on it
+    assert after_mean < 0.6 * start_mean, (start_mean, after_mean)  # measured 2.34 -> 0.92
+    assert after_mean < 1.5
+    assert all(r["mean"] < 2.0 for r in after)
+    rows = result.metrics["bones"]
+    assert [r["bone"] for r in rows] == list(BONES)
+    assert all(r["dice"] > 0.7 for r in rows)
+    assert abs(result.metrics["mean_distance"] - np.mean([r["mean"] for r in rows])) < 1e-9
+    # the label volume: on the target grid, bone b -> b + 1
+    assert result.labels.shape == tgt_img.shape
+    assert set(np.unique(result.labels.data)) == {0, 1, 2}
+    # the output folder
+    out = write_segmentation(result, tmp_path / "seg")
+    for name in ("model", "labels.nii.gz", "meshes", "metrics.json", "registration.png",
+                 "convergence.png", "overlay.png"):
+        assert (out / name).exists(), name
+    assert len(list((out / "meshes").glob("*.ply"))) == 2
+    back = load_image(out / "labels.nii.gz")
+    assert np.array_equal(back.data, result.labels.data)
+    assert np.allclose(back.affine, tgt_img.affine, atol=1e-4)
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["bones"][0]["bone"] == "talus_r"
+    # a rewrite over an earlier output is allowed; over other data it is refused
+    write_segmentation(result, out, pictures=False)
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "keep.txt").write_text("x")
+    with pytest.raises(TemplateError, match="not an earlier skelmorph output"):
+        write_segmentation(result, other, pictures=False)
+
+
+def test_bad_inputs_are_one_line_errors(phantoms, tmp_path: Path):
+    template, ref_img, tgt_img, tgt_lab, _ = phantoms
+    far = template.with_positions(template.rest + 1000.0, move_frames=False)
+    with pytest.raises(TemplateError, match="inside the image") as exc:
+        segment(far, ref_img, tgt_img)
+    assert "\n" not in str(exc.value)
+    with pytest.raises(TemplateError, match="start_threshold"):
+        segment(template, ref_img, tgt_img, config={"segment": {"start": "threshold"}})
+    with pytest.raises(TemplateError, match="unknown feature"):
+        segment(template, ref_img, tgt_img, feature="edges")
+    with pytest.raises(TemplateError, match="unknown key 'bogus' in \\[segment\\]"):
+        image_config({"segment": {"bogus": 1}})
+    # an image file with no orientation: load_image's one-line error, named by role
+    nib = pytest.importorskip("nibabel")
+    img = nib.Nifti1Image(np.zeros((4, 5, 6), np.float32), np.eye(4))
+    img.set_qform(None, code=0)
+    img.set_sform(None, code=0)
+    path = tmp_path / "noframe.nii"
+    nib.save(img, str(path))
+    with pytest.raises(ImageError, match="target image: noframe.nii: unknown direction") as exc:
+        segment(template, ref_img, path)
+    assert "\n" not in str(exc.value)
+    raw = bytearray(path.read_bytes())
+    raw[80:92] = struct.pack("<3f", 0, 0, 0)
+    path.write_bytes(bytes(raw))
+    with pytest.raises(ImageError, match="no spacing"):
+        segment(template, path, tgt_img)
+    with pytest.raises(ImageError, match="no spacing"):
+        Volume(np.zeros((3, 3, 3)), np.diag([0.0, 1, 1, 1]))
+    # an empty label of the ground truth
+    empty = tgt_lab.like(np.where(tgt_lab.data == 2, 0, tgt_lab.data))
+    cfg = {"levels": [{"kind": "bones"}], "schedule": {"max_iterations": 1}}
+    with pytest.raises(ImageError, match="label 2 \\(bone 'calcn_r'\\) is empty"):
+        segment(template, ref_img, ref_img, config=cfg, ground_truth=empty)
+
+
+def test_image_config_defaults():
+    cfg, opts = image_config(None)
+    assert [lv["kind"] for lv in cfg["levels"]] == [lv["kind"] for lv in IMAGE_LEVELS]
+    assert opts["feature"] == "moments" and opts["start"] == "identity"
+    cfg, opts = image_config({"segment": {"feature": "profiles"},
+                              "schedule": {"max_iterations": 3}})
+    assert opts["feature"] == "profiles" and cfg["schedule"]["max_iterations"] == 3
+    assert cfg["schedule"]["tolerance"] == 0.02  # the other defaults stay
+
+
+class _Fixed:
+    def __init__(self, displacement, valid):
+        from skelmorph.correspond.image import ImageMatches
+
+        self.m = ImageMatches(displacement, valid, np.ones(len(valid)))
+
+    def __call__(self, positions, progress=0.0):
+        return self.m
+
+
+def test_robust_correspondences_match_a_loop():
+    rng = np.random.default_rng(3)
+    disp = rng.normal(size=(200, 3))
+    disp[:5] = 50.0 * disp[:5] / np.linalg.norm(disp[:5], axis=1)[:, None]  # outliers
+    valid = rng.random(200) > 0.1
+    valid[:5] = True
+    m = RobustCorrespondences(_Fixed(disp, valid), kappa=2.0)(np.zeros((200, 3)))
+    lengths = [float(np.sqrt(sum(c * c for c in d))) for d, v in zip(disp, valid, strict=True) if v]
+    mean = sum(lengths) / len(lengths)
+    std = (sum((x - mean) ** 2 for x in lengths) / len(lengths)) ** 0.5
+    for i in range(200):
+        keep = bool(valid[i]) and float(np.linalg.norm(disp[i])) <= mean + 2.0 * std + 1e-9
+        assert m.valid[i] == keep
+        assert np.allclose(m.displacement[i], disp[i] if keep else 0.0)
+    assert not m.valid[:5].any()
+
+
+def test_real_ct_vertebrae_cli(shared_data: Path, tmp_path: Path):
+    """Real 3 mm CT: three vertebra label surfaces as the template, moved by a known small
+    rigid motion each plus a global shift, brought back by the CLI (reference = the scan)."""
+    from skelmorph.geometry.rotations import rotvec_to_matrix
+
+    ct = shared_data / "ct" / "example_ct.nii.gz"
+    seg = shared_data / "ct" / "example_ct_totalseg.nii.gz"
+    ids = {28: "vertebrae_L4", 29: "vertebrae_L3", 30: "vertebrae_L2"}
+    meshes = labels_to_meshes(load_image(seg), ids)
+    placed = Template.from_bones([(n, v, f) for n, (v, f) in meshes.items()])
+    moved = placed.rest.copy()
+    for b, axis in enumerate(np.eye(3)):
+        idx = placed.vertex_bone == b
+        c = moved[idx].mean(0)
+        moved[idx] = (moved[idx] - c) @ rotvec_to_matrix(np.radians(3.0) * axis).T + c
+    moved += np.array([3.0, -2.0, 2.0])
+    save_native(placed.with_positions(moved), tmp_path / "template")
+    save_native(placed, tmp_path / "placed")
+    (tmp_path / "ids.json").write_text(json.dumps({str(k): v for k, v in ids.items()}))
+    (tmp_path / "cfg.toml").write_text(
+        "[segment]\nsigma0_mm = 3.0\n[schedule]\nmax_iterations = 12\n"
+        "[[levels]]\nkind = \"bones\"\n[[levels]]\nkind = \"clusters\"\n"
+        "cluster_size_relative = 0.35\n")
+    out = tmp_path / "out"
+    rc = cli_main(["segment", str(tmp_path / "template"), "--reference", str(ct), str(ct),
+                   "-o", str(out), "--reference-positions", str(tmp_path / "placed"),
+                   "--truth", str(seg), "--truth-ids", str(tmp_path / "ids.json"),
+                   "--config", str(tmp_path / "cfg.toml"), "--no-pictures"])
+    assert rc == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    start = per_bone_surface_metrics(moved, placed, meshes)
+    start_mean = np.mean([r["mean"] for r in start])
+    assert start_mean > 1.5
+    # reference = target = the scan: the known motion is undone to well below a voxel
+    assert metrics["mean_distance"] < 0.5, (start_mean, metrics["mean_distance"])
+    assert (out / "model").is_dir() and (out / "labels.nii.gz").is_file()
+    # a template outside the scan: one line on stderr, exit code 2
+    save_native(placed.with_positions(moved + 2000.0), tmp_path / "far")
+    rc = cli_main(["segment", str(tmp_path / "far"), "--reference", str(ct), str(ct),
+                   "-o", str(tmp_path / "out2"), "--reference-positions",
+                   str(tmp_path / "placed"), "--no-pictures"])
+    assert rc == 2
