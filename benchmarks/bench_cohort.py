@@ -9,10 +9,11 @@ Three studies, each a function returning a dict (``run`` does all three):
   leave-one-out: a model built from the three other registered instances + the template
   projects the fourth (:func:`skelmorph.statistics.reconstruction_error`, per bone, mm,
   pose excluded), for 0 modes (the mean shape only) up to all; the same with the
-  synthetic one-mode :func:`~skelmorph.statistics.scaling_model` for comparison.
+  synthetic one-mode :func:`~skelmorph.statistics.scaling_model` for comparison, and
+  the template's shape alone (``template_only``: the scaling model with 0 modes).
 * :func:`synthetic_hand` — MyoHand (decimated to 3000 vertices) subjects made from three
-  *known* generating modes (per-bone elongation, per-bone thickening, a smooth
-  whole-hand field) plus a random pose, fused into CT-like surfaces
+  *known* generating modes (per-bone elongation, per-bone thickening, smooth
+  per-bone bumps) plus a random pose, fused into CT-like surfaces
   (:func:`skelmorph.simulate.synthetic_subject`), registered as a cohort (2 workers);
   the model's first modes are compared with the generating ones (principal angles, in
   the area-weighted metric, after removing per-bone rigid motion), and with a model
@@ -39,7 +40,7 @@ ROOT = Path(__file__).resolve().parents[1]
 LOWERLIMB = ROOT.parent / "shared" / "data" / "lowerlimb"
 LL_BONES = ["femur_r", "tibia_r", "patella_r", "talus_r", "calcn_r"]
 LL_SUBJECTS = ["ICL_MRI", "JIA_MRI", "LHDL_CT", "TLEM2_CT"]
-MODE_NAMES = ["elongation", "thickening", "smooth field"]
+MODE_NAMES = ["elongation", "thickening", "bumps"]
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -52,14 +53,19 @@ def load_lower_limb(subject: str, folder: Path = LOWERLIMB):
     return select_bones(t, LL_BONES)
 
 
-def generating_modes(template, *, bump_mm: float = 1.0, seed: int = 0) -> np.ndarray:
-    """Three displacement fields (3, N, 3) acting on the template's rest shape (mm).
+def generating_modes(template, *, seed: int = 0) -> np.ndarray:
+    """Three displacement fields (3, N, 3) acting on the template's rest shape.
 
     0. elongation: each bone stretched along its longest principal axis about its
-       centroid, ``((x - c)·a) a`` (a unit coefficient = +100 %);
+       centroid, ``((x - c)·a) a``;
     1. thickening: the same across the other two axes, ``(x - c) - ((x - c)·a) a``;
-    2. a smooth whole-skeleton field: 4 Gaussian bumps of ``bump_mm`` amplitude and
-       width 0.3 x the skeleton's size.
+    2. a smooth non-affine field: on every bone two Gaussian bumps (random vertex,
+       random direction, width 0.4 x the bone's size), so that per-bone alignment does
+       not remove it.
+
+    Each is scaled so that its part left by per-bone rigid alignment
+    (:func:`skelmorph.cohort.without_bone_motion`) has unit area-weighted RMS: a
+    coefficient is the observable shape change in mm.
     """
     from skelmorph.simulate.subject import smooth_field
 
@@ -72,17 +78,26 @@ def generating_modes(template, *, bump_mm: float = 1.0, seed: int = 0) -> np.nda
         along[idx] = (r @ a)[:, None] * a
         across[idx] = r - along[idx]
     rng = np.random.default_rng(seed)
-    pick = rng.choice(len(x), 4, replace=False)
-    disp = rng.normal(size=(4, 3))
-    disp *= bump_mm / np.linalg.norm(disp, axis=1, keepdims=True)
-    size = float(np.ptp(x, axis=0).max())
-    smooth = smooth_field(x, x[pick], np.full(4, 0.3 * size), disp)
-    return np.stack([along, across, smooth])
+    smooth = np.zeros_like(x)
+    for b in range(template.n_bones):
+        idx = np.flatnonzero(vb == b)
+        pick = rng.choice(idx, 2)
+        disp = rng.normal(size=(2, 3))
+        disp /= np.linalg.norm(disp, axis=1, keepdims=True)
+        width = 0.4 * float(np.ptp(x[idx], axis=0).max())
+        smooth[idx] = smooth_field(x[idx], x[pick], np.full(2, width), disp)
+    from skelmorph.cohort import without_bone_motion
+
+    fields = np.stack([along, across, smooth])
+    w = template.vertex_masses()
+    w /= w.sum()
+    seen = without_bone_motion(fields, x, vb, w)  # what per-bone alignment keeps
+    return fields / np.sqrt(np.einsum("n,knj,knj->k", w, seen, seen))[:, None, None]
 
 
-def mode_subjects(template, n: int, *, amplitudes=(0.06, 0.06, 1.0), pose_fraction=0.3,
+def mode_subjects(template, n: int, *, amplitudes=(1.0, 0.7, 0.5), pose_fraction=0.3,
                   seed: int = 1, **subject_kw):
-    """``n`` synthetic subjects ``rest + Σ c_k g_k`` (``c_k ~ N(0, amplitude_k²)``), posed
+    """``n`` synthetic subjects ``rest + Σ c_k g_k`` (``c_k ~ N(0, amplitude_k²)``, mm), posed
     at ``pose_fraction`` of random within-limit joint rotations, imaged by
     :func:`~skelmorph.simulate.synthetic_subject` (no extra random morphology).
     Returns (subjects, coefficients (n, 3), fields (3, N, 3))."""
@@ -140,6 +155,8 @@ def lower_limb(out_dir: Path, *, n_vertices: int = 6000, n_workers: int = 2, con
         by_k = {f"{k}_modes": dict(zip(template.bone_names,
                                        reconstruction_error(model, P, k), strict=True))
                 for k in range(model.n_modes + 1)}
+        by_k["template_only"] = dict(zip(template.bone_names,
+                                         reconstruction_error(scaling, P, 0), strict=True))
         by_k["scaling_model"] = dict(zip(template.bone_names,
                                          reconstruction_error(scaling, P, 1), strict=True))
         loo[held] = by_k
@@ -207,29 +224,40 @@ def synthetic_hand(out_dir: Path, *, n_subjects: int = 8, n_vertices: int = 3000
     }
 
 
-def noisy_projection(model, template, *, noise_mm: float = 0.4, seed: int = 50,
-                     config=None) -> dict:
-    """One new subject of the generating modes, noisy target: without / with the model."""
+def noisy_projection(model, template, *, n_subjects: int = 3, noise_mm: float = 0.4,
+                     seed: int = 50, config=None) -> dict:
+    """New subjects of the generating modes, noisy targets: without / with the model.
+
+    Per variant: the per-subject vertex errors to the truth (mm) and their median, and
+    the median per-iteration projection and deformation times (ms).
+    """
     from skelmorph.register import register
     from skelmorph.statistics import scaling_model
 
-    [subject], _, _ = mode_subjects(template, 1, seed=seed, noise_mm=noise_mm)
-    out = {"noise_mm": noise_mm, "model_modes": model.n_modes}
+    subjects, _, _ = mode_subjects(template, n_subjects, seed=seed, noise_mm=noise_mm)
+    out = {"noise_mm": noise_mm, "model_modes": model.n_modes, "n_subjects": n_subjects}
     for label, sm in (("without", None), ("learnt_model", model),
                       ("scaling_model", scaling_model(template))):
-        t0 = time.perf_counter()
-        r = register(template, subject, config, shape_model=sm)
-        wall = time.perf_counter() - t0
-        err = np.linalg.norm(r.template.rest - subject.truth_positions, axis=1)
-        stat = [h["statistics_ms"] for h in r.history if h["statistics_ms"] > 0]
+        errs, p95, res, its, stat, deform, wall = [], [], [], [], [], [], []
+        for subject in subjects:
+            t0 = time.perf_counter()
+            r = register(template, subject, config, shape_model=sm)
+            wall.append(time.perf_counter() - t0)
+            err = np.linalg.norm(r.template.rest - subject.truth_positions, axis=1)
+            errs.append(float(err.mean()))
+            p95.append(float(np.percentile(err, 95)))
+            res.append(r.history[-1]["residual"])
+            its.append(len(r.history))
+            stat += [h["statistics_ms"] for h in r.history if h["statistics_ms"] > 0]
+            deform += [h["deformation_ms"] for h in r.history]
         out[label] = {
-            "vertex_error_mean_mm": float(err.mean()),
-            "vertex_error_p95_mm": float(np.percentile(err, 95)),
-            "residual_mm": r.history[-1]["residual"],
-            "iterations": len(r.history),
+            "vertex_error_mean_mm": errs,
+            "vertex_error_mean_median_mm": float(np.median(errs)),
+            "vertex_error_p95_mm": p95,
+            "residual_mm": res,
+            "iterations": its,
             "statistics_ms_median": float(np.median(stat)) if stat else 0.0,
-            "deformation_ms_median": float(np.median([h["deformation_ms"]
-                                                      for h in r.history])),
+            "deformation_ms_median": float(np.median(deform)),
             "total_s": wall,
         }
     return out
@@ -307,10 +335,10 @@ def _print(res: dict) -> None:
         print(f"\nNOISY TARGET (noise {p['noise_mm']} mm), model of {p['model_modes']} modes:")
         for label in ("without", "learnt_model", "scaling_model"):
             r = p[label]
-            print(f"  {label:<14s} vertex error mean {r['vertex_error_mean_mm']:.3f} mm, p95 "
-                  f"{r['vertex_error_p95_mm']:.3f} mm, residual {r['residual_mm']:.3f} mm, "
-                  f"{r['iterations']} it, projection {r['statistics_ms_median']:.2f} ms/it, "
-                  f"deformation {r['deformation_ms_median']:.2f} ms/it, {r['total_s']:.1f} s")
+            print(f"  {label:<14s} vertex error mean per subject {r['vertex_error_mean_mm']} "
+                  f"mm (median {r['vertex_error_mean_median_mm']:.3f}), residual "
+                  f"{r['residual_mm']} mm, projection {r['statistics_ms_median']:.2f} ms/it, "
+                  f"deformation {r['deformation_ms_median']:.2f} ms/it")
 
 
 if __name__ == "__main__":

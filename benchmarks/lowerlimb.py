@@ -72,6 +72,25 @@ BONES = ("pelvis", "femur_r", "tibia_r", "patella_r", "talus_r", "calcn_r")
 JOINT_FRAMES = {"hip": ("hip_r_child", False), "knee": ("knee_r_parent", True),
                 "ankle": ("ankle_r_child", True)}
 TEMPLATE_VERTICES = 8000
+#: Gaussian width of the local similarity fit that carries a frame (fraction of the bone's
+#: diagonal, :func:`skelmorph.frames.carry_frames`), the same for every method. The library
+#: default 0.35 (sigma ~160 mm on a femur) lets the shaft decide where the femoral head
+#: centre goes; 0.1 keeps the fit near the joint. Both are reported.
+FRAME_LOCALITY = 0.1
+
+#: The schedule used here (merged onto the defaults), and why:
+#: * ``pose = false``: the template's joints come from OpenSim models (knee and ankle
+#:   hinges with zero shift, the patella *welded* to the tibia); they hold A's scanned pose,
+#:   not B's, and the constrained pose then pulls the bones off the target (ICL_MRI ->
+#:   LHDL_CT: mean 0.53 -> 3.8 mm, patella 12 mm, talus 36 % mislabelled).
+#: * finer cluster levels (0.3 ... 0.02 of the bone scale, i.e. ~50 -> ~3.4 mm): the default
+#:   stops at 0.2 (~34 mm clusters), too stiff for subject-specific bone shape (ICL_MRI ->
+#:   LHDL_CT: 1.49 mm with the default levels, 0.53 down to 0.04, 0.28 down to 0.02).
+CONFIG = {
+    "schedule": {"pose": False},
+    "levels": [{"kind": "skeleton"}, {"kind": "bones"}]
+    + [{"kind": "clusters", "cluster_size_relative": s} for s in (0.3, 0.15, 0.08, 0.04, 0.02)],
+}
 
 
 @dataclass
@@ -138,16 +157,16 @@ def load_subject(name: str, root: str = str(DATA)) -> Subject:
     return Subject(name, bones, expert, staple, joints, residual)
 
 
-def pair_bones(a: str, b: str) -> list[str]:
-    sa, sb = load_subject(a), load_subject(b)
+def pair_bones(a: str, b: str, root: str = str(DATA)) -> list[str]:
+    sa, sb = load_subject(a, root), load_subject(b, root)
     return [n for n in BONES if n in sa.bones and n in sb.bones]
 
 
 @functools.lru_cache(maxsize=8)
-def make_template(a: str, bones: tuple[str, ...], n_vertices: int = TEMPLATE_VERTICES
-                  ) -> Template:
+def make_template(a: str, bones: tuple[str, ...], n_vertices: int = TEMPLATE_VERTICES,
+                  root: str = str(DATA)) -> Template:
     """A's bones (decimated to ~``n_vertices``) with A's expert frames and joints."""
-    s = load_subject(a)
+    s = load_subject(a, root)
     frames = [f for f in s.expert.values() if f.bone in bones]
     joints = [j for j in s.joints if j.parent in bones and j.child in bones]
     names = {f.name for f in frames}
@@ -157,9 +176,10 @@ def make_template(a: str, bones: tuple[str, ...], n_vertices: int = TEMPLATE_VER
     return decimate(full, n_vertices)
 
 
-def make_target(b: str, bones: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+def make_target(b: str, bones: tuple[str, ...], root: str = str(DATA)
+                ) -> tuple[np.ndarray, np.ndarray]:
     """B's bones as one unlabelled mesh (vertices, faces)."""
-    s = load_subject(b)
+    s = load_subject(b, root)
     verts, faces, off = [], [], 0
     for n in bones:
         v, f = s.bones[n]
@@ -183,18 +203,24 @@ def frame_table(frames: dict, reference: dict) -> dict:
     return out
 
 
-def evaluate(positions: np.ndarray, template: Template, truth: dict, expert: dict,
-             frames: dict | None = None) -> dict:
-    """Per-bone surface metrics, their pair summary and the carried frames' errors."""
+def evaluate(positions: np.ndarray, template: Template, truth: dict, expert: dict) -> dict:
+    """Per-bone surface metrics, their pair summary and the carried frames' errors.
+
+    Frames are carried from ``template`` to ``positions`` by
+    :func:`skelmorph.frames.carry_frames` with ``FRAME_LOCALITY`` (``frames``) and with the
+    library default 0.35 (``frames_default_locality``, what ``register`` returns).
+    """
     rows = per_bone_surface_metrics(positions, template, truth)
-    if frames is None:
-        frames = carry_frames(template, positions)
-    return {"bones": rows, "summary": summarise(rows), "frames": frame_table(frames, expert)}
+    return {"bones": rows, "summary": summarise(rows),
+            "frames": frame_table(carry_frames(template, positions, locality=FRAME_LOCALITY),
+                                  expert),
+            "frames_default_locality": frame_table(carry_frames(template, positions), expert)}
 
 
 def run_pair(a: str, b: str, methods=None, config=None, verbose: bool = True) -> dict:
     """Register A onto B with skelmorph and the peers; metrics of each (see module doc)."""
     methods = tuple(methods or ("skelmorph", *PEERS))
+    config = CONFIG if config is None else config
     bones = tuple(pair_bones(a, b))
     template = make_template(a, bones)
     tv, tf = make_target(b, bones)
@@ -208,7 +234,7 @@ def run_pair(a: str, b: str, methods=None, config=None, verbose: bool = True) ->
     t_sm = time.perf_counter() - t0
     start = res.initial_transform
     if "skelmorph" in methods:
-        ev = evaluate(res.positions, template, truth, sb.expert, res.template.frames)
+        ev = evaluate(res.positions, template, truth, sb.expert)
         ev["time_s"] = t_sm
         ev["joints_valid"] = res.summary()["joints_valid"]
         out["methods"]["skelmorph"] = ev
@@ -234,6 +260,9 @@ def all_pairs() -> list[tuple[str, str]]:
 
 def run(pairs="all", methods=None, config=None, verbose: bool = True) -> dict:
     """Evaluate ``pairs`` ('all', an int n for the first n, or a list of (A, B)).
+
+    ``methods``: 'skelmorph' and names of :data:`peers.PEERS` (default: all);
+    ``config``: skelmorph's configuration (default :data:`CONFIG`; ``{}`` = library defaults).
 
     Returns ``{"pairs": [run_pair results], "average": {method: averages}}``.
     """
@@ -324,11 +353,13 @@ def main(argv=None) -> int:
     p.add_argument("--pairs", type=int, default=None, help="only the first N of the 12 pairs")
     p.add_argument("--pair", nargs=2, metavar=("A", "B"), help="one pair, e.g. ICL_MRI LHDL_CT")
     p.add_argument("--skelmorph-only", action="store_true", help="no peers")
+    p.add_argument("--defaults", action="store_true",
+                   help="skelmorph with the library's default schedule instead of CONFIG")
     p.add_argument("--json", type=Path, default=None, help="write the results here")
     args = p.parse_args(argv)
     pairs = [tuple(args.pair)] if args.pair else (args.pairs or "all")
     methods = ("skelmorph",) if args.skelmorph_only else None
-    out = run(pairs, methods)
+    out = run(pairs, methods, config={} if args.defaults else None)
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))
     return 0

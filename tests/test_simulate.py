@@ -181,7 +181,7 @@ def test_identity_settings_give_the_template(hand):
 def test_truth_is_morphed_then_posed_template(hand, subject):
     from skelmorph.pose import forward_kinematics, posed_positions
 
-    morphed = hand.with_positions(subject.params["morphed_rest"])
+    morphed = hand.with_positions(subject.params["morphed_rest"], joints_together=True)
     T = forward_kinematics(morphed, subject.joint_rotvecs)
     assert np.allclose(subject.bone_transforms, T)
     assert np.allclose(subject.truth_positions, posed_positions(morphed, T))
@@ -201,11 +201,13 @@ def test_truth_is_morphed_then_posed_template(hand, subject):
         moved0 = hand.rest[vid] @ R0[:3, :3].T + R0[:3, 3]
         shape_change.append(np.linalg.norm(moved0 - subject.truth_positions[vid], axis=1).mean())
     assert np.median(shape_change) > 0.3
-    # the truth's frames are what a perfect registration carries: the template's frames
-    # moved to the true positions (frames.carry_frames is equivariant under rigid motion)
-    perfect = hand.with_positions(subject.truth_positions)
-    for name, fr in perfect.frames.items():
-        assert np.allclose(fr.matrix, subject.truth.frames[name].matrix, atol=1e-6)
+    # the morphology alone leaves every joint at its rest state (a joint's two frames are
+    # carried together through the shape change), so only the pose moves the joints
+    from skelmorph.pose import joint_state
+
+    s0, r0 = joint_state(morphed, np.tile(np.eye(4), (hand.n_bones, 1, 1)))
+    s_rest, r_rest = joint_state(hand, np.tile(np.eye(4), (hand.n_bones, 1, 1)))
+    assert np.abs(s0 - s_rest).max() < 1e-9 and np.abs(r0 - r_rest).max() < 1e-9
     masses = hand.vertex_masses()
     for b in range(hand.n_bones):
         vid = hand.vertex_bone == b

@@ -29,6 +29,7 @@ class Alignment:
     matrix: np.ndarray
     residual: float
     candidates: list[float]
+    candidate_matrices: list[np.ndarray] | None = None
 
 
 def surface_moments(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -70,20 +71,30 @@ def inertia_candidates(
 def similarity_icp(
     src_v: np.ndarray, src_f: np.ndarray, dst_bvh: TriangleBVH, dst_v: np.ndarray,
     start: np.ndarray, *, iterations: int = 15, scale: bool = True, trim: float = 0.9,
+    max_points: int | None = 4000,
 ) -> Alignment:
-    """Refine a similarity transform with closest points both ways (trimmed)."""
+    """Refine a similarity transform with closest points both ways (trimmed).
+
+    With ``max_points``, at most that many evenly strided source vertices and target
+    vertices are queried each way (the surfaces themselves stay whole): the start only
+    needs a few millimetres of accuracy, the levels that follow do the rest.
+    """
     T = start.copy()
     src_bvh = None
+    step_d = max(1, len(dst_v) // max_points) if max_points else 1
+    dst_v = dst_v[::step_d]
+    step_s = max(1, len(src_v) // max_points) if max_points else 1
+    sub = np.arange(0, len(src_v), step_s)
     for _ in range(max(1, iterations)):
         x = apply(T, src_v)
-        fwd = dst_bvh.query(x)
+        fwd = dst_bvh.query(x[sub])
         if src_bvh is None:
             src_bvh = TriangleBVH(x, src_f)
         else:
             src_bvh.refit(x)
         bwd = src_bvh.query(dst_v)
         # Pairs (template point -> target point): forward and backward, trimmed.
-        a_src = np.concatenate([x, bwd.points])
+        a_src = np.concatenate([x[sub], bwd.points])
         a_dst = np.concatenate([fwd.points, dst_v])
         d = np.concatenate([fwd.distance, bwd.distance])
         keep = d <= np.quantile(d, trim)
@@ -91,7 +102,8 @@ def similarity_icp(
         T = step @ T
     x = apply(T, src_v)
     src_bvh.refit(x)
-    residual = 0.5 * (dst_bvh.query(x).distance.mean() + src_bvh.query(dst_v).distance.mean())
+    residual = 0.5 * (dst_bvh.query(x[sub]).distance.mean()
+                      + src_bvh.query(dst_v).distance.mean())
     return Alignment(T, float(residual), [])
 
 
@@ -104,12 +116,15 @@ def align_skeleton(
     bvh = dst_bvh or TriangleBVH(dst_v, dst_f)
     best: Alignment | None = None
     scores = []
+    mats = []
     for T0 in inertia_candidates(src_v, src_f, dst_v, dst_f,
                                  allow_reflection=allow_reflection, scale=scale):
         a = similarity_icp(src_v, src_f, bvh, dst_v, T0, iterations=iterations, scale=scale)
         scores.append(a.residual)
+        mats.append(a.matrix)
         if best is None or a.residual < best.residual:
             best = a
     assert best is not None
     best.candidates = scores
+    best.candidate_matrices = mats
     return best

@@ -357,7 +357,8 @@ def register_cohort(
     progress : a bar over the subjects as they complete (tqdm).
     truths : optional ground truth per target (objects with ``truth_positions``,
         e.g. :class:`skelmorph.simulate.SyntheticSubject`), for truth errors in metrics.
-    resume : skip subjects whose folder has a complete result (``metrics.json``).
+    resume : skip subjects whose folder has a complete result (``metrics.json``); the
+        schedule it was made with is not compared (use a new folder for a new schedule).
     retry_failed : run again the subjects that failed before (``error.txt`` only); with
         False they are reported as failed from their ``error.txt`` without running.
 
@@ -452,6 +453,8 @@ def _run_dask(template, todo, out_dir: Path, cfg: dict, scheduler, n_workers, fi
         for name, spec, truth in todo:
             if not isinstance(spec, str):  # arrays travel once, not inside the graph
                 [spec] = client.scatter([spec])
+            if truth is not None:
+                [truth] = client.scatter([truth])
             fut = client.submit(
                 _register_subject, template_future, spec, str(out_dir / name), cfg, truth,
                 name, pure=False, key=f"skelmorph-register-{name}-{time.time_ns()}",

@@ -311,7 +311,7 @@ class Template:
 
     # ------------------------------------------------------------------ changes
     def with_positions(self, rest: np.ndarray, move_frames: bool = True,
-                       locality: float = 0.35) -> Template:
+                       locality: float = 0.35, joints_together: bool = False) -> Template:
         """A copy whose reference positions are ``rest``; frames follow their bones.
 
         Frames move by a local similarity fit to their bone's vertices
@@ -324,7 +324,8 @@ class Template:
         out.rest = np.ascontiguousarray(rest, dtype=float).reshape(-1, 3)
         out.current = out.rest.copy()
         if move_frames and out.frames:
-            for name, matrix in carry_frames(self, out.rest, locality=locality).items():
+            for name, matrix in carry_frames(self, out.rest, locality=locality,
+                                             joints_together=joints_together).items():
                 out.frames[name].matrix = matrix
         return out
 

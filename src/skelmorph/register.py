@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from . import deform, pose
 from .align import align_skeleton
@@ -84,10 +85,13 @@ def load_config(config: str | Path | dict | None = None) -> dict[str, Any]:
             cfg[section][key] = value
     for level in cfg["levels"]:
         kind = level.get("kind")
-        if kind not in ("skeleton", "bones", "clusters"):
+        if kind not in ("skeleton", "articulated", "bones", "clusters"):
             raise TemplateError(
-                f"level kind {kind!r} unknown: use 'skeleton', 'bones' or 'clusters'"
+                f"level kind {kind!r} unknown: use 'skeleton', 'articulated', 'bones' or "
+                "'clusters'"
             )
+        if level.get("transform", "similarity") not in ("similarity", "affine"):
+            raise TemplateError("a level's transform must be 'similarity' or 'affine'")
         if kind == "clusters" and not (level.get("cluster_size_relative", 0) > 0):
             raise TemplateError("a 'clusters' level needs cluster_size_relative > 0")
     return cfg
@@ -241,6 +245,157 @@ def _pose_step(template: Template, x: np.ndarray, masses: np.ndarray):
     return _apply_per_bone(D, template.vertex_bone, x), res
 
 
+def _affine_fit(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """4x4 affine ``A`` minimising ``sum w |A src - dst|^2`` (weighted least squares, mm)."""
+    X = np.c_[src, np.ones(len(src))]
+    sw = np.sqrt(np.maximum(w, 0.0))[:, None]
+    M, *_ = np.linalg.lstsq(X * sw, dst * sw, rcond=None)
+    A = np.eye(4)
+    A[:3, :] = M.T
+    if np.linalg.det(A[:3, :3]) <= 0:  # degenerate or reflecting: keep the similarity
+        return kabsch(src, dst, w, scale=True)
+    return A
+
+
+def _transform_template(work: Template, A: np.ndarray, positions: np.ndarray) -> Template:
+    """``work`` with rest ``positions`` (= A applied to its rest) and frames moved by ``A``:
+    origin ``o -> A o``, axes rotated by the rotation factor of ``A``'s polar decomposition."""
+    out = work.with_positions(positions, move_frames=False)
+    U, _, Vt = np.linalg.svd(A[:3, :3])
+    R = U @ Vt
+    for name, fr in work.frames.items():
+        m = fr.matrix.copy()
+        m[:3, :3] = R @ m[:3, :3]
+        m[:3, 3] = A[:3, :3] @ m[:3, 3] + A[:3, 3]
+        out.frames[name].matrix = m
+    return out
+
+
+def _rotation_about(p: np.ndarray, g: np.ndarray, w: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Rotation ``R`` minimising ``sum w |R (p - c) - (g - c)|^2`` (fixed centre ``c``)."""
+    H = (w[:, None] * (g - c)).T @ (p - c)
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(U @ Vt)) or 1.0
+    return U @ np.diag([1.0, 1.0, d]) @ Vt
+
+
+def _about(R: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """4x4 rotation ``R`` about the point ``c``."""
+    D = np.eye(4)
+    D[:3, :3] = R
+    D[:3, 3] = c - R @ c
+    return D
+
+
+class Articulation:
+    """Articulated (hierarchical) ICP step: subtree rotations about joint centres.
+
+    Down the spanning tree of the joints (:func:`skelmorph.pose.spanning_tree`), root
+    first: the whole skeleton takes its rigid fit to the goals, then for each joint the
+    subtree beyond it (all bones farther from the root) rotates about the joint centre
+    ``c`` by ``R = argmin sum_i w_i |R (x_i - c) - (g_i - c)|^2`` (Kabsch with a fixed
+    centre). The whole subtree's vertices vote for one joint rotation, so a small distal
+    bone follows its finger instead of sliding onto the neighbouring bone. With
+    ``project`` the joint rotation is projected into its limits
+    (:func:`skelmorph.pose.project_rotation`) and the subtree turned accordingly.
+    All lengths mm; ``T`` are (B, 4, 4) rigid transforms of ``template.rest``.
+    """
+
+    def __init__(self, template: Template) -> None:
+        order, root, _ = pose.spanning_tree(template)
+        index = {n: b for b, n in enumerate(template.bone_names)}
+        self.template = template
+        self.root = root
+        children: dict[int, list[int]] = {b: [] for b in range(template.n_bones)}
+        self.steps = []  # (joint index, fixed bone, moving bone, moving is child)
+        seen = {root}
+        for j in order:
+            jt = template.joints[j]
+            p, c = index[jt.parent], index[jt.child]
+            fixed, moving = (p, c) if p in seen else (c, p)
+            seen.add(moving)
+            children[fixed].append(moving)
+            self.steps.append((j, fixed, moving, moving == c))
+
+        def below(b: int) -> list[int]:
+            out = [b]
+            for k in children[b]:
+                out += below(k)
+            return out
+
+        vb = template.vertex_bone
+        self.subtree_bones = [np.array(below(m)) for _, _, m, _ in self.steps]
+        self.subtree_vertices = [np.flatnonzero(np.isin(vb, sb)) for sb in self.subtree_bones]
+        fr = template.frames
+        self.fixed_frame = []
+        self.moving_frame = []
+        for j, _, _, is_child in self.steps:
+            jt = template.joints[j]
+            pf, cf = fr[jt.parent_frame].matrix, fr[jt.child_frame].matrix
+            self.fixed_frame.append(pf if is_child else cf)
+            self.moving_frame.append(cf if is_child else pf)
+
+    def fit(self, T: np.ndarray, goals: np.ndarray, weights: np.ndarray, *,
+            project: bool = True) -> np.ndarray:
+        """One sweep down the tree; returns the new (B, 4, 4) transforms."""
+        t = self.template
+        vb = t.vertex_bone
+        T = T.copy()
+        x = _apply_per_bone(T, vb, t.rest)
+        G = kabsch(x, goals, weights)
+        T = G[None] @ T
+        x = apply(G, x)
+        for (j, fixed, moving, is_child), sv, sb, Ff, Fm in zip(
+                self.steps, self.subtree_vertices, self.subtree_bones,
+                self.fixed_frame, self.moving_frame, strict=True):
+            P = T[fixed] @ Ff
+            c = P[:3, 3]
+            R = _rotation_about(x[sv], goals[sv], weights[sv], c)
+            D = _about(R, c)
+            if project:
+                Q = D @ T[moving] @ Fm
+                J = np.linalg.inv(P) @ Q if is_child else np.linalg.inv(Q) @ P
+                r = Rotation.from_matrix(J[:3, :3]).as_rotvec()
+                lim = t.joints[j].limits.angles
+                rp = pose.project_rotation(r, lim)
+                if not np.allclose(rp, r, atol=1e-9):
+                    Jp = J.copy()
+                    Jp[:3, :3] = Rotation.from_rotvec(rp).as_matrix()
+                    Qp = P @ Jp if is_child else P @ np.linalg.inv(Jp)
+                    D = Qp @ np.linalg.inv(T[moving] @ Fm)
+            T[sb] = D[None] @ T[sb]
+            x[sv] = apply(D, x[sv])
+        return T
+
+
+def _best_articulated_candidate(template: Template, candidates: list[np.ndarray], corr,
+                                iterations: int) -> np.ndarray:
+    """The initial candidate whose articulated fit reaches the smallest symmetric distance.
+
+    A posed subject's inertia axes differ from the template's, and a wrong sign flip
+    can give the smaller *rigid* residual; each candidate is therefore scored after
+    ``iterations`` articulated ICP sweeps (:class:`Articulation`, joint rotations within
+    the limits) by ``mean forward + mean backward`` closest-point distance (mm).
+    """
+    best, best_score = candidates[0], np.inf
+    for T in candidates:
+        work = template.with_positions(apply(T, template.rest))
+        masses = work.vertex_masses()
+        art = Articulation(work)
+        Tb = np.tile(np.eye(4), (work.n_bones, 1, 1))
+        x = work.rest
+        for _ in range(iterations):
+            m = corr(x, 0.0)
+            w = masses * m.valid + 1e-9 * masses
+            Tb = art.fit(Tb, x + m.displacement, w)
+            x = _apply_per_bone(Tb, work.vertex_bone, work.rest)
+        m = corr(x, 0.0)
+        score = float(m.forward_distance.mean() + m.backward_distance.mean())
+        if score < best_score:
+            best, best_score = T, score
+    return best
+
+
 def register(
     template: Template,
     target: tuple[np.ndarray, np.ndarray] | Any = None,
@@ -306,11 +461,15 @@ def register(
     if initial_transform is not None:
         T0 = np.asarray(initial_transform, dtype=float).reshape(4, 4)
     elif init["method"] == "inertia":
-        T0 = align_skeleton(
+        alignment = align_skeleton(
             template.rest, template.faces, tv, tf,
             allow_reflection=init["allow_reflection"], scale=init["scale"],
             iterations=init["icp_iterations"], dst_bvh=corr.target_bvh,
-        ).matrix
+        )
+        T0 = alignment.matrix
+        k = int(init["articulated_iterations"])
+        if k > 0 and template.joints and len(alignment.candidate_matrices) > 1:
+            T0 = _best_articulated_candidate(template, alignment.candidate_matrices, corr, k)
     elif init["method"] == "identity":
         T0 = np.eye(4)
     elif init["method"] == "none":
@@ -346,6 +505,12 @@ def register(
                 xr, work.vertex_bone, size, metric=sched["cluster_metric"], faces=work.faces
             )
             matcher = deform.ShapeMatcher(xr, masses, clusters, method=sched["shape_matching"])
+        if kind == "articulated":
+            if not work.joints:
+                continue
+            artic = Articulation(work)
+            T_bones = np.tile(np.eye(4), (work.n_bones, 1, 1))
+        S_level = np.eye(4)
         build_ms = 1e3 * (time.perf_counter() - t_build)
         for it in range(int(sched["max_iterations"])):
             tc = time.perf_counter()
@@ -360,8 +525,17 @@ def register(
             td = time.perf_counter()
             if kind == "skeleton":
                 w = masses * m.valid
-                S = kabsch(x, goals, w, scale=init["scale"])
+                if level.get("transform", "similarity") == "affine":
+                    S = _affine_fit(x, goals, w)
+                else:
+                    S = kabsch(x, goals, w, scale=init["scale"])
                 new_x = apply(S, x)
+                S_level = S @ S_level
+            elif kind == "articulated":
+                w = masses * m.valid + 1e-9 * masses
+                T_bones = artic.fit(T_bones, goals, w,
+                                    project=bool(sched["pose"]) and kind in sched["pose_levels"])
+                new_x = _apply_per_bone(T_bones, work.vertex_bone, work.rest)
             elif kind == "bones":
                 w = masses * m.valid + 1e-9 * masses
                 if sched["pose_every_iteration"] and sched["pose"] and work.joints:
@@ -396,8 +570,13 @@ def register(
         # frames follow xr, then the constrained pose moves bones rigidly into the limits.
         rate = 1.0 if kind == "skeleton" else float(sched["plasticity"])
         xr = xr + rate * (x - xr)
-        work = work.with_positions(xr)
-        if kind != "skeleton" and sched["pose"] and work.joints:
+        if kind == "skeleton":
+            # One transform moved every bone: the frames follow it exactly (rotation part
+            # by polar decomposition), so joints keep their rest state even when affine.
+            work = _transform_template(work, S_level, xr)
+        else:
+            work = work.with_positions(xr)
+        if kind in sched["pose_levels"] and sched["pose"] and work.joints:
             tp = time.perf_counter()
             x, pose_result = _pose_step(work, x, masses)
             xr = xr + rate * (x - xr)

@@ -53,7 +53,7 @@ class CorrespondenceOptions:
     normal_min: float = 0.5  # reject when n_template . n_target < normal_min
     reject_borders: bool = True
     use_labels: bool = True  # reject pairs whose bone labels differ (labelled targets)
-    bone_aware: bool = True  # unlabelled target: reject forward pairs to target points
+    bone_aware: bool = False  # unlabelled target: reject forward pairs to target points
     #                          whose nearest template bone is another bone
     max_distance: float = np.inf  # absolute cap (mm)
 

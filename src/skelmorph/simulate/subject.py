@@ -68,9 +68,9 @@ class SyntheticSubject:
         Per bone, the mass-weighted rigid fit (Kabsch) from the *template's* rest bone to
         the true bone (``bone_transforms[b] @ K_b``, ``K_b`` the rigid fit of the
         morphology): comparable with a registration's per-bone rigid transforms.
-        The true frames are ``truth.frames``: they equal the template's frames carried to
-        ``truth_positions`` by :meth:`Template.with_positions` (what a perfect
-        registration yields); :meth:`truth_joint_state` gives their joint states.
+        The true frames are ``truth.frames``: the template's frames carried through the
+        morphology with each joint's two frames together (the joints stay at rest), then
+        posed by forward kinematics; :meth:`truth_joint_state` gives their joint states.
     params : dict
         Every random draw and setting, plus step timings (s).
     """
@@ -722,7 +722,8 @@ def synthetic_subject(
     t0 = time.perf_counter()
     morphed_rest, morph_info = _morph(template, rng, scale_range, smooth_amplitude_mm,
                                       bumps_per_bone)
-    morphed = template.with_positions(morphed_rest)
+    # Shape change only: a joint's two frames move together, so the joints stay at rest.
+    morphed = template.with_positions(morphed_rest, joints_together=True)
     masses = template.vertex_masses()
     K = np.stack([kabsch(template.rest[vid], morphed_rest[vid], masses[vid]) for vid in
                   (template.vertex_bone == b for b in range(template.n_bones))])

@@ -1,0 +1,62 @@
+"""Issue 4: MyoHand registered onto subjects posed near and beyond the joint limits.
+
+Small, fast versions (2,500-vertex template, 1 mm voxels, the short schedule of
+``test_register.FAST``). KNOWN FAILURE (measured when written, seed 0): the initial
+whole-skeleton alignment lands 20-30 mm off on the forearm for these poses (pronation
+and wrist flexion near their limits), whatever inertia flip is taken, and the
+registration ends ~40 mm off (vertex error mean 44 mm, joint-angle error median ~35
+deg). The tests state the targets of issue 4 and are strict xfails: they will flag
+(XPASS -> failure) once a robust start makes them pass, so the marker must then go.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from skelmorph import datasets
+from skelmorph.metrics import joint_angle_errors, per_bone_surface_metrics
+from skelmorph.pose import joint_state
+from skelmorph.register import register
+from skelmorph.simulate import synthetic_subject
+
+# The short schedule of test_register.FAST (copied: tests is not a package).
+FAST = {
+    "initial": {"icp_iterations": 6},
+    "schedule": {"max_iterations": 8, "tolerance": 0.05},
+    "levels": [
+        {"kind": "skeleton"},
+        {"kind": "articulated"},
+        {"kind": "skeleton", "transform": "affine"},
+        {"kind": "articulated"},
+        {"kind": "clusters", "cluster_size_relative": 0.4},
+    ],
+}
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return datasets.decimate(datasets.myohand(), 2500)
+
+
+def _run(hand, mode):
+    s = synthetic_subject(hand, seed=0, pose=mode, voxel_mm=1.0, target_vertices=8000)
+    res = register(hand, (s.target_vertices, s.target_faces), FAST)
+    rows = per_bone_surface_metrics(res.template.rest, hand, s.truth_bones(), n_samples=500)
+    _, rv = joint_state(res.template, np.tile(np.eye(4), (hand.n_bones, 1, 1)))
+    _, rv_true = s.truth_joint_state()
+    ja = joint_angle_errors(rv, rv_true)
+    ve = np.linalg.norm(res.template.rest - s.truth_positions, axis=1).mean()
+    return res, rows, ja, ve
+
+
+@pytest.mark.xfail(strict=True, reason="issue 4: no robust start for near-limit poses yet")
+@pytest.mark.parametrize("mode", ["near", "beyond"])
+def test_posed_subject(hand, mode):
+    res, rows, ja, ve = _run(hand, mode)
+    # every joint within its limits after the constrained pose of the rigid levels
+    assert res.pose.all_valid
+    # issue 4 targets: no bone taken by its neighbour, joint angles within 2 deg (median)
+    assert max(r["mislabelled"] for r in rows) < 0.2
+    assert max(r["mean"] for r in rows) < 1.5
+    assert np.median(ja) <= 2.0

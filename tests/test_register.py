@@ -1,0 +1,140 @@
+"""End-to-end registration on a small MyoHand subject, and the one-line errors of issue 3."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from skelmorph import datasets
+from skelmorph.model import TemplateError
+from skelmorph.register import Articulation, load_config, register
+from skelmorph.simulate import synthetic_subject
+from skelmorph.simulate.subject import random_joint_rotvecs
+
+FAST = {
+    "initial": {"icp_iterations": 6},
+    "schedule": {"max_iterations": 8, "tolerance": 0.05},
+    "levels": [
+        {"kind": "skeleton"},
+        {"kind": "articulated"},
+        {"kind": "skeleton", "transform": "affine"},
+        {"kind": "articulated"},
+        {"kind": "clusters", "cluster_size_relative": 0.4},
+    ],
+}
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return datasets.decimate(datasets.myohand(), 2500)
+
+
+@pytest.fixture(scope="module")
+def subject(hand):
+    pose = 0.3 * random_joint_rotvecs(hand, np.random.default_rng(3))
+    return synthetic_subject(hand, seed=3, pose=pose, voxel_mm=1.0, target_vertices=8000)
+
+
+@pytest.fixture(scope="module")
+def result(hand, subject):
+    return register(hand, (subject.target_vertices, subject.target_faces), FAST)
+
+
+def test_end_to_end_accuracy(hand, subject, result):
+    err = np.linalg.norm(result.template.rest - subject.truth_positions, axis=1)
+    start = np.linalg.norm(hand.rest - subject.truth_positions, axis=1)
+    # Measured 2026-12 on this subject: mean vertex error ~1.2 mm (start ~8 mm); the bound
+    # leaves a margin of ~2x for platform differences.
+    assert err.mean() < 2.5 < start.mean()
+    assert result.summary()["final_residual_mm"] < 1.0
+
+
+def test_map_points_reproduces_positions(result, hand):
+    mapped = result.map_points(hand.rest)
+    assert np.abs(mapped - result.template.rest).max() < 1e-6
+
+
+def test_history_and_timings(result):
+    h = result.history
+    kinds = {r["kind"] for r in h}
+    assert kinds == {"skeleton", "articulated", "clusters"}
+    for r in h:
+        for key in ("level", "iteration", "correspondences_ms", "deformation_ms",
+                    "mean_displacement", "residual", "valid_share"):
+            assert key in r
+    assert any("pose_ms" in r for r in h)
+    t = result.timings
+    assert 0 < t["initial_alignment_s"] < t["total_s"] and 0 < t["levels_s"] <= t["total_s"]
+    assert result.pose is not None and result.pose.all_valid
+
+
+def test_articulation_keeps_joints_within_limits(hand, subject):
+    from skelmorph.pose import joint_state, limit_value
+
+    art = Articulation(hand)
+    T = np.tile(np.eye(4), (hand.n_bones, 1, 1))
+    w = hand.vertex_masses()
+    for _ in range(3):
+        T = art.fit(T, subject.truth_positions, w)
+    _, rv = joint_state(hand, T)
+    vals = [min(limit_value(r, j.limits.angles),
+                limit_value(-(2 * np.pi - np.linalg.norm(r)) * r / max(np.linalg.norm(r), 1e-12),
+                            j.limits.angles))
+            for r, j in zip(rv, hand.joints, strict=True)]
+    assert max(vals) <= 1.0 + 1e-6
+    # rotations about joint centres: joint shifts stay at their rest value (0 for MyoHand)
+    sh, _ = joint_state(hand, T)
+    assert np.abs(sh).max() < 1e-6
+
+
+def _one_line(exc: pytest.ExceptionInfo) -> str:
+    msg = str(exc.value)
+    assert "\n" not in msg and msg
+    return msg
+
+
+def test_no_overlap_with_initial_none(hand):
+    v = hand.rest + 1e4
+    with pytest.raises(TemplateError) as exc:
+        register(hand, (v, hand.faces), {"initial": {"method": "none"}})
+    assert "overlap" in _one_line(exc)
+
+
+def test_metre_mismatch(hand):
+    with pytest.raises(TemplateError) as exc:
+        register(hand, (hand.rest / 1000.0, hand.faces))
+    assert "metres" in _one_line(exc)
+
+
+def test_empty_and_nan_target(hand):
+    with pytest.raises(TemplateError) as exc:
+        register(hand, (np.zeros((0, 3)), np.zeros((0, 3), int)))
+    assert "empty" in _one_line(exc)
+    v = hand.rest.copy()
+    v[5] = np.nan
+    with pytest.raises(TemplateError) as exc:
+        register(hand, (v, hand.faces))
+    assert "NaN" in _one_line(exc)
+
+
+def test_many_components(hand):
+    rng = np.random.default_rng(0)
+    tri = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)
+    n = 2000
+    v = (tri[None] + rng.uniform(0, 100, size=(n, 1, 3))).reshape(-1, 3)
+    f = np.arange(3 * n).reshape(n, 3)
+    with pytest.raises(TemplateError) as exc:
+        register(hand, (v, f))
+    assert "pieces" in _one_line(exc)
+
+
+def test_unknown_config_keys():
+    with pytest.raises(TemplateError) as exc:
+        load_config({"schedule": {"tolerence": 0.1}})
+    assert "tolerence" in _one_line(exc)
+    with pytest.raises(TemplateError) as exc:
+        load_config({"shedule": {}})
+    _one_line(exc)
+    with pytest.raises(TemplateError) as exc:
+        load_config({"levels": [{"kind": "voxels"}]})
+    _one_line(exc)
