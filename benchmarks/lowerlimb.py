@@ -86,11 +86,7 @@ FRAME_LOCALITY = 0.1
 #: * finer cluster levels (0.3 ... 0.02 of the bone scale, i.e. ~50 -> ~3.4 mm): the default
 #:   stops at 0.2 (~34 mm clusters), too stiff for subject-specific bone shape (ICL_MRI ->
 #:   LHDL_CT: 1.49 mm with the default levels, 0.53 down to 0.04, 0.28 down to 0.02).
-CONFIG = {
-    "schedule": {"pose": False},
-    "levels": [{"kind": "skeleton"}, {"kind": "bones"}]
-    + [{"kind": "clusters", "cluster_size_relative": s} for s in (0.3, 0.15, 0.08, 0.04, 0.02)],
-}
+CONFIG = "lowerlimb"  # the shipped preset skelmorph/data/presets/lowerlimb.toml
 
 
 @dataclass

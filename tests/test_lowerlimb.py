@@ -17,7 +17,6 @@ nricp included).
 
 from __future__ import annotations
 
-import copy
 import sys
 from pathlib import Path
 
@@ -29,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import lowerlimb as bench  # noqa: E402
 from peers import PEERS  # noqa: E402
 
-from skelmorph.register import register  # noqa: E402
+from skelmorph.register import load_config, register  # noqa: E402
 
 TEMPLATE, TARGET = "LHDL_CT", "ICL_MRI"
 N_VERTICES = 3000
@@ -43,7 +42,7 @@ def pair(lowerlimb):
     tv, tf = bench.make_target(TARGET, bones, root)
     sb = bench.load_subject(TARGET, root)
     truth = {n: sb.bones[n] for n in bones}
-    config = copy.deepcopy(bench.CONFIG)
+    config = load_config(bench.CONFIG)
     config["schedule"]["max_iterations"] = 20
     res = register(template, (tv, tf), config)
     results = {"skelmorph": bench.evaluate(res.positions, template, truth, sb.expert)}

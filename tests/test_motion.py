@@ -174,9 +174,10 @@ def test_read_mot_coordinates_of_an_opensim_model(tmp_path, lowerlimb):
 
 
 def test_hinge_anchors_off_the_frame_origin_dog():
-    """The dog's scapula hinges turn about anchors away from the joint frame's origin: with
-    ``anchor_in_frame`` in the records (added here from MuJoCo; ``load_mjcf`` does not write
-    it yet) the product of exponentials is exact, root free joint included."""
+    """The dog's scapula hinges turn about anchors away from the joint frame's origin:
+    ``load_mjcf`` records ``anchor_in_frame`` (checked here against MuJoCo's own anchors),
+    so no anchor is assumed and the product of exponentials is exact, root free joint
+    included."""
     import mujoco
 
     t = datasets.dog(target_vertices=8000, skin=False)
@@ -191,13 +192,18 @@ def test_hinge_anchors_off_the_frame_origin_dog():
             lo, hi = model.jnt_range[j]
             q[1:, model.jnt_qposadr[j]] = rng.uniform(0.5 * lo, 0.5 * hi, 2)
     q[2, :3] += [0.1, 0.2, 0.05]
-    bare = mo.motion_from_qpos(t, q)
-    assert any("scapula" in n for n in bare.metadata["anchors_assumed_at_frame_origin"])
+    loaded = mo.motion_from_qpos(t, q)
+    assert loaded.metadata["anchors_assumed_at_frame_origin"] == []
+    off_origin = []
     for rec in t.metadata["mujoco_joints"]:
         if rec["joint"] is not None and rec["type"] == "hinge":
             j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, rec["name"])
             F = t.frames[t.joint(rec["joint"]).parent_frame].matrix
-            rec["anchor_in_frame"] = (F[:3, :3].T @ (d.xanchor[j] * 1000 - F[:3, 3])).tolist()
+            expected = F[:3, :3].T @ (d.xanchor[j] * 1000 - F[:3, 3])
+            np.testing.assert_allclose(rec["anchor_in_frame"], expected, atol=1e-6)
+            if np.linalg.norm(expected) > 10:
+                off_origin.append(rec["name"])
+    assert any("scapula" in n for n in off_origin)
     m = mo.motion_from_qpos(t, q)
     assert m.metadata["anchors_assumed_at_frame_origin"] == [] and m.shifts is not None
     W = _mujoco_bone_transforms(model, t, q)

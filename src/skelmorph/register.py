@@ -48,9 +48,15 @@ def default_config_path() -> Path:
     return Path(str(resources.files("skelmorph") / "data" / "default_config.toml"))
 
 
-def load_config(config: str | Path | dict | None = None) -> dict[str, Any]:
-    """The schedule as a dict: the defaults, updated by a TOML file or a dict.
+def presets() -> list[str]:
+    """Names of the shipped schedule presets (``skelmorph/data/presets/*.toml``)."""
+    return sorted(p.stem for p in (default_config_path().parent / "presets").glob("*.toml"))
 
+
+def load_config(config: str | Path | dict | None = None) -> dict[str, Any]:
+    """The schedule as a dict: the defaults, updated by a TOML file, a preset or a dict.
+
+    A preset is a name from ``skelmorph/data/presets`` (e.g. ``"lowerlimb"``).
     Sections are merged key by key; a given ``levels`` list replaces the default one.
     Unknown sections or keys raise a one-line :class:`TemplateError`.
     """
@@ -60,8 +66,12 @@ def load_config(config: str | Path | dict | None = None) -> dict[str, Any]:
         return cfg
     if isinstance(config, (str, Path)):
         path = Path(config)
+        if not path.is_file() and str(config) in presets():
+            path = default_config_path().parent / "presets" / f"{config}.toml"
         if not path.is_file():
-            raise TemplateError(f"configuration file not found: {path}")
+            raise TemplateError(
+                f"configuration file not found: {path} (presets: {', '.join(presets())})"
+            )
         try:
             with open(path, "rb") as fh:
                 user = tomllib.load(fh)
