@@ -14,6 +14,7 @@ from skelmorph.formats.images import ImageError, Volume, labels_to_meshes, load_
 from skelmorph.formats.native import save_native
 from skelmorph.metrics import per_bone_surface_metrics
 from skelmorph.model import Template, TemplateError
+from skelmorph.register import load_config
 from skelmorph.segment import (
     IMAGE_LEVELS,
     RobustCorrespondences,
@@ -131,7 +132,8 @@ def test_image_config_defaults():
     cfg, opts = image_config({"segment": {"feature": "profiles"},
                               "schedule": {"max_iterations": 3}})
     assert opts["feature"] == "profiles" and cfg["schedule"]["max_iterations"] == 3
-    assert cfg["schedule"]["tolerance"] == 0.02  # the other defaults stay
+    # the other defaults stay
+    assert cfg["schedule"]["tolerance"] == load_config()["schedule"]["tolerance"]
 
 
 class _Fixed:

@@ -353,6 +353,11 @@ def _merge(base: dict, extra: dict | None) -> dict:
     return out
 
 
+#: Iterations per tracking level: bones start near their pose, so each level is short,
+#: but the fingertips need the full count to settle to < 0.1 degree.
+TRACKING_MAX_ITERATIONS = 30
+
+
 def track_poses(subject: Template, targets: Sequence, config: dict | None = None, *,
                 progress: bool = False) -> TrackingResult:
     """Joint angles of a known subject in each of a sequence of targets (module doc).
@@ -380,7 +385,8 @@ def track_poses(subject: Template, targets: Sequence, config: dict | None = None
         raise TemplateError("track_poses needs at least one target surface")
     base = {"initial": {"method": "identity", "scale": False},
             "correspondences": {"kappa": TRACKING_KAPPA},
-            "schedule": {"tolerance": TRACKING_TOLERANCE_MM}}
+            "schedule": {"tolerance": TRACKING_TOLERANCE_MM,
+                         "max_iterations": TRACKING_MAX_ITERATIONS}}
     first = _merge(base, config)
     first["levels"] = [{"kind": "skeleton"}, {"kind": "bones"}]
     later = _merge(base, config)
