@@ -12,7 +12,6 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-
 #: Template resolution: the paper's hand had 7,218 vertices; MyoHand has 57k.
 DEMO_VERTICES = 7200
 #: Subject pose: this fraction of a random pose on the joint-limit surface.
