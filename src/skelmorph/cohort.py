@@ -43,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from .fsutil import to_jsonable
 from .model import Template, TemplateError
 
 __all__ = [
@@ -85,16 +86,6 @@ def _write_atomic(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     tmp.write_text(text, encoding="utf-8")
     os.replace(tmp, path)
-
-
-def _json_default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(type(o))
 
 
 def _subject_names(targets) -> list[tuple[str, Any]]:
@@ -280,7 +271,7 @@ def _write_summary(out_dir: Path, rows: list[dict]) -> None:
         w.writerow(["" if r[k] is None else r[k] for k in keys]
                    + ["" if r["bones"].get(b) is None else r["bones"][b] for b in bones])
     _write_atomic(out_dir / SUMMARY_CSV, buf.getvalue())
-    _write_atomic(out_dir / SUMMARY_JSON, json.dumps(rows, indent=1, default=_json_default))
+    _write_atomic(out_dir / SUMMARY_JSON, json.dumps(to_jsonable(rows), indent=1))
 
 
 def _prepare_template_dir(template: Template, out_dir: Path) -> None:
@@ -697,8 +688,7 @@ def _cmd_ssm_sample(args) -> int:
         save_native(shape, folder)
     if args.random is not None:
         _write_atomic(out / "coefficients.json", json.dumps(
-            {f.name: c for f, c in zip(folders, coeffs, strict=True)}, indent=1,
-            default=_json_default))
+            to_jsonable({f.name: c for f, c in zip(folders, coeffs, strict=True)}), indent=1))
     print(f"wrote {len(folders)} model folder(s) under {out}")
     return 0
 

@@ -21,17 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .fsutil import atomic_directory
+from .fsutil import atomic_directory, to_jsonable
 from .geometry.closest import TriangleBVH
 from .geometry.rigid import apply
-
-
-def _default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    raise TypeError(type(o))
 
 
 def registration_metrics(result, target, truth=None) -> dict:
@@ -96,8 +88,8 @@ def write_registration(result, target, out: str | Path, truth=None) -> dict:
             save_mesh(tmp / "target.ply", np.asarray(target[0], float),
                       np.asarray(target[1], np.int64))
         save_bones(result.template, tmp / "meshes")
-        (tmp / "metrics.json").write_text(json.dumps(metrics, indent=1, default=_default))
-        (tmp / "history.json").write_text(json.dumps(result.history, indent=0, default=_default))
+        (tmp / "metrics.json").write_text(json.dumps(to_jsonable(metrics), indent=1))
+        (tmp / "history.json").write_text(json.dumps(to_jsonable(result.history), indent=0))
         t = result.template
         err = TriangleBVH(np.asarray(target[0], float), np.asarray(target[1], np.int64)).query(
             t.rest).distance

@@ -500,19 +500,6 @@ def render_overlay(image: Volume, labels: Volume, path: str | Path, *,
     return path
 
 
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None
-    return obj
-
 
 def write_segmentation(result: SegmentationResult, out_dir: str | Path, *,
                        pictures: bool = True) -> Path:
@@ -522,7 +509,7 @@ def write_segmentation(result: SegmentationResult, out_dir: str | Path, *,
     from .formats.images import save_image
     from .formats.meshes import save_mesh
     from .formats.native import save_native
-    from .fsutil import atomic_directory
+    from .fsutil import atomic_directory, to_jsonable
     from .metrics import surface_distances
 
     out_dir = Path(out_dir)
@@ -556,7 +543,7 @@ def write_segmentation(result: SegmentationResult, out_dir: str | Path, *,
                 plot_convergence(result.registration.history, tmp / "convergence.png")
             render_overlay(result.target_image, result.labels, tmp / "overlay.png",
                            truth=result.truth_labels)
-        text = json.dumps(_jsonable(result.metrics), indent=1)
+        text = json.dumps(to_jsonable(result.metrics), indent=1)
         (tmp / "metrics.json").write_text(text, encoding="utf-8")
     return out_dir
 

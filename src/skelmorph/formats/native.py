@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..fsutil import atomic_directory
+from ..fsutil import atomic_directory, to_jsonable
 from ..model import FORMAT_VERSION, Frame, Joint, JointLimits, Surface, Template, TemplateError
 from .meshes import load_mesh, save_mesh
 
@@ -46,22 +46,6 @@ DESCRIPTION = "skeleton.json"
 
 def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", name)[:60] or "bone"
-
-
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return str(obj)
-    return obj
 
 
 def is_native(path: str | Path) -> bool:
@@ -105,7 +89,7 @@ def save_native(template: Template, path: str | Path) -> Path:
         ]
         doc = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "units": template.units,
                "bones": bones, "frames": frames, "joints": joints, "surfaces": surfaces,
-               "metadata": _jsonable(template.metadata)}
+               "metadata": to_jsonable(template.metadata)}
         (tmp / DESCRIPTION).write_text(json.dumps(doc, indent=1), encoding="utf-8")
     return Path(path)
 
