@@ -378,34 +378,6 @@ class Articulation:
         return T
 
 
-def _best_articulated_candidate(template: Template, candidates: list[np.ndarray], corr,
-                                iterations: int) -> np.ndarray:
-    """The initial candidate whose articulated fit reaches the smallest symmetric distance.
-
-    A posed subject's inertia axes differ from the template's, and a wrong sign flip
-    can give the smaller *rigid* residual; each candidate is therefore scored after
-    ``iterations`` articulated ICP sweeps (:class:`Articulation`, joint rotations within
-    the limits) by ``mean forward + mean backward`` closest-point distance (mm).
-    """
-    best, best_score = candidates[0], np.inf
-    for T in candidates:
-        work = template.with_positions(apply(T, template.rest))
-        masses = work.vertex_masses()
-        art = Articulation(work)
-        Tb = np.tile(np.eye(4), (work.n_bones, 1, 1))
-        x = work.rest
-        for _ in range(iterations):
-            m = corr(x, 0.0)
-            w = masses * m.valid + 1e-9 * masses
-            Tb = art.fit(Tb, x + m.displacement, w)
-            x = _apply_per_bone(Tb, work.vertex_bone, work.rest)
-        m = corr(x, 0.0)
-        score = float(m.forward_distance.mean() + m.backward_distance.mean())
-        if score < best_score:
-            best, best_score = T, score
-    return best
-
-
 def register(
     template: Template,
     target: tuple[np.ndarray, np.ndarray] | Any = None,
@@ -477,9 +449,6 @@ def register(
             iterations=init["icp_iterations"], dst_bvh=corr.target_bvh,
         )
         T0 = alignment.matrix
-        k = int(init["articulated_iterations"])
-        if k > 0 and template.joints and len(alignment.candidate_matrices) > 1:
-            T0 = _best_articulated_candidate(template, alignment.candidate_matrices, corr, k)
     elif init["method"] == "identity":
         T0 = np.eye(4)
     elif init["method"] == "none":
@@ -548,15 +517,9 @@ def register(
                 new_x = _apply_per_bone(T_bones, work.vertex_bone, work.rest)
             elif kind == "bones":
                 w = masses * m.valid + 1e-9 * masses
-                if sched["pose_every_iteration"] and sched["pose"] and work.joints:
-                    # Articulated ICP: the per-bone fits to the goals, kept within the joint
-                    # limits at every iteration (x = T_b xr, rigid per bone at this level).
-                    pose_result = pose.constrain_pose(work, goals, masses=w)
-                    new_x = pose_result.positions
-                else:
-                    new_x = _apply_per_bone(
-                        per_label_kabsch(x, goals, w, work.vertex_bone, work.n_bones),
-                        work.vertex_bone, x)
+                new_x = _apply_per_bone(
+                    per_label_kabsch(x, goals, w, work.vertex_bone, work.n_bones),
+                    work.vertex_bone, x)
             else:
                 new_x = matcher.match(goals)
             td = time.perf_counter() - td
