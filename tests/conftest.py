@@ -28,3 +28,19 @@ def shared_data() -> Path:
 @pytest.fixture(scope="session")
 def lowerlimb(shared_data: Path) -> Path:
     return shared_data / "lowerlimb"
+
+
+@pytest.fixture(scope="session")
+def fast_schedule() -> dict:
+    """A short registration schedule for tests (same level kinds as the default)."""
+    return {
+        "initial": {"icp_iterations": 6},
+        "schedule": {"max_iterations": 8, "tolerance": 0.05},
+        "levels": [
+            {"kind": "skeleton"},
+            {"kind": "articulated"},
+            {"kind": "skeleton", "transform": "affine"},
+            {"kind": "articulated"},
+            {"kind": "clusters", "cluster_size_relative": 0.4},
+        ],
+    }

@@ -1,7 +1,7 @@
 """Issue 4: MyoHand registered onto subjects posed near and beyond the joint limits.
 
 Small, fast versions (2,500-vertex template, 1 mm voxels, the short schedule of
-``test_register.FAST``). KNOWN FAILURE (measured when written, seed 0): the initial
+the ``fast_schedule`` fixture). KNOWN FAILURE (measured when written, seed 0): the initial
 whole-skeleton alignment lands 20-30 mm off on the forearm for these poses (pronation
 and wrist flexion near their limits), whatever inertia flip is taken, and the
 registration ends ~40 mm off (vertex error mean 44 mm, joint-angle error median ~35
@@ -20,28 +20,15 @@ from skelmorph.pose import joint_state
 from skelmorph.register import register
 from skelmorph.simulate import synthetic_subject
 
-# The short schedule of test_register.FAST (copied: tests is not a package).
-FAST = {
-    "initial": {"icp_iterations": 6},
-    "schedule": {"max_iterations": 8, "tolerance": 0.05},
-    "levels": [
-        {"kind": "skeleton"},
-        {"kind": "articulated"},
-        {"kind": "skeleton", "transform": "affine"},
-        {"kind": "articulated"},
-        {"kind": "clusters", "cluster_size_relative": 0.4},
-    ],
-}
-
 
 @pytest.fixture(scope="module")
 def hand():
     return datasets.decimate(datasets.myohand(), 2500)
 
 
-def _run(hand, mode):
+def _run(hand, mode, fast_schedule):
     s = synthetic_subject(hand, seed=0, pose=mode, voxel_mm=1.0, target_vertices=8000)
-    res = register(hand, (s.target_vertices, s.target_faces), FAST)
+    res = register(hand, (s.target_vertices, s.target_faces), fast_schedule)
     rows = per_bone_surface_metrics(res.template.rest, hand, s.truth_bones(), n_samples=500)
     _, rv = joint_state(res.template, np.tile(np.eye(4), (hand.n_bones, 1, 1)))
     _, rv_true = s.truth_joint_state()
@@ -50,10 +37,11 @@ def _run(hand, mode):
     return res, rows, ja, ve
 
 
-@pytest.mark.xfail(strict=True, reason="issue 4: no robust start for near-limit poses yet")
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="issue 4: no robust start for near-limit poses yet")
 @pytest.mark.parametrize("mode", ["near", "beyond"])
-def test_posed_subject(hand, mode):
-    res, rows, ja, ve = _run(hand, mode)
+def test_posed_subject(hand, mode, fast_schedule):
+    res, rows, ja, ve = _run(hand, mode, fast_schedule)
     # every joint within its limits after the constrained pose of the rigid levels
     assert res.pose.all_valid
     # issue 4 targets: no bone taken by its neighbour, joint angles within 2 deg (median)

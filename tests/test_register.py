@@ -11,18 +11,6 @@ from skelmorph.register import Articulation, load_config, register
 from skelmorph.simulate import synthetic_subject
 from skelmorph.simulate.subject import random_joint_rotvecs
 
-FAST = {
-    "initial": {"icp_iterations": 6},
-    "schedule": {"max_iterations": 8, "tolerance": 0.05},
-    "levels": [
-        {"kind": "skeleton"},
-        {"kind": "articulated"},
-        {"kind": "skeleton", "transform": "affine"},
-        {"kind": "articulated"},
-        {"kind": "clusters", "cluster_size_relative": 0.4},
-    ],
-}
-
 
 @pytest.fixture(scope="module")
 def hand():
@@ -36,8 +24,8 @@ def subject(hand):
 
 
 @pytest.fixture(scope="module")
-def result(hand, subject):
-    return register(hand, (subject.target_vertices, subject.target_faces), FAST)
+def result(hand, subject, fast_schedule):
+    return register(hand, (subject.target_vertices, subject.target_faces), fast_schedule)
 
 
 def test_end_to_end_accuracy(hand, subject, result):
