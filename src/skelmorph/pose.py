@@ -93,6 +93,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
+from .geometry.polar import polar_rotation_3x3
 from .geometry.rotations import (
     equivalent_rotvec,
     matrix_to_rotvec,
@@ -332,12 +333,10 @@ def _mat_to_rotvec_nb(R):
 
 @njit(cache=True)
 def _polar_nb(H):
-    U, _, Vt = np.linalg.svd(H)
-    d = np.linalg.det(U @ Vt)
-    if d < 0.0:
-        for i in range(3):
-            U[i, 2] = -U[i, 2]
-    return U @ Vt
+    """Rotation factor of the polar decomposition of ``H`` (det +1): geometry.polar."""
+    out = np.empty((3, 3))
+    polar_rotation_3x3(np.ascontiguousarray(H), out)
+    return out
 
 
 @njit(cache=True)
