@@ -94,6 +94,7 @@ import numpy as np
 from numba import njit
 
 from .geometry.polar import polar_rotation_3x3
+from .geometry.rigid import invert
 from .geometry.rotations import (
     equivalent_rotvec,
     matrix_to_rotvec,
@@ -918,12 +919,6 @@ def _joint_arrays(template: Template):
     return jp, jc, Fp, Fc, ang, tmax
 
 
-def _rigid_inverse(T: np.ndarray) -> np.ndarray:
-    R = T[..., :3, :3]
-    Rt = np.swapaxes(R, -1, -2)
-    return rigid_matrix(Rt, -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3]))
-
-
 def joint_state(template: Template, bone_transforms: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray]:
     """Shifts (J, 3) (mm) and principal rotation vectors (J, 3) (rad, ``|r| <= pi``).
@@ -937,7 +932,7 @@ def joint_state(template: Template, bone_transforms: np.ndarray
     jp, jc, Fp, Fc, _, _ = _joint_arrays(template)
     P = T[jp] @ Fp
     Q = T[jc] @ Fc
-    Jm = _rigid_inverse(P) @ Q
+    Jm = invert(P) @ Q
     return Jm[:, :3, 3].copy(), matrix_to_rotvec(Jm[:, :3, :3])
 
 
@@ -1204,15 +1199,15 @@ def forward_kinematics(template: Template, rotvecs, shifts=None, *,
     if not template.joints:
         return T
     jp, jc, Fp, Fc, _, _ = _joint_arrays(template)
-    J_rest = _rigid_inverse(Fp) @ Fc
+    J_rest = invert(Fp) @ Fc
     J_new = J_rest @ rigid_matrix(rotvec_to_matrix(r), t)
-    Fp_inv = _rigid_inverse(Fp)
-    Fc_inv = _rigid_inverse(Fc)
+    Fp_inv = invert(Fp)
+    Fc_inv = invert(Fc)
     for j, pk in zip(order, parent_known, strict=True):
         if pk:
             T[jc[j]] = T[jp[j]] @ Fp[j] @ J_new[j] @ Fc_inv[j]
         else:
-            T[jp[j]] = T[jc[j]] @ Fc[j] @ _rigid_inverse(J_new[j]) @ Fp_inv[j]
+            T[jp[j]] = T[jc[j]] @ Fc[j] @ invert(J_new[j]) @ Fp_inv[j]
     return T
 
 

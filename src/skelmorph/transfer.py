@@ -277,15 +277,16 @@ def joint_angles(template: Template, bone_transforms: np.ndarray
     transforms, so ``forward_kinematics(template, r, t)`` gives the pose back (up to the
     root's transform and joints off the spanning tree).
     """
-    from .pose import _joint_arrays, _rigid_inverse
+    from .geometry.rigid import invert
+    from .pose import _joint_arrays
 
     T = np.asarray(bone_transforms, dtype=float)
     if not template.joints:
         return np.zeros((0, 3)), np.zeros((0, 3))
     jp, jc, Fp, Fc, _, _ = _joint_arrays(template)
-    J_rest = _rigid_inverse(Fp) @ Fc
-    J = _rigid_inverse(T[jp] @ Fp) @ (T[jc] @ Fc)
-    D = _rigid_inverse(J_rest) @ J
+    J_rest = invert(Fp) @ Fc
+    J = invert(T[jp] @ Fp) @ (T[jc] @ Fc)
+    D = invert(J_rest) @ J
     return matrix_to_rotvec(D[:, :3, :3]), D[:, :3, 3].copy()
 
 
