@@ -46,11 +46,10 @@ MODE_NAMES = ["elongation", "thickening", "bumps"]
 # ---------------------------------------------------------------------------- helpers
 def load_lower_limb(subject: str, folder: Path = LOWERLIMB):
     """One lower-limb subject's five shared bones, with their frames and joints (mm)."""
-    from skelmorph.cohort import select_bones
     from skelmorph.formats.opensim import load_osim
 
     t = load_osim(folder / f"automatic_{subject}.osim", missing_geometry="skip")
-    return select_bones(t, LL_BONES)
+    return t.select_bones(LL_BONES)
 
 
 def generating_modes(template, *, seed: int = 0) -> np.ndarray:
@@ -64,7 +63,7 @@ def generating_modes(template, *, seed: int = 0) -> np.ndarray:
        not remove it.
 
     Each is scaled so that its part left by per-bone rigid alignment
-    (:func:`skelmorph.cohort.without_bone_motion`) has unit area-weighted RMS: a
+    (:func:`skelmorph.statistics.without_bone_motion`) has unit area-weighted RMS: a
     coefficient is the observable shape change in mm.
     """
     from skelmorph.simulate.subject import smooth_field
@@ -86,7 +85,7 @@ def generating_modes(template, *, seed: int = 0) -> np.ndarray:
         disp /= np.linalg.norm(disp, axis=1, keepdims=True)
         width = 0.4 * float(np.ptp(x[idx], axis=0).max())
         smooth[idx] = smooth_field(x[idx], x[pick], np.full(2, width), disp)
-    from skelmorph.cohort import without_bone_motion
+    from skelmorph.statistics import without_bone_motion
 
     fields = np.stack([along, across, smooth])
     w = template.vertex_masses()
@@ -179,13 +178,8 @@ def synthetic_hand(out_dir: Path, *, n_subjects: int = 8, n_vertices: int = 3000
                    n_workers: int = 2, config=None, progress: bool = True) -> dict:
     """Known generating modes -> fused targets -> cohort -> model -> principal angles."""
     from skelmorph import datasets
-    from skelmorph.cohort import (
-        build_from_cohort,
-        principal_angles,
-        register_cohort,
-        without_bone_motion,
-    )
-    from skelmorph.statistics import build_shape_model
+    from skelmorph.cohort import build_from_cohort, register_cohort
+    from skelmorph.statistics import build_shape_model, principal_angles, without_bone_motion
 
     template = datasets.decimate(datasets.myohand(), n_vertices)
     t0 = time.perf_counter()

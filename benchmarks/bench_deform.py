@@ -55,19 +55,21 @@ HAND_BONES = [
 ]
 
 
-def _decimated(files: list[str], target: int, scale: float):
-    """Concatenate meshes decimated to ~``target`` vertices in all: (V mm, F, labels)."""
+def join_decimated(meshes, keep: float, scale: float, min_vertices: int = 40):
+    """Concatenate trimesh ``meshes``, each decimated to ``keep`` of its vertices (at least
+    ``min_vertices``; fast-simplification) and scaled by ``scale`` (to mm).
+
+    Returns ``(V (N, 3) mm, F (M, 3), labels (N,))``, one label per mesh. Shared with
+    ``tests/test_deform.py``.
+    """
     import fast_simplification
     import trimesh
 
-    meshes = [trimesh.load(f, force="mesh") for f in files]
-    total = sum(len(m.vertices) for m in meshes)
-    keep = min(1.0, target / total)
     V, F, L = [], [], []
     off = 0
     for b, m in enumerate(meshes):
         v, f = np.asarray(m.vertices, dtype=np.float64), np.asarray(m.faces)
-        want = max(int(round(len(v) * keep)), min(len(v), 40))
+        want = max(int(round(len(v) * keep)), min_vertices)
         if want < len(v):
             v, f = fast_simplification.simplify(v, f, target_reduction=1.0 - want / len(v))
         mm = trimesh.Trimesh(v * scale, f, process=True)
@@ -76,6 +78,15 @@ def _decimated(files: list[str], target: int, scale: float):
         L.append(np.full(len(mm.vertices), b))
         off += len(mm.vertices)
     return np.concatenate(V), np.concatenate(F), np.concatenate(L)
+
+
+def _decimated(files: list[str], target: int, scale: float):
+    """Concatenate meshes decimated to ~``target`` vertices in all: (V mm, F, labels)."""
+    import trimesh
+
+    meshes = [trimesh.load(f, force="mesh") for f in files]
+    total = sum(len(m.vertices) for m in meshes)
+    return join_decimated(meshes, min(1.0, target / total), scale)
 
 
 def hand_mesh(target: int = 7218):
@@ -96,6 +107,8 @@ def dog_mesh(target: int = 34817):
 
 
 def masses_of(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Lumped vertex masses (mm^2): a third of each adjacent triangle's area (as
+    :meth:`skelmorph.model.Template.vertex_masses`)."""
     a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
     area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
     m = np.bincount(F.ravel(), weights=np.repeat(area / 3.0, 3), minlength=len(V))

@@ -20,11 +20,9 @@ from skelmorph.cohort import (
     add_cli,
     build_from_cohort,
     cohort_instances,
-    principal_angles,
     register_cohort,
     sample_shapes,
     select_bones,
-    without_bone_motion,
 )
 from skelmorph.formats.meshes import save_mesh
 from skelmorph.formats.native import load_native
@@ -316,48 +314,3 @@ def _write_config(folder) -> str:
         "[[levels]]\nkind = \"skeleton\"\n[[levels]]\nkind = \"bones\"\n"
     )
     return str(path)
-
-
-def test_select_bones_keeps_frames_and_joints():
-    from skelmorph.model import Joint
-
-    t = _template()
-    t.joints = [Joint("ab", "a", "b", "a_frame", "b_frame"),
-                Joint("ac", "a", "c", "a_frame", "c_frame")]
-    s = select_bones(t, ["b", "a"])
-    assert s.bone_names == ["b", "a"] and [j.name for j in s.joints] == ["ab"]
-    assert sorted(s.frames) == ["a_frame", "b_frame"]
-    assert np.allclose(s.bone_mesh("a")[0], t.bone_mesh("a")[0])
-    with pytest.raises(TemplateError, match="unknown bone"):
-        select_bones(t, ["zz"])
-
-
-def test_without_bone_motion_and_principal_angles():
-    t = _template()
-    w = t.vertex_masses()
-    rng = np.random.default_rng(0)
-    vb = t.vertex_bone
-    x = t.rest
-    # rigid motions per bone vanish; a per-bone scaling survives (unless scale=True)
-    rigid = np.zeros_like(x)
-    for b in range(t.n_bones):
-        idx = vb == b
-        c = np.average(x[idx], axis=0, weights=w[idx])
-        rigid[idx] = rng.normal(size=3) + np.cross(rng.normal(size=3), x[idx] - c)
-    assert np.abs(without_bone_motion(rigid, x, vb, w)).max() < 1e-9
-    centred = x - np.stack([np.average(x[vb == b], axis=0, weights=w[vb == b])
-                            for b in range(3)])[vb]
-    assert np.allclose(without_bone_motion(centred, x, vb, w), centred, atol=1e-9)
-    assert np.abs(without_bone_motion(centred, x, vb, w, scale=True)).max() < 1e-9
-    # principal angles: a reference computation (Björck-Golub via explicit Gram matrices)
-    a, b = rng.normal(size=(2, len(x), 3)), rng.normal(size=(3, len(x), 3))
-    ang = principal_angles(a, b, w)
-    W = np.repeat(w / w.sum(), 3)
-    A, B = a.reshape(2, -1), b.reshape(3, -1)
-    Ga, Gb, Gab = (A * W) @ A.T, (B * W) @ B.T, (A * W) @ B.T
-    La, Lb = np.linalg.cholesky(Ga), np.linalg.cholesky(Gb)
-    M = np.linalg.solve(La, Gab) @ np.linalg.inv(Lb).T
-    ref = np.degrees(np.arccos(np.clip(np.linalg.svd(M, compute_uv=False), -1, 1)))
-    assert np.allclose(ang, ref, atol=1e-6)
-    mixed = np.stack([a[0] + 2 * a[1], a[1]])
-    assert np.allclose(principal_angles(a, mixed, w), 0.0, atol=1e-5)

@@ -9,6 +9,8 @@ origin). Both decimated so that the whole file runs in seconds.
 from __future__ import annotations
 
 import os
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,6 +27,9 @@ from skelmorph.deform import (
 )
 from skelmorph.geometry.rigid import apply, kabsch
 from skelmorph.model import TemplateError
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from bench_deform import join_decimated, masses_of  # noqa: E402
 
 HAND = [
     "radius",
@@ -44,27 +49,9 @@ METHODS = ("fast", "direct", "sparse")
 
 
 def _join(meshes, keep, scale):
-    import fast_simplification
-    import trimesh
-
-    V, F, L = [], [], []
-    off = 0
-    for b, m in enumerate(meshes):
-        v, f = np.asarray(m.vertices, dtype=np.float64), np.asarray(m.faces)
-        want = max(int(len(v) * keep), 60)
-        if want < len(v):
-            v, f = fast_simplification.simplify(v, f, target_reduction=1 - want / len(v))
-        mm = trimesh.Trimesh(v * scale, f, process=True)
-        V.append(np.asarray(mm.vertices))
-        F.append(np.asarray(mm.faces) + off)
-        L.append(np.full(len(mm.vertices), b))
-        off += len(mm.vertices)
-    V, F, L = np.concatenate(V), np.concatenate(F), np.concatenate(L)
-    a, b_, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
-    area = 0.5 * np.linalg.norm(np.cross(b_ - a, c - a), axis=1)
-    m = np.bincount(F.ravel(), weights=np.repeat(area / 3, 3), minlength=len(V))
-    m[m <= 0] = m[m > 0].min() * 1e-3
-    return V, F, L, m
+    """The benchmark's decimate-and-join (``benchmarks/bench_deform.py``) plus masses."""
+    V, F, L = join_decimated(meshes, keep, scale, min_vertices=60)
+    return V, F, L, masses_of(V, F)
 
 
 @pytest.fixture(scope="module")

@@ -90,3 +90,32 @@ def test_with_positions_moves_frames_exactly_under_similarity(hand):
         g = moved.frames[name]
         np.testing.assert_allclose(g.origin, s * q @ f.origin + t, atol=1e-8)
         np.testing.assert_allclose(g.rotation, q @ f.rotation, atol=1e-10)
+
+
+def test_select_bones_keeps_frames_joints_and_order(hand):
+    from skelmorph.cohort import select_bones
+
+    names = ["2midph_r", "2proxph_r", "2mc_r"]  # index finger, given out of template order
+    s = hand.select_bones(names)
+    assert s.bone_names == names and s.n_bones == 3
+    kept = set(names)
+    assert [j.name for j in s.joints] == [j.name for j in hand.joints
+                                          if j.parent in kept and j.child in kept]
+    assert len(s.joints) == 2
+    assert sorted(s.frames) == sorted(f.name for f in hand.frames.values() if f.bone in kept)
+    for n in names:  # same meshes and frames, as copies
+        v, f = s.bone_mesh(n)
+        v0, f0 = hand.bone_mesh(n)
+        np.testing.assert_array_equal(v, v0)
+        np.testing.assert_array_equal(f, f0)
+    for name, fr in s.frames.items():
+        np.testing.assert_array_equal(fr.matrix, hand.frames[name].matrix)
+        assert fr is not hand.frames[name]
+    assert s.joints[0] is not hand.joint(s.joints[0].name)
+    assert s.metadata["bones_selected"] == names
+    s.validate()
+    alias = select_bones(hand, names)  # the cohort module's name for it
+    np.testing.assert_array_equal(alias.rest, s.rest)
+    assert alias.bone_names == s.bone_names and sorted(alias.frames) == sorted(s.frames)
+    with pytest.raises(TemplateError, match="unknown bone"):
+        hand.select_bones(["zz"])

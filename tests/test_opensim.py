@@ -57,16 +57,20 @@ def mat(t) -> np.ndarray:
     return out
 
 
+def joints_33(root: ET.Element):
+    """(body element, its joint element) of each body of an OpenSim 3.3 file with a joint."""
+    for body in root.iter("Body"):
+        jw = body.find("Joint")
+        if jw is not None and len(jw) > 0:
+            yield body, jw[0]
+
+
 def opensim_model(path: Path):
     """The model in the opensim package, 3.3 offsets restored to full precision."""
     model = osim.Model(str(path))
     root = ET.parse(path).getroot()
     if int(root.get("Version")) < 40000:
-        for body in root.iter("Body"):
-            jw = body.find("Joint")
-            if jw is None or len(jw) == 0:
-                continue
-            jel = jw[0]
+        for _, jel in joints_33(root):
             joint = model.getJointSet().get(jel.get("name"))
             wanted = {joint.getParentFrame().getName(): ("location_in_parent",
                                                          "orientation_in_parent"),
@@ -85,11 +89,7 @@ def raw_offsets(path: Path) -> dict[str, dict[str, tuple[str, np.ndarray]]]:
     root = ET.parse(path).getroot()
     out: dict[str, dict] = {}
     if int(root.get("Version")) < 40000:
-        for body in root.iter("Body"):
-            jw = body.find("Joint")
-            if jw is None or len(jw) == 0:
-                continue
-            jel = jw[0]
+        for body, jel in joints_33(root):
             def vec(tag, jel=jel):
                 return np.array(jel.find(tag).text.split(), float) * 1000
 

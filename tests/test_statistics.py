@@ -11,12 +11,14 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from skelmorph.model import TemplateError
 from skelmorph.statistics import (
     ShapeModel,
     ShapeModelError,
     _project_reference,
     align_to_mean,
     build_shape_model,
+    principal_angles,
     project,
     reconstruction_error,
     render_modes,
@@ -25,10 +27,14 @@ from skelmorph.statistics import (
     synthesise,
     transform_points,
     transform_points_reference,
+    without_bone_motion,
 )
 
 AMPLITUDES = (4.0, 2.0, 1.0)  # mm, area-weighted RMS of each generating field
 N_INSTANCES = 20
+# the arrays of a saved model (module docstring of skelmorph.statistics, "File format")
+ARRAY_NAMES = ("mean", "modes", "sigma", "explained_variance_ratio", "vertex_bone", "faces",
+               "masses")
 
 
 # ---------------------------------------------------------------------------- cohort
@@ -383,15 +389,7 @@ def test_save_load_roundtrip(tmp_path, model):
     path = model.save(tmp_path / "hand.shapemodel")  # any suffix: the name is kept
     assert path.name == "hand.shapemodel" and path.exists()
     back = ShapeModel.load(path)
-    for name in (
-        "mean",
-        "modes",
-        "sigma",
-        "explained_variance_ratio",
-        "vertex_bone",
-        "faces",
-        "masses",
-    ):
+    for name in ARRAY_NAMES:
         np.testing.assert_array_equal(getattr(back, name), getattr(model, name))
     assert back.bone_names == model.bone_names
     assert (back.scale_aligned, back.n_training, back.synthetic) == (
@@ -424,18 +422,7 @@ def test_load_bad_files(tmp_path, model, case):
     import json
 
     path = tmp_path / "bad.npz"
-    good = {
-        k: getattr(model, k)
-        for k in (
-            "mean",
-            "modes",
-            "sigma",
-            "explained_variance_ratio",
-            "vertex_bone",
-            "faces",
-            "masses",
-        )
-    }
+    good = {k: getattr(model, k) for k in ARRAY_NAMES}
     header = {
         "format": "skelmorph.shape_model",
         "version": 1,
@@ -501,3 +488,40 @@ def test_render_modes_writes_a_picture(tmp_path, model, hand):
     non_white = np.mean(np.any(rgb < 0.95, axis=1))
     assert 0.02 < non_white < 0.9
     assert len(np.unique((rgb * 255).astype(np.uint8), axis=0)) > 20
+
+
+# ---------------------------------------------------------------------------- comparing spans
+def test_without_bone_motion_and_principal_angles(hand, weights):
+    w = hand.vertex_masses()  # any scale: both functions normalise the weights
+    rng = np.random.default_rng(0)
+    vb = hand.vertex_bone
+    x = hand.rest
+    # rigid motions per bone vanish; a per-bone scaling survives (unless scale=True)
+    rigid = np.zeros_like(x)
+    for b in range(hand.n_bones):
+        idx = vb == b
+        c = np.average(x[idx], axis=0, weights=w[idx])
+        rigid[idx] = rng.normal(size=3) + np.cross(rng.normal(size=3), x[idx] - c)
+    assert np.abs(without_bone_motion(rigid, x, vb, w)).max() < 1e-9
+    centred = x - np.stack([np.average(x[vb == b], axis=0, weights=w[vb == b])
+                            for b in range(hand.n_bones)])[vb]
+    assert np.allclose(without_bone_motion(centred, x, vb, w), centred, atol=1e-9)
+    assert np.abs(without_bone_motion(centred, x, vb, w, scale=True)).max() < 1e-9
+    # a random field: the same as the normal-equations reference of this file
+    g = rng.normal(size=x.shape)
+    np.testing.assert_allclose(without_bone_motion(g, x, vb, w),
+                               _without_rigid(hand, g, weights), atol=1e-9)
+    # principal angles: a reference computation (Björck-Golub via explicit Gram matrices)
+    a, b = rng.normal(size=(2, len(x), 3)), rng.normal(size=(3, len(x), 3))
+    ang = principal_angles(a, b, w)
+    W = np.repeat(w / w.sum(), 3)
+    A, B = a.reshape(2, -1), b.reshape(3, -1)
+    Ga, Gb, Gab = (A * W) @ A.T, (B * W) @ B.T, (A * W) @ B.T
+    La, Lb = np.linalg.cholesky(Ga), np.linalg.cholesky(Gb)
+    M = np.linalg.solve(La, Gab) @ np.linalg.inv(Lb).T
+    ref = np.degrees(np.arccos(np.clip(np.linalg.svd(M, compute_uv=False), -1, 1)))
+    assert np.allclose(ang, ref, atol=1e-6)
+    mixed = np.stack([a[0] + 2 * a[1], a[1]])
+    assert np.allclose(principal_angles(a, mixed, w), 0.0, atol=1e-5)
+    with pytest.raises(TemplateError, match="same vertices"):
+        principal_angles(a[:, :10], b, w)

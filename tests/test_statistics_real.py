@@ -8,25 +8,33 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from skelmorph.cohort import (
-    build_from_cohort,
-    cohort_instances,
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+
+# the studies' setup (bones, subjects, generating modes) is the benchmark's
+from bench_cohort import (  # noqa: E402
+    LL_BONES,
+    LL_SUBJECTS,
+    load_lower_limb,
+    mode_subjects,
+)
+
+from skelmorph.cohort import build_from_cohort, cohort_instances, register_cohort  # noqa: E402
+from skelmorph.statistics import (  # noqa: E402
+    build_shape_model,
     principal_angles,
-    register_cohort,
-    select_bones,
+    project,
+    reconstruction_error,
     without_bone_motion,
 )
-from skelmorph.statistics import build_shape_model, project, reconstruction_error
 
 distributed = pytest.importorskip("dask.distributed")
 
-LL_BONES = ["femur_r", "tibia_r", "patella_r", "talus_r", "calcn_r"]
-LL_SUBJECTS = ["ICL_MRI", "JIA_MRI", "LHDL_CT", "TLEM2_CT"]
 FINGER = ["2mc_r", "2proxph_r", "2midph_r", "2distph_r"]
 QUICK = {
     "initial": {"icp_iterations": 8},
@@ -51,17 +59,13 @@ def _w_rms(model, a, b) -> float:
 @pytest.mark.slow
 def test_lower_limb_cohort_leave_one_out(lowerlimb: Path, cluster, tmp_path):
     from skelmorph import datasets
-    from skelmorph.formats.opensim import load_osim
 
-    def subject(name):
-        t = load_osim(lowerlimb / f"automatic_{name}.osim", missing_geometry="skip")
-        return select_bones(t, LL_BONES)
-
-    template = datasets.decimate(subject("ICL_MRI"), 1500)
+    template = datasets.decimate(load_lower_limb("ICL_MRI", lowerlimb), 1500)
     assert template.bone_names == LL_BONES and len(template.joints) == 4
     targets = {}
     for name in LL_SUBJECTS:
-        t = datasets.decimate(subject(name), 12000)  # 19k-106k vertices: keep it quick
+        # 19k-106k vertices: keep it quick
+        t = datasets.decimate(load_lower_limb(name, lowerlimb), 12000)
         targets[name] = (t.rest, t.faces)  # the five bones merged, unlabelled
     res = register_cohort(template, targets, tmp_path / "ll", config=QUICK,
                           scheduler=cluster.scheduler_address, progress=False)
@@ -86,48 +90,14 @@ def test_lower_limb_cohort_leave_one_out(lowerlimb: Path, cluster, tmp_path):
         assert np.all(err_all < 15.0), (held, err_all)  # bone sizes 40-450 mm
 
 
-def _finger_modes(template):
-    """Elongation, thickening, smooth bumps (per bone): (3, N, 3), unit W-RMS (mm)."""
-    from skelmorph.simulate.subject import smooth_field
-
-    x, vb = template.rest, template.vertex_bone
-    along, across = np.zeros_like(x), np.zeros_like(x)
-    for b in range(template.n_bones):
-        idx = vb == b
-        r = x[idx] - x[idx].mean(axis=0)
-        a = np.linalg.svd(r, full_matrices=False)[2][0]
-        along[idx] = (r @ a)[:, None] * a
-        across[idx] = r - along[idx]
-    rng = np.random.default_rng(0)
-    smooth = np.zeros_like(x)
-    for b in range(template.n_bones):  # two bumps per bone, width 0.4 x its size
-        idx = np.flatnonzero(vb == b)
-        pick = rng.choice(idx, 2)
-        width = 0.4 * float(np.ptp(x[idx], axis=0).max())
-        smooth[idx] = smooth_field(x[idx], x[pick], np.full(2, width), rng.normal(size=(2, 3)))
-    fields = np.stack([along, across, smooth])
-    w = template.vertex_masses() / template.vertex_masses().sum()
-    return fields / np.sqrt(np.einsum("n,knj,knj->k", w, fields, fields))[:, None, None]
-
-
 def test_synthetic_finger_cohort_recovers_the_dominant_mode(cluster, tmp_path):
     pytest.importorskip("myo_sim")
     from skelmorph import datasets
-    from skelmorph.simulate import synthetic_subject
-    from skelmorph.simulate.subject import random_joint_rotvecs
 
-    template = select_bones(datasets.decimate(datasets.myohand(), 3000), FINGER)
-    fields = _finger_modes(template)
-    rng = np.random.default_rng(1)
-    amplitudes = np.array([1.5, 0.6, 0.4])  # mm (area-weighted RMS); elongation dominates
-    subjects = []
-    for s in range(6):
-        c = rng.normal(size=3) * amplitudes
-        shaped = template.with_positions(template.rest + np.tensordot(c, fields, 1))
-        pose = 0.3 * random_joint_rotvecs(template, rng, "within")
-        subjects.append(synthetic_subject(shaped, seed=10 + s, pose=pose, fuse=False,
-                                          scale_range=(1.0, 1.0), smooth_amplitude_mm=0.0,
-                                          noise_mm=0.05))
+    template = datasets.decimate(datasets.myohand(), 3000).select_bones(FINGER)
+    # elongation, thickening, bumps (mm of observable, area-weighted RMS); elongation dominates
+    subjects, _, fields = mode_subjects(template, 6, amplitudes=(1.5, 0.6, 0.4),
+                                        pose_fraction=0.3, seed=1, fuse=False, noise_mm=0.05)
     res = register_cohort(template, {f"f{s}": x for s, x in enumerate(subjects)},
                           tmp_path / "finger", truths=subjects, config=QUICK,
                           scheduler=cluster.scheduler_address, progress=False)

@@ -77,13 +77,13 @@ def _load_target(result_dir: Path):
 
 
 def _joint_rows(t: Template) -> list[dict]:
-    from .pose import _representative, joint_state
+    from .pose import joint_state, representative_rotvecs
 
     if not t.joints:
         return []
     shifts, rot = joint_state(t, np.tile(np.eye(4), (t.n_bones, 1, 1)))
     ang = np.stack([j.limits.angles for j in t.joints])
-    rot, values = _representative(rot, ang)
+    rot, values = representative_rotvecs(rot, ang)
     rows = []
     for k, j in enumerate(t.joints):
         rows.append({

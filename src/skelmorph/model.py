@@ -329,6 +329,22 @@ class Template:
                 out.frames[name].matrix = matrix
         return out
 
+    def select_bones(self, names: Iterable[str]) -> Template:
+        """A copy with only the bones ``names`` (in that order), their frames and the joints
+        between two kept bones; ``surfaces`` are kept and ``metadata["bones_selected"]``
+        records the names. Unknown names raise :class:`TemplateError`. Current positions
+        are not kept (the copy's ``current`` is its ``rest``)."""
+        names = list(names)
+        idx = [self.bone_index(b) for b in names]
+        meshes = [(self.bone_names[b],) + self.bone_mesh(b) for b in idx]
+        kept = set(names)
+        frames = copy.deepcopy([f for f in self.frames.values() if f.bone in kept])
+        joints = copy.deepcopy([j for j in self.joints if j.parent in kept and j.child in kept])
+        t = Template.from_bones(meshes, frames, joints, metadata=dict(self.metadata))
+        t.surfaces = list(self.surfaces)
+        t.metadata["bones_selected"] = names
+        return t
+
     # ------------------------------------------------------------------ checks
     def validate(self) -> Template:
         """Check the template; raise :class:`TemplateError` with a one-line fix."""

@@ -89,6 +89,7 @@ from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -107,7 +108,9 @@ from .model import JointLimits, Template, TemplateError
 __all__ = [
     "ANGLE_FLOOR",
     "BoneMoments",
+    "JointArrays",
     "PoseResult",
+    "SpanningForest",
     "apply_limit_overrides",
     "bone_moments",
     "bone_transforms_from_targets",
@@ -116,6 +119,8 @@ __all__ = [
     "constrain_pose",
     "describe_limits",
     "forward_kinematics",
+    "joint_angles",
+    "joint_arrays",
     "joint_state",
     "limit_value",
     "load_limit_overrides",
@@ -124,6 +129,8 @@ __all__ = [
     "project_rotation",
     "project_rotations",
     "project_shift",
+    "representative_rotvecs",
+    "spanning_forest",
     "spanning_tree",
 ]
 
@@ -893,8 +900,23 @@ def _check_transforms(template: Template, T: np.ndarray) -> np.ndarray:
     return T
 
 
-def _joint_arrays(template: Template):
-    """Per joint: parent/child bone indices, rest frames (J, 4, 4), angles (J, 3, 2), t_max."""
+class JointArrays(NamedTuple):
+    """The joints of a template as arrays, one row per joint in template order (mm, rad)."""
+
+    parent: np.ndarray  #: (J,) int64 parent bone indices
+    child: np.ndarray  #: (J,) int64 child bone indices
+    parent_frames: np.ndarray  #: (J, 4, 4) rest parent frames ``pT_rest``
+    child_frames: np.ndarray  #: (J, 4, 4) rest child frames ``cT_rest``
+    angles: np.ndarray  #: (J, 3, 2) angle maxima (rad), as :attr:`JointLimits.angles`
+    shift_max: np.ndarray  #: (J,) maximal shifts ``t_max`` (mm)
+
+
+def joint_arrays(template: Template) -> JointArrays:
+    """Per joint: parent/child bone indices, rest frames (J, 4, 4), angles (J, 3, 2), t_max.
+
+    A :class:`JointArrays` (a named tuple: ``jp, jc, Fp, Fc, ang, tmax = joint_arrays(t)``
+    works). Raises :class:`TemplateError` when a joint names an unknown bone or frame.
+    """
     nj = len(template.joints)
     jp = np.empty(nj, dtype=np.int64)
     jc = np.empty(nj, dtype=np.int64)
@@ -916,7 +938,7 @@ def _joint_arrays(template: Template):
             ) from None
         ang[j] = joint.limits.angles
         tmax[j] = joint.limits.shift
-    return jp, jc, Fp, Fc, ang, tmax
+    return JointArrays(jp, jc, Fp, Fc, ang, tmax)
 
 
 def joint_state(template: Template, bone_transforms: np.ndarray
@@ -929,15 +951,43 @@ def joint_state(template: Template, bone_transforms: np.ndarray
     T = _check_transforms(template, bone_transforms)
     if not template.joints:
         return np.zeros((0, 3)), np.zeros((0, 3))
-    jp, jc, Fp, Fc, _, _ = _joint_arrays(template)
+    jp, jc, Fp, Fc, _, _ = joint_arrays(template)
     P = T[jp] @ Fp
     Q = T[jc] @ Fc
     Jm = invert(P) @ Q
     return Jm[:, :3, 3].copy(), matrix_to_rotvec(Jm[:, :3, :3])
 
 
-def _representative(rotvecs: np.ndarray, ang: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per joint, the rotation vector (of ``r``, ``r'``) with the smaller limit value."""
+def joint_angles(template: Template, bone_transforms: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation vectors (J, 3) rad and shifts (J, 3) mm of posed bones, in FK's convention.
+
+    The inverse of :func:`forward_kinematics`: ``[R(r), t] = J_rest^-1 J`` with
+    ``J = pT^-1 cT`` from the frames moved by the bones' transforms and
+    ``J_rest = pT_rest^-1 cT_rest``, so ``forward_kinematics(template, r, t)`` gives the
+    pose back (up to the root's transform and joints off the spanning tree). Unlike
+    :func:`joint_state` (``J`` itself), the rotation is relative to the rest joint.
+    """
+    T = np.asarray(bone_transforms, dtype=float)
+    if not template.joints:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    jp, jc, Fp, Fc, _, _ = joint_arrays(template)
+    J_rest = invert(Fp) @ Fc
+    J = invert(T[jp] @ Fp) @ (T[jc] @ Fc)
+    D = invert(J_rest) @ J
+    return matrix_to_rotvec(D[:, :3, :3]), D[:, :3, 3].copy()
+
+
+def representative_rotvecs(rotvecs: np.ndarray, ang: np.ndarray
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """Per joint, the rotation vector (of ``r``, ``r'``) with the smaller limit value.
+
+    ``rotvecs`` (J, 3) rad and ``ang`` (J, 3, 2) the joints' angle maxima. Of the two
+    vectors of each rotation, ``r = theta u`` and ``r' = -(2 pi - theta) u``
+    (:func:`skelmorph.geometry.rotations.equivalent_rotvec`), keeps the one with the
+    smaller ``f`` (:func:`limit_value`; ``r`` on ties), so a valid joint shows its valid
+    vector. Returns ``(rotvecs (J, 3), f (J,))``.
+    """
     alt = equivalent_rotvec(rotvecs)
     f1 = limit_value(rotvecs, ang)
     f2 = limit_value(alt, ang)
@@ -1002,7 +1052,7 @@ class PoseResult:
 
 def _validity(template: Template, T: np.ndarray, ang: np.ndarray, tmax: np.ndarray, tol: float):
     shifts, rotvecs = joint_state(template, T)
-    rotvecs, values = _representative(rotvecs, ang)
+    rotvecs, values = representative_rotvecs(rotvecs, ang)
     valid = (values <= 1.0 + tol) & (np.linalg.norm(shifts, axis=1) <= tmax + tol)
     return shifts, rotvecs, values, valid
 
@@ -1042,7 +1092,7 @@ def constrain_pose(template: Template, targets: np.ndarray, *, masses: np.ndarra
     names = [j.name for j in template.joints]
     sweeps = 0
     if template.joints:
-        jp, jc, Fp, Fc, ang, tmax = _joint_arrays(template)
+        jp, jc, Fp, Fc, ang, tmax = joint_arrays(template)
         sweeps = int(_sweeps_nb(T, mo.mass, mo.rest_centroid, mo.target_centroid, mo.cross,
                                 mo.rest_cross, jp, jc, Fp, Fc, ang, tmax,
                                 float(tol), int(max_sweeps), int(target_sweeps),
@@ -1089,8 +1139,26 @@ def _default_root(template: Template) -> int:
     return max(candidates, key=lambda b: mass[b])
 
 
-def _tree(template: Template, root: str | int | None):
-    """BFS spanning forest: (order, parent_known flags, root, off-tree joints, component roots)."""
+class SpanningForest(NamedTuple):
+    """The breadth-first spanning forest of the joint graph (:func:`spanning_forest`)."""
+
+    order: list[int]  #: tree joint indices, in the order forward kinematics visits them
+    parent_known: list[bool]  #: per ``order`` entry: reached from its parent bone
+    root: int  #: the root bone index of the first tree
+    off_tree: list[int]  #: joints that close cycles (sorted)
+    roots: list[int]  #: the root bone of each tree, ``roots[0] == root``
+
+
+def spanning_forest(template: Template, root: str | int | None = None) -> SpanningForest:
+    """Breadth-first spanning forest of the joint graph, as forward kinematics walks it.
+
+    From ``root`` (a bone name or index; default the heaviest bone that is never a
+    joint's child, else bone 0) joints are taken breadth first, each bone's joints in
+    template order; a joint whose other bone is already reached closes a cycle
+    (``off_tree``). Bones not connected to the root get their own trees, heaviest
+    unreached bone first. ``parent_known[k]`` says whether joint ``order[k]`` was
+    reached from its parent bone (else from its child: forward kinematics then inverts).
+    """
     B = template.n_bones
     if root is None:
         r0 = _default_root(template)
@@ -1137,7 +1205,7 @@ def _tree(template: Template, root: str | int | None):
             mass = template.bone_masses()
         rest = np.flatnonzero(~visited)
         start = int(rest[np.argmax(mass[rest])])
-    return order, parent_known, r0, sorted(off), roots
+    return SpanningForest(order, parent_known, r0, sorted(off), roots)
 
 
 def spanning_tree(template: Template, root: str | int | None = None
@@ -1148,8 +1216,9 @@ def spanning_tree(template: Template, root: str | int | None = None
     visits them, the root bone index (default: the heaviest bone that is never a joint's
     child, else bone 0) and the joints that close cycles (ignored by forward kinematics).
     Bones not connected to the root get their own trees (their joints follow in ``order``).
+    :func:`spanning_forest` gives the whole forest (directions, the roots of every tree).
     """
-    order, _, r0, off, _ = _tree(template, root)
+    order, _, r0, off, _ = spanning_forest(template, root)
     return order, r0, off
 
 
@@ -1189,7 +1258,7 @@ def forward_kinematics(template: Template, rotvecs, shifts=None, *,
     """
     r = _per_joint(template, rotvecs, "rotation vectors")
     t = _per_joint(template, shifts, "shifts")
-    order, parent_known, _, _, roots = _tree(template, root)
+    order, parent_known, _, _, roots = spanning_forest(template, root)
     T = np.tile(np.eye(4), (template.n_bones, 1, 1))
     if root_transform is not None:
         G = np.asarray(root_transform, dtype=float)
@@ -1198,7 +1267,7 @@ def forward_kinematics(template: Template, rotvecs, shifts=None, *,
         T[roots[0]] = G
     if not template.joints:
         return T
-    jp, jc, Fp, Fc, _, _ = _joint_arrays(template)
+    jp, jc, Fp, Fc, _, _ = joint_arrays(template)
     J_rest = invert(Fp) @ Fc
     J_new = J_rest @ rigid_matrix(rotvec_to_matrix(r), t)
     Fp_inv = invert(Fp)

@@ -65,12 +65,14 @@ __all__ = [
     "align_to_mean",
     "build_shape_model",
     "pose_like_template",
+    "principal_angles",
     "project",
     "reconstruction_error",
     "render_modes",
     "scaling_model",
     "scores",
     "synthesise",
+    "without_bone_motion",
 ]
 
 
@@ -908,3 +910,63 @@ def render_modes(
     fig.savefig(path, dpi=dpi)
     plt.close(fig)
     return path
+
+
+# ---------------------------------------------------------------------------- comparing spans
+def without_bone_motion(fields: np.ndarray, positions: np.ndarray, vertex_bone: np.ndarray,
+                        weights: np.ndarray, *, scale: bool = False) -> np.ndarray:
+    """Displacement fields with each bone's infinitesimal rigid motion removed (mm).
+
+    Per bone ``b`` the W-weighted least-squares ``t + ω × (x - x̄_b)`` (plus
+    ``λ (x - x̄_b)`` with ``scale=True``) is subtracted from every field: what is left
+    is what per-bone Procrustes alignment keeps, to first order. So the span of a shape
+    model's modes is comparable with that of the fields that generated its training set.
+    ``fields`` (K, N, 3) or (N, 3); ``positions`` (N, 3) where the fields act.
+    """
+    g = np.asarray(fields, dtype=float)
+    single = g.ndim == 2
+    g = g.reshape(-1, *np.shape(positions))
+    x = np.asarray(positions, dtype=float)
+    w = np.asarray(weights, dtype=float)
+    out = g.copy()
+    for b in np.unique(vertex_bone):  # a loop over bones; each bone is vectorised
+        idx = np.flatnonzero(vertex_bone == b)
+        wb = w[idx] / w[idx].sum()
+        r = x[idx] - wb @ x[idx]
+        # basis of the bone's motions, each (n, 3): translations, rotations (, scaling)
+        basis = [np.broadcast_to(e, r.shape) for e in np.eye(3)]
+        basis += [np.cross(e, r) for e in np.eye(3)]
+        if scale:
+            basis.append(r)
+        A = np.stack([m.ravel() for m in basis], axis=1)  # (3n, 6|7)
+        sw = np.repeat(np.sqrt(wb), 3)[:, None]
+        Aw = A * sw
+        rhs = g[:, idx].reshape(len(g), -1).T * sw  # (3n, K)
+        coef, *_ = np.linalg.lstsq(Aw, rhs, rcond=None)
+        out[:, idx] -= (A @ coef).T.reshape(len(g), -1, 3)
+    return out[0] if single else out
+
+
+def principal_angles(a: np.ndarray, b: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Principal angles (degrees, ascending) between the spans of two sets of fields.
+
+    ``a`` (Ka, N, 3) or (Ka, 3N), ``b`` (Kb, ...): displacement fields (e.g. a shape
+    model's modes and the generating modes), compared in the area-weighted metric
+    ``<u, v>_W = Σ w_i u_i · v_i`` (``weights`` (N,), normalised here). Returns
+    ``min(Ka, Kb)`` angles: 0 where the spans share a direction, 90 where orthogonal.
+    """
+    w = np.asarray(weights, dtype=float)
+    sw = np.repeat(np.sqrt(w / w.sum()), 3)
+    A = np.asarray(a, dtype=float).reshape(len(a), -1)
+    B = np.asarray(b, dtype=float).reshape(len(b), -1)
+    if A.shape[1] != B.shape[1] or A.shape[1] != len(sw):
+        raise TemplateError(
+            f"principal_angles: fields of {A.shape[1] // 3} and {B.shape[1] // 3} vertices "
+            f"with {len(w)} weights: give fields on the same vertices"
+        )
+    A = A * sw
+    B = B * sw
+    qa, _ = np.linalg.qr(A.T)
+    qb, _ = np.linalg.qr(B.T)
+    cos = np.linalg.svd(qa.T @ qb, compute_uv=False)
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))

@@ -31,7 +31,8 @@ Forward kinematics over a breadth-first spanning tree (cycles broken,
 :func:`skelmorph.pose.spanning_tree`): each joint gets ``J = J_rest [R(r), t]`` on the
 *subject's* frames, propagated from the root to the leaves, so one motion
 (:class:`skelmorph.formats.motion.Motion`) animates every subject registered from the
-template. :func:`joint_angles` is the inverse (bone transforms -> rotations, shifts).
+template. :func:`skelmorph.pose.joint_angles` (re-exported here as :func:`joint_angles`)
+is the inverse (bone transforms -> rotations, shifts).
 
 Pose tracking (:func:`track_poses`, paper Fig. 7)
 -------------------------------------------------
@@ -54,8 +55,8 @@ from scipy.spatial import cKDTree
 
 from .formats.motion import Motion
 from .geometry.rigid import per_label_kabsch
-from .geometry.rotations import matrix_to_rotvec
 from .model import Surface, Template, TemplateError
+from .pose import joint_angles  # re-exported: it lives beside forward_kinematics
 
 __all__ = [
     "TrackingResult",
@@ -267,27 +268,6 @@ def play_motion(template: Template, motion: Motion, *, root: str | int | None = 
         r, t, G = motion.frame(f)
         out[f] = forward_kinematics(template, r, t, root=root, root_transform=G)
     return out
-
-
-def joint_angles(template: Template, bone_transforms: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """Rotation vectors (J, 3) rad and shifts (J, 3) mm of posed bones, in FK's convention.
-
-    ``[R(r), t] = J_rest^-1 J`` with ``J = pT^-1 cT`` from the frames moved by the bones'
-    transforms, so ``forward_kinematics(template, r, t)`` gives the pose back (up to the
-    root's transform and joints off the spanning tree).
-    """
-    from .geometry.rigid import invert
-    from .pose import _joint_arrays
-
-    T = np.asarray(bone_transforms, dtype=float)
-    if not template.joints:
-        return np.zeros((0, 3)), np.zeros((0, 3))
-    jp, jc, Fp, Fc, _, _ = _joint_arrays(template)
-    J_rest = invert(Fp) @ Fc
-    J = invert(T[jp] @ Fp) @ (T[jc] @ Fc)
-    D = invert(J_rest) @ J
-    return matrix_to_rotvec(D[:, :3, :3]), D[:, :3, 3].copy()
 
 
 def posed_surfaces(template: Template, bone_transforms: np.ndarray,

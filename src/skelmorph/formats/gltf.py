@@ -71,9 +71,9 @@ def node_frames(template: Template, root: str | int | None = None
                 ) -> tuple[list[int], np.ndarray, list[int]]:
     """The node tree: (parent bone per bone, -1 for roots), node frames N (B, 4, 4) mm,
     and the bones in a parents-first order."""
-    from ..pose import _tree
+    from ..pose import spanning_forest
 
-    order, parent_known, _, _, roots = _tree(template, root)
+    order, parent_known, _, _, roots = spanning_forest(template, root)
     B = template.n_bones
     parent = [-1] * B
     N = np.tile(np.eye(4), (B, 1, 1))
