@@ -44,3 +44,13 @@ def fast_schedule() -> dict:
             {"kind": "clusters", "cluster_size_relative": 0.4},
         ],
     }
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """A local Dask cluster of two single-threaded worker processes (skips without dask)."""
+    distributed = pytest.importorskip("dask.distributed")
+    c = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                 dashboard_address=":0")
+    yield c
+    c.close()

@@ -67,14 +67,6 @@ def _subject(template: Template, k: int) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def cluster():
-    c = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                 dashboard_address=":0")
-    yield c
-    c.close()
-
-
-@pytest.fixture(scope="module")
 def cohort(tmp_path_factory, cluster):
     """Three good subjects (two PLY files, one array pair) and one NaN mesh, registered."""
     root = tmp_path_factory.mktemp("cohort")

@@ -1,12 +1,13 @@
 """Issue 4: MyoHand registered onto subjects posed near and beyond the joint limits.
 
 Small, fast versions (2,500-vertex template, 1 mm voxels, the short schedule of
-the ``fast_schedule`` fixture). KNOWN FAILURE (measured when written, seed 0): the initial
-whole-skeleton alignment lands 20-30 mm off on the forearm for these poses (pronation
-and wrist flexion near their limits), whatever inertia flip is taken, and the
-registration ends ~40 mm off (vertex error mean 44 mm, joint-angle error median ~35
-deg). The tests state the targets of issue 4 and are strict xfails: they will flag
-(XPASS -> failure) once a robust start makes them pass, so the marker must then go.
+the ``fast_schedule`` fixture). KNOWN FAILURE, measured: with the rigid start alone
+('inertia') these registrations ended ~40 mm off (joint-angle error median ~35-45 deg);
+with the default joint search start (skelmorph.pose_search) they end 10-15 mm off
+(vertex error mean; joint-angle median 13-21 deg; near seeds 0, 1 and beyond seed 0):
+fingers at their flexion limits still settle on the wrong side of a neighbour. The tests
+state the targets of issue 4 and are strict xfails: they will flag (XPASS -> failure)
+once the start is good enough, so the marker must then go.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ def _run(hand, mode, fast_schedule):
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="issue 4: no robust start for near-limit poses yet")
+                   reason="issue 4: the joint search start is not yet good enough near the limits")
 @pytest.mark.parametrize("mode", ["near", "beyond"])
 def test_posed_subject(hand, mode, fast_schedule):
     res, rows, ja, ve = _run(hand, mode, fast_schedule)

@@ -44,14 +44,6 @@ QUICK = {
 }
 
 
-@pytest.fixture(scope="module")
-def cluster():
-    c = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                 dashboard_address=":0")
-    yield c
-    c.close()
-
-
 def _w_rms(model, a, b) -> float:
     return float(np.sqrt(np.sum(model.weights * np.sum((a - b) ** 2, axis=1))))
 

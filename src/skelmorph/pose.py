@@ -132,6 +132,8 @@ __all__ = [
     "representative_rotvecs",
     "spanning_forest",
     "spanning_tree",
+    "active_axes",
+    "ACTIVE_AXIS_RAD",
 ]
 
 ANGLE_FLOOR = 1e-9  # rad: maxima below this are treated as 0 (locked axis)
@@ -898,6 +900,29 @@ def _check_transforms(template: Template, T: np.ndarray) -> np.ndarray:
             f"got {T.shape}"
         )
     return T
+
+
+#: Without DoF names on any joint, an axis whose larger maximum is below this is fixed.
+ACTIVE_AXIS_RAD = np.radians(5.0)
+
+
+def active_axes(template: Template) -> np.ndarray:
+    """(J, 3) bool: the rotation axes of each joint that move.
+
+    When any joint of the template names a DoF (``joint.dofs``: MJCF hinges, OpenSim
+    coordinates) an axis is active iff it carries a name and a positive maximum;
+    otherwise iff its larger maximum exceeds :data:`ACTIVE_AXIS_RAD`.
+    """
+    out = np.zeros((len(template.joints), 3), dtype=bool)
+    labelled = any(d is not None for j in template.joints for d in j.dofs)
+    for j, joint in enumerate(template.joints):
+        ang = joint.limits.angles
+        if labelled:
+            dofs = (list(joint.dofs) + [None] * 3)[:3]
+            out[j] = [dofs[k] is not None and ang[k].max() > 0 for k in range(3)]
+        else:
+            out[j] = ang.max(axis=1) > ACTIVE_AXIS_RAD
+    return out
 
 
 class JointArrays(NamedTuple):

@@ -3,7 +3,9 @@
 ``register(template, target)`` warps a template onto a target surface (method.md
 section 7):
 
-1. initial alignment of the whole skeleton (:mod:`skelmorph.align`);
+1. initial alignment of the whole skeleton (:mod:`skelmorph.align`), then, by default, a
+   sampled search of the joint rotations within their limits that starts the bones posed
+   (:mod:`skelmorph.pose_search`);
 2. levels, coarse to fine (``[[levels]]`` of the configuration): the whole skeleton
    as one similarity-transformed body, then one rigid transform per bone, then shape
    matching on clusters of decreasing size. At each level iterate
@@ -40,6 +42,7 @@ from .correspond.surface import CorrespondenceOptions, SurfaceCorrespondences
 from .geometry.mesh import connected_components, face_areas
 from .geometry.rigid import apply, kabsch, per_label_kabsch
 from .model import Template, TemplateError
+from .pose_search import PoseSearch, PoseSearchOptions
 
 # ---------------------------------------------------------------------- configuration
 
@@ -440,15 +443,22 @@ def register(
     # 1. initial alignment
     t0 = time.perf_counter()
     init = cfg["initial"]
+    posed = None
     if initial_transform is not None:
         T0 = np.asarray(initial_transform, dtype=float).reshape(4, 4)
-    elif init["method"] == "inertia":
+    elif init["method"] in ("inertia", "search"):
         alignment = align_skeleton(
             template.rest, template.faces, tv, tf,
             allow_reflection=init["allow_reflection"], scale=init["scale"],
             iterations=init["icp_iterations"], dst_bvh=corr.target_bvh,
         )
         T0 = alignment.matrix
+        if init["method"] == "search" and template.joints:
+            found = PoseSearch(template, tv, tf, scale_mm, target_bvh=corr.target_bvh,
+                               options=PoseSearchOptions(**cfg["pose_search"])
+                               ).run(alignment.candidate_matrices)
+            posed = found.bone_transforms
+            T0 = posed[pose.spanning_tree(template)[1]]
     elif init["method"] == "identity":
         T0 = np.eye(4)
     elif init["method"] == "none":
@@ -461,11 +471,15 @@ def register(
             )
         T0 = np.eye(4)
     else:
-        raise TemplateError(f"initial.method {init['method']!r} unknown: use 'inertia' or 'none'")
+        raise TemplateError(
+            f"initial.method {init['method']!r} unknown: use 'search', 'inertia', 'identity' "
+            "or 'none'")
     t_init = time.perf_counter() - t0
 
     # The template, similarity-aligned: its rest positions and frames are the new reference.
     work = template.with_positions(apply(T0, template.rest))
+    if posed is not None:  # the pose search's start: the bones posed, frames following
+        work = work.with_positions(_apply_per_bone(posed, template.vertex_bone, template.rest))
     masses = work.vertex_masses()
     x = work.rest.copy()
     xr = work.rest.copy()

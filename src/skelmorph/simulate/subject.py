@@ -28,6 +28,7 @@ from scipy import ndimage, sparse
 
 from ..geometry.rigid import kabsch
 from ..model import Template, TemplateError
+from ..pose import active_axes
 
 __all__ = [
     "SyntheticSubject",
@@ -42,7 +43,6 @@ __all__ = [
 ]
 
 POSE_FRACTIONS = {"within": (0.0, 1.0), "near": (0.8, 1.0), "beyond": (1.0, 1.2)}
-_ACTIVE_AXIS_RAD = np.radians(5.0)  # without DoF labels: an axis with a smaller range is fixed
 
 
 @dataclass
@@ -167,14 +167,9 @@ def random_joint_rotvecs(template: Template, rng: np.random.Generator,
         )
     lo, hi = POSE_FRACTIONS[mode]
     out = np.zeros((len(template.joints), 3))
-    labelled = any(d is not None for j in template.joints for d in j.dofs)
-    for j, joint in enumerate(template.joints):
+    for j, (joint, active) in enumerate(zip(template.joints, active_axes(template),
+                                            strict=True)):
         ang = joint.limits.angles  # (3, 2): (max+, max-)
-        if labelled:
-            dofs = (list(joint.dofs) + [None] * 3)[:3]
-            active = np.array([dofs[k] is not None and ang[k].max() > 0 for k in range(3)])
-        else:
-            active = ang.max(axis=1) > _ACTIVE_AXIS_RAD
         if not active.any():
             continue
         v = np.zeros(3)
