@@ -81,3 +81,123 @@ def test_outlier_rejection(case):
                                    target_labels=t.vertex_bone)(t.rest)
     # The right labels reject almost nothing beyond the geometric tests.
     assert right.forward_valid.mean() > m0.forward_valid.mean() - 0.01
+
+
+# ------------------------------------------------------------------ fast path vs numpy
+@pytest.fixture(scope="module")
+def subject_case():
+    """MyoHand decimated, a posed synthetic subject, and a path of template positions
+    from the rest shape to the subject's truth (so hints and refits change every call)."""
+    from skelmorph.simulate import synthetic_subject
+    from skelmorph.simulate.subject import random_joint_rotvecs
+
+    t = datasets.decimate(datasets.myohand(), 2500)
+    rng = np.random.default_rng(0)
+    sub = synthetic_subject(t, seed=0, pose=0.3 * random_joint_rotvecs(t, rng),
+                            target_vertices=6000, voxel_mm=1.0)
+    path = [t.rest + a * (sub.truth_positions - t.rest) for a in (0.0, 0.4, 0.7, 0.9, 1.0)]
+    return t, sub, path
+
+
+def _target_labels(t, sub):
+    """Bone of the nearest truth vertex per target vertex; every 7th unknown (-1)."""
+    from scipy.spatial import cKDTree
+
+    _, nearest = cKDTree(sub.truth_positions).query(sub.target_vertices)
+    labels = t.vertex_bone[nearest].astype(np.int64)
+    labels[::7] = -1
+    return labels
+
+
+def _ties(hit_normals, other_normals, normal_min):
+    """Where the two normals' dot product equals ``normal_min`` to round-off."""
+    dot = np.einsum("ij,ij->i", hit_normals, other_normals)
+    return np.abs(dot - normal_min) <= 1e-12
+
+
+def _assert_ties(corr, positions, f_bad, b_bad):
+    """Forward vertices ``f_bad`` / backward target vertices ``b_bad`` whose masks differ
+    between the two paths must be ties of the normal test (dot = normal_min to round-off)."""
+    from skelmorph.geometry.mesh import face_normals, vertex_normals
+
+    o = corr.options
+    hit_f = corr.target_bvh.query(positions[f_bad]).face
+    vn = vertex_normals(positions, corr.template_faces)[f_bad]
+    assert _ties(vn, corr.target_face_normals[hit_f], o.normal_min).all()
+    hit_b = corr._template_bvh.query(corr.target_vertices[b_bad]).face
+    tn = face_normals(positions, corr.template_faces[hit_b])
+    assert _ties(corr.target_vertex_normals[b_bad], tn, o.normal_min).all()
+    return hit_b
+
+
+def _assert_same(corr, positions, fm, rm):
+    """Masks equal (up to normal-test ties), displacements to 1e-9 mm elsewhere."""
+    np.testing.assert_array_equal(fm.forward_distance, rm.forward_distance)
+    np.testing.assert_array_equal(fm.backward_distance, rm.backward_distance)
+    f_bad = np.flatnonzero(fm.forward_valid != rm.forward_valid)
+    b_bad = np.flatnonzero(fm.backward_valid != rm.backward_valid)
+    hit_b = _assert_ties(corr, positions, f_bad, b_bad)
+    touched = np.zeros(len(positions), dtype=bool)
+    touched[f_bad] = True
+    touched[corr.template_faces[hit_b].ravel()] = True  # a backward tie moves 3 corners
+    keep = ~touched
+    np.testing.assert_array_equal(fm.valid[keep], rm.valid[keep])
+    np.testing.assert_allclose(fm.displacement[keep], rm.displacement[keep], rtol=0, atol=1e-9)
+    assert keep.mean() > 0.99
+
+
+@pytest.mark.parametrize("kind", ["plain", "labelled", "holes"])
+@pytest.mark.parametrize("bone_aware", [False, True])
+def test_fast_path_matches_numpy_reference(subject_case, kind, bone_aware):
+    """Fast kernels vs the numpy reference over a registration-like path of positions:
+    an unlabelled target, a labelled one (with unknowns), and both surfaces with holes
+    (every 9th target and every 11th template triangle removed: open borders)."""
+    t, sub, path = subject_case
+    labels = _target_labels(t, sub) if kind == "labelled" else None
+    tf, faces = sub.target_faces, t.faces
+    if kind == "holes":
+        tf = tf[np.arange(len(tf)) % 9 != 0]
+        faces = faces[np.arange(len(faces)) % 11 != 0]
+    opts = CorrespondenceOptions(bone_aware=bone_aware)
+    make = lambda method: SurfaceCorrespondences(  # noqa: E731
+        sub.target_vertices, tf, faces, t.vertex_bone,
+        target_labels=labels, options=opts, method=method)
+    fast, ref = make("numba"), make("numpy")
+    if kind == "holes":
+        assert fast.target_border.any() and fast.template_border.any()
+    n_rejected = 0
+    for x in path:  # same sequence of positions: same hints, same refits
+        fm, rm = fast(x), ref(x)
+        _assert_same(fast, x, fm, rm)
+        n_rejected += (~fm.forward_valid).sum() + (~fm.backward_valid).sum()
+    assert n_rejected > 0  # the rejection tests were exercised
+    assert fm.valid.mean() > 0.9
+
+
+def test_fast_forward_backward_match_reference_pieces(subject_case):
+    """The public one-way methods agree with their numpy references too."""
+    from skelmorph.geometry.mesh import vertex_normals
+
+    t, sub, path = subject_case
+    labels = _target_labels(t, sub)
+    fast = SurfaceCorrespondences(sub.target_vertices, sub.target_faces, t.faces,
+                                  t.vertex_bone, target_labels=labels)
+    ref = SurfaceCorrespondences(sub.target_vertices, sub.target_faces, t.faces,
+                                 t.vertex_bone, target_labels=labels, method="numpy")
+    x = path[2]
+    n = vertex_normals(x, t.faces)
+    (hf, okf), (hr, okr) = fast.forward(x, n), ref.forward(x, n)
+    np.testing.assert_array_equal(hf.face, hr.face)
+    (bf, bokf), (br, bokr) = fast.backward(x), ref.backward(x)
+    np.testing.assert_array_equal(bf.face, br.face)
+    _assert_ties(fast, x, np.flatnonzero(okf != okr), np.flatnonzero(bokf != bokr))
+    assert (~okf).sum() > 0 and (~bokf).sum() > 0
+
+
+def test_bad_method_raises():
+    from skelmorph.model import TemplateError
+
+    v = np.eye(3)
+    f = np.array([[0, 1, 2]])
+    with pytest.raises(TemplateError, match="method"):
+        SurfaceCorrespondences(v, f, f, np.zeros(3, dtype=int), method="fortran")

@@ -17,6 +17,7 @@ from skelmorph.geometry.mesh import (
     connected_components,
     edge_face_counts,
     edges_unique,
+    face_and_vertex_normals,
     face_areas,
     face_normals,
     nonmanifold_edges,
@@ -84,6 +85,26 @@ def test_vertex_normals_area_weighted_reference(bone):
     # isolated vertex -> zero normal
     Vx = np.concatenate([V, [[0.0, 0, 0]]])
     assert np.all(vertex_normals(Vx, F)[-1] == 0)
+
+
+def test_face_and_vertex_normals_kernel_matches_numpy(bone, two_bones):
+    """The numba one-pass kernel equals face_normals / vertex_normals (the references)."""
+    for V, F in (bone, two_bones):
+        fn, vn = face_and_vertex_normals(V, F)
+        np.testing.assert_allclose(fn, face_normals(V, F), rtol=0, atol=1e-14)
+        np.testing.assert_allclose(vn, vertex_normals(V, F), rtol=0, atol=1e-14)
+        assert fn.shape == (len(F), 3) and vn.shape == (len(V), 3)
+    assert np.all(vn[-1] == 0)  # two_bones' isolated vertex
+    # degenerate faces: zero face normals, and they add nothing to their vertices
+    V = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 1, 0]])
+    F = np.array([[0, 1, 2], [0, 0, 3], [0, 1, 3]])
+    fn, vn = face_and_vertex_normals(V, F)
+    np.testing.assert_array_equal(fn[:2], 0.0)
+    np.testing.assert_allclose(fn[2], [0, 0, 1])
+    np.testing.assert_allclose(vn, vertex_normals(V, F), atol=1e-15)
+    np.testing.assert_array_equal(vn[2], 0.0)
+    with pytest.raises(TemplateError):
+        face_and_vertex_normals(V, np.array([[0, 1, 9]]))
 
 
 def test_edges_and_counts_vs_python_reference(bone):

@@ -14,6 +14,11 @@ so a change of *shape* alone does not open the joint (a shift or rotation the jo
 limits would then undo). Use it for a pure change of shape (the synthetic subjects'
 morphology); not when bones also moved relative to each other (a registration), where
 each frame must follow its own bone. A pure similarity is reproduced exactly either way.
+
+:func:`carry_frames` fits all frames at once: every (fit, vertex) pair is one row, the
+weighted moments of all fits come from ``np.bincount`` over the rows, and the rotations
+from one batched SVD of the (K, 3, 3) cross-covariances (``_reference_carry_frames`` is the
+per-frame loop it is tested against).
 """
 
 from __future__ import annotations
@@ -41,9 +46,10 @@ def _moved(S: np.ndarray, frame: np.ndarray) -> np.ndarray:
     return M
 
 
-def carry_frames(template, new_rest: np.ndarray, *, locality: float = 0.35,
-                 joints_together: bool = False) -> dict:
-    """New frame matrices (name -> 4x4) for ``template``'s frames after ``rest -> new_rest``."""
+def _reference_carry_frames(template, new_rest: np.ndarray, *, locality: float = 0.35,
+                            joints_together: bool = False) -> dict:
+    """Slow, obviously correct reference of :func:`carry_frames`: one weighted Kabsch
+    (:func:`skelmorph.geometry.rigid.kabsch`) per frame, in a Python loop."""
     masses = template.vertex_masses()
     vb = template.vertex_bone
     index = {n: b for b, n in enumerate(template.bone_names)}
@@ -73,3 +79,161 @@ def carry_frames(template, new_rest: np.ndarray, *, locality: float = 0.35,
             out[f.name] = _moved(_local_fit(src, dst, m, f.origin, locality * diag[b]),
                                  f.matrix)
     return {name: M.copy() for name, M in out.items()}
+
+
+def _concat_ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """``concatenate([arange(s, s + n) for s, n in zip(starts, lengths)])``, vectorised."""
+    total = int(lengths.sum())
+    if total == 0:
+        return np.zeros(0, dtype=np.int64)
+    offsets = np.cumsum(lengths) - lengths
+    return np.repeat(starts - offsets, lengths) + np.arange(total)
+
+
+def _batched_fits(src, dst, m, fit_of, n_fits, origin, sigma):
+    """(K, 3, 3) linear parts ``s R`` and (K, 3) translations of all fits at once.
+
+    Row ``p`` pairs vertex positions ``src[p] -> dst[p]`` (mass ``m[p]``) with fit
+    ``fit_of[p]``. Fit ``k`` with ``sigma[k]`` finite and > 0 is a similarity weighted by
+    ``m exp(-|src - origin_k|^2 / (2 sigma_k^2))`` (by ``m`` alone when those weights all
+    vanish); otherwise a rigid fit weighted by ``m``. Per fit: ``W = sum w``, centroids
+    ``s̄, d̄``, ``H = sum w (dst - d̄)(src - s̄)^T = U S V^T``, ``D = diag(1, 1, sign det(U
+    V^T))``, ``R = U D V^T``, ``s = tr(S D) / sum w |src - s̄|^2``, ``t = d̄ - s R s̄``
+    (:func:`skelmorph.geometry.rigid.kabsch`'s formulas). ``W <= 0``: the identity.
+    """
+    local = np.isfinite(sigma) & (sigma > 0)
+    w = m.copy()
+    rows_local = local[fit_of]
+    if rows_local.any():
+        sig = sigma[fit_of[rows_local]]
+        d2 = ((src[rows_local] - origin[fit_of[rows_local]]) ** 2).sum(axis=1)
+        w[rows_local] = m[rows_local] * np.exp(-0.5 * d2 / sig**2)
+        wsum = np.bincount(fit_of, weights=w, minlength=n_fits)
+        msum = np.bincount(fit_of, weights=m, minlength=n_fits)
+        fallback = local & ~(wsum > 1e-12 * msum)
+        back = fallback[fit_of]
+        w[back] = m[back]
+    W = np.bincount(fit_of, weights=w, minlength=n_fits)
+    ok = W > 0
+    safe = np.where(ok, W, 1.0)
+    cs = np.stack([np.bincount(fit_of, weights=w * src[:, k], minlength=n_fits)
+                   for k in range(3)], axis=1) / safe[:, None]
+    cd = np.stack([np.bincount(fit_of, weights=w * dst[:, k], minlength=n_fits)
+                   for k in range(3)], axis=1) / safe[:, None]
+    a = src - cs[fit_of]
+    b = dst - cd[fit_of]
+    H = np.empty((n_fits, 3, 3))
+    for i in range(3):
+        wb = w * b[:, i]
+        for j in range(3):
+            H[:, i, j] = np.bincount(fit_of, weights=wb * a[:, j], minlength=n_fits)
+    var = np.bincount(fit_of, weights=w * (a * a).sum(axis=1), minlength=n_fits)
+    H[~ok] = np.eye(3)
+    U, S, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(U @ Vt))
+    d[d == 0] = 1.0
+    D = np.ones((n_fits, 3))
+    D[:, 2] = d
+    R = (U * D[:, None, :]) @ Vt
+    scale = np.ones(n_fits)
+    use = local & (var > 0)
+    scale[use] = (S[use] * D[use]).sum(axis=1) / var[use]
+    A = scale[:, None, None] * R
+    t = cd - np.einsum("kij,kj->ki", A, cs)
+    A[~ok] = np.eye(3)
+    t[~ok] = 0.0
+    return A, t
+
+
+def carry_frames(template, new_rest: np.ndarray, *, locality: float = 0.35,
+                 joints_together: bool = False) -> dict:
+    """New frame matrices (name -> 4x4) for ``template``'s frames after ``rest -> new_rest``.
+
+    Each frame (or, with ``joints_together``, each pair of coinciding joint frames) gets
+    one local fit (see the module docstring); all fits are solved together, vectorised.
+    A fit ``x -> A x + t`` moves the frame to origin ``A o + t`` and axes
+    ``(A / det(A)^(1/3)) R_frame``.
+    """
+    rest = np.asarray(template.rest, dtype=float)
+    new_rest = np.asarray(new_rest, dtype=float)
+    masses = template.vertex_masses()
+    vb = np.asarray(template.vertex_bone, dtype=np.int64)
+    n_bones = template.n_bones
+    index = {n: b for b, n in enumerate(template.bone_names)}
+    # vertices grouped by bone (ascending index within a bone)
+    by_bone = np.argsort(vb, kind="stable")
+    n_of = np.bincount(vb, minlength=n_bones)
+    start_of = np.cumsum(n_of) - n_of
+    diag = np.zeros(n_bones)  # bounding-box diagonal per bone (mm), 0 when it is empty
+    filled = np.flatnonzero(n_of > 0)
+    if len(filled):
+        grouped = rest[by_bone]
+        ext = (np.maximum.reduceat(grouped, start_of[filled], axis=0)
+               - np.minimum.reduceat(grouped, start_of[filled], axis=0))
+        diag[filled] = np.linalg.norm(ext, axis=1)
+
+    # The fits: (bone a, bone b or -1, origin, sigma, frame names carried by the fit),
+    # in the reference's order (joint pairs first, then each bone's frames).
+    fit_a: list[int] = []
+    fit_b: list[int] = []
+    fit_sigma: list[float] = []
+    fit_matrix: list[np.ndarray] = []
+    fit_names: list[tuple[str, ...]] = []
+    taken: set[str] = set()
+    frames = template.frames
+    if joints_together and template.joints:
+        P = np.stack([frames[j.parent_frame].matrix for j in template.joints])
+        C = np.stack([frames[j.child_frame].matrix for j in template.joints])
+        same = np.all(np.abs(P - C) <= 1e-9 + 1e-5 * np.abs(C), axis=(1, 2))  # np.allclose
+        for j, coincide in zip(template.joints, same, strict=True):
+            if j.parent_frame in taken or j.child_frame in taken or not coincide:
+                continue
+            pb, cb = index[j.parent], index[j.child]
+            fit_a.append(pb)
+            fit_b.append(cb if cb != pb else -1)
+            fit_sigma.append(locality * min(diag[pb], diag[cb]))
+            fit_matrix.append(frames[j.parent_frame].matrix)
+            fit_names.append((j.parent_frame, j.child_frame))
+            taken.update((j.parent_frame, j.child_frame))
+    per_bone: dict[str, list] = {}
+    for f in frames.values():
+        per_bone.setdefault(f.bone, []).append(f)
+    for bone in template.bone_names:
+        for f in per_bone.get(bone, ()):
+            if f.name in taken:
+                continue
+            b = index[bone]
+            fit_a.append(b)
+            fit_b.append(-1)
+            fit_sigma.append(locality * diag[b])
+            fit_matrix.append(f.matrix)
+            fit_names.append((f.name,))
+    if not fit_names:
+        return {}
+    n_fits = len(fit_names)
+    a_bone = np.asarray(fit_a, dtype=np.int64)
+    b_bone = np.asarray(fit_b, dtype=np.int64)
+    F = np.stack(fit_matrix)
+
+    # one row per (fit, vertex of its bones)
+    rows_a = _concat_ranges(start_of[a_bone], n_of[a_bone])
+    fit_rows_a = np.repeat(np.arange(n_fits), n_of[a_bone])
+    has_b = b_bone >= 0
+    bb = b_bone[has_b]
+    rows_b = _concat_ranges(start_of[bb], n_of[bb])
+    fit_rows_b = np.repeat(np.flatnonzero(has_b), n_of[bb])
+    vid = by_bone[np.concatenate([rows_a, rows_b])]
+    fit_of = np.concatenate([fit_rows_a, fit_rows_b])
+    A, t = _batched_fits(rest[vid], new_rest[vid], masses[vid], fit_of, n_fits,
+                         F[:, :3, 3], np.asarray(fit_sigma, dtype=float))
+
+    s = np.cbrt(np.linalg.det(A))
+    M = np.zeros((n_fits, 4, 4))
+    M[:, :3, :3] = (A / s[:, None, None]) @ F[:, :3, :3]
+    M[:, :3, 3] = np.einsum("kij,kj->ki", A, F[:, :3, 3]) + t
+    M[:, 3, 3] = 1.0
+    out: dict[str, np.ndarray] = {}
+    for k, names in enumerate(fit_names):
+        for name in names:
+            out[name] = M[k].copy()
+    return out

@@ -14,16 +14,28 @@ Outlier rejection, each way: distance above ``mean + kappa * std``; normals that
 disagree (``n_template . n_target < normal_min``); a closest point on an open border
 of the other surface; different bone labels when the target is labelled.
 All exact point-to-triangle distances, float64, mm.
+
+Speed: the two tree queries (each hinted by the last iteration's faces) plus fused numba
+kernels for the rest: template face and vertex normals in one pass, the rejection tests
+per hit, and the barycentric scatter and blend.
+``method="numpy"`` runs the plain numpy reference (same results up to round-off).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 
 from ..geometry.closest import ClosestPoints, TriangleBVH
-from ..geometry.mesh import boundary_vertices, face_normals, vertex_normals
+from ..geometry.mesh import (
+    boundary_vertices,
+    face_and_vertex_normals,
+    face_normals,
+    vertex_normals,
+)
+from ..model import TemplateError
 
 
 @dataclass
@@ -80,6 +92,152 @@ def _statistical_inliers(d: np.ndarray, kappa: float, cap: float) -> np.ndarray:
     return ok
 
 
+# --------------------------------------------------------------------------------------
+# numba kernels of the fast path (the numpy code in SurfaceCorrespondences._reference_*
+# is the slow, obviously correct reference they are tested against)
+# --------------------------------------------------------------------------------------
+
+
+@nb.njit(cache=True, inline="always")
+def _argmax3(w, i):
+    """Index of the largest of ``w[i, 0:3]``, the first on ties (``np.argmax``'s rule)."""
+    j = 0
+    best = w[i, 0]
+    if w[i, 1] > best:
+        j = 1
+        best = w[i, 1]
+    if w[i, 2] > best:
+        j = 2
+    return j
+
+
+@nb.njit(cache=True, inline="always")
+def _hit_on_border(face, bary, i, faces, border):
+    """``_on_border`` for one hit: every corner carrying weight (> 1e-9) is a border vertex."""
+    f = face[i]
+    if f < 0:
+        return False
+    for c in range(3):
+        if not border[faces[f, c]] and bary[i, c] > 1e-9:
+            return False
+    return True
+
+
+@nb.njit(cache=True)
+def _forward_tests(
+    ok, face, bary, normals, target_face_normals, target_faces, target_border,
+    target_labels, vertex_bone, normal_min, test_normals, test_borders, test_labels,
+):  # fmt: skip
+    """In place ``ok[i] &=`` normal, border and label tests of forward hit ``i``."""
+    for i in range(ok.shape[0]):
+        if not ok[i]:
+            continue
+        f = face[i] if face[i] >= 0 else 0
+        if test_normals:
+            dot = (
+                normals[i, 0] * target_face_normals[f, 0]
+                + normals[i, 1] * target_face_normals[f, 1]
+                + normals[i, 2] * target_face_normals[f, 2]
+            )
+            if not (dot >= normal_min):
+                ok[i] = False
+                continue
+        if test_borders and _hit_on_border(face, bary, i, target_faces, target_border):
+            ok[i] = False
+            continue
+        if test_labels:
+            lab = target_labels[target_faces[f, _argmax3(bary, i)]]
+            if lab >= 0 and lab != vertex_bone[i]:
+                ok[i] = False
+
+
+@nb.njit(cache=True)
+def _backward_tests(
+    ok, face, bary, target_vertex_normals, template_face_normals, template_faces,
+    template_border, target_labels, vertex_bone, normal_min, test_normals, test_borders,
+    test_labels,
+):  # fmt: skip
+    """In place ``ok[k] &=`` normal, border and label tests of backward hit ``k``."""
+    for k in range(ok.shape[0]):
+        if not ok[k]:
+            continue
+        f = face[k] if face[k] >= 0 else 0
+        if test_normals:
+            dot = (
+                target_vertex_normals[k, 0] * template_face_normals[f, 0]
+                + target_vertex_normals[k, 1] * template_face_normals[f, 1]
+                + target_vertex_normals[k, 2] * template_face_normals[f, 2]
+            )
+            if not (dot >= normal_min):
+                ok[k] = False
+                continue
+        if test_borders and _hit_on_border(face, bary, k, template_faces, template_border):
+            ok[k] = False
+            continue
+        if test_labels:
+            lab = target_labels[k]
+            if lab >= 0 and lab != vertex_bone[template_faces[f, 0]]:
+                ok[k] = False
+
+
+@nb.njit(cache=True)
+def _claimed_tests(fok, fwd_face, fwd_bary, bwd_face, bwd_bary, target_faces, template_faces,
+                   vertex_bone):
+    """In place ``fok[i] &=`` :meth:`SurfaceCorrespondences._claimed_by_own_bone`."""
+    for i in range(fok.shape[0]):
+        if not fok[i]:
+            continue
+        ff = fwd_face[i] if fwd_face[i] >= 0 else 0
+        k = target_faces[ff, _argmax3(fwd_bary, i)]
+        bf = bwd_face[k] if bwd_face[k] >= 0 else 0
+        if vertex_bone[template_faces[bf, _argmax3(bwd_bary, k)]] != vertex_bone[i]:
+            fok[i] = False
+
+
+@nb.njit(cache=True)
+def _blend(positions, fwd_points, fok, target_vertices, bwd_points, bwd_face, bwd_bary, bok,
+           template_faces, beta):
+    """Scatter ``y_k - z_k`` to the hit triangles' corners with weights ``w`` (ascending k,
+    as ``np.bincount`` sums), average per vertex, blend with the forward vectors."""
+    n = positions.shape[0]
+    acc = np.zeros((n, 3))
+    wsum = np.zeros(n)
+    for k in range(bok.shape[0]):
+        if not bok[k]:
+            continue
+        f = bwd_face[k]
+        v0 = target_vertices[k, 0] - bwd_points[k, 0]
+        v1 = target_vertices[k, 1] - bwd_points[k, 1]
+        v2 = target_vertices[k, 2] - bwd_points[k, 2]
+        for c in range(3):
+            i = template_faces[f, c]
+            w = bwd_bary[k, c]
+            wsum[i] += w
+            acc[i, 0] += w * v0
+            acc[i, 1] += w * v1
+            acc[i, 2] += w * v2
+    disp = np.zeros((n, 3))
+    valid = np.zeros(n, dtype=np.bool_)
+    for i in range(n):
+        has_b = wsum[i] > 1e-12
+        if fok[i]:
+            valid[i] = True
+            for a in range(3):
+                fa = fwd_points[i, a] - positions[i, a]
+                if has_b:
+                    disp[i, a] = (1.0 - beta) * fa + beta * (acc[i, a] / wsum[i])
+                else:
+                    disp[i, a] = fa
+        elif has_b:
+            valid[i] = True
+            for a in range(3):
+                disp[i, a] = acc[i, a] / wsum[i]
+    return disp, valid
+
+
+# --------------------------------------------------------------------------------------
+
+
 class SurfaceCorrespondences:
     """Correspondences from a deforming template to one fixed target surface.
 
@@ -90,6 +248,8 @@ class SurfaceCorrespondences:
         -1 = unknown); enables label-based rejection.
     template_faces : (F, 3) triangles of the template (topology fixed).
     vertex_bone : (N,) bone label of each template vertex.
+    method : "numba" (default: normals, rejection tests and scatter in fused kernels) or
+        "numpy" (the slow reference, same results up to round-off).
     """
 
     def __init__(
@@ -101,13 +261,23 @@ class SurfaceCorrespondences:
         *,
         target_labels: np.ndarray | None = None,
         options: CorrespondenceOptions | None = None,
+        method: str = "numba",
     ) -> None:
+        if method not in ("numba", "numpy"):
+            raise TemplateError(
+                f"SurfaceCorrespondences: method must be 'numba' or 'numpy', got {method!r}"
+            )
+        self.method = method
         self.options = options or CorrespondenceOptions()
         self.target_vertices = np.ascontiguousarray(target_vertices, dtype=float)
         self.target_faces = np.ascontiguousarray(target_faces, dtype=np.int64)
         self.template_faces = np.ascontiguousarray(template_faces, dtype=np.int64)
-        self.vertex_bone = np.asarray(vertex_bone, dtype=np.int64)
+        self.vertex_bone = np.ascontiguousarray(vertex_bone, dtype=np.int64)
         self.target_labels = None if target_labels is None else np.asarray(target_labels)
+        self._labels64 = (
+            np.zeros(0, dtype=np.int64) if self.target_labels is None
+            else np.ascontiguousarray(self.target_labels, dtype=np.int64)
+        )  # fmt: skip
         self.target_bvh = TriangleBVH(self.target_vertices, self.target_faces)
         self.target_face_normals = face_normals(self.target_vertices, self.target_faces)
         self.target_vertex_normals = vertex_normals(self.target_vertices, self.target_faces)
@@ -118,43 +288,68 @@ class SurfaceCorrespondences:
         self._forward_hint: np.ndarray | None = None
         self._backward_hint: np.ndarray | None = None
 
-    # -------------------------------------------------------------- one way each
-    def forward(self, positions: np.ndarray, normals: np.ndarray):
-        """Template vertices -> target: (hit, inlier mask)."""
-        o = self.options
+    # -------------------------------------------------------------- the two queries
+    def _query_forward(self, positions: np.ndarray) -> ClosestPoints:
         hit = self.target_bvh.query(positions, hint_faces=self._forward_hint)
         self._forward_hint = hit.face
-        ok = _statistical_inliers(hit.distance, o.kappa, o.max_distance)
-        f = np.where(hit.face >= 0, hit.face, 0)
-        if np.isfinite(o.normal_min):
-            ok &= np.einsum("ij,ij->i", normals, self.target_face_normals[f]) >= o.normal_min
-        if o.reject_borders:
-            ok &= ~_on_border(hit, self.target_faces, self.target_border)
-        if o.use_labels and self.target_labels is not None:
-            corner = self.target_labels[self.target_faces[f]]
-            lab = corner[np.arange(len(f)), np.argmax(hit.barycentric, axis=1)]
-            ok &= (lab < 0) | (lab == self.vertex_bone)
-        return hit, ok
+        return hit
 
-    def backward(self, positions: np.ndarray):
-        """Target vertices -> current template surface: (hit, inlier mask)."""
-        o = self.options
+    def _query_backward(self, positions: np.ndarray) -> ClosestPoints:
         if self._template_bvh is None:
             self._template_bvh = TriangleBVH(positions, self.template_faces)
         else:
             self._template_bvh.refit(positions)
         hit = self._template_bvh.query(self.target_vertices, hint_faces=self._backward_hint)
         self._backward_hint = hit.face
+        return hit
+
+    def _use_labels(self) -> bool:
+        return bool(self.options.use_labels and self.target_labels is not None)
+
+    # -------------------------------------------------------------- one way each
+    def forward(self, positions: np.ndarray, normals: np.ndarray):
+        """Template vertices -> target: (hit, inlier mask). ``normals`` (N, 3): unit vertex
+        normals of the template at ``positions``."""
+        if self.method == "numpy":
+            return self._reference_forward(positions, normals)
+        o = self.options
+        positions = np.ascontiguousarray(positions, dtype=float)
+        hit = self._query_forward(positions)
         ok = _statistical_inliers(hit.distance, o.kappa, o.max_distance)
-        f = np.where(hit.face >= 0, hit.face, 0)
-        if np.isfinite(o.normal_min):
-            tn = face_normals(positions, self.template_faces[f])
-            ok &= np.einsum("ij,ij->i", self.target_vertex_normals, tn) >= o.normal_min
-        if o.reject_borders:
-            ok &= ~_on_border(hit, self.template_faces, self.template_border)
-        if o.use_labels and self.target_labels is not None:
-            bone = self.vertex_bone[self.template_faces[f, 0]]
-            ok &= (self.target_labels < 0) | (self.target_labels == bone)
+        _forward_tests(
+            ok, hit.face, hit.barycentric, np.ascontiguousarray(normals, dtype=float),
+            self.target_face_normals, self.target_faces, self.target_border, self._labels64,
+            self.vertex_bone, float(o.normal_min), bool(np.isfinite(o.normal_min)),
+            bool(o.reject_borders and self.target_border.any()), self._use_labels(),
+        )  # fmt: skip
+        return hit, ok
+
+    def backward(self, positions: np.ndarray, *, template_face_normals: np.ndarray | None = None):
+        """Target vertices -> current template surface: (hit, inlier mask).
+
+        ``template_face_normals`` (F, 3): unit face normals of the template at ``positions``
+        when the caller has them already (computed here otherwise).
+        """
+        if self.method == "numpy":
+            return self._reference_backward(positions)
+        o = self.options
+        positions = np.ascontiguousarray(positions, dtype=float)
+        hit = self._query_backward(positions)
+        ok = _statistical_inliers(hit.distance, o.kappa, o.max_distance)
+        test_normals = bool(np.isfinite(o.normal_min))
+        if test_normals and template_face_normals is None:
+            template_face_normals, _ = face_and_vertex_normals(
+                positions, self.template_faces, check=False
+            )
+        elif template_face_normals is None:
+            template_face_normals = np.zeros((1, 3))
+        _backward_tests(
+            ok, hit.face, hit.barycentric, self.target_vertex_normals,
+            np.ascontiguousarray(template_face_normals, dtype=float), self.template_faces,
+            self.template_border, self._labels64, self.vertex_bone, float(o.normal_min),
+            test_normals, bool(o.reject_borders and self.template_border.any()),
+            self._use_labels(),
+        )  # fmt: skip
         return hit, ok
 
     def _claimed_by_own_bone(self, fwd: ClosestPoints, bwd: ClosestPoints) -> np.ndarray:
@@ -177,11 +372,71 @@ class SurfaceCorrespondences:
     # -------------------------------------------------------------- blended
     def __call__(self, positions: np.ndarray, progress: float = 0.0) -> SurfaceMatches:
         """Blended displacements for the template at ``positions`` (``progress`` unused)."""
+        if self.method == "numpy":
+            return self._reference_call(positions)
+        positions = np.ascontiguousarray(positions, dtype=float)
+        fnormals, vnormals = face_and_vertex_normals(positions, self.template_faces, check=False)
+        fwd, fok = self.forward(positions, vnormals)
+        bwd, bok = self.backward(positions, template_face_normals=fnormals)
+        if self.options.bone_aware and self.target_labels is None:
+            _claimed_tests(
+                fok, fwd.face, fwd.barycentric, bwd.face, bwd.barycentric, self.target_faces,
+                self.template_faces, self.vertex_bone,
+            )  # fmt: skip
+        disp, valid = _blend(
+            positions, fwd.points, fok, self.target_vertices, bwd.points, bwd.face,
+            bwd.barycentric, bok, self.template_faces, float(self.options.blend),
+        )  # fmt: skip
+        return SurfaceMatches(
+            displacement=disp,
+            valid=valid,
+            forward_distance=fwd.distance,
+            backward_distance=bwd.distance,
+            forward_valid=fok,
+            backward_valid=bok,
+        )
+
+    # -------------------------------------------------------------- numpy reference
+    def _reference_forward(self, positions: np.ndarray, normals: np.ndarray):
+        """Slow reference of :meth:`forward` (numpy)."""
+        o = self.options
+        hit = self._query_forward(np.ascontiguousarray(positions, dtype=float))
+        ok = _statistical_inliers(hit.distance, o.kappa, o.max_distance)
+        f = np.where(hit.face >= 0, hit.face, 0)
+        if np.isfinite(o.normal_min):
+            ok &= np.einsum("ij,ij->i", normals, self.target_face_normals[f]) >= o.normal_min
+        if o.reject_borders:
+            ok &= ~_on_border(hit, self.target_faces, self.target_border)
+        if o.use_labels and self.target_labels is not None:
+            corner = self.target_labels[self.target_faces[f]]
+            lab = corner[np.arange(len(f)), np.argmax(hit.barycentric, axis=1)]
+            ok &= (lab < 0) | (lab == self.vertex_bone)
+        return hit, ok
+
+    def _reference_backward(self, positions: np.ndarray):
+        """Slow reference of :meth:`backward` (numpy)."""
+        o = self.options
+        positions = np.ascontiguousarray(positions, dtype=float)
+        hit = self._query_backward(positions)
+        ok = _statistical_inliers(hit.distance, o.kappa, o.max_distance)
+        f = np.where(hit.face >= 0, hit.face, 0)
+        if np.isfinite(o.normal_min):
+            tn = face_normals(positions, self.template_faces[f])
+            ok &= np.einsum("ij,ij->i", self.target_vertex_normals, tn) >= o.normal_min
+        if o.reject_borders:
+            ok &= ~_on_border(hit, self.template_faces, self.template_border)
+        if o.use_labels and self.target_labels is not None:
+            bone = self.vertex_bone[self.template_faces[f, 0]]
+            ok &= (self.target_labels < 0) | (self.target_labels == bone)
+        return hit, ok
+
+    def _reference_call(self, positions: np.ndarray) -> SurfaceMatches:
+        """Slow reference of :meth:`__call__` (numpy, bincount scatter)."""
         positions = np.ascontiguousarray(positions, dtype=float)
         n = len(positions)
         normals = vertex_normals(positions, self.template_faces)
-        fwd, fok = self.forward(positions, normals)
-        bwd, bok = self.backward(positions)
+        fwd, fok = self._reference_forward(positions, normals)
+        bwd, bok = self._reference_backward(positions)
         if self.options.bone_aware and self.target_labels is None:
             fok &= self._claimed_by_own_bone(fwd, bwd)
 

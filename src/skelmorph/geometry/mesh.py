@@ -1,10 +1,12 @@
-"""Small vectorised triangle-mesh kernels (numpy / scipy.sparse; no loops over elements).
+"""Small vectorised triangle-mesh kernels (numpy / scipy.sparse; no loops over elements),
+and one numba kernel (:func:`face_and_vertex_normals`) for the per-iteration hot path.
 
 Meshes are ``vertices (n, 3) float`` (mm) and ``faces (m, 3) int`` (vertex indices).
 """
 
 from __future__ import annotations
 
+import numba as nb
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components as _cc
@@ -13,6 +15,7 @@ from skelmorph.model import TemplateError
 
 __all__ = [
     "face_normals",
+    "face_and_vertex_normals",
     "face_areas",
     "vertex_normals",
     "edges_unique",
@@ -80,6 +83,70 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     acc[ok] /= length[ok, None]
     acc[~ok] = 0.0
     return acc
+
+
+@nb.njit(cache=True)
+def _face_and_vertex_normals(vertices, faces):
+    """Kernel of :func:`face_and_vertex_normals` (same operations, in the same order, as
+    :func:`face_normals` and :func:`vertex_normals`: one pass over faces, ascending)."""
+    n = vertices.shape[0]
+    m = faces.shape[0]
+    fn = np.zeros((m, 3))
+    acc = np.zeros((n, 3))
+    for f in range(m):
+        a = faces[f, 0]
+        b = faces[f, 1]
+        c = faces[f, 2]
+        e0x = vertices[b, 0] - vertices[a, 0]
+        e0y = vertices[b, 1] - vertices[a, 1]
+        e0z = vertices[b, 2] - vertices[a, 2]
+        e1x = vertices[c, 0] - vertices[a, 0]
+        e1y = vertices[c, 1] - vertices[a, 1]
+        e1z = vertices[c, 2] - vertices[a, 2]
+        nx = e0y * e1z - e0z * e1y
+        ny = e0z * e1x - e0x * e1z
+        nz = e0x * e1y - e0y * e1x
+        length = np.sqrt(nx * nx + ny * ny + nz * nz)
+        if length > 0.0:
+            fn[f, 0] = nx / length
+            fn[f, 1] = ny / length
+            fn[f, 2] = nz / length
+        for k in range(3):
+            v = faces[f, k]
+            acc[v, 0] += nx
+            acc[v, 1] += ny
+            acc[v, 2] += nz
+    for i in range(n):
+        length = np.sqrt(acc[i, 0] * acc[i, 0] + acc[i, 1] * acc[i, 1] + acc[i, 2] * acc[i, 2])
+        if length > 0.0:
+            acc[i, 0] /= length
+            acc[i, 1] /= length
+            acc[i, 2] /= length
+        else:
+            acc[i, 0] = 0.0
+            acc[i, 1] = 0.0
+            acc[i, 2] = 0.0
+    return fn, acc
+
+
+def face_and_vertex_normals(
+    vertices: np.ndarray, faces: np.ndarray, *, check: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
+    """Unit face normals (m, 3) and area-weighted unit vertex normals (n, 3) in one pass.
+
+    The same quantities as :func:`face_normals` and :func:`vertex_normals` (their slow
+    references): ``n_f = (b-a) x (c-a) / |.|`` (zero where degenerate) and
+    ``n_i = sum_{f ∋ i} (b-a) x (c-a)`` normalised (zero where it vanishes), equal to
+    them up to round-off. numba; ``check=False`` skips validating the inputs (hot loops
+    whose faces were checked once).
+    """
+    if check:
+        v, f = _check(vertices, faces)
+    else:
+        v, f = vertices, faces
+    v = np.ascontiguousarray(v, dtype=np.float64)
+    f = np.ascontiguousarray(f, dtype=np.int64)
+    return _face_and_vertex_normals(v, f)
 
 
 def _scatter_rows(faces: np.ndarray, values: np.ndarray, n_vertices: int) -> np.ndarray:
