@@ -193,21 +193,19 @@ class PoseSearch:
                 break
             ok &= hit.distance <= np.quantile(hit.distance[ok], 0.8)
             T = kabsch(x[ok], hit.points[ok]) @ T
+            s = np.cbrt(np.linalg.det(T[:3, :3]))
         return T
 
     def _descend(self, start: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-        """Greedy joint search from a root start; (group transforms, rotvecs, fwd cost)."""
-        t = self.template
+        """Greedy joint search from a root start; (bone transforms, rotvecs, fwd cost)."""
         G = np.zeros((len(self.groups), 4, 4))
-        rot = np.zeros((len(t.joints), 3))
+        rot = np.zeros((len(self.template.joints), 3))
         claimed_by = np.full(len(self.tv), -1, dtype=np.int64)
         total, count = 0.0, 0
         for gi, g in enumerate(self.groups):
             if g.joint < 0:
                 G[gi] = start
-                R = G[gi][:3, :3] / np.cbrt(np.linalg.det(G[gi][:3, :3]))
-                c = self._point_costs(apply(G[gi], g.points), g.normals @ R.T, None,
-                                      claimed_by)
+                best_cost = self._group_costs(G[gi][None], g, None, claimed_by)[0]
             else:
                 allowed = np.zeros(len(self.groups) + 1, dtype=bool)
                 allowed[[0, g.fixed_group + 1, gi + 1]] = True
@@ -216,18 +214,21 @@ class PoseSearch:
                     if level:  # a finer grid around the best so far
                         samples = rot[g.joint] + self._offsets(g, level)
                     Ts = self._moved(G[g.fixed_group], g, samples)
-                    x = np.einsum("sij,nj->sni", Ts[:, :3, :3], g.points) + Ts[:, None, :3, 3]
-                    scale = np.cbrt(np.linalg.det(Ts[0, :3, :3]))
-                    n = np.einsum("sij,nj->sni", Ts[:, :3, :3], g.normals) / scale
-                    costs = self._point_costs(x, n, allowed, claimed_by).mean(axis=1)
+                    costs = self._group_costs(Ts, g, allowed, claimed_by)
                     best = int(np.argmin(costs))
-                    G[gi] = Ts[best]
-                    rot[g.joint] = samples[best]
-                c = costs[best] * np.ones(len(g.points))
-            total += float(np.sum(c))
+                    G[gi], rot[g.joint], best_cost = Ts[best], samples[best], costs[best]
+            total += float(best_cost) * len(g.points)
             count += len(g.points)
             self._claim(apply(G[gi], g.points), gi, claimed_by)
-        return G, rot, total / max(count, 1)
+        return self._bone_transforms(G), rot, total / max(count, 1)
+
+    def _group_costs(self, Ts: np.ndarray, g: _Group, allowed: np.ndarray | None,
+                     claimed_by: np.ndarray) -> np.ndarray:
+        """(S,) mean capped cost of group ``g`` placed by each of ``Ts`` (S, 4, 4)."""
+        x = np.einsum("sij,nj->sni", Ts[:, :3, :3], g.points) + Ts[:, None, :3, 3]
+        scale = np.cbrt(np.linalg.det(Ts[:, :3, :3]))
+        n = np.einsum("sij,nj->sni", Ts[:, :3, :3], g.normals) / scale[:, None, None]
+        return self._point_costs(x, n, allowed, claimed_by).mean(axis=1)
 
     def _moved(self, T_fixed: np.ndarray, g: _Group, rotvecs: np.ndarray) -> np.ndarray:
         """(S, 4, 4) transforms of group ``g`` for joint rotations ``rotvecs`` (S, 3)."""
@@ -281,25 +282,32 @@ class PoseSearch:
         out.sort(key=lambda item: item[0])
         return [T for _, T in out[: o.keep_starts]]
 
-    def _whole_fit(self, G: np.ndarray) -> np.ndarray:
-        """Similarity ``D`` of the posed skeleton (group transforms ``G``) onto the target:
-        trimmed ICP with closest points both ways (normals checked forward); returns D."""
+    def _whole_fit(self, T: np.ndarray) -> np.ndarray:
+        """Similarity ``D`` of the posed skeleton (bone transforms ``T``) onto the target.
+
+        A robust ICP on the pairs that already fit: forward pairs closer than ``cap / 2``
+        with agreeing normals, and target points closer than ``cap / 2`` to the posed
+        points (closest points both ways keep a long root bone from sliding). Groups
+        placed wrongly (a finger on the wrong side) are beyond the cap and do not pull.
+        """
         D = np.eye(4)
-        pts = np.concatenate([apply(G[gi], g.points) for gi, g in enumerate(self.groups)])
-        nrm = np.concatenate([g.normals @ (G[gi][:3, :3]).T
-                              for gi, g in enumerate(self.groups)])
+        pts = np.concatenate([apply(T[g.bones[0]], g.points) for g in self.groups])
+        nrm = np.concatenate([g.normals @ (T[g.bones[0]][:3, :3]).T for g in self.groups])
         nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+        near = 0.5 * self.cap
         for _ in range(self.options.whole_iterations):
             x = apply(D, pts)
             hit = self.bvh.query(x)
-            n = nrm @ D[:3, :3].T
-            ok = np.einsum("ij,ij->i", n, self.target_normals[hit.face]) >= 0.0
+            n = nrm @ (D[:3, :3] / np.cbrt(np.linalg.det(D[:3, :3]))).T
+            ok = np.einsum("ij,ij->i", n, self.target_normals[hit.face]) >= self.options.normal_min
+            ok &= hit.distance < near
             d_back, i_back = cKDTree(x).query(self.target_sample)
-            src = np.concatenate([x[ok], x[i_back]])
-            dst = np.concatenate([hit.points[ok], self.target_sample])
-            d = np.concatenate([hit.distance[ok], d_back])
-            keep = d <= np.quantile(d, 0.9)
-            D = kabsch(src[keep], dst[keep], scale=True) @ D
+            back = d_back < near
+            if ok.sum() + back.sum() < 10:
+                break
+            src = np.concatenate([x[ok], x[i_back[back]]])
+            dst = np.concatenate([hit.points[ok], self.target_sample[back]])
+            D = kabsch(src, dst, scale=True) @ D
         return D
 
     def run(self, starts: list[np.ndarray]) -> PoseSearchResult:
@@ -307,10 +315,10 @@ class PoseSearch:
         best = None
         scores = []
         for S in self._root_starts(starts):
-            G, rot, fwd = self._descend(np.asarray(S, dtype=float))
+            root = self.groups[0].bones[0]
+            T, rot, fwd = self._descend(np.asarray(S, dtype=float))
             for _ in range(self.options.passes - 1):
-                G, rot, fwd = self._descend(self._whole_fit(G) @ G[0])
-            T = self._bone_transforms(G)
+                T, rot, fwd = self._descend(self._whole_fit(T) @ T[root])
             score = self._score(T, fwd)
             scores.append(score)
             if best is None or score < best.score:
