@@ -14,6 +14,8 @@ Sections (each also runs alone: ``python benchmarks/<name>.py``):
   its baseline measured in the same run;
 * ``demo`` — the demo's accuracy against its known ground truth, over seeds;
 * ``fig2`` — the paper's Fig. 2 comparison (independent bones / one body / skelmorph);
+* ``posed`` — issue 4's subjects posed over, near and beyond the joint limits, from the
+  rigid start and from the joint search start;
 * ``lowerlimb`` — leave-one-out on the four real lower-limb subjects against peers.
 
 Numbers are medians of this run on this machine; the README quotes them with the machine.
@@ -115,6 +117,10 @@ def _section(name: str, quick: bool):
         return registration(quick)
     if name == "demo":
         return demo_accuracy((0,) if quick else (0, 1, 2))
+    if name == "posed":
+        import bench_posed
+
+        return bench_posed.run(seeds=(0,) if quick else (0, 1))
     if name == "lowerlimb":
         import lowerlimb
 
@@ -126,7 +132,7 @@ def _section(name: str, quick: bool):
 
 
 SECTIONS = ("registration", "closest", "deform", "pose", "statistics", "image", "demo",
-            "fig2", "lowerlimb")
+            "fig2", "posed", "lowerlimb")
 
 
 def _print_registration(r: dict) -> None:
@@ -161,6 +167,10 @@ def main(argv=None) -> int:
         results[name + "_seconds"] = time.perf_counter() - t0
         if name == "registration":
             _print_registration(results[name])
+        elif name == "posed":
+            import bench_posed
+
+            bench_posed.print_table(results[name])
         else:
             print(json.dumps(results[name], indent=1, default=float)[:4000])
     out = Path(args.json)

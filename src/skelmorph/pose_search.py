@@ -11,8 +11,9 @@ them are found too) and keeps the best, walking the spanning tree from the root:
    metacarpals of the palm) move as one rigid group; each joint with active axes
    starts a new group, placed by its parent group and its joint rotation;
 2. **root**: each candidate start (the whole-skeleton alignments of
-   :func:`skelmorph.align.align_skeleton`) is refined on the root group alone by a
-   trimmed rigid ICP toward the target;
+   :func:`skelmorph.align.align_skeleton`), turned ``spins`` times about the root
+   group's long axis (a pronated forearm), is refined on the root group alone by a
+   trimmed rigid ICP toward the target; the ``keep_starts`` best go on;
 3. **greedy descent**: for each active joint in tree order, every rotation of a grid
    (``step_deg``) inside ``margin x`` its limit ellipsoid octants moves the joint's group
    ``T_m = T_f Fc R Fc^-1`` (``Fc`` the child frame; a parent reached from its child
@@ -21,8 +22,15 @@ them are found too) and keeps the best, walking the spanning tree from the root:
    the distance to the target, counted as ``cap^2`` where the normals disagree or where
    the closest target point is already *claimed* (within ``claim`` mm) by a placed group
    other than the parent — so a finger cannot settle on its neighbour's place;
-4. each candidate's pose is scored symmetrically (the forward cost above plus the same
+4. with ``passes > 1`` the posed skeleton is refitted as a whole (a similarity ICP on
+   the pairs that already fit) and the descent repeated from its root;
+5. each candidate's pose is scored symmetrically (the forward cost above plus the same
    capped cost of target points to the posed skeleton) and the best pose wins.
+
+Measured (``benchmarks/bench_posed.py``): it turns the failures of the rigid start on
+posed hands (100-200 mm off) into registrations a few mm off; near the limits the
+root bone alone is too ambiguous (a long forearm bone slides by ~5 mm in its ICP
+basin) and a wrong wrist sends some fingers to the wrong place.
 
 Costs are in mm^2, lengths mm, angles rad. One BVH query per joint evaluates all its
 samples at once (:class:`skelmorph.geometry.closest.TriangleBVH`).
