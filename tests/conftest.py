@@ -41,6 +41,10 @@ def fast_schedule() -> dict:
             {"kind": "articulated"},
             {"kind": "skeleton", "transform": "affine"},
             {"kind": "articulated"},
+            {"kind": "search"},
+            {"kind": "articulated"},
+            {"kind": "search"},
+            {"kind": "articulated"},
             {"kind": "clusters", "cluster_size_relative": 0.4},
         ],
     }

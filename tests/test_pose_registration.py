@@ -1,13 +1,15 @@
 """Issue 4: MyoHand registered onto subjects posed near and beyond the joint limits.
 
 Small, fast versions (2,500-vertex template, 1 mm voxels, the short schedule of
-the ``fast_schedule`` fixture). KNOWN FAILURE, measured: with the rigid start alone
-('inertia') these registrations ended ~40 mm off (joint-angle error median ~35-45 deg);
-with the default joint search start (skelmorph.pose_search) they end 10-15 mm off
-(vertex error mean; joint-angle median 13-21 deg; near seeds 0, 1 and beyond seed 0):
-fingers at their flexion limits still settle on the wrong side of a neighbour. The tests
+the ``fast_schedule`` fixture). KNOWN FAILURE, measured (benchmarks/bench_posed.py):
+with the rigid start alone these registrations ended 40-200 mm off; with the joint search
+(start and "search" levels, skelmorph.pose_search) they end 2-4 mm off (vertex error
+mean; surface 0.5-1.7 mm), every joint within its limits, but the worst bone is still
+50-100 % mislabelled (distal phalanges slide onto their middle phalanx) and the
+joint-angle median is 7-10 deg. For ``beyond`` the truth lies outside the limits that
+the result must respect, so its 2 deg target is out of reach by construction. The tests
 state the targets of issue 4 and are strict xfails: they will flag (XPASS -> failure)
-once the start is good enough, so the marker must then go.
+once the registration is good enough, so the marker must then go.
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ def _run(hand, mode, fast_schedule):
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="issue 4: the joint search start is not yet good enough near the limits")
+                   reason="issue 4: distal phalanges still slide; joint angles 7-10 deg")
 @pytest.mark.parametrize("mode", ["near", "beyond"])
 def test_posed_subject(hand, mode, fast_schedule):
     res, rows, ja, ve = _run(hand, mode, fast_schedule)

@@ -45,11 +45,14 @@ def test_map_points_reproduces_positions(result, hand):
 def test_history_and_timings(result):
     h = result.history
     kinds = {r["kind"] for r in h}
-    assert kinds == {"skeleton", "articulated", "clusters"}
+    assert kinds == {"skeleton", "articulated", "search", "clusters"}
     for r in h:
-        for key in ("level", "iteration", "correspondences_ms", "deformation_ms",
+        step = "search_ms" if r["kind"] == "search" else "deformation_ms"
+        for key in ("level", "iteration", "correspondences_ms", step,
                     "mean_displacement", "residual", "valid_share"):
             assert key in r
+    searches = [r for r in h if r["kind"] == "search"]
+    assert len(searches) == 2 and all(len(r["search_scores"]) == 2 for r in searches)
     assert any("pose_ms" in r for r in h)
     t = result.timings
     assert 0 < t["initial_alignment_s"] < t["total_s"] and 0 < t["levels_s"] <= t["total_s"]

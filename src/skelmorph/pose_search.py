@@ -62,6 +62,7 @@ class PoseSearchOptions:
     claim_relative: float = 0.1  # claim radius = claim_relative * bone scale (mm)
     normal_min: float = 0.3  # a sample point whose normal disagrees costs cap^2
     refinements: int = 2  # finer grids around the best sample (step / 3, step / 9)
+    snap_iterations: int = 5  # rigid ICP of each group after its grid, free of the joint
     root_iterations: int = 12  # trimmed rigid ICP of the root group per start
     spins: int = 8  # turns of each start about the root group's long axis
     keep_starts: int = 3  # root starts searched down the tree
@@ -225,10 +226,33 @@ class PoseSearch:
                     costs = self._group_costs(Ts, g, allowed, claimed_by)
                     best = int(np.argmin(costs))
                     G[gi], rot[g.joint], best_cost = Ts[best], samples[best], costs[best]
+                if self.options.snap_iterations:
+                    T_snap = self._snap(G[gi], g, allowed, claimed_by)
+                    c_snap = self._group_costs(T_snap[None], g, allowed, claimed_by)[0]
+                    if c_snap < best_cost:
+                        G[gi], best_cost = T_snap, c_snap
             total += float(best_cost) * len(g.points)
             count += len(g.points)
             self._claim(apply(G[gi], g.points), gi, claimed_by)
         return self._bone_transforms(G), rot, total / max(count, 1)
+
+    def _snap(self, T: np.ndarray, g: _Group, allowed: np.ndarray,
+              claimed_by: np.ndarray) -> np.ndarray:
+        """A few rigid ICP steps of group ``g`` from ``T``, free of its joint: pairs with
+        agreeing normals, within ``cap``, on target points not claimed by other groups.
+        Errors of the groups above (a root a few mm off) then do not carry down."""
+        s = np.cbrt(np.linalg.det(T[:3, :3]))
+        for _ in range(self.options.snap_iterations):
+            x = apply(T, g.points)
+            hit = self.bvh.query(x)
+            n = g.normals @ (T[:3, :3] / s).T
+            ok = np.einsum("ij,ij->i", n, self.target_normals[hit.face]) >= self.options.normal_min
+            ok &= hit.distance < self.cap
+            ok &= allowed[claimed_by[self.tf[hit.face, 0]] + 1]
+            if ok.sum() < 6:
+                break
+            T = kabsch(x[ok], hit.points[ok]) @ T
+        return T
 
     def _group_costs(self, Ts: np.ndarray, g: _Group, allowed: np.ndarray | None,
                      claimed_by: np.ndarray) -> np.ndarray:
@@ -237,6 +261,35 @@ class PoseSearch:
         scale = np.cbrt(np.linalg.det(Ts[:, :3, :3]))
         n = np.einsum("sij,nj->sni", Ts[:, :3, :3], g.normals) / scale[:, None, None]
         return self._point_costs(x, n, allowed, claimed_by).mean(axis=1)
+
+    def evaluate(self, bone_transforms: np.ndarray) -> float:
+        """The symmetric score (mm^2) of a given pose (B, 4, 4; template rest -> target),
+        with the claims of :meth:`run`, each group placed by its first bone's transform."""
+        T = np.asarray(bone_transforms, dtype=float)
+        claimed_by = np.full(len(self.tv), -1, dtype=np.int64)
+        total, count = 0.0, 0
+        for gi, g in enumerate(self.groups):
+            allowed = None
+            if g.joint >= 0:
+                allowed = np.zeros(len(self.groups) + 1, dtype=bool)
+                allowed[[0, g.fixed_group + 1, gi + 1]] = True
+            total += self._group_costs(T[g.bones[0]][None], g, allowed, claimed_by)[0] * len(
+                g.points)
+            count += len(g.points)
+            self._claim(apply(T[g.bones[0]], g.points), gi, claimed_by)
+        return self._score(T, total / max(count, 1))
+
+    def research(self, bone_transforms: np.ndarray) -> PoseSearchResult:
+        """Search again from a registration's current pose (B, 4, 4 rigid transforms,
+        template rest -> now): a descent from the current root bone; the result when it
+        scores better than the current pose, else the current pose."""
+        T_now = np.asarray(bone_transforms, dtype=float)
+        root = self.groups[0].bones[0]
+        T, rot, fwd = self._descend(T_now[root])
+        score, now = self._score(T, fwd), self.evaluate(T_now)
+        if score < now:
+            return PoseSearchResult(T, T_now[root], score, [score, now], rot)
+        return PoseSearchResult(T_now.copy(), T_now[root], now, [score, now], None)
 
     def _moved(self, T_fixed: np.ndarray, g: _Group, rotvecs: np.ndarray) -> np.ndarray:
         """(S, 4, 4) transforms of group ``g`` for joint rotations ``rotvecs`` (S, 3)."""

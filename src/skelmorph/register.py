@@ -40,11 +40,14 @@ from . import deform, pose
 from .align import align_skeleton
 from .correspond.surface import CorrespondenceOptions, SurfaceCorrespondences
 from .geometry.mesh import connected_components, face_areas
-from .geometry.rigid import apply, kabsch, per_label_kabsch
+from .geometry.rigid import apply, invert, kabsch, per_label_kabsch
 from .model import Template, TemplateError
 from .pose_search import PoseSearch, PoseSearchOptions
 
 # ---------------------------------------------------------------------- configuration
+
+#: The kinds of ``[[levels]]`` (see ``default_config.toml``).
+LEVEL_KINDS = ("skeleton", "articulated", "search", "bones", "clusters")
 
 
 def default_config_path() -> Path:
@@ -98,10 +101,9 @@ def load_config(config: str | Path | dict | None = None) -> dict[str, Any]:
             cfg[section][key] = value
     for level in cfg["levels"]:
         kind = level.get("kind")
-        if kind not in ("skeleton", "articulated", "bones", "clusters"):
+        if kind not in LEVEL_KINDS:
             raise TemplateError(
-                f"level kind {kind!r} unknown: use 'skeleton', 'articulated', 'bones' or "
-                "'clusters'"
+                f"level kind {kind!r} unknown: use one of {', '.join(map(repr, LEVEL_KINDS))}"
             )
         if level.get("transform", "similarity") not in ("similarity", "affine"):
             raise TemplateError("a level's transform must be 'similarity' or 'affine'")
@@ -440,6 +442,19 @@ def register(
     sched = cfg["schedule"]
     scale_mm = bone_scale(template)
 
+    search_cache: list[PoseSearch] = []
+
+    def searcher() -> PoseSearch:
+        """The joint search on this target (built once, used by the start and levels)."""
+        if not search_cache:
+            if tv is None:
+                raise TemplateError("the joint search needs a target surface, not custom "
+                                    "correspondences: drop the 'search' start and levels")
+            search_cache.append(PoseSearch(
+                template, tv, tf, scale_mm, target_bvh=corr.target_bvh,
+                options=PoseSearchOptions(**cfg["pose_search"])))
+        return search_cache[0]
+
     # 1. initial alignment
     t0 = time.perf_counter()
     init = cfg["initial"]
@@ -454,10 +469,7 @@ def register(
         )
         T0 = alignment.matrix
         if init["method"] == "search" and template.joints:
-            found = PoseSearch(template, tv, tf, scale_mm, target_bvh=corr.target_bvh,
-                               options=PoseSearchOptions(**cfg["pose_search"])
-                               ).run(alignment.candidate_matrices)
-            posed = found.bone_transforms
+            posed = searcher().run(alignment.candidate_matrices).bone_transforms
             T0 = posed[pose.spanning_tree(template)[1]]
     elif init["method"] == "identity":
         T0 = np.eye(4)
@@ -503,6 +515,24 @@ def register(
                 continue
             artic = Articulation(work)
             T_bones = np.tile(np.eye(4), (work.n_bones, 1, 1))
+        if kind == "search":
+            if not work.joints:
+                continue
+            T_now = per_label_kabsch(template.rest, x, masses, work.vertex_bone, work.n_bones)
+            found = searcher().research(T_now)
+            new_x = _apply_per_bone(found.bone_transforms @ invert(T_now), work.vertex_bone, x)
+            disp = float(np.linalg.norm(new_x - x, axis=1).mean())
+            x = xr = new_x
+            work = work.with_positions(xr)
+            search_ms = 1e3 * (time.perf_counter() - t_build)
+            tc = time.perf_counter()
+            m = corr(x, (li + 1.0) / len(cfg["levels"]))
+            history.append({"level": li, "kind": kind, "iteration": 0, "search_ms": search_ms,
+                            "correspondences_ms": 1e3 * (time.perf_counter() - tc),
+                            "search_scores": found.scores, "mean_displacement": disp,
+                            "residual": float(m.residual), "valid_share": float(m.valid.mean())})
+            report(history[-1])
+            continue
         S_level = np.eye(4)
         build_ms = 1e3 * (time.perf_counter() - t_build)
         for it in range(int(sched["max_iterations"])):
