@@ -58,7 +58,7 @@ def test_sampled_rotations_match_forward_kinematics(hand, search):
 
 def test_search_finds_the_pose_of_a_posed_subject(hand, posed, search):
     """From the whole-skeleton starts, the search places every bone near its truth:
-    the forearm within a few mm, the median active joint within 25 degrees (a coarse
+    the forearm within a few mm, the median active joint within 15 degrees (a coarse
     start: the registration levels refine it)."""
     al = align_skeleton(hand.rest, hand.faces, posed.target_vertices, posed.target_faces,
                         iterations=6)
@@ -70,7 +70,7 @@ def test_search_finds_the_pose_of_a_posed_subject(hand, posed, search):
     assert err[vb == 0].mean() < 8.0
     active = active_axes(hand).any(axis=1)
     ang = np.degrees(np.linalg.norm(found.rotvecs - posed.joint_rotvecs, axis=1))[active]
-    assert np.median(ang) < 25.0
+    assert np.median(ang) < 15.0
     assert found.score == min(found.scores)
 
 
@@ -99,3 +99,41 @@ def test_search_of_a_rest_pose_subject_stays_at_rest(hand):
     assert np.median(ang) <= 2 * ps.options.step_deg
     forearm = apply(found.bone_transforms[0], hand.rest[hand.vertex_bone == 0])
     assert np.linalg.norm(forearm - s.truth_positions[hand.vertex_bone == 0], axis=1).mean() < 8
+
+
+def test_score_prefers_the_true_pose(hand, posed, search):
+    """The symmetric score of the true pose is lower than that of the true pose with the
+    index finger (proximal phalanx and below) turned 30 degrees about its MCP joint, or
+    with the whole skeleton shifted 5 mm."""
+    from skelmorph.geometry.rotations import rotvec_to_matrix
+
+    T = posed.template_transforms
+    base = search.evaluate(T)
+    g = next(g for g in search.groups if hand.bone_names[g.bones[0]] == "2proxph_r")
+    F = T[search.groups[g.fixed_group].bones[0]] @ search.frames.child_frames[g.joint]
+    D = np.eye(4)
+    D[:3, :3] = rotvec_to_matrix(F[:3, 0] * np.radians(30.0))
+    D[:3, 3] = F[:3, 3] - D[:3, :3] @ F[:3, 3]
+    finger = [b for b, n in enumerate(hand.bone_names) if n.startswith("2") and "ph" in n]
+    bent = T.copy()
+    bent[finger] = D[None] @ T[finger]
+    assert base < search.evaluate(bent)
+    shifted = T.copy()
+    shifted[:, :3, 3] += np.array([5.0, 0.0, 0.0])
+    assert base < search.evaluate(shifted)
+
+
+def test_research_from_the_true_pose_stays_there(hand, posed, search):
+    """Searching again from the true pose keeps every bone within ~1.5 mm of it: the
+    descent from the true root either scores worse (the pose is kept) or lands beside it."""
+    found = search.research(posed.template_transforms)
+    vb = hand.vertex_bone
+    x = np.einsum("nij,nj->ni", found.bone_transforms[vb, :3, :3], hand.rest)
+    x += found.bone_transforms[vb, :3, 3]
+    err = np.linalg.norm(x - posed.truth_positions, axis=1)
+    per_bone = np.bincount(vb, err, hand.n_bones) / np.bincount(vb, minlength=hand.n_bones)
+    truth_err = np.linalg.norm(
+        np.einsum("nij,nj->ni", posed.template_transforms[vb, :3, :3], hand.rest)
+        + posed.template_transforms[vb, :3, 3] - posed.truth_positions, axis=1)
+    assert per_bone.max() < truth_err.max() + 1.5
+    assert found.score <= min(found.scores) + 1e-12
