@@ -1,10 +1,11 @@
 """The paper's Fig. 2 comparison on a posed MyoHand subject.
 
 (a) bones registered independently: per-bone ICP, no pose step (levels: skeleton, bones,
-    clusters; ``schedule.pose = false``);
+    clusters; ``schedule.pose = false``), from the rigid whole-skeleton start;
 (b) the whole skeleton as one body: one similarity, then clusters allowed to cross bones
     (every vertex labelled 0, so clusters and shape matching ignore bone boundaries);
-(c) skelmorph: the default schedule (articulated levels with the constrained pose).
+(c) skelmorph: the default schedule (joint search start and levels, articulated levels
+    with the constrained pose).
 
 For each: per-bone symmetric surface distance to the true bones (mm), mislabelled share,
 joint-angle error (deg) vs the truth, and a picture ``benchmarks/results/fig2_<case>.png``.
@@ -31,10 +32,11 @@ from skelmorph.simulate.subject import random_joint_rotvecs
 RESULTS = Path(__file__).resolve().parent / "results"
 
 CLUSTERS = [{"kind": "clusters", "cluster_size_relative": r} for r in (0.6, 0.35, 0.2)]
+RIGID_START = {"method": "inertia"}  # the joint search start is part of (c), not (a), (b)
 CASES = {
-    "independent": {"schedule": {"pose": False},
+    "independent": {"initial": RIGID_START, "schedule": {"pose": False},
                     "levels": [{"kind": "skeleton"}, {"kind": "bones"}, *CLUSTERS]},
-    "one_body": {"schedule": {"pose": False},
+    "one_body": {"initial": RIGID_START, "schedule": {"pose": False},
                  "levels": [{"kind": "skeleton"}, *CLUSTERS]},
     "skelmorph": None,
 }
