@@ -129,3 +129,18 @@ def test_unknown_config_keys():
     with pytest.raises(TemplateError) as exc:
         load_config({"levels": [{"kind": "voxels"}]})
     _one_line(exc)
+
+
+def test_custom_correspondences_skip_the_search_levels(hand, subject, fast_schedule):
+    """With correspondences instead of a surface (e.g. an image) the schedule's 'search'
+    levels, which need a target surface, are skipped; the registration still converges."""
+    from skelmorph.correspond.surface import SurfaceCorrespondences
+
+    corr = SurfaceCorrespondences(subject.target_vertices, subject.target_faces, hand.faces,
+                                  hand.vertex_bone)
+    start = np.linalg.norm(hand.rest - subject.truth_positions, axis=1).mean()
+    res = register(hand, None, fast_schedule, correspondences=corr)
+    kinds = {r["kind"] for r in res.history}
+    assert "search" not in kinds and "articulated" in kinds
+    err = np.linalg.norm(res.template.rest - subject.truth_positions, axis=1).mean()
+    assert err < 0.5 * start

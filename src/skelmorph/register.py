@@ -125,7 +125,8 @@ class RegistrationResult:
     source : the input template (unchanged).
     bone_transforms : (B, 4, 4) each bone's optimal rigid (similarity for the initial
         alignment included) transform from the source's rest to the result.
-    initial_transform : (4, 4) the initial whole-skeleton similarity transform.
+    initial_transform : (4, 4) the initial whole-skeleton similarity transform (with the
+        joint search start: the root bone's, the other bones posed from it).
     history : one dict per iteration: level, iteration, times (ms) of each step,
         mean displacement (mm), residual (mean template -> target distance, mm).
     pose : the last constrained-pose result (joint angles, shifts, validity).
@@ -516,13 +517,14 @@ def register(
             artic = Articulation(work)
             T_bones = np.tile(np.eye(4), (work.n_bones, 1, 1))
         if kind == "search":
-            if not work.joints:
+            if not work.joints or tv is None:  # custom (image) correspondences: no surface
                 continue
             T_now = per_label_kabsch(template.rest, x, masses, work.vertex_bone, work.n_bones)
             found = searcher().research(T_now)
             new_x = _apply_per_bone(found.bone_transforms @ invert(T_now), work.vertex_bone, x)
             disp = float(np.linalg.norm(new_x - x, axis=1).mean())
-            x = xr = new_x
+            x = new_x
+            xr = xr + float(sched["plasticity"]) * (x - xr)
             work = work.with_positions(xr)
             search_ms = 1e3 * (time.perf_counter() - t_build)
             tc = time.perf_counter()
