@@ -21,7 +21,9 @@ them are found too) and keeps the best, walking the spanning tree from the root:
    sample is the mean over the group's sample points of ``min(d, cap)^2``, with ``d``
    the distance to the target, counted as ``cap^2`` where the normals disagree or where
    the closest target point is already *claimed* (within ``claim`` mm) by a placed group
-   other than the parent — so a finger cannot settle on its neighbour's place;
+   other than the parent — so a finger cannot settle on its neighbour's place; the best
+   sample is then snapped by a short rigid ICP free of the joint (on unclaimed target
+   points), so that a root a few mm off does not send the fingers astray;
 4. with ``passes > 1`` the posed skeleton is refitted as a whole (a similarity ICP on
    the pairs that already fit) and the descent repeated from its root;
 5. each candidate's pose is scored symmetrically (the forward cost above plus the same
@@ -190,20 +192,39 @@ class PoseSearch:
         claimed_by[free] = group
 
     # ------------------------------------------------------------------ search
-    def _root_fit(self, T: np.ndarray, g: _Group) -> np.ndarray:
-        """Trimmed rigid ICP (scale kept) of a root group's points from start ``T``."""
-        s = np.cbrt(np.linalg.det(T[:3, :3]))
-        for _ in range(self.options.root_iterations):
+    def _rigid_icp(self, T: np.ndarray, g: _Group, iterations: int, normal_min: float, *,
+                   trim: float | None = None, allowed: np.ndarray | None = None,
+                   claimed_by: np.ndarray | None = None) -> np.ndarray:
+        """Rigid ICP of group ``g``'s points toward the target from ``T`` (its scale kept).
+
+        Pairs need agreeing normals (``>= normal_min``); then either the ``trim`` share
+        of the nearest (the root's start) or those within ``cap`` on target points not
+        claimed by groups outside ``allowed`` (a group's snap, free of its joint, so that
+        errors of the groups above do not carry down).
+        """
+        for _ in range(iterations):
             x = apply(T, g.points)
             hit = self.bvh.query(x)
-            n = g.normals @ (T[:3, :3] / s).T
-            ok = np.einsum("ij,ij->i", n, self.target_normals[hit.face]) >= 0.5
+            n = g.normals @ (T[:3, :3] / np.cbrt(np.linalg.det(T[:3, :3]))).T
+            ok = np.einsum("ij,ij->i", n, self.target_normals[hit.face]) >= normal_min
+            if trim is not None and ok.sum() >= 10:
+                ok &= hit.distance <= np.quantile(hit.distance[ok], trim)
+            if allowed is not None:
+                ok &= hit.distance < self.cap
+                ok &= allowed[claimed_by[self.tf[hit.face, 0]] + 1]
             if ok.sum() < 10:
                 break
-            ok &= hit.distance <= np.quantile(hit.distance[ok], 0.8)
             T = kabsch(x[ok], hit.points[ok]) @ T
-            s = np.cbrt(np.linalg.det(T[:3, :3]))
         return T
+
+    def _allowed(self, gi: int) -> np.ndarray | None:
+        """Whose claims group ``gi`` may use: nobody's (-1), its own, its parent's."""
+        g = self.groups[gi]
+        if g.joint < 0:
+            return None
+        allowed = np.zeros(len(self.groups) + 1, dtype=bool)
+        allowed[[0, g.fixed_group + 1, gi + 1]] = True
+        return allowed
 
     def _descend(self, start: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
         """Greedy joint search from a root start; (bone transforms, rotvecs, fwd cost)."""
@@ -212,12 +233,11 @@ class PoseSearch:
         claimed_by = np.full(len(self.tv), -1, dtype=np.int64)
         total, count = 0.0, 0
         for gi, g in enumerate(self.groups):
+            allowed = self._allowed(gi)
             if g.joint < 0:
                 G[gi] = start
                 best_cost = self._group_costs(G[gi][None], g, None, claimed_by)[0]
             else:
-                allowed = np.zeros(len(self.groups) + 1, dtype=bool)
-                allowed[[0, g.fixed_group + 1, gi + 1]] = True
                 samples = g.samples
                 for level in range(1 + self.options.refinements):
                     if level:  # a finer grid around the best so far
@@ -227,7 +247,9 @@ class PoseSearch:
                     best = int(np.argmin(costs))
                     G[gi], rot[g.joint], best_cost = Ts[best], samples[best], costs[best]
                 if self.options.snap_iterations:
-                    T_snap = self._snap(G[gi], g, allowed, claimed_by)
+                    T_snap = self._rigid_icp(G[gi], g, self.options.snap_iterations,
+                                             self.options.normal_min, allowed=allowed,
+                                             claimed_by=claimed_by)
                     c_snap = self._group_costs(T_snap[None], g, allowed, claimed_by)[0]
                     if c_snap < best_cost:
                         G[gi], best_cost = T_snap, c_snap
@@ -235,24 +257,6 @@ class PoseSearch:
             count += len(g.points)
             self._claim(apply(G[gi], g.points), gi, claimed_by)
         return self._bone_transforms(G), rot, total / max(count, 1)
-
-    def _snap(self, T: np.ndarray, g: _Group, allowed: np.ndarray,
-              claimed_by: np.ndarray) -> np.ndarray:
-        """A few rigid ICP steps of group ``g`` from ``T``, free of its joint: pairs with
-        agreeing normals, within ``cap``, on target points not claimed by other groups.
-        Errors of the groups above (a root a few mm off) then do not carry down."""
-        s = np.cbrt(np.linalg.det(T[:3, :3]))
-        for _ in range(self.options.snap_iterations):
-            x = apply(T, g.points)
-            hit = self.bvh.query(x)
-            n = g.normals @ (T[:3, :3] / s).T
-            ok = np.einsum("ij,ij->i", n, self.target_normals[hit.face]) >= self.options.normal_min
-            ok &= hit.distance < self.cap
-            ok &= allowed[claimed_by[self.tf[hit.face, 0]] + 1]
-            if ok.sum() < 6:
-                break
-            T = kabsch(x[ok], hit.points[ok]) @ T
-        return T
 
     def _group_costs(self, Ts: np.ndarray, g: _Group, allowed: np.ndarray | None,
                      claimed_by: np.ndarray) -> np.ndarray:
@@ -269,12 +273,8 @@ class PoseSearch:
         claimed_by = np.full(len(self.tv), -1, dtype=np.int64)
         total, count = 0.0, 0
         for gi, g in enumerate(self.groups):
-            allowed = None
-            if g.joint >= 0:
-                allowed = np.zeros(len(self.groups) + 1, dtype=bool)
-                allowed[[0, g.fixed_group + 1, gi + 1]] = True
-            total += self._group_costs(T[g.bones[0]][None], g, allowed, claimed_by)[0] * len(
-                g.points)
+            total += self._group_costs(T[g.bones[0]][None], g, self._allowed(gi),
+                                       claimed_by)[0] * len(g.points)
             count += len(g.points)
             self._claim(apply(T[g.bones[0]], g.points), gi, claimed_by)
         return self._score(T, total / max(count, 1))
@@ -321,7 +321,7 @@ class PoseSearch:
 
         A whole-skeleton start gets a posed limb's long bones right up to a spin about
         their axis (a pronated forearm): ``spins`` turns about the root group's principal
-        axis (through its centroid) are each refined by :meth:`_root_fit` and ranked by
+        axis (through its centroid) are each refined by :meth:`_rigid_icp` and ranked by
         the root group's capped cost; the ``keep_starts`` best are searched further.
         """
         o = self.options
@@ -336,7 +336,8 @@ class PoseSearch:
                 spin = np.eye(4)
                 spin[:3, :3] = Rk
                 spin[:3, 3] = c - Rk @ c
-                T = self._root_fit(np.asarray(S, dtype=float) @ spin, g)
+                T = self._rigid_icp(np.asarray(S, dtype=float) @ spin, g, o.root_iterations,
+                                    0.5, trim=0.8)
                 R = T[:3, :3] / np.cbrt(np.linalg.det(T[:3, :3]))
                 cost = self._point_costs(apply(T, g.points), g.normals @ R.T, None, none)
                 out.append((float(cost.mean()), T))
