@@ -243,7 +243,7 @@ def noisy_projection(model, template, *, n_subjects: int = 3, noise_mm: float = 
             res.append(r.history[-1]["residual"])
             its.append(len(r.history))
             stat += [h["statistics_ms"] for h in r.history if h["statistics_ms"] > 0]
-            deform += [h["deformation_ms"] for h in r.history]
+            deform += [h["deformation_ms"] for h in r.history if "deformation_ms" in h]
         out[label] = {
             "vertex_error_mean_mm": errs,
             "vertex_error_mean_median_mm": float(np.median(errs)),

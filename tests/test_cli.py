@@ -52,6 +52,21 @@ def test_register_cli_end_to_end(tmp_path, capsys):
     assert len(list((tmp_path / "out" / "meshes").iterdir())) == hand.n_bones
 
 
+def test_demo_end_to_end(tmp_path, capsys):
+    """The README's first command: the embedded MyoHand job, with its printed summary
+    (default schedule: joint searches included), pictures and accuracy vs the truth."""
+    assert main(["demo", "-o", str(tmp_path / "demo")]) == 0
+    out = capsys.readouterr().out
+    assert "per iteration (median): correspondences" in out
+    assert "joint searches: 2" in out
+    assert "all joints within limits: True" in out
+    m = json.loads((tmp_path / "demo" / "metrics.json").read_text())
+    # measured 2026-12-13: 0.54 mm (seed 0)
+    assert m["truth"]["surface_summary"]["mean"] < 1.0
+    for name in ("before_after.png", "convergence.png", "history.json", "model/skeleton.json"):
+        assert (tmp_path / "demo" / name).exists()
+
+
 @pytest.mark.parametrize(
     "args, message",
     [

@@ -105,10 +105,14 @@ def print_summary(result, metrics: dict) -> None:
     h = result.history
     print(f"iterations {len(h)}  levels {len({r['level'] for r in h})}  "
           f"total {result.timings['total_s']:.2f} s")
-    if h:
-        c = np.median([r["correspondences_ms"] for r in h])
-        d = np.median([r["deformation_ms"] for r in h])
+    steps = [r for r in h if "deformation_ms" in r]  # iterations (not the joint searches)
+    if steps:
+        c = np.median([r["correspondences_ms"] for r in steps])
+        d = np.median([r["deformation_ms"] for r in steps])
         print(f"per iteration (median): correspondences {c:.1f} ms, deformation {d:.1f} ms")
+    searches = [r["search_ms"] for r in h if "search_ms" in r]
+    if searches:
+        print(f"joint searches: {len(searches)}, {sum(searches):.0f} ms in all")
     print(f"result -> target: mean {metrics['to_target_mean_mm']:.3f} mm, "
           f"p95 {metrics['to_target_p95_mm']:.3f} mm; target -> result mean "
           f"{metrics['target_to_result_mean_mm']:.3f} mm")
