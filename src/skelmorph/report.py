@@ -459,7 +459,8 @@ def plot_convergence(history: Sequence[Mapping], path: str | Path, *,
         scale = 1000.0 if key.endswith("_s") else 1.0
         y = np.array([h.get(key, np.nan) for h in history], dtype=float) * scale
         label = key[:-2] + "_ms" if key.endswith("_s") else key
-        ax.plot(x, y, lw=1, label=label)
+        sparse = np.isfinite(y).sum() < 0.2 * len(y)  # once per level (pose, search)
+        ax.plot(x, y, "o" if sparse else "-", lw=1, ms=4, label=label)
     if keys:
         ax.legend(fontsize=6)
         ax.set_ylabel("ms")
