@@ -82,44 +82,41 @@ def _summary(result, case: dict) -> dict:
     return case
 
 
-def ct_lowerlimb(reference="ICL_MRI", target="LHDL_CT", bones=("tibia_r", "talus_r", "calcn_r"),
-                 spacing=1.0, n_vertices=7200) -> dict:
+def _phantom_case(case, phantom, threshold, reference, target, bones, spacing,
+                  n_vertices) -> dict:
+    """Reference and target phantoms of two subjects' bones, then skelmorph.segment."""
     from skelmorph.datasets import decimate
     from skelmorph.segment import segment
-    from skelmorph.simulate.phantom import ct_phantom
 
     ref, tgt = _subject(reference, bones), _subject(target, bones)
     template = decimate(ref, n_vertices) if n_vertices < ref.n_vertices else ref
     t0 = time.perf_counter()
-    ref_img, _ = ct_phantom(_meshes(ref), spacing=spacing, seed=1)
-    tgt_img, tgt_lab = ct_phantom(_meshes(tgt), spacing=spacing, seed=2)
+    ref_img, _ = phantom(_meshes(ref), spacing=spacing, seed=1)
+    tgt_img, tgt_lab = phantom(_meshes(tgt), spacing=spacing, seed=2)
     phantom_s = time.perf_counter() - t0
-    cfg = {"segment": {"start": "threshold", "start_threshold": 200.0}}
+    cfg = {"segment": {"start": "threshold", "start_threshold": threshold}}
     result = segment(template, ref_img, tgt_img, config=cfg, ground_truth=tgt_lab)
     return _summary(result, {
-        "case": "ct_lowerlimb", "reference": reference, "target": target,
-        "spacing_mm": spacing, "n_vertices": template.n_vertices,
-        "target_shape": list(tgt_img.shape), "phantoms_s": round(phantom_s, 1)})
+        "case": case, "reference": reference, "target": target,
+        "spacing_mm": spacing if np.isscalar(spacing) else list(spacing),
+        "n_vertices": template.n_vertices, "target_shape": list(tgt_img.shape),
+        "phantoms_s": round(phantom_s, 1)})
+
+
+def ct_lowerlimb(reference="ICL_MRI", target="LHDL_CT", bones=("tibia_r", "talus_r", "calcn_r"),
+                 spacing=1.0, n_vertices=7200) -> dict:
+    from skelmorph.simulate.phantom import ct_phantom
+
+    return _phantom_case("ct_lowerlimb", ct_phantom, 200.0, reference, target, bones,
+                         spacing, n_vertices)
 
 
 def mri_lowerlimb(reference="ICL_MRI", target="LHDL_CT", bones=("talus_r", "calcn_r"),
                   spacing=(0.5, 0.5, 1.0), n_vertices=4000) -> dict:
-    from skelmorph.datasets import decimate
-    from skelmorph.segment import segment
     from skelmorph.simulate.phantom import mri_phantom
 
-    ref, tgt = _subject(reference, bones), _subject(target, bones)
-    template = decimate(ref, n_vertices) if n_vertices < ref.n_vertices else ref
-    t0 = time.perf_counter()
-    ref_img, _ = mri_phantom(_meshes(ref), spacing=spacing, seed=1)
-    tgt_img, tgt_lab = mri_phantom(_meshes(tgt), spacing=spacing, seed=2)
-    phantom_s = time.perf_counter() - t0
-    cfg = {"segment": {"start": "threshold", "start_threshold": 525.0}}
-    result = segment(template, ref_img, tgt_img, config=cfg, ground_truth=tgt_lab)
-    return _summary(result, {
-        "case": "mri_lowerlimb", "reference": reference, "target": target,
-        "spacing_mm": list(spacing), "n_vertices": template.n_vertices,
-        "target_shape": list(tgt_img.shape), "phantoms_s": round(phantom_s, 1)})
+    return _phantom_case("mri_lowerlimb", mri_phantom, 525.0, reference, target, bones,
+                         spacing, n_vertices)
 
 
 VERTEBRAE = {26: "vertebrae_S1", 27: "vertebrae_L5", 28: "vertebrae_L4", 29: "vertebrae_L3",

@@ -76,7 +76,7 @@ def test_search_finds_the_pose_of_a_posed_subject(hand, posed, search):
 
 def test_registration_of_a_posed_subject_with_the_search_start(hand, posed, fast_schedule):
     """The default start (search) registers a subject posed over its whole range, which
-    the rigid start ('inertia') alone gets wrong (> 100 mm off when measured)."""
+    the rigid start ('inertia') gets wrong (38 mm off: benchmarks/bench_posed.py)."""
     res = register(hand, posed, fast_schedule)
     err = np.linalg.norm(res.template.rest - posed.truth_positions, axis=1)
     assert res.config["initial"]["method"] == "search"

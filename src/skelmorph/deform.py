@@ -46,6 +46,7 @@ from numba import njit, prange
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
+from .geometry.mesh import as_points
 from .geometry.polar import polar_rotations_block
 from .model import TemplateError
 
@@ -159,12 +160,15 @@ class Clusters:
 
 
 @njit(cache=True, parallel=True)
-def _grid_count(q, pts, order, skeys, lo, cell, dims, r2, counts):
+def _grid_neighbours(q, pts, order, skeys, lo, cell, dims, r2, ptr, out, count_only):
+    """Points of ``pts`` strictly within ``sqrt(r2)`` of each query ``q[a]``, found in the
+    27 grid cells around it. ``count_only``: ``out[a]`` = their number; else their
+    indices, sorted, in ``out[ptr[a]:ptr[a + 1]]`` (ptr from a counting pass)."""
     for a in prange(q.shape[0]):
         cx = min(max(int(np.floor((q[a, 0] - lo[0]) / cell)), 0), dims[0] - 1)
         cy = min(max(int(np.floor((q[a, 1] - lo[1]) / cell)), 0), dims[1] - 1)
         cz = min(max(int(np.floor((q[a, 2] - lo[2]) / cell)), 0), dims[2] - 1)
-        n = 0
+        n = 0 if count_only else ptr[a]
         for x in range(max(cx - 1, 0), min(cx + 2, dims[0])):
             for y in range(max(cy - 1, 0), min(cy + 2, dims[1])):
                 for z in range(max(cz - 1, 0), min(cz + 2, dims[2])):
@@ -176,33 +180,14 @@ def _grid_count(q, pts, order, skeys, lo, cell, dims, r2, counts):
                         d1 = pts[p, 1] - q[a, 1]
                         d2 = pts[p, 2] - q[a, 2]
                         if d0 * d0 + d1 * d1 + d2 * d2 < r2:
+                            if not count_only:
+                                out[n] = p
                             n += 1
                         s += 1
-        counts[a] = n
-
-
-@njit(cache=True, parallel=True)
-def _grid_fill(q, pts, order, skeys, lo, cell, dims, r2, ptr, out):
-    for a in prange(q.shape[0]):
-        cx = min(max(int(np.floor((q[a, 0] - lo[0]) / cell)), 0), dims[0] - 1)
-        cy = min(max(int(np.floor((q[a, 1] - lo[1]) / cell)), 0), dims[1] - 1)
-        cz = min(max(int(np.floor((q[a, 2] - lo[2]) / cell)), 0), dims[2] - 1)
-        n = ptr[a]
-        for x in range(max(cx - 1, 0), min(cx + 2, dims[0])):
-            for y in range(max(cy - 1, 0), min(cy + 2, dims[1])):
-                for z in range(max(cz - 1, 0), min(cz + 2, dims[2])):
-                    key = (x * dims[1] + y) * dims[2] + z
-                    s = np.searchsorted(skeys, key)
-                    while s < len(skeys) and skeys[s] == key:
-                        p = order[s]
-                        d0 = pts[p, 0] - q[a, 0]
-                        d1 = pts[p, 1] - q[a, 1]
-                        d2 = pts[p, 2] - q[a, 2]
-                        if d0 * d0 + d1 * d1 + d2 * d2 < r2:
-                            out[n] = p
-                            n += 1
-                        s += 1
-        out[ptr[a] : ptr[a + 1]] = np.sort(out[ptr[a] : ptr[a + 1]])
+        if count_only:
+            out[a] = n
+        else:
+            out[ptr[a] : ptr[a + 1]] = np.sort(out[ptr[a] : ptr[a + 1]])
 
 
 def _radius_rows(pts: np.ndarray, queries: np.ndarray, radius: float, max_entries: int):
@@ -218,8 +203,8 @@ def _radius_rows(pts: np.ndarray, queries: np.ndarray, radius: float, max_entrie
     q = np.ascontiguousarray(queries, dtype=np.float64)
     counts = np.empty(len(q), dtype=np.int64)
     r2 = radius * radius
-    _grid_count(q, pts, order, skeys, lo, cell, dims, r2, counts)
     ptr = np.zeros(len(q) + 1, dtype=np.int64)
+    _grid_neighbours(q, pts, order, skeys, lo, cell, dims, r2, ptr, counts, True)
     np.cumsum(counts, out=ptr[1:])
     if ptr[-1] > max_entries:
         raise TemplateError(
@@ -227,7 +212,7 @@ def _radius_rows(pts: np.ndarray, queries: np.ndarray, radius: float, max_entrie
             f"{max_entries:,}): use a smaller size, size=inf, or centre_spacing"
         )
     out = np.empty(ptr[-1], dtype=np.int64)
-    _grid_fill(q, pts, order, skeys, lo, cell, dims, r2, ptr, out)
+    _grid_neighbours(q, pts, order, skeys, lo, cell, dims, r2, ptr, out, False)
     return ptr, out
 
 
@@ -307,7 +292,7 @@ def build_clusters(
         the work for large sizes; ``centre_spacing < size`` is required.
     max_entries : refuse (TemplateError) to build more memberships than this.
     """
-    xr = _as_points(rest, "rest")
+    xr = as_points(rest, "rest")
     N = len(xr)
     vb = np.asarray(vertex_bone)
     if vb.shape != (N,) or not np.issubdtype(vb.dtype, np.integer):
@@ -720,7 +705,7 @@ def summation_plan(
         pos = np.zeros((clusters.n_clusters, 3))
         pos[:, 0] = clusters.centres
     else:
-        pos = _as_points(rest, "rest")[clusters.centres]
+        pos = as_points(rest, "rest")[clusters.centres]
     plan = _build_plan(
         clusters.indptr,
         clusters.indices,
@@ -736,13 +721,6 @@ def summation_plan(
 
 
 # ====================================================================== shape matching
-def _as_points(x, name: str) -> np.ndarray:
-    a = np.asarray(x, dtype=np.float64)
-    if a.ndim != 2 or a.shape[1] != 3:
-        raise TemplateError(f"{name} must be an (N, 3) array of points in mm (got {a.shape})")
-    if not np.all(np.isfinite(a)):
-        raise TemplateError(f"{name} contains NaN or inf: repair those points first")
-    return np.ascontiguousarray(a)
 
 
 @njit(cache=True, parallel=True)
@@ -881,7 +859,7 @@ class ShapeMatcher:
     ) -> None:
         if method not in METHODS:
             raise TemplateError(f"method must be one of {METHODS} (got {method!r})")
-        xr = _as_points(rest, "rest")
+        xr = as_points(rest, "rest")
         N = len(xr)
         if clusters.n_vertices != N:
             raise TemplateError(
@@ -963,7 +941,7 @@ class ShapeMatcher:
         ``M_i = Σ m``, ``Σ m xr`` (and, for ``affine_ratio > 0``, ``Aqq_i``) with direct
         parallel sums, in bone-local coordinates.
         """
-        xr = _as_points(rest, "rest")
+        xr = as_points(rest, "rest")
         if xr.shape != (self.clusters.n_vertices, 3):
             raise TemplateError(f"rest must keep the shape {(self.clusters.n_vertices, 3)}")
         self.rest = xr
@@ -997,7 +975,7 @@ class ShapeMatcher:
     def match(self, goals: np.ndarray) -> np.ndarray:
         """Regularised positions ``x`` (N, 3) mm for the goals ``g = x + v`` (N, 3) mm."""
         t0 = time.perf_counter()
-        g = _as_points(goals, "goals")
+        g = as_points(goals, "goals")
         if g.shape != self.rest.shape:
             raise TemplateError(f"goals must have the shape of rest {self.rest.shape}")
         cg = _bone_means(g, self._vb, self._n_bones)
@@ -1068,8 +1046,8 @@ def apply_plasticity(rest: np.ndarray, current: np.ndarray, rate: float = 1.0) -
 
     After calling, give the result to :meth:`ShapeMatcher.set_rest`.
     """
-    xr = _as_points(rest, "rest")
-    x = _as_points(current, "current")
+    xr = as_points(rest, "rest")
+    x = as_points(current, "current")
     if x.shape != xr.shape:
         raise TemplateError(f"current {x.shape} and rest {xr.shape} must have the same shape")
     rate = float(rate)

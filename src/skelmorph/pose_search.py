@@ -40,6 +40,7 @@ samples at once (:class:`skelmorph.geometry.closest.TriangleBVH`).
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -187,7 +188,7 @@ class PoseSearch:
     def _claim(self, x: np.ndarray, group: int, claimed_by: np.ndarray) -> None:
         """Mark the target vertices within the claim radius of points ``x`` as ``group``'s."""
         near = self.target_tree.query_ball_point(x, self.claim, return_sorted=False)
-        idx = np.fromiter((i for lst in near for i in lst), dtype=np.int64)
+        idx = np.fromiter(itertools.chain.from_iterable(near), dtype=np.int64)
         free = idx[claimed_by[idx] < 0]
         claimed_by[free] = group
 

@@ -188,6 +188,19 @@ def _times(n: int, times, fps: float) -> np.ndarray:
 
 
 # ============================================================================ MuJoCo qpos
+def _free_poses(q: np.ndarray, q0: np.ndarray, adr: int, scale: float
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """A free joint's poses (F, 4, 4) per frame and (4, 4) at ``q0``: position
+    ``qpos[adr:adr+3] * scale`` (mm), quaternion ``qpos[adr+3:adr+7]`` (w, x, y, z)."""
+    P = np.tile(np.eye(4), (len(q), 1, 1))
+    P[:, :3, :3] = _quat_matrix(q[:, adr + 3:adr + 7])
+    P[:, :3, 3] = q[:, adr:adr + 3] * scale
+    P0 = np.eye(4)
+    P0[:3, :3] = _quat_matrix(q0[adr + 3:adr + 7])
+    P0[:3, 3] = q0[adr:adr + 3] * scale
+    return P, P0
+
+
 def _quat_matrix(q: np.ndarray) -> np.ndarray:
     """Rotation matrices (..., 3, 3) of quaternions (..., 4) ``(w, x, y, z)`` (normalised)."""
     from scipy.spatial.transform import Rotation
@@ -244,12 +257,7 @@ def motion_from_qpos(template: Template, qpos, *, times=None, fps: float = 30.0,
         jname = rec.get("joint")
         if jname is None:
             if kind == "free":
-                P = np.tile(np.eye(4), (F, 1, 1))
-                P[:, :3, :3] = _quat_matrix(q[:, adr + 3:adr + 7])
-                P[:, :3, 3] = q[:, adr:adr + 3] * scale
-                P0 = np.eye(4)
-                P0[:3, :3] = _quat_matrix(q0[adr + 3:adr + 7])
-                P0[:3, 3] = q0[adr:adr + 3] * scale
+                P, P0 = _free_poses(q, q0, adr, scale)
                 root_T = P @ np.linalg.inv(P0)
             else:
                 ignored.append(rec["name"])
@@ -273,12 +281,7 @@ def motion_from_qpos(template: Template, qpos, *, times=None, fps: float = 30.0,
             R0 = _quat_matrix(q0[adr:adr + 4])
             E[:, :3, :3] = R0.T @ _quat_matrix(q[:, adr:adr + 4])
         else:  # a free joint below another bone
-            P = np.tile(np.eye(4), (F, 1, 1))
-            P[:, :3, :3] = _quat_matrix(q[:, adr + 3:adr + 7])
-            P[:, :3, 3] = q[:, adr:adr + 3] * scale
-            P0 = np.eye(4)
-            P0[:3, :3] = _quat_matrix(q0[adr + 3:adr + 7])
-            P0[:3, 3] = q0[adr:adr + 3] * scale
+            P, P0 = _free_poses(q, q0, adr, scale)
             E = np.linalg.inv(P0) @ P
         k = index[jname]
         X[k] = X[k] @ E

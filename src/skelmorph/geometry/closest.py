@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
+from skelmorph.geometry.mesh import as_points
 from skelmorph.model import TemplateError
 
 __all__ = [
@@ -756,13 +757,6 @@ def _finish_point(p, points, f, faces, vertices, q, dist, bary):
     dist[p] = np.sqrt(d2)
 
 
-def _as_vertices(vertices: np.ndarray, what: str) -> np.ndarray:
-    v = np.asarray(vertices, dtype=np.float64)
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise TemplateError(f"{what}: vertices must have shape (n, 3), got {v.shape}")
-    if not np.all(np.isfinite(v)):
-        raise TemplateError(f"{what}: vertices contain NaN or inf; clean the mesh first")
-    return np.ascontiguousarray(v)
 
 
 def _as_faces(faces: np.ndarray, n_vertices: int, what: str) -> np.ndarray:
@@ -780,14 +774,9 @@ def _as_faces(faces: np.ndarray, n_vertices: int, what: str) -> np.ndarray:
 
 
 def _as_points(points: np.ndarray, what: str) -> np.ndarray:
+    """Query points (P, 3), a single (3,) point as one row."""
     p = np.asarray(points, dtype=np.float64)
-    if p.ndim == 1 and p.shape[0] == 3:
-        p = p[None, :]
-    if p.ndim != 2 or p.shape[1] != 3:
-        raise TemplateError(f"{what}: points must have shape (P, 3), got {p.shape}")
-    if not np.all(np.isfinite(p)):
-        raise TemplateError(f"{what}: query points contain NaN or inf")
-    return np.ascontiguousarray(p)
+    return as_points(p[None, :] if p.shape == (3,) else p, f"{what} query points")
 
 
 class TriangleBVH:
@@ -818,7 +807,7 @@ class TriangleBVH:
         leaf_size: int = 4,
         split: str = "sah",
     ) -> None:
-        v = _as_vertices(vertices, "TriangleBVH")
+        v = as_points(vertices, "TriangleBVH vertices")
         f = _as_faces(faces, len(v), "TriangleBVH")
         if len(f) == 0:
             raise TemplateError("TriangleBVH: the mesh has no faces; give at least one triangle")
@@ -862,7 +851,7 @@ class TriangleBVH:
 
     def refit(self, vertices: np.ndarray) -> None:
         """Move the vertices (same topology) and recompute all bounds, O(m)."""
-        v = _as_vertices(vertices, "TriangleBVH.refit")
+        v = as_points(vertices, "TriangleBVH.refit vertices")
         if len(v) != self.n_vertices:
             raise TemplateError(
                 f"TriangleBVH.refit: expected {self.n_vertices} vertices, got {len(v)}; "
@@ -991,7 +980,7 @@ def closest_points_brute(
     ``chunk`` bounds the point-face pairs held in memory at once.
     """
     p = _as_points(points, "closest_points_brute")
-    v = _as_vertices(vertices, "closest_points_brute")
+    v = as_points(vertices, "closest_points_brute vertices")
     f = _as_faces(faces, len(v), "closest_points_brute")
     if len(f) == 0:
         raise TemplateError("closest_points_brute: the mesh has no faces")

@@ -14,6 +14,7 @@ from scipy.sparse.csgraph import connected_components as _cc
 from skelmorph.model import TemplateError
 
 __all__ = [
+    "as_points",
     "face_normals",
     "face_and_vertex_normals",
     "face_areas",
@@ -27,6 +28,17 @@ __all__ = [
     "sample_surface",
     "remove_degenerate_faces",
 ]
+
+
+def as_points(points: np.ndarray, what: str) -> np.ndarray:
+    """``points`` as a C-contiguous float64 (N, 3) array (mm); a one-line
+    :class:`TemplateError` when the shape is wrong or a coordinate is NaN or inf."""
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise TemplateError(f"{what} must have shape (N, 3) (points in mm), got {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise TemplateError(f"{what} contains NaN or inf: repair or remove those points")
+    return np.ascontiguousarray(p)
 
 
 def _check(vertices: np.ndarray | None, faces: np.ndarray, n_vertices: int | None = None):

@@ -5,26 +5,7 @@ with exact ground truth; :func:`fuse_surfaces` fuses bone surfaces the way CT
 thresholding does.
 """
 
-from .subject import (
-    SyntheticSubject,
-    decimate_closed,
-    fuse_surfaces,
-    make_manifold,
-    random_joint_rotvecs,
-    smooth_field,
-    synthetic_subject,
-    taubin_smooth,
-    voxelize,
-)
+from . import subject
+from .subject import *  # noqa: F403  (the public names of subject.py, listed once there)
 
-__all__ = [
-    "SyntheticSubject",
-    "decimate_closed",
-    "fuse_surfaces",
-    "make_manifold",
-    "random_joint_rotvecs",
-    "smooth_field",
-    "synthetic_subject",
-    "taubin_smooth",
-    "voxelize",
-]
+__all__ = list(subject.__all__)
