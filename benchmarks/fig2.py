@@ -22,8 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from skelmorph import datasets
-from skelmorph.metrics import joint_angle_errors, per_bone_surface_metrics
-from skelmorph.pose import joint_state
+from skelmorph.metrics import joint_angle_summary, per_bone_surface_metrics
 from skelmorph.register import register
 from skelmorph.report import render_registration
 from skelmorph.simulate import synthetic_subject
@@ -74,17 +73,16 @@ def run(seed: int = 0, pose: str | float = 0.3, vertices: int = 7200) -> dict:
             res = register(template, target, cfg)
         x = res.template.rest
         rows = per_bone_surface_metrics(x, template, truth, n_samples=2000)
-        # joint angles of the result's bones: frames carried by the registered positions
-        carried = template.with_positions(x)
-        _, rv = joint_state(carried, np.tile(np.eye(4), (template.n_bones, 1, 1)))
-        ja = joint_angle_errors(rv, rv_true)
+        # joint angles of the result's bones, the same way for the three: frames carried
+        # by the registered positions (bones un-posed first, Template.with_positions)
+        ja = joint_angle_summary(template.with_positions(x, posed=True), rv_true)
         out[case] = {
             "bones": rows,
             "surface_mean_mm": float(np.mean([r["mean"] for r in rows])),
             "surface_worst_mm": float(max(r["mean"] for r in rows)),
             "mislabelled_worst": float(max(r["mislabelled"] for r in rows)),
-            "joint_angle_error_median_deg": float(np.median(ja)),
-            "joint_angle_error_max_deg": float(np.max(ja)),
+            "joint_angle_error_median_deg": ja["active_median_deg"],
+            "joint_angle_error_max_deg": ja["active_max_deg"],
             "seconds": time.perf_counter() - t0,
         }
         err = np.linalg.norm(x - subject.truth_positions, axis=1)

@@ -196,3 +196,40 @@ def test_frame_axis_and_joint_angle_errors():
     # near pi the angle is still exact
     assert joint_angle_errors(np.zeros((1, 3)), [[0, 0, np.pi - 1e-9]])[0] == pytest.approx(
         180.0, abs=1e-6)
+
+
+def test_joint_angle_summary_scores_against_the_nearest_valid_pose():
+    """A result exactly at the truth scores 0; a truth beyond the limits is scored against
+    its projection, so the valid result that sits on the limit scores 0 too; welds apart."""
+    from skelmorph import datasets
+    from skelmorph.metrics import joint_angle_summary
+    from skelmorph.pose import (
+        active_axes,
+        forward_kinematics,
+        joint_arrays,
+        limit_value,
+        posed_template,
+        project_rotations,
+    )
+    from skelmorph.simulate import random_joint_rotvecs
+
+    hand = datasets.decimate(datasets.myohand(), 2500)
+    rng = np.random.default_rng(4)
+    beyond = random_joint_rotvecs(hand, rng, "beyond")
+    ang = joint_arrays(hand).angles
+    active = active_axes(hand).any(axis=1)
+    assert np.all(limit_value(beyond[active], ang[active]) > 1.0 - 1e-9)
+    on_limit = project_rotations(beyond, ang)
+    result = posed_template(hand, forward_kinematics(hand, on_limit))
+    ja = joint_angle_summary(result, beyond)
+    assert ja["active_median_deg"] < 1e-6 and ja["active_max_deg"] < 1e-6
+    assert ja["fixed_max_deg"] < 1e-6
+    # every moving joint turned 5 deg further about its first active axis: errors of 5 deg
+    off = on_limit.copy()
+    turn = np.radians(5.0) * np.eye(3)[np.argmax(active_axes(hand)[active], 1)]
+    off[active] = (Rotation.from_rotvec(on_limit[active]) * Rotation.from_rotvec(turn)
+                   ).as_rotvec()
+    ja = joint_angle_summary(posed_template(hand, forward_kinematics(hand, off)), beyond)
+    np.testing.assert_allclose(ja["errors_deg"][active], 5.0, atol=1e-6)
+    assert ja["active_median_deg"] == pytest.approx(5.0) and ja["fixed_max_deg"] < 1e-6
+    assert ja["errors_deg"].shape == (len(hand.joints),)

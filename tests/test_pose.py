@@ -667,6 +667,27 @@ def test_myohand_forward_kinematics_and_pose(hand):
         np.testing.assert_allclose(res.bone_transforms, T, atol=1e-6)
 
 
+def test_myohand_rigid_groups_and_limits_of_frames(hand):
+    from skelmorph.pose import active_axes, joints_within_limits, rigid_groups
+
+    g = rigid_groups(hand)
+    active = active_axes(hand).any(axis=1)
+    # a tree: one group for the root plus one per moving joint; welds share their group
+    assert g.max() + 1 == 1 + active.sum()
+    for joint, moves in zip(hand.joints, active, strict=True):
+        same = g[hand.bone_index(joint.parent)] == g[hand.bone_index(joint.child)]
+        assert same != moves, joint.name
+    assert joints_within_limits(hand).all()  # at rest
+    r = random_valid_angles(hand, np.random.default_rng(3), scale=0.9, dof_only=True)
+    posed = posed_template(hand, forward_kinematics(hand, r))
+    assert joints_within_limits(posed).all()
+    j = [jt.name for jt in hand.joints].index("2midph_r")  # a hinge: flexion only
+    r[j] = [1.3 * hand.joints[j].limits.angles[0, 0], 0.0, 0.0]  # 30 % past its flexion
+    beyond = posed_template(hand, forward_kinematics(hand, r))
+    valid = joints_within_limits(beyond)
+    assert not valid[j] and valid.sum() == len(valid) - 1
+
+
 def test_myohand_beyond_limits_are_projected(hand):
     rng = np.random.default_rng(9)
     m = hand.vertex_masses()

@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 
 from skelmorph import datasets
-from skelmorph.metrics import joint_angle_errors, per_bone_surface_metrics
-from skelmorph.pose import joint_state
+from skelmorph.metrics import joint_angle_summary, per_bone_surface_metrics
+from skelmorph.pose import joints_within_limits
 from skelmorph.register import register
 from skelmorph.simulate import synthetic_subject
 
@@ -33,9 +33,7 @@ def _run(hand, mode, fast_schedule):
     s = synthetic_subject(hand, seed=0, pose=mode, voxel_mm=1.0, target_vertices=8000)
     res = register(hand, (s.target_vertices, s.target_faces), fast_schedule)
     rows = per_bone_surface_metrics(res.template.rest, hand, s.truth_bones(), n_samples=500)
-    _, rv = joint_state(res.template, np.tile(np.eye(4), (hand.n_bones, 1, 1)))
-    _, rv_true = s.truth_joint_state()
-    ja = joint_angle_errors(rv, rv_true)
+    ja = joint_angle_summary(res.template, s.truth_joint_state()[1])
     ve = np.linalg.norm(res.template.rest - s.truth_positions, axis=1).mean()
     return res, rows, ja, ve
 
@@ -45,9 +43,12 @@ def _run(hand, mode, fast_schedule):
 @pytest.mark.parametrize("mode", ["near", "beyond"])
 def test_posed_subject(hand, mode, fast_schedule):
     res, rows, ja, ve = _run(hand, mode, fast_schedule)
-    # every joint within its limits after the constrained pose of the rigid levels
+    # every joint of the returned model within its limits, welds held (2 deg tolerance)
+    assert joints_within_limits(res.template).all()
     assert res.pose.all_valid
-    # issue 4 targets: no bone taken by its neighbour, joint angles within 2 deg (median)
+    assert ja["fixed_max_deg"] <= 2.5
+    # issue 4 targets: no bone taken by its neighbour, joint angles within 2 deg (median
+    # over the moving joints, against the truth projected into the limits)
     assert max(r["mislabelled"] for r in rows) < 0.2
     assert max(r["mean"] for r in rows) < 1.5
-    assert np.median(ja) <= 2.0
+    assert ja["active_median_deg"] <= 2.0

@@ -201,6 +201,16 @@ def test_truth_is_morphed_then_posed_template(hand, subject):
         moved0 = hand.rest[vid] @ R0[:3, :3].T + R0[:3, 3]
         shape_change.append(np.linalg.norm(moved0 - subject.truth_positions[vid], axis=1).mean())
     assert np.median(shape_change) > 0.3
+    # ... and that change of shape has no rigid part per bone beyond the skeleton's
+    # scaling: the bumps turn no bone, so every bone rotation is pose
+    p = subject.params
+    A = p["scale_axes"].T @ np.diag(p["scales"]) @ p["scale_axes"]
+    scaled = (hand.rest - p["scale_centre"]) @ A.T + p["scale_centre"]
+    masses = hand.vertex_masses()
+    for b in range(hand.n_bones):
+        vid = hand.vertex_bone == b
+        np.testing.assert_allclose(kabsch(scaled[vid], morphed.rest[vid], masses[vid]),
+                                   np.eye(4), atol=1e-9)
     # the morphology alone leaves every joint at its rest state (a joint's two frames are
     # carried together through the shape change), so only the pose moves the joints
     from skelmorph.pose import joint_state
@@ -208,7 +218,6 @@ def test_truth_is_morphed_then_posed_template(hand, subject):
     s0, r0 = joint_state(morphed, np.tile(np.eye(4), (hand.n_bones, 1, 1)))
     s_rest, r_rest = joint_state(hand, np.tile(np.eye(4), (hand.n_bones, 1, 1)))
     assert np.abs(s0 - s_rest).max() < 1e-9 and np.abs(r0 - r_rest).max() < 1e-9
-    masses = hand.vertex_masses()
     for b in range(hand.n_bones):
         vid = hand.vertex_bone == b
         fit = kabsch(hand.rest[vid], subject.truth_positions[vid], masses[vid])

@@ -13,7 +13,8 @@ joints, welds) are carried **together** by one local fit to the vertices of both
 so a change of *shape* alone does not open the joint (a shift or rotation the joint
 limits would then undo). Use it for a pure change of shape (the synthetic subjects'
 morphology); not when bones also moved relative to each other (a registration), where
-each frame must follow its own bone. A pure similarity is reproduced exactly either way.
+each frame must follow its own bone — or use :func:`carry_frames_posed`, which un-poses
+the bones first. A pure similarity is reproduced exactly either way.
 
 :func:`carry_frames` fits all frames at once: every (fit, vertex) pair is one row, the
 weighted moments of all fits come from ``np.bincount`` over the rows, and the rotations
@@ -25,7 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry.rigid import kabsch
+from .geometry.rigid import affine_fit, apply, apply_per_label, invert, kabsch, per_label_kabsch
 
 
 def _local_fit(src, dst, m, origin, sigma):
@@ -44,6 +45,112 @@ def _moved(S: np.ndarray, frame: np.ndarray) -> np.ndarray:
     M[:3, :3] = (S[:3, :3] / s) @ frame[:3, :3]
     M[:3, 3] = S[:3, :3] @ frame[:3, 3] + S[:3, 3]
     return M
+
+
+def carry_frames_posed(template, new_positions: np.ndarray, groups: np.ndarray, *,
+                       locality: float = 0.35, iterations: int = 100, tol: float = 1e-9,
+                       masses: np.ndarray | None = None) -> dict:
+    """New frame matrices (name -> 4x4) for ``new_positions`` that are ``template`` both
+    reshaped *and posed* (a registration's result).
+
+    Model: ``new = P_g (A rest + shape)`` per group ``g`` of rigidly joined bones
+    (``groups``: (B,) group label per bone, :func:`skelmorph.pose.rigid_groups`), ``A``
+    one affine of the whole skeleton. Alternating least squares until ``A`` changes by
+    less than ``tol`` (or ``iterations``): ``P_g = Kabsch(A rest -> new)`` over each group,
+    ``A = affine fit(rest -> P^-1 new)``; each step from per-group moments of
+    ``[rest, 1]`` and ``new`` gathered once (O(groups) per step;
+    ``_reference_carry_frames_posed`` is the direct version). The un-posed shape
+    ``u = P^-1 new`` carries the frames with ``joints_together`` (:func:`carry_frames`: a
+    joint's two frames by one fit across its two bones), then every frame follows its
+    bone's ``P``. So the joint states are the pose alone: a joint between bones of one
+    group stays at rest, and from exact positions of a subject whose shape change has no
+    rigid part per bone, the true joint rotations come back.
+    """
+    masses = template.vertex_masses() if masses is None else np.asarray(masses, dtype=float)
+    rest = np.asarray(template.rest, dtype=float)
+    new = np.asarray(new_positions, dtype=float)
+    groups = np.asarray(groups, dtype=np.int64)
+    label = groups[np.asarray(template.vertex_bone, dtype=np.int64)]
+    P = _unposing(rest, new, masses, label, int(groups.max()) + 1 if len(groups) else 0,
+                  iterations, tol)
+    return _reposed_frames(template, new, P, groups, label, locality, masses)
+
+
+def _unposing(rest, new, w, label, n_groups, iterations, tol) -> np.ndarray:
+    """(G, 4, 4) group poses ``P`` of :func:`carry_frames_posed`, from moments."""
+    from .geometry.rotations import kabsch_from_moments
+
+    r1 = np.c_[rest, np.ones(len(rest))]  # homogeneous rest points (N, 4)
+    W = np.bincount(label, weights=w, minlength=n_groups)
+    Sr = np.stack([np.bincount(label, weights=w * r1[:, k], minlength=n_groups)
+                   for k in range(4)], axis=1)  # sum w [r, 1]   (G, 4)
+    Sx = np.stack([np.bincount(label, weights=w * new[:, k], minlength=n_groups)
+                   for k in range(3)], axis=1)  # sum w x        (G, 3)
+    Cxr = np.empty((n_groups, 3, 4))  # sum w x [r, 1]^T
+    for i in range(3):
+        for k in range(4):
+            Cxr[:, i, k] = np.bincount(label, weights=w * new[:, i] * r1[:, k],
+                                       minlength=n_groups)
+    Rr = r1.T @ (w[:, None] * r1)  # sum w [r, 1][r, 1]^T (4, 4)
+    c = Sr[:, :3].sum(axis=0) / max(W.sum(), 1e-300)  # the skeleton's centroid
+    A = np.eye(4)[:3]  # the affine, 3 x 4
+    for _ in range(max(int(iterations), 1)):
+        P = kabsch_from_moments(W, Sr @ A.T, Sx, Cxr @ A.T)
+        R, t = P[:, :3, :3], P[:, :3, 3]
+        # sum over groups of sum w (R^T (x - t)) [r, 1]^T, then the normal equations
+        B = np.einsum("gji,gjk->ik", R, Cxr - t[:, :, None] * Sr[:, None, :])
+        A_new = np.linalg.lstsq(Rr, B.T, rcond=None)[0].T
+        if np.linalg.det(A_new[:, :3]) <= 0:  # degenerate or reflecting: stop there
+            break
+        A_new = _gauge(A_new, c)
+        step = np.abs(A_new - A).max()
+        A = A_new
+        if step <= tol:
+            break
+    return kabsch_from_moments(W, Sr @ A.T, Sx, Cxr @ A.T)
+
+
+def _gauge(A: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """The affine (3 x 4) ``A`` less a rigid motion: symmetric linear part (polar), the
+    centroid ``c`` fixed. ``P_g G^-1, G A`` fit equally for any rigid ``G``; fixing it keeps
+    the alternation from drifting along that freedom (which converges slowly)."""
+    U, _, Vt = np.linalg.svd(A[:, :3])
+    L = (U @ Vt).T @ A[:, :3]
+    return np.c_[L, c - L @ c]
+
+
+def _reposed_frames(template, new, P, groups, label, locality, masses) -> dict:
+    unposed = apply_per_label(invert(P), label, new)
+    out = carry_frames(template, unposed, locality=locality, joints_together=True,
+                       masses=masses)
+    index = {n: b for b, n in enumerate(template.bone_names)}
+    return {name: P[groups[index[template.frames[name].bone]]] @ M for name, M in out.items()}
+
+
+def _reference_carry_frames_posed(template, new_positions, groups, *, locality=0.35,
+                                  iterations=100, tol=1e-9) -> dict:
+    """Slow, obviously correct reference of :func:`carry_frames_posed`: each step on all
+    vertices (per-group Kabsch of ``A rest -> new``, affine fit of ``rest -> P^-1 new``)."""
+    masses = template.vertex_masses()
+    rest = np.asarray(template.rest, dtype=float)
+    new = np.asarray(new_positions, dtype=float)
+    groups = np.asarray(groups, dtype=np.int64)
+    label = groups[template.vertex_bone]
+    n = int(groups.max()) + 1
+    centroid = (masses[:, None] * rest).sum(axis=0) / masses.sum()
+    A = np.eye(4)
+    for _ in range(max(int(iterations), 1)):
+        P = per_label_kabsch(apply(A, rest), new, masses, label, n)
+        A_new = affine_fit(rest, apply_per_label(invert(P), label, new), masses)
+        if np.linalg.det(A_new[:3, :3]) <= 0:
+            break
+        A_new = np.vstack([_gauge(A_new[:3], centroid), [0.0, 0.0, 0.0, 1.0]])
+        step = np.abs(A_new - A).max()
+        A = A_new
+        if step <= tol:
+            break
+    P = per_label_kabsch(apply(A, rest), new, masses, label, n)
+    return _reposed_frames(template, new, P, groups, label, locality, masses)
 
 
 def _reference_carry_frames(template, new_rest: np.ndarray, *, locality: float = 0.35,
@@ -146,17 +253,18 @@ def _batched_fits(src, dst, m, fit_of, n_fits, origin, sigma):
 
 
 def carry_frames(template, new_rest: np.ndarray, *, locality: float = 0.35,
-                 joints_together: bool = False) -> dict:
+                 joints_together: bool = False, masses: np.ndarray | None = None) -> dict:
     """New frame matrices (name -> 4x4) for ``template``'s frames after ``rest -> new_rest``.
 
     Each frame (or, with ``joints_together``, each pair of coinciding joint frames) gets
     one local fit (see the module docstring); all fits are solved together, vectorised.
     A fit ``x -> A x + t`` moves the frame to origin ``A o + t`` and axes
-    ``(A / det(A)^(1/3)) R_frame``.
+    ``(A / det(A)^(1/3)) R_frame``. ``masses``: the template's lumped vertex masses, when
+    the caller has them (else computed).
     """
     rest = np.asarray(template.rest, dtype=float)
     new_rest = np.asarray(new_rest, dtype=float)
-    masses = template.vertex_masses()
+    masses = template.vertex_masses() if masses is None else np.asarray(masses, dtype=float)
     vb = np.asarray(template.vertex_bone, dtype=np.int64)
     n_bones = template.n_bones
     index = {n: b for b, n in enumerate(template.bone_names)}

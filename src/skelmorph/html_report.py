@@ -358,7 +358,7 @@ def _page(data: dict) -> str:
     ]
     truth = m.get("truth") or {}
     for key in ("vertex_error_mean_mm", "vertex_error_p95_mm", "joint_angle_error_median_deg",
-                "joint_angle_error_max_deg"):
+                "joint_angle_error_max_deg", "joint_angle_error_fixed_max_deg"):
         if key in truth:
             summary.append([f"vs ground truth: {key.replace('_', ' ')}", _fmt(truth[key])])
     bones = [[b["bone"], _fmt(b.get("mean_mm")), _fmt(b.get("p95_mm"))] for b in data["bones"]]

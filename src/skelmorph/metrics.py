@@ -24,6 +24,7 @@ __all__ = [
     "axis_angle_error",
     "frame_errors",
     "joint_angle_errors",
+    "joint_angle_summary",
     "mislabelled_share",
     "per_bone_surface_metrics",
     "sample_surface",
@@ -294,3 +295,32 @@ def joint_angle_errors(rotvecs_a: np.ndarray, rotvecs_b: np.ndarray) -> np.ndarr
     R = np.swapaxes(Rotation.from_rotvec(a).as_matrix(), -1, -2) @ Rotation.from_rotvec(
         b).as_matrix()
     return np.degrees(_rotation_angle(R))
+
+
+def joint_angle_summary(result: Template, truth_rotvecs: np.ndarray) -> dict:
+    """Joint angles (deg) of ``result``'s frames (``J = pT^-1 cT``) against true joint
+    rotation vectors (J, 3) rad, e.g. :meth:`SyntheticSubject.truth_joint_state`.
+
+    The truth is first projected into the joint limits (:func:`skelmorph.pose.
+    project_rotation`): the closest pose a valid result can take (the truth itself for
+    joints inside their limits; a subject posed beyond them is scored against its
+    nearest valid pose). Errors are summarised over the joints with an active axis
+    (:func:`skelmorph.pose.active_axes`): ``active_median_deg``, ``active_max_deg``; and
+    ``fixed_max_deg``, the largest error of the others (welds, held at rest within their
+    small tolerance). ``errors_deg``: every joint's error (J,), template order.
+    """
+    from .pose import active_axes, joint_arrays, joint_state, project_rotations
+
+    if not result.joints:
+        raise TemplateError("joint_angle_summary: the result has no joints")
+    _, rv = joint_state(result, np.tile(np.eye(4), (result.n_bones, 1, 1)))
+    truth = project_rotations(np.asarray(truth_rotvecs, dtype=float),
+                              joint_arrays(result).angles)
+    e = joint_angle_errors(rv, truth)
+    active = active_axes(result).any(axis=1)
+    return {
+        "active_median_deg": float(np.median(e[active])) if active.any() else float("nan"),
+        "active_max_deg": float(e[active].max()) if active.any() else float("nan"),
+        "fixed_max_deg": float(e[~active].max()) if (~active).any() else 0.0,
+        "errors_deg": e,
+    }

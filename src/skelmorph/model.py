@@ -311,21 +311,31 @@ class Template:
 
     # ------------------------------------------------------------------ changes
     def with_positions(self, rest: np.ndarray, move_frames: bool = True,
-                       locality: float = 0.35, joints_together: bool = False) -> Template:
+                       locality: float = 0.35, joints_together: bool = False,
+                       posed: bool = False) -> Template:
         """A copy whose reference positions are ``rest``; frames follow their bones.
 
         Frames move by a local similarity fit to their bone's vertices
         (:func:`skelmorph.frames.carry_frames`; ``locality=inf`` is the paper's rigid
-        Horn/Kabsch update of the whole bone).
+        Horn/Kabsch update of the whole bone). ``posed=True``: ``rest`` is this template
+        reshaped and posed; the bones are un-posed first, so joint states are the pose
+        alone (:func:`skelmorph.frames.carry_frames_posed`).
         """
-        from .frames import carry_frames
+        from .frames import carry_frames, carry_frames_posed
 
         out = self.copy()
         out.rest = np.ascontiguousarray(rest, dtype=float).reshape(-1, 3)
         out.current = out.rest.copy()
         if move_frames and out.frames:
-            for name, matrix in carry_frames(self, out.rest, locality=locality,
-                                             joints_together=joints_together).items():
+            if posed:
+                from .pose import rigid_groups
+
+                moved = carry_frames_posed(self, out.rest, rigid_groups(self),
+                                           locality=locality)
+            else:
+                moved = carry_frames(self, out.rest, locality=locality,
+                                     joints_together=joints_together)
+            for name, matrix in moved.items():
                 out.frames[name].matrix = matrix
         return out
 

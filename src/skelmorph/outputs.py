@@ -32,7 +32,7 @@ def registration_metrics(result, target, truth=None) -> dict:
     ``truth`` is an object with ``truth_positions`` (N,3) and ``joint_rotvecs`` (J,3)
     (e.g. a :class:`skelmorph.simulate.SyntheticSubject`).
     """
-    from .metrics import joint_angle_errors, per_bone_surface_metrics, summarise, vertex_errors
+    from .metrics import joint_angle_summary, per_bone_surface_metrics, summarise, vertex_errors
 
     tv, tf = np.asarray(target[0], float), np.asarray(target[1], np.int64)
     t = result.template
@@ -63,14 +63,10 @@ def registration_metrics(result, target, truth=None) -> dict:
             out["truth"]["surface"] = rows
             out["truth"]["surface_summary"] = summarise(rows)
         if t.joints and hasattr(truth, "truth_joint_state"):
-            from .pose import joint_state
-
-            # Joint rotations J = pT^-1 cT of the result's frames vs the true frames.
-            _, rv = joint_state(t, np.tile(np.eye(4), (t.n_bones, 1, 1)))
-            _, rv_true = truth.truth_joint_state()
-            e = joint_angle_errors(rv, rv_true)
-            out["truth"]["joint_angle_error_median_deg"] = float(np.median(e))
-            out["truth"]["joint_angle_error_max_deg"] = float(np.max(e))
+            ja = joint_angle_summary(t, truth.truth_joint_state()[1])
+            out["truth"]["joint_angle_error_median_deg"] = ja["active_median_deg"]
+            out["truth"]["joint_angle_error_max_deg"] = ja["active_max_deg"]
+            out["truth"]["joint_angle_error_fixed_max_deg"] = ja["fixed_max_deg"]
     return out
 
 
@@ -128,7 +124,9 @@ def print_summary(result, metrics: dict) -> None:
         print(f"vs ground truth: vertex error mean {tr['vertex_error_mean_mm']:.3f} mm, "
               f"p95 {tr['vertex_error_p95_mm']:.3f} mm", end="")
         if "joint_angle_error_median_deg" in tr:
-            print(f"; joint angle error median {tr['joint_angle_error_median_deg']:.2f} deg, "
-                  f"max {tr['joint_angle_error_max_deg']:.2f} deg")
+            print(f"; joint angle error (moving joints) median "
+                  f"{tr['joint_angle_error_median_deg']:.2f} deg, max "
+                  f"{tr['joint_angle_error_max_deg']:.2f} deg, fixed joints max "
+                  f"{tr['joint_angle_error_fixed_max_deg']:.2f} deg")
         else:
             print()

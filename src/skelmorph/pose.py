@@ -925,6 +925,21 @@ def active_axes(template: Template) -> np.ndarray:
     return out
 
 
+def rigid_groups(template: Template) -> np.ndarray:
+    """(B,) int group label of each bone: bones joined by joints without an active axis
+    (:func:`active_axes`; welds, MyoHand's carpals) share a label, labels ``0..G-1``."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    B = template.n_bones
+    fixed = [(template.bone_index(j.parent), template.bone_index(j.child))
+             for j, act in zip(template.joints, active_axes(template), strict=True)
+             if not act.any()]
+    ij = np.asarray(fixed, dtype=np.int64).reshape(-1, 2)
+    graph = coo_matrix((np.ones(len(ij)), (ij[:, 0], ij[:, 1])), shape=(B, B))
+    return connected_components(graph, directed=False)[1].astype(np.int64)
+
+
 class JointArrays(NamedTuple):
     """The joints of a template as arrays, one row per joint in template order (mm, rad)."""
 
@@ -1080,6 +1095,15 @@ def _validity(template: Template, T: np.ndarray, ang: np.ndarray, tmax: np.ndarr
     rotvecs, values = representative_rotvecs(rotvecs, ang)
     valid = (values <= 1.0 + tol) & (np.linalg.norm(shifts, axis=1) <= tmax + tol)
     return shifts, rotvecs, values, valid
+
+
+def joints_within_limits(template: Template, tol: float = 1e-6) -> np.ndarray:
+    """(J,) bool: each joint of ``template``'s frames as they stand (``J = pT^-1 cT``)
+    within its limits, rotation ``f(r) <= 1 + tol`` (``r`` or ``r'``), shift ``<= t_max + tol``
+    (mm) — e.g. a registration's returned model."""
+    arr = joint_arrays(template)
+    identity = np.tile(np.eye(4), (template.n_bones, 1, 1))
+    return _validity(template, identity, arr.angles, arr.shift_max, tol)[3]
 
 
 def constrain_pose(template: Template, targets: np.ndarray, *, masses: np.ndarray | None = None,

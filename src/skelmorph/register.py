@@ -40,7 +40,7 @@ from . import deform, pose
 from .align import align_skeleton
 from .correspond.surface import CorrespondenceOptions, SurfaceCorrespondences
 from .geometry.mesh import connected_components, face_areas
-from .geometry.rigid import apply, invert, kabsch, per_label_kabsch
+from .geometry.rigid import affine_fit, apply, apply_per_label, invert, kabsch, per_label_kabsch
 from .model import Template, TemplateError
 from .pose_search import PoseSearch, PoseSearchOptions
 
@@ -245,10 +245,6 @@ def prepare_target(
 # ---------------------------------------------------------------------- schedule
 
 
-def _apply_per_bone(T: np.ndarray, vertex_bone: np.ndarray, x: np.ndarray) -> np.ndarray:
-    return np.einsum("nij,nj->ni", T[vertex_bone, :3, :3], x) + T[vertex_bone, :3, 3]
-
-
 def _pose_step(template: Template, x: np.ndarray, masses: np.ndarray):
     """Constrained pose on the current positions; returns (corrected x, PoseResult).
 
@@ -258,19 +254,7 @@ def _pose_step(template: Template, x: np.ndarray, masses: np.ndarray):
     fit = per_label_kabsch(template.rest, x, masses, template.vertex_bone, template.n_bones)
     res = pose.constrain_pose(template, x, masses=masses)
     D = res.bone_transforms @ np.linalg.inv(fit)
-    return _apply_per_bone(D, template.vertex_bone, x), res
-
-
-def _affine_fit(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """4x4 affine ``A`` minimising ``sum w |A src - dst|^2`` (weighted least squares, mm)."""
-    X = np.c_[src, np.ones(len(src))]
-    sw = np.sqrt(np.maximum(w, 0.0))[:, None]
-    M, *_ = np.linalg.lstsq(X * sw, dst * sw, rcond=None)
-    A = np.eye(4)
-    A[:3, :] = M.T
-    if np.linalg.det(A[:3, :3]) <= 0:  # degenerate or reflecting: keep the similarity
-        return kabsch(src, dst, w, scale=True)
-    return A
+    return apply_per_label(D, template.vertex_bone, x), res
 
 
 def _transform_template(work: Template, A: np.ndarray, positions: np.ndarray) -> Template:
@@ -357,7 +341,7 @@ class Articulation:
         t = self.template
         vb = t.vertex_bone
         T = T.copy()
-        x = _apply_per_bone(T, vb, t.rest)
+        x = apply_per_label(T, vb, t.rest)
         G = kabsch(x, goals, weights)
         T = G[None] @ T
         x = apply(G, x)
@@ -492,7 +476,7 @@ def register(
     # The template, similarity-aligned: its rest positions and frames are the new reference.
     work = template.with_positions(apply(T0, template.rest))
     if posed is not None:  # the pose search's start: the bones posed, frames following
-        work = work.with_positions(_apply_per_bone(posed, template.vertex_bone, template.rest))
+        work = work.with_positions(apply_per_label(posed, template.vertex_bone, template.rest))
     masses = work.vertex_masses()
     x = work.rest.copy()
     xr = work.rest.copy()
@@ -521,7 +505,7 @@ def register(
                 continue
             T_now = per_label_kabsch(template.rest, x, masses, work.vertex_bone, work.n_bones)
             found = searcher().research(T_now)
-            new_x = _apply_per_bone(found.bone_transforms @ invert(T_now), work.vertex_bone, x)
+            new_x = apply_per_label(found.bone_transforms @ invert(T_now), work.vertex_bone, x)
             disp = float(np.linalg.norm(new_x - x, axis=1).mean())
             x = new_x
             xr = xr + float(sched["plasticity"]) * (x - xr)
@@ -551,7 +535,7 @@ def register(
             if kind == "skeleton":
                 w = masses * m.valid
                 if level.get("transform", "similarity") == "affine":
-                    S = _affine_fit(x, goals, w)
+                    S = affine_fit(x, goals, w)
                 else:
                     S = kabsch(x, goals, w, scale=init["scale"])
                 new_x = apply(S, x)
@@ -560,10 +544,10 @@ def register(
                 w = masses * m.valid + 1e-9 * masses
                 T_bones = artic.fit(T_bones, goals, w,
                                     project=bool(sched["pose"]) and kind in sched["pose_levels"])
-                new_x = _apply_per_bone(T_bones, work.vertex_bone, work.rest)
+                new_x = apply_per_label(T_bones, work.vertex_bone, work.rest)
             elif kind == "bones":
                 w = masses * m.valid + 1e-9 * masses
-                new_x = _apply_per_bone(
+                new_x = apply_per_label(
                     per_label_kabsch(x, goals, w, work.vertex_bone, work.n_bones),
                     work.vertex_bone, x)
             else:
@@ -604,14 +588,25 @@ def register(
             history[-1]["joints_valid"] = bool(np.all(pose_result.valid))
     report(None)
 
-    result_template = template.with_positions(x)
+    t_final = time.perf_counter()
+    # The result's frames: carried with the bones un-posed first (joint states are pose,
+    # not shape), then, with the constrained pose on, placed within the limits by one
+    # last constrained pose (the bones and clusters levels let bones turn off their
+    # joint axes). The vertices keep the registration's fit.
+    result_template = template.with_positions(x, posed=True)
+    if sched["pose"] and work.joints:
+        _, pose_result = _pose_step(result_template, x, masses)
+        for name, matrix in pose_result.frames(result_template).items():
+            result_template.frames[name].matrix = matrix
+    t_final = time.perf_counter() - t_final
     result_template.metadata = dict(template.metadata)
     result_template.metadata["registration"] = {"target": target_report}
     bone_T = per_label_kabsch(template.rest, x, template.vertex_masses(),
                               template.vertex_bone, template.n_bones)
     timings = {
         "initial_alignment_s": t_init,
-        "levels_s": time.perf_counter() - t_levels,
+        "levels_s": time.perf_counter() - t_levels - t_final,
+        "final_pose_s": t_final,
         "total_s": time.perf_counter() - t_start,
     }
     return RegistrationResult(

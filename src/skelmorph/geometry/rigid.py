@@ -43,6 +43,25 @@ def apply(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     return points @ T[:3, :3].T + T[:3, 3]
 
 
+def apply_per_label(T: np.ndarray, labels: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Each point moved by its label's transform: ``T[labels[i]] points[i]``; ``T`` (L, 4, 4),
+    ``labels`` (n,) int, ``points`` (n, 3)."""
+    return np.einsum("nij,nj->ni", T[labels, :3, :3], points) + T[labels, :3, 3]
+
+
+def affine_fit(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """4x4 affine ``A`` minimising ``sum w |A src - dst|^2`` (weighted least squares, mm);
+    the similarity (:func:`kabsch` with scale) where the fit would reflect or degenerate."""
+    X = np.c_[src, np.ones(len(src))]
+    sw = np.sqrt(np.maximum(w, 0.0))[:, None]
+    M, *_ = np.linalg.lstsq(X * sw, dst * sw, rcond=None)
+    A = np.eye(4)
+    A[:3, :] = M.T
+    if np.linalg.det(A[:3, :3]) <= 0:
+        return kabsch(src, dst, w, scale=True)
+    return A
+
+
 def invert(T: np.ndarray) -> np.ndarray:
     """Inverse of rigid 4x4 transforms, one ``(4, 4)`` or a stack ``(..., 4, 4)``:
     ``[R, t]^-1 = [R^T, -R^T t]``."""

@@ -4,7 +4,8 @@ A subject is made in three steps, each with a seed-driven random draw:
 
 1. **Morphology** on the rest skeleton: a non-uniform scaling along the skeleton's
    principal axes (one factor per axis in ``scale_range``) followed by a smooth
-   random displacement field (a sum of Gaussian bumps; see :func:`smooth_field`).
+   random displacement field per bone (a sum of Gaussian bumps; see :func:`smooth_field`)
+   with no rigid part of its own.
    Frames follow their bones rigidly (:meth:`Template.with_positions`).
 2. **Pose** by forward kinematics with random joint rotations inside, near or
    beyond the joint limits (see :func:`random_joint_rotvecs`).
@@ -26,7 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage, sparse
 
-from ..geometry.rigid import kabsch
+from ..geometry.rigid import apply, invert, kabsch
 from ..model import Template, TemplateError
 from ..pose import active_axes
 
@@ -114,8 +115,15 @@ def smooth_field(points: np.ndarray, centres: np.ndarray, widths: np.ndarray,
 
 def _morph(template: Template, rng: np.random.Generator, scale_range: tuple[float, float],
            smooth_amplitude_mm: float, n_bumps_per_bone: int) -> tuple[np.ndarray, dict]:
-    """Non-uniform scaling along principal axes, then per-bone smooth bumps (rest, mm)."""
+    """Non-uniform scaling along principal axes, then per-bone smooth bumps (rest, mm).
+
+    Each bone's bumps are a pure change of shape: their rigid part (the mass-weighted
+    Kabsch fit of the bone before -> after) is removed, so a bone's rotation is all pose.
+    A bump that turned a phalanx by a few degrees would be a joint rotation that the
+    ground truth calls shape, which no registration could tell apart.
+    """
     rest = template.rest
+    masses = template.vertex_masses()
     centroid = rest.mean(axis=0)
     _, _, axes = np.linalg.svd(rest - centroid, full_matrices=False)  # rows: principal axes
     lo, hi = scale_range
@@ -139,8 +147,9 @@ def _morph(template: Template, rng: np.random.Generator, scale_range: tuple[floa
         a *= amp / np.maximum(np.linalg.norm(a, axis=1, keepdims=True), 1e-12)
         # keep the map fold-free: |a| / s * exp(-1/2) <= 0.3
         a *= min(1.0, 0.3 * s / (max(amp, 1e-12) * np.exp(-0.5)))
-        out = smooth_field(x[vid], x[pick], np.full(n_bumps_per_bone, s), a)
-        x[vid] += out
+        before = x[vid]
+        after = before + smooth_field(before, x[pick], np.full(n_bumps_per_bone, s), a)
+        x[vid] = apply(invert(kabsch(before, after, masses[vid])), after)
         centres.append(x[pick])
         widths.append(s)
         disp.append(a)
