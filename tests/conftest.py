@@ -39,12 +39,11 @@ def fast_schedule() -> dict:
         "levels": [
             {"kind": "skeleton"},
             {"kind": "articulated"},
-            {"kind": "skeleton", "transform": "affine"},
+            {"kind": "proportions"},
             {"kind": "articulated"},
             {"kind": "search"},
             {"kind": "articulated"},
             {"kind": "search"},
-            {"kind": "articulated"},
             {"kind": "clusters", "cluster_size_relative": 0.4},
         ],
     }

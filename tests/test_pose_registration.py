@@ -1,15 +1,15 @@
 """Issue 4: MyoHand registered onto subjects posed near and beyond the joint limits.
 
-Small, fast versions (2,500-vertex template, 1 mm voxels, the short schedule of
-the ``fast_schedule`` fixture). KNOWN FAILURE, measured (benchmarks/bench_posed.py):
-with the rigid start alone these registrations ended 40-200 mm off; with the joint search
-(start and "search" levels, skelmorph.pose_search) they end 2-4 mm off (vertex error
-mean; surface 0.5-1.7 mm), every joint within its limits, but the worst bone is still
-50-100 % mislabelled (distal phalanges slide onto their middle phalanx) and the
-joint-angle median is 7-10 deg. For ``beyond`` the truth lies outside the limits that
-the result must respect, so its 2 deg target is out of reach by construction. The tests
-state the targets of issue 4 and are strict xfails: they will flag (XPASS -> failure)
-once the registration is good enough, so the marker must then go.
+Small, fast versions (2,500-vertex template, 1 mm voxels, the short schedule of the
+``fast_schedule`` fixture; the full table is benchmarks/bench_posed.py). The targets of
+issue 4: every joint of the returned model within its limits and the welds held, no bone
+taken by its neighbour (worst mislabelled share < 20 %, worst bone surface distance
+< 1.5 mm) and a joint-angle error median <= 2 deg over the moving joints, against the
+truth projected into the limits (for ``beyond`` the truth lies outside them).
+``beyond`` meets them (measured: 14 %, 0.94 mm, 1.4 deg). ``near`` is a KNOWN FAILURE,
+a strict xfail: its middle phalanx is 27 % mislabelled and its joint-angle median is
+3.9 deg (the curled index and middle fingers end ~5 mm off: their phalanges keep the
+template's lengths while the subject's are ~8 % longer); when it passes, the marker goes.
 """
 
 from __future__ import annotations
@@ -38,9 +38,12 @@ def _run(hand, mode, fast_schedule):
     return res, rows, ja, ve
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="issue 4: distal phalanges still slide; joint angles 7-10 deg")
-@pytest.mark.parametrize("mode", ["near", "beyond"])
+@pytest.mark.parametrize("mode", [
+    pytest.param("near", marks=pytest.mark.xfail(
+        strict=True, raises=AssertionError,
+        reason="issue 4: curled fingers' phalanges too short; 27 % mislabelled, 3.9 deg")),
+    "beyond",
+])
 def test_posed_subject(hand, mode, fast_schedule):
     res, rows, ja, ve = _run(hand, mode, fast_schedule)
     # every joint of the returned model within its limits, welds held (2 deg tolerance)

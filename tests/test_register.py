@@ -45,7 +45,7 @@ def test_map_points_reproduces_positions(result, hand):
 def test_history_and_timings(result):
     h = result.history
     kinds = {r["kind"] for r in h}
-    assert kinds == {"skeleton", "articulated", "search", "clusters"}
+    assert kinds == {"skeleton", "proportions", "articulated", "search", "clusters"}
     for r in h:
         step = "search_ms" if r["kind"] == "search" else "deformation_ms"
         for key in ("level", "iteration", "correspondences_ms", step,
@@ -144,3 +144,19 @@ def test_custom_correspondences_skip_the_search_levels(hand, subject, fast_sched
     assert "search" not in kinds and "articulated" in kinds
     err = np.linalg.norm(res.template.rest - subject.truth_positions, axis=1).mean()
     assert err < 0.5 * start
+
+
+def test_proportions_level_beats_an_affine_of_the_posed_skeleton(hand):
+    """A posed subject 4 % longer along the forearm and 7-14 % narrower: the rest shape's
+    affine under the pose ("proportions") ends closer to the truth than one affine of
+    the whole posed skeleton ("skeleton", transform "affine"), which stretches the flexed
+    hand along the wrong axes."""
+    s = synthetic_subject(hand, seed=0, pose="within", voxel_mm=1.0, target_vertices=8000)
+    err = {}
+    for name, level in (("proportions", {"kind": "proportions"}),
+                        ("affine", {"kind": "skeleton", "transform": "affine"})):
+        cfg = {"schedule": {"max_iterations": 8},
+               "levels": [{"kind": "skeleton"}, {"kind": "articulated"}, level]}
+        res = register(hand, s, cfg)
+        err[name] = float(np.linalg.norm(res.template.rest - s.truth_positions, axis=1).mean())
+    assert err["proportions"] < 0.85 * err["affine"], err

@@ -26,7 +26,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry.rigid import affine_fit, apply, apply_per_label, invert, kabsch, per_label_kabsch
+from .geometry.rigid import (
+    affine_fit,
+    affine_gauge,
+    apply,
+    apply_per_label,
+    group_poses_and_affine,
+    invert,
+    kabsch,
+    per_label_kabsch,
+)
 
 
 def _local_fit(src, dst, m, origin, sigma):
@@ -59,7 +68,8 @@ def carry_frames_posed(template, new_positions: np.ndarray, groups: np.ndarray, 
     less than ``tol`` (or ``iterations``): ``P_g = Kabsch(A rest -> new)`` over each group,
     ``A = affine fit(rest -> P^-1 new)``; each step from per-group moments of
     ``[rest, 1]`` and ``new`` gathered once (O(groups) per step;
-    ``_reference_carry_frames_posed`` is the direct version). The un-posed shape
+    ``_reference_carry_frames_posed`` is the direct version;
+    :func:`skelmorph.geometry.rigid.group_poses_and_affine`). The un-posed shape
     ``u = P^-1 new`` carries the frames with ``joints_together`` (:func:`carry_frames`: a
     joint's two frames by one fit across its two bones), then every frame follows its
     bone's ``P``. So the joint states are the pose alone: a joint between bones of one
@@ -71,52 +81,10 @@ def carry_frames_posed(template, new_positions: np.ndarray, groups: np.ndarray, 
     new = np.asarray(new_positions, dtype=float)
     groups = np.asarray(groups, dtype=np.int64)
     label = groups[np.asarray(template.vertex_bone, dtype=np.int64)]
-    P = _unposing(rest, new, masses, label, int(groups.max()) + 1 if len(groups) else 0,
-                  iterations, tol)
+    P, _ = group_poses_and_affine(rest, new, masses, label,
+                                  int(groups.max()) + 1 if len(groups) else 0,
+                                  iterations=iterations, tol=tol)
     return _reposed_frames(template, new, P, groups, label, locality, masses)
-
-
-def _unposing(rest, new, w, label, n_groups, iterations, tol) -> np.ndarray:
-    """(G, 4, 4) group poses ``P`` of :func:`carry_frames_posed`, from moments."""
-    from .geometry.rotations import kabsch_from_moments
-
-    r1 = np.c_[rest, np.ones(len(rest))]  # homogeneous rest points (N, 4)
-    W = np.bincount(label, weights=w, minlength=n_groups)
-    Sr = np.stack([np.bincount(label, weights=w * r1[:, k], minlength=n_groups)
-                   for k in range(4)], axis=1)  # sum w [r, 1]   (G, 4)
-    Sx = np.stack([np.bincount(label, weights=w * new[:, k], minlength=n_groups)
-                   for k in range(3)], axis=1)  # sum w x        (G, 3)
-    Cxr = np.empty((n_groups, 3, 4))  # sum w x [r, 1]^T
-    for i in range(3):
-        for k in range(4):
-            Cxr[:, i, k] = np.bincount(label, weights=w * new[:, i] * r1[:, k],
-                                       minlength=n_groups)
-    Rr = r1.T @ (w[:, None] * r1)  # sum w [r, 1][r, 1]^T (4, 4)
-    c = Sr[:, :3].sum(axis=0) / max(W.sum(), 1e-300)  # the skeleton's centroid
-    A = np.eye(4)[:3]  # the affine, 3 x 4
-    for _ in range(max(int(iterations), 1)):
-        P = kabsch_from_moments(W, Sr @ A.T, Sx, Cxr @ A.T)
-        R, t = P[:, :3, :3], P[:, :3, 3]
-        # sum over groups of sum w (R^T (x - t)) [r, 1]^T, then the normal equations
-        B = np.einsum("gji,gjk->ik", R, Cxr - t[:, :, None] * Sr[:, None, :])
-        A_new = np.linalg.lstsq(Rr, B.T, rcond=None)[0].T
-        if np.linalg.det(A_new[:, :3]) <= 0:  # degenerate or reflecting: stop there
-            break
-        A_new = _gauge(A_new, c)
-        step = np.abs(A_new - A).max()
-        A = A_new
-        if step <= tol:
-            break
-    return kabsch_from_moments(W, Sr @ A.T, Sx, Cxr @ A.T)
-
-
-def _gauge(A: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """The affine (3 x 4) ``A`` less a rigid motion: symmetric linear part (polar), the
-    centroid ``c`` fixed. ``P_g G^-1, G A`` fit equally for any rigid ``G``; fixing it keeps
-    the alternation from drifting along that freedom (which converges slowly)."""
-    U, _, Vt = np.linalg.svd(A[:, :3])
-    L = (U @ Vt).T @ A[:, :3]
-    return np.c_[L, c - L @ c]
 
 
 def _reposed_frames(template, new, P, groups, label, locality, masses) -> dict:
@@ -144,7 +112,7 @@ def _reference_carry_frames_posed(template, new_positions, groups, *, locality=0
         A_new = affine_fit(rest, apply_per_label(invert(P), label, new), masses)
         if np.linalg.det(A_new[:3, :3]) <= 0:
             break
-        A_new = np.vstack([_gauge(A_new[:3], centroid), [0.0, 0.0, 0.0, 1.0]])
+        A_new = np.vstack([affine_gauge(A_new[:3], centroid), [0.0, 0.0, 0.0, 1.0]])
         step = np.abs(A_new - A).max()
         A = A_new
         if step <= tol:

@@ -39,15 +39,24 @@ from scipy.spatial.transform import Rotation
 from . import deform, pose
 from .align import align_skeleton
 from .correspond.surface import CorrespondenceOptions, SurfaceCorrespondences
-from .geometry.mesh import connected_components, face_areas
-from .geometry.rigid import affine_fit, apply, apply_per_label, invert, kabsch, per_label_kabsch
+from .geometry.mesh import connected_components, face_and_vertex_normals, face_areas
+from .geometry.rigid import (
+    affine_fit,
+    affine_fit_to_planes,
+    apply,
+    apply_per_label,
+    group_poses_and_affine,
+    invert,
+    kabsch,
+    per_label_kabsch,
+)
 from .model import Template, TemplateError
 from .pose_search import PoseSearch, PoseSearchOptions
 
 # ---------------------------------------------------------------------- configuration
 
 #: The kinds of ``[[levels]]`` (see ``default_config.toml``).
-LEVEL_KINDS = ("skeleton", "articulated", "search", "bones", "clusters")
+LEVEL_KINDS = ("skeleton", "proportions", "articulated", "search", "bones", "clusters")
 
 
 def default_config_path() -> Path:
@@ -477,6 +486,7 @@ def register(
     work = template.with_positions(apply(T0, template.rest))
     if posed is not None:  # the pose search's start: the bones posed, frames following
         work = work.with_positions(apply_per_label(posed, template.vertex_bone, template.rest))
+    aligned_rest = work.rest.copy()  # the template, similarity-aligned, at rest
     masses = work.vertex_masses()
     x = work.rest.copy()
     xr = work.rest.copy()
@@ -495,6 +505,12 @@ def register(
                 xr, work.vertex_bone, size, metric=sched["cluster_metric"], faces=work.faces
             )
             matcher = deform.ShapeMatcher(xr, masses, clusters, method=sched["shape_matching"])
+        if kind == "proportions":
+            if not work.joints:
+                continue
+            label = pose.rigid_groups(work)[work.vertex_bone]
+            n_groups = int(label.max()) + 1
+            P, _ = group_poses_and_affine(aligned_rest, x, masses, label, n_groups)
         if kind == "articulated":
             if not work.joints:
                 continue
@@ -540,6 +556,18 @@ def register(
                     S = kabsch(x, goals, w, scale=init["scale"])
                 new_x = apply(S, x)
                 S_level = S @ S_level
+            elif kind == "proportions":
+                # x = P_g A rest: the goals and normals un-posed with each group's pose P_g,
+                # the rest shape's affine A fitted to them point-to-plane, then the poses
+                # refitted to the goals (see LEVEL docs in default_config.toml)
+                w = masses * m.valid
+                R, t = P[label, :3, :3], P[label, :3, 3]
+                normals = face_and_vertex_normals(x, work.faces)[1]
+                A = affine_fit_to_planes(aligned_rest, np.einsum("nji,nj->ni", R, goals - t),
+                                         np.einsum("nji,nj->ni", R, normals), w)
+                shaped = apply(A, aligned_rest)
+                P = per_label_kabsch(shaped, goals, w + 1e-9 * masses, label, n_groups)
+                new_x = apply_per_label(P, label, shaped)
             elif kind == "articulated":
                 w = masses * m.valid + 1e-9 * masses
                 T_bones = artic.fit(T_bones, goals, w,

@@ -62,6 +62,79 @@ def affine_fit(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> np.ndarray:
     return A
 
 
+def group_poses_and_affine(rest: np.ndarray, new: np.ndarray, w: np.ndarray,
+                           label: np.ndarray, n_groups: int, *, iterations: int = 100,
+                           tol: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid poses ``P`` (G, 4, 4) of point groups and one affine ``A`` (4, 4) with
+    ``new ~ P_label (A rest)`` (weighted least squares, mm): alternating ``P_g =
+    Kabsch(A rest -> new)`` per group and ``A = affine fit(rest -> P^-1 new)`` until ``A``
+    changes by less than ``tol``, each step from per-group moments of ``[rest, 1]`` and
+    ``new`` gathered once (O(G) per step). ``A`` is kept free of a rigid motion
+    (:func:`affine_gauge` about the weighted centroid): the poses take it.
+    """
+    from .rotations import kabsch_from_moments
+
+    r1 = np.c_[rest, np.ones(len(rest))]  # homogeneous rest points (N, 4)
+    W = np.bincount(label, weights=w, minlength=n_groups)
+    Sr = np.stack([np.bincount(label, weights=w * r1[:, k], minlength=n_groups)
+                   for k in range(4)], axis=1)  # sum w [r, 1]   (G, 4)
+    Sx = np.stack([np.bincount(label, weights=w * new[:, k], minlength=n_groups)
+                   for k in range(3)], axis=1)  # sum w x        (G, 3)
+    Cxr = np.empty((n_groups, 3, 4))  # sum w x [r, 1]^T
+    for i in range(3):
+        for k in range(4):
+            Cxr[:, i, k] = np.bincount(label, weights=w * new[:, i] * r1[:, k],
+                                       minlength=n_groups)
+    Rr = r1.T @ (w[:, None] * r1)  # sum w [r, 1][r, 1]^T (4, 4)
+    c = Sr[:, :3].sum(axis=0) / max(W.sum(), 1e-300)  # the skeleton's centroid
+    A = np.eye(4)[:3]  # the affine, 3 x 4
+    for _ in range(max(int(iterations), 1)):
+        P = kabsch_from_moments(W, Sr @ A.T, Sx, Cxr @ A.T)
+        R, t = P[:, :3, :3], P[:, :3, 3]
+        # sum over groups of sum w (R^T (x - t)) [r, 1]^T, then the normal equations
+        B = np.einsum("gji,gjk->ik", R, Cxr - t[:, :, None] * Sr[:, None, :])
+        A_new = np.linalg.lstsq(Rr, B.T, rcond=None)[0].T
+        if np.linalg.det(A_new[:, :3]) <= 0:  # degenerate or reflecting: stop there
+            break
+        A_new = affine_gauge(A_new, c)
+        step = np.abs(A_new - A).max()
+        A = A_new
+        if step <= tol:
+            break
+    return kabsch_from_moments(W, Sr @ A.T, Sx, Cxr @ A.T), np.vstack([A, [0, 0, 0, 1.0]])
+
+
+def affine_gauge(A: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """The affine (3 x 4) ``A`` less a rigid motion: symmetric linear part (polar), the
+    point ``c`` fixed. Poses ``P_g G^-1`` with ``G A`` fit as well as ``P_g`` with ``A`` for
+    any rigid ``G``; this picks one."""
+    U, _, Vt = np.linalg.svd(A[:, :3])
+    L = (U @ Vt).T @ A[:, :3]
+    return np.c_[L, c - L @ c]
+
+
+def affine_fit_to_planes(src: np.ndarray, dst: np.ndarray, normals: np.ndarray,
+                         w: np.ndarray, point_weight: float = 0.05) -> np.ndarray:
+    """4x4 affine ``A`` minimising ``sum w [(n . (A src - dst))^2 + mu |A src - dst|^2]``
+    (point-to-plane with a little point-to-point, ``mu = point_weight``; mm).
+
+    Point-to-plane lets a surface slide along itself: the sides of a long bone do not
+    hold back its length, which only its ends observe. One 12 x 12 solve.
+    """
+    src = np.asarray(src, dtype=float)
+    r1 = np.c_[src, np.ones(len(src))]
+    w = np.maximum(np.asarray(w, dtype=float), 0.0)
+    Z = (normals[:, :, None] * r1[:, None, :]).reshape(len(src), 12)
+    H = Z.T @ (w[:, None] * Z) + point_weight * np.kron(np.eye(3), r1.T @ (w[:, None] * r1))
+    b = Z.T @ (w * np.einsum("ij,ij->i", normals, dst)) + point_weight * (
+        (w[:, None] * dst).T @ r1).ravel()
+    M = np.linalg.lstsq(H, b, rcond=None)[0].reshape(3, 4)
+    A = np.vstack([M, [0.0, 0.0, 0.0, 1.0]])
+    if np.linalg.det(A[:3, :3]) <= 0:
+        return affine_fit(src, dst, w)
+    return A
+
+
 def invert(T: np.ndarray) -> np.ndarray:
     """Inverse of rigid 4x4 transforms, one ``(4, 4)`` or a stack ``(..., 4, 4)``:
     ``[R, t]^-1 = [R^T, -R^T t]``."""
