@@ -204,7 +204,9 @@ def evaluate(positions: np.ndarray, template: Template, truth: dict, expert: dic
 
     Frames are carried from ``template`` to ``positions`` by
     :func:`skelmorph.frames.carry_frames` with ``FRAME_LOCALITY`` (``frames``) and with the
-    library default 0.35 (``frames_default_locality``, what ``register`` returns).
+    library default 0.35 (``frames_default_locality``); skelmorph's row adds the frames
+    its result returns (``frames_returned``: carried with the bones un-posed first,
+    :meth:`Template.with_positions` ``posed=True``).
     """
     rows = per_bone_surface_metrics(positions, template, truth)
     return {"bones": rows, "summary": summarise(rows),
@@ -232,6 +234,7 @@ def run_pair(a: str, b: str, methods=None, config=None, verbose: bool = True) ->
     if "skelmorph" in methods:
         ev = evaluate(res.positions, template, truth, sb.expert)
         ev["time_s"] = t_sm
+        ev["frames_returned"] = frame_table(res.template.frames, sb.expert)
         ev["joints_valid"] = res.summary()["joints_valid"]
         out["methods"]["skelmorph"] = ev
     ev = evaluate(apply(start, template.rest), template, truth, sb.expert)

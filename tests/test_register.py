@@ -129,6 +129,10 @@ def test_unknown_config_keys():
     with pytest.raises(TemplateError) as exc:
         load_config({"levels": [{"kind": "voxels"}]})
     _one_line(exc)
+    with pytest.raises(TemplateError) as exc:
+        load_config({"schedule": {"frame_locality": 0}})
+    assert "frame_locality" in _one_line(exc)
+    assert load_config("lowerlimb")["schedule"]["frame_locality"] == 0.1
 
 
 def test_custom_correspondences_skip_the_search_levels(hand, subject, fast_schedule):

@@ -108,6 +108,9 @@ def load_config(config: str | Path | dict | None = None) -> dict[str, Any]:
                     f"unknown key {key!r} in [{section}]; known: {', '.join(cfg[section])}"
                 )
             cfg[section][key] = value
+    if not float(cfg["schedule"]["frame_locality"]) > 0:
+        raise TemplateError("schedule.frame_locality must be > 0 (a fraction of the bone "
+                            "diagonal; inf: one rigid fit of the whole bone)")
     for level in cfg["levels"]:
         kind = level.get("kind")
         if kind not in LEVEL_KINDS:
@@ -483,9 +486,10 @@ def register(
     t_init = time.perf_counter() - t0
 
     # The template, similarity-aligned: its rest positions and frames are the new reference.
-    work = template.with_positions(apply(T0, template.rest))
+    work = template.with_positions(apply(T0, template.rest), locality=sched["frame_locality"])
     if posed is not None:  # the pose search's start: the bones posed, frames following
-        work = work.with_positions(apply_per_label(posed, template.vertex_bone, template.rest))
+        work = work.with_positions(apply_per_label(posed, template.vertex_bone, template.rest),
+                                   locality=sched["frame_locality"])
     aligned_rest = work.rest.copy()  # the template, similarity-aligned, at rest
     masses = work.vertex_masses()
     x = work.rest.copy()
@@ -525,7 +529,7 @@ def register(
             disp = float(np.linalg.norm(new_x - x, axis=1).mean())
             x = new_x
             xr = xr + float(sched["plasticity"]) * (x - xr)
-            work = work.with_positions(xr)
+            work = work.with_positions(xr, locality=sched["frame_locality"])
             search_ms = 1e3 * (time.perf_counter() - t_build)
             tc = time.perf_counter()
             m = corr(x, (li + 1.0) / len(cfg["levels"]))
@@ -606,12 +610,12 @@ def register(
             # by polar decomposition), so joints keep their rest state even when affine.
             work = _transform_template(work, S_level, xr)
         else:
-            work = work.with_positions(xr)
+            work = work.with_positions(xr, locality=sched["frame_locality"])
         if kind in sched["pose_levels"] and sched["pose"] and work.joints:
             tp = time.perf_counter()
             x, pose_result = _pose_step(work, x, masses)
             xr = xr + rate * (x - xr)
-            work = work.with_positions(xr)
+            work = work.with_positions(xr, locality=sched["frame_locality"])
             history[-1]["pose_ms"] = 1e3 * (time.perf_counter() - tp)
             history[-1]["joints_valid"] = bool(np.all(pose_result.valid))
     report(None)
@@ -621,7 +625,7 @@ def register(
     # not shape), then, with the constrained pose on, placed within the limits by one
     # last constrained pose (the bones and clusters levels let bones turn off their
     # joint axes). The vertices keep the registration's fit.
-    result_template = template.with_positions(x, posed=True)
+    result_template = template.with_positions(x, posed=True, locality=sched["frame_locality"])
     if sched["pose"] and work.joints:
         _, pose_result = _pose_step(result_template, x, masses)
         for name, matrix in pose_result.frames(result_template).items():
