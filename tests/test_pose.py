@@ -688,6 +688,54 @@ def test_myohand_rigid_groups_and_limits_of_frames(hand):
     assert not valid[j] and valid.sum() == len(valid) - 1
 
 
+def test_myohand_joint_frames_projected_one_by_one(hand):
+    """Child frames moved so each joint sits at its projection: all valid, valid joints
+    untouched, the projected states equal project_rotations / project_shift of the
+    states, parent frames and bones unchanged, projecting twice changes nothing."""
+    from skelmorph.pose import frames_pose, joints_within_limits, project_joint_frames
+
+    rng = np.random.default_rng(5)
+    r = random_valid_angles(hand, rng, scale=1.0, dof_only=True)
+    r[::3] *= 1.4  # a third of the joints beyond their limits
+    t = posed_template(hand, forward_kinematics(hand, r))
+    for j in t.joints[::4]:  # and some shifted 0.8 mm (limit 0.5 mm)
+        t.frames[j.child_frame].matrix[:3, 3] += 0.8 * rng.normal(size=3) / np.sqrt(3)
+    before = frames_pose(t)
+    assert not before.valid.all() and before.valid.any()
+    moved = project_joint_frames(t)
+    out = t.copy()
+    for name, M in moved.items():
+        out.frames[name].matrix = M
+    after = frames_pose(out)
+    assert joints_within_limits(out).all()
+    ang = np.array([j.limits.angles for j in t.joints])
+    expect = project_rotations(before.rotvecs, ang)
+    np.testing.assert_allclose(
+        np.array([_as_matrix(a) for a in after.rotvecs]),
+        np.array([_as_matrix(e) for e in expect]), atol=1e-9)
+    tmax = np.array([j.limits.shift for j in t.joints])
+    np.testing.assert_allclose(np.linalg.norm(after.shifts, axis=1),
+                               np.minimum(np.linalg.norm(before.shifts, axis=1), tmax),
+                               atol=1e-9)
+    for k, j in enumerate(t.joints):
+        np.testing.assert_array_equal(out.frames[j.parent_frame].matrix,
+                                      t.frames[j.parent_frame].matrix)
+        if before.valid[k]:
+            np.testing.assert_allclose(out.frames[j.child_frame].matrix,
+                                       t.frames[j.child_frame].matrix, atol=1e-9)
+    np.testing.assert_array_equal(out.rest, t.rest)
+    again = project_joint_frames(out)
+    for name, M in again.items():
+        np.testing.assert_allclose(M, out.frames[name].matrix, atol=1e-9)
+
+
+def _as_matrix(r):
+    """A rotation vector as its rotation matrix (r and r' are the same rotation)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(r).as_matrix()
+
+
 def test_myohand_beyond_limits_are_projected(hand):
     rng = np.random.default_rng(9)
     m = hand.vertex_masses()

@@ -119,17 +119,21 @@ __all__ = [
     "constrain_pose",
     "describe_limits",
     "forward_kinematics",
+    "frames_pose",
     "joint_angles",
     "joint_arrays",
     "joint_state",
+    "joints_within_limits",
     "limit_value",
     "load_limit_overrides",
     "posed_positions",
     "posed_template",
+    "project_joint_frames",
     "project_rotation",
     "project_rotations",
     "project_shift",
     "representative_rotvecs",
+    "rigid_groups",
     "spanning_forest",
     "spanning_tree",
     "active_axes",
@@ -1097,13 +1101,48 @@ def _validity(template: Template, T: np.ndarray, ang: np.ndarray, tmax: np.ndarr
     return shifts, rotvecs, values, valid
 
 
-def joints_within_limits(template: Template, tol: float = 1e-6) -> np.ndarray:
-    """(J,) bool: each joint of ``template``'s frames as they stand (``J = pT^-1 cT``)
-    within its limits, rotation ``f(r) <= 1 + tol`` (``r`` or ``r'``), shift ``<= t_max + tol``
-    (mm) — e.g. a registration's returned model."""
-    arr = joint_arrays(template)
+def frames_pose(template: Template, tol: float = 1e-6) -> PoseResult:
+    """The joint states of ``template``'s frames as they stand (``J = pT^-1 cT``; bones
+    where they are: identity transforms, ``positions = rest``) with their validity:
+    rotation ``f(r) <= 1 + tol`` (``r`` or ``r'``), shift ``<= t_max + tol`` (mm)."""
     identity = np.tile(np.eye(4), (template.n_bones, 1, 1))
-    return _validity(template, identity, arr.angles, arr.shift_max, tol)[3]
+    arr = joint_arrays(template)
+    shifts, rotvecs, values, valid = _validity(template, identity, arr.angles,
+                                               arr.shift_max, tol)
+    return PoseResult(positions=template.rest.copy(), bone_transforms=identity,
+                      rotvecs=rotvecs, shifts=shifts, valid=valid, sweeps=0,
+                      limit_values=values, joint_names=[j.name for j in template.joints])
+
+
+def joints_within_limits(template: Template, tol: float = 1e-6) -> np.ndarray:
+    """(J,) bool: each joint of ``template``'s frames as they stand within its limits
+    (:func:`frames_pose`) — e.g. a registration's returned model."""
+    return frames_pose(template, tol).valid
+
+
+def project_joint_frames(template: Template) -> dict[str, np.ndarray]:
+    """Child frames (name -> 4x4) that put every joint of ``template``'s frames as they stand
+    at its projection into the limits: ``cT' = pT [R(proj r), proj t]``
+    (:func:`project_rotation`, :func:`project_shift`); valid joints keep their frames.
+
+    Exact and local when each frame serves one joint (MJCF, OpenSim and native MyoHand /
+    dog models: a parent and a child frame per joint): moving a child frame changes no
+    other joint and no bone. Raises :class:`TemplateError` when a frame serves several.
+    """
+    names = [j.child_frame for j in template.joints] + [j.parent_frame
+                                                        for j in template.joints]
+    if len(set(names)) < len(names):
+        raise TemplateError("project_joint_frames: a frame serves several joints; use "
+                            "constrain_pose to place the bones within the limits instead")
+    if not template.joints:
+        return {}
+    arr = joint_arrays(template)
+    shifts, rotvecs = joint_state(template, np.tile(np.eye(4), (template.n_bones, 1, 1)))
+    r = project_rotations(rotvecs, arr.angles)
+    t = np.stack([project_shift(s, m) for s, m in zip(shifts, arr.shift_max, strict=True)])
+    J = rigid_matrix(rotvec_to_matrix(r), t)
+    out = arr.parent_frames @ J
+    return {j.child_frame: out[k] for k, j in enumerate(template.joints)}
 
 
 def constrain_pose(template: Template, targets: np.ndarray, *, masses: np.ndarray | None = None,

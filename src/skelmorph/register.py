@@ -269,6 +269,24 @@ def _pose_step(template: Template, x: np.ndarray, masses: np.ndarray):
     return apply_per_label(D, template.vertex_bone, x), res
 
 
+def _frames_within_limits(result: Template, x: np.ndarray, masses: np.ndarray):
+    """Move ``result``'s joint frames into the limits (in place); their PoseResult.
+
+    Per joint (:func:`skelmorph.pose.project_joint_frames`) when each frame serves one
+    joint, else by the constrained pose of the bones' frames."""
+    try:
+        moved = pose.project_joint_frames(result)
+        sweeps = 0
+    except TemplateError:  # frames shared by joints: move whole bones' frames
+        res = pose.constrain_pose(result, x, masses=masses)
+        moved, sweeps = res.frames(result), res.sweeps
+    for name, matrix in moved.items():
+        result.frames[name].matrix = matrix
+    out = pose.frames_pose(result)
+    out.sweeps = sweeps
+    return out
+
+
 def _transform_template(work: Template, A: np.ndarray, positions: np.ndarray) -> Template:
     """``work`` with rest ``positions`` (= A applied to its rest) and frames moved by ``A``:
     origin ``o -> A o``, axes rotated by the rotation factor of ``A``'s polar decomposition."""
@@ -487,10 +505,10 @@ def register(
 
     # The template, similarity-aligned: its rest positions and frames are the new reference.
     work = template.with_positions(apply(T0, template.rest), locality=sched["frame_locality"])
+    aligned_rest = work.rest.copy()  # the template, similarity-aligned, at rest
     if posed is not None:  # the pose search's start: the bones posed, frames following
         work = work.with_positions(apply_per_label(posed, template.vertex_bone, template.rest),
                                    locality=sched["frame_locality"])
-    aligned_rest = work.rest.copy()  # the template, similarity-aligned, at rest
     masses = work.vertex_masses()
     x = work.rest.copy()
     xr = work.rest.copy()
@@ -622,14 +640,12 @@ def register(
 
     t_final = time.perf_counter()
     # The result's frames: carried with the bones un-posed first (joint states are pose,
-    # not shape), then, with the constrained pose on, placed within the limits by one
-    # last constrained pose (the bones and clusters levels let bones turn off their
-    # joint axes). The vertices keep the registration's fit.
+    # not shape), then, with the constrained pose on, each joint's child frame put at the
+    # joint's projection into the limits (the bones and clusters levels let bones turn
+    # off their joint axes); the vertices keep the registration's fit.
     result_template = template.with_positions(x, posed=True, locality=sched["frame_locality"])
     if sched["pose"] and work.joints:
-        _, pose_result = _pose_step(result_template, x, masses)
-        for name, matrix in pose_result.frames(result_template).items():
-            result_template.frames[name].matrix = matrix
+        pose_result = _frames_within_limits(result_template, x, masses)
     t_final = time.perf_counter() - t_final
     result_template.metadata = dict(template.metadata)
     result_template.metadata["registration"] = {"target": target_report}
