@@ -39,7 +39,7 @@ def fast_schedule() -> dict:
         "levels": [
             {"kind": "skeleton"},
             {"kind": "articulated"},
-            {"kind": "proportions"},
+            {"kind": "proportions", "kappa": 4.0},
             {"kind": "articulated"},
             {"kind": "search"},
             {"kind": "articulated"},

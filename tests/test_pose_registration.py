@@ -6,9 +6,9 @@ issue 4: every joint of the returned model within its limits and the welds held,
 taken by its neighbour (worst mislabelled share < 20 %, worst bone surface distance
 < 1.5 mm) and a joint-angle error median <= 2 deg over the moving joints, against the
 truth projected into the limits (for ``beyond`` the truth lies outside them).
-``beyond`` meets them (measured: 16 %, 0.76 mm, 0.1 deg: its joints end on their limits,
+``beyond`` meets them (measured: 16 %, 0.73 mm, 0.1 deg: its joints end on their limits,
 where the projected truth lies). ``near`` is a KNOWN FAILURE, a strict xfail: its joint
-angles meet the target (1.8 deg) but its middle finger's middle phalanx is 25 %
+angles meet the target (1.8 deg) but its middle finger's middle phalanx is 23 %
 mislabelled (the curled index and middle fingers end 1-2 mm off: their phalanges keep
 the template's lengths while the subject's are ~8 % longer); when it passes, the marker
 goes.
@@ -43,7 +43,7 @@ def _run(hand, mode, fast_schedule):
 @pytest.mark.parametrize("mode", [
     pytest.param("near", marks=pytest.mark.xfail(
         strict=True, raises=AssertionError,
-        reason="issue 4: curled fingers' phalanges too short; 25 % mislabelled")),
+        reason="issue 4: curled fingers' phalanges too short; 23 % mislabelled")),
     "beyond",
 ])
 def test_posed_subject(hand, mode, fast_schedule):

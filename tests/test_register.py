@@ -133,6 +133,9 @@ def test_unknown_config_keys():
         load_config({"schedule": {"frame_locality": 0}})
     assert "frame_locality" in _one_line(exc)
     assert load_config("lowerlimb")["schedule"]["frame_locality"] == 0.1
+    with pytest.raises(TemplateError) as exc:
+        load_config({"levels": [{"kind": "proportions", "kappa": -1}]})
+    assert "kappa" in _one_line(exc)
 
 
 def test_custom_correspondences_skip_the_search_levels(hand, subject, fast_schedule):

@@ -6,24 +6,29 @@ section 7):
 1. initial alignment of the whole skeleton (:mod:`skelmorph.align`), then, by default, a
    sampled search of the joint rotations within their limits that starts the bones posed
    (:mod:`skelmorph.pose_search`);
-2. levels, coarse to fine (``[[levels]]`` of the configuration): the whole skeleton
-   as one similarity-transformed body, then one rigid transform per bone, then shape
-   matching on clusters of decreasing size. At each level iterate
+2. levels, coarse to fine (``[[levels]]`` of the configuration; the default: the whole
+   skeleton as one similarity-transformed body, the articulated skeleton, the subject's
+   proportions under the pose, the joint search again, shape matching on clusters of
+   decreasing size). At each level iterate
 
        v = correspondences(x)            (skelmorph.correspond)
-       x = shape_match(x + v)             (skelmorph.deform, paper eq. 1)
+       x = fit(x + v)                    (the level's model; clusters: skelmorph.deform,
+                                          paper eq. 1)
 
    until the mean displacement ``mean |x_new - x|`` falls below ``tolerance`` (mm);
-3. after each level: plasticity ``xr <- xr + p (x - xr)`` and the constrained skeleton
-   pose (:mod:`skelmorph.pose`), which moves each bone rigidly so that every joint is
-   within its limits;
-4. the result: the subject-specific template, with its frames carried along by each
-   bone's optimal rigid motion (method.md section 4).
+3. after each level: plasticity ``xr <- xr + p (x - xr)`` and, after the levels named in
+   ``pose_levels``, the constrained skeleton pose (:mod:`skelmorph.pose`), which moves
+   each bone rigidly so that every joint is within its limits;
+4. the result: the subject-specific template, its frames carried with the bones un-posed
+   first (joint states are pose, not shape: :func:`skelmorph.frames.carry_frames_posed`)
+   and each joint's child frame then put within the limits
+   (:func:`skelmorph.pose.project_joint_frames`); the vertices keep the fit.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import time
 import tomllib
 from collections.abc import Callable
@@ -119,6 +124,8 @@ def load_config(config: str | Path | dict | None = None) -> dict[str, Any]:
             )
         if level.get("transform", "similarity") not in ("similarity", "affine"):
             raise TemplateError("a level's transform must be 'similarity' or 'affine'")
+        if "kappa" in level and not float(level["kappa"]) > 0:
+            raise TemplateError("a level's kappa must be > 0 (inf keeps every pair)")
         if kind == "clusters" and not (level.get("cluster_size_relative", 0) > 0):
             raise TemplateError("a 'clusters' level needs cluster_size_relative > 0")
     return cfg
@@ -517,9 +524,13 @@ def register(
     report = _progress_reporter(progress, cfg)
     t_levels = time.perf_counter()
 
+    base_options = getattr(corr, "options", None)
     for li, level in enumerate(cfg["levels"]):
         kind = level["kind"]
         matcher = None
+        if base_options is not None:  # a level may override the outlier rejection
+            corr.options = dataclasses.replace(
+                base_options, kappa=float(level.get("kappa", base_options.kappa)))
         t_build = time.perf_counter()
         if kind == "clusters":
             size = float(level["cluster_size_relative"]) * scale_mm
