@@ -524,11 +524,13 @@ def register(
     report = _progress_reporter(progress, cfg)
     t_levels = time.perf_counter()
 
-    base_options = getattr(corr, "options", None)
+    # A level may set its own outlier rejection (kappa) on the surface correspondences
+    # built here; a caller's own correspondences are left as they are.
+    base_options = corr.options if isinstance(corr, SurfaceCorrespondences) else None
     for li, level in enumerate(cfg["levels"]):
         kind = level["kind"]
         matcher = None
-        if base_options is not None:  # a level may override the outlier rejection
+        if base_options is not None:
             corr.options = dataclasses.replace(
                 base_options, kappa=float(level.get("kappa", base_options.kappa)))
         t_build = time.perf_counter()
