@@ -44,6 +44,9 @@ def fast_schedule() -> dict:
             {"kind": "search"},
             {"kind": "articulated"},
             {"kind": "search"},
+            {"kind": "proportions", "kappa": 4.0},
+            {"kind": "proportions", "kappa": 4.0, "poses": "joints", "max_iterations": 16},
+            {"kind": "proportions", "kappa": 4.0},
             {"kind": "clusters", "cluster_size_relative": 0.4},
         ],
     }

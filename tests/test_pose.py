@@ -772,3 +772,39 @@ def test_myohand_with_a_carpal_cycle(hand):
     res = constrain_pose(t, y, masses=m)
     assert res.valid.all(), (res.sweeps, res.limit_values.max())
     assert res.sweeps < 20
+
+
+def _central_root_reference(template):
+    """Plain breadth-first search over the rigid groups from every group."""
+    from skelmorph.pose import rigid_groups
+
+    label = rigid_groups(template)
+    G = label.max() + 1
+    nbrs = {g: set() for g in range(G)}
+    for j in template.joints:
+        a, b = label[template.bone_index(j.parent)], label[template.bone_index(j.child)]
+        if a != b:
+            nbrs[a].add(b)
+            nbrs[b].add(a)
+    costs = []
+    for g in range(G):
+        hops, frontier, d = {g: 0}, [g], 0
+        while frontier:
+            d += 1
+            frontier = [n for f in frontier for n in nbrs[f] if n not in hops]
+            for n in frontier:
+                hops.setdefault(n, d)
+        costs.append(sum(hops.get(label[b], G) for b in range(template.n_bones)))
+    centre = int(np.argmin(costs))
+    mass = template.bone_masses()
+    return max((b for b in range(template.n_bones) if label[b] == centre), key=lambda b: mass[b])
+
+
+def test_central_root(hand, leg):
+    from skelmorph.pose import central_root, rigid_groups
+
+    root = central_root(hand)
+    g = rigid_groups(hand)
+    assert g[root] == g[hand.bone_index("capitate_r")]  # the palm, not the forearm
+    assert root == _central_root_reference(hand)
+    assert central_root(leg) == _central_root_reference(leg)

@@ -6,12 +6,10 @@ issue 4: every joint of the returned model within its limits and the welds held,
 taken by its neighbour (worst mislabelled share < 20 %, worst bone surface distance
 < 1.5 mm) and a joint-angle error median <= 2 deg over the moving joints, against the
 truth projected into the limits (for ``beyond`` the truth lies outside them).
-``beyond`` meets them (measured: 16 %, 0.73 mm, 0.1 deg: its joints end on their limits,
-where the projected truth lies). ``near`` is a KNOWN FAILURE, a strict xfail: its joint
-angles meet the target (1.8 deg) but its middle finger's middle phalanx is 23 %
-mislabelled (the curled index and middle fingers end 1-2 mm off: their phalanges keep
-the template's lengths while the subject's are ~8 % longer); when it passes, the marker
-goes.
+Measured: ``near`` 7 % mislabelled, worst bone 0.33 mm, 0.95 deg; ``beyond`` 16 %,
+0.39 mm, 0.05 deg (its joints end on their limits, where the projected truth lies).
+Before the jointed proportions level (``poses = "joints"``) the curled middle finger of
+``near`` slid 3-4 mm into its metacarpal (23 % mislabelled).
 """
 
 from __future__ import annotations
@@ -40,12 +38,7 @@ def _run(hand, mode, fast_schedule):
     return res, rows, ja, ve
 
 
-@pytest.mark.parametrize("mode", [
-    pytest.param("near", marks=pytest.mark.xfail(
-        strict=True, raises=AssertionError,
-        reason="issue 4: curled fingers' phalanges too short; 23 % mislabelled")),
-    "beyond",
-])
+@pytest.mark.parametrize("mode", ["near", "beyond"])
 def test_posed_subject(hand, mode, fast_schedule):
     res, rows, ja, ve = _run(hand, mode, fast_schedule)
     # every joint of the returned model within its limits, welds held (2 deg tolerance)

@@ -7,7 +7,7 @@ import pytest
 
 from skelmorph import datasets
 from skelmorph.model import TemplateError
-from skelmorph.register import Articulation, load_config, register
+from skelmorph.register import Articulation, Proportions, load_config, register
 from skelmorph.simulate import synthetic_subject
 from skelmorph.simulate.subject import random_joint_rotvecs
 
@@ -60,13 +60,13 @@ def test_history_and_timings(result):
 
 
 def test_articulation_keeps_joints_within_limits(hand, subject):
-    from skelmorph.pose import joint_state, limit_value
+    from skelmorph.pose import joint_arrays, joint_state, limit_value
 
     art = Articulation(hand)
     T = np.tile(np.eye(4), (hand.n_bones, 1, 1))
     w = hand.vertex_masses()
     for _ in range(3):
-        T = art.fit(T, subject.truth_positions, w)
+        T = art.fit(T, subject.truth_positions, w, limits=joint_arrays(hand).angles)
     _, rv = joint_state(hand, T)
     vals = [min(limit_value(r, j.limits.angles),
                 limit_value(-(2 * np.pi - np.linalg.norm(r)) * r / max(np.linalg.norm(r), 1e-12),
@@ -136,6 +136,10 @@ def test_unknown_config_keys():
     with pytest.raises(TemplateError) as exc:
         load_config({"levels": [{"kind": "proportions", "kappa": -1}]})
     assert "kappa" in _one_line(exc)
+    for key, value in (("blend", 1.5), ("max_iterations", 0), ("poses", "bones")):
+        with pytest.raises(TemplateError) as exc:
+            load_config({"levels": [{"kind": "proportions", key: value}]})
+        assert key in _one_line(exc)
 
 
 def test_custom_correspondences_skip_the_search_levels(hand, subject, fast_schedule):
@@ -167,3 +171,41 @@ def test_proportions_level_beats_an_affine_of_the_posed_skeleton(hand):
         res = register(hand, s, cfg)
         err[name] = float(np.linalg.norm(res.template.rest - s.truth_positions, axis=1).mean())
     assert err["proportions"] < 0.85 * err["affine"], err
+
+
+@pytest.mark.parametrize("mode", ["near", "beyond"])
+def test_proportions_with_joints_reaches_an_exact_subject(hand, mode):
+    """A subject that is exactly the model of ``poses = "joints"`` (one affine of the rest
+    shape, no bumps, posed by forward kinematics near or beyond the limits), started with
+    every moving joint turned by ~5 deg and the skeleton 3 % larger (~7 mm off): the
+    level converges onto it (slowly: one descent down the joint tree per iteration), its
+    point-to-plane misfit down by 1000x and its joints together;
+    ``"groups"`` (free rigid groups) reaches it too."""
+    from skelmorph.geometry.mesh import face_and_vertex_normals
+    from skelmorph.geometry.rigid import apply_per_label
+    from skelmorph.pose import active_axes, forward_kinematics, joint_state
+
+    s = synthetic_subject(hand, seed=0, pose=mode, voxel_mm=1.0, target_vertices=8000,
+                          smooth_amplitude_mm=0.0)
+    masses = hand.vertex_masses()
+    rng = np.random.default_rng(1)
+    turn = np.where(active_axes(hand),
+                    rng.normal(scale=np.radians(5.0), size=(len(hand.joints), 3)), 0.0)
+    start = apply_per_label(forward_kinematics(s.truth, turn), hand.vertex_bone,
+                            s.truth_positions)
+    c = start.mean(axis=0)
+    start = c + 1.03 * (start - c)
+    goal = s.truth_positions
+    for poses, iterations, tol in (("joints", 80, 0.1), ("groups", 40, 0.01)):
+        level = Proportions(hand, start, masses, poses)
+        x, energy = start, []
+        for _ in range(iterations):
+            x = level.fit(x, goal, masses)
+            n = face_and_vertex_normals(x, hand.faces)[1]
+            energy.append(float(masses @ np.einsum("ij,ij->i", x - goal, n) ** 2))
+        err = np.linalg.norm(x - goal, axis=1).mean()
+        assert err < tol, (poses, err)
+        if poses == "joints":  # forward kinematics: every joint's two frames together
+            shifts, _ = joint_state(level.artic.template, level.T)
+            assert np.abs(shifts).max() < 1e-6
+            assert energy[-1] < 1e-3 * energy[0]

@@ -133,6 +133,7 @@ __all__ = [
     "project_rotations",
     "project_shift",
     "representative_rotvecs",
+    "central_root",
     "rigid_groups",
     "spanning_forest",
     "spanning_tree",
@@ -942,6 +943,29 @@ def rigid_groups(template: Template) -> np.ndarray:
     ij = np.asarray(fixed, dtype=np.int64).reshape(-1, 2)
     graph = coo_matrix((np.ones(len(ij)), (ij[:, 0], ij[:, 1])), shape=(B, B))
     return connected_components(graph, directed=False)[1].astype(np.int64)
+
+
+def central_root(template: Template) -> int:
+    """The heaviest bone of the *central* rigid group (:func:`rigid_groups`): the group
+    ``g`` minimising ``sum_b d(g, b)``, ``d`` the number of moving joints between group
+    ``g`` and bone ``b`` (each bone counts once, a phalanx as much as a femur). MyoHand's
+    palm (carpals and metacarpals), not its forearm: an articulated fit rooted there
+    hangs the fewest joints between the root and the bones."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import shortest_path
+
+    label = rigid_groups(template)
+    G = int(label.max()) + 1
+    mass = template.bone_masses()
+    ij = np.asarray([(label[template.bone_index(j.parent)], label[template.bone_index(j.child)])
+                     for j in template.joints], dtype=np.int64).reshape(-1, 2)
+    graph = coo_matrix((np.ones(len(ij)), (ij[:, 0], ij[:, 1])), shape=(G, G)).tocsr()
+    graph.setdiag(0)
+    hops = shortest_path(graph, directed=False, unweighted=True)  # (G, G), inf: unjoined
+    bones_per_group = np.bincount(label, minlength=G)
+    cost = np.where(np.isfinite(hops), hops, G) @ bones_per_group
+    centre = int(np.argmin(cost))
+    return int(np.argmax(np.where(label == centre, mass, -np.inf)))
 
 
 class JointArrays(NamedTuple):

@@ -62,6 +62,7 @@ from .pose_search import PoseSearch, PoseSearchOptions
 
 #: The kinds of ``[[levels]]`` (see ``default_config.toml``).
 LEVEL_KINDS = ("skeleton", "proportions", "articulated", "search", "bones", "clusters")
+LEVEL_CORRESPONDENCE_KEYS = ("kappa", "blend")  # [correspondences] keys a level may set
 
 
 def default_config_path() -> Path:
@@ -126,6 +127,13 @@ def load_config(config: str | Path | dict | None = None) -> dict[str, Any]:
             raise TemplateError("a level's transform must be 'similarity' or 'affine'")
         if "kappa" in level and not float(level["kappa"]) > 0:
             raise TemplateError("a level's kappa must be > 0 (inf keeps every pair)")
+        if "max_iterations" in level and not int(level["max_iterations"]) >= 1:
+            raise TemplateError("a level's max_iterations must be >= 1")
+        if "blend" in level and not 0.0 <= float(level["blend"]) <= 1.0:
+            raise TemplateError("a level's blend must lie in [0, 1] (the weight of the "
+                                "target->template pairs)")
+        if level.get("poses", "groups") not in ("groups", "joints"):
+            raise TemplateError("a 'proportions' level's poses must be 'groups' or 'joints'")
         if kind == "clusters" and not (level.get("cluster_size_relative", 0) > 0):
             raise TemplateError("a 'clusters' level needs cluster_size_relative > 0")
     return cfg
@@ -308,6 +316,15 @@ def _transform_template(work: Template, A: np.ndarray, positions: np.ndarray) ->
     return out
 
 
+def _relative_rotvecs(template: Template, T: np.ndarray) -> np.ndarray:
+    """Joint rotation vectors (J, 3) rad relative to rest, as
+    :func:`skelmorph.pose.forward_kinematics` takes them: ``R(r) = rot(J_rest^-1 J)``,
+    ``J = (T_p F_p)^-1 T_c F_c`` for bone transforms ``T`` (B, 4, 4)."""
+    jp, jc, Fp, Fc, _, _ = pose.joint_arrays(template)
+    relative = invert(invert(Fp) @ Fc) @ invert(T[jp] @ Fp) @ (T[jc] @ Fc)
+    return Rotation.from_matrix(relative[:, :3, :3]).as_rotvec()
+
+
 def _rotation_about(p: np.ndarray, g: np.ndarray, w: np.ndarray, c: np.ndarray) -> np.ndarray:
     """Rotation ``R`` minimising ``sum w |R (p - c) - (g - c)|^2`` (fixed centre ``c``)."""
     H = (w[:, None] * (g - c)).T @ (p - c)
@@ -332,16 +349,16 @@ class Articulation:
     subtree beyond it (all bones farther from the root) rotates about the joint centre
     ``c`` by ``R = argmin sum_i w_i |R (x_i - c) - (g_i - c)|^2`` (Kabsch with a fixed
     centre). The whole subtree's vertices vote for one joint rotation, so a small distal
-    bone follows its finger instead of sliding onto the neighbouring bone. With
-    ``project`` the joint rotation is projected into its limits
+    bone follows its finger instead of sliding onto the neighbouring bone. Given
+    ``limits`` the joint rotation is projected into them
     (:func:`skelmorph.pose.project_rotation`) and the subtree turned accordingly.
     All lengths mm; ``T`` are (B, 4, 4) rigid transforms of ``template.rest``.
+    ``root``: the root bone (default :func:`skelmorph.pose.spanning_tree`'s).
     """
 
-    def __init__(self, template: Template) -> None:
-        order, root, _ = pose.spanning_tree(template)
+    def __init__(self, template: Template, root: str | int | None = None) -> None:
+        order, root, _ = pose.spanning_tree(template, root)
         index = {n: b for b, n in enumerate(template.bone_names)}
-        self.template = template
         self.root = root
         children: dict[int, list[int]] = {b: [] for b in range(template.n_bones)}
         self.steps = []  # (joint index, fixed bone, moving bone, moving is child)
@@ -363,6 +380,10 @@ class Articulation:
         vb = template.vertex_bone
         self.subtree_bones = [np.array(below(m)) for _, _, m, _ in self.steps]
         self.subtree_vertices = [np.flatnonzero(np.isin(vb, sb)) for sb in self.subtree_bones]
+        self._take_frames(template)
+
+    def _take_frames(self, template: Template) -> None:
+        self.template = template
         fr = template.frames
         self.fixed_frame = []
         self.moving_frame = []
@@ -372,9 +393,19 @@ class Articulation:
             self.fixed_frame.append(pf if is_child else cf)
             self.moving_frame.append(cf if is_child else pf)
 
+    def reshaped(self, template: Template) -> Articulation:
+        """The same bones, joints and tree with ``template``'s rest shape and frames (a
+        reshaped copy of the template this was built from)."""
+        out = copy.copy(self)
+        out._take_frames(template)
+        return out
+
     def fit(self, T: np.ndarray, goals: np.ndarray, weights: np.ndarray, *,
-            project: bool = True) -> np.ndarray:
-        """One sweep down the tree; returns the new (B, 4, 4) transforms."""
+            limits: np.ndarray | None = None) -> np.ndarray:
+        """One sweep down the tree; returns the new (B, 4, 4) transforms.
+
+        ``limits``: (J, 3, 2) angle maxima (rad, as :attr:`JointLimits.angles`) that each
+        joint rotation is projected into; ``None``: the rotations are free."""
         t = self.template
         vb = t.vertex_bone
         T = T.copy()
@@ -389,12 +420,11 @@ class Articulation:
             c = P[:3, 3]
             R = _rotation_about(x[sv], goals[sv], weights[sv], c)
             D = _about(R, c)
-            if project:
+            if limits is not None:
                 Q = D @ T[moving] @ Fm
                 J = np.linalg.inv(P) @ Q if is_child else np.linalg.inv(Q) @ P
                 r = Rotation.from_matrix(J[:3, :3]).as_rotvec()
-                lim = t.joints[j].limits.angles
-                rp = pose.project_rotation(r, lim)
+                rp = pose.project_rotation(r, limits[j])
                 if not np.allclose(rp, r, atol=1e-9):
                     Jp = J.copy()
                     Jp[:3, :3] = Rotation.from_rotvec(rp).as_matrix()
@@ -403,6 +433,84 @@ class Articulation:
             T[sb] = D[None] @ T[sb]
             x[sv] = apply(D, x[sv])
         return T
+
+
+class Proportions:
+    """Level ``proportions``: the subject's proportions under the current pose (mm).
+
+    ``x = T_b (A rest)``: one affine ``A`` of the similarity-aligned template's rest shape
+    (``aligned``), posed per bone by ``T_b``. Each iteration un-poses the goals and normals
+    with the current ``T_b`` and fits ``A`` point-to-plane
+    (:func:`skelmorph.geometry.rigid.affine_fit_to_planes`: surfaces may slide along
+    themselves), then refits the poses to the goals:
+
+    * ``poses = "groups"``: each group of rigidly joined bones
+      (:func:`skelmorph.pose.rigid_groups`) takes its own rigid fit (Kabsch); groups may
+      drift apart at their joints, so a rough pose can still settle;
+    * ``poses = "joints"``: the reshaped skeleton is posed by forward kinematics from the
+      current joint rotations (the joints held together) and fitted by
+      :class:`Articulation` rooted at the central rigid group
+      (:func:`skelmorph.pose.central_root`); each rigid group stays one body (weld
+      axes held at 0), moving axes are free (the pose step and the final frames keep
+      the limits): a fused, curled finger cannot slide along itself into its
+      metacarpal. Its frames are carried as everywhere else (local similarity fits,
+      ``locality``; each joint's two frames together), so a subject that is exactly
+      this model is a fixed point (``tests/test_register.py``).
+    """
+
+    def __init__(self, aligned: Template, x: np.ndarray, masses: np.ndarray,
+                 poses: str = "groups", locality: float = 0.35) -> None:
+        self.aligned = aligned
+        self.locality = locality
+        self.masses = masses
+        self.jointed = poses == "joints"
+        self.bone_group = pose.rigid_groups(aligned)
+        self.label = self.bone_group[aligned.vertex_bone]
+        self.n_groups = int(self.bone_group.max()) + 1
+        P, A = group_poses_and_affine(aligned.rest, x, masses, self.label, self.n_groups)
+        self.T = P[self.bone_group]  # (B, 4, 4): aligned rest shaped by A -> positions
+        if self.jointed:
+            self.artic = Articulation(self._shaped(A),
+                                      root=pose.central_root(aligned))
+            # each rigid group one body (weld axes 0), moving axes free
+            self.limits = np.repeat(np.where(pose.active_axes(aligned), np.pi, 0.0)[:, :, None],
+                                    2, axis=2)
+            self.rotvecs = _relative_rotvecs(self.artic.template, self.T)
+
+    def _shaped(self, A: np.ndarray) -> Template:
+        """The template reshaped by ``A``, its frames carried with each joint's two frames
+        together (joints at rest), as frames are carried everywhere else."""
+        return self.aligned.with_positions(apply(A, self.aligned.rest), locality=self.locality,
+                                           joints_together=True)
+
+    def fit(self, x: np.ndarray, goals: np.ndarray, weights: np.ndarray) -> np.ndarray:
+        """One iteration; the new positions (N, 3)."""
+        vb = self.aligned.vertex_bone
+        R, t = self.T[vb, :3, :3], self.T[vb, :3, 3]
+        normals = face_and_vertex_normals(x, self.aligned.faces)[1]
+        A = affine_fit_to_planes(self.aligned.rest, np.einsum("nji,nj->ni", R, goals - t),
+                                 np.einsum("nji,nj->ni", R, normals), weights)
+        w = weights + 1e-9 * self.masses
+        if self.jointed:
+            # The new shape moves the joint centres, so the poses rebuilt from the joint
+            # rotations may fit worse than the old shape refitted: keep whichever of the
+            # two fits the goals better (point-to-plane, sum w ((x - g).n)^2, as A is).
+            best = None
+            for artic in (self.artic.reshaped(self._shaped(A)), self.artic):
+                T = pose.forward_kinematics(artic.template, self.rotvecs, root=artic.root,
+                                            root_transform=self.T[artic.root])
+                T = artic.fit(T, goals, w, limits=self.limits)
+                new = apply_per_label(T, vb, artic.template.rest)
+                energy = float(w @ np.einsum("ij,ij->i", new - goals, normals) ** 2)
+                if best is None or energy < best[0]:
+                    best = (energy, artic, T, new)
+            _, self.artic, self.T, new = best
+            self.rotvecs = _relative_rotvecs(self.artic.template, self.T)
+            return new
+        shaped = apply(A, self.aligned.rest)
+        P = per_label_kabsch(shaped, goals, w, self.label, self.n_groups)
+        self.T = P[self.bone_group]
+        return apply_per_label(P, self.label, shaped)
 
 
 def register(
@@ -512,7 +620,7 @@ def register(
 
     # The template, similarity-aligned: its rest positions and frames are the new reference.
     work = template.with_positions(apply(T0, template.rest), locality=sched["frame_locality"])
-    aligned_rest = work.rest.copy()  # the template, similarity-aligned, at rest
+    aligned = work  # the template, similarity-aligned, at rest
     if posed is not None:  # the pose search's start: the bones posed, frames following
         work = work.with_positions(apply_per_label(posed, template.vertex_bone, template.rest),
                                    locality=sched["frame_locality"])
@@ -524,15 +632,17 @@ def register(
     report = _progress_reporter(progress, cfg)
     t_levels = time.perf_counter()
 
-    # A level may set its own outlier rejection (kappa) on the surface correspondences
-    # built here; a caller's own correspondences are left as they are.
+    # A level may set its own outlier rejection (kappa) and backward weight (blend) on the
+    # surface correspondences built here; a caller's own correspondences are left as
+    # they are.
     base_options = corr.options if isinstance(corr, SurfaceCorrespondences) else None
     for li, level in enumerate(cfg["levels"]):
         kind = level["kind"]
         matcher = None
         if base_options is not None:
-            corr.options = dataclasses.replace(
-                base_options, kappa=float(level.get("kappa", base_options.kappa)))
+            corr.options = dataclasses.replace(base_options, **{
+                key: float(level.get(key, getattr(base_options, key)))
+                for key in LEVEL_CORRESPONDENCE_KEYS})
         t_build = time.perf_counter()
         if kind == "clusters":
             size = float(level["cluster_size_relative"]) * scale_mm
@@ -543,14 +653,15 @@ def register(
         if kind == "proportions":
             if not work.joints:
                 continue
-            label = pose.rigid_groups(work)[work.vertex_bone]
-            n_groups = int(label.max()) + 1
-            P, _ = group_poses_and_affine(aligned_rest, x, masses, label, n_groups)
+            proportions = Proportions(aligned, x, masses, level.get("poses", "groups"),
+                                      locality=sched["frame_locality"])
         if kind == "articulated":
             if not work.joints:
                 continue
             artic = Articulation(work)
             T_bones = np.tile(np.eye(4), (work.n_bones, 1, 1))
+            limits = (pose.joint_arrays(work).angles
+                      if sched["pose"] and kind in sched["pose_levels"] else None)
         if kind == "search":
             if not work.joints or tv is None:  # custom (image) correspondences: no surface
                 continue
@@ -572,9 +683,10 @@ def register(
             continue
         S_level = np.eye(4)
         build_ms = 1e3 * (time.perf_counter() - t_build)
-        for it in range(int(sched["max_iterations"])):
+        n_iterations = int(level.get("max_iterations", sched["max_iterations"]))
+        for it in range(n_iterations):
             tc = time.perf_counter()
-            m = corr(x, (li + it / float(sched["max_iterations"])) / len(cfg["levels"]))
+            m = corr(x, (li + it / float(n_iterations)) / len(cfg["levels"]))
             tc = time.perf_counter() - tc
             goals = x + m.displacement
             ts = 0.0
@@ -592,21 +704,10 @@ def register(
                 new_x = apply(S, x)
                 S_level = S @ S_level
             elif kind == "proportions":
-                # x = P_g A rest: the goals and normals un-posed with each group's pose P_g,
-                # the rest shape's affine A fitted to them point-to-plane, then the poses
-                # refitted to the goals (see LEVEL docs in default_config.toml)
-                w = masses * m.valid
-                R, t = P[label, :3, :3], P[label, :3, 3]
-                normals = face_and_vertex_normals(x, work.faces)[1]
-                A = affine_fit_to_planes(aligned_rest, np.einsum("nji,nj->ni", R, goals - t),
-                                         np.einsum("nji,nj->ni", R, normals), w)
-                shaped = apply(A, aligned_rest)
-                P = per_label_kabsch(shaped, goals, w + 1e-9 * masses, label, n_groups)
-                new_x = apply_per_label(P, label, shaped)
+                new_x = proportions.fit(x, goals, masses * m.valid)
             elif kind == "articulated":
                 w = masses * m.valid + 1e-9 * masses
-                T_bones = artic.fit(T_bones, goals, w,
-                                    project=bool(sched["pose"]) and kind in sched["pose_levels"])
+                T_bones = artic.fit(T_bones, goals, w, limits=limits)
                 new_x = apply_per_label(T_bones, work.vertex_bone, work.rest)
             elif kind == "bones":
                 w = masses * m.valid + 1e-9 * masses
