@@ -55,6 +55,7 @@ from .geometry.rigid import (
     kabsch,
     per_label_kabsch,
 )
+from .geometry.rotations import kabsch_from_moments, polar_rotation
 from .model import Template, TemplateError
 from .pose_search import PoseSearch, PoseSearchOptions
 
@@ -325,14 +326,6 @@ def _relative_rotvecs(template: Template, T: np.ndarray) -> np.ndarray:
     return Rotation.from_matrix(relative[:, :3, :3]).as_rotvec()
 
 
-def _rotation_about(p: np.ndarray, g: np.ndarray, w: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """Rotation ``R`` minimising ``sum w |R (p - c) - (g - c)|^2`` (fixed centre ``c``)."""
-    H = (w[:, None] * (g - c)).T @ (p - c)
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(U @ Vt)) or 1.0
-    return U @ np.diag([1.0, 1.0, d]) @ Vt
-
-
 def _about(R: np.ndarray, c: np.ndarray) -> np.ndarray:
     """4x4 rotation ``R`` about the point ``c``."""
     D = np.eye(4)
@@ -349,7 +342,10 @@ class Articulation:
     subtree beyond it (all bones farther from the root) rotates about the joint centre
     ``c`` by ``R = argmin sum_i w_i |R (x_i - c) - (g_i - c)|^2`` (Kabsch with a fixed
     centre). The whole subtree's vertices vote for one joint rotation, so a small distal
-    bone follows its finger instead of sliding onto the neighbouring bone. Given
+    bone follows its finger instead of sliding onto the neighbouring bone. The sums run
+    over per-bone moments of the rest positions and goals, gathered once per sweep
+    (O(N + J x subtree bones), not O(J x N); ``tests/test_register.py`` checks them
+    against the per-vertex sums). Given
     ``limits`` the joint rotation is projected into them
     (:func:`skelmorph.pose.project_rotation`) and the subtree turned accordingly.
     All lengths mm; ``T`` are (B, 4, 4) rigid transforms of ``template.rest``.
@@ -377,9 +373,7 @@ class Articulation:
                 out += below(k)
             return out
 
-        vb = template.vertex_bone
         self.subtree_bones = [np.array(below(m)) for _, _, m, _ in self.steps]
-        self.subtree_vertices = [np.flatnonzero(np.isin(vb, sb)) for sb in self.subtree_bones]
         self._take_frames(template)
 
     def _take_frames(self, template: Template) -> None:
@@ -407,31 +401,49 @@ class Articulation:
         ``limits``: (J, 3, 2) angle maxima (rad, as :attr:`JointLimits.angles`) that each
         joint rotation is projected into; ``None``: the rotations are free."""
         t = self.template
-        vb = t.vertex_bone
+        vb, r, g, w, B = t.vertex_bone, t.rest, goals, weights, t.n_bones
+        # per bone: W = sum w, Sr = sum w r, Sg = sum w g, C = sum w g r^T (rest r)
+        W = np.bincount(vb, weights=w, minlength=B)
+        Sr = np.stack([np.bincount(vb, weights=w * r[:, k], minlength=B) for k in range(3)], 1)
+        Sg = np.stack([np.bincount(vb, weights=w * g[:, k], minlength=B) for k in range(3)], 1)
+        C = np.empty((B, 3, 3))
+        for i in range(3):
+            for k in range(3):
+                C[:, i, k] = np.bincount(vb, weights=w * g[:, i] * r[:, k], minlength=B)
+
+        def moments(T: np.ndarray, bones) -> tuple[np.ndarray, np.ndarray]:
+            """``sum w x`` (3,) and ``sum w g x^T`` (3, 3) over ``bones``, x = T_b r."""
+            R, tb = T[bones, :3, :3], T[bones, :3, 3]
+            Sx = np.einsum("bij,bj->i", R, Sr[bones]) + W[bones] @ tb
+            Cgx = np.einsum("bij,bkj->ik", C[bones], R) + Sg[bones].T @ tb
+            return Sx, Cgx
+
         T = T.copy()
-        x = apply_per_label(T, vb, t.rest)
-        G = kabsch(x, goals, weights)
+        everything = np.arange(B)
+        Sx, Cgx = moments(T, everything)
+        G = kabsch_from_moments(W.sum(), Sx, Sg.sum(axis=0), Cgx)[0]
         T = G[None] @ T
-        x = apply(G, x)
-        for (j, fixed, moving, is_child), sv, sb, Ff, Fm in zip(
-                self.steps, self.subtree_vertices, self.subtree_bones,
-                self.fixed_frame, self.moving_frame, strict=True):
+        for (j, fixed, moving, is_child), sb, Ff, Fm in zip(
+                self.steps, self.subtree_bones, self.fixed_frame, self.moving_frame,
+                strict=True):
             P = T[fixed] @ Ff
             c = P[:3, 3]
-            R = _rotation_about(x[sv], goals[sv], weights[sv], c)
-            D = _about(R, c)
+            # H = sum w (g - c)(x - c)^T over the subtree; R = its polar rotation
+            Sx, Cgx = moments(T, sb)
+            Sgs = Sg[sb].sum(axis=0)
+            H = Cgx - np.outer(Sgs, c) - np.outer(c, Sx) + W[sb].sum() * np.outer(c, c)
+            D = _about(polar_rotation(H), c)
             if limits is not None:
                 Q = D @ T[moving] @ Fm
                 J = np.linalg.inv(P) @ Q if is_child else np.linalg.inv(Q) @ P
-                r = Rotation.from_matrix(J[:3, :3]).as_rotvec()
-                rp = pose.project_rotation(r, limits[j])
-                if not np.allclose(rp, r, atol=1e-9):
+                rv = Rotation.from_matrix(J[:3, :3]).as_rotvec()
+                rp = pose.project_rotation(rv, limits[j])
+                if not np.allclose(rp, rv, atol=1e-9):
                     Jp = J.copy()
                     Jp[:3, :3] = Rotation.from_rotvec(rp).as_matrix()
                     Qp = P @ Jp if is_child else P @ np.linalg.inv(Jp)
                     D = Qp @ np.linalg.inv(T[moving] @ Fm)
             T[sb] = D[None] @ T[sb]
-            x[sv] = apply(D, x[sv])
         return T
 
 
