@@ -8,7 +8,9 @@ Cases (the paper's Table 1 reports 7 ms for the hand, 40 ms for the rat, C code 
   available.
 
 Targets: forward kinematics of random joint angles pushed to 1.3x the limits, plus
-0.3 mm noise, so that joints really need correcting. Masses are computed once, as the
+0.3 mm noise, so that joints really need correcting. Also one sweep of the articulated
+fit (``skelmorph.register.Articulation.fit``, per-bone moments in numba) against its
+per-vertex reference (``fit_reference``) in the same run. Masses are computed once, as the
 registration does. Prints the median ms per call (and the sweeps used); the machine is
 shared, so timings swing between runs. Run: ``python benchmarks/bench_pose.py``.
 """
@@ -52,7 +54,22 @@ def _time(template, repeats: int, seed: int = 0) -> dict:
         t0 = time.perf_counter()
         pose.bone_moments(template, y, m)
         t_mom.append(time.perf_counter() - t0)
+    from skelmorph.register import Articulation
+
+    art = Articulation(template)
+    T0 = np.tile(np.eye(4), (template.n_bones, 1, 1))
+    lim = pose.joint_arrays(template).angles
+    sweep = {}
+    for name, fit in (("articulated_ms", art.fit), ("articulated_reference_ms", art.fit_reference)):
+        fit(T0, y, m, limits=lim)  # compile / warm up
+        ts = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fit(T0, y, m, limits=lim)
+            ts.append(time.perf_counter() - t0)
+        sweep[name] = 1e3 * float(np.median(ts))
     return {
+        **sweep,
         "vertices": template.n_vertices,
         "bones": template.n_bones,
         "joints": len(template.joints),
@@ -92,14 +109,16 @@ def run(repeats: int = 5) -> dict:
 def main() -> None:
     results = run()
     print(f"{'case':<10} {'verts':>7} {'bones':>5} {'joints':>6} {'invalid':>7} {'sweeps':>6} "
-          f"{'median ms':>9} {'best ms':>8} {'moments':>8} {'paper':>6}")
+          f"{'median ms':>9} {'best ms':>8} {'moments':>8} {'paper':>6} {'artic.':>7} "
+          f"{'per-vertex':>10}")
     for name, r in results.items():
         if "skipped" in r:
             print(f"{name:<10} skipped: {r['skipped']}")
             continue
         print(f"{name:<10} {r['vertices']:>7} {r['bones']:>5} {r['joints']:>6} "
               f"{r['invalid_before']:>7} {r['sweeps']:>6} {r['median_ms']:>9.2f} "
-              f"{r['best_ms']:>8.2f} {r['moments_median_ms']:>8.2f} {r['paper_ms']:>6.0f}")
+              f"{r['best_ms']:>8.2f} {r['moments_median_ms']:>8.2f} {r['paper_ms']:>6.0f} "
+              f"{r['articulated_ms']:>7.2f} {r['articulated_reference_ms']:>10.1f}")
 
 
 if __name__ == "__main__":

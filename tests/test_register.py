@@ -211,42 +211,6 @@ def test_proportions_with_joints_reaches_an_exact_subject(hand, mode):
             assert energy[-1] < 1e-3 * energy[0]
 
 
-def _articulation_fit_reference(art, T, goals, w, limits):
-    """Articulation.fit by per-vertex sums: the whole skeleton's Kabsch, then down the
-    tree each subtree's ``argmin_R sum w |R (x - c) - (g - c)|^2`` by an SVD of its
-    vertices (projected into the limits the same way)."""
-    from scipy.spatial.transform import Rotation
-
-    from skelmorph.geometry.rigid import apply, apply_per_label, kabsch
-    from skelmorph.pose import project_rotation
-
-    t = art.template
-    T = T.copy()
-    x = apply_per_label(T, t.vertex_bone, t.rest)
-    G = kabsch(x, goals, w)
-    T, x = G[None] @ T, apply(G, x)
-    for (j, fixed, moving, is_child), sb, Ff, Fm in zip(
-            art.steps, art.subtree_bones, art.fixed_frame, art.moving_frame, strict=True):
-        sv = np.isin(t.vertex_bone, sb)
-        P = T[fixed] @ Ff
-        c = P[:3, 3]
-        U, _, Vt = np.linalg.svd((w[sv, None] * (goals[sv] - c)).T @ (x[sv] - c))
-        R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
-        D = np.eye(4)
-        D[:3, :3], D[:3, 3] = R, c - R @ c
-        if limits is not None:
-            Q = D @ T[moving] @ Fm
-            J = np.linalg.inv(P) @ Q if is_child else np.linalg.inv(Q) @ P
-            Jp = J.copy()
-            Jp[:3, :3] = Rotation.from_rotvec(project_rotation(
-                Rotation.from_matrix(J[:3, :3]).as_rotvec(), limits[j])).as_matrix()
-            Qp = P @ Jp if is_child else P @ np.linalg.inv(Jp)
-            D = Qp @ np.linalg.inv(T[moving] @ Fm)
-        T[sb] = D[None] @ T[sb]
-        x[sv] = apply(D, x[sv])
-    return T
-
-
 @pytest.mark.parametrize("root", [None, "capitate_r"])
 def test_articulation_moments_match_per_vertex_sums(hand, subject, root):
     from skelmorph.pose import joint_arrays
@@ -258,6 +222,6 @@ def test_articulation_moments_match_per_vertex_sums(hand, subject, root):
     for limits in (None, joint_arrays(hand).angles):
         T = np.tile(np.eye(4), (hand.n_bones, 1, 1))
         for _ in range(3):
-            T_ref = _articulation_fit_reference(art, T, goals, w, limits)
+            T_ref = art.fit_reference(T, goals, w, limits=limits)
             T = art.fit(T, goals, w, limits=limits)
             assert np.allclose(T, T_ref, atol=1e-8)

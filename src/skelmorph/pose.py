@@ -355,6 +355,63 @@ def _polar_nb(H):
 
 
 @njit(cache=True)
+def _rigid_inverse_nb(M):
+    Rt = np.ascontiguousarray(M[:3, :3].T)
+    out = np.eye(4)
+    out[:3, :3] = Rt
+    out[:3, 3] = -(Rt @ M[:3, 3].copy())
+    return out
+
+
+@njit(cache=True)
+def articulated_sweep_nb(T, W, Sr, Sg, C, fixed, moving, is_child, joint, sb_flat, sb_start,
+                         Ff, Fm, limits, project):
+    """One sweep of :class:`skelmorph.register.Articulation` down the tree, in place on
+    the bone transforms ``T`` (B, 4, 4), from per-bone moments of the rest positions ``r``
+    and goals ``g``: ``W = sum w``, ``Sr = sum w r``, ``Sg = sum w g``, ``C = sum w g r^T``.
+
+    Step ``s`` turns the bones ``sb_flat[sb_start[s]:sb_start[s + 1]]`` about the centre
+    ``c`` of the fixed bone's frame ``T[fixed] Ff`` by the polar rotation of
+    ``H = sum w (g - c)(x - c)^T`` (``x = T_b r``), projected into ``limits[joint]``
+    when ``project``. Lengths mm, angles rad.
+    """
+    for s in range(len(fixed)):
+        P = T[fixed[s]] @ Ff[s]
+        c = P[:3, 3].copy()
+        Sx = np.zeros(3)
+        Cgx = np.zeros((3, 3))
+        Sgs = np.zeros(3)
+        Ws = 0.0
+        for k in range(sb_start[s], sb_start[s + 1]):
+            b = sb_flat[k]
+            R = np.ascontiguousarray(T[b, :3, :3])
+            t = T[b, :3, 3].copy()
+            Sx += R @ Sr[b] + W[b] * t
+            Cgx += C[b] @ R.T + np.outer(Sg[b], t)
+            Sgs += Sg[b]
+            Ws += W[b]
+        H = Cgx - np.outer(Sgs, c) - np.outer(c, Sx) + Ws * np.outer(c, c)
+        D = np.eye(4)
+        Rj = _polar_nb(H)
+        D[:3, :3] = Rj
+        D[:3, 3] = c - Rj @ c
+        if project:
+            M = T[moving[s]] @ Fm[s]
+            Q = D @ M
+            J = _rigid_inverse_nb(P) @ Q if is_child[s] else _rigid_inverse_nb(Q) @ P
+            r = _mat_to_rotvec_nb(J[:3, :3])
+            rp = _project_rotation_nb(r, limits[joint[s]])
+            if np.max(np.abs(rp - r)) > 1e-9:
+                Jp = J.copy()
+                Jp[:3, :3] = _rotvec_to_mat_nb(rp)
+                Qp = P @ Jp if is_child[s] else P @ _rigid_inverse_nb(Jp)
+                D = Qp @ _rigid_inverse_nb(M)
+        for k in range(sb_start[s], sb_start[s + 1]):
+            b = sb_flat[k]
+            T[b] = D @ T[b]
+
+
+@njit(cache=True)
 def _joint_state_nb(T, p, c, Fp, Fc):
     """World joint frames ``P = T_p Fp``, ``Q = T_c Fc`` and ``J``'s rotation ``pR^T cR``."""
     P = T[p] @ Fp

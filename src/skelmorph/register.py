@@ -55,7 +55,7 @@ from .geometry.rigid import (
     kabsch,
     per_label_kabsch,
 )
-from .geometry.rotations import kabsch_from_moments, polar_rotation
+from .geometry.rotations import kabsch_from_moments
 from .model import Template, TemplateError
 from .pose_search import PoseSearch, PoseSearchOptions
 
@@ -326,14 +326,6 @@ def _relative_rotvecs(template: Template, T: np.ndarray) -> np.ndarray:
     return Rotation.from_matrix(relative[:, :3, :3]).as_rotvec()
 
 
-def _about(R: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """4x4 rotation ``R`` about the point ``c``."""
-    D = np.eye(4)
-    D[:3, :3] = R
-    D[:3, 3] = c - R @ c
-    return D
-
-
 class Articulation:
     """Articulated (hierarchical) ICP step: subtree rotations about joint centres.
 
@@ -344,8 +336,8 @@ class Articulation:
     centre). The whole subtree's vertices vote for one joint rotation, so a small distal
     bone follows its finger instead of sliding onto the neighbouring bone. The sums run
     over per-bone moments of the rest positions and goals, gathered once per sweep
-    (O(N + J x subtree bones), not O(J x N); ``tests/test_register.py`` checks them
-    against the per-vertex sums). Given
+    (O(N + J x subtree bones), not O(J x N): :func:`skelmorph.pose.articulated_sweep_nb`;
+    :meth:`fit_reference` is the per-vertex version it is tested against). Given
     ``limits`` the joint rotation is projected into them
     (:func:`skelmorph.pose.project_rotation`) and the subtree turned accordingly.
     All lengths mm; ``T`` are (B, 4, 4) rigid transforms of ``template.rest``.
@@ -374,6 +366,13 @@ class Articulation:
             return out
 
         self.subtree_bones = [np.array(below(m)) for _, _, m, _ in self.steps]
+        # the tree as arrays for pose.articulated_sweep_nb
+        steps = np.array(self.steps, dtype=np.int64).reshape(-1, 4)
+        self._joint, self._fixed, self._moving = steps[:, 0], steps[:, 1], steps[:, 2]
+        self._is_child = steps[:, 3].astype(bool)
+        self._sb_start = np.cumsum([0] + [len(b) for b in self.subtree_bones]).astype(np.int64)
+        self._sb_flat = np.concatenate([np.zeros(0, dtype=np.int64)] + self.subtree_bones
+                                       ).astype(np.int64)
         self._take_frames(template)
 
     def _take_frames(self, template: Template) -> None:
@@ -386,6 +385,8 @@ class Articulation:
             pf, cf = fr[jt.parent_frame].matrix, fr[jt.child_frame].matrix
             self.fixed_frame.append(pf if is_child else cf)
             self.moving_frame.append(cf if is_child else pf)
+        self._Ff = np.array(self.fixed_frame, dtype=float).reshape(-1, 4, 4)
+        self._Fm = np.array(self.moving_frame, dtype=float).reshape(-1, 4, 4)
 
     def reshaped(self, template: Template) -> Articulation:
         """The same bones, joints and tree with ``template``'s rest shape and frames (a
@@ -411,39 +412,49 @@ class Articulation:
             for k in range(3):
                 C[:, i, k] = np.bincount(vb, weights=w * g[:, i] * r[:, k], minlength=B)
 
-        def moments(T: np.ndarray, bones) -> tuple[np.ndarray, np.ndarray]:
-            """``sum w x`` (3,) and ``sum w g x^T`` (3, 3) over ``bones``, x = T_b r."""
-            R, tb = T[bones, :3, :3], T[bones, :3, 3]
-            Sx = np.einsum("bij,bj->i", R, Sr[bones]) + W[bones] @ tb
-            Cgx = np.einsum("bij,bkj->ik", C[bones], R) + Sg[bones].T @ tb
-            return Sx, Cgx
-
-        T = T.copy()
-        everything = np.arange(B)
-        Sx, Cgx = moments(T, everything)
+        # the whole skeleton's rigid fit: sum w x = R Sr + W t, sum w g x^T = C R^T + Sg t^T
+        R, tb = T[:, :3, :3], T[:, :3, 3]
+        Sx = np.einsum("bij,bj->i", R, Sr) + W @ tb
+        Cgx = np.einsum("bij,bkj->ik", C, R) + Sg.T @ tb
         G = kabsch_from_moments(W.sum(), Sx, Sg.sum(axis=0), Cgx)[0]
-        T = G[None] @ T
+        T = np.ascontiguousarray(G[None] @ T)
+        lim = (np.zeros((1, 3, 2)) if limits is None
+               else np.ascontiguousarray(limits, dtype=float))
+        pose.articulated_sweep_nb(T, W, Sr, Sg, C, self._fixed, self._moving, self._is_child,
+                                  self._joint, self._sb_flat, self._sb_start, self._Ff,
+                                  self._Fm, lim, limits is not None)
+        return T
+
+    def fit_reference(self, T: np.ndarray, goals: np.ndarray, weights: np.ndarray, *,
+                      limits: np.ndarray | None = None) -> np.ndarray:
+        """:meth:`fit` by per-vertex sums (slow, obviously correct; for tests and
+        benchmarks): the whole skeleton's Kabsch, then down the tree each subtree's
+        ``argmin_R sum w |R (x - c) - (g - c)|^2`` by an SVD over its vertices."""
+        t = self.template
+        T = T.copy()
+        x = apply_per_label(T, t.vertex_bone, t.rest)
+        G = kabsch(x, goals, weights)
+        T, x = G[None] @ T, apply(G, x)
         for (j, fixed, moving, is_child), sb, Ff, Fm in zip(
                 self.steps, self.subtree_bones, self.fixed_frame, self.moving_frame,
                 strict=True):
+            sv = np.isin(t.vertex_bone, sb)
             P = T[fixed] @ Ff
             c = P[:3, 3]
-            # H = sum w (g - c)(x - c)^T over the subtree; R = its polar rotation
-            Sx, Cgx = moments(T, sb)
-            Sgs = Sg[sb].sum(axis=0)
-            H = Cgx - np.outer(Sgs, c) - np.outer(c, Sx) + W[sb].sum() * np.outer(c, c)
-            D = _about(polar_rotation(H), c)
+            U, _, Vt = np.linalg.svd((weights[sv, None] * (goals[sv] - c)).T @ (x[sv] - c))
+            R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+            D = np.eye(4)
+            D[:3, :3], D[:3, 3] = R, c - R @ c
             if limits is not None:
                 Q = D @ T[moving] @ Fm
                 J = np.linalg.inv(P) @ Q if is_child else np.linalg.inv(Q) @ P
-                rv = Rotation.from_matrix(J[:3, :3]).as_rotvec()
-                rp = pose.project_rotation(rv, limits[j])
-                if not np.allclose(rp, rv, atol=1e-9):
-                    Jp = J.copy()
-                    Jp[:3, :3] = Rotation.from_rotvec(rp).as_matrix()
-                    Qp = P @ Jp if is_child else P @ np.linalg.inv(Jp)
-                    D = Qp @ np.linalg.inv(T[moving] @ Fm)
+                Jp = J.copy()
+                Jp[:3, :3] = Rotation.from_rotvec(pose.project_rotation(
+                    Rotation.from_matrix(J[:3, :3]).as_rotvec(), limits[j])).as_matrix()
+                Qp = P @ Jp if is_child else P @ np.linalg.inv(Jp)
+                D = Qp @ np.linalg.inv(T[moving] @ Fm)
             T[sb] = D[None] @ T[sb]
+            x[sv] = apply(D, x[sv])
         return T
 
 
