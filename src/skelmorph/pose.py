@@ -355,15 +355,6 @@ def _polar_nb(H):
 
 
 @njit(cache=True)
-def _rigid_inverse_nb(M):
-    Rt = np.ascontiguousarray(M[:3, :3].T)
-    out = np.eye(4)
-    out[:3, :3] = Rt
-    out[:3, 3] = -(Rt @ M[:3, 3].copy())
-    return out
-
-
-@njit(cache=True)
 def articulated_sweep_nb(T, W, Sr, Sg, C, fixed, moving, is_child, joint, sb_flat, sb_start,
                          Ff, Fm, limits, project):
     """One sweep of :class:`skelmorph.register.Articulation` down the tree, in place on
@@ -398,14 +389,14 @@ def articulated_sweep_nb(T, W, Sr, Sg, C, fixed, moving, is_child, joint, sb_fla
         if project:
             M = T[moving[s]] @ Fm[s]
             Q = D @ M
-            J = _rigid_inverse_nb(P) @ Q if is_child[s] else _rigid_inverse_nb(Q) @ P
+            J = np.linalg.inv(P) @ Q if is_child[s] else np.linalg.inv(Q) @ P
             r = _mat_to_rotvec_nb(J[:3, :3])
             rp = _project_rotation_nb(r, limits[joint[s]])
             if np.max(np.abs(rp - r)) > 1e-9:
                 Jp = J.copy()
                 Jp[:3, :3] = _rotvec_to_mat_nb(rp)
-                Qp = P @ Jp if is_child[s] else P @ _rigid_inverse_nb(Jp)
-                D = Qp @ _rigid_inverse_nb(M)
+                Qp = P @ Jp if is_child[s] else P @ np.linalg.inv(Jp)
+                D = Qp @ np.linalg.inv(M)
         for k in range(sb_start[s], sb_start[s + 1]):
             b = sb_flat[k]
             T[b] = D @ T[b]

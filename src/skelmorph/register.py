@@ -401,16 +401,8 @@ class Articulation:
 
         ``limits``: (J, 3, 2) angle maxima (rad, as :attr:`JointLimits.angles`) that each
         joint rotation is projected into; ``None``: the rotations are free."""
-        t = self.template
-        vb, r, g, w, B = t.vertex_bone, t.rest, goals, weights, t.n_bones
         # per bone: W = sum w, Sr = sum w r, Sg = sum w g, C = sum w g r^T (rest r)
-        W = np.bincount(vb, weights=w, minlength=B)
-        Sr = np.stack([np.bincount(vb, weights=w * r[:, k], minlength=B) for k in range(3)], 1)
-        Sg = np.stack([np.bincount(vb, weights=w * g[:, k], minlength=B) for k in range(3)], 1)
-        C = np.empty((B, 3, 3))
-        for i in range(3):
-            for k in range(3):
-                C[:, i, k] = np.bincount(vb, weights=w * g[:, i] * r[:, k], minlength=B)
+        W, Sr, Sg, C = pose.bone_moments(self.template, goals, weights).raw
 
         # the whole skeleton's rigid fit: sum w x = R Sr + W t, sum w g x^T = C R^T + Sg t^T
         R, tb = T[:, :3, :3], T[:, :3, 3]
