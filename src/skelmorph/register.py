@@ -8,7 +8,8 @@ section 7):
    (:mod:`skelmorph.pose_search`);
 2. levels, coarse to fine (``[[levels]]`` of the configuration; the default: the whole
    skeleton as one similarity-transformed body, the articulated skeleton, the subject's
-   proportions under the pose, the joint search again, shape matching on clusters of
+   proportions under the pose, the joint search again, the proportions again with the
+   joints held together (:class:`Proportions`), shape matching on clusters of
    decreasing size). At each level iterate
 
        v = correspondences(x)            (skelmorph.correspond)
