@@ -318,15 +318,6 @@ def _transform_template(work: Template, A: np.ndarray, positions: np.ndarray) ->
     return out
 
 
-def _relative_rotvecs(template: Template, T: np.ndarray) -> np.ndarray:
-    """Joint rotation vectors (J, 3) rad relative to rest, as
-    :func:`skelmorph.pose.forward_kinematics` takes them: ``R(r) = rot(J_rest^-1 J)``,
-    ``J = (T_p F_p)^-1 T_c F_c`` for bone transforms ``T`` (B, 4, 4)."""
-    jp, jc, Fp, Fc, _, _ = pose.joint_arrays(template)
-    relative = invert(invert(Fp) @ Fc) @ invert(T[jp] @ Fp) @ (T[jc] @ Fc)
-    return Rotation.from_matrix(relative[:, :3, :3]).as_rotvec()
-
-
 class Articulation:
     """Articulated (hierarchical) ICP step: subtree rotations about joint centres.
 
@@ -491,7 +482,7 @@ class Proportions:
             # each rigid group one body (weld axes 0), moving axes free
             self.limits = np.repeat(np.where(pose.active_axes(aligned), np.pi, 0.0)[:, :, None],
                                     2, axis=2)
-            self.rotvecs = _relative_rotvecs(self.artic.template, self.T)
+            self.rotvecs = pose.joint_angles(self.artic.template, self.T)[0]
 
     def _shaped(self, A: np.ndarray) -> Template:
         """The template reshaped by ``A``, its frames carried with each joint's two frames
@@ -521,7 +512,7 @@ class Proportions:
                 if best is None or energy < best[0]:
                     best = (energy, artic, T, new)
             _, self.artic, self.T, new = best
-            self.rotvecs = _relative_rotvecs(self.artic.template, self.T)
+            self.rotvecs = pose.joint_angles(self.artic.template, self.T)[0]
             return new
         shaped = apply(A, self.aligned.rest)
         P = per_label_kabsch(shaped, goals, w, self.label, self.n_groups)
