@@ -36,6 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
+from skelmorph.frames import with_positions
+
 ROOT = Path(__file__).resolve().parents[1]
 LOWERLIMB = ROOT.parent / "shared" / "data" / "lowerlimb"
 LL_BONES = ["femur_r", "tibia_r", "patella_r", "talus_r", "calcn_r"]
@@ -108,7 +110,7 @@ def mode_subjects(template, n: int, *, amplitudes=(1.0, 0.7, 0.5), pose_fraction
     coeffs = rng.normal(size=(n, len(fields))) * np.asarray(amplitudes)
     subjects = []
     for s, c in enumerate(coeffs):
-        shaped = template.with_positions(template.rest + np.tensordot(c, fields, 1))
+        shaped = with_positions(template, template.rest + np.tensordot(c, fields, 1))
         rotvecs = pose_fraction * random_joint_rotvecs(template, rng, "within")
         subjects.append(synthetic_subject(shaped, seed=100 + s, pose=rotvecs,
                                           scale_range=(1.0, 1.0), smooth_amplitude_mm=0.0,
@@ -225,7 +227,7 @@ def noisy_projection(model, template, *, n_subjects: int = 3, noise_mm: float = 
     Per variant: the per-subject vertex errors to the truth (mm) and their median, and
     the median per-iteration projection and deformation times (ms).
     """
-    from skelmorph.register import register
+    from skelmorph.registration import register
     from skelmorph.statistics import scaling_model
 
     subjects, _, _ = mode_subjects(template, n_subjects, seed=seed, noise_mm=noise_mm)

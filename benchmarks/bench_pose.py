@@ -9,7 +9,7 @@ Cases (the paper's Table 1 reports 7 ms for the hand, 40 ms for the rat, C code 
 
 Targets: forward kinematics of random joint angles pushed to 1.3x the limits, plus
 0.3 mm noise, so that joints really need correcting. Also one sweep of the articulated
-fit (``skelmorph.register.Articulation.fit``, per-bone moments in numba) against its
+fit (``skelmorph.registration.Articulation.fit``, per-bone moments in numba) against its
 per-vertex reference (``fit_reference``) in the same run. Masses are computed once, as the
 registration does. Prints the median ms per call (and the sweeps used); the machine is
 shared, so timings swing between runs. Run: ``python benchmarks/bench_pose.py``.
@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from skelmorph import pose
+from skelmorph import limits, pose, skeleton
 
 
 def _targets(template, rng, factor: float = 1.3, noise: float = 0.3) -> np.ndarray:
@@ -31,11 +31,11 @@ def _targets(template, rng, factor: float = 1.3, noise: float = 0.3) -> np.ndarr
         for ax in range(3):
             if j.dofs[ax] is not None:
                 r[k, ax] = rng.uniform(-a[ax, 1], a[ax, 0])
-        f = pose.limit_value(r[k], a)
+        f = limits.limit_value(r[k], a)
         if f > 1:
             r[k] /= np.sqrt(f)
-    T = pose.forward_kinematics(template, r * factor)
-    y = pose.posed_positions(template, T)
+    T = skeleton.forward_kinematics(template, r * factor)
+    y = skeleton.posed_positions(template, T)
     return y + rng.normal(size=y.shape) * noise
 
 
@@ -54,11 +54,11 @@ def _time(template, repeats: int, seed: int = 0) -> dict:
         t0 = time.perf_counter()
         pose.bone_moments(template, y, m)
         t_mom.append(time.perf_counter() - t0)
-    from skelmorph.register import Articulation
+    from skelmorph.registration import Articulation
 
     art = Articulation(template)
     T0 = np.tile(np.eye(4), (template.n_bones, 1, 1))
-    lim = pose.joint_arrays(template).angles
+    lim = limits.joint_arrays(template).angles
     sweep = {}
     for name, fit in (("articulated_ms", art.fit), ("articulated_reference_ms", art.fit_reference)):
         fit(T0, y, m, limits=lim)  # compile / warm up

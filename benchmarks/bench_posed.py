@@ -11,7 +11,7 @@ mean per-bone surface distance, worst mislabelled share, joint-angle error media
 max over the moving joints (deg; :func:`skelmorph.metrics.joint_angle_summary`: the truth
 projected into the limits, so ``beyond`` is scored against its nearest valid pose), and
 whether every joint of the returned model is within its limits. Starts: ``inertia``
-(rigid whole skeleton) and ``search`` (the default: :mod:`skelmorph.pose_search`).
+(rigid whole skeleton) and ``search`` (the default: :mod:`skelmorph.registration.pose_search`).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import numpy as np
 from skelmorph import datasets
 from skelmorph.metrics import joint_angle_summary, per_bone_surface_metrics
 from skelmorph.pose import joints_within_limits
-from skelmorph.register import load_config, register
+from skelmorph.registration import load_config, register
 from skelmorph.simulate import synthetic_subject
 
 

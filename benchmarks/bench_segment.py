@@ -31,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
+from skelmorph.frames import with_positions
+
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("SKELMORPH_SHARED", ROOT.parent / "shared")) / "data"
 LOWERLIMB = SHARED / "lowerlimb"
@@ -145,7 +147,7 @@ def perturbed_vertebrae(labels, ids=VERTEBRAE, *, angle_deg=3.0, shift_mm=2.0,
         d = rng.normal(size=3)
         moved[idx] = (moved[idx] - c) @ R.T + c + shift_mm * d / np.linalg.norm(d)
     moved += np.asarray(global_shift)
-    return truth.with_positions(moved), truth.rest
+    return with_positions(truth, moved), truth.rest
 
 
 def real_ct_vertebrae(feature="moments") -> dict:

@@ -59,9 +59,9 @@ def run(repeats: int = 5, n_instances: int = 20, n_vertices: int = 7200) -> dict
     "project_scaling_model_ms", "project_reference_ms", "paper_project_ms"}``."""
     from skelmorph import datasets
     from skelmorph.statistics import (
-        _project_reference,
         build_shape_model,
         project,
+        project_reference,
         scaling_model,
     )
 
@@ -82,7 +82,7 @@ def run(repeats: int = 5, n_instances: int = 20, n_vertices: int = 7200) -> dict
         "project_3_modes_ms": _median_ms(lambda: project(model, P, n_modes=3), repeats * 20),
         "project_scale_aligned_ms": _median_ms(lambda: project(scaled, P), repeats * 20),
         "project_scaling_model_ms": _median_ms(lambda: project(synthetic, P), repeats * 20),
-        "project_reference_ms": _median_ms(lambda: _project_reference(model, P), repeats),
+        "project_reference_ms": _median_ms(lambda: project_reference(model, P), repeats),
         "paper_project_ms": 7.0,
     }
 

@@ -22,8 +22,9 @@ from pathlib import Path
 import numpy as np
 
 from skelmorph import datasets
+from skelmorph.frames import with_positions
 from skelmorph.metrics import joint_angle_summary, per_bone_surface_metrics
-from skelmorph.register import register
+from skelmorph.registration import register
 from skelmorph.report import render_registration
 from skelmorph.simulate import synthetic_subject
 from skelmorph.simulate.subject import random_joint_rotvecs
@@ -74,8 +75,8 @@ def run(seed: int = 0, pose: str | float = 0.3, vertices: int = 7200) -> dict:
         x = res.template.rest
         rows = per_bone_surface_metrics(x, template, truth, n_samples=2000)
         # joint angles of the result's bones, the same way for the three: frames carried
-        # by the registered positions (bones un-posed first, Template.with_positions)
-        ja = joint_angle_summary(template.with_positions(x, posed=True), rv_true)
+        # by the registered positions (bones un-posed first, frames.with_positions)
+        ja = joint_angle_summary(with_positions(template, x, posed=True), rv_true)
         out[case] = {
             "bones": rows,
             "surface_mean_mm": float(np.mean([r["mean"] for r in rows])),

@@ -59,7 +59,7 @@ from skelmorph.geometry.closest import TriangleBVH
 from skelmorph.geometry.rigid import apply, kabsch
 from skelmorph.metrics import axis_angle_error, per_bone_surface_metrics, summarise
 from skelmorph.model import Frame, Template, TemplateError
-from skelmorph.register import register
+from skelmorph.registration import register
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from peers import PEERS  # noqa: E402
@@ -206,7 +206,7 @@ def evaluate(positions: np.ndarray, template: Template, truth: dict, expert: dic
     :func:`skelmorph.frames.carry_frames` with ``FRAME_LOCALITY`` (``frames``) and with the
     library default 0.35 (``frames_default_locality``); skelmorph's row adds the frames
     its result returns (``frames_returned``: carried with the bones un-posed first,
-    :meth:`Template.with_positions` ``posed=True``).
+    :func:`skelmorph.frames.with_positions` ``posed=True``).
     """
     rows = per_bone_surface_metrics(positions, template, truth)
     return {"bones": rows, "summary": summarise(rows),

@@ -52,7 +52,7 @@ def _median(history, key):
 def registration(quick: bool = False) -> dict:
     """Per-step timings of whole registrations at hand and rat size."""
     from skelmorph import datasets
-    from skelmorph.register import load_config, register
+    from skelmorph.registration import load_config, register
     from skelmorph.simulate import synthetic_subject
     from skelmorph.simulate.subject import random_joint_rotvecs
 

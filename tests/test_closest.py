@@ -11,8 +11,8 @@ import pytest
 from skelmorph.geometry.closest import (
     ClosestPoints,
     TriangleBVH,
-    closest_on_triangles_brute,
-    closest_points_brute,
+    closest_on_triangles_reference,
+    closest_points_reference,
     point_triangle_closest,
 )
 from skelmorph.geometry.mesh import sample_surface, vertex_normals
@@ -74,14 +74,14 @@ def _check_consistent(res: ClosestPoints, points, vertices, faces):
     np.testing.assert_allclose(res.distance[ok], d, atol=ATOL, rtol=1e-12)
 
 
-def _check_against_brute(bvh, points, vertices, faces, ref=None):
+def _check_against_reference(bvh, points, vertices, faces, ref=None):
     res = bvh.query(points)
     if ref is None:
-        ref = closest_points_brute(points, vertices, faces)
+        ref = closest_points_reference(points, vertices, faces)
     np.testing.assert_allclose(res.distance, ref.distance, atol=ATOL, rtol=1e-12)
     _check_consistent(res, points, vertices, faces)
     # the reported face really is at that distance (independent per-face reference)
-    d_face, _ = closest_on_triangles_brute(points, vertices[faces[res.face]])
+    d_face, _ = closest_on_triangles_reference(points, vertices[faces[res.face]])
     np.testing.assert_allclose(res.distance, d_face, atol=ATOL, rtol=1e-12)
     return res, ref
 
@@ -89,11 +89,11 @@ def _check_against_brute(bvh, points, vertices, faces, ref=None):
 def test_real_stl_bone_matches_brute(lunate):
     V, F = lunate
     P = _query_points(V, F, 1500, seed=1)
-    ref = closest_points_brute(P, V, F)
+    ref = closest_points_reference(P, V, F)
     for split in ("sah", "median"):
         for leaf in (1, 4, 9):
             bvh = TriangleBVH(V, F, leaf_size=leaf, split=split)
-            res, _ = _check_against_brute(bvh, P, V, F, ref)
+            res, _ = _check_against_reference(bvh, P, V, F, ref)
     # surface samples really are on the surface
     assert np.all(res.distance[:300] < 1e-9)
 
@@ -101,7 +101,7 @@ def test_real_stl_bone_matches_brute(lunate):
 def test_real_lowerlimb_femur_matches_brute(femur):
     V, F = femur
     P = _query_points(V, F, 600, seed=2)
-    _check_against_brute(TriangleBVH(V, F), P, V, F)
+    _check_against_reference(TriangleBVH(V, F), P, V, F)
 
 
 def test_points_on_vertices_and_edges(lunate):
@@ -159,7 +159,7 @@ def test_degenerate_triangles_match_brute():
         ]
     )
     for leaf in (1, 4):
-        res, _ = _check_against_brute(TriangleBVH(V, F, leaf_size=leaf), P, V, F)
+        res, _ = _check_against_reference(TriangleBVH(V, F, leaf_size=leaf), P, V, F)
         assert np.all(np.isfinite(res.distance)) and np.all(np.isfinite(res.barycentric))
 
 
@@ -167,7 +167,7 @@ def test_only_degenerate_faces():
     V = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 1, 0]])
     F = np.array([[0, 1, 2], [3, 3, 3], [0, 0, 1]])
     P = np.random.default_rng(4).normal(size=(500, 3)) * 3
-    res, _ = _check_against_brute(TriangleBVH(V, F), P, V, F)
+    res, _ = _check_against_reference(TriangleBVH(V, F), P, V, F)
     assert np.all(np.isfinite(res.distance))
 
 
@@ -183,7 +183,7 @@ def test_triangle_kernel_all_regions():
     P[1200:1500] = T[1200:1500].mean(1)  # on the face
     P[1500:1800] = T[1500:1800, 2]  # on a vertex
     d, w = point_triangle_closest(P, T)
-    d_ref, _ = closest_on_triangles_brute(P, T)
+    d_ref, _ = closest_on_triangles_reference(P, T)
     np.testing.assert_allclose(d, d_ref, atol=1e-12, rtol=1e-10)
     assert np.all(w >= 0) and np.allclose(w.sum(1), 1.0)
     q = np.einsum("pk,pkj->pj", w, T)
@@ -205,7 +205,7 @@ def test_refit_equals_fresh_build(lunate):
         fresh = TriangleBVH(W, F).query(P)
         np.testing.assert_allclose(res.distance, fresh.distance, atol=1e-12, rtol=1e-13)
         if it == 0:
-            ref = closest_points_brute(P, W, F)
+            ref = closest_points_reference(P, W, F)
             np.testing.assert_allclose(res.distance, ref.distance, atol=ATOL, rtol=1e-12)
             _check_consistent(res, P, W, F)
     with pytest.raises(TemplateError):

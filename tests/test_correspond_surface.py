@@ -7,7 +7,7 @@ import pytest
 
 from skelmorph import datasets
 from skelmorph.correspond.surface import CorrespondenceOptions, SurfaceCorrespondences
-from skelmorph.geometry.closest import closest_points_brute
+from skelmorph.geometry.closest import closest_points_reference
 
 
 @pytest.fixture(scope="module")
@@ -22,8 +22,8 @@ def case():
 def _reference(positions, faces, target_v, target_f, beta):
     """Forward + backward closest points, blended per vertex, with no rejection."""
     n = len(positions)
-    fwd = closest_points_brute(positions, target_v, target_f)
-    bwd = closest_points_brute(target_v, positions, faces)
+    fwd = closest_points_reference(positions, target_v, target_f)
+    bwd = closest_points_reference(target_v, positions, faces)
     acc = np.zeros((n, 3))
     wsum = np.zeros(n)
     for k in range(len(target_v)):

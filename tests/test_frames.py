@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from skelmorph import datasets
-from skelmorph.frames import _reference_carry_frames, carry_frames
+from skelmorph.frames import carry_frames, carry_frames_reference, with_positions
 from skelmorph.geometry.rotations import rotvec_to_matrix
 
 
@@ -29,7 +29,7 @@ def _new_rest(t, seed=0):
 def test_matches_per_frame_loop(template, locality, joints_together):
     new = _new_rest(template)
     fast = carry_frames(template, new, locality=locality, joints_together=joints_together)
-    ref = _reference_carry_frames(template, new, locality=locality,
+    ref = carry_frames_reference(template, new, locality=locality,
                                   joints_together=joints_together)
     assert list(fast) == list(ref)  # same frames, same order
     assert len(fast) == len(template.frames)
@@ -78,12 +78,12 @@ def test_posed_carry_recovers_the_true_joint_states(posed_hand_subject):
     bones un-posed first give back the true joint rotations; the plain per-frame carry
     (each frame follows its own bone's local fit) cannot tell the morph from the pose."""
     from skelmorph.metrics import joint_angle_summary
-    from skelmorph.pose import joint_state
+    from skelmorph.skeleton import joint_state
 
     hand, s = posed_hand_subject
     truth_shifts, truth_rv = s.truth_joint_state()
-    posed = joint_angle_summary(hand.with_positions(s.truth_positions, posed=True), truth_rv)
-    plain = joint_angle_summary(hand.with_positions(s.truth_positions), truth_rv)
+    posed = joint_angle_summary(with_positions(hand, s.truth_positions, posed=True), truth_rv)
+    plain = joint_angle_summary(with_positions(hand, s.truth_positions), truth_rv)
     assert posed["active_median_deg"] < 0.3 and posed["active_max_deg"] < 1.5
     assert posed["fixed_max_deg"] < 1e-9  # welds stay exactly at rest
     assert plain["active_median_deg"] > 1.0 and plain["fixed_max_deg"] > 1.0
@@ -92,9 +92,9 @@ def test_posed_carry_recovers_the_true_joint_states(posed_hand_subject):
     # the bumps' affine part moves that group's fitted pose a little)
     identity = np.tile(np.eye(4), (hand.n_bones, 1, 1))
     assert np.abs(truth_shifts).max() < 1e-9
-    shift_posed = np.linalg.norm(joint_state(hand.with_positions(
+    shift_posed = np.linalg.norm(joint_state(with_positions(hand,
         s.truth_positions, posed=True), identity)[0], axis=1)
-    shift_plain = np.linalg.norm(joint_state(hand.with_positions(
+    shift_plain = np.linalg.norm(joint_state(with_positions(hand,
         s.truth_positions), identity)[0], axis=1)
     assert np.median(shift_posed) < 0.4 < np.median(shift_plain)
     assert shift_posed.max() < 3.0
@@ -103,7 +103,7 @@ def test_posed_carry_recovers_the_true_joint_states(posed_hand_subject):
 def test_posed_carry_of_a_rigid_motion_moves_frames_with_the_bones(posed_hand_subject):
     """Bones moved rigidly (no change of shape): every frame follows its bone exactly."""
     from skelmorph.frames import carry_frames_posed
-    from skelmorph.pose import rigid_groups
+    from skelmorph.skeleton import rigid_groups
 
     hand, s = posed_hand_subject
     T = s.bone_transforms  # rest -> posed of the morphed skeleton: rigid per bone
@@ -121,8 +121,8 @@ def test_posed_carry_of_a_rigid_motion_moves_frames_with_the_bones(posed_hand_su
 @pytest.mark.parametrize("iterations", [3, 100])
 def test_posed_carry_matches_the_direct_reference(template, iterations):
     """Moments-based alternation == the same steps on every vertex (MyoHand, dog)."""
-    from skelmorph.frames import _reference_carry_frames_posed, carry_frames_posed
-    from skelmorph.pose import rigid_groups
+    from skelmorph.frames import carry_frames_posed, carry_frames_posed_reference
+    from skelmorph.skeleton import rigid_groups
 
     groups = rigid_groups(template)
     rng = np.random.default_rng(2)
@@ -132,7 +132,7 @@ def test_posed_carry_matches_the_direct_reference(template, iterations):
     centre = new.mean(axis=0)
     new = np.einsum("nij,nj->ni", turn[g], new - centre) + centre  # reshaped, then posed
     fast = carry_frames_posed(template, new, groups, iterations=iterations)
-    ref = _reference_carry_frames_posed(template, new, groups, iterations=iterations)
+    ref = carry_frames_posed_reference(template, new, groups, iterations=iterations)
     assert list(fast) == list(ref)
     for name, M in ref.items():
         np.testing.assert_allclose(fast[name], M, rtol=0, atol=1e-6, err_msg=name)

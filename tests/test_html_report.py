@@ -30,7 +30,7 @@ def result_dir(tmp_path_factory) -> Path:
     """A real (short) registration of MyoHand onto a synthetic subject, as the CLI writes it,
     plus ``source/`` and ``target.ply``."""
     from skelmorph.outputs import write_registration
-    from skelmorph.register import register
+    from skelmorph.registration import register
     from skelmorph.simulate import synthetic_subject
 
     t = datasets.decimate(datasets.myohand(), 2500)

@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import lowerlimb as bench  # noqa: E402
 from peers import PEERS  # noqa: E402
 
-from skelmorph.register import load_config, register  # noqa: E402
+from skelmorph.registration import load_config, register  # noqa: E402
 
 TEMPLATE, TARGET = "LHDL_CT", "ICL_MRI"
 N_VERTICES = 3000

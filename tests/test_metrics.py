@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from skelmorph.geometry.closest import closest_points_brute
+from skelmorph.geometry.closest import closest_points_reference
 from skelmorph.metrics import (
     axis_angle_error,
     frame_errors,
@@ -49,7 +49,7 @@ def test_surface_distances_match_brute_force(bones):
     _, v, f = bones[0]
     rng = np.random.default_rng(1)
     pts = v.mean(0) + rng.normal(scale=np.ptp(v, axis=0), size=(800, 3))
-    ref = closest_points_brute(pts, v, f).distance
+    ref = closest_points_reference(pts, v, f).distance
     assert np.allclose(surface_distances(pts, v, f), ref, atol=1e-9)
 
 
@@ -59,8 +59,8 @@ def test_symmetric_distance_matches_brute_force_reference(bones):
     r = symmetric_surface_distance(va, fa, vb, fb, n_samples=1500, seed=4)
     sa = sample_surface(va, fa, 1500, 4)
     sb = sample_surface(vb, fb, 1500, 5)
-    d_ab = closest_points_brute(sa, vb, fb).distance
-    d_ba = closest_points_brute(sb, va, fa).distance
+    d_ab = closest_points_reference(sa, vb, fb).distance
+    d_ba = closest_points_reference(sb, va, fa).distance
     assert r["a_to_b_mean"] == pytest.approx(d_ab.mean(), abs=1e-9)
     assert r["b_to_a_mean"] == pytest.approx(d_ba.mean(), abs=1e-9)
     assert r["mean"] == pytest.approx(0.5 * (d_ab.mean() + d_ba.mean()), abs=1e-9)
@@ -141,7 +141,7 @@ def test_mislabelled_share_matches_brute_force(bones, template):
     pos = template.rest + 0.5 * (centre - template.rest) + rng.normal(scale=0.5,
                                                                      size=template.rest.shape)
     share = mislabelled_share(pos, template, truth)
-    d = np.stack([closest_points_brute(pos, v, f).distance for _, v, f in bones], axis=1)
+    d = np.stack([closest_points_reference(pos, v, f).distance for _, v, f in bones], axis=1)
     nearest = d.argmin(axis=1)
     for b, (name, _, _) in enumerate(bones):
         vid = template.vertex_bone == b
@@ -202,16 +202,10 @@ def test_joint_angle_summary_scores_against_the_nearest_valid_pose():
     """A result exactly at the truth scores 0; a truth beyond the limits is scored against
     its projection, so the valid result that sits on the limit scores 0 too; welds apart."""
     from skelmorph import datasets
+    from skelmorph.limits import active_axes, joint_arrays, limit_value, project_rotations
     from skelmorph.metrics import joint_angle_summary
-    from skelmorph.pose import (
-        active_axes,
-        forward_kinematics,
-        joint_arrays,
-        limit_value,
-        posed_template,
-        project_rotations,
-    )
     from skelmorph.simulate import random_joint_rotvecs
+    from skelmorph.skeleton import forward_kinematics, posed_template
 
     hand = datasets.decimate(datasets.myohand(), 2500)
     rng = np.random.default_rng(4)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from skelmorph import Frame, Joint, JointLimits, Template, TemplateError, datasets
+from skelmorph.frames import with_positions
 
 
 @pytest.fixture(scope="module")
@@ -85,7 +86,7 @@ def test_with_positions_moves_frames_exactly_under_similarity(hand):
     q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
     q *= np.sign(np.linalg.det(q))
     s, t = 1.12, np.array([10.0, -4.0, 7.0])
-    moved = hand.with_positions(1.12 * hand.rest @ q.T + t)
+    moved = with_positions(hand, 1.12 * hand.rest @ q.T + t)
     for name, f in hand.frames.items():
         g = moved.frames[name]
         np.testing.assert_allclose(g.origin, s * q @ f.origin + t, atol=1e-8)

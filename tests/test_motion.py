@@ -9,8 +9,9 @@ import pytest
 
 from skelmorph import datasets
 from skelmorph.formats import motion as mo
+from skelmorph.limits import limit_value
 from skelmorph.model import TemplateError
-from skelmorph.pose import forward_kinematics, limit_value
+from skelmorph.skeleton import forward_kinematics
 from skelmorph.transfer import joint_angles, play_motion
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from numba import njit
 
-from skelmorph.geometry.polar import polar_rotation_3x3, polar_rotations, polar_rotations_svd
+from skelmorph.geometry.polar import polar_rotation_3x3, polar_rotations, polar_rotations_reference
 
 
 def _random_rotations(rng, n):
@@ -39,7 +39,7 @@ def test_random_matrices_match_svd_where_det_positive():
     A = rng.normal(size=(20000, 3, 3)) * rng.uniform(1e-3, 1e3, size=(20000, 1, 1))
     R, newton = polar_rotations(A, return_newton=True)
     _assert_rotations(R)
-    ref = polar_rotations_svd(A)
+    ref = polar_rotations_reference(A)
     _assert_rotations(ref)
     det = np.linalg.det(A)
     s = np.linalg.svd(A, compute_uv=False)
@@ -78,7 +78,7 @@ def test_rank_one_and_two_matrices():
     for A in (r1, r2):
         R = polar_rotations(A)
         _assert_rotations(R)
-        ref = polar_rotations_svd(A)
+        ref = polar_rotations_reference(A)
         norm = np.linalg.norm(A, axis=(1, 2))
         # optimal: as large a trace(R^T A) as the SVD answer (rank 1 is not unique)
         assert np.all(np.abs(_objective(R, A) - _objective(ref, A)) < 1e-12 * norm)
@@ -86,7 +86,7 @@ def test_rank_one_and_two_matrices():
     R2 = polar_rotations(r2)
     s = np.linalg.svd(r2, compute_uv=False)
     sep = s[:, 1] / s[:, 0] > 1e-3
-    assert np.abs(R2 - polar_rotations_svd(r2))[sep].max() < 1e-9
+    assert np.abs(R2 - polar_rotations_reference(r2))[sep].max() < 1e-9
 
 
 def test_near_singular_positive_det_matches_truth():

@@ -18,25 +18,25 @@ from skelmorph.geometry.rotations import (
     rotation_distance,
     rotvec_to_matrix,
 )
-from skelmorph.model import Frame, Joint, JointLimits, Template, TemplateError
-from skelmorph.pose import (
+from skelmorph.limits import (
     ANGLE_FLOOR,
     apply_limit_overrides,
-    bone_moments,
-    bone_transforms_from_targets,
     closest_point_on_limits,
     closest_point_on_limits_reference,
-    constrain_pose,
     describe_limits,
-    forward_kinematics,
-    joint_state,
     limit_value,
     load_limit_overrides,
-    posed_positions,
-    posed_template,
     project_rotation,
     project_rotations,
     project_shift,
+)
+from skelmorph.model import Frame, Joint, JointLimits, Template, TemplateError
+from skelmorph.pose import bone_moments, bone_transforms_from_targets, constrain_pose
+from skelmorph.skeleton import (
+    forward_kinematics,
+    joint_state,
+    posed_positions,
+    posed_template,
     spanning_tree,
 )
 
@@ -668,7 +668,9 @@ def test_myohand_forward_kinematics_and_pose(hand):
 
 
 def test_myohand_rigid_groups_and_limits_of_frames(hand):
-    from skelmorph.pose import active_axes, joints_within_limits, rigid_groups
+    from skelmorph.limits import active_axes
+    from skelmorph.pose import joints_within_limits
+    from skelmorph.skeleton import rigid_groups
 
     g = rigid_groups(hand)
     active = active_axes(hand).any(axis=1)
@@ -774,9 +776,9 @@ def test_myohand_with_a_carpal_cycle(hand):
     assert res.sweeps < 20
 
 
-def _central_root_reference(template):
+def central_root_reference(template):
     """Plain breadth-first search over the rigid groups from every group."""
-    from skelmorph.pose import rigid_groups
+    from skelmorph.skeleton import rigid_groups
 
     label = rigid_groups(template)
     G = label.max() + 1
@@ -801,10 +803,10 @@ def _central_root_reference(template):
 
 
 def test_central_root(hand, leg):
-    from skelmorph.pose import central_root, rigid_groups
+    from skelmorph.skeleton import central_root, rigid_groups
 
     root = central_root(hand)
     g = rigid_groups(hand)
     assert g[root] == g[hand.bone_index("capitate_r")]  # the palm, not the forearm
-    assert root == _central_root_reference(hand)
-    assert central_root(leg) == _central_root_reference(leg)
+    assert root == central_root_reference(hand)
+    assert central_root(leg) == central_root_reference(leg)

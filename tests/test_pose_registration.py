@@ -20,7 +20,7 @@ import pytest
 from skelmorph import datasets
 from skelmorph.metrics import joint_angle_summary, per_bone_surface_metrics
 from skelmorph.pose import joints_within_limits
-from skelmorph.register import register
+from skelmorph.registration import register
 from skelmorph.simulate import synthetic_subject
 
 

@@ -6,13 +6,14 @@ import numpy as np
 import pytest
 
 from skelmorph import datasets
-from skelmorph.align import align_skeleton
 from skelmorph.geometry.rigid import apply
-from skelmorph.pose import forward_kinematics, limit_value
-from skelmorph.pose_search import PoseSearch, PoseSearchOptions, active_axes
-from skelmorph.register import bone_scale, register
+from skelmorph.limits import active_axes, limit_value
+from skelmorph.registration import bone_scale, register
+from skelmorph.registration.align import align_skeleton
+from skelmorph.registration.pose_search import PoseSearch, PoseSearchOptions
 from skelmorph.simulate import synthetic_subject
 from skelmorph.simulate.subject import random_joint_rotvecs
+from skelmorph.skeleton import forward_kinematics
 
 
 @pytest.fixture(scope="module")

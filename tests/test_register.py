@@ -7,7 +7,7 @@ import pytest
 
 from skelmorph import datasets
 from skelmorph.model import TemplateError
-from skelmorph.register import Articulation, Proportions, load_config, register
+from skelmorph.registration import Articulation, Proportions, load_config, register
 from skelmorph.simulate import synthetic_subject
 from skelmorph.simulate.subject import random_joint_rotvecs
 
@@ -60,7 +60,8 @@ def test_history_and_timings(result):
 
 
 def test_articulation_keeps_joints_within_limits(hand, subject):
-    from skelmorph.pose import joint_arrays, joint_state, limit_value
+    from skelmorph.limits import joint_arrays, limit_value
+    from skelmorph.skeleton import joint_state
 
     art = Articulation(hand)
     T = np.tile(np.eye(4), (hand.n_bones, 1, 1))
@@ -183,7 +184,8 @@ def test_proportions_with_joints_reaches_an_exact_subject(hand, mode):
     ``"groups"`` (free rigid groups) reaches it too."""
     from skelmorph.geometry.mesh import face_and_vertex_normals
     from skelmorph.geometry.rigid import apply_per_label
-    from skelmorph.pose import active_axes, forward_kinematics, joint_state
+    from skelmorph.limits import active_axes
+    from skelmorph.skeleton import forward_kinematics, joint_state
 
     s = synthetic_subject(hand, seed=0, pose=mode, voxel_mm=1.0, target_vertices=8000,
                           smooth_amplitude_mm=0.0)
@@ -213,7 +215,7 @@ def test_proportions_with_joints_reaches_an_exact_subject(hand, mode):
 
 @pytest.mark.parametrize("root", [None, "capitate_r"])
 def test_articulation_moments_match_per_vertex_sums(hand, subject, root):
-    from skelmorph.pose import joint_arrays
+    from skelmorph.limits import joint_arrays
 
     art = Articulation(hand, root=root)
     rng = np.random.default_rng(0)

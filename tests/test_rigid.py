@@ -14,7 +14,7 @@ from skelmorph.geometry.rigid import (
     group_poses_and_affine,
 )
 from skelmorph.geometry.rotations import rotvec_to_matrix
-from skelmorph.pose import rigid_groups
+from skelmorph.skeleton import rigid_groups
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +32,7 @@ def _affine(rng, centre):
     return A
 
 
-def _reference_planes(src, dst, normals, w, point_weight):
+def affine_fit_to_planes_reference(src, dst, normals, w, point_weight):
     """The least-squares rows written out: n.(A s - d) and sqrt(mu) (A s - d)_k."""
     rows, rhs = [], []
     for s, d, n, wi in zip(src, dst, normals, w, strict=True):
@@ -56,7 +56,7 @@ def test_point_to_plane_affine_matches_rows_and_recovers_a_stretch(hand):
     A = _affine(rng, x.mean(axis=0))
     dst = apply(A, x) + rng.normal(scale=0.3, size=x.shape)
     fast = affine_fit_to_planes(x, dst, n, w, point_weight=0.05)
-    np.testing.assert_allclose(fast, _reference_planes(x, dst, n, w, 0.05), atol=1e-8)
+    np.testing.assert_allclose(fast, affine_fit_to_planes_reference(x, dst, n, w, 0.05), atol=1e-8)
     exact = affine_fit_to_planes(x, apply(A, x), n, w)
     np.testing.assert_allclose(exact, A, atol=1e-8)
 
@@ -66,7 +66,7 @@ def test_point_to_plane_lets_a_surface_slide_along_itself(hand):
     surface (only the ends see the length; along the sides they pull across the surface).
     The point-to-plane fit follows the ends much further than the point-to-point fit,
     held back by every side pair."""
-    from skelmorph.geometry.closest import closest_points_brute
+    from skelmorph.geometry.closest import closest_points_reference
     from skelmorph.geometry.rigid import affine_fit
 
     b = hand.bone_index("3mc_r")
@@ -77,7 +77,7 @@ def test_point_to_plane_lets_a_surface_slide_along_itself(hand):
     c = x.mean(axis=0)
     u = np.linalg.svd(x - c, full_matrices=False)[2][0]  # long axis
     longer = x + 0.08 * ((x - c) @ u)[:, None] * u
-    goals = closest_points_brute(x, longer, faces).points
+    goals = closest_points_reference(x, longer, faces).points
     w = np.ones(len(x))
     def stretch(A):
         return float(u @ A[:3, :3] @ u)

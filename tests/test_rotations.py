@@ -157,3 +157,25 @@ def test_polar_rotation_is_a_rotation(entries):
     best = np.trace(R.T @ H)
     others = rotvec_to_matrix(random_rotvecs(rng, 200))
     assert np.all(np.einsum("nij,ij->n", others, H) <= best + 1e-9 * (1 + np.abs(H).sum()))
+
+
+def test_numba_scalar_kernels_match_the_batched_functions():
+    """The scalar numba versions (used inside other kernels) equal the vectorised ones,
+    near 0, near pi and in between."""
+    from skelmorph.geometry import rotations as rot
+
+    rng = np.random.default_rng(7)
+    r = np.concatenate([random_rotvecs(rng, 200), 1e-8 * rng.normal(size=(5, 3)),
+                        [[0.0, 0.0, np.pi - 1e-7], [0.3, -0.4, 0.5]]])
+    H = rng.normal(size=(50, 3, 3))
+    for k, v in enumerate(r):
+        R = rotvec_to_matrix(v)
+        assert np.allclose(rot.rotvec_to_matrix_nb(v), R, atol=1e-12)
+        assert np.allclose(rotvec_to_matrix(rot.matrix_to_rotvec_nb(R)), R, atol=1e-9)
+        assert np.allclose(rot.equivalent_rotvec_nb(v), equivalent_rotvec(v), atol=1e-12)
+        q, qn = rot.rotvec_to_quat_nb(v), rotvec_to_quat(v)
+        assert np.allclose(q, qn, atol=1e-12)
+        w = r[(k + 1) % len(r)]
+        assert np.isclose(rot.rotation_distance_nb(v, w), rotation_distance(v, w), atol=1e-9)
+    for A in H:
+        assert np.allclose(rot.polar_rotation_nb(A), polar_rotation(A), atol=1e-9)

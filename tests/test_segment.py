@@ -12,9 +12,10 @@ import pytest
 from skelmorph.cli import main as cli_main
 from skelmorph.formats.images import ImageError, Volume, labels_to_meshes, load_image
 from skelmorph.formats.native import save_native
+from skelmorph.frames import with_positions
 from skelmorph.metrics import per_bone_surface_metrics
 from skelmorph.model import Template, TemplateError
-from skelmorph.register import load_config
+from skelmorph.registration import load_config
 from skelmorph.segment import (
     IMAGE_LEVELS,
     RobustCorrespondences,
@@ -91,7 +92,7 @@ def test_phantom_segmentation_other_subject(phantoms, tmp_path: Path):
 
 def test_bad_inputs_are_one_line_errors(phantoms, tmp_path: Path):
     template, ref_img, tgt_img, tgt_lab, _ = phantoms
-    far = template.with_positions(template.rest + 1000.0, move_frames=False)
+    far = template.with_rest(template.rest + 1000.0)
     with pytest.raises(TemplateError, match="inside the image") as exc:
         segment(far, ref_img, tgt_img)
     assert "\n" not in str(exc.value)
@@ -179,7 +180,7 @@ def test_real_ct_vertebrae_cli(shared_data: Path, tmp_path: Path):
         c = moved[idx].mean(0)
         moved[idx] = (moved[idx] - c) @ rotvec_to_matrix(np.radians(3.0) * axis).T + c
     moved += np.array([3.0, -2.0, 2.0])
-    save_native(placed.with_positions(moved), tmp_path / "template")
+    save_native(with_positions(placed, moved), tmp_path / "template")
     save_native(placed, tmp_path / "placed")
     (tmp_path / "ids.json").write_text(json.dumps({str(k): v for k, v in ids.items()}))
     (tmp_path / "cfg.toml").write_text(
@@ -200,7 +201,7 @@ def test_real_ct_vertebrae_cli(shared_data: Path, tmp_path: Path):
     assert metrics["mean_distance"] < 0.5, (start_mean, metrics["mean_distance"])
     assert (out / "model").is_dir() and (out / "labels.nii.gz").is_file()
     # a template outside the scan: one line on stderr, exit code 2
-    save_native(placed.with_positions(moved + 2000.0), tmp_path / "far")
+    save_native(with_positions(placed, moved + 2000.0), tmp_path / "far")
     rc = cli_main(["segment", str(tmp_path / "far"), "--reference", str(ct), str(ct),
                    "-o", str(tmp_path / "out2"), "--reference-positions",
                    str(tmp_path / "placed"), "--no-pictures"])

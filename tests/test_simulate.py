@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from skelmorph.geometry.closest import closest_points_brute
+from skelmorph.frames import with_positions
+from skelmorph.geometry.closest import closest_points_reference
 from skelmorph.geometry.rigid import kabsch
 from skelmorph.model import Template, TemplateError
 from skelmorph.simulate import (
@@ -96,7 +97,7 @@ def test_fuse_surfaces_merges_touching_bones_only(hand):
     assert np.array_equal(tv, tv2) and np.array_equal(tf, tf2)
     union_v = np.concatenate([m[0] for m in apart])
     union_f = np.concatenate([apart[0][1], apart[1][1] + len(v)])
-    d = closest_points_brute(tv[::5], union_v, union_f).distance
+    d = closest_points_reference(tv[::5], union_v, union_f).distance
     assert d.mean() < 0.75 * 0.5 and d.max() < 2 * 0.75
 
 
@@ -138,7 +139,7 @@ def test_taubin_reduces_noise_keeps_size(hand):
 
 # ------------------------------------------------------------------------------ subjects
 def test_pose_sampling_respects_limits(hand):
-    from skelmorph.pose import limit_value
+    from skelmorph.limits import limit_value
 
     rng = np.random.default_rng(0)
     for mode, (lo, hi) in (("within", (0, 1)), ("near", (0.8, 1)), ("beyond", (1, 1.2))):
@@ -179,9 +180,9 @@ def test_identity_settings_give_the_template(hand):
 
 
 def test_truth_is_morphed_then_posed_template(hand, subject):
-    from skelmorph.pose import forward_kinematics, posed_positions
+    from skelmorph.skeleton import forward_kinematics, posed_positions
 
-    morphed = hand.with_positions(subject.params["morphed_rest"], joints_together=True)
+    morphed = with_positions(hand, subject.params["morphed_rest"], joints_together=True)
     T = forward_kinematics(morphed, subject.joint_rotvecs)
     assert np.allclose(subject.bone_transforms, T)
     assert np.allclose(subject.truth_positions, posed_positions(morphed, T))
@@ -213,7 +214,7 @@ def test_truth_is_morphed_then_posed_template(hand, subject):
                                    np.eye(4), atol=1e-9)
     # the morphology alone leaves every joint at its rest state (a joint's two frames are
     # carried together through the shape change), so only the pose moves the joints
-    from skelmorph.pose import joint_state
+    from skelmorph.skeleton import joint_state
 
     s0, r0 = joint_state(morphed, np.tile(np.eye(4), (hand.n_bones, 1, 1)))
     s_rest, r_rest = joint_state(hand, np.tile(np.eye(4), (hand.n_bones, 1, 1)))

@@ -11,15 +11,16 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from skelmorph.frames import with_positions
 from skelmorph.model import TemplateError
 from skelmorph.statistics import (
     ShapeModel,
     ShapeModelError,
-    _project_reference,
     align_to_mean,
     build_shape_model,
     principal_angles,
     project,
+    project_reference,
     reconstruction_error,
     render_modes,
     scaling_model,
@@ -254,7 +255,7 @@ def test_build_errors(hand, cohort):
     with pytest.raises(ShapeModelError, match="non-finite"):
         build_shape_model([cohort[0], bad], hand)
     # Templates carry their own labels and masses
-    t1, t2 = hand.with_positions(cohort[0]), hand.with_positions(cohort[1])
+    t1, t2 = with_positions(hand, cohort[0]), with_positions(hand, cohort[1])
     assert build_shape_model([t1, t2]).n_modes == 1
 
 
@@ -282,7 +283,7 @@ def test_project_matches_reference(hand, cohort, scale):
     P = _random_pose(hand, cohort[9] + rng.normal(scale=0.5, size=cohort[9].shape), rng, scale=0.05)
     for clamp in (np.inf, 1.0):
         fast = project(m, P, clamp=clamp, n_modes=5)
-        slow = _project_reference(m, P, clamp=clamp, n_modes=5)
+        slow = project_reference(m, P, clamp=clamp, n_modes=5)
         np.testing.assert_allclose(fast, slow, atol=1e-8)
 
 

@@ -9,13 +9,14 @@ import pytest
 
 from skelmorph import datasets
 from skelmorph.formats import motion as mo
+from skelmorph.frames import with_positions
 from skelmorph.geometry.rigid import per_label_kabsch
 from skelmorph.geometry.rotations import rotvec_to_matrix
 from skelmorph.model import Surface, TemplateError
-from skelmorph.pose import forward_kinematics, posed_positions
-from skelmorph.register import RegistrationResult
+from skelmorph.registration import RegistrationResult
 from skelmorph.simulate import synthetic_subject
 from skelmorph.simulate.subject import random_joint_rotvecs
+from skelmorph.skeleton import forward_kinematics, posed_positions
 from skelmorph.transfer import (
     TransferInfo,
     add_cli,
@@ -84,7 +85,7 @@ def test_soft_tissue_follows_a_rigid_motion_exactly():
     G = np.eye(4)
     G[:3, :3] = rotvec_to_matrix(np.array([0.3, -0.2, 0.5]))
     G[:3, 3] = [10.0, -25.0, 4.0]
-    moved = t.with_positions(t.rest @ G[:3, :3].T + G[:3, 3])
+    moved = with_positions(t, t.rest @ G[:3, :3].T + G[:3, 3])
     skin = t.surfaces[0].vertices
     expected = skin @ G[:3, :3].T + G[:3, 3]
     out = transfer_surfaces(t, moved, iterations=5)
@@ -184,7 +185,7 @@ def test_mjcf_export_plays_a_transferred_motion(tmp_path):
 def test_registered_lower_limb_exports_to_opensim_and_plays(tmp_path, lowerlimb):
     opensim = pytest.importorskip("opensim")
     from skelmorph.formats.opensim import load_osim, save_osim
-    from skelmorph.register import register
+    from skelmorph.registration import register
 
     t = datasets.decimate(load_osim(lowerlimb / "automatic_ICL_MRI.osim"), 2500)
     sub = synthetic_subject(t, seed=3, pose=np.zeros((len(t.joints), 3)), fuse=False,
@@ -254,7 +255,7 @@ def test_cli_export_and_transfer(tmp_path):
     assert mo.read_joint_csv(tmp_path / "fist.csv", t).n_frames == 24
     # geometry: a result folder with a model/ (here the template moved rigidly) and source/
     res = tmp_path / "result"
-    moved = t.with_positions(t.rest + [5.0, 0.0, 0.0])
+    moved = with_positions(t, t.rest + [5.0, 0.0, 0.0])
     moved.surfaces = []
     save_native(moved, res / "model")
     save_native(t, res / "source")

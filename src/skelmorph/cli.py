@@ -96,7 +96,7 @@ def _cmd_render(args) -> int:
 def _cmd_register(args) -> int:
     from . import formats
     from .outputs import print_summary, write_registration
-    from .register import register
+    from .registration import register
 
     template = formats.load(args.template)
     target = load_target(args.target)
@@ -171,7 +171,7 @@ PLUGIN_MODULES = ("cohort", "transfer", "html_report", "segment")
 
 
 def _default_config_text() -> str:
-    from .register import default_config_path
+    from .registration import default_config_path
 
     return default_config_path().read_text()
 

@@ -180,7 +180,7 @@ def _register_subject(template: Template, spec, folder: str, config: dict, truth
     out = Path(folder)
     try:
         from .outputs import write_registration
-        from .register import register
+        from .registration import register
 
         (out / ERROR_FILE).unlink(missing_ok=True)  # a retry of a failed subject
         if out.is_dir() and not any(out.iterdir()):
@@ -330,7 +330,7 @@ def register_cohort(
         stems (``subject_000``... for arrays), made unique.
     out_dir : the cohort folder (created).
     config : registration schedule for every subject (path or dict, see
-        :func:`skelmorph.register.load_config`); checked here before anything runs.
+        :func:`skelmorph.registration.load_config`); checked here before anything runs.
     scheduler : None for a new ``LocalCluster`` (processes, one thread per worker,
         closed at the end); an address ``"tcp://host:port"`` to use a running cluster;
         ``"inline"`` to run in this process without Dask.
@@ -350,7 +350,7 @@ def register_cohort(
         One row per subject; ``summary.csv`` and ``summary.json`` hold the same.
     """
     from .formats import load as load_model
-    from .register import load_config
+    from .registration import load_config
 
     t_start = time.perf_counter()
     if not isinstance(template, Template):

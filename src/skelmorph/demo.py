@@ -24,7 +24,7 @@ def run_demo(output: str | Path = "skelmorph-demo", *, seed: int = 0, quiet: boo
 
     from . import datasets
     from .outputs import print_summary, write_registration
-    from .register import register
+    from .registration import register
     from .simulate import synthetic_subject
     from .simulate.subject import random_joint_rotvecs
 

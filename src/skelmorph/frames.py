@@ -18,8 +18,11 @@ the bones first. A pure similarity is reproduced exactly either way.
 
 :func:`carry_frames` fits all frames at once: every (fit, vertex) pair is one row, the
 weighted moments of all fits come from ``np.bincount`` over the rows, and the rotations
-from one batched SVD of the (K, 3, 3) cross-covariances (``_reference_carry_frames`` is the
+from one batched SVD of the (K, 3, 3) cross-covariances (:func:`carry_frames_reference` is the
 per-frame loop it is tested against).
+
+:func:`with_positions` is the template with new positions and its frames carried (the
+one place every caller gets a reshaped template from).
 """
 
 from __future__ import annotations
@@ -36,6 +39,12 @@ from .geometry.rigid import (
     kabsch,
     per_label_kabsch,
 )
+from .model import Template
+
+#: Default width of the local fit that carries a frame: a fraction of its bone's
+#: bounding-box diagonal (``[schedule] frame_locality`` of the registration; ``inf``: one
+#: rigid fit of the whole bone, the paper's update).
+FRAME_LOCALITY = 0.35
 
 
 def _local_fit(src, dst, m, origin, sigma):
@@ -57,18 +66,18 @@ def _moved(S: np.ndarray, frame: np.ndarray) -> np.ndarray:
 
 
 def carry_frames_posed(template, new_positions: np.ndarray, groups: np.ndarray, *,
-                       locality: float = 0.35, iterations: int = 100, tol: float = 1e-9,
+                       locality: float = FRAME_LOCALITY, iterations: int = 100, tol: float = 1e-9,
                        masses: np.ndarray | None = None) -> dict:
     """New frame matrices (name -> 4x4) for ``new_positions`` that are ``template`` both
     reshaped *and posed* (a registration's result).
 
     Model: ``new = P_g (A rest + shape)`` per group ``g`` of rigidly joined bones
-    (``groups``: (B,) group label per bone, :func:`skelmorph.pose.rigid_groups`), ``A``
+    (``groups``: (B,) group label per bone, :func:`skelmorph.skeleton.rigid_groups`), ``A``
     one affine of the whole skeleton. Alternating least squares until ``A`` changes by
     less than ``tol`` (or ``iterations``): ``P_g = Kabsch(A rest -> new)`` over each group,
     ``A = affine fit(rest -> P^-1 new)``; each step from per-group moments of
     ``[rest, 1]`` and ``new`` gathered once (O(groups) per step;
-    ``_reference_carry_frames_posed`` is the direct version;
+    ``carry_frames_posed_reference`` is the direct version;
     :func:`skelmorph.geometry.rigid.group_poses_and_affine`). The un-posed shape
     ``u = P^-1 new`` carries the frames with ``joints_together`` (:func:`carry_frames`: a
     joint's two frames by one fit across its two bones), then every frame follows its
@@ -95,7 +104,7 @@ def _reposed_frames(template, new, P, groups, label, locality, masses) -> dict:
     return {name: P[groups[index[template.frames[name].bone]]] @ M for name, M in out.items()}
 
 
-def _reference_carry_frames_posed(template, new_positions, groups, *, locality=0.35,
+def carry_frames_posed_reference(template, new_positions, groups, *, locality=FRAME_LOCALITY,
                                   iterations=100, tol=1e-9) -> dict:
     """Slow, obviously correct reference of :func:`carry_frames_posed`: each step on all
     vertices (per-group Kabsch of ``A rest -> new``, affine fit of ``rest -> P^-1 new``)."""
@@ -121,7 +130,7 @@ def _reference_carry_frames_posed(template, new_positions, groups, *, locality=0
     return _reposed_frames(template, new, P, groups, label, locality, masses)
 
 
-def _reference_carry_frames(template, new_rest: np.ndarray, *, locality: float = 0.35,
+def carry_frames_reference(template, new_rest: np.ndarray, *, locality: float = FRAME_LOCALITY,
                             joints_together: bool = False) -> dict:
     """Slow, obviously correct reference of :func:`carry_frames`: one weighted Kabsch
     (:func:`skelmorph.geometry.rigid.kabsch`) per frame, in a Python loop."""
@@ -220,7 +229,7 @@ def _batched_fits(src, dst, m, fit_of, n_fits, origin, sigma):
     return A, t
 
 
-def carry_frames(template, new_rest: np.ndarray, *, locality: float = 0.35,
+def carry_frames(template, new_rest: np.ndarray, *, locality: float = FRAME_LOCALITY,
                  joints_together: bool = False, masses: np.ndarray | None = None) -> dict:
     """New frame matrices (name -> 4x4) for ``template``'s frames after ``rest -> new_rest``.
 
@@ -312,4 +321,47 @@ def carry_frames(template, new_rest: np.ndarray, *, locality: float = 0.35,
     for k, names in enumerate(fit_names):
         for name in names:
             out[name] = M[k].copy()
+    return out
+
+
+def with_positions(template: Template, positions: np.ndarray, *,
+                   locality: float = FRAME_LOCALITY, joints_together: bool = False,
+                   posed: bool = False) -> Template:
+    """A copy of ``template`` whose rest positions are ``positions`` (N, 3) mm, its frames
+    carried with the bones.
+
+    Frames move by a local similarity fit to their bone's vertices (:func:`carry_frames`;
+    ``locality = inf`` is the paper's rigid update of the whole bone; ``joints_together``
+    carries each joint's two frames by one fit). ``posed=True``: ``positions`` is this
+    template reshaped *and* posed; the bones are un-posed first, so the joint states are the
+    pose alone (:func:`carry_frames_posed`, groups from
+    :func:`skelmorph.skeleton.rigid_groups`).
+    """
+    out = template.with_rest(positions)
+    if not out.frames:
+        return out
+    if posed:
+        from .skeleton import rigid_groups
+
+        moved = carry_frames_posed(template, out.rest, rigid_groups(template), locality=locality)
+    else:
+        moved = carry_frames(template, out.rest, locality=locality,
+                             joints_together=joints_together)
+    for name, matrix in moved.items():
+        out.frames[name].matrix = matrix
+    return out
+
+
+def transformed(template: Template, A: np.ndarray, positions: np.ndarray) -> Template:
+    """``template`` with rest ``positions`` (= ``A`` applied to its rest) and its frames moved
+    by the one transform ``A`` (4x4, similarity or affine): origin ``o -> A o``, axes turned
+    by the rotation factor of ``A``'s polar decomposition, so every joint keeps its state."""
+    out = template.with_rest(positions)
+    U, _, Vt = np.linalg.svd(A[:3, :3])
+    R = U @ Vt
+    for name, fr in template.frames.items():
+        m = fr.matrix.copy()
+        m[:3, :3] = R @ m[:3, :3]
+        m[:3, 3] = A[:3, :3] @ m[:3, 3] + A[:3, 3]
+        out.frames[name].matrix = m
     return out

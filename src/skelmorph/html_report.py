@@ -77,7 +77,8 @@ def _load_target(result_dir: Path):
 
 
 def _joint_rows(t: Template) -> list[dict]:
-    from .pose import joint_state, representative_rotvecs
+    from .limits import representative_rotvecs
+    from .skeleton import joint_state
 
     if not t.joints:
         return []
@@ -104,7 +105,7 @@ def report_data(result_dir, *, max_faces: int = 30_000) -> dict:
     """Everything the page shows, as a JSON-serialisable dict (module doc)."""
     from .formats.native import is_native, load_native
     from .geometry.closest import TriangleBVH
-    from .register import bone_scale
+    from .registration import bone_scale
 
     d = Path(result_dir)
     if not (d / "model").exists():

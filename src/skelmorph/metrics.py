@@ -18,6 +18,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from .geometry.rotations import rotation_angle, rotation_distance
 from .model import Template, TemplateError
 
 __all__ = [
@@ -236,15 +237,6 @@ def vertex_error_summary(positions: np.ndarray, truth_positions: np.ndarray) -> 
     return {"mean": float(e.mean()), "p95": float(np.percentile(e, 95)), "max": float(e.max())}
 
 
-def _rotation_angle(R: np.ndarray) -> np.ndarray:
-    """Angle (rad) of rotation matrices (..., 3, 3), stable near 0 and pi."""
-    # angle = atan2(|axial part|, (trace - 1) / 2), better conditioned than acos
-    s = 0.5 * np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
-                        R[..., 1, 0] - R[..., 0, 1]], axis=-1)
-    c = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
-    return np.arctan2(np.linalg.norm(s, axis=-1), c)
-
-
 def frame_errors(frame_a: np.ndarray, frame_b: np.ndarray) -> tuple[float, float]:
     """``(origin distance mm, rotation angle deg)`` between two 4x4 frames.
 
@@ -257,7 +249,7 @@ def frame_errors(frame_a: np.ndarray, frame_b: np.ndarray) -> tuple[float, float
         raise TemplateError(f"frame_errors: give 4x4 frames (got {A.shape} and {B.shape})")
     d = np.linalg.norm(A[..., :3, 3] - B[..., :3, 3], axis=-1)
     R = np.swapaxes(A[..., :3, :3], -1, -2) @ B[..., :3, :3]
-    ang = np.degrees(_rotation_angle(R))
+    ang = np.degrees(rotation_angle(R))
     if np.ndim(d) == 0:
         return float(d), float(ang)
     return d, ang
@@ -283,8 +275,6 @@ def axis_angle_error(axis_a: np.ndarray, axis_b: np.ndarray, *, sign_insensitive
 
 def joint_angle_errors(rotvecs_a: np.ndarray, rotvecs_b: np.ndarray) -> np.ndarray:
     """Per joint, the angle (deg) of the relative rotation ``R(a)^T R(b)``, (J,)."""
-    from scipy.spatial.transform import Rotation
-
     a = np.asarray(rotvecs_a, dtype=float).reshape(-1, 3)
     b = np.asarray(rotvecs_b, dtype=float).reshape(-1, 3)
     if a.shape != b.shape:
@@ -292,9 +282,7 @@ def joint_angle_errors(rotvecs_a: np.ndarray, rotvecs_b: np.ndarray) -> np.ndarr
             f"joint_angle_errors: give as many rotation vectors each way (got {a.shape}, "
             f"{b.shape})"
         )
-    R = np.swapaxes(Rotation.from_rotvec(a).as_matrix(), -1, -2) @ Rotation.from_rotvec(
-        b).as_matrix()
-    return np.degrees(_rotation_angle(R))
+    return np.degrees(rotation_distance(a, b))
 
 
 def joint_angle_summary(result: Template, truth_rotvecs: np.ndarray) -> dict:
@@ -305,11 +293,12 @@ def joint_angle_summary(result: Template, truth_rotvecs: np.ndarray) -> dict:
     project_rotation`): the closest pose a valid result can take (the truth itself for
     joints inside their limits; a subject posed beyond them is scored against its
     nearest valid pose). Errors are summarised over the joints with an active axis
-    (:func:`skelmorph.pose.active_axes`): ``active_median_deg``, ``active_max_deg``; and
+    (:func:`skelmorph.limits.active_axes`): ``active_median_deg``, ``active_max_deg``; and
     ``fixed_max_deg``, the largest error of the others (welds, held at rest within their
     small tolerance). ``errors_deg``: every joint's error (J,), template order.
     """
-    from .pose import active_axes, joint_arrays, joint_state, project_rotations
+    from .limits import active_axes, joint_arrays, project_rotations
+    from .skeleton import joint_state
 
     if not result.joints:
         raise TemplateError("joint_angle_summary: the result has no joints")

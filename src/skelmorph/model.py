@@ -310,34 +310,23 @@ class Template:
         return np.stack([p.min(axis=0), p.max(axis=0)])
 
     # ------------------------------------------------------------------ changes
-    def with_positions(self, rest: np.ndarray, move_frames: bool = True,
-                       locality: float = 0.35, joints_together: bool = False,
-                       posed: bool = False) -> Template:
-        """A copy whose reference positions are ``rest``; frames follow their bones.
+    def with_rest(self, rest: np.ndarray) -> Template:
+        """A copy whose rest (and current) positions are ``rest`` (N, 3) mm; frames unchanged.
 
-        Frames move by a local similarity fit to their bone's vertices
-        (:func:`skelmorph.frames.carry_frames`; ``locality=inf`` is the paper's rigid
-        Horn/Kabsch update of the whole bone). ``posed=True``: ``rest`` is this template
-        reshaped and posed; the bones are un-posed first, so joint states are the pose
-        alone (:func:`skelmorph.frames.carry_frames_posed`).
-        """
-        from .frames import carry_frames, carry_frames_posed
-
+        To carry the frames with the bones, use :func:`skelmorph.frames.with_positions`."""
         out = self.copy()
         out.rest = np.ascontiguousarray(rest, dtype=float).reshape(-1, 3)
         out.current = out.rest.copy()
-        if move_frames and out.frames:
-            if posed:
-                from .pose import rigid_groups
-
-                moved = carry_frames_posed(self, out.rest, rigid_groups(self),
-                                           locality=locality)
-            else:
-                moved = carry_frames(self, out.rest, locality=locality,
-                                     joints_together=joints_together)
-            for name, matrix in moved.items():
-                out.frames[name].matrix = matrix
         return out
+
+    def with_positions(self, rest, move_frames=True, locality=0.35, joints_together=False,
+                       posed=False):  # TEMPORARY (merge): removed below
+        from .frames import with_positions
+
+        if not move_frames:
+            return self.with_rest(rest)
+        return with_positions(self, rest, locality=locality, joints_together=joints_together,
+                              posed=posed)
 
     def select_bones(self, names: Iterable[str]) -> Template:
         """A copy with only the bones ``names`` (in that order), their frames and the joints

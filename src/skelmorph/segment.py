@@ -5,7 +5,7 @@
 ``reference_positions``, in that image's physical LPS mm); at each vertex ``i`` the
 reference image gives a feature vector ``a_i`` (histogram moments in three balls, or an
 intensity profile along the normal). In the *target* image the registration schedule
-(:func:`skelmorph.register.register`) then moves every vertex along its normal to the
+(:func:`skelmorph.registration.register`) then moves every vertex along its normal to the
 candidate whose features best match ``a_i`` (search range shrinking from
 ``range_start_mm`` to ``range_end_mm``), and the deformation model (shape matching,
 constrained pose) regularises those goals. Output: the subject-specific model, a label
@@ -19,13 +19,14 @@ scale, 30 iterations at most per level (the image matches are noisy, so levels r
 the 0.02 mm tolerance; the two finest levels took the lower-limb CT phantom from 1.60 to
 1.46 mm mean surface distance). The
 start is the identity (both images in one physical frame), a given 4x4 similarity, or
-``"threshold"``: the template is similarity-aligned (:func:`skelmorph.align.align_skeleton`)
-onto the target image's own iso-surface at ``start_threshold`` (marching cubes of the image
-itself, no ground truth), for subjects scanned in different frames. The surface inertia
-alignment of ``[initial] method`` is never run on the template itself.
+``"threshold"``: the template is similarity-aligned
+(:func:`skelmorph.registration.align.align_skeleton`) onto the target image's own
+iso-surface at ``start_threshold`` (marching cubes of the image itself, no ground
+truth), for subjects scanned in different frames. The surface inertia alignment of
+``[initial] method`` is never run on the template itself.
 
 Options (the ``[segment]`` section of a configuration; the other sections go to
-:func:`skelmorph.register.load_config`): see :data:`SEGMENT_DEFAULTS`.
+:func:`skelmorph.registration.load_config`): see :data:`SEGMENT_DEFAULTS`.
 """
 
 from __future__ import annotations
@@ -85,45 +86,21 @@ IMAGE_LEVELS: list[dict] = [
 def image_config(config: str | Path | Mapping | None = None) -> tuple[dict, dict]:
     """(registration configuration, segment options) from a TOML path, a dict or None.
 
-    The image defaults (levels :data:`IMAGE_LEVELS`, ``max_iterations = 30``) are applied
-    first, then the user's sections; ``[segment]`` goes to the segment options.
+    The image defaults (levels :data:`IMAGE_LEVELS`, ``max_iterations = 30``) are laid over
+    the registration's, then the user's sections; ``[segment]`` goes to the segment options.
+    Every key and type is checked by the registration's one validator
+    (:mod:`skelmorph.registration.config`) before any work starts.
     """
-    from .register import load_config
+    from .registration.config import check_section, load_config, read_config
 
-    if config is None:
-        user: dict = {}
-    elif isinstance(config, (str, Path)):
-        path = Path(config)
-        if not path.is_file():
-            raise TemplateError(f"configuration file not found: {path}")
-        try:
-            with open(path, "rb") as fh:
-                user = tomllib.load(fh)
-        except tomllib.TOMLDecodeError as exc:
-            raise TemplateError(f"configuration {path} is not valid TOML: {exc}") from None
-    elif isinstance(config, Mapping):
-        user = copy.deepcopy(dict(config))
-    else:
-        raise TemplateError(f"config must be a TOML path or a dict, got {type(config).__name__}")
-    seg = dict(SEGMENT_DEFAULTS)
-    for key, value in dict(user.pop("segment", {})).items():
-        if key not in seg:
-            raise TemplateError(f"unknown key {key!r} in [segment]; known: {', '.join(seg)}")
-        seg[key] = value
+    user = read_config(config)
+    seg = check_section(SEGMENT_DEFAULTS, user.pop("segment", {}), "segment")
     if seg["feature"] not in ("moments", "profiles"):
         raise TemplateError(f"unknown feature {seg['feature']!r}; use 'moments' or 'profiles'")
     if seg["start"] not in ("identity", "threshold"):
         raise TemplateError(f"unknown start {seg['start']!r}; use 'identity' or 'threshold'")
     base = {"levels": copy.deepcopy(IMAGE_LEVELS), "schedule": {"max_iterations": 30}}
-    merged = load_config(base)
-    for section, values in user.items():
-        if section == "levels":
-            merged["levels"] = list(values)
-        elif section in merged and isinstance(values, Mapping):
-            merged[section].update(values)
-        else:
-            merged[section] = values
-    return load_config(merged), seg
+    return load_config(user, base=base), seg
 
 
 # ---------------------------------------------------------------------------- result
@@ -135,7 +112,7 @@ class SegmentationResult:
 
     Attributes
     ----------
-    registration : :class:`skelmorph.register.RegistrationResult` in the target image.
+    registration : :class:`skelmorph.registration.RegistrationResult` in the target image.
     labels : label volume on the target grid, ``b + 1`` inside bone ``b`` (uint8).
     meshes : ``{bone name: (vertices (V, 3) LPS mm, faces (F, 3))}`` of the result.
     metrics : ``{"bones": [per-bone rows], "mean_distance", "mean_dice", ...}``; the
@@ -217,10 +194,10 @@ def threshold_start(positions: np.ndarray, faces: np.ndarray, image: Volume, lev
 
     The target's own bone surface: marching cubes of the image at ``level`` (e.g. 200 HU
     for CT), with a 2-voxel stride above 2e5 voxels (a start needs no sub-voxel detail);
-    then :func:`skelmorph.align.align_skeleton` (inertia axes + similarity ICP). Uses no
-    ground truth.
+    then :func:`skelmorph.registration.align.align_skeleton` (inertia axes + similarity
+    ICP). Uses no ground truth.
     """
-    from .align import align_skeleton
+    from .registration.align import align_skeleton
 
     step = 2 if np.prod(image.shape) > 2e5 else 1
     tv, tf = isosurface(image, level, step=step)
@@ -335,7 +312,7 @@ def segment(template: Template, reference_image: Volume | str | Path,
     from .correspond.image import ImageCorrespondences
     from .geometry.mesh import vertex_normals
     from .geometry.rigid import apply
-    from .register import register
+    from .registration import register
 
     times: dict[str, float] = {}
     t_all = time.perf_counter()

@@ -645,10 +645,20 @@ def project(
     return out
 
 
+def regularised_goals(model: ShapeModel, goals: np.ndarray, *, modes: int = 0,
+                      clamp: float = 3.0, weight: float = 1.0) -> np.ndarray:
+    """Registration goals (N, 3) mm regularised by the shape model (``[statistics]``):
+    ``(1 - weight) goals + weight project(goals)`` on the first ``modes`` modes (0: all),
+    scores clamped to ``+-clamp`` sigma (:func:`project`)."""
+    proj = project(model, goals, n_modes=int(modes) or None, clamp=float(clamp))
+    w = float(weight)
+    return proj if w >= 1.0 else (1.0 - w) * goals + w * proj
+
+
 @njit(cache=True, fastmath=True)
 def _project_kernel(
     P, vertex_bone, A, cP, centred, modes, modes_w, lo, hi, A_inv, out
-):  # pragma: no cover - compiled; tested against _project_reference
+):  # pragma: no cover - compiled; tested against project_reference
     """Steps 1-4 of :func:`project` after the per-bone fit, in one pass (no BLAS threads).
 
     ``d = A_b (p - p̄_b) - M̃`` (aligned minus mean), ``a = clip(modes_w d)``,
@@ -687,7 +697,7 @@ def _project_kernel(
             out[i, r] = A_inv[b, r, 0] * y0 + A_inv[b, r, 1] * y1 + A_inv[b, r, 2] * y2 + cP[b, r]
 
 
-def _project_reference(
+def project_reference(
     model: ShapeModel, positions: np.ndarray, n_modes: int | None = None, clamp: float = 3.0
 ) -> np.ndarray:
     """Slow, obviously correct :func:`project` (a loop over bones, plain Kabsch)."""
@@ -791,7 +801,7 @@ def pose_like_template(
         return first
     from .frames import carry_frames
     from .geometry.rotations import matrix_to_rotvec
-    from .pose import forward_kinematics, posed_positions
+    from .skeleton import forward_kinematics, posed_positions
 
     def joint_transforms(frames) -> np.ndarray:
         Fp = np.stack([frames[j.parent_frame] for j in template.joints])

@@ -23,15 +23,15 @@ rigidly with the bone of its nearest bone vertex (or from a given guess), iterat
 until the mean soft-tissue displacement falls below ``tolerance`` (mm), with the cluster
 size decreasing over ``levels`` (``S_k = cluster_size_relative * bone_scale * 2^(L-1-k)``;
 coarse clusters first converge faster, as the paper notes). ``bone_scale`` is
-:func:`skelmorph.register.bone_scale` of the source (median bone bounding-box diagonal).
+:func:`skelmorph.registration.bone_scale` of the source (median bone bounding-box diagonal).
 
 Animation transfer (:func:`play_motion`)
 ----------------------------------------
 Forward kinematics over a breadth-first spanning tree (cycles broken,
-:func:`skelmorph.pose.spanning_tree`): each joint gets ``J = J_rest [R(r), t]`` on the
+:func:`skelmorph.skeleton.spanning_tree`): each joint gets ``J = J_rest [R(r), t]`` on the
 *subject's* frames, propagated from the root to the leaves, so one motion
 (:class:`skelmorph.formats.motion.Motion`) animates every subject registered from the
-template. :func:`skelmorph.pose.joint_angles` (re-exported here as :func:`joint_angles`)
+template. :func:`skelmorph.skeleton.joint_angles` (re-exported here as :func:`joint_angles`)
 is the inverse (bone transforms -> rotations, shifts).
 
 Pose tracking (:func:`track_poses`, paper Fig. 7)
@@ -56,7 +56,7 @@ from scipy.spatial import cKDTree
 from .formats.motion import Motion
 from .geometry.rigid import per_label_kabsch
 from .model import Surface, Template, TemplateError
-from .pose import joint_angles  # re-exported: it lives beside forward_kinematics
+from .skeleton import joint_angles  # re-exported: it lives beside forward_kinematics
 
 __all__ = [
     "TrackingResult",
@@ -183,7 +183,7 @@ def transfer_surfaces(
     import time
 
     from .deform import ShapeMatcher, build_clusters
-    from .register import bone_scale
+    from .registration import bone_scale
 
     t0 = time.perf_counter()
     _check_pair(source, subject)
@@ -239,7 +239,7 @@ def transfer_surfaces(
 
 def transfer_geometry(result, surfaces: Sequence[str | Surface] | None = None,
                       **kwargs) -> list[Surface]:
-    """:func:`transfer_surfaces` from a :class:`~skelmorph.register.RegistrationResult`.
+    """:func:`transfer_surfaces` from a :class:`~skelmorph.registration.RegistrationResult`.
 
     The first guess is ``result.map_points`` (rigid per bone plus the interpolated
     non-rigid residual); the result's bones are kept fixed.
@@ -253,12 +253,12 @@ def play_motion(template: Template, motion: Motion, *, root: str | int | None = 
                 ) -> np.ndarray:
     """Bone transforms (F, B, 4, 4), rest -> posed (mm), of ``motion`` on ``template``.
 
-    Forward kinematics per frame (:func:`skelmorph.pose.forward_kinematics`) on the
+    Forward kinematics per frame (:func:`skelmorph.skeleton.forward_kinematics`) on the
     template's own frames; the motion's root transform (when it has one) moves the root
     bone (``motion.metadata['root_bone']`` when recorded, else ``root``, else the
     default root of the spanning tree).
     """
-    from .pose import forward_kinematics
+    from .skeleton import forward_kinematics
 
     motion.check(template)
     if root is None and motion.root_transforms is not None:
@@ -309,7 +309,7 @@ class TrackingResult:
 
     def motion(self, template: Template, fps: float = 30.0) -> Motion:
         """The tracked poses as a :class:`Motion` of ``template`` (root transforms kept)."""
-        from .pose import spanning_tree
+        from .skeleton import spanning_tree
 
         _, root, _ = spanning_tree(template)
         return Motion(times=np.arange(len(self.residual)) / fps,
@@ -357,8 +357,8 @@ def track_poses(subject: Template, targets: Sequence, config: dict | None = None
     import time
 
     from .geometry.closest import TriangleBVH
-    from .pose import posed_positions, posed_template
-    from .register import register
+    from .registration import register
+    from .skeleton import posed_positions, posed_template
 
     subject.validate()
     targets = list(targets)

@@ -311,7 +311,7 @@ class SurfaceCorrespondences:
         """Template vertices -> target: (hit, inlier mask). ``normals`` (N, 3): unit vertex
         normals of the template at ``positions``."""
         if self.method == "numpy":
-            return self._reference_forward(positions, normals)
+            return self.forward_reference(positions, normals)
         o = self.options
         positions = np.ascontiguousarray(positions, dtype=float)
         hit = self._query_forward(positions)
@@ -331,7 +331,7 @@ class SurfaceCorrespondences:
         when the caller has them already (computed here otherwise).
         """
         if self.method == "numpy":
-            return self._reference_backward(positions)
+            return self.backward_reference(positions)
         o = self.options
         positions = np.ascontiguousarray(positions, dtype=float)
         hit = self._query_backward(positions)
@@ -373,7 +373,7 @@ class SurfaceCorrespondences:
     def __call__(self, positions: np.ndarray, progress: float = 0.0) -> SurfaceMatches:
         """Blended displacements for the template at ``positions`` (``progress`` unused)."""
         if self.method == "numpy":
-            return self._reference_call(positions)
+            return self.matches_reference(positions)
         positions = np.ascontiguousarray(positions, dtype=float)
         fnormals, vnormals = face_and_vertex_normals(positions, self.template_faces, check=False)
         fwd, fok = self.forward(positions, vnormals)
@@ -397,7 +397,7 @@ class SurfaceCorrespondences:
         )
 
     # -------------------------------------------------------------- numpy reference
-    def _reference_forward(self, positions: np.ndarray, normals: np.ndarray):
+    def forward_reference(self, positions: np.ndarray, normals: np.ndarray):
         """Slow reference of :meth:`forward` (numpy)."""
         o = self.options
         hit = self._query_forward(np.ascontiguousarray(positions, dtype=float))
@@ -413,7 +413,7 @@ class SurfaceCorrespondences:
             ok &= (lab < 0) | (lab == self.vertex_bone)
         return hit, ok
 
-    def _reference_backward(self, positions: np.ndarray):
+    def backward_reference(self, positions: np.ndarray):
         """Slow reference of :meth:`backward` (numpy)."""
         o = self.options
         positions = np.ascontiguousarray(positions, dtype=float)
@@ -430,13 +430,13 @@ class SurfaceCorrespondences:
             ok &= (self.target_labels < 0) | (self.target_labels == bone)
         return hit, ok
 
-    def _reference_call(self, positions: np.ndarray) -> SurfaceMatches:
+    def matches_reference(self, positions: np.ndarray) -> SurfaceMatches:
         """Slow reference of :meth:`__call__` (numpy, bincount scatter)."""
         positions = np.ascontiguousarray(positions, dtype=float)
         n = len(positions)
         normals = vertex_normals(positions, self.template_faces)
-        fwd, fok = self._reference_forward(positions, normals)
-        bwd, bok = self._reference_backward(positions)
+        fwd, fok = self.forward_reference(positions, normals)
+        bwd, bok = self.backward_reference(positions)
         if self.options.bone_aware and self.target_labels is None:
             fok &= self._claimed_by_own_bone(fwd, bwd)
 

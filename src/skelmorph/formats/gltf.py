@@ -12,7 +12,7 @@ Layout
   -90 degree turn about x, the default for models read from MJCF; ``'y'``: none, the
   default otherwise).
 * One node per bone, nested along a breadth-first spanning tree of the joint graph
-  (cycles broken, as for forward kinematics, :func:`skelmorph.pose.spanning_tree`). Bone
+  (cycles broken, as for forward kinematics, :func:`skelmorph.skeleton.spanning_tree`). Bone
   ``b``'s node frame ``N_b`` (world, at rest) is its tree joint's frame on ``b`` (the
   child frame; the parent frame when the tree runs from a joint's child to its parent),
   or, for a root, the bone's centroid with world axes. A node's local transform is
@@ -71,7 +71,7 @@ def node_frames(template: Template, root: str | int | None = None
                 ) -> tuple[list[int], np.ndarray, list[int]]:
     """The node tree: (parent bone per bone, -1 for roots), node frames N (B, 4, 4) mm,
     and the bones in a parents-first order."""
-    from ..pose import spanning_forest
+    from ..skeleton import spanning_forest
 
     order, parent_known, _, _, roots = spanning_forest(template, root)
     B = template.n_bones

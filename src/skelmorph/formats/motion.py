@@ -3,7 +3,7 @@
 A :class:`Motion` holds, per frame ``f`` and per template joint ``j`` (in the order of
 ``template.joints``), the rotation vector ``r[f, j]`` (rad) and optionally the shift
 ``t[f, j]`` (mm) that forward kinematics applies on top of the rest joint
-(:func:`skelmorph.pose.forward_kinematics`: ``J = J_rest . [[R(r), t], [0, 1]]``, so both
+(:func:`skelmorph.skeleton.forward_kinematics`: ``J = J_rest . [[R(r), t], [0, 1]]``, so both
 are expressed in the joint's child frame at rest, which equals the parent frame when
 ``J_rest = I``), and optionally a world transform of the root bone per frame (rest ->
 posed, mm). The same numbers animate any subject registered from the template, since a
@@ -296,7 +296,7 @@ def motion_from_qpos(template: Template, qpos, *, times=None, fps: float = 30.0,
 
 
 def _root_bone(template: Template) -> str:
-    from ..pose import spanning_tree
+    from ..skeleton import spanning_tree
 
     return template.bone_names[spanning_tree(template)[1]]
 
@@ -514,7 +514,7 @@ def read_mot(path, template: Template) -> Motion:
     frame_only = om.get("frame_only_joints", [])
     driven = [c for jn in frame_only for c in om["joints"][jn]["coordinates"] if c in columns]
     if driven:
-        from ..pose import spanning_tree
+        from ..skeleton import spanning_tree
 
         _, root_bone, _ = spanning_tree(template)
         bone = template.bone_names[root_bone]

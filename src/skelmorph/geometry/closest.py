@@ -33,8 +33,8 @@ from skelmorph.model import TemplateError
 __all__ = [
     "ClosestPoints",
     "TriangleBVH",
-    "closest_on_triangles_brute",
-    "closest_points_brute",
+    "closest_on_triangles_reference",
+    "closest_points_reference",
     "point_triangle_closest",
 ]
 
@@ -913,7 +913,7 @@ class TriangleBVH:
 # --------------------------------------------------------------------------------------
 
 
-def _segment_reference(rx, ry, rz, ex, ey, ez):
+def closest_on_segment_reference(rx, ry, rz, ex, ey, ez):
     """Clamped parameter t and squared distance from r to the segment 0 -> e (componentwise)."""
     ee = ex * ex + ey * ey + ez * ez
     safe = np.where(ee > 0, ee, 1.0)
@@ -953,9 +953,9 @@ def _brute_candidates(p, a, b, c, want_bary=True):
     inside = flat & (u >= 0) & (v >= 0) & (w >= 0)
     gx, gy, gz = rx - v * e0x - w * e1x, ry - v * e0y - w * e1y, rz - v * e0z - w * e1z
     d_in = np.where(inside, gx * gx + gy * gy + gz * gz, np.inf)
-    t_ab, d_ab = _segment_reference(rx, ry, rz, e0x, e0y, e0z)
-    t_ac, d_ac = _segment_reference(rx, ry, rz, e1x, e1y, e1z)
-    t_bc, d_bc = _segment_reference(rx - e0x, ry - e0y, rz - e0z, e2x, e2y, e2z)
+    t_ab, d_ab = closest_on_segment_reference(rx, ry, rz, e0x, e0y, e0z)
+    t_ac, d_ac = closest_on_segment_reference(rx, ry, rz, e1x, e1y, e1z)
+    t_bc, d_bc = closest_on_segment_reference(rx - e0x, ry - e0y, rz - e0z, e2x, e2y, e2z)
     if not want_bary:
         return np.minimum(np.minimum(d_in, d_ab), np.minimum(d_ac, d_bc)), None
     cand = np.stack(np.broadcast_arrays(d_in, d_ab, d_ac, d_bc))
@@ -968,7 +968,7 @@ def _brute_candidates(p, a, b, c, want_bary=True):
     return d2, np.stack([bu, bv, bw], axis=-1)
 
 
-def closest_points_brute(
+def closest_points_reference(
     points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, chunk: int = 200_000
 ) -> ClosestPoints:
     """Reference closest points by testing every point against every triangle (numpy).
@@ -979,11 +979,11 @@ def closest_points_brute(
     triangles use their edges only. O(P m);
     ``chunk`` bounds the point-face pairs held in memory at once.
     """
-    p = _as_points(points, "closest_points_brute")
-    v = as_points(vertices, "closest_points_brute vertices")
-    f = _as_faces(faces, len(v), "closest_points_brute")
+    p = _as_points(points, "closest_points_reference")
+    v = as_points(vertices, "closest_points_reference vertices")
+    f = _as_faces(faces, len(v), "closest_points_reference")
     if len(f) == 0:
-        raise TemplateError("closest_points_brute: the mesh has no faces")
+        raise TemplateError("closest_points_reference: the mesh has no faces")
     n = len(p)
     best_f = np.empty(n, dtype=np.int64)
     A, B, C = v[f[:, 0]][None], v[f[:, 1]][None], v[f[:, 2]][None]
@@ -998,7 +998,7 @@ def closest_points_brute(
     return ClosestPoints(points=q, distance=np.sqrt(best_d2), face=best_f, barycentric=best_w)
 
 
-def closest_on_triangles_brute(points: np.ndarray, triangles: np.ndarray):
+def closest_on_triangles_reference(points: np.ndarray, triangles: np.ndarray):
     """Reference for :func:`point_triangle_closest`: ``(distance (P,), barycentric (P, 3))``
     of ``points[i]`` against ``triangles[i]`` (P, 3, 3), by projection-or-edges."""
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)

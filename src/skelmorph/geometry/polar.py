@@ -34,7 +34,7 @@ __all__ = [
     "polar_rotation_3x3",
     "polar_rotations",
     "polar_rotations_block",
-    "polar_rotations_svd",
+    "polar_rotations_reference",
 ]
 
 _MAX_ITER = 40
@@ -434,10 +434,10 @@ def polar_rotations(A: np.ndarray, *, return_newton: bool = False):
     return (out, newton) if return_newton else out
 
 
-def polar_rotations_svd(A: np.ndarray) -> np.ndarray:
+def polar_rotations_reference(A: np.ndarray) -> np.ndarray:
     """Reference: ``U diag(1, 1, det(U V^T)) V^T`` from ``numpy.linalg.svd``, batched."""
     shape = np.shape(A)
-    batch = _as_batch(A, "polar_rotations_svd")
+    batch = _as_batch(A, "polar_rotations_reference")
     U, _s, Vt = np.linalg.svd(batch)
     d = np.sign(np.linalg.det(U @ Vt))
     d[d == 0] = 1.0

@@ -16,7 +16,10 @@ Every function accepts leading batch dimensions (``(..., 3)``, ``(..., 3, 3)``).
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 from scipy.spatial.transform import Rotation
+
+from .polar import polar_rotation_3x3
 
 __all__ = [
     "rotvec_to_matrix",
@@ -32,6 +35,12 @@ __all__ = [
     "rigid_matrix",
     "polar_rotation",
     "kabsch_from_moments",
+    "equivalent_rotvec_nb",
+    "rotvec_to_quat_nb",
+    "rotation_distance_nb",
+    "rotvec_to_matrix_nb",
+    "matrix_to_rotvec_nb",
+    "polar_rotation_nb",
 ]
 
 _SMALL = 1e-6  # below this angle (rad) the trigonometric ratios use their Taylor series
@@ -228,3 +237,115 @@ def kabsch_from_moments(mass: np.ndarray, sum_src: np.ndarray, sum_dst: np.ndarr
     t = cd - np.einsum("bij,bj->bi", R, cs)
     t[~ok] = 0.0
     return rigid_matrix(R, t)
+
+
+# ============================================================================ numba kernels
+# Scalar versions of the functions above for use inside other numba kernels (one
+# rotation per call, no batch dimensions); tested against them in tests/test_rotations.py.
+@njit(cache=True)
+def equivalent_rotvec_nb(r):
+    th = np.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
+    out = r.copy()
+    if th > 0.0:
+        sc = -(2.0 * np.pi - th) / th
+        for k in range(3):
+            out[k] = sc * r[k]
+    return out
+
+
+@njit(cache=True)
+def rotvec_to_quat_nb(r):
+    th = np.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
+    q = np.empty(4)
+    q[0] = np.cos(0.5 * th)
+    k = 0.5 - th * th / 48.0 if th < 1e-6 else np.sin(0.5 * th) / th
+    for i in range(3):
+        q[i + 1] = k * r[i]
+    return q
+
+
+@njit(cache=True)
+def rotation_distance_nb(a, b):
+    """Angle of ``R(a)^T R(b)`` (rad), from quaternions."""
+    qa = rotvec_to_quat_nb(a)
+    qb = rotvec_to_quat_nb(b)
+    w = qa[0] * qb[0] + qa[1] * qb[1] + qa[2] * qb[2] + qa[3] * qb[3]
+    # vector part of conj(qa) * qb
+    vx = qa[0] * qb[1] - qb[0] * qa[1] - (qa[2] * qb[3] - qa[3] * qb[2])
+    vy = qa[0] * qb[2] - qb[0] * qa[2] - (qa[3] * qb[1] - qa[1] * qb[3])
+    vz = qa[0] * qb[3] - qb[0] * qa[3] - (qa[1] * qb[2] - qa[2] * qb[1])
+    return 2.0 * np.arctan2(np.sqrt(vx * vx + vy * vy + vz * vz), abs(w))
+
+
+@njit(cache=True)
+def rotvec_to_matrix_nb(r):
+    th = np.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
+    if th < 1e-6:
+        a = 1.0 - th * th / 6.0
+        b = 0.5 - th * th / 24.0
+    else:
+        a = np.sin(th) / th
+        b = (1.0 - np.cos(th)) / (th * th)
+    c = 1.0 - b * th * th
+    R = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            R[i, j] = b * r[i] * r[j]
+        R[i, i] += c
+    R[0, 1] -= a * r[2]
+    R[1, 0] += a * r[2]
+    R[0, 2] += a * r[1]
+    R[2, 0] -= a * r[1]
+    R[1, 2] -= a * r[0]
+    R[2, 1] += a * r[0]
+    return R
+
+
+@njit(cache=True)
+def matrix_to_rotvec_nb(R):
+    """Principal rotation vector (|r| <= pi) of a rotation matrix (Shepperd's quaternion)."""
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    q = np.empty(4)
+    if tr >= R[0, 0] and tr >= R[1, 1] and tr >= R[2, 2]:
+        s = 2.0 * np.sqrt(max(tr + 1.0, 0.0))
+        q[0] = 0.25 * s
+        q[1] = (R[2, 1] - R[1, 2]) / s
+        q[2] = (R[0, 2] - R[2, 0]) / s
+        q[3] = (R[1, 0] - R[0, 1]) / s
+    elif R[0, 0] >= R[1, 1] and R[0, 0] >= R[2, 2]:
+        s = 2.0 * np.sqrt(max(1.0 + R[0, 0] - R[1, 1] - R[2, 2], 0.0))
+        q[0] = (R[2, 1] - R[1, 2]) / s
+        q[1] = 0.25 * s
+        q[2] = (R[0, 1] + R[1, 0]) / s
+        q[3] = (R[0, 2] + R[2, 0]) / s
+    elif R[1, 1] >= R[2, 2]:
+        s = 2.0 * np.sqrt(max(1.0 + R[1, 1] - R[0, 0] - R[2, 2], 0.0))
+        q[0] = (R[0, 2] - R[2, 0]) / s
+        q[1] = (R[0, 1] + R[1, 0]) / s
+        q[2] = 0.25 * s
+        q[3] = (R[1, 2] + R[2, 1]) / s
+    else:
+        s = 2.0 * np.sqrt(max(1.0 + R[2, 2] - R[0, 0] - R[1, 1], 0.0))
+        q[0] = (R[1, 0] - R[0, 1]) / s
+        q[1] = (R[0, 2] + R[2, 0]) / s
+        q[2] = (R[1, 2] + R[2, 1]) / s
+        q[3] = 0.25 * s
+    if q[0] < 0.0:
+        for i in range(4):
+            q[i] = -q[i]
+    vn = np.sqrt(q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    out = np.zeros(3)
+    if vn > 0.0:
+        th = 2.0 * np.arctan2(vn, q[0])
+        for i in range(3):
+            out[i] = th / vn * q[i + 1]
+    return out
+
+
+@njit(cache=True)
+def polar_rotation_nb(H):
+    """Rotation factor of the polar decomposition of ``H`` (det +1): geometry.polar."""
+    out = np.empty((3, 3))
+    polar_rotation_3x3(np.ascontiguousarray(H), out)
+    return out
+

@@ -6,7 +6,7 @@ A subject is made in three steps, each with a seed-driven random draw:
    principal axes (one factor per axis in ``scale_range``) followed by a smooth
    random displacement field per bone (a sum of Gaussian bumps; see :func:`smooth_field`)
    with no rigid part of its own.
-   Frames follow their bones rigidly (:meth:`Template.with_positions`).
+   Frames follow their bones rigidly (:func:`skelmorph.frames.with_positions`).
 2. **Pose** by forward kinematics with random joint rotations inside, near or
    beyond the joint limits (see :func:`random_joint_rotvecs`).
 3. **Imaging** (``fuse=True``): all bones fused into one unlabelled surface the way
@@ -27,9 +27,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage, sparse
 
+from ..frames import with_positions
 from ..geometry.rigid import apply, invert, kabsch
+from ..limits import active_axes
 from ..model import Template, TemplateError
-from ..pose import active_axes
 
 __all__ = [
     "SyntheticSubject",
@@ -87,8 +88,8 @@ class SyntheticSubject:
 
     def truth_joint_state(self) -> tuple[np.ndarray, np.ndarray]:
         """True joint shifts (J, 3) mm and rotation vectors (J, 3) rad: ``J = pT^-1 cT`` of
-        ``truth.frames`` (:func:`skelmorph.pose.joint_state` with identity transforms)."""
-        from ..pose import joint_state
+        ``truth.frames`` (:func:`skelmorph.skeleton.joint_state` with identity transforms)."""
+        from ..skeleton import joint_state
 
         return joint_state(self.truth, np.tile(np.eye(4), (self.truth.n_bones, 1, 1)))
 
@@ -727,7 +728,7 @@ def synthetic_subject(
     morphed_rest, morph_info = _morph(template, rng, scale_range, smooth_amplitude_mm,
                                       bumps_per_bone)
     # Shape change only: a joint's two frames move together, so the joints stay at rest.
-    morphed = template.with_positions(morphed_rest, joints_together=True)
+    morphed = with_positions(template, morphed_rest, joints_together=True)
     masses = template.vertex_masses()
     K = np.stack([kabsch(template.rest[vid], morphed_rest[vid], masses[vid]) for vid in
                   (template.vertex_bone == b for b in range(template.n_bones))])
@@ -744,7 +745,7 @@ def synthetic_subject(
                 f"pose must be a ({n_joints}, 3) array of rotation vectors, one per joint "
                 f"(got shape {rotvecs.shape})"
             )
-    from ..pose import forward_kinematics, posed_positions, posed_template
+    from ..skeleton import forward_kinematics, posed_positions, posed_template
 
     transforms = np.asarray(forward_kinematics(morphed, rotvecs), dtype=float)
     G = _global_motion(rng, global_rotation_deg, global_translation_mm,

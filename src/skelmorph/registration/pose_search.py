@@ -1,8 +1,8 @@
 """A robust start for posed subjects: a sampled search over the joints, root first.
 
-A whole-skeleton rigid start (:mod:`skelmorph.align`) cannot fit a hand made into a
+A whole-skeleton rigid start (:mod:`skelmorph.registration.align`) cannot fit a hand made into a
 fist: the closest points pull every finger toward the wrong bone, and the articulated
-ICP that follows (one rotation per joint, :class:`skelmorph.register.Articulation`) only
+ICP that follows (one rotation per joint, :class:`skelmorph.registration.Articulation`) only
 finds the nearest local minimum. The search below instead *samples* each joint's
 rotations over its limits (widened by ``margin``, so subjects posed a little beyond
 them are found too) and keeps the best, walking the spanning tree from the root:
@@ -11,13 +11,13 @@ them are found too) and keeps the best, walking the spanning tree from the root:
    metacarpals of the palm) move as one rigid group; each joint with active axes
    starts a new group, placed by its parent group and its joint rotation;
 2. **root**: each candidate start (the whole-skeleton alignments of
-   :func:`skelmorph.align.align_skeleton`), turned ``spins`` times about the root
+   :func:`skelmorph.registration.align.align_skeleton`), turned ``spins`` times about the root
    group's long axis (a pronated forearm), is refined on the root group alone by a
    trimmed rigid ICP toward the target; the ``keep_starts`` best go on;
 3. **greedy descent**: for each active joint in tree order, every rotation of a grid
    (``step_deg``) inside ``margin x`` its limit ellipsoid octants moves the joint's group
    ``T_m = T_f Fc R Fc^-1`` (``Fc`` the child frame; a parent reached from its child
-   turns by ``R^-1``, as in :func:`skelmorph.pose.forward_kinematics`); the cost of a
+   turns by ``R^-1``, as in :func:`skelmorph.skeleton.forward_kinematics`); the cost of a
    sample is the mean over the group's sample points of ``min(d, cap)^2``, with ``d``
    the distance to the target, counted as ``cap^2`` where the normals disagree or where
    the closest target point is already *claimed* (within ``claim`` mm) by a placed group
@@ -46,12 +46,13 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .geometry.closest import TriangleBVH
-from .geometry.mesh import face_normals, sample_surface
-from .geometry.rigid import apply, invert, kabsch
-from .geometry.rotations import rotvec_to_matrix
-from .model import Template
-from .pose import active_axes, joint_arrays, limit_value, spanning_forest
+from ..geometry.closest import TriangleBVH
+from ..geometry.mesh import face_normals, sample_surface
+from ..geometry.rigid import apply, invert, kabsch
+from ..geometry.rotations import rotvec_to_matrix
+from ..limits import active_axes, joint_arrays, limit_value
+from ..model import Template
+from ..skeleton import spanning_forest
 
 
 @dataclass
@@ -104,7 +105,7 @@ class PoseSearch:
     ----------
     template : the template (mm) with joints, limits and frames.
     target_vertices, target_faces : the target surface (mm).
-    bone_scale : the template's bone scale (mm, :func:`skelmorph.register.bone_scale`).
+    bone_scale : the template's bone scale (mm, :func:`skelmorph.registration.bone_scale`).
     target_bvh : the target's BVH when already built.
     """
 

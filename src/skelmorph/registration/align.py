@@ -17,9 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry.closest import TriangleBVH
-from .geometry.mesh import face_areas
-from .geometry.rigid import apply, kabsch
+from ..geometry.closest import TriangleBVH
+from ..geometry.mesh import face_areas
+from ..geometry.rigid import apply, kabsch
 
 
 @dataclass

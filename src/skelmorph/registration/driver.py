@@ -1,0 +1,236 @@
+"""The registration driver: coarse to fine over the levels of the schedule.
+
+``register(template, target)`` warps a template onto a target surface (method.md 7):
+
+1. the start (:mod:`.start`): a similarity of the whole skeleton, by default followed by
+   the joint search within the limits, so a subject in another pose starts posed;
+2. the levels, coarse to fine (``[[levels]]``; kinds in :mod:`.levels`). At each level::
+
+       v = correspondences(x)               (skelmorph.correspond; per-level kappa, blend)
+       x = level.fit(x + v)                 (the level's model)
+
+   until the mean displacement ``mean |x_new - x|`` falls below ``schedule.tolerance``
+   (mm); then plasticity ``xr <- xr + p (x - xr)`` (frames follow ``xr``) and, after the
+   levels that declare it, the constrained pose (:func:`skelmorph.pose.constrain_positions`);
+3. the result: the template at ``x``, its frames carried with the bones un-posed first
+   (joint states are pose, not shape: :func:`skelmorph.frames.with_positions`
+   ``posed=True``), each joint's child frame then put within the limits
+   (:func:`skelmorph.pose.place_frames_within_limits`); the vertices keep the fit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..correspond.surface import CorrespondenceOptions
+from ..frames import with_positions
+from ..geometry.rigid import apply, apply_per_label, per_label_kabsch
+from ..model import Template, TemplateError
+from ..pose import constrain_positions, place_frames_within_limits
+from ..statistics import regularised_goals
+from .config import load_config
+from .level import Level, RegistrationState
+from .levels import LEVELS
+from .pose_search import PoseSearch, PoseSearchOptions
+from .result import RegistrationResult
+from .start import initial_placement
+from .target import Target, bone_scale, surface_target
+
+
+def register(
+    template: Template,
+    target: tuple[np.ndarray, np.ndarray] | Any = None,
+    config: str | Path | dict | None = None,
+    *,
+    correspondences: Callable | None = None,
+    target_labels: np.ndarray | None = None,
+    initial_transform: np.ndarray | None = None,
+    shape_model: Any = None,
+    progress: bool | Callable[[dict], None] = False,
+) -> RegistrationResult:
+    """Warp ``template`` onto a target and return a :class:`RegistrationResult`.
+
+    Parameters
+    ----------
+    template : the generic skeleton (mm), validated first.
+    target : ``(vertices (M,3) mm, faces (K,3))`` or any object with ``vertices`` and
+        ``faces`` attributes (trimesh.Trimesh, a synthetic subject). May be None when
+        ``correspondences`` is given.
+    config : a TOML path, preset name or dict over the defaults (``skelmorph config``).
+    correspondences : instead of a surface, any callable ``(positions (N,3), progress
+        in [0, 1]) -> matches`` with ``displacement (N,3)``, ``valid (N,)`` and
+        ``residual`` (mm), e.g. image correspondences along normals
+        (:mod:`skelmorph.correspond.image`). The start is then ``identity`` (physical
+        coordinates) unless ``initial_transform`` is given; ``search`` levels are skipped.
+    target_labels : optional (M,) template bone index per target vertex (-1 = unknown).
+    initial_transform : optional 4x4 similarity to use instead of the automatic start.
+    shape_model : a :class:`skelmorph.statistics.ShapeModel` of this template: its
+        projection regularises the goals (configuration section ``[statistics]``).
+    progress : True for a progress bar, or a callable receiving each history row.
+    """
+    t_start = time.perf_counter()
+    cfg = load_config(config)
+    template.validate()
+    target = _target(template, target, correspondences, target_labels, cfg)
+    if correspondences is not None and initial_transform is None:
+        cfg["initial"]["method"] = "identity"
+    level_options = target.correspondences.options if correspondences is None else None
+    scale_mm = bone_scale(template)
+    searcher = _searcher(template, target, scale_mm, cfg) if target.has_surface else None
+
+    t0 = time.perf_counter()
+    start = initial_placement(template, target, cfg["initial"], searcher, initial_transform)
+    t_init = time.perf_counter() - t0
+    locality = float(cfg["schedule"]["frame_locality"])
+    aligned = with_positions(template, apply(start.matrix, template.rest), locality=locality)
+    work = aligned
+    if start.bone_transforms is not None:  # the joint search's start: bones posed
+        work = with_positions(aligned, apply_per_label(
+            start.bone_transforms, template.vertex_bone, template.rest), locality=locality)
+    state = RegistrationState(template, aligned, work, work.rest.copy(), work.rest.copy(),
+                              work.vertex_masses(), scale_mm, cfg, searcher)
+
+    t_levels = time.perf_counter()
+    history: list[dict] = []
+    report = _progress_reporter(progress, cfg)
+    levels = [LEVELS[spec["kind"]](spec) for spec in cfg["levels"]]
+    for li, level in enumerate(levels):
+        _level_correspondences(target.correspondences, level_options, level)
+        t_build = time.perf_counter()
+        if not level.build(state):
+            continue
+        build_ms = 1e3 * (time.perf_counter() - t_build)
+        n_it = level.iterations(state)
+        for it in range(n_it):
+            row = _iterate(state, level, target.correspondences, shape_model,
+                           progress=(li + it / n_it) / len(levels))
+            row.update(level=li, kind=level.kind, iteration=it)
+            if it == 0:
+                row["cluster_build_ms"] = build_ms
+            history.append(row)
+            report(row)
+            if row["mean_displacement"] < cfg["schedule"]["tolerance"]:
+                break
+        level.finish(state)
+        if state.pose_on and level.pose_follows():
+            tp = time.perf_counter()
+            state.x, state.pose_result = constrain_positions(state.work, state.x, state.masses)
+            state.take_rest(level.plasticity(state))
+            history[-1]["pose_ms"] = 1e3 * (time.perf_counter() - tp)
+            history[-1]["joints_valid"] = bool(np.all(state.pose_result.valid))
+    report(None)
+
+    return _result(state, start, target, history, t_start, t_init, t_levels)
+
+
+def _result(state: RegistrationState, start: Any, target: Target, history: list[dict],
+            t_start: float, t_init: float, t_levels: float) -> RegistrationResult:
+    """The registered template (frames carried un-posed, then within the limits)."""
+    template, x = state.template, state.x
+    t_final = time.perf_counter()
+    result_template = with_positions(template, x, posed=True, locality=state.locality)
+    pose_result = state.pose_result
+    if state.pose_on:
+        pose_result = place_frames_within_limits(result_template, x, state.masses)
+    t_final = time.perf_counter() - t_final
+    result_template.metadata = dict(template.metadata)
+    result_template.metadata["registration"] = {"target": target.report}
+    bone_T = per_label_kabsch(template.rest, x, template.vertex_masses(),
+                              template.vertex_bone, template.n_bones)
+    timings = {
+        "initial_alignment_s": t_init,
+        "levels_s": time.perf_counter() - t_levels - t_final,
+        "final_pose_s": t_final,
+        "total_s": time.perf_counter() - t_start,
+    }
+    return RegistrationResult(
+        template=result_template, source=template, bone_transforms=bone_T,
+        initial_transform=start.matrix, history=history, pose=pose_result,
+        config=state.config, timings=timings,
+    )
+
+
+def _iterate(state: RegistrationState, level: Level, correspondences: Callable,
+             shape_model: Any, progress: float) -> dict:
+    """One iteration: correspondences, goals (regularised), the level's fit; its row."""
+    tc = time.perf_counter()
+    m = correspondences(state.x, progress)
+    tc = time.perf_counter() - tc
+    goals = state.x + m.displacement
+    ts = time.perf_counter()
+    if shape_model is not None and level.shape_model:
+        goals = regularised_goals(shape_model, goals, **state.config["statistics"])
+    ts = time.perf_counter() - ts
+    td = time.perf_counter()
+    new_x = level.fit(state, goals, m.valid)
+    td = time.perf_counter() - td
+    disp = float(np.linalg.norm(new_x - state.x, axis=1).mean())
+    state.x = new_x
+    return {"correspondences_ms": 1e3 * tc, level.timing_key: 1e3 * td,
+            "statistics_ms": 1e3 * ts, "mean_displacement": disp,
+            "residual": float(m.residual), "valid_share": float(m.valid.mean()),
+            **level.row()}
+
+
+def _target(template: Template, target: Any, correspondences: Callable | None,
+            target_labels: np.ndarray | None, cfg: dict) -> Target:
+    """The target surface and its correspondences, or a caller's own correspondences."""
+    if correspondences is not None:
+        return Target(correspondences, report={"kind": "custom"})
+    if target is None:
+        raise TemplateError("register needs a target surface or a correspondences object")
+    return surface_target(template, target, cfg["correspondences"], target_labels)
+
+
+def _level_correspondences(corr: Any, base: CorrespondenceOptions | None, level: Level) -> None:
+    """A level's own ``kappa`` and ``blend`` over ``base``, the ``[correspondences]`` of the
+    surface correspondences built by :func:`register` (None: a caller's own, left as is)."""
+    if base is not None:
+        corr.options = dataclasses.replace(base, **{
+            key: float(level.spec.get(key, getattr(base, key))) for key in ("kappa", "blend")})
+
+
+def _searcher(template: Template, target: Target, scale_mm: float, cfg: dict
+              ) -> Callable[[], PoseSearch]:
+    """The joint search on the target surface, built on first use (start, search levels)."""
+    cache: list[PoseSearch] = []
+
+    def searcher() -> PoseSearch:
+        if not cache:
+            cache.append(PoseSearch(
+                template, target.vertices, target.faces, scale_mm,
+                target_bvh=target.correspondences.target_bvh,
+                options=PoseSearchOptions(**cfg["pose_search"])))
+        return cache[0]
+
+    return searcher
+
+
+def _progress_reporter(progress: bool | Callable, cfg: dict) -> Callable[[dict | None], None]:
+    """A history-row sink: the caller's callable, a tqdm bar (total: the levels' maximal
+    iterations), or nothing."""
+    if callable(progress):
+        return lambda row: row is not None and progress(row)
+    if not progress:
+        return lambda row: None
+    from tqdm import tqdm
+
+    total = sum(int(spec.get("max_iterations", cfg["schedule"]["max_iterations"]))
+                for spec in cfg["levels"])
+    bar = tqdm(total=total, unit="it", desc="registering", leave=False, disable=None)
+
+    def report(row: dict | None) -> None:
+        if row is None:
+            bar.close()
+            return
+        bar.set_postfix(level=row["level"], disp=f"{row['mean_displacement']:.3f}",
+                        res=f"{row['residual']:.3f}")
+        bar.update(1)
+
+    return report

@@ -1,0 +1,141 @@
+"""The level kinds of the schedule, one class each, and their registry :data:`LEVELS`.
+
+=============== ============================================================ ==========
+kind            the model fitted at each iteration                            pose after
+=============== ============================================================ ==========
+``skeleton``    the whole skeleton as one body: a similarity (or ``transform   no
+                = "affine"``) transform of the current positions
+``articulated`` each joint's subtree turned about its centre, root first        yes
+                (:mod:`.articulation`)
+``proportions`` one affine of the rest shape under the current pose             no
+                (:mod:`.proportions`)
+``search``      the joint search again from the current root bone, kept when    no
+                it scores better (:mod:`.pose_search`; one iteration)
+``bones``       one rigid transform per bone                                    yes
+``clusters``    shape matching on clusters of ``cluster_size_relative`` x the   no
+                bone scale (:mod:`skelmorph.deform`, paper eq. 1)
+=============== ============================================================ ==========
+
+"pose after": the constrained pose follows the level (``schedule.pose`` on; a level's
+``pose`` key overrides). A shape model regularises the goals of every level but
+``skeleton`` and ``search``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import deform
+from ..frames import transformed
+from ..geometry.rigid import affine_fit, apply, apply_per_label, invert, kabsch, per_label_kabsch
+from ..model import TemplateError
+from .articulation import ArticulatedLevel
+from .level import Level, RegistrationState
+from .proportions import ProportionsLevel
+
+
+class SkeletonLevel(Level):
+    """``kind = "skeleton"``: the whole skeleton as one body, ``x <- S x`` with ``S`` the
+    weighted similarity (``[initial] scale``; rigid without) or affine fit to the goals.
+    At its end the rest becomes ``x`` and every frame follows the one transform, so the
+    joints keep their rest state."""
+
+    kind = "skeleton"
+    options = {"transform": "similarity"}
+    shape_model = False
+
+    @classmethod
+    def check(cls, spec: dict) -> None:
+        if spec.get("transform", "similarity") not in ("similarity", "affine"):
+            raise TemplateError("a level's transform must be 'similarity' or 'affine'")
+
+    def build(self, state: RegistrationState) -> bool:
+        self.S = np.eye(4)
+        return True
+
+    def fit(self, state: RegistrationState, goals: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        w = state.masses * valid
+        if self.spec.get("transform", "similarity") == "affine":
+            S = affine_fit(state.x, goals, w)
+        else:
+            S = kabsch(state.x, goals, w, scale=bool(state.config["initial"]["scale"]))
+        self.S = S @ self.S
+        return apply(S, state.x)
+
+    def plasticity(self, state: RegistrationState) -> float:
+        return 1.0
+
+    def finish(self, state: RegistrationState) -> None:
+        state.xr = state.x.copy()
+        state.work = transformed(state.work, self.S, state.xr)
+
+
+class SearchLevel(Level):
+    """``kind = "search"``: the sampled joint search (:mod:`.pose_search`) again from the
+    bones' current rigid transforms; one iteration. Skipped without a target surface
+    (image correspondences)."""
+
+    kind = "search"
+    shape_model = False
+    needs_joints = True
+    timing_key = "search_ms"
+
+    def build(self, state: RegistrationState) -> bool:
+        return super().build(state) and state.searcher is not None
+
+    def iterations(self, state: RegistrationState) -> int:
+        return 1
+
+    def fit(self, state: RegistrationState, goals: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        t = state.template
+        T_now = per_label_kabsch(t.rest, state.x, state.masses, t.vertex_bone, t.n_bones)
+        found = state.searcher().research(T_now)
+        self.scores = found.scores
+        return apply_per_label(found.bone_transforms @ invert(T_now), t.vertex_bone, state.x)
+
+    def row(self) -> dict:
+        return {"search_scores": self.scores}
+
+
+class BonesLevel(Level):
+    """``kind = "bones"``: one weighted rigid (Kabsch) fit per bone (clusters of infinite
+    size)."""
+
+    kind = "bones"
+    constrained_pose = True
+
+    def fit(self, state: RegistrationState, goals: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        w = state.masses * valid + 1e-9 * state.masses
+        vb, B = state.work.vertex_bone, state.work.n_bones
+        return apply_per_label(per_label_kabsch(state.x, goals, w, vb, B), vb, state.x)
+
+
+class ClustersLevel(Level):
+    """``kind = "clusters"``: shape matching (:class:`skelmorph.deform.ShapeMatcher`, fast
+    summation) on clusters of ``cluster_size_relative`` x the bone scale, built on the
+    current rest positions (``schedule.cluster_metric``, ``schedule.shape_matching``)."""
+
+    kind = "clusters"
+    options = {"cluster_size_relative": None}
+
+    @classmethod
+    def check(cls, spec: dict) -> None:
+        if not float(spec.get("cluster_size_relative", 0)) > 0:
+            raise TemplateError("a 'clusters' level needs cluster_size_relative > 0")
+
+    def build(self, state: RegistrationState) -> bool:
+        sched = state.schedule
+        size = float(self.spec["cluster_size_relative"]) * state.bone_scale_mm
+        clusters = deform.build_clusters(state.xr, state.work.vertex_bone, size,
+                                         metric=sched["cluster_metric"], faces=state.work.faces)
+        self.matcher = deform.ShapeMatcher(state.xr, state.masses, clusters,
+                                           method=sched["shape_matching"])
+        return True
+
+    def fit(self, state: RegistrationState, goals: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        return self.matcher.match(goals)
+
+
+#: kind -> level class, in the order of the table above.
+LEVELS: dict[str, type[Level]] = {cls.kind: cls for cls in (
+    SkeletonLevel, ArticulatedLevel, ProportionsLevel, SearchLevel, BonesLevel, ClustersLevel)}

@@ -1,0 +1,75 @@
+"""The start of a registration: where the template is placed before the first level.
+
+``[initial] method`` (method.md section 7):
+
+* ``"inertia"``: one similarity of the whole skeleton — centroids and principal axes of
+  inertia, their sign flips, each refined by a short similarity ICP both ways
+  (:func:`skelmorph.registration.align.align_skeleton`);
+* ``"search"`` (default): the inertia start, then the sampled joint search within the
+  limits (:mod:`skelmorph.registration.pose_search`), so a posed subject starts posed;
+  templates without joints fall back to ``"inertia"``;
+* ``"identity"``: the template as it is (same physical frame; image correspondences);
+* ``"none"``: as ``"identity"``, after checking that template and target overlap.
+
+A caller's own ``initial_transform`` (4x4 similarity) replaces all of them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..model import Template, TemplateError
+from ..skeleton import spanning_tree
+from .align import align_skeleton
+from .target import Target
+
+
+@dataclass
+class Start:
+    """The placement the levels start from (lengths mm).
+
+    ``matrix``: (4, 4) the whole skeleton's similarity (with the joint search: the root
+    bone's); ``bone_transforms``: (B, 4, 4) per-bone transforms of the joint search (the
+    bones posed), or None.
+    """
+
+    matrix: np.ndarray
+    bone_transforms: np.ndarray | None = None
+
+
+def initial_placement(template: Template, target: Target, initial: dict,
+                      searcher: Callable | None,
+                      initial_transform: np.ndarray | None = None) -> Start:
+    """The start (module docstring) of ``template`` on ``target``; ``initial`` is the
+    configuration's ``[initial]`` table, ``searcher()`` the joint search on the target."""
+    if initial_transform is not None:
+        T = np.asarray(initial_transform, dtype=float)
+        if T.shape not in ((4, 4), (16,)) or not np.all(np.isfinite(T)):
+            raise TemplateError("initial_transform must be a finite 4x4 matrix")
+        return Start(T.reshape(4, 4))
+    method = initial["method"]
+    if method == "identity":
+        return Start(np.eye(4))
+    if not target.has_surface:
+        raise TemplateError(f"initial.method {method!r} needs a target surface: give an "
+                            "initial transform, or use initial.method = 'identity'")
+    tv, tf = target.vertices, target.faces
+    if method == "none":
+        lo = np.maximum(template.rest.min(0), tv.min(0))
+        hi = np.minimum(template.rest.max(0), tv.max(0))
+        if np.any(lo > hi):
+            raise TemplateError(
+                "template and target do not overlap (their bounding boxes are disjoint): "
+                "use initial.method = 'inertia' or give an initial transform")
+        return Start(np.eye(4))
+    alignment = align_skeleton(
+        template.rest, template.faces, tv, tf, allow_reflection=initial["allow_reflection"],
+        scale=initial["scale"], iterations=initial["icp_iterations"],
+        dst_bvh=target.correspondences.target_bvh)
+    if method == "search" and template.joints and searcher is not None:
+        posed = searcher().run(alignment.candidate_matrices).bone_transforms
+        return Start(posed[spanning_tree(template)[1]], posed)
+    return Start(alignment.matrix)
