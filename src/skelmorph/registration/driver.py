@@ -30,7 +30,7 @@ import numpy as np
 
 from ..correspond.surface import CorrespondenceOptions
 from ..frames import with_positions
-from ..geometry.rigid import apply, apply_per_label, per_label_kabsch
+from ..geometry.rigid import per_label_kabsch
 from ..model import Template, TemplateError
 from ..pose import constrain_positions, place_frames_within_limits
 from ..statistics import regularised_goals
@@ -39,7 +39,7 @@ from .level import Level, RegistrationState
 from .levels import LEVELS
 from .pose_search import PoseSearch, PoseSearchOptions
 from .result import RegistrationResult
-from .start import initial_placement
+from .start import initial_placement, starting_state
 from .target import Target, bone_scale, surface_target
 
 
@@ -87,14 +87,7 @@ def register(
     t0 = time.perf_counter()
     start = initial_placement(template, target, cfg["initial"], searcher, initial_transform)
     t_init = time.perf_counter() - t0
-    locality = float(cfg["schedule"]["frame_locality"])
-    aligned = with_positions(template, apply(start.matrix, template.rest), locality=locality)
-    work = aligned
-    if start.bone_transforms is not None:  # the joint search's start: bones posed
-        work = with_positions(aligned, apply_per_label(
-            start.bone_transforms, template.vertex_bone, template.rest), locality=locality)
-    state = RegistrationState(template, aligned, work, work.rest.copy(), work.rest.copy(),
-                              work.vertex_masses(), scale_mm, cfg, searcher)
+    state = starting_state(template, start, cfg, scale_mm, searcher)
 
     t_levels = time.perf_counter()
     history: list[dict] = []

@@ -21,9 +21,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..frames import with_positions
+from ..geometry.rigid import apply, apply_per_label
 from ..model import Template, TemplateError
 from ..skeleton import spanning_tree
 from .align import align_skeleton
+from .level import RegistrationState
 from .target import Target
 
 
@@ -73,3 +76,17 @@ def initial_placement(template: Template, target: Target, initial: dict,
         posed = searcher().run(alignment.candidate_matrices).bone_transforms
         return Start(posed[spanning_tree(template)[1]], posed)
     return Start(alignment.matrix)
+
+
+def starting_state(template: Template, start: Start, config: dict, bone_scale_mm: float,
+                   searcher: Callable | None) -> RegistrationState:
+    """The levels' state at the start: the template similarity-aligned (its rest and frames
+    the new reference, ``aligned``), posed by the joint search when it ran; ``x = xr``."""
+    locality = float(config["schedule"]["frame_locality"])
+    aligned = with_positions(template, apply(start.matrix, template.rest), locality=locality)
+    work = aligned
+    if start.bone_transforms is not None:  # the joint search's start: the bones posed
+        work = with_positions(aligned, apply_per_label(
+            start.bone_transforms, template.vertex_bone, template.rest), locality=locality)
+    return RegistrationState(template, aligned, work, work.rest.copy(), work.rest.copy(),
+                             work.vertex_masses(), bone_scale_mm, config, searcher)
