@@ -167,14 +167,18 @@ class SpanningForest(NamedTuple):
 
 
 def spanning_forest(template: Template, root: str | int | None = None) -> SpanningForest:
-    """Breadth-first spanning forest of the joint graph, as forward kinematics walks it.
+    """The spanning forest of the joint graph, walked breadth first.
 
-    From ``root`` (a bone name or index; default the heaviest bone that is never a
-    joint's child, else bone 0) joints are taken breadth first, each bone's joints in
-    template order; a joint whose other bone is already reached closes a cycle
-    (``off_tree``). Bones not connected to the root get their own trees, heaviest
-    unreached bone first. ``parent_known[k]`` says whether joint ``order[k]`` was
-    reached from its parent bone (else from its child: forward kinematics then inverts).
+    The tree joints are taken in template order, each unless it closes a cycle (so the
+    last joint of a loop, e.g. a patellofemoral or a closing ligament joint, is the one
+    left out: ``off_tree``). From ``root`` (a bone name or index; default the heaviest
+    bone that is never a joint's child, else bone 0) the tree joints are walked breadth
+    first, each bone's joints in template order. Bones not connected to the root get their
+    own trees, each rooted at its heaviest bone that is never a joint's child (else its
+    heaviest bone). The one forest every walk of the skeleton uses: forward kinematics,
+    the articulated fit, the joint search, the MJCF, OpenSim and glTF exporters.
+    ``parent_known[k]`` says whether joint ``order[k]`` was reached from its parent bone
+    (else from its child: forward kinematics then inverts).
     """
     B = template.n_bones
     if root is None:
@@ -186,16 +190,28 @@ def spanning_forest(template: Template, root: str | int | None = None) -> Spanni
         if not 0 <= r0 < B:
             raise TemplateError(f"root bone index {r0} is outside 0..{B - 1}")
     index = {name: b for b, name in enumerate(template.bone_names)}
+    group = list(range(B))  # union-find over bones: the tree joints in template order
+
+    def find(i: int) -> int:
+        while group[i] != i:
+            group[i] = group[group[i]]
+            i = group[i]
+        return i
+
     adj: list[list[tuple[int, int]]] = [[] for _ in range(B)]
+    off: list[int] = []
     for j, joint in enumerate(template.joints):
         p, c = index[joint.parent], index[joint.child]
+        gp, gc = find(p), find(c)
+        if gp == gc:
+            off.append(j)
+            continue
+        group[gp] = gc
         adj[p].append((j, c))
         adj[c].append((j, p))
     visited = np.zeros(B, dtype=bool)
-    used = np.zeros(len(template.joints), dtype=bool)
     order: list[int] = []
     parent_known: list[bool] = []
-    off: list[int] = []
     roots: list[int] = []
     mass = None
     start = r0
@@ -206,11 +222,7 @@ def spanning_forest(template: Template, root: str | int | None = None) -> Spanni
         while queue:
             b = queue.popleft()
             for j, other in adj[b]:
-                if used[j]:
-                    continue
-                used[j] = True
                 if visited[other]:
-                    off.append(j)
                     continue
                 visited[other] = True
                 order.append(j)
@@ -220,9 +232,18 @@ def spanning_forest(template: Template, root: str | int | None = None) -> Spanni
             break
         if mass is None:
             mass = template.bone_masses()
+            children = np.zeros(B, dtype=bool)
+            children[[index[j.child] for j in template.joints]] = True
         rest = np.flatnonzero(~visited)
-        start = int(rest[np.argmax(mass[rest])])
+        free = rest[~children[rest]]
+        candidates = free if len(free) else rest
+        start = int(candidates[np.argmax(mass[candidates])])
     return SpanningForest(order, parent_known, r0, sorted(off), roots)
+
+
+def count_cycles(template: Template) -> int:
+    """Number of independent cycles of the joint graph (joints off the spanning forest)."""
+    return len(spanning_forest(template).off_tree)
 
 
 def spanning_tree(template: Template, root: str | int | None = None

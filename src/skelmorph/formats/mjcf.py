@@ -86,7 +86,6 @@ import json
 import re
 import struct
 import warnings
-from collections import deque
 from collections.abc import Sequence
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
@@ -550,64 +549,19 @@ def _write_msh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
 
 
 def _spanning_tree(template: Template) -> tuple[list[int], list[tuple], list[int]]:
-    """Spanning forest of the joint graph.
+    """The joint graph's spanning forest (:func:`skelmorph.skeleton.spanning_forest`) as the
+    body tree: the root bones, the tree edges ``(joint index, bone reached, reversed, bone
+    reached from)`` in breadth-first order (reversed: reached from the joint's child), and
+    the joints left off the tree (they close cycles)."""
+    from ..skeleton import spanning_forest
 
-    Joints are taken in template order, each one that joins two still separate groups
-    of bones (union-find); the others close cycles. Each tree is rooted at a bone that
-    is no tree joint's child, preferring the one reaching most bones. Returns the root
-    bones, the tree edges ``(joint index, child bone, reversed, parent bone)`` in
-    breadth-first order, and the joints left off the tree.
-    """
-    nb = template.n_bones
-    idx = {n: i for i, n in enumerate(template.bone_names)}
-    group = list(range(nb))
-
-    def find(i: int) -> int:
-        while group[i] != i:
-            group[i] = group[group[i]]
-            i = group[i]
-        return i
-
-    adj: list[list[tuple[int, int, bool]]] = [[] for _ in range(nb)]
-    is_child = np.zeros(nb, dtype=bool)
-    others: list[int] = []
-    for k, j in enumerate(template.joints):
-        p, c = idx[j.parent], idx[j.child]
-        gp, gc = find(p), find(c)
-        if gp == gc:
-            others.append(k)
-            continue
-        group[gp] = gc
-        adj[p].append((k, c, False))
-        adj[c].append((k, p, True))
-        is_child[c] = True
-
-    def reach(r: int) -> int:
-        seen, todo = {r}, [r]
-        while todo:
-            for _, c, _ in adj[todo.pop()]:
-                if c not in seen:
-                    seen.add(c)
-                    todo.append(c)
-        return len(seen)
-
-    visited = np.zeros(nb, dtype=bool)
-    edges: list[tuple[int, int, bool, int]] = []
-    roots: list[int] = []
-    while not visited.all():
-        cand = [b for b in range(nb) if not visited[b]]
-        best = max(cand, key=lambda b: (not is_child[b], reach(b), -b))
-        roots.append(best)
-        visited[best] = True
-        queue = deque([best])
-        while queue:
-            b = queue.popleft()
-            for k, c, rev in adj[b]:
-                if not visited[c]:
-                    visited[c] = True
-                    edges.append((k, c, rev, b))
-                    queue.append(c)
-    return roots, edges, others
+    forest = spanning_forest(template)
+    index = {n: i for i, n in enumerate(template.bone_names)}
+    edges = []
+    for k, from_parent in zip(forest.order, forest.parent_known, strict=True):
+        p, c = index[template.joints[k].parent], index[template.joints[k].child]
+        edges.append((k, c, False, p) if from_parent else (k, p, True, c))
+    return forest.roots, edges, forest.off_tree
 
 
 def _fmt(values) -> str:

@@ -977,57 +977,15 @@ def _unique(name: str, taken: set[str]) -> str:
 
 
 def _spanning_tree(t: Template) -> tuple[list[tuple[Joint, bool]], list[Joint], list[str]]:
-    """Spanning forest of the joint graph: (tree joints with 'reversed' flag, off-tree, roots).
+    """The joint graph's spanning forest (:func:`skelmorph.skeleton.spanning_forest`) as
+    OpenSim's joint tree: (tree joints in breadth-first order with a 'reversed' flag —
+    reached from its child —, the joints off the tree, the root bones)."""
+    from ..skeleton import spanning_forest
 
-    Joints are taken in the template's order, each unless it closes a cycle (so the
-    last joints of a loop are the ones left out). Each tree's root is a bone that no
-    tree joint has as its child (else its first bone); joints are walked from the
-    root, and one that points towards the root is flagged reversed.
-    """
-    index = {b: k for k, b in enumerate(t.bone_names)}
-    parent = list(range(t.n_bones))
-
-    def find(i: int) -> int:
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
-    chosen: list[Joint] = []
-    off: list[Joint] = []
-    for j in t.joints:
-        a, b = find(index[j.parent]), find(index[j.child])
-        if a == b:
-            off.append(j)
-        else:
-            parent[a] = b
-            chosen.append(j)
-    adj: dict[str, list[Joint]] = {b: [] for b in t.bone_names}
-    for j in chosen:
-        adj[j.parent].append(j)
-        adj[j.child].append(j)
-    children = {j.child for j in chosen}
-    order = [b for b in t.bone_names if b not in children] + \
-        [b for b in t.bone_names if b in children]
-    visited: set[str] = set()
-    tree: list[tuple[Joint, bool]] = []
-    roots: list[str] = []
-    for start in order:
-        if start in visited:
-            continue
-        roots.append(start)
-        visited.add(start)
-        queue = deque([start])
-        while queue:
-            b = queue.popleft()
-            for j in adj[b]:
-                other = j.child if j.parent == b else j.parent
-                if other in visited:
-                    continue
-                visited.add(other)
-                tree.append((j, j.parent != b))
-                queue.append(other)
-    return tree, off, roots
+    forest = spanning_forest(t)
+    tree = [(t.joints[k], not from_parent)
+            for k, from_parent in zip(forest.order, forest.parent_known, strict=True)]
+    return tree, [t.joints[k] for k in forest.off_tree], [t.bone_names[r] for r in forest.roots]
 
 
 def _rotation_axes_from_meta(jm: dict | None) -> tuple[list[int], list[float], list[str | None]]:
