@@ -24,7 +24,7 @@ import numpy as np
 from skelmorph import datasets
 from skelmorph.metrics import joint_angle_summary, per_bone_surface_metrics
 from skelmorph.register import register
-from skelmorph.report import render_registration
+from skelmorph.results.figures import render_registration
 from skelmorph.simulate import synthetic_subject
 from skelmorph.simulate.subject import random_joint_rotvecs
 

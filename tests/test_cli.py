@@ -92,10 +92,11 @@ def test_metre_target_is_refused(tmp_path, capsys):
     assert not out.exists()
 
 
-def test_every_plugin_subcommand_is_available(capsys):
-    from skelmorph.cli import PLUGIN_MODULES, build_parser
+def test_every_subcommand_is_available(capsys):
+    from skelmorph.cli import COMMAND_MODULES, build_parser
 
     parser = build_parser()
     names = set(parser._subparsers._group_actions[0].choices)
-    for command in ("cohort", "ssm", "transfer", "export", "report", "segment"):
-        assert command in names, f"subcommand {command} missing (plugins {PLUGIN_MODULES})"
+    for command in ("info", "convert", "render", "register", "config", "demo", "cohort", "ssm",
+                    "transfer", "export", "report", "segment"):
+        assert command in names, f"subcommand {command} missing (modules {COMMAND_MODULES})"

@@ -14,10 +14,10 @@ import time
 import numpy as np
 import pytest
 
+from skelmorph.cli.cohort import add_commands
 from skelmorph.cohort import (
     CohortResult,
     _subject_names,
-    add_cli,
     build_from_cohort,
     cohort_instances,
     register_cohort,
@@ -228,7 +228,7 @@ def test_build_from_cohort(cohort):
 def _cli(argv):
     p = argparse.ArgumentParser(prog="skelmorph")
     sub = p.add_subparsers(dest="command", required=True)
-    add_cli(sub)
+    add_commands(sub)
     args = p.parse_args([str(a) for a in argv])
     return args.func(args)
 

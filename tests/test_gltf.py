@@ -14,9 +14,9 @@ from scipy.spatial.transform import Rotation
 from skelmorph import datasets
 from skelmorph.formats import motion as mo
 from skelmorph.formats.gltf import load_gltf_animation, node_frames, save_gltf
+from skelmorph.formats.motion import play_motion
 from skelmorph.model import Surface, TemplateError
 from skelmorph.simulate import synthetic_subject
-from skelmorph.transfer import play_motion
 
 
 @functools.lru_cache(maxsize=1)

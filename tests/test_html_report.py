@@ -17,10 +17,11 @@ import numpy as np
 import pytest
 
 from skelmorph import datasets
+from skelmorph.cli.report import add_commands
 from skelmorph.formats.meshes import save_mesh
 from skelmorph.formats.native import save_native
-from skelmorph.html_report import add_cli, report_data, write_report
 from skelmorph.model import TemplateError
+from skelmorph.results.html import report_data, write_report
 
 BROWSERS = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
 
@@ -29,8 +30,8 @@ BROWSERS = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stab
 def result_dir(tmp_path_factory) -> Path:
     """A real (short) registration of MyoHand onto a synthetic subject, as the CLI writes it,
     plus ``source/`` and ``target.ply``."""
-    from skelmorph.outputs import write_registration
     from skelmorph.register import register
+    from skelmorph.results.folder import write_registration
     from skelmorph.simulate import synthetic_subject
 
     t = datasets.decimate(datasets.myohand(), 2500)
@@ -79,7 +80,7 @@ def test_report_without_target_or_source_and_cli(result_dir, tmp_path):
     data = report_data(bare)
     assert [L["name"] for L in data["layers"]] == ["result"]
     parser = argparse.ArgumentParser()
-    add_cli(parser.add_subparsers(dest="command", required=True))
+    add_commands(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(["report", str(bare), "-o", str(tmp_path / "r.html")])
     assert args.func(args) == 0
     assert "no target.ply" in (tmp_path / "r.html").read_text()

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from skelmorph.formats import meshes as M
+from skelmorph.fsutil import atomic_file
 from skelmorph.model import Template, TemplateError
 
 
@@ -391,6 +392,7 @@ def test_labelled_mesh_cell_and_string_labels(tmp_path: Path):
     # point labels that disagree inside a triangle are an error
     pl = np.zeros(len(v), int)
     pl[0] = 1
-    M._atomic_write(tmp_path / "p.ply", lambda tmp: M._write_ply(tmp, v, f, {"bone": pl}))
+    with atomic_file(tmp_path / "p.ply") as staged:
+        M._write_ply(staged, v, f, {"bone": pl})
     with pytest.raises(TemplateError, match="join vertices of different"):
         M.load_labelled_mesh(tmp_path / "p.ply")

@@ -9,9 +9,10 @@ import pytest
 
 from skelmorph import datasets
 from skelmorph.formats import motion as mo
+from skelmorph.formats.motion import play_motion
 from skelmorph.model import TemplateError
 from skelmorph.pose import forward_kinematics, limit_value
-from skelmorph.transfer import joint_angles, play_motion
+from skelmorph.transfer import joint_angles
 
 
 @functools.lru_cache(maxsize=1)

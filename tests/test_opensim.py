@@ -477,7 +477,7 @@ def test_save_errors_and_atomic(tmp_path: Path, monkeypatch):
         Path(path).write_text("half")
         raise OSError("disk full")
 
-    monkeypatch.setattr(O, "_write_vtp", broken)
+    monkeypatch.setattr(O, "write_vtp", broken)
     with pytest.raises(OSError):
         save_osim(t, tmp_path / "out" / "m.osim")
     assert list((tmp_path / "out").iterdir()) == []  # nothing half-written, no temp folder

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from skelmorph.model import Frame, Template, TemplateError
-from skelmorph.report import (
+from skelmorph.results.figures import (
     plot_convergence,
     render_error_map,
     render_registration,

@@ -9,6 +9,7 @@ import pytest
 
 from skelmorph import datasets
 from skelmorph.formats import motion as mo
+from skelmorph.formats.motion import play_motion
 from skelmorph.geometry.rigid import per_label_kabsch
 from skelmorph.geometry.rotations import rotvec_to_matrix
 from skelmorph.model import Surface, TemplateError
@@ -18,9 +19,7 @@ from skelmorph.simulate import synthetic_subject
 from skelmorph.simulate.subject import random_joint_rotvecs
 from skelmorph.transfer import (
     TransferInfo,
-    add_cli,
     joint_angles,
-    play_motion,
     track_poses,
     transfer_geometry,
     transfer_surfaces,
@@ -234,11 +233,12 @@ def test_registered_lower_limb_exports_to_opensim_and_plays(tmp_path, lowerlimb)
 def test_cli_export_and_transfer(tmp_path):
     import argparse
 
+    from skelmorph.cli.transfer import add_commands
     from skelmorph.formats.gltf import load_gltf_animation
     from skelmorph.formats.native import save_native
 
     parser = argparse.ArgumentParser()
-    add_cli(parser.add_subparsers(dest="command", required=True))
+    add_commands(parser.add_subparsers(dest="command", required=True))
     t = _hand_with_skin()
     save_native(t, tmp_path / "hand")
     args = parser.parse_args(["export", str(tmp_path / "hand"), str(tmp_path / "hand.glb"),

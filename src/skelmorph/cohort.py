@@ -5,7 +5,7 @@
     OUT/
       template/          the template every subject was registered from (native format)
       <subject>/         one folder per subject, written by
-                         :func:`skelmorph.outputs.write_registration` (model/, meshes/,
+                         :func:`skelmorph.results.write_registration` (model/, meshes/,
                          metrics.json, history.json, pictures), or holding only
                          ``error.txt`` (the error and its traceback) when it failed
       summary.csv        one row per subject: status, time, distances, joints valid
@@ -23,8 +23,8 @@
   worker) is reported in the summary and in ``<subject>/error.txt``; the others go on.
 
 :func:`build_from_cohort` loads the registered instances (``<subject>/model``) and builds
-a :class:`skelmorph.statistics.ShapeModel`. :func:`add_cli` adds the ``cohort`` and
-``ssm build | show | sample`` subcommands.
+a :class:`skelmorph.statistics.ShapeModel`. The ``cohort`` and ``ssm build | show |
+sample`` subcommands are in :mod:`skelmorph.cli.cohort`.
 """
 
 from __future__ import annotations
@@ -43,13 +43,12 @@ from typing import Any
 
 import numpy as np
 
-from .fsutil import to_jsonable
+from .fsutil import to_jsonable, write_text_atomic
 from .model import Template, TemplateError
 from .statistics import principal_angles, without_bone_motion  # re-exported (moved there)
 
 __all__ = [
     "CohortResult",
-    "add_cli",
     "build_from_cohort",
     "cohort_instances",
     "register_cohort",
@@ -71,12 +70,6 @@ _SAFE = re.compile(r"[^A-Za-z0-9._-]+")
 def select_bones(template: Template, bones: Sequence[str]) -> Template:
     """``template.select_bones(bones)`` (:meth:`skelmorph.model.Template.select_bones`)."""
     return template.select_bones(bones)
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
 
 
 def _subject_names(targets) -> list[tuple[str, Any]]:
@@ -121,7 +114,7 @@ def _target_spec(target):
 
 def _load_target(spec) -> tuple[np.ndarray, np.ndarray]:
     if isinstance(spec, str):
-        from .cli import load_target
+        from .formats import load_target
 
         v, f = load_target(spec)
     else:
@@ -170,7 +163,7 @@ def _one_line(exc: BaseException) -> str:
 
 def _write_error(folder: Path, exc_text: str, tb: str) -> None:
     folder.mkdir(parents=True, exist_ok=True)
-    _write_atomic(folder / ERROR_FILE, exc_text + "\n\n" + tb)
+    write_text_atomic(folder / ERROR_FILE, exc_text + "\n\n" + tb)
 
 
 def _register_subject(template: Template, spec, folder: str, config: dict, truth=None,
@@ -179,8 +172,8 @@ def _register_subject(template: Template, spec, folder: str, config: dict, truth
     t0 = time.perf_counter()
     out = Path(folder)
     try:
-        from .outputs import write_registration
         from .register import register
+        from .results import write_registration
 
         (out / ERROR_FILE).unlink(missing_ok=True)  # a retry of a failed subject
         if out.is_dir() and not any(out.iterdir()):
@@ -235,7 +228,7 @@ class CohortResult:
 
     def table(self) -> str:
         """A plain-text summary table."""
-        from .cli import _fmt_table
+        from .results import format_table
 
         def f(x, fmt="{:.3f}"):
             return "-" if x is None else fmt.format(x)
@@ -244,7 +237,7 @@ class CohortResult:
                  f(r["to_target_mean_mm"]), f(r["to_target_p95_mm"]),
                  "-" if r["joints_within_limits"] is None else str(r["joints_within_limits"]),
                  r["error"][:60]] for r in self.rows]
-        return _fmt_table(rows, ["subject", "status", "time s", "mean mm", "p95 mm",
+        return format_table(rows, ["subject", "status", "time s", "mean mm", "p95 mm",
                                  "joints ok", "error"])
 
 
@@ -261,8 +254,8 @@ def _write_summary(out_dir: Path, rows: list[dict]) -> None:
     for r in rows:
         w.writerow(["" if r[k] is None else r[k] for k in keys]
                    + ["" if r["bones"].get(b) is None else r["bones"][b] for b in bones])
-    _write_atomic(out_dir / SUMMARY_CSV, buf.getvalue())
-    _write_atomic(out_dir / SUMMARY_JSON, json.dumps(to_jsonable(rows), indent=1))
+    write_text_atomic(out_dir / SUMMARY_CSV, buf.getvalue())
+    write_text_atomic(out_dir / SUMMARY_JSON, json.dumps(to_jsonable(rows), indent=1))
 
 
 def _prepare_template_dir(template: Template, out_dir: Path) -> None:
@@ -324,7 +317,7 @@ def register_cohort(
     ----------
     template : a Template or anything :func:`skelmorph.formats.load` reads (mm).
     targets : mesh or model paths (read on the workers with
-        :func:`skelmorph.cli.load_target`: a model's bones are merged), ``(V, F)`` arrays,
+        :func:`skelmorph.formats.load_target`: a model's bones are merged), ``(V, F)`` arrays,
         objects with ``target_vertices``/``target_faces`` (synthetic subjects), or a
         mapping ``{subject name: target}``. Subject folders are named after the file
         stems (``subject_000``... for arrays), made unique.
@@ -549,122 +542,3 @@ def sample_shapes(model, template: Template, coefficients: Sequence[Sequence[flo
         t.metadata["shape_model_coefficients_sigma"] = [float(x) for x in c]
         out.append(t)
     return out
-
-
-# ---------------------------------------------------------------------------- CLI
-def _parse_coefficients(text: str) -> list[float]:
-    try:
-        vals = [float(x) for x in text.replace(" ", "").split(",") if x != ""]
-    except ValueError:
-        raise TemplateError(
-            f"--coefficients {text!r}: give comma-separated numbers in sigmas, e.g. 1.5,-0.5"
-        ) from None
-    return vals
-
-
-def _cmd_cohort(args) -> int:
-    res = register_cohort(
-        args.template, args.targets, args.output, config=args.config,
-        scheduler=args.scheduler, n_workers=args.workers, progress=not args.quiet,
-    )
-    print(res.table())
-    n_fail = len(res.failed)
-    print(f"{len(res.succeeded)} registered, {n_fail} failed, {res.wall_s:.1f} s; "
-          f"summary in {Path(args.output) / SUMMARY_CSV}")
-    return 1 if n_fail else 0
-
-
-def _cmd_ssm_build(args) -> int:
-    model = build_from_cohort(args.cohort, scale=args.scale, n_modes=args.modes,
-                              include_template=args.include_template)
-    model.save(args.output)
-    ratios = ", ".join(f"{r:.3f}" for r in model.explained_variance_ratio[:5])
-    print(f"shape model: {model.n_training} instances, {model.n_modes} modes, "
-          f"{model.n_vertices} vertices, {model.n_bones} bones")
-    print("sigma (mm): " + ", ".join(f"{s:.3g}" for s in model.sigma[:5]) +
-          f"; explained variance: {ratios}")
-    print(f"wrote {args.output}")
-    return 0
-
-
-def _load_model_and_template(args):
-    from .formats import load as load_model
-    from .statistics import ShapeModel
-
-    return ShapeModel.load(args.model), load_model(args.template)
-
-
-def _cmd_ssm_show(args) -> int:
-    from .statistics import render_modes
-
-    model, template = _load_model_and_template(args)
-    render_modes(model, template, args.output, modes=args.modes, extent=args.extent)
-    print(f"wrote {args.output}")
-    return 0
-
-
-def _cmd_ssm_sample(args) -> int:
-    from .formats.native import save_native
-
-    model, template = _load_model_and_template(args)
-    out = Path(args.output)
-    if args.random is not None:
-        if args.random < 1:
-            raise TemplateError(f"--random {args.random}: give a number of samples >= 1")
-        rng = np.random.default_rng(args.seed)
-        coeffs = [list(c) for c in rng.standard_normal((args.random, model.n_modes))]
-        folders = [out / f"sample_{i:03d}" for i in range(args.random)]
-    else:
-        coeffs = [_parse_coefficients(args.coefficients) if args.coefficients else []]
-        folders = [out]
-    for folder, shape in zip(folders, sample_shapes(model, template, coeffs), strict=True):
-        save_native(shape, folder)
-    if args.random is not None:
-        _write_atomic(out / "coefficients.json", json.dumps(
-            to_jsonable({f.name: c for f, c in zip(folders, coeffs, strict=True)}), indent=1))
-    print(f"wrote {len(folders)} model folder(s) under {out}")
-    return 0
-
-
-def add_cli(subparsers) -> None:
-    """Add ``cohort`` and ``ssm {build,show,sample}`` to the skelmorph command line."""
-    s = subparsers.add_parser("cohort", help="register a template to many subjects (Dask)")
-    s.add_argument("template", help="model folder, .osim, MJCF .xml, mesh(es), or myohand/dog")
-    s.add_argument("targets", nargs="+", metavar="TARGET",
-                   help="mesh files or models (their bones merged), one per subject")
-    s.add_argument("-o", "--output", required=True, help="cohort folder (resumable)")
-    s.add_argument("--scheduler", help="address of a running Dask scheduler "
-                   "(default: a local cluster; 'inline': no Dask)")
-    s.add_argument("--workers", type=int, help="local cluster workers (default: cores)")
-    s.add_argument("--config", help="TOML schedule (see `skelmorph config`)")
-    s.add_argument("-q", "--quiet", action="store_true")
-    s.set_defaults(func=_cmd_cohort)
-
-    s = subparsers.add_parser("ssm", help="statistical shape model of a cohort")
-    ssm = s.add_subparsers(dest="ssm_command", required=True)
-    b = ssm.add_parser("build", help="build a shape model from a cohort folder")
-    b.add_argument("cohort", help="folder written by `skelmorph cohort`")
-    b.add_argument("-o", "--output", required=True, help="model file (.npz)")
-    b.add_argument("--scale", action="store_true", help="remove each bone's scale too")
-    b.add_argument("--modes", type=int, help="keep the first K modes")
-    b.add_argument("--include-template", action="store_true",
-                   help="add the template as one more training shape")
-    b.set_defaults(func=_cmd_ssm_build)
-
-    b = ssm.add_parser("show", help="draw the first modes (-/+ extent sigma) to a PNG")
-    b.add_argument("model", help="shape model (.npz)")
-    b.add_argument("--template", required=True, help="the template the model was built on")
-    b.add_argument("-o", "--output", required=True, help="PNG file")
-    b.add_argument("--modes", type=int, default=3)
-    b.add_argument("--extent", type=float, default=3.0, help="in sigmas")
-    b.set_defaults(func=_cmd_ssm_show)
-
-    b = ssm.add_parser("sample", help="write synthesised shapes as native model folders")
-    b.add_argument("model", help="shape model (.npz)")
-    b.add_argument("--template", required=True, help="the template the model was built on")
-    b.add_argument("-o", "--output", required=True, help="output folder")
-    g = b.add_mutually_exclusive_group()
-    g.add_argument("--coefficients", help="c1,c2,... in sigmas (default: the mean)")
-    g.add_argument("--random", type=int, help="N random shapes (coefficients ~ N(0, 1))")
-    b.add_argument("--seed", type=int, default=0)
-    b.set_defaults(func=_cmd_ssm_sample)

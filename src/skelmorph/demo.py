@@ -23,8 +23,8 @@ def run_demo(output: str | Path = "skelmorph-demo", *, seed: int = 0, quiet: boo
     import numpy as np
 
     from . import datasets
-    from .outputs import print_summary, write_registration
     from .register import register
+    from .results.folder import print_summary, write_registration
     from .simulate import synthetic_subject
     from .simulate.subject import random_joint_rotvecs
 

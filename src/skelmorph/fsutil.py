@@ -1,9 +1,20 @@
-"""All-or-nothing output folders: write into a hidden sibling, then rename."""
+"""All-or-nothing writes: a file or a folder is built beside its final place, then renamed.
+
+* :func:`atomic_file`: write a file (and any side files it refers to) in a hidden staging
+  folder beside it, then move it into place with ``os.replace``;
+* :func:`atomic_directory`: build a whole folder beside its final place, then rename it
+  into place.
+
+Nothing half-written is left on an error or a ``KeyboardInterrupt``. Staging folders are
+made with ``mkdir`` (mode ``0o777`` less the umask), so what is written respects the
+umask like any ordinary file or folder.
+"""
 
 from __future__ import annotations
 
+import os
+import secrets
 import shutil
-import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -11,28 +22,106 @@ from pathlib import Path
 from .model import TemplateError
 
 
-@contextmanager
-def atomic_directory(out: str | Path, *, marker: str) -> Iterator[Path]:
-    """Yield a temporary folder that replaces ``out`` only if the block succeeds.
+def _check_parents(out: Path) -> None:
+    """Raise a one-line :class:`TemplateError` when an existing ancestor of ``out`` is a
+    file rather than a folder (nothing could be written there)."""
+    for parent in out.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise TemplateError(f"cannot write {out}: {parent} is a file, not a folder; "
+                                    "choose another path")
+            return
 
-    ``out`` may exist only if it is empty or holds ``marker`` (a file of an earlier
-    output of the same kind): a folder of other data is never overwritten. On any error
-    the temporary folder is removed and ``out`` is left as it was.
+
+def _hidden_sibling(path: Path, kind: str) -> Path:
+    """A new, unused hidden name beside ``path``: ``.<name>.<random>.<kind>``."""
+    return path.with_name(f".{path.name}.{secrets.token_hex(4)}.{kind}")
+
+
+def _staging_folder(beside: Path) -> Path:
+    """A new empty hidden folder next to ``beside`` (its parents made as needed)."""
+    beside.parent.mkdir(parents=True, exist_ok=True)
+    while True:
+        tmp = _hidden_sibling(beside, "tmp")
+        try:
+            tmp.mkdir()  # mode 0o777 & ~umask
+            return tmp
+        except FileExistsError:
+            continue
+
+
+@contextmanager
+def atomic_file(path: str | Path) -> Iterator[Path]:
+    """Yield where to write ``path``: the same name inside a hidden staging folder beside it.
+
+    When the block succeeds, whatever else was written in the staging folder (side files
+    such as an ``.mhd`` header's ``.raw`` data, or an ``.osim``'s geometry folder) moves
+    into ``path``'s folder first, and ``path`` itself last, each by ``os.replace``. On any
+    error (``KeyboardInterrupt`` included) the staging folder is removed and ``path`` is
+    left as it was. Parent folders are created.
+    """
+    path = Path(path)
+    _check_parents(path)
+    tmp = _staging_folder(path)
+    try:
+        staged = tmp / path.name
+        yield staged
+        for item in sorted(tmp.rglob("*")):  # parents sort before their contents
+            if item == staged:
+                continue
+            dest = path.parent / item.relative_to(tmp)
+            if item.is_dir():
+                dest.mkdir(exist_ok=True)
+            else:
+                os.replace(item, dest)
+        os.replace(staged, path)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def write_text_atomic(path: str | Path, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` through :func:`atomic_file`; returns ``path``."""
+    with atomic_file(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    return Path(path)
+
+
+@contextmanager
+def atomic_directory(out: str | Path, *, marker: str | None) -> Iterator[Path]:
+    """Yield a staging folder that replaces the folder ``out`` only if the block succeeds.
+
+    With a ``marker``, ``out`` may exist only if it is empty or holds ``marker`` (a file of
+    an earlier output of the same kind): a folder of other data is never overwritten.
+    With ``marker=None`` an existing folder ``out`` is replaced whatever it holds (the
+    caller decided it is one of its own, e.g. a DICOM series). On any error
+    (``KeyboardInterrupt`` included) the staging folder is removed and ``out`` is left as
+    it was.
     """
     out = Path(out)
-    if out.exists() and (not out.is_dir() or (any(out.iterdir())
-                                              and not (out / marker).exists())):
-        raise TemplateError(
-            f"{out} exists and is not an earlier skelmorph output (no {marker}): "
-            "choose another path"
-        )
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    _check_parents(out)
+    if out.exists():
+        if marker is None and not out.is_dir():
+            raise TemplateError(f"{out} exists and is a file, not a folder: choose another path")
+        if marker is not None and (not out.is_dir() or (any(out.iterdir())
+                                                        and not (out / marker).exists())):
+            raise TemplateError(
+                f"{out} exists and is not an earlier skelmorph output (no {marker}): "
+                "choose another path"
+            )
+    tmp = _staging_folder(out)
     try:
         yield tmp
         if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
+            old = _hidden_sibling(out, "old")
+            out.rename(old)
+            try:
+                tmp.rename(out)
+            except BaseException:
+                old.rename(out)
+                raise
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            tmp.rename(out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

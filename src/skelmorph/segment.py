@@ -535,7 +535,7 @@ def write_segmentation(result: SegmentationResult, out_dir: str | Path, *,
                 tv, tf = t.rest, t.faces
                 err = np.linalg.norm(t.rest - result.start_positions, axis=1)
                 label = "displacement from the start (no truth given)"
-            from .report import plot_convergence, render_registration
+            from .results.figures import plot_convergence, render_registration
 
             render_registration(result.start_positions, t.rest, t.faces, tv, tf, err,
                                 tmp / "registration.png", title=f"segmentation: {label}")
@@ -546,81 +546,3 @@ def write_segmentation(result: SegmentationResult, out_dir: str | Path, *,
         text = json.dumps(to_jsonable(result.metrics), indent=1)
         (tmp / "metrics.json").write_text(text, encoding="utf-8")
     return out_dir
-
-
-# ---------------------------------------------------------------------------- CLI
-
-
-def _cmd_segment(args) -> int:
-    from . import formats
-
-    template = formats.load(args.template)
-    ref_positions = None
-    if args.reference_positions:
-        placed = formats.load(args.reference_positions)
-        if placed.rest.shape != template.rest.shape:
-            raise TemplateError(f"--reference-positions {args.reference_positions}: "
-                                f"{placed.n_vertices} vertices, the template has "
-                                f"{template.n_vertices}; give the same model placed in the "
-                                "reference image")
-        ref_positions = placed.rest
-    truth_ids = None
-    if args.truth_ids:
-        try:
-            raw = json.loads(Path(args.truth_ids).read_text())
-            truth_ids = {int(k): str(v) for k, v in raw.items()}
-        except (OSError, ValueError, AttributeError) as exc:
-            raise TemplateError(f"--truth-ids {args.truth_ids}: not a JSON object "
-                                f"{{label id: bone name}} ({exc})") from None
-    config: Any = args.config
-    if args.start_threshold is not None:
-        base: dict = {}
-        if args.config:
-            path = Path(args.config)
-            if not path.is_file():
-                raise TemplateError(f"configuration file not found: {path}")
-            try:
-                base = tomllib.loads(path.read_text())
-            except tomllib.TOMLDecodeError as exc:
-                raise TemplateError(f"configuration {path} is not valid TOML: {exc}") from None
-        base.setdefault("segment", {}).update(start="threshold",
-                                              start_threshold=float(args.start_threshold))
-        config = base
-    result = segment(template, args.reference, args.target, reference_positions=ref_positions,
-                     feature=args.feature, config=config, ground_truth=args.truth,
-                     truth_ids=truth_ids, progress=True)
-    write_segmentation(result, args.output, pictures=not args.no_pictures)
-    m = result.metrics
-    line = (f"segmented {m['n_bones']} bones ({m['n_vertices']} vertices) in "
-            f"{result.timings['total_s']:.1f} s, {m['iterations']} iterations")
-    if "mean_distance" in m:
-        line += (f"; mean surface distance {m['mean_distance']:.2f} mm, "
-                 f"mean Dice {m['mean_dice']:.3f}")
-    print(line + f" -> {args.output}")
-    return 0
-
-
-def add_cli(subparsers) -> None:
-    """Add ``skelmorph segment`` to the CLI's subparsers."""
-    p = subparsers.add_parser(
-        "segment", help="register a template into a CT/MRI image (image correspondences)",
-        description="Register TEMPLATE (placed in the reference image) into TARGET_IMAGE "
-                    "with image features learnt in the reference image; write the model, "
-                    "a label volume, meshes, metrics and pictures to OUT.")
-    p.add_argument("template", metavar="TEMPLATE", help="any model path (skelmorph formats)")
-    p.add_argument("--reference", required=True, metavar="REF_IMAGE",
-                   help="image in which TEMPLATE (or --reference-positions) is registered")
-    p.add_argument("target", metavar="TARGET_IMAGE", help="image to segment")
-    p.add_argument("-o", "--output", required=True, metavar="OUT", help="output folder")
-    p.add_argument("--reference-positions", metavar="MODEL",
-                   help="the same model placed in the reference image (default: TEMPLATE)")
-    p.add_argument("--feature", choices=("moments", "profiles"), default=None,
-                   help="image feature (default: [segment] feature, 'moments')")
-    p.add_argument("--truth", metavar="LABELS", help="ground-truth labels on the target grid")
-    p.add_argument("--truth-ids", metavar="JSON",
-                   help="JSON {label id: bone name} for --truth (default: b+1 -> bone b)")
-    p.add_argument("--start-threshold", type=float, default=None, metavar="LEVEL",
-                   help="start by aligning to the target's iso-surface at LEVEL (e.g. 200 HU)")
-    p.add_argument("--config", metavar="FILE", help="TOML: registration sections + [segment]")
-    p.add_argument("--no-pictures", action="store_true", help="skip the PNG pictures")
-    p.set_defaults(func=_cmd_segment)

@@ -12,13 +12,24 @@ labelled mesh      one ``*.vtp``/``*.ply`` with a bone label  :mod:`.meshes`
 
 Built-in names: ``myohand`` and ``dog`` load the real models that PyPI packages ship
 (:mod:`skelmorph.datasets`).
+
+:func:`load_target` reads a registration target: a mesh file, or any model with its bones
+merged. :func:`load_mesh` / :func:`save_mesh` (from :mod:`.meshes`) read and write one
+triangle mesh.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from ..model import Template, TemplateError
+from . import meshes
+from .meshes import load_mesh, save_mesh
+
+__all__ = ["BUILTIN", "MESH_SUFFIXES", "load", "load_mesh", "load_target", "meshes", "save",
+           "save_mesh"]
 
 MESH_SUFFIXES = {".stl", ".ply", ".obj", ".off", ".vtp"}
 BUILTIN = ("myohand", "dog")
@@ -52,8 +63,6 @@ def load(path: str | Path, **kwargs) -> Template:
         # warn and go on, unless the caller asks for an error.
         kwargs.setdefault("missing_geometry", "warn")
         return load_osim(p, **kwargs)
-    from . import meshes
-
     if p.is_dir():
         return meshes.load_bones(p, **kwargs)
     if suffix in MESH_SUFFIXES:
@@ -85,3 +94,13 @@ def save(template: Template, path: str | Path) -> Path:
     from .native import save_native
 
     return save_native(template, p)
+
+
+def load_target(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """A registration target surface ``(vertices (M, 3) mm, faces (K, 3))``: a mesh file,
+    or any model :func:`load` reads, its bones merged (unlabelled)."""
+    p = Path(path)
+    if p.suffix.lower() in MESH_SUFFIXES and p.is_file():
+        return load_mesh(p)
+    t = load(path)
+    return t.rest, t.faces

@@ -21,8 +21,8 @@ Layout
 * Motion: one animation; per bone node a ``translation`` and a ``rotation`` channel
   (LINEAR, quaternions ``x, y, z, w`` kept on one hemisphere from frame to frame) with the
   posed local transform ``(T_p N_p)^-1 (T_b N_b)``, ``T`` = the bone transforms of
-  :func:`skelmorph.transfer.play_motion` (rest -> posed). Key times are the motion's times
-  (must increase strictly), or ``f / fps``.
+  :func:`skelmorph.formats.motion.play_motion` (rest -> posed). Key times are the motion's
+  times (must increase strictly), or ``f / fps``.
 * Surfaces (skin, muscles): each a skinned mesh (``JOINTS_0``/``WEIGHTS_0``) bound with
   weight 1 to the bone of each vertex's nearest bone vertex, so it follows the bones in
   a viewer (rigidly per bone: a preview, not the soft-tissue transfer).
@@ -42,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..fsutil import atomic_file
 from ..geometry.rotations import matrix_to_quat
 from ..model import Template, TemplateError
 
@@ -166,7 +167,7 @@ def save_gltf(template: Template, path, *, motion=None, fps: float = 30.0,
               root: str | int | None = None) -> Path:
     """Write ``template`` (and ``motion``, a :class:`~skelmorph.formats.motion.Motion`) as
     a glTF 2.0 binary ``.glb`` (module doc); returns the path."""
-    from ..transfer import play_motion
+    from .motion import play_motion
 
     path = Path(path)
     if path.suffix.lower() != ".glb":
@@ -297,8 +298,7 @@ def save_gltf(template: Template, path, *, motion=None, fps: float = 30.0,
     js += b" " * (-len(js) % 4)
     blob = bytes(w.blob) + b"\0" * (-len(w.blob) % 4)
     total = 12 + 8 + len(js) + 8 + len(blob)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "wb") as fh:
+    with atomic_file(path) as staged, open(staged, "wb") as fh:
         fh.write(struct.pack("<III", _MAGIC, 2, total))
         fh.write(struct.pack("<II", len(js), _JSON))
         fh.write(js)

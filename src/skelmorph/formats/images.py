@@ -32,11 +32,8 @@ Conventions (what this module assumes)
 from __future__ import annotations
 
 import gzip
-import os
 import re
-import shutil
 import struct
-import tempfile
 import uuid
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -46,6 +43,7 @@ import numpy as np
 from numba import njit
 from scipy import ndimage
 
+from ..fsutil import atomic_directory, atomic_file
 from ..model import TemplateError
 
 LPS_FROM_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
@@ -486,31 +484,18 @@ def save_image(volume: Volume, path: str | Path) -> Path:
     if fmt == "dicom-file":
         raise ImageError(f"{path.name}: DICOM is written as a series folder; give a path "
                          "without suffix")
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
     try:
         if fmt == "dicom":
-            _write_dicom_series(volume, tmp)
-            if path.exists():
-                old = path.with_name(f".{path.name}.old-{uuid.uuid4().hex[:8]}")
-                path.rename(old)
-                tmp.rename(path)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                tmp.rename(path)
+            with atomic_directory(path, marker=None) as tmp:
+                _write_dicom_series(volume, tmp)
             return path
-        target = tmp / path.name
-        sitk.WriteImage(_to_sitk(volume), str(target), useCompression=fmt != "nifti"
-                        or path.name.lower().endswith(".gz"))
         # detached data files (.mhd -> .raw/.zraw, .nhdr -> .raw...) move first, header last
-        for extra in sorted(tmp.iterdir()):
-            if extra.name != path.name:
-                os.replace(extra, path.parent / extra.name)
-        os.replace(target, path)
+        with atomic_file(path) as staged:
+            sitk.WriteImage(_to_sitk(volume), str(staged), useCompression=fmt != "nifti"
+                            or path.name.lower().endswith(".gz"))
         return path
     except RuntimeError as exc:
         raise ImageError(f"cannot write {path.name}: {_itk_message(exc)}") from None
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
 
 
 # ---------------------------------------------------------------------------------------

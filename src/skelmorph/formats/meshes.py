@@ -30,13 +30,13 @@ from __future__ import annotations
 import json
 import os
 import re
-import tempfile
 import warnings
 from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 
+from ..fsutil import atomic_file
 from ..model import Template, TemplateError
 
 MESH_EXTENSIONS = (".stl", ".ply", ".obj", ".off", ".vtp")
@@ -381,21 +381,6 @@ def load_mesh(path, *, clean: bool = True, length_scale: float = 1.0,
 
 
 # ----------------------------------------------------------------------------- writing
-def _atomic_write(path: Path, write) -> Path:
-    """Call ``write(tmp_path)`` then rename onto ``path``; nothing is left on failure."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        write(Path(tmp))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
 def _check_arrays(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces)
@@ -463,7 +448,9 @@ def _fmt_rows(a: np.ndarray, prefix: str, fmt: str) -> str:
     return (line * a.shape[0]) % tuple(values)
 
 
-def _write_obj(path: Path, v, f) -> None:
+def write_obj(path: Path, v, f) -> None:
+    """Plain ASCII OBJ of vertices ``v`` (N, 3, as given, usually mm) and triangles ``f``
+    (written in place, not atomically: :func:`save_mesh` is the atomic writer)."""
     with open(path, "w", encoding="ascii") as fh:
         fh.write("# written by skelmorph (units as given, usually mm)\n")
         fh.write(_fmt_rows(v, "v ", "%.17g"))
@@ -498,8 +485,9 @@ def _vtk_array_xml(name: str, arr: np.ndarray, ncomp: int = 1) -> str:
             f'format="ascii">\n{text}</DataArray>\n')
 
 
-def _write_vtp(path: Path, v, f, point_data=None, cell_data=None, field_data=None) -> None:
-    """ASCII VTP (readable by OpenSim 4 / Simbody and by vtk), Float64 points."""
+def write_vtp(path: Path, v, f, point_data=None, cell_data=None, field_data=None) -> None:
+    """ASCII VTP (readable by OpenSim 4 / Simbody and by vtk), Float64 points, with optional
+    point, cell and (string) field data (written in place, not atomically)."""
     from xml.sax.saxutils import escape
 
     point_data, cell_data, field_data = point_data or {}, cell_data or {}, field_data or {}
@@ -541,12 +529,14 @@ def save_mesh(path, vertices: np.ndarray, faces: np.ndarray) -> Path:
     path = Path(path)
     v, f = _check_arrays(vertices, faces)
     ext = path.suffix.lower()
-    writers = {".ply": _write_ply, ".obj": _write_obj, ".off": _write_off, ".stl": _write_stl,
-               ".vtp": _write_vtp}
+    writers = {".ply": _write_ply, ".obj": write_obj, ".off": _write_off, ".stl": _write_stl,
+               ".vtp": write_vtp}
     if ext not in writers:
         raise TemplateError(f"{path.name}: cannot write mesh format {ext!r}; use one of "
                             f"{', '.join(MESH_EXTENSIONS)}")
-    return _atomic_write(path, lambda tmp: writers[ext](tmp, v, f))
+    with atomic_file(path) as tmp:
+        writers[ext](tmp, v, f)
+    return path
 
 
 # ----------------------------------------------------------------------------- checks
@@ -755,7 +745,7 @@ def save_labelled_mesh(template: Template, path, label: str = "bone",
     cl = pl[f[:, 0]]
     ext = path.suffix.lower()
     if ext == ".vtp":
-        write = lambda tmp: _write_vtp(tmp, v, f, {label: pl}, {label: cl},  # noqa: E731
+        write = lambda tmp: write_vtp(tmp, v, f, {label: pl}, {label: cl},  # noqa: E731
                                        {f"{label}_names": template.bone_names})
     elif ext == ".ply":
         if any(re.search(r"\s", n) for n in template.bone_names):
@@ -765,7 +755,9 @@ def save_labelled_mesh(template: Template, path, label: str = "bone",
                                        comments=[comment])
     else:
         raise TemplateError(f"{path.name}: a labelled mesh is written as .vtp or .ply")
-    return _atomic_write(path, write)
+    with atomic_file(path) as tmp:
+        write(tmp)
+    return path
 
 
 def save_bones(template: Template, directory, ext: str = "ply",

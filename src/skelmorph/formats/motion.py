@@ -7,7 +7,7 @@ A :class:`Motion` holds, per frame ``f`` and per template joint ``j`` (in the or
 are expressed in the joint's child frame at rest, which equals the parent frame when
 ``J_rest = I``), and optionally a world transform of the root bone per frame (rest ->
 posed, mm). The same numbers animate any subject registered from the template, since a
-registration carries the joint frames along (:func:`skelmorph.transfer.play_motion`).
+registration carries the joint frames along (:func:`play_motion`).
 
 Readers
 -------
@@ -79,6 +79,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..fsutil import write_text_atomic
 from ..geometry.rotations import (
     matrix_to_quat,
     matrix_to_rotvec,
@@ -92,6 +93,7 @@ __all__ = [
     "motion_from_qpos",
     "myohand_fist_motion",
     "myohand_fist_qpos",
+    "play_motion",
     "qpos_from_poses",
     "read_joint_csv",
     "read_mot",
@@ -185,6 +187,28 @@ def _times(n: int, times, fps: float) -> np.ndarray:
     if not fps > 0:
         raise TemplateError(f"fps must be > 0 (got {fps})")
     return np.arange(n) / float(fps)
+
+
+# ============================================================================ playing
+def play_motion(template: Template, motion: Motion, *, root: str | int | None = None
+                ) -> np.ndarray:
+    """Bone transforms (F, B, 4, 4), rest -> posed (mm), of ``motion`` on ``template``.
+
+    Forward kinematics per frame (:func:`skelmorph.pose.forward_kinematics`) on the
+    template's own frames; the motion's root transform (when it has one) moves the root
+    bone (``motion.metadata['root_bone']`` when recorded, else ``root``, else the
+    default root of the spanning tree).
+    """
+    from ..pose import forward_kinematics
+
+    motion.check(template)
+    if root is None and motion.root_transforms is not None:
+        root = motion.metadata.get("root_bone")
+    out = np.empty((motion.n_frames, template.n_bones, 4, 4))
+    for f in range(motion.n_frames):
+        r, t, G = motion.frame(f)
+        out[f] = forward_kinematics(template, r, t, root=root, root_transform=G)
+    return out
 
 
 # ============================================================================ MuJoCo qpos
@@ -451,7 +475,7 @@ def _coordinate_name(col: str) -> str:
 
 def read_mot(path, template: Template) -> Motion:
     """An OpenSim ``.mot``/``.sto`` motion of ``template`` (module doc)."""
-    from .opensim import _joint_motion, body_poses
+    from .opensim import body_poses, joint_motion
 
     path = Path(path)
     if not path.is_file():
@@ -501,13 +525,13 @@ def read_mot(path, template: Template) -> Motion:
     for jname, jm in om["joints"].items():
         if jname not in index or not jm.get("axes"):
             continue
-        X0 = _joint_motion(jm["axes"], defaults, to_mm)
+        X0 = joint_motion(jm["axes"], defaults, to_mm)
         X0inv = np.linalg.inv(X0)
         k = index[jname]
         for f in range(F):
             vals = dict(defaults)
             vals.update({c: float(v[f]) for c, v in columns.items()})
-            D = X0inv @ _joint_motion(jm["axes"], vals, to_mm)
+            D = X0inv @ joint_motion(jm["axes"], vals, to_mm)
             rot[f, k] = matrix_to_rotvec(D[:3, :3])
             shift[f, k] = D[:3, 3]
     root_T = None
@@ -568,9 +592,7 @@ def write_joint_csv(path, motion: Motion, template: Template) -> Path:
     w.writerow(cols)
     for row in table:
         w.writerow([repr(float(v)) for v in row])
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(buf.getvalue())
-    return path
+    return write_text_atomic(path, buf.getvalue())
 
 
 def write_mot(path, motion: Motion, template: Template, *, name: str | None = None) -> Path:
@@ -581,9 +603,7 @@ def write_mot(path, motion: Motion, template: Template, *, name: str | None = No
              "inDegrees=yes", "# skelmorph joint-axis motion: <joint>.x|y|z = rotation vector "
              "(deg), <joint>.t* = shift (mm)", "endheader", "\t".join(cols)]
     lines += ["\t".join(repr(float(v)) for v in row) for row in table]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines) + "\n")
-    return path
+    return write_text_atomic(path, "\n".join(lines) + "\n")
 
 
 # ============================================================================ back to qpos

@@ -88,10 +88,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import re
-import shutil
-import tempfile
 import warnings
 import xml.etree.ElementTree as ET
 from collections import deque
@@ -99,10 +96,11 @@ from pathlib import Path
 
 import numpy as np
 
+from ..fsutil import atomic_file
 from ..model import Frame, Joint, JointLimits, Template, TemplateError
-from .meshes import MIN_BONE_EXTENT_MM, _write_obj, _write_vtp, check_units, load_mesh
+from .meshes import MIN_BONE_EXTENT_MM, check_units, load_mesh, write_obj, write_vtp
 
-__all__ = ["body_poses", "euler_xyz", "load_osim", "rotation_xyz", "save_osim"]
+__all__ = ["body_poses", "euler_xyz", "joint_motion", "load_osim", "rotation_xyz", "save_osim"]
 
 MAX_BONE_EXTENT_MM = 3000.0
 _MESH_TAGS = ("Mesh",)
@@ -322,7 +320,7 @@ def _joint_axes(jel: ET.Element, jtype: str, coord_names: list[str], jname: str)
             for k, (kind, ax, i) in enumerate(spec)]
 
 
-def _joint_motion(axes: list[dict], values: dict[str, float], to_mm: float) -> np.ndarray:
+def joint_motion(axes: list[dict], values: dict[str, float], to_mm: float) -> np.ndarray:
     """``X(q)``: successive body-fixed rotations, translation in the parent frame (mm)."""
     X = np.eye(4)
     R = np.eye(3)
@@ -721,7 +719,7 @@ def load_osim(path, *, geometry_dir=None, missing_geometry: str = "error",
     while queue:
         b = queue.popleft()
         for j in by_parent.get(b, []):
-            X = _joint_motion(j["axes"], defaults, to_mm)
+            X = joint_motion(j["axes"], defaults, to_mm)
             j["X"] = X
             pose[j["child"]] = pose[b] @ j["P"] @ X @ _inv(j["C"])
             queue.append(j["child"])
@@ -908,7 +906,7 @@ def body_poses(metadata: dict, values: dict[str, float] | None = None) -> dict[s
         b = queue.popleft()
         for j in real:
             if j["parent_body"] == b and j["child_body"] not in pose:
-                X = _joint_motion(j["axes"], vals, to_mm)
+                X = joint_motion(j["axes"], vals, to_mm)
                 pose[j["child_body"]] = (pose[b] @ np.asarray(j["parent_offset"]) @ X
                                          @ _inv(np.asarray(j["child_offset"])))
                 queue.append(j["child_body"])
@@ -1277,22 +1275,13 @@ def save_osim(template: Template, path, *, geometry_format: str = "vtp",
     ET.indent(doc, space="\t")
     xml_bytes = b'<?xml version="1.0" encoding="UTF-8" ?>\n' + ET.tostring(doc, encoding="utf-8")
 
-    # --- write everything in a temporary folder, then move into place
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.stem}.", dir=path.parent))
-    try:
-        gdir = tmp / geometry_folder
+    # --- the geometry files and the .osim are staged beside it, the .osim moves in last
+    with atomic_file(path) as staged:
+        gdir = staged.parent / geometry_folder
         gdir.mkdir(parents=True)
-        writer = _write_vtp if fmt == "vtp" else _write_obj
+        writer = write_vtp if fmt == "vtp" else write_obj
         for name, (v, f) in geometry.items():
             writer(gdir / f"{name}.{fmt}", v, f)
-        (tmp / path.name).write_bytes(xml_bytes)
-        final_g = path.parent / geometry_folder
-        final_g.mkdir(parents=True, exist_ok=True)
-        for name in geometry:
-            os.replace(gdir / f"{name}.{fmt}", final_g / f"{name}.{fmt}")
-        os.replace(tmp / path.name, path)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        staged.write_bytes(xml_bytes)
     return path
 

@@ -21,9 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .model import Template, TemplateError
+from ..fsutil import atomic_file
+from ..model import Template, TemplateError
 
 __all__ = [
+    "decimate_for_drawing",
     "plot_convergence",
     "render_error_map",
     "render_registration",
@@ -81,8 +83,8 @@ def view_basis(points: np.ndarray, view: str | tuple[float, float] = "front") ->
     return B
 
 
-def _decimate_for_drawing(vertices: np.ndarray, faces: np.ndarray, face_group: np.ndarray,
-                          max_faces: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def decimate_for_drawing(vertices: np.ndarray, faces: np.ndarray, face_group: np.ndarray,
+                         max_faces: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Fewer triangles for drawing: each group (bone) decimated in proportion.
 
     Returns ``(vertices, faces, face_group, source_vertex)``, ``source_vertex`` mapping
@@ -193,12 +195,15 @@ def _bone_palette(n: int) -> np.ndarray:
 
 
 def _save(fig, path: str | Path) -> Path:
+    from matplotlib import rcParams
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
     out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    if not out.suffix:  # as matplotlib names it: the default format's suffix is added
+        out = out.with_name(f"{out.name}.{rcParams['savefig.format']}")
     FigureCanvasAgg(fig)
-    fig.savefig(out, dpi=fig.dpi)
+    with atomic_file(out) as staged:
+        fig.savefig(staged, dpi=fig.dpi)
     return out
 
 
@@ -282,7 +287,7 @@ def render_template(template: Template, path: str | Path, *, positions: np.ndarr
             raise TemplateError(
                 f"colors as values must have one entry per vertex ({template.n_vertices})"
             )
-    Vd, Fd, Gd, src = _decimate_for_drawing(V, template.faces, face_bone, max_faces)
+    Vd, Fd, Gd, src = decimate_for_drawing(V, template.faces, face_bone, max_faces)
     norm = cmap = None
     if values is not None:
         vc, norm, cmap = _vertex_colours(values[src], None)
@@ -336,9 +341,9 @@ def render_registration(template_positions_before: np.ndarray, positions_after: 
     TV = np.asarray(target_vertices, dtype=float)
     TF = np.asarray(target_faces, dtype=np.int64)
     group = np.zeros(len(F), dtype=np.int64)
-    Vb, Fb, _, _ = _decimate_for_drawing(before, F, group, max_faces // 2)
-    Va, Fa, _, src = _decimate_for_drawing(after, F, group, max_faces // 2)
-    Vt, Ft, _, _ = _decimate_for_drawing(TV, TF, np.zeros(len(TF), dtype=np.int64),
+    Vb, Fb, _, _ = decimate_for_drawing(before, F, group, max_faces // 2)
+    Va, Fa, _, src = decimate_for_drawing(after, F, group, max_faces // 2)
+    Vt, Ft, _, _ = decimate_for_drawing(TV, TF, np.zeros(len(TF), dtype=np.int64),
                                          max_faces // 2)
     basis = view_basis(TV, view)
     tgt = np.tile(np.array(_TARGET_RGBA), (len(Ft), 1))
@@ -379,7 +384,7 @@ def render_error_map(positions: np.ndarray, faces: np.ndarray, vertex_error_mm: 
         raise TemplateError(f"vertex_error_mm must have one value per vertex ({len(P)})")
     group = (np.zeros(len(F), dtype=np.int64) if vertex_bone is None
              else np.asarray(vertex_bone, dtype=np.int64)[F[:, 0]])
-    Vd, Fd, _, src = _decimate_for_drawing(P, F, group, max_faces)
+    Vd, Fd, _, src = decimate_for_drawing(P, F, group, max_faces)
     vc, norm, cmap = _vertex_colours(err[src], vmax_mm, cmap="magma")
     bars = vertex_bone is not None and bone_names is not None
     n = len(views) + (1 if bars else 0)

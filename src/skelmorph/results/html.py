@@ -1,6 +1,6 @@
 """One self-contained HTML page about a registration result folder (no network needed).
 
-:func:`write_report` reads a folder written by :func:`skelmorph.outputs.write_registration`
+:func:`write_report` reads a folder written by :func:`skelmorph.results.folder.write_registration`
 (``model/``, ``metrics.json``, ``history.json``, ``before_after.png``,
 ``convergence.png``) and, when present, ``source/`` (the input template, native format)
 and ``target.ply`` (or ``target.stl``/``.obj``/``.off``: the target surface, mm). It writes
@@ -12,8 +12,9 @@ one HTML file with everything inline:
   (x red, y green, z blue). The renderer is a small 2D-canvas painter's-algorithm drawer
   written here (flat Lambert shading, triangles sorted by depth): it needs no WebGL, so
   it draws in any browser, headless ones included. Meshes are decimated for display
-  (``max_faces`` triangles per layer, :func:`skelmorph.report._decimate_for_drawing`) and
-  stored as base64 float32/uint32 arrays;
+  (``max_faces`` triangles per layer,
+  :func:`skelmorph.results.figures.decimate_for_drawing`) and stored as base64
+  float32/uint32 arrays;
 * the convergence plot as inline SVG (residual and mean displacement per iteration, log
   scale, levels marked) and the PNG pictures of the folder (base64);
 * tables: summary numbers, per-bone distances, per-joint rotation of the result
@@ -34,9 +35,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .model import Template, TemplateError
+from ..fsutil import write_text_atomic
+from ..model import Template, TemplateError
 
-__all__ = ["add_cli", "report_data", "write_report"]
+__all__ = ["report_data", "write_report"]
 
 TARGET_NAMES = ("target.ply", "target.stl", "target.obj", "target.off", "target.vtp")
 
@@ -54,9 +56,9 @@ def _png(path: Path) -> str | None:
 def _mesh_layer(name: str, v: np.ndarray, f: np.ndarray, values: np.ndarray | None,
                 colour: tuple[float, float, float], alpha: float, max_faces: int,
                 visible: bool = True) -> dict:
-    from .report import _decimate_for_drawing
+    from .figures import decimate_for_drawing
 
-    V, Fd, _, src = _decimate_for_drawing(np.asarray(v, float), np.asarray(f, np.int64),
+    V, Fd, _, src = decimate_for_drawing(np.asarray(v, float), np.asarray(f, np.int64),
                                           np.zeros(len(f), dtype=np.int64), max_faces)
     layer = {"name": name, "positions": _b64(V, "<f4"), "faces": _b64(Fd, "<u4"),
              "n_vertices": int(len(V)), "n_faces": int(len(Fd)),
@@ -66,8 +68,8 @@ def _mesh_layer(name: str, v: np.ndarray, f: np.ndarray, values: np.ndarray | No
     return layer
 
 
-def _load_target(result_dir: Path):
-    from .formats.meshes import load_mesh
+def _load_result_target(result_dir: Path):
+    from ..formats.meshes import load_mesh
 
     for name in TARGET_NAMES:
         p = result_dir / name
@@ -77,7 +79,7 @@ def _load_target(result_dir: Path):
 
 
 def _joint_rows(t: Template) -> list[dict]:
-    from .pose import joint_state, representative_rotvecs
+    from ..pose import joint_state, representative_rotvecs
 
     if not t.joints:
         return []
@@ -102,9 +104,9 @@ def _joint_rows(t: Template) -> list[dict]:
 
 def report_data(result_dir, *, max_faces: int = 30_000) -> dict:
     """Everything the page shows, as a JSON-serialisable dict (module doc)."""
-    from .formats.native import is_native, load_native
-    from .geometry.closest import TriangleBVH
-    from .register import bone_scale
+    from ..formats.native import is_native, load_native
+    from ..geometry.closest import TriangleBVH
+    from ..register import bone_scale
 
     d = Path(result_dir)
     if not (d / "model").exists():
@@ -115,7 +117,7 @@ def report_data(result_dir, *, max_faces: int = 30_000) -> dict:
         else {}
     history = json.loads((d / "history.json").read_text()) if (d / "history.json").is_file() \
         else []
-    target = _load_target(d)
+    target = _load_result_target(d)
     if target is not None:
         err = TriangleBVH(np.asarray(target[0], float), np.asarray(target[1], np.int64)).query(
             model.rest).distance
@@ -418,22 +420,4 @@ def write_report(result_dir, out_html, *, max_faces: int = 30_000) -> Path:
     """Write the self-contained HTML report of a registration folder (module doc)."""
     out = Path(out_html)
     data = report_data(result_dir, max_faces=max_faces)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(_page(data), encoding="utf-8")
-    return out
-
-
-def _cmd_report(args) -> int:
-    out = write_report(args.result, args.output, max_faces=args.max_faces)
-    print(f"wrote {out}")
-    return 0
-
-
-def add_cli(subparsers) -> None:
-    """Add ``report RESULT_DIR -o report.html`` to a subparsers object."""
-    s = subparsers.add_parser("report", help="one self-contained HTML page of a result folder")
-    s.add_argument("result", help="a registration result folder (from `skelmorph register`)")
-    s.add_argument("-o", "--output", default="report.html")
-    s.add_argument("--max-faces", type=int, default=30_000,
-                   help="triangles per layer in the 3D view (default 30000)")
-    s.set_defaults(func=_cmd_report)
+    return write_text_atomic(out, _page(data))

@@ -21,9 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .fsutil import atomic_directory, to_jsonable
-from .geometry.closest import TriangleBVH
-from .geometry.rigid import apply
+from ..fsutil import atomic_directory, to_jsonable
+from ..geometry.closest import TriangleBVH
+from ..geometry.rigid import apply
 
 
 def registration_metrics(result, target, truth=None) -> dict:
@@ -32,7 +32,7 @@ def registration_metrics(result, target, truth=None) -> dict:
     ``truth`` is an object with ``truth_positions`` (N,3) and ``joint_rotvecs`` (J,3)
     (e.g. a :class:`skelmorph.simulate.SyntheticSubject`).
     """
-    from .metrics import joint_angle_summary, per_bone_surface_metrics, summarise, vertex_errors
+    from ..metrics import joint_angle_summary, per_bone_surface_metrics, summarise, vertex_errors
 
     tv, tf = np.asarray(target[0], float), np.asarray(target[1], np.int64)
     t = result.template
@@ -72,9 +72,9 @@ def registration_metrics(result, target, truth=None) -> dict:
 
 def write_registration(result, target, out: str | Path, truth=None) -> dict:
     """Write the folder described in the module docstring; returns the metrics."""
-    from .formats.meshes import save_bones, save_mesh
-    from .formats.native import save_native
-    from .report import plot_convergence, render_registration
+    from ..formats.meshes import save_bones, save_mesh
+    from ..formats.native import save_native
+    from .figures import plot_convergence, render_registration
 
     with atomic_directory(out, marker="metrics.json") as tmp:
         metrics = registration_metrics(result, target, truth)

@@ -1,0 +1,74 @@
+"""The ``skelmorph`` command line: thin — parses, calls the library, prints.
+
+One module per subcommand (or small group), each with ``add_commands(subparsers)``:
+
+==============  ==========================================
+module          subcommands
+==============  ==========================================
+:mod:`.info`    ``info``
+:mod:`.convert` ``convert``
+:mod:`.render`  ``render``
+:mod:`.register` ``register``
+:mod:`.config`  ``config``
+:mod:`.demo`    ``demo``
+:mod:`.cohort`  ``cohort``, ``ssm build | show | sample``
+:mod:`.transfer` ``transfer geometry | motion``, ``export``
+:mod:`.report`  ``report``
+:mod:`.segment` ``segment``
+==============  ==========================================
+
+Handlers import the library lazily, so ``skelmorph --help`` stays fast. Every
+foreseeable bad input ends in one line ``skelmorph: error: ...`` and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ..model import TemplateError
+from . import cohort, config, convert, demo, info, register, render, report, segment, transfer
+
+#: The subcommand modules, in the order ``skelmorph --help`` lists them.
+COMMAND_MODULES = (info, convert, render, register, config, demo, cohort, transfer, report,
+                   segment)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``skelmorph`` argument parser with every subcommand."""
+    p = argparse.ArgumentParser(
+        prog="skelmorph",
+        description="Warp a generic skeleton template onto a subject (surface or image).",
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+    for module in COMMAND_MODULES:
+        module.add_commands(sub)
+    return p
+
+
+def _one_line_warning(message, category, filename, lineno, line=None) -> str:
+    return f"skelmorph: warning: {message}\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``skelmorph`` with ``argv`` (default: ``sys.argv[1:]``); returns the exit code."""
+    import warnings
+
+    warnings.formatwarning = _one_line_warning
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except TemplateError as exc:
+        print(f"skelmorph: error: {exc}", file=sys.stderr)
+        return 2
+    except FileNotFoundError as exc:
+        print(f"skelmorph: error: file not found: {exc.filename}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("skelmorph: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,22 @@
+"""``skelmorph demo``: MyoHand registered onto a synthetic fused, noisy subject
+(:mod:`skelmorph.demo`)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from ..demo import run_demo
+
+    run_demo(args.output, seed=args.seed, quiet=args.quiet)
+    return 0
+
+
+def add_commands(subparsers) -> None:
+    """Add ``demo``."""
+    s = subparsers.add_parser("demo", help="MyoHand onto a synthetic fused, noisy subject")
+    s.add_argument("-o", "--output", default="skelmorph-demo")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("-q", "--quiet", action="store_true")
+    s.set_defaults(func=_cmd_demo)

@@ -1,0 +1,31 @@
+"""``skelmorph register TEMPLATE TARGET -o OUT``: register a template onto a target surface
+and write the results folder (:mod:`skelmorph.results.folder`)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def _cmd_register(args: argparse.Namespace) -> int:
+    from .. import formats
+    from ..register import register
+    from ..results.folder import print_summary, write_registration
+
+    template = formats.load(args.template)
+    target = formats.load_target(args.target)
+    result = register(template, target, args.config, progress=not args.quiet)
+    metrics = write_registration(result, target, args.output)
+    print_summary(result, metrics)
+    print(f"wrote {args.output}")
+    return 0
+
+
+def add_commands(subparsers) -> None:
+    """Add ``register``."""
+    s = subparsers.add_parser("register", help="register a template onto a target surface")
+    s.add_argument("template")
+    s.add_argument("target", help="a mesh file (e.g. a CT isosurface) or a model (merged)")
+    s.add_argument("-o", "--output", required=True, help="output folder")
+    s.add_argument("--config", help="TOML schedule (see `skelmorph config`)")
+    s.add_argument("-q", "--quiet", action="store_true")
+    s.set_defaults(func=_cmd_register)
