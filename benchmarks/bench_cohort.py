@@ -30,90 +30,26 @@ tables and writes ``bench_cohort.json`` in the working folder (``--out`` to chan
 from __future__ import annotations
 
 import json
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-LOWERLIMB = ROOT.parent / "shared" / "data" / "lowerlimb"
-LL_BONES = ["femur_r", "tibia_r", "patella_r", "talus_r", "calcn_r"]
-LL_SUBJECTS = ["ICL_MRI", "JIA_MRI", "LHDL_CT", "TLEM2_CT"]
-MODE_NAMES = ["elongation", "thickening", "bumps"]
+from skelmorph.datasets import LOWERLIMB_SUBJECTS as LL_SUBJECTS
+
+# The studies' setup (bones, generating modes) is shared with tests/test_statistics_real.py,
+# in tests/helpers.py.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from helpers import LL_BONES, LOWERLIMB_DATA, MODE_NAMES, mode_subjects  # noqa: E402
 
 
-# ---------------------------------------------------------------------------- helpers
-def load_lower_limb(subject: str, folder: Path = LOWERLIMB):
+def load_lower_limb(subject: str, folder: Path = LOWERLIMB_DATA):
     """One lower-limb subject's five shared bones, with their frames and joints (mm)."""
-    from skelmorph.formats.opensim import load_osim
+    from skelmorph.datasets import lowerlimb
 
-    t = load_osim(folder / f"automatic_{subject}.osim", missing_geometry="skip")
-    return t.select_bones(LL_BONES)
-
-
-def generating_modes(template, *, seed: int = 0) -> np.ndarray:
-    """Three displacement fields (3, N, 3) acting on the template's rest shape.
-
-    0. elongation: each bone stretched along its longest principal axis about its
-       centroid, ``((x - c)·a) a``;
-    1. thickening: the same across the other two axes, ``(x - c) - ((x - c)·a) a``;
-    2. a smooth non-affine field: on every bone two Gaussian bumps (random vertex,
-       random direction, width 0.4 x the bone's size), so that per-bone alignment does
-       not remove it.
-
-    Each is scaled so that its part left by per-bone rigid alignment
-    (:func:`skelmorph.statistics.without_bone_motion`) has unit area-weighted RMS: a
-    coefficient is the observable shape change in mm.
-    """
-    from skelmorph.simulate.subject import smooth_field
-
-    x, vb = template.rest, template.vertex_bone
-    along, across = np.zeros_like(x), np.zeros_like(x)
-    for b in range(template.n_bones):
-        idx = vb == b
-        r = x[idx] - x[idx].mean(axis=0)
-        a = np.linalg.svd(r, full_matrices=False)[2][0]
-        along[idx] = (r @ a)[:, None] * a
-        across[idx] = r - along[idx]
-    rng = np.random.default_rng(seed)
-    smooth = np.zeros_like(x)
-    for b in range(template.n_bones):
-        idx = np.flatnonzero(vb == b)
-        pick = rng.choice(idx, 2)
-        disp = rng.normal(size=(2, 3))
-        disp /= np.linalg.norm(disp, axis=1, keepdims=True)
-        width = 0.4 * float(np.ptp(x[idx], axis=0).max())
-        smooth[idx] = smooth_field(x[idx], x[pick], np.full(2, width), disp)
-    from skelmorph.statistics import without_bone_motion
-
-    fields = np.stack([along, across, smooth])
-    w = template.vertex_masses()
-    w /= w.sum()
-    seen = without_bone_motion(fields, x, vb, w)  # what per-bone alignment keeps
-    return fields / np.sqrt(np.einsum("n,knj,knj->k", w, seen, seen))[:, None, None]
-
-
-def mode_subjects(template, n: int, *, amplitudes=(1.0, 0.7, 0.5), pose_fraction=0.3,
-                  seed: int = 1, **subject_kw):
-    """``n`` synthetic subjects ``rest + Σ c_k g_k`` (``c_k ~ N(0, amplitude_k²)``, mm), posed
-    at ``pose_fraction`` of random within-limit joint rotations, imaged by
-    :func:`~skelmorph.simulate.synthetic_subject` (no extra random morphology).
-    Returns (subjects, coefficients (n, 3), fields (3, N, 3))."""
-    from skelmorph.simulate import synthetic_subject
-    from skelmorph.simulate.subject import random_joint_rotvecs
-
-    fields = generating_modes(template)
-    rng = np.random.default_rng(seed)
-    coeffs = rng.normal(size=(n, len(fields))) * np.asarray(amplitudes)
-    subjects = []
-    for s, c in enumerate(coeffs):
-        shaped = template.with_positions(template.rest + np.tensordot(c, fields, 1))
-        rotvecs = pose_fraction * random_joint_rotvecs(template, rng, "within")
-        subjects.append(synthetic_subject(shaped, seed=100 + s, pose=rotvecs,
-                                          scale_range=(1.0, 1.0), smooth_amplitude_mm=0.0,
-                                          **subject_kw))
-    return subjects, coeffs, fields
+    return lowerlimb(subject, folder, LL_BONES)
 
 
 def _round(x, nd=3):
@@ -270,12 +206,12 @@ def run(out_dir: Path | None = None, *, quick: bool = False, studies=("lower_lim
                "schedule": {"max_iterations": 15}}
     res: dict = {"cores": os.cpu_count(), "quick": quick, "folder": str(root)}
     if "lower_limb" in studies:
-        if LOWERLIMB.is_dir():
+        if LOWERLIMB_DATA.is_dir():
             res["lower_limb"] = lower_limb(root / "lowerlimb",
                                            n_vertices=2000 if quick else 6000,
                                            config=cfg, progress=progress)
         else:
-            res["lower_limb"] = f"skipped: {LOWERLIMB} not found"
+            res["lower_limb"] = f"skipped: {LOWERLIMB_DATA} not found"
     if "synthetic_hand" in studies or "noisy_projection" in studies:
         hand = synthetic_hand(root / "hand", n_subjects=6 if quick else 8,
                               n_vertices=1500 if quick else 3000, config=cfg,

@@ -16,11 +16,17 @@ from __future__ import annotations
 
 import glob
 import os
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
 from skelmorph.deform import ShapeMatcher, build_clusters, summation_plan
+
+# decimate-and-join and the lumped masses are shared with tests/test_deform.py
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from helpers import join_decimated, masses_of  # noqa: E402
 
 HAND_BONES = [
     "radius",
@@ -55,31 +61,6 @@ HAND_BONES = [
 ]
 
 
-def join_decimated(meshes, keep: float, scale: float, min_vertices: int = 40):
-    """Concatenate trimesh ``meshes``, each decimated to ``keep`` of its vertices (at least
-    ``min_vertices``; fast-simplification) and scaled by ``scale`` (to mm).
-
-    Returns ``(V (N, 3) mm, F (M, 3), labels (N,))``, one label per mesh. Shared with
-    ``tests/test_deform.py``.
-    """
-    import fast_simplification
-    import trimesh
-
-    V, F, L = [], [], []
-    off = 0
-    for b, m in enumerate(meshes):
-        v, f = np.asarray(m.vertices, dtype=np.float64), np.asarray(m.faces)
-        want = max(int(round(len(v) * keep)), min_vertices)
-        if want < len(v):
-            v, f = fast_simplification.simplify(v, f, target_reduction=1.0 - want / len(v))
-        mm = trimesh.Trimesh(v * scale, f, process=True)
-        V.append(np.asarray(mm.vertices))
-        F.append(np.asarray(mm.faces) + off)
-        L.append(np.full(len(mm.vertices), b))
-        off += len(mm.vertices)
-    return np.concatenate(V), np.concatenate(F), np.concatenate(L)
-
-
 def _decimated(files: list[str], target: int, scale: float):
     """Concatenate meshes decimated to ~``target`` vertices in all: (V mm, F, labels)."""
     import trimesh
@@ -104,16 +85,6 @@ def dog_mesh(target: int = 34817):
         f for f in glob.glob(os.path.join(root, "BONE*.stl")) if "eye" not in os.path.basename(f)
     )
     return _decimated(files, target, 1000.0)
-
-
-def masses_of(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """Lumped vertex masses (mm^2): a third of each adjacent triangle's area (as
-    :meth:`skelmorph.model.Template.vertex_masses`)."""
-    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
-    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
-    m = np.bincount(F.ravel(), weights=np.repeat(area / 3.0, 3), minlength=len(V))
-    m[m <= 0] = m[m > 0].min() * 1e-3
-    return m
 
 
 def size_for_members(V: np.ndarray, L: np.ndarray, members: float, sample: int = 3000) -> float:

@@ -15,7 +15,7 @@ of ICL_MRI, JIA_MRI, LHDL_CT, TLEM2_CT:
   away from its scanned place, differently per bone. So each expert frame is mapped
   into the scanner frame by its bone's rigid transform manual -> automatic (a
   point-to-surface ICP of the automatic vertices onto the manual mesh, residual listed
-  by :func:`load_subject`).
+  by ``helpers.load_subject``, tests/helpers.py).
 * **Template**: A's bones with A's expert frames and A's (STAPLE) joints, decimated to
   ~8,000 vertices. **Target**: B's bones concatenated into one unlabelled mesh (the
   method never sees B's labels); truth: B's separate bones.
@@ -41,178 +41,31 @@ Run ``python benchmarks/lowerlimb.py [--pairs N] [--json out.json]``.
 from __future__ import annotations
 
 import argparse
-import functools
 import itertools
 import json
 import sys
 import time
-import warnings
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from skelmorph.datasets import decimate
-from skelmorph.formats.opensim import load_osim
-from skelmorph.frames import carry_frames
-from skelmorph.geometry.closest import TriangleBVH
-from skelmorph.geometry.rigid import apply, kabsch
-from skelmorph.metrics import axis_angle_error, per_bone_surface_metrics, summarise
-from skelmorph.model import Frame, Template, TemplateError
+from skelmorph.datasets import LOWERLIMB_SUBJECTS as SUBJECTS
+from skelmorph.geometry.rigid import apply
 from skelmorph.register import register
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from peers import PEERS  # noqa: E402
-
-ROOT = Path(__file__).resolve().parents[1]
-DATA = ROOT.parent / "shared" / "data" / "lowerlimb"
-SUBJECTS = ("ICL_MRI", "JIA_MRI", "LHDL_CT", "TLEM2_CT")
-BONES = ("pelvis", "femur_r", "tibia_r", "patella_r", "talus_r", "calcn_r")
-#: evaluated joint -> (frame name, whether its z axis is scored)
-JOINT_FRAMES = {"hip": ("hip_r_child", False), "knee": ("knee_r_parent", True),
-                "ankle": ("ankle_r_child", True)}
-TEMPLATE_VERTICES = 8000
-#: Gaussian width of the local similarity fit that carries a frame (fraction of the bone's
-#: diagonal, :func:`skelmorph.frames.carry_frames`), the same for every method. The library
-#: default 0.35 (sigma ~160 mm on a femur) lets the shaft decide where the femoral head
-#: centre goes; 0.1 keeps the fit near the joint. Both are reported.
-FRAME_LOCALITY = 0.1
-
-#: The schedule used here (merged onto the defaults), and why:
-#: * ``pose = false``: the template's joints come from OpenSim models (knee and ankle
-#:   hinges with zero shift, the patella *welded* to the tibia); they hold A's scanned pose,
-#:   not B's, and the constrained pose then pulls the bones off the target (ICL_MRI ->
-#:   LHDL_CT: mean 0.53 -> 3.8 mm, patella 12 mm, talus 36 % mislabelled).
-#: * finer cluster levels (0.3 ... 0.02 of the bone scale, i.e. ~50 -> ~3.4 mm): the default
-#:   stops at 0.2 (~34 mm clusters), too stiff for subject-specific bone shape (ICL_MRI ->
-#:   LHDL_CT: 1.49 mm with the default levels, 0.53 down to 0.04, 0.28 down to 0.02).
-CONFIG = "lowerlimb"  # the shipped preset skelmorph/data/presets/lowerlimb.toml
-
-
-@dataclass
-class Subject:
-    """One subject: bones (scanner frame, mm), expert and STAPLE frames (4x4, mm)."""
-
-    name: str
-    bones: dict[str, tuple[np.ndarray, np.ndarray]]
-    expert: dict[str, Frame]
-    staple: dict[str, Frame]
-    joints: list
-    manual_to_scan_residual: dict[str, float]
-
-
-def _manual_to_scan(auto_v: np.ndarray, man_v: np.ndarray, man_f: np.ndarray,
-                    iterations: int = 40) -> tuple[np.ndarray, float]:
-    """Rigid T (4x4) with ``T @ manual ~ automatic``, and the mean residual (mm).
-
-    Point-to-surface ICP of the automatic vertices onto the manual mesh, started from the
-    centroid offset (the two differ by 1-3 degrees only).
-    """
-    bvh = TriangleBVH(man_v, man_f)
-    T = np.eye(4)  # automatic -> manual
-    T[:3, 3] = man_v.mean(0) - auto_v.mean(0)
-    full = auto_v
-    auto_v = auto_v[np.random.default_rng(0).permutation(len(auto_v))[:3000]]
-    for _ in range(iterations):
-        q = bvh.query(apply(T, auto_v))
-        step = kabsch(apply(T, auto_v), q.points)
-        T = step @ T
-    res = float(bvh.query(apply(T, full)).distance.mean())
-    return np.linalg.inv(T), res
-
-
-def _joint_axis_is_z(model: Template, joint: str) -> bool:
-    axes = model.metadata["opensim"]["joints"][joint]["axes"]
-    free = [a for a in axes if a["kind"] == "rotation" and a["coordinate"]]
-    return len(free) == 1 and free[0]["frame_axis"] == 2 and free[0]["misalignment_deg"] < 1e-6
-
-
-@functools.lru_cache(maxsize=8)
-def load_subject(name: str, root: str = str(DATA)) -> Subject:
-    """Load subject ``name``: STAPLE bones, expert frames mapped to the scanner frame."""
-    root_p = Path(root)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        auto = load_osim(root_p / f"automatic_{name}.osim", missing_geometry="skip")
-        manual = load_osim(root_p / f"manual_{name}.osim", missing_geometry="skip")
-    for joint in ("knee_r", "ankle_r"):
-        for model in (auto, manual):
-            if not _joint_axis_is_z(model, joint):
-                raise TemplateError(f"{name}: the {joint} axis is not the frame's z axis")
-    bones = {b: auto.bone_mesh(b) for b in BONES if b in auto.bone_names}
-    expert, residual = {}, {}
-    for b in bones:
-        if b not in manual.bone_names:
-            continue
-        T, res = _manual_to_scan(bones[b][0], *manual.bone_mesh(b))
-        residual[b] = res
-        for fr in manual.frames_of(b):
-            expert[fr.name] = Frame(fr.name, b, T @ fr.matrix, fr.kind)
-    staple = {n: f for n, f in auto.frames.items() if f.bone in bones}
-    joints = [j for j in auto.joints if j.parent in bones and j.child in bones]
-    return Subject(name, bones, expert, staple, joints, residual)
-
-
-def pair_bones(a: str, b: str, root: str = str(DATA)) -> list[str]:
-    sa, sb = load_subject(a, root), load_subject(b, root)
-    return [n for n in BONES if n in sa.bones and n in sb.bones]
-
-
-@functools.lru_cache(maxsize=8)
-def make_template(a: str, bones: tuple[str, ...], n_vertices: int = TEMPLATE_VERTICES,
-                  root: str = str(DATA)) -> Template:
-    """A's bones (decimated to ~``n_vertices``) with A's expert frames and joints."""
-    s = load_subject(a, root)
-    frames = [f for f in s.expert.values() if f.bone in bones]
-    joints = [j for j in s.joints if j.parent in bones and j.child in bones]
-    names = {f.name for f in frames}
-    joints = [j for j in joints if j.parent_frame in names and j.child_frame in names]
-    full = Template.from_bones([(n, *s.bones[n]) for n in bones], frames=frames, joints=joints)
-    full.validate()
-    return decimate(full, n_vertices)
-
-
-def make_target(b: str, bones: tuple[str, ...], root: str = str(DATA)
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """B's bones as one unlabelled mesh (vertices, faces)."""
-    s = load_subject(b, root)
-    verts, faces, off = [], [], 0
-    for n in bones:
-        v, f = s.bones[n]
-        verts.append(v)
-        faces.append(f + off)
-        off += len(v)
-    return np.concatenate(verts), np.concatenate(faces)
-
-
-def frame_table(frames: dict, reference: dict) -> dict:
-    """Errors of the evaluated joint frames: ``{joint}_mm`` and ``{joint}_deg`` (z axis)."""
-    out = {}
-    for joint, (name, with_axis) in JOINT_FRAMES.items():
-        if name not in frames or name not in reference:
-            continue
-        F = np.asarray(frames[name].matrix if isinstance(frames[name], Frame) else frames[name])
-        G = reference[name].matrix
-        out[f"{joint}_mm"] = float(np.linalg.norm(F[:3, 3] - G[:3, 3]))
-        if with_axis:
-            out[f"{joint}_deg"] = float(axis_angle_error(F[:3, 2], G[:3, 2]))
-    return out
-
-
-def evaluate(positions: np.ndarray, template: Template, truth: dict, expert: dict) -> dict:
-    """Per-bone surface metrics, their pair summary and the carried frames' errors.
-
-    Frames are carried from ``template`` to ``positions`` by
-    :func:`skelmorph.frames.carry_frames` with ``FRAME_LOCALITY`` (``frames``) and with the
-    library default 0.35 (``frames_default_locality``); skelmorph's row adds the frames
-    its result returns (``frames_returned``: carried with the bones un-posed first,
-    :meth:`Template.with_positions` ``posed=True``).
-    """
-    rows = per_bone_surface_metrics(positions, template, truth)
-    return {"bones": rows, "summary": summarise(rows),
-            "frames": frame_table(carry_frames(template, positions, locality=FRAME_LOCALITY),
-                                  expert),
-            "frames_default_locality": frame_table(carry_frames(template, positions), expert)}
+# The evaluation protocol (subjects with expert frames, pair template and target, metrics,
+# peers) is shared with tests/test_lowerlimb.py, in tests/helpers.py.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from helpers import (  # noqa: E402
+    CONFIG,
+    PEERS,
+    evaluate,
+    frame_table,
+    load_subject,
+    make_target,
+    make_template,
+    pair_bones,
+)
 
 
 def run_pair(a: str, b: str, methods=None, config=None, verbose: bool = True) -> dict:
@@ -260,7 +113,7 @@ def all_pairs() -> list[tuple[str, str]]:
 def run(pairs="all", methods=None, config=None, verbose: bool = True) -> dict:
     """Evaluate ``pairs`` ('all', an int n for the first n, or a list of (A, B)).
 
-    ``methods``: 'skelmorph' and names of :data:`peers.PEERS` (default: all);
+    ``methods``: 'skelmorph' and names of ``helpers.PEERS`` (default: all);
     ``config``: skelmorph's configuration (default :data:`CONFIG`; ``{}`` = library defaults).
 
     Returns ``{"pairs": [run_pair results], "average": {method: averages}}``.

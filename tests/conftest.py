@@ -10,9 +10,7 @@ import os
 from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("SKELMORPH_SHARED", ROOT.parent / "shared")) / "data"
+from helpers import SHARED
 
 
 @pytest.fixture(scope="session")

@@ -9,12 +9,11 @@ origin). Both decimated so that the whole file runs in seconds.
 from __future__ import annotations
 
 import os
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from helpers import join_decimated, masses_of
 from scipy.sparse.csgraph import dijkstra
 
 from skelmorph.deform import (
@@ -27,9 +26,6 @@ from skelmorph.deform import (
 )
 from skelmorph.geometry.rigid import apply, kabsch
 from skelmorph.model import TemplateError
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from bench_deform import join_decimated, masses_of  # noqa: E402
 
 HAND = [
     "radius",
@@ -49,7 +45,7 @@ METHODS = ("fast", "direct", "sparse")
 
 
 def _join(meshes, keep, scale):
-    """The benchmark's decimate-and-join (``benchmarks/bench_deform.py``) plus masses."""
+    """The shared decimate-and-join (``helpers.join_decimated``) plus masses."""
     V, F, L = join_decimated(meshes, keep, scale, min_vertices=60)
     return V, F, L, masses_of(V, F)
 

@@ -3,7 +3,7 @@
 LHDL_CT (template, ~3,000 vertices after decimation, with its expert joint frames) onto
 ICL_MRI (the target: its six bones merged into one unlabelled mesh, ~19k vertices, the
 smallest of the four subjects), with the schedule of ``benchmarks/lowerlimb.py``
-(``CONFIG``: no constrained pose with the OpenSim joints, cluster levels down to 0.02 of
+(``helpers.CONFIG``: no constrained pose with the OpenSim joints, cluster levels down to 0.02 of
 the bone scale) shortened to 20 iterations per level to stay fast. The peers start from
 skelmorph's automatic initial alignment.
 
@@ -17,18 +17,12 @@ nricp included).
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
+import helpers
 import numpy as np
 import pytest
+from helpers import PEERS
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-
-import lowerlimb as bench  # noqa: E402
-from peers import PEERS  # noqa: E402
-
-from skelmorph.register import load_config, register  # noqa: E402
+from skelmorph.register import load_config, register
 
 TEMPLATE, TARGET = "LHDL_CT", "ICL_MRI"
 N_VERTICES = 3000
@@ -37,18 +31,18 @@ N_VERTICES = 3000
 @pytest.fixture(scope="module")
 def pair(lowerlimb):
     root = str(lowerlimb)
-    bones = tuple(bench.pair_bones(TEMPLATE, TARGET, root))
-    template = bench.make_template(TEMPLATE, bones, N_VERTICES, root)
-    tv, tf = bench.make_target(TARGET, bones, root)
-    sb = bench.load_subject(TARGET, root)
+    bones = tuple(helpers.pair_bones(TEMPLATE, TARGET, root))
+    template = helpers.make_template(TEMPLATE, bones, N_VERTICES, root)
+    tv, tf = helpers.make_target(TARGET, bones, root)
+    sb = helpers.load_subject(TARGET, root)
     truth = {n: sb.bones[n] for n in bones}
-    config = load_config(bench.CONFIG)
+    config = load_config(helpers.CONFIG)
     config["schedule"]["max_iterations"] = 20
     res = register(template, (tv, tf), config)
-    results = {"skelmorph": bench.evaluate(res.positions, template, truth, sb.expert)}
+    results = {"skelmorph": helpers.evaluate(res.positions, template, truth, sb.expert)}
     for name, fn in PEERS.items():
         x = fn(template, tv, tf, res.initial_transform)
-        results[name] = bench.evaluate(x, template, truth, sb.expert)
+        results[name] = helpers.evaluate(x, template, truth, sb.expert)
     return {"bones": bones, "results": results, "res": res, "subject": sb}
 
 
@@ -57,7 +51,7 @@ def test_expert_frames_mapped_onto_the_scanned_bones(pair):
     STAPLE's automatic frames lie near the expert ones (hip < 1 mm, axes < 1.5 deg)."""
     sb = pair["subject"]
     assert max(sb.manual_to_scan_residual.values()) < 0.05
-    st = bench.frame_table(sb.staple, sb.expert)
+    st = helpers.frame_table(sb.staple, sb.expert)
     assert st["hip_mm"] < 1.0 and st["knee_deg"] < 1.5 and st["ankle_deg"] < 1.5
 
 

@@ -8,24 +8,18 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+# the studies' setup (bones, generating modes) is the benchmark's, shared in helpers
+from helpers import LL_BONES, mode_subjects
 
-# the studies' setup (bones, subjects, generating modes) is the benchmark's
-from bench_cohort import (  # noqa: E402
-    LL_BONES,
-    LL_SUBJECTS,
-    load_lower_limb,
-    mode_subjects,
-)
-
-from skelmorph.cohort import build_from_cohort, cohort_instances, register_cohort  # noqa: E402
-from skelmorph.statistics import (  # noqa: E402
+from skelmorph.cohort import build_from_cohort, cohort_instances, register_cohort
+from skelmorph.datasets import LOWERLIMB_SUBJECTS as LL_SUBJECTS
+from skelmorph.datasets import lowerlimb as load_lowerlimb
+from skelmorph.statistics import (
     build_shape_model,
     principal_angles,
     project,
@@ -52,12 +46,12 @@ def _w_rms(model, a, b) -> float:
 def test_lower_limb_cohort_leave_one_out(lowerlimb: Path, cluster, tmp_path):
     from skelmorph import datasets
 
-    template = datasets.decimate(load_lower_limb("ICL_MRI", lowerlimb), 1500)
+    template = datasets.decimate(load_lowerlimb("ICL_MRI", lowerlimb, LL_BONES), 1500)
     assert template.bone_names == LL_BONES and len(template.joints) == 4
     targets = {}
     for name in LL_SUBJECTS:
         # 19k-106k vertices: keep it quick
-        t = datasets.decimate(load_lower_limb(name, lowerlimb), 12000)
+        t = datasets.decimate(load_lowerlimb(name, lowerlimb, LL_BONES), 12000)
         targets[name] = (t.rest, t.faces)  # the five bones merged, unlabelled
     res = register_cohort(template, targets, tmp_path / "ll", config=QUICK,
                           scheduler=cluster.scheduler_address, progress=False)

@@ -6,6 +6,10 @@
   skin as a :class:`~skelmorph.model.Surface`.
 
 Both are built once per process and cached; every call returns a fresh copy.
+
+* :func:`lowerlimb` -- one of the four people of the lower-limb data set (OpenSim models
+  made by STAPLE from CT / MRI: ``automatic_<subject>.osim`` and the experts'
+  ``manual_<subject>.osim``), read from its folder (e.g. ``../shared/data/lowerlimb``).
 """
 
 from __future__ import annotations
@@ -13,18 +17,24 @@ from __future__ import annotations
 import copy
 import functools
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 from .model import Surface, Template, TemplateError
 
-__all__ = ["dog", "dog_model_path", "myohand", "myohand_keyframes", "myohand_model"]
+__all__ = ["LOWERLIMB_SUBJECTS", "dog", "dog_model_path", "lowerlimb", "myohand",
+           "myohand_keyframes", "myohand_model"]
 
 MYOHAND_HINT = (
     "MyoHand needs myo-sim: pip install 'skelmorph[models]' (myo-sim==0.2.4, mujoco>=3.4,<4)"
 )
 DOG_HINT = "the dog needs dm_control: pip install 'skelmorph[models]' (dm-control>=1.0.20)"
+
+
+#: The four subjects of the lower-limb data set.
+LOWERLIMB_SUBJECTS = ("ICL_MRI", "JIA_MRI", "LHDL_CT", "TLEM2_CT")
 
 
 # ------------------------------------------------------------------------------ MyoHand
@@ -231,3 +241,23 @@ def _dog_skin(length_scale: float = 1000.0) -> Surface:
         raise TemplateError(f"the dog's skin mesh is missing: {path}; reinstall dm_control")
     mesh = trimesh.load(str(path), force="mesh", process=True)
     return Surface("skin", np.asarray(mesh.vertices) * length_scale, np.asarray(mesh.faces))
+
+
+# ------------------------------------------------------------------------------ lower limb
+def lowerlimb(subject: str, folder: str | Path, bones: Sequence[str] | None = None, *,
+              model: str = "automatic") -> Template:
+    """One subject of the lower-limb data set as a template (mm), its bones in the scanner
+    frame, with the model's frames and joints.
+
+    ``folder`` holds ``<model>_<subject>.osim`` and its geometry; ``model`` is
+    ``"automatic"`` (STAPLE's meshes and frames) or ``"manual"`` (the experts' frames);
+    geometry the model lists but the data set does not ship (soft tissue) is skipped.
+    ``bones`` keeps only those bones, in that order (:meth:`Template.select_bones`).
+    """
+    from .formats.opensim import load_osim
+
+    if subject not in LOWERLIMB_SUBJECTS:
+        raise TemplateError(f"unknown lower-limb subject {subject!r}: one of "
+                            f"{', '.join(LOWERLIMB_SUBJECTS)}")
+    t = load_osim(Path(folder) / f"{model}_{subject}.osim", missing_geometry="skip")
+    return t if bones is None else t.select_bones(list(bones))
