@@ -120,7 +120,7 @@ def test_the_readme_python_example_runs(finger, tmp_path, monkeypatch):
     landmarks = finger.rest[::40]
     namespace = {"landmarks_on_template": landmarks}
     exec(compile(code, "README.md", "exec"), namespace)  # noqa: S102 - the README's own code
-    assert (tmp_path / "subject.osim").is_file()
+    assert (tmp_path / "subject.xml").is_file()
     assert namespace["subject"].bone_names == FINGER
     moved = namespace["landmarks_on_subject"] - landmarks
     assert np.abs(moved - SHIFT_MM).max() < 1.0  # measured below 0.1 mm
