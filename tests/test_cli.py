@@ -100,3 +100,17 @@ def test_every_subcommand_is_available(capsys):
     for command in ("info", "convert", "render", "register", "config", "demo", "cohort", "ssm",
                     "transfer", "export", "report", "segment"):
         assert command in names, f"subcommand {command} missing (modules {COMMAND_MODULES})"
+
+
+def test_the_parser_imports_no_heavy_module():
+    """``skelmorph --help`` stays fast: building the parser loads no handler's library."""
+    import subprocess
+    import sys
+
+    heavy = ("numba", "scipy", "matplotlib", "trimesh", "dask", "skelmorph.register",
+             "skelmorph.cohort", "skelmorph.segment", "skelmorph.transfer", "skelmorph.results")
+    code = ("import sys; from skelmorph.cli import build_parser; build_parser(); "
+            f"print(sorted(m for m in sys.modules if m.startswith({heavy!r})))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout
+    assert out.strip() == "[]"
