@@ -14,6 +14,7 @@ from ..model import TemplateError
 
 
 def _parse_coefficients(text: str) -> list[float]:
+    """``--coefficients 1.5,-0.5``: mode coefficients in sigmas."""
     try:
         vals = [float(x) for x in text.replace(" ", "").split(",") if x != ""]
     except ValueError:
@@ -53,6 +54,7 @@ def _cmd_ssm_build(args: argparse.Namespace) -> int:
 
 
 def _load_model_and_template(args: argparse.Namespace):
+    """The shape model (``.npz``) and the template it was built on, as given on the line."""
     from ..formats import load as load_model
     from ..statistics import ShapeModel
 
