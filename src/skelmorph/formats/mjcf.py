@@ -93,6 +93,7 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
+from ..fsutil import atomic_file
 from ..model import Frame, Joint, JointLimits, Template, TemplateError
 
 __all__ = ["load_mjcf", "save_mjcf"]
@@ -631,7 +632,15 @@ def save_mjcf(template: Template, path) -> Path:
     path = Path(path)
     if path.suffix.lower() != ".xml":
         path = path.with_suffix(".xml")
-    path.parent.mkdir(parents=True, exist_ok=True)
+    # the meshes folder and the XML are staged beside it, the XML moves in last
+    with atomic_file(path) as staged:
+        _write_mjcf(template, staged)
+    return path
+
+
+def _write_mjcf(template: Template, path: Path) -> None:
+    """Write the MJCF XML at ``path`` and its meshes in ``<stem>_meshes/`` beside it (in
+    place: :func:`save_mjcf` calls it on a staged path)."""
     mesh_dir = path.parent / f"{path.stem}_meshes"
     mesh_dir.mkdir(exist_ok=True)
     scale = float(template.metadata.get("length_scale", 1000.0)) if template.metadata.get(
@@ -764,4 +773,3 @@ def save_mjcf(template: Template, path) -> Path:
         lines.append("  </equality>")
     lines.append("</mujoco>")
     path.write_text("\n".join(lines) + "\n")
-    return path
