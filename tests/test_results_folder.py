@@ -111,7 +111,7 @@ def test_the_readme_python_example_runs(finger, tmp_path, monkeypatch):
     hand is replaced by the finger, ``ct_bones.stl`` is the finger moved by a few mm."""
     from skelmorph.formats import save_mesh
 
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
     section = readme[readme.index("## Python"):]
     code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
     monkeypatch.setattr(datasets, "myohand", lambda **kwargs: finger.copy())
