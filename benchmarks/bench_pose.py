@@ -22,6 +22,7 @@ import time
 import numpy as np
 
 from skelmorph import limits, pose, skeleton
+from skelmorph.skeleton import count_cycles
 
 
 def _targets(template, rng, factor: float = 1.3, noise: float = 0.3) -> np.ndarray:
@@ -73,7 +74,7 @@ def _time(template, repeats: int, seed: int = 0) -> dict:
         "vertices": template.n_vertices,
         "bones": template.n_bones,
         "joints": len(template.joints),
-        "cycles": template.cycles(),
+        "cycles": count_cycles(template),
         "median_ms": 1e3 * float(np.median(times)),
         "best_ms": 1e3 * float(np.min(times)),
         "moments_median_ms": 1e3 * float(np.median(t_mom)),

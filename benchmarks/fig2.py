@@ -25,7 +25,7 @@ from skelmorph import datasets
 from skelmorph.frames import with_positions
 from skelmorph.metrics import joint_angle_summary, per_bone_surface_metrics
 from skelmorph.registration import register
-from skelmorph.report import render_registration
+from skelmorph.results.figures import render_registration
 from skelmorph.simulate import synthetic_subject
 from skelmorph.simulate.subject import random_joint_rotvecs
 

@@ -10,6 +10,7 @@ import pytest
 mujoco = pytest.importorskip("mujoco")
 
 from skelmorph import TemplateError, datasets  # noqa: E402
+from skelmorph.skeleton import count_cycles  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +66,7 @@ def test_dog_full_resolution(dog_model):
     assert t.n_vertices == sum(int(m.mesh_vertnum[m.geom_dataid[g]]) for g in kept)
     assert not t.surfaces
     # a tree over the bones: 159 joints carrying all 73 limited hinges
-    assert len(t.joints) == 159 and t.cycles() == 0
+    assert len(t.joints) == 159 and count_cycles(t) == 0
     dofs = [d for j in t.joints for d in j.dofs if d is not None]
     hinges = [i for i in range(m.njnt) if m.jnt_type[i] == mujoco.mjtJoint.mjJNT_HINGE]
     assert len(hinges) == 73 and all(m.jnt_limited[i] for i in hinges)

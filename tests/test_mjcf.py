@@ -12,6 +12,7 @@ mujoco = pytest.importorskip("mujoco")
 
 from skelmorph import Frame, Joint, JointLimits, TemplateError  # noqa: E402
 from skelmorph.formats.mjcf import load_mjcf, save_mjcf  # noqa: E402
+from skelmorph.skeleton import count_cycles  # noqa: E402
 
 SYNTHETIC = """<mujoco model="syn">
   <compiler angle="degree"/>
@@ -289,7 +290,7 @@ def test_myohand_limits_match_mujoco(hand, hand_model):
               if m.jnt_type[i] == mujoco.mjtJoint.mjJNT_HINGE}
     assert names == hinges
     assert len(hand.joints) == 28  # a tree over 29 bones
-    assert hand.cycles() == 0
+    assert count_cycles(hand) == 0
 
 
 # ------------------------------------------------------------------ round trips
@@ -357,7 +358,7 @@ def test_synthetic_round_trip_with_cycle_and_landmark(synthetic, tmp_path):
     t.joints.append(Joint("loop", "w", "tipgeom", "loop:p", "loop:c",
                           JointLimits(np.full((3, 2), 0.3), 1.5), ["q", None, None]))
     t.validate()
-    assert t.cycles() == 1
+    assert count_cycles(t) == 1
     path = save_mjcf(t, tmp_path / "syn_out")  # suffix added
     assert path.suffix == ".xml"
     m = _compiles_and_steps(path)
@@ -365,7 +366,7 @@ def test_synthetic_round_trip_with_cycle_and_landmark(synthetic, tmp_path):
     assert "joints off the spanning tree" in path.read_text()
     t2 = load_mjcf(path)
     _assert_same(t, t2)
-    assert t2.cycles() == 1
+    assert count_cycles(t2) == 1
 
 
 def test_dog_round_trip(tmp_path):

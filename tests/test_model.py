@@ -7,6 +7,7 @@ import pytest
 
 from skelmorph import Frame, Joint, JointLimits, Template, TemplateError, datasets
 from skelmorph.frames import with_positions
+from skelmorph.skeleton import count_cycles
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +44,7 @@ def test_cycles_counted(lowerlimb):
         Joint("patellar_ligament", "tibia_r", "patella_r", "tibia_r_f1", "patella_r_f1"),
     ]
     t = Template.from_bones(bones, frames, joints).validate()
-    assert t.cycles() == 1
+    assert count_cycles(t) == 1
 
 
 @pytest.mark.parametrize(

@@ -9,10 +9,11 @@ import pytest
 
 from skelmorph import datasets
 from skelmorph.formats import motion as mo
+from skelmorph.formats.motion import play_motion
 from skelmorph.limits import limit_value
 from skelmorph.model import TemplateError
 from skelmorph.skeleton import forward_kinematics
-from skelmorph.transfer import joint_angles, play_motion
+from skelmorph.transfer import joint_angles
 
 
 @functools.lru_cache(maxsize=1)

@@ -20,6 +20,7 @@ import pytest
 from skelmorph.formats import meshes as M
 from skelmorph.formats.opensim import body_poses, euler_xyz, load_osim, rotation_xyz, save_osim
 from skelmorph.model import Frame, Joint, JointLimits, Template, TemplateError
+from skelmorph.skeleton import count_cycles
 
 osim = pytest.importorskip("opensim")
 osim.Logger.setLevelString("error")
@@ -338,7 +339,7 @@ def test_synthetic_round_trip(tmp_path: Path):
     compare_templates(t, t2)
     assert t2.frames["a_axes"].kind == "anatomical"
     assert t2.frames["ca_c"].kind == "joint" and t2.frames["ca_c"].bone == "a"
-    assert t2.cycles() == 1
+    assert count_cycles(t2) == 1
     assert t2.joint("ab").dofs == ["flex", None, "twist"]
     assert t2.joint("bc").limits.shift == np.inf
     check_in_opensim(p, t)
@@ -477,7 +478,7 @@ def test_save_errors_and_atomic(tmp_path: Path, monkeypatch):
         Path(path).write_text("half")
         raise OSError("disk full")
 
-    monkeypatch.setattr(O, "_write_vtp", broken)
+    monkeypatch.setattr(O, "write_vtp", broken)
     with pytest.raises(OSError):
         save_osim(t, tmp_path / "out" / "m.osim")
     assert list((tmp_path / "out").iterdir()) == []  # nothing half-written, no temp folder

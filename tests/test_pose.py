@@ -33,6 +33,7 @@ from skelmorph.limits import (
 from skelmorph.model import Frame, Joint, JointLimits, Template, TemplateError
 from skelmorph.pose import bone_moments, bone_transforms_from_targets, constrain_pose
 from skelmorph.skeleton import (
+    count_cycles,
     forward_kinematics,
     joint_state,
     posed_positions,
@@ -426,7 +427,7 @@ def test_constrain_pose_matches_vertex_reference(leg, target_sweeps):
 
 
 def test_cyclic_skeleton_converges(leg):
-    assert leg.cycles() == 2
+    assert count_cycles(leg) == 2
     m = leg.vertex_masses()
     for seed in range(8):
         rng = np.random.default_rng(seed)
@@ -765,7 +766,7 @@ def test_myohand_with_a_carpal_cycle(hand):
     t.joints.append(Joint("scaphocapitate", "scaphoid_r", "capitate_r", "sc:p", "sc:c",
                           JointLimits(np.radians(np.full((3, 2), 5.0)), 1.0)))
     t.validate()
-    assert t.cycles() == 1
+    assert count_cycles(t) == 1
     rng = np.random.default_rng(10)
     m = t.vertex_masses()
     r = random_valid_angles(hand, rng, scale=0.8, dof_only=True)

@@ -13,6 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from skelmorph.frames import with_positions
 from skelmorph.model import TemplateError
+from skelmorph.skeleton import count_cycles
 from skelmorph.statistics import (
     ShapeModel,
     ShapeModelError,
@@ -458,7 +459,7 @@ def test_pose_like_template_keeps_joints_at_their_rest_transforms(model, hand):
     from skelmorph.frames import carry_frames
     from skelmorph.statistics import pose_like_template
 
-    assert hand.joints and hand.cycles() == 0
+    assert hand.joints and count_cycles(hand) == 0
     shape = synthesise(model, [3.0, -3.0, 2.0])
     mean_posed, posed = pose_like_template(model, hand, [model.mean, shape])
     # the mean goes onto the template's rest bones (up to the mean-vs-rest shape change)

@@ -286,25 +286,6 @@ class Template:
             f"{', '.join(j.name for j in self.joints)}"
         )
 
-    def cycles(self) -> int:
-        """Number of independent cycles of the joint graph (edges - vertices + components)."""
-        parent = list(range(self.n_bones))
-
-        def find(i: int) -> int:
-            while parent[i] != i:
-                parent[i] = parent[parent[i]]
-                i = parent[i]
-            return i
-
-        cycles = 0
-        for j in self.joints:
-            a, b = find(self.bone_index(j.parent)), find(self.bone_index(j.child))
-            if a == b:
-                cycles += 1
-            else:
-                parent[a] = b
-        return cycles
-
     def bounding_box(self, positions: np.ndarray | None = None) -> np.ndarray:
         p = self.rest if positions is None else positions
         return np.stack([p.min(axis=0), p.max(axis=0)])
@@ -318,15 +299,6 @@ class Template:
         out.rest = np.ascontiguousarray(rest, dtype=float).reshape(-1, 3)
         out.current = out.rest.copy()
         return out
-
-    def with_positions(self, rest, move_frames=True, locality=0.35, joints_together=False,
-                       posed=False):  # TEMPORARY (merge): removed below
-        from .frames import with_positions
-
-        if not move_frames:
-            return self.with_rest(rest)
-        return with_positions(self, rest, locality=locality, joints_together=joints_together,
-                              posed=posed)
 
     def select_bones(self, names: Iterable[str]) -> Template:
         """A copy with only the bones ``names`` (in that order), their frames and the joints

@@ -21,8 +21,8 @@ Layout
 * Motion: one animation; per bone node a ``translation`` and a ``rotation`` channel
   (LINEAR, quaternions ``x, y, z, w`` kept on one hemisphere from frame to frame) with the
   posed local transform ``(T_p N_p)^-1 (T_b N_b)``, ``T`` = the bone transforms of
-  :func:`skelmorph.transfer.play_motion` (rest -> posed). Key times are the motion's times
-  (must increase strictly), or ``f / fps``.
+  :func:`skelmorph.formats.motion.play_motion` (rest -> posed). Key times are the motion's
+  times (must increase strictly), or ``f / fps``.
 * Surfaces (skin, muscles): each a skinned mesh (``JOINTS_0``/``WEIGHTS_0``) bound with
   weight 1 to the bone of each vertex's nearest bone vertex, so it follows the bones in
   a viewer (rigidly per bone: a preview, not the soft-tissue transfer).
@@ -42,6 +42,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..fsutil import atomic_file
+from ..geometry.rigid import invert
 from ..geometry.rotations import matrix_to_quat
 from ..model import Template, TemplateError
 
@@ -107,16 +109,6 @@ def node_frames(template: Template, root: str | int | None = None
     return parent, N, ordered
 
 
-def _inv(T: np.ndarray) -> np.ndarray:
-    out = np.zeros_like(T)
-    R = T[..., :3, :3]
-    Rt = np.swapaxes(R, -1, -2)
-    out[..., :3, :3] = Rt
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
-    out[..., 3, 3] = 1.0
-    return out
-
-
 def _xyzw(R: np.ndarray) -> np.ndarray:
     q = matrix_to_quat(R)  # (w, x, y, z), w >= 0
     return np.concatenate([q[..., 1:], q[..., :1]], axis=-1)
@@ -166,7 +158,7 @@ def save_gltf(template: Template, path, *, motion=None, fps: float = 30.0,
               root: str | int | None = None) -> Path:
     """Write ``template`` (and ``motion``, a :class:`~skelmorph.formats.motion.Motion`) as
     a glTF 2.0 binary ``.glb`` (module doc); returns the path."""
-    from ..transfer import play_motion
+    from .motion import play_motion
 
     path = Path(path)
     if path.suffix.lower() != ".glb":
@@ -202,7 +194,7 @@ def save_gltf(template: Template, path, *, motion=None, fps: float = 30.0,
     rest_local = np.empty((B, 4, 4))
     for b in range(B):
         p = parent[b]
-        rest_local[b] = Nm[b] if p < 0 else _inv(Nm[p]) @ Nm[b]
+        rest_local[b] = Nm[b] if p < 0 else invert(Nm[p]) @ Nm[b]
     children: list[list[int]] = [[] for _ in range(B)]
     for b in ordered:
         if parent[b] >= 0:
@@ -226,7 +218,7 @@ def save_gltf(template: Template, path, *, motion=None, fps: float = 30.0,
 
         tree = cKDTree(template.rest)
         G_rest = np.einsum("ij,bjk->bik", U, Nm)  # glTF world of each bone node at rest
-        ibm = np.einsum("bij,jk->bik", _inv(G_rest), U)  # mesh space = template world (m)
+        ibm = np.einsum("bij,jk->bik", invert(G_rest), U)  # mesh space = template world (m)
         ibm_acc = w.add(np.transpose(ibm, (0, 2, 1)).reshape(-1), "MAT4", _FLOAT)
         skins.append({"name": "bones", "joints": [node_of[b] for b in range(B)],
                       "inverseBindMatrices": ibm_acc, "skeleton": 0})
@@ -261,7 +253,7 @@ def save_gltf(template: Template, path, *, motion=None, fps: float = 30.0,
         W[..., :3, 3] /= MM_PER_M
         par = np.array(parent)
         Lp = np.where((par >= 0)[None, :, None, None],
-                      _inv(W[:, np.maximum(par, 0)]) @ W, W)
+                      invert(W[:, np.maximum(par, 0)]) @ W, W)
         q = _xyzw(Lp[..., :3, :3])  # (F, B, 4)
         for f in range(1, F):  # one hemisphere from frame to frame
             flip = (q[f] * q[f - 1]).sum(axis=1) < 0
@@ -297,8 +289,7 @@ def save_gltf(template: Template, path, *, motion=None, fps: float = 30.0,
     js += b" " * (-len(js) % 4)
     blob = bytes(w.blob) + b"\0" * (-len(w.blob) % 4)
     total = 12 + 8 + len(js) + 8 + len(blob)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "wb") as fh:
+    with atomic_file(path) as staged, open(staged, "wb") as fh:
         fh.write(struct.pack("<III", _MAGIC, 2, total))
         fh.write(struct.pack("<II", len(js), _JSON))
         fh.write(js)
