@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from .frames import with_positions
+from .frames import FRAME_LOCALITY, with_positions
 from .fsutil import to_jsonable, write_text_atomic
 from .model import Template, TemplateError
 from .statistics import principal_angles, without_bone_motion  # re-exported (moved there)
@@ -518,13 +518,14 @@ def build_from_cohort(
     return build_shape_model(shapes, template, scale=scale, n_modes=n_modes)
 
 
-def sample_shapes(model, template: Template, coefficients: Sequence[Sequence[float]]
-                  ) -> list[Template]:
+def sample_shapes(model, template: Template, coefficients: Sequence[Sequence[float]], *,
+                  locality: float = FRAME_LOCALITY) -> list[Template]:
     """Templates of synthesised shapes ``mean + Σ c_k σ_k φ_k`` (coefficients in σ).
 
     Each shape is put in the template's rest pose with its joints connected
     (:func:`skelmorph.statistics.pose_like_template`), then the template's frames are
-    carried onto it (:func:`skelmorph.frames.with_positions`).
+    carried onto it (:func:`skelmorph.frames.with_positions`, ``locality`` as the
+    registration's ``schedule.frame_locality``).
     """
     from .statistics import ShapeModelError, pose_like_template, synthesise
 
@@ -538,7 +539,7 @@ def sample_shapes(model, template: Template, coefficients: Sequence[Sequence[flo
     posed = pose_like_template(model, template, shapes)
     out = []
     for c, p in zip(coefficients, posed, strict=True):
-        t = with_positions(template, p)
+        t = with_positions(template, p, locality=locality)
         t.metadata = dict(template.metadata)
         t.metadata["shape_model_coefficients_sigma"] = [float(x) for x in c]
         out.append(t)

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..frames import with_positions
+from ..frames import FRAME_LOCALITY, with_positions
 from ..fsutil import atomic_file
 from ..model import Template, TemplateError
 
@@ -253,7 +253,8 @@ def render_template(template: Template, path: str | Path, *, positions: np.ndarr
                     frames: bool = True, frame_scale_mm: float | None = None,
                     colors: str | np.ndarray = "bone", title: str | None = None,
                     views: Sequence[str | tuple[float, float]] = ("front", "side"),
-                    max_faces: int = MAX_DRAW_FACES) -> Path:
+                    max_faces: int = MAX_DRAW_FACES,
+                    locality: float = FRAME_LOCALITY) -> Path:
     """Draw a skeleton as shaded triangles coloured per bone, with its frames (PNG).
 
     Parameters
@@ -262,8 +263,9 @@ def render_template(template: Template, path: str | Path, *, positions: np.ndarr
     path : str or Path
         Output picture (PNG by its suffix; any format matplotlib writes).
     positions : (N, 3), optional
-        Vertex positions to draw instead of ``template.rest`` (mm); frames then follow each
-        bone rigidly (:func:`skelmorph.frames.with_positions`).
+        Vertex positions to draw instead of ``template.rest`` (mm); frames then follow their
+        bones (:func:`skelmorph.frames.with_positions` with ``locality``, the registration's
+        ``schedule.frame_locality``).
     frames : bool
         Draw every frame as RGB = xyz axes of length ``frame_scale_mm`` (default 0.4 x the
         median bone size).
@@ -277,7 +279,7 @@ def render_template(template: Template, path: str | Path, *, positions: np.ndarr
     from matplotlib.colors import to_rgba
 
     pos = _check_positions(positions, template.n_vertices, "positions")
-    shown = template if pos is None else with_positions(template, pos)
+    shown = template if pos is None else with_positions(template, pos, locality=locality)
     V = shown.rest
     face_bone = template.vertex_bone[template.faces[:, 0]]
     values = None
