@@ -8,9 +8,10 @@ import argparse
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     from ..demo import run_demo
+    from .register import verdict_exit_code
 
-    run_demo(args.output, seed=args.seed, quiet=args.quiet)
-    return 0
+    result, _ = run_demo(args.output, seed=args.seed, quiet=args.quiet)
+    return verdict_exit_code(result.verdict)
 
 
 def add_commands(subparsers) -> None:

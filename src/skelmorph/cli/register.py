@@ -1,5 +1,10 @@
 """``skelmorph register TEMPLATE TARGET -o OUT``: register a template onto a target surface
-and write the results folder (:mod:`skelmorph.results.folder`)."""
+and write the results folder (:mod:`skelmorph.results.folder`).
+
+Exit codes: 0 ok; 3 the result's verdict is ``failed`` (a bone failed, or the result is
+worse than its start: the folder is written, one ``warning:`` line per bad bone on
+stderr); 2 bad input (one ``skelmorph: error:`` line, nothing written).
+"""
 
 from __future__ import annotations
 
@@ -17,7 +22,19 @@ def _cmd_register(args: argparse.Namespace) -> int:
     metrics = write_registration(result, target, args.output)
     print_summary(result, metrics)
     print(f"wrote {args.output}")
-    return 0
+    return verdict_exit_code(result.verdict)
+
+
+def verdict_exit_code(verdict) -> int:
+    """Print one warning line per suspect or failed bone (stderr); 3 when the verdict is
+    ``failed``, else 0."""
+    import sys
+
+    if verdict is None:
+        return 0
+    for line in verdict.lines():
+        print(f"warning: {line}", file=sys.stderr)
+    return 3 if verdict.status == "failed" else 0
 
 
 def add_commands(subparsers) -> None:

@@ -15,7 +15,10 @@
 3. the result: the template at ``x``, its frames carried with the bones un-posed first
    (joint states are pose, not shape: :func:`skelmorph.frames.with_positions`
    ``posed=True``), each joint's child frame then put within the limits
-   (:func:`skelmorph.pose.place_frames_within_limits`); the vertices keep the fit.
+   (:func:`skelmorph.pose.place_frames_within_limits`); the vertices keep the fit;
+4. its verdict, without ground truth (:mod:`skelmorph.verdict`): per bone ok / suspect /
+   failed with the reasons, failed when the result is farther from the target than the
+   start.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ from ..geometry.rigid import per_label_kabsch
 from ..model import Template, TemplateError
 from ..pose import constrain_positions, place_frames_within_limits
 from ..statistics import regularised_goals
+from ..verdict import assess
 from .config import load_config
 from .level import Level, RegistrationState
 from .levels import LEVELS
@@ -88,6 +92,7 @@ def register(
     start = initial_placement(template, target, cfg["initial"], searcher, initial_transform)
     t_init = time.perf_counter() - t0
     state = starting_state(template, start, cfg, scale_mm, searcher)
+    start_positions = state.x.copy()
 
     t_levels = time.perf_counter()
     history: list[dict] = []
@@ -119,12 +124,15 @@ def register(
             history[-1]["joints_valid"] = bool(np.all(state.pose_result.valid))
     report(None)
 
-    return _result(state, start, target, history, t_start, t_init, t_levels)
+    return _result(state, start, start_positions, target, history, t_start, t_init,
+                   t_levels)
 
 
-def _result(state: RegistrationState, start: Any, target: Target, history: list[dict],
-            t_start: float, t_init: float, t_levels: float) -> RegistrationResult:
-    """The registered template (frames carried un-posed, then within the limits)."""
+def _result(state: RegistrationState, start: Any, start_positions: np.ndarray, target: Target,
+            history: list[dict], t_start: float, t_init: float, t_levels: float
+            ) -> RegistrationResult:
+    """The registered template (frames carried un-posed, then within the limits) and its
+    verdict (:func:`skelmorph.verdict.assess`, on a target surface)."""
     template, x = state.template, state.x
     t_final = time.perf_counter()
     result_template = with_positions(template, x, posed=True, locality=state.locality)
@@ -136,16 +144,24 @@ def _result(state: RegistrationState, start: Any, target: Target, history: list[
     result_template.metadata["registration"] = {"target": target.report}
     bone_T = per_label_kabsch(template.rest, x, template.vertex_masses(),
                               template.vertex_bone, template.n_bones)
+    t_verdict = time.perf_counter()
+    verdict = None
+    if target.has_surface:
+        verdict = assess(template, x, target.vertices, target.faces,
+                         start_positions=start_positions,
+                         target_bvh=target.correspondences.target_bvh)
+    t_verdict = time.perf_counter() - t_verdict
     timings = {
         "initial_alignment_s": t_init,
-        "levels_s": time.perf_counter() - t_levels - t_final,
+        "levels_s": time.perf_counter() - t_levels - t_final - t_verdict,
         "final_pose_s": t_final,
+        "verdict_s": t_verdict,
         "total_s": time.perf_counter() - t_start,
     }
     return RegistrationResult(
         template=result_template, source=template, bone_transforms=bone_T,
         initial_transform=start.matrix, history=history, pose=pose_result,
-        config=state.config, timings=timings,
+        config=state.config, timings=timings, verdict=verdict,
     )
 
 

@@ -27,6 +27,9 @@ class RegistrationResult:
         mean displacement (mm), residual (mean template -> target distance, mm).
     pose : the last constrained-pose result (joint angles, shifts, validity).
     config : the configuration used.
+    timings : seconds of each stage.
+    verdict : how far the result can be trusted, without ground truth
+        (:class:`skelmorph.verdict.Verdict`; None with custom correspondences).
     """
 
     template: Template
@@ -37,6 +40,7 @@ class RegistrationResult:
     pose: Any = None
     config: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
+    verdict: Any = None
 
     @property
     def positions(self) -> np.ndarray:
@@ -72,5 +76,6 @@ class RegistrationResult:
             "levels": len({r["level"] for r in h}),
             "final_residual_mm": h[-1]["residual"] if h else None,
             "joints_valid": None if self.pose is None else bool(np.all(self.pose.valid)),
+            "verdict": None if self.verdict is None else self.verdict.status,
             **self.timings,
         }

@@ -51,6 +51,7 @@ def registration_metrics(result, target, truth=None) -> dict:
         "joints_within_limits": None if result.pose is None else bool(np.all(result.pose.valid)),
         "timings": result.timings,
         "iterations": len(result.history),
+        "verdict": None if result.verdict is None else result.verdict.as_dict(),
     }
     if truth is not None:
         err = vertex_errors(t.rest, truth.truth_positions, t.vertex_bone, t.bone_names)
@@ -114,6 +115,10 @@ def print_summary(result, metrics: dict) -> None:
           f"{metrics['target_to_result_mean_mm']:.3f} mm")
     if metrics.get("joints_within_limits") is not None:
         print(f"all joints within limits: {metrics['joints_within_limits']}")
+    if result.verdict is not None:
+        v = result.verdict
+        print(f"verdict: {v.status} ({len(v.failed)} bones failed, {len(v.suspect)} suspect; "
+              f"match tolerance {v.tolerance_mm:.2f} mm)")
     if "truth" in metrics:
         tr = metrics["truth"]
         if "surface_summary" in tr:

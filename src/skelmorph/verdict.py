@@ -1,0 +1,241 @@
+"""How far a registration can be trusted, computed without ground truth.
+
+A residual over the matches a registration kept says nothing about the matches it
+dropped: a bone that slid onto its neighbour, or a whole skeleton that diverged, can
+keep a small residual over its last 5 % of pairs. The verdict therefore looks at
+*every* template vertex and *every* target point (lengths mm):
+
+* per bone ``b``:
+  - ``to_target_mean``, ``to_target_p95``: distances of all of its vertices to the target
+    surface (exact closest points);
+  - ``matched``: the share of its vertices within ``tol`` of the target;
+  - ``overlap``: the share of its vertices on another bone's surface (closer than
+    ``overlap_mm``) or inside another bone (deeper than ``overlap_mm``, by the side of the
+    closest face) — a bone captured by its neighbour sits on it; bones that meet at a
+    joint keep a gap;
+  - ``coverage``: the target area claimed by the bone (its surface the nearest, within
+    ``tol``) over its own area — a bone on its neighbour's place claims little (a fused
+    target hides the faces at the joints: true bones claim 0.6-1.0 of their area);
+* overall: the symmetric distance over all vertices and all target points, the share of
+  target area farther than ``tol`` from the result (``uncovered``: extra anatomy, or
+  bones that missed their place) and, given the start, whether the result got worse.
+
+``tol`` is the *match tolerance*: ``tol_factor`` (default 2) x the median edge length of
+the target (its resolution), at least ``min_tol_mm``. Each bone gets ``ok``, ``suspect``
+or ``failed`` with its reasons (:data:`THRESHOLDS`); the run is ``failed`` when any bone
+failed or the result is worse than the start, ``suspect`` when any bone is suspect.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from .geometry.closest import TriangleBVH
+from .geometry.mesh import face_areas, face_normals
+from .model import Template
+
+#: Status thresholds. A bone is ``failed`` past a ``fail`` value, ``suspect`` past a
+#: ``suspect`` value (lengths in multiples of ``tol``). Chosen on the MyoHand demo
+#: subjects and posed-hand failures of the rigid start (``benchmarks/robustness.py``
+#: validates them on held-out cases: lower limbs, the dog, partial and mirrored targets).
+THRESHOLDS = {
+    "matched": {"suspect": 0.8, "fail": 0.5},          # share of vertices on the target
+    "overlap": {"suspect": 0.25, "fail": 0.4},         # share on or inside another bone
+    "coverage": {"suspect": 0.55, "fail": 0.4},        # target area claimed / own area
+    "to_target_mean": {"suspect": 1.0, "fail": 3.0},   # x tol
+    "to_target_p95": {"suspect": 4.0, "fail": 10.0},   # x tol
+}
+
+STATUSES = ("ok", "suspect", "failed")
+
+
+@dataclass
+class BoneVerdict:
+    """One bone's measures (mm, shares in [0, 1]) and its status with the reasons."""
+
+    bone: str
+    to_target_mean: float
+    to_target_p95: float
+    matched: float
+    overlap: float
+    coverage: float
+    overlaps: str | None
+    status: str = "ok"
+    reasons: list[str] = field(default_factory=list)
+
+
+@dataclass
+class Verdict:
+    """The whole registration's verdict (see the module docstring)."""
+
+    status: str
+    tolerance_mm: float
+    bones: list[BoneVerdict]
+    to_target_mean: float
+    target_to_result_mean: float
+    uncovered: float
+    start_symmetric_mean: float | None = None
+    symmetric_mean: float = 0.0
+    reasons: list[str] = field(default_factory=list)
+
+    @property
+    def failed(self) -> list[BoneVerdict]:
+        return [b for b in self.bones if b.status == "failed"]
+
+    @property
+    def suspect(self) -> list[BoneVerdict]:
+        return [b for b in self.bones if b.status == "suspect"]
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    def lines(self) -> list[str]:
+        """One line per bone that is not ok, then the run's own reasons."""
+        out = [f"{b.status}: bone {b.bone}: {'; '.join(b.reasons)}"
+               for b in self.bones if b.status != "ok"]
+        return out + [f"{self.status}: {r}" for r in self.reasons]
+
+
+def match_tolerance(target_vertices: np.ndarray, target_faces: np.ndarray, *,
+                    tol_factor: float = 2.0, min_tol_mm: float = 0.5) -> float:
+    """``tol_factor`` x the target's median edge length (mm), at least ``min_tol_mm``."""
+    tri = np.asarray(target_vertices, dtype=float)[np.asarray(target_faces)]
+    length = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2)  # each edge once per face
+    return max(float(tol_factor) * float(np.median(length)), float(min_tol_mm))
+
+
+def _vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    a = face_areas(vertices, faces) / 3.0
+    return np.bincount(faces.ravel(), weights=np.repeat(a, 3), minlength=len(vertices))
+
+
+def other_bone_contact(template: Template, positions: np.ndarray, reach_mm: float
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per vertex, against the surfaces of the *other* bones (mm): the distance to the
+    nearest one (inf beyond ``reach_mm``), how deep the vertex lies inside it (0 when
+    outside; the side from the normal of the closest face), and that bone (-1).
+
+    One BVH per bone, queried with the other bones' vertices inside its box widened by
+    ``reach_mm``."""
+    x = np.asarray(positions, dtype=float)
+    vb = template.vertex_bone
+    face_bone = vb[template.faces[:, 0]]
+    dist = np.full(len(x), np.inf)
+    depth = np.zeros(len(x))
+    bone = np.full(len(x), -1, dtype=np.int64)
+    for c in range(template.n_bones):
+        fc = template.faces[face_bone == c]
+        own = vb == c
+        if len(fc) == 0 or not own.any():
+            continue
+        lo, hi = x[own].min(axis=0) - reach_mm, x[own].max(axis=0) + reach_mm
+        cand = np.flatnonzero(~own & np.all((x > lo) & (x < hi), axis=1))
+        if len(cand) == 0:
+            continue
+        hit = TriangleBVH(x, fc).query(x[cand], max_distance=reach_mm)
+        ok = np.isfinite(hit.distance)
+        cand, d = cand[ok], hit.distance[ok]
+        side = np.einsum("ij,ij->i", x[cand] - hit.points[ok],
+                         face_normals(x, fc)[hit.face[ok]])
+        nearer = d < dist[cand]
+        dist[cand[nearer]] = d[nearer]
+        bone[cand[nearer]] = c
+        depth[cand] = np.maximum(depth[cand], np.where(side < 0, d, 0.0))
+    return dist, depth, bone
+
+
+def assess(template: Template, positions: np.ndarray, target_vertices: np.ndarray,
+           target_faces: np.ndarray, *, start_positions: np.ndarray | None = None,
+           target_bvh: TriangleBVH | None = None, tol_factor: float = 2.0,
+           min_tol_mm: float = 0.5, overlap_mm: float = 0.5) -> Verdict:
+    """The verdict of the template at ``positions`` (N, 3) mm on the target surface.
+
+    ``start_positions``: where the registration started (after the initial alignment);
+    a result whose symmetric distance to the target exceeds the start's fails.
+    """
+    x = np.asarray(positions, dtype=float)
+    tv = np.asarray(target_vertices, dtype=float)
+    tf = np.asarray(target_faces, dtype=np.int64)
+    vb, faces = template.vertex_bone, template.faces
+    B = template.n_bones
+    tol = match_tolerance(tv, tf, tol_factor=tol_factor, min_tol_mm=min_tol_mm)
+    bvh = target_bvh or TriangleBVH(tv, tf)
+    d_fwd = bvh.query(x).distance
+    on_target = d_fwd <= tol
+    d_other, depth, other = other_bone_contact(template, x, max(2.0 * overlap_mm, tol))
+    overlapping = (d_other < overlap_mm) | (depth > overlap_mm)
+    # target points are claimed by the bone whose surface is nearest
+    result_bvh = TriangleBVH(x, faces)
+    back = result_bvh.query(tv)
+    d_back = back.distance
+    owner = vb[faces[back.face, 0]]
+    t_area = _vertex_areas(tv, tf)
+    near = d_back <= tol
+    claimed = np.bincount(owner[near], weights=t_area[near], minlength=B)
+    bone_area = np.bincount(vb, weights=_vertex_areas(x, faces), minlength=B)
+
+    count = np.maximum(np.bincount(vb, minlength=B), 1)
+    mean_b = np.bincount(vb, weights=d_fwd, minlength=B) / count
+    matched_b = np.bincount(vb, weights=on_target, minlength=B) / count
+    overlap_b = np.bincount(vb, weights=overlapping, minlength=B) / count
+    bones = []
+    for b, name in enumerate(template.bone_names):
+        sel = vb == b
+        partner = other[sel & overlapping]
+        partner = partner[partner >= 0]
+        bones.append(BoneVerdict(
+            bone=name, to_target_mean=float(mean_b[b]),
+            to_target_p95=float(np.percentile(d_fwd[sel], 95)) if sel.any() else 0.0,
+            matched=float(matched_b[b]), overlap=float(overlap_b[b]),
+            coverage=float(claimed[b] / bone_area[b]) if bone_area[b] > 0 else 0.0,
+            overlaps=(template.bone_names[int(np.bincount(partner).argmax())]
+                      if len(partner) else None)))
+    for bv in bones:
+        _rate(bv, tol)
+
+    symmetric = 0.5 * (float(d_fwd.mean()) + float(d_back.mean()))
+    verdict = Verdict(
+        status="ok", tolerance_mm=tol, bones=bones, to_target_mean=float(d_fwd.mean()),
+        target_to_result_mean=float(d_back.mean()),
+        uncovered=float(t_area[~near].sum() / t_area.sum()), symmetric_mean=symmetric)
+    if start_positions is not None:
+        s = np.asarray(start_positions, dtype=float)
+        d_start = 0.5 * (float(bvh.query(s).distance.mean())
+                         + float(TriangleBVH(s, faces).query(tv).distance.mean()))
+        verdict.start_symmetric_mean = d_start
+        if symmetric > d_start:
+            verdict.reasons.append(f"the result is farther from the target than its start "
+                                   f"(symmetric mean {symmetric:.2f} mm vs {d_start:.2f} mm)")
+    worst = max((STATUSES.index(b.status) for b in bones), default=0)
+    verdict.status = "failed" if verdict.reasons else STATUSES[worst]
+    return verdict
+
+
+def _rate(bv: BoneVerdict, tol: float) -> None:
+    """Set ``bv.status`` and its reasons from :data:`THRESHOLDS`."""
+    checks = [
+        ("matched", bv.matched, False,
+         f"only {100 * bv.matched:.0f} % of its vertices lie on the target (within "
+         f"{tol:.2f} mm): off its place, cropped by the field of view, or missing"),
+        ("overlap", bv.overlap, True,
+         f"{100 * bv.overlap:.0f} % of its vertices lie on or inside bone {bv.overlaps} "
+         "(captured by a neighbour?)"),
+        ("coverage", bv.coverage, False,
+         f"it is the nearest bone to only {100 * bv.coverage:.0f} % of its own area of "
+         "target (its place taken by another bone, or outside the target)"),
+        ("to_target_mean", bv.to_target_mean / tol, True,
+         f"mean distance to the target {bv.to_target_mean:.2f} mm"),
+        ("to_target_p95", bv.to_target_p95 / tol, True,
+         f"95 % of its vertices within {bv.to_target_p95:.2f} mm of the target"),
+    ]
+    level = 0
+    for key, value, above, message in checks:
+        t = THRESHOLDS[key]
+        bad_fail = value > t["fail"] if above else value < t["fail"]
+        bad_suspect = value > t["suspect"] if above else value < t["suspect"]
+        if bad_fail or bad_suspect:
+            level = max(level, 2 if bad_fail else 1)
+            bv.reasons.append(message)
+    bv.status = STATUSES[level]

@@ -1,0 +1,93 @@
+"""The verdict without ground truth (skelmorph.verdict) on a fused, noisy MyoHand subject
+made from the real meshes: no false alarm on the true bones, and each kind of failure
+flagged with its reason."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from skelmorph import datasets
+from skelmorph.cli import main
+from skelmorph.formats.meshes import save_mesh
+from skelmorph.formats.native import save_native
+from skelmorph.simulate import synthetic_subject
+from skelmorph.verdict import THRESHOLDS, assess
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return datasets.decimate(datasets.myohand(), 2500)
+
+
+@pytest.fixture(scope="module")
+def subject(hand):
+    return synthetic_subject(hand, seed=4, pose="within", voxel_mm=1.0, target_vertices=8000)
+
+
+def _status(verdict) -> dict[str, str]:
+    return {b.bone: b.status for b in verdict.bones}
+
+
+def test_the_true_bones_are_ok(hand, subject):
+    v = assess(hand, subject.truth_positions, subject.target_vertices, subject.target_faces)
+    assert v.status == "ok", v.lines()
+    assert all(b.matched > THRESHOLDS["matched"]["suspect"] for b in v.bones)
+    assert v.uncovered < 0.05 and v.symmetric_mean < 0.5 * v.tolerance_mm
+
+
+@pytest.mark.parametrize("bone, onto", [("2distph_r", "2midph_r"), ("lunate_r", "scaphoid_r")])
+def test_a_captured_bone_fails(hand, subject, bone, onto):
+    """A bone moved onto its neighbour (its centroid on the neighbour's) keeps a small
+    distance to the fused target, but sits on the neighbour: it fails, naming it."""
+    x = subject.truth_positions.copy()
+    vb, names = hand.vertex_bone, hand.bone_names
+    b, c = names.index(bone), names.index(onto)
+    x[vb == b] += x[vb == c].mean(axis=0) - x[vb == b].mean(axis=0)
+    v = assess(hand, x, subject.target_vertices, subject.target_faces,
+               start_positions=subject.truth_positions)
+    bv = v.bones[b]
+    assert bv.status == "failed" and bv.overlaps == onto, bv
+    assert any("captured" in r or "place taken" in r for r in bv.reasons), bv.reasons
+    assert v.status == "failed"
+    far = [n for n in names if n not in (bone, onto)
+           and np.linalg.norm(x[vb == names.index(n)].mean(0) - x[vb == b].mean(0)) > 40]
+    assert all(_status(v)[n] == "ok" for n in far)
+
+
+def test_a_diverged_run_fails_and_is_worse_than_its_start(hand, subject):
+    x = subject.truth_positions + [60.0, -20.0, 10.0]
+    v = assess(hand, x, subject.target_vertices, subject.target_faces,
+               start_positions=subject.truth_positions)
+    assert v.status == "failed"
+    assert any("farther from the target than its start" in r for r in v.reasons)
+    assert sum(b.status == "failed" for b in v.bones) >= 0.8 * hand.n_bones
+
+
+def test_a_bone_missing_from_the_target_is_flagged(hand, subject):
+    """The target without the thumb's distal phalanx (as if outside the field of view):
+    that bone is not ok, and says it lies off the target."""
+    tv, tf = subject.target_vertices, subject.target_faces
+    b = hand.bone_names.index("thumbdist_r")
+    centre = subject.truth_positions[hand.vertex_bone == b].mean(axis=0)
+    radius = 0.6 * np.ptp(subject.truth_positions[hand.vertex_bone == b], axis=0).max()
+    keep = np.linalg.norm(tv[tf].mean(axis=1) - centre, axis=1) > radius
+    v = assess(hand, subject.truth_positions, tv, tf[keep])
+    bv = v.bones[b]
+    assert bv.status != "ok" and any("on the target" in r for r in bv.reasons), bv
+
+
+def test_register_cli_exits_3_on_a_failed_verdict(tmp_path, hand, capsys):
+    """A registration that cannot reach its target (a start on nothing, one short rigid
+    level): the folder is written, one warning per failed bone, exit code 3."""
+    save_native(hand, tmp_path / "hand")
+    save_mesh(tmp_path / "far.ply", hand.rest + [0.0, 0.0, 400.0], hand.faces)
+    (tmp_path / "cfg.toml").write_text(
+        '[initial]\nmethod = "identity"\n[[levels]]\nkind = "bones"\nmax_iterations = 1\n')
+    rc = main(["register", str(tmp_path / "hand"), str(tmp_path / "far.ply"), "-o",
+               str(tmp_path / "out"), "--config", str(tmp_path / "cfg.toml"), "-q"])
+    err = capsys.readouterr().err
+    assert rc == 3
+    assert (tmp_path / "out" / "metrics.json").is_file()
+    warnings = [line for line in err.splitlines() if line.startswith("warning: failed: bone")]
+    assert len(warnings) == hand.n_bones
