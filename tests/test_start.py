@@ -83,3 +83,17 @@ def test_given_identity_and_none(hand, cfg):
     custom = Target(correspondences=lambda x, p: None)  # image correspondences: no surface
     with pytest.raises(TemplateError, match="surface"):
         initial_placement(hand, custom, {**cfg["initial"], "method": "inertia"}, None)
+
+
+def test_a_mirrored_target_is_detected(hand, cfg):
+    """The template's own bones mirrored (a left hand for a right template): the start says
+    the target looks mirrored; the same bones unmirrored (turned and moved) do not."""
+    M = np.diag([-1.0, 1.0, 1.0, 1.0])
+    mirrored = surface_target(hand, (apply(M, hand.rest), hand.faces[:, ::-1]),
+                              cfg["correspondences"])
+    start = initial_placement(hand, mirrored, {**cfg["initial"], "method": "inertia"}, None)
+    assert any("mirrored" in w for w in start.warnings), start.warnings
+    T = _moved(hand, 120.0, [1.0, 0.2, 0.0], [50.0, 0.0, 0.0])
+    proper = surface_target(hand, (apply(T, hand.rest), hand.faces), cfg["correspondences"])
+    assert not initial_placement(hand, proper, {**cfg["initial"], "method": "inertia"},
+                                 None).warnings

@@ -30,6 +30,7 @@ class Alignment:
     residual: float
     candidates: list[float]
     candidate_matrices: list[np.ndarray] | None = None
+    mirrored_residual: float | None = None  # best of the mirrored candidates (mm)
 
 
 def surface_moments(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -110,16 +111,28 @@ def similarity_icp(
 def align_skeleton(
     src_v: np.ndarray, src_f: np.ndarray, dst_v: np.ndarray, dst_f: np.ndarray,
     *, allow_reflection: bool = False, scale: bool = True, iterations: int = 15,
-    dst_bvh: TriangleBVH | None = None,
+    dst_bvh: TriangleBVH | None = None, check_mirror: bool = True,
 ) -> Alignment:
-    """Best similarity transform of the whole template onto the target (see module doc)."""
+    """Best similarity transform of the whole template onto the target (see module doc).
+
+    With ``check_mirror`` (and reflections not allowed) the 4 mirrored candidates are
+    refined too, and the best of their residuals is ``mirrored_residual``: a target much
+    better fitted mirrored is the other side (a left limb for a right template).
+    """
     bvh = dst_bvh or TriangleBVH(dst_v, dst_f)
     best: Alignment | None = None
+    mirrored = None
     scores = []
     mats = []
-    for T0 in inertia_candidates(src_v, src_f, dst_v, dst_f,
-                                 allow_reflection=allow_reflection, scale=scale):
+    for T0 in inertia_candidates(src_v, src_f, dst_v, dst_f, allow_reflection=True,
+                                 scale=scale):
+        reflected = np.linalg.det(T0[:3, :3]) < 0
+        if reflected and not (allow_reflection or check_mirror):
+            continue
         a = similarity_icp(src_v, src_f, bvh, dst_v, T0, iterations=iterations, scale=scale)
+        if reflected and not allow_reflection:
+            mirrored = a.residual if mirrored is None else min(mirrored, a.residual)
+            continue
         scores.append(a.residual)
         mats.append(a.matrix)
         if best is None or a.residual < best.residual:
@@ -127,4 +140,5 @@ def align_skeleton(
     assert best is not None
     best.candidates = scores
     best.candidate_matrices = mats
+    best.mirrored_residual = mirrored
     return best

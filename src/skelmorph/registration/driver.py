@@ -150,6 +150,9 @@ def _result(state: RegistrationState, start: Any, start_positions: np.ndarray, t
         verdict = assess(template, x, target.vertices, target.faces,
                          start_positions=start_positions,
                          target_bvh=target.correspondences.target_bvh)
+        if start.warnings:
+            verdict.reasons += start.warnings
+            verdict.status = "failed"
     t_verdict = time.perf_counter() - t_verdict
     timings = {
         "initial_alignment_s": t_init,

@@ -11,13 +11,16 @@
 * ``"identity"``: the template as it is (same physical frame; image correspondences);
 * ``"none"``: as ``"identity"``, after checking that template and target overlap.
 
-A caller's own ``initial_transform`` (4x4 similarity) replaces all of them.
+A caller's own ``initial_transform`` (4x4 similarity) replaces all of them. The automatic
+starts also fit the template mirrored: when the mirrored fit is much better
+(:data:`MIRROR_RATIO`) the target is the other side, and the start says so
+(:attr:`Start.warnings`; the registration's verdict then fails).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -29,6 +32,10 @@ from .align import align_skeleton
 from .level import RegistrationState
 from .target import Target
 
+#: The target looks mirrored when its best mirrored fit's residual is below this share of
+#: the best proper fit's.
+MIRROR_RATIO = 0.6
+
 
 @dataclass
 class Start:
@@ -36,11 +43,12 @@ class Start:
 
     ``matrix``: (4, 4) the whole skeleton's similarity (with the joint search: the root
     bone's); ``bone_transforms``: (B, 4, 4) per-bone transforms of the joint search (the
-    bones posed), or None.
+    bones posed), or None; ``warnings``: what the start found wrong (a mirrored target).
     """
 
     matrix: np.ndarray
     bone_transforms: np.ndarray | None = None
+    warnings: list[str] = field(default_factory=list)
 
 
 def initial_placement(template: Template, target: Target, initial: dict,
@@ -72,10 +80,17 @@ def initial_placement(template: Template, target: Target, initial: dict,
         template.rest, template.faces, tv, tf, allow_reflection=initial["allow_reflection"],
         scale=initial["scale"], iterations=initial["icp_iterations"],
         dst_bvh=target.correspondences.target_bvh)
+    warnings = []
+    m = alignment.mirrored_residual
+    if m is not None and m < MIRROR_RATIO * alignment.residual:
+        warnings.append(
+            f"the target looks mirrored (the other side: fitted mirrored {m:.1f} mm vs "
+            f"{alignment.residual:.1f} mm): register a template of the same side (mirror "
+            "the template or the target)")
     if method == "search" and template.joints and searcher is not None:
         posed = searcher().run(alignment.candidate_matrices).bone_transforms
-        return Start(posed[spanning_tree(template)[1]], posed)
-    return Start(alignment.matrix)
+        return Start(posed[spanning_tree(template)[1]], posed, warnings)
+    return Start(alignment.matrix, warnings=warnings)
 
 
 def starting_state(template: Template, start: Start, config: dict, bone_scale_mm: float,

@@ -1,0 +1,277 @@
+"""Robustness on held-out cases, and the verdict's detection table (issue 14).
+
+Every case is a template, a target surface it has never been tuned on, and the truth
+(the target's own bones, or the synthetic subject's). A run **succeeds** when every
+scored bone is within 1 mm mean symmetric surface distance of its true bone and at most
+5 % mislabelled (``../shared/design/evaluation.md``). Its verdict
+(:mod:`skelmorph.verdict`, computed without the truth) **flags** it when it is ``suspect``
+or ``failed``. The detection table counts the failed runs flagged (must be all) and the
+good runs flagged (false alarms, at most 5 %).
+
+Held out: the verdict's thresholds were chosen on MyoHand subjects (the demo's seed 0,
+a ``near`` pose, simulated captures) and one lower-limb pair (ICL_MRI -> LHDL_CT, the
+default start); none of the cases below but that pair was looked at before this run.
+
+Cases (``--seeds N`` random draws each; the first lower-limb cases of each kind):
+
+* ``lowerlimb-perturbed``: template = subject A's bones (8k vertices, expert frames),
+  target = subject B's bones merged, turned by a random rotation of up to 180 deg about a
+  random axis and moved by up to half the skeleton's size; 12 ordered pairs;
+* ``lowerlimb-missing``: the target without the talus (a bone the template has);
+* ``lowerlimb-extra``: the template without the pelvis (anatomy only the target has);
+* ``lowerlimb-cropped``: the femur and tibia of the target cut to the half nearest the
+  knee (a field of view); their score is the truth crop -> result distance only;
+* ``lowerlimb-mirrored``: the target mirrored (a left limb for a right template);
+* ``hand-posed``: MyoHand (2.5k vertices) onto synthetic subjects at random poses within
+  the limits, fused at 1 mm, default schedule;
+* ``dog-posed``: the dm_control dog (12k vertices) at a random pose within its limits.
+
+Lower-limb cases use the shipped preset ``lowerlimb`` (``--default`` for the default
+schedule). Run ``python benchmarks/robustness.py [--seeds N] [--only KIND] [--json F]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from skelmorph import datasets
+from skelmorph.metrics import per_bone_surface_metrics, surface_distances
+from skelmorph.model import TemplateError
+from skelmorph.registration import register
+from skelmorph.simulate import synthetic_subject
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from helpers import LOWERLIMB_DATA, make_template, pair_bones  # noqa: E402
+
+SUBJECTS = datasets.LOWERLIMB_SUBJECTS
+MEAN_MM, MISLABELLED = 1.0, 0.05
+KINDS = ("lowerlimb-perturbed", "lowerlimb-missing", "lowerlimb-extra", "lowerlimb-cropped",
+         "lowerlimb-mirrored", "hand-posed", "dog-posed")
+
+
+def _bones_of(subject: str, bones) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    t = datasets.lowerlimb(subject, LOWERLIMB_DATA, bones)
+    return {n: t.bone_mesh(n) for n in bones}
+
+
+def _merged(bones: dict) -> tuple[np.ndarray, np.ndarray]:
+    verts, faces, off = [], [], 0
+    for v, f in bones.values():
+        verts.append(v)
+        faces.append(f + off)
+        off += len(v)
+    return np.concatenate(verts), np.concatenate(faces)
+
+
+def _moved(bones: dict, T: np.ndarray) -> dict:
+    out = {}
+    for n, (v, f) in bones.items():
+        w = v @ T[:3, :3].T + T[:3, 3]
+        out[n] = (w, f[:, ::-1] if np.linalg.det(T[:3, :3]) < 0 else f)
+    return out
+
+
+def _random_rigid(rng: np.random.Generator, size_mm: float) -> np.ndarray:
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(np.radians(rng.uniform(0, 180)) * axis).as_matrix()
+    d = rng.normal(size=3)
+    T[:3, 3] = rng.uniform(0, 0.5 * size_mm) * d / np.linalg.norm(d)
+    return T
+
+
+def _crop(v: np.ndarray, f: np.ndarray, towards: np.ndarray, keep: float):
+    """The part of a long bone within ``keep`` x its length of its end nearest ``towards``."""
+    c = v.mean(axis=0)
+    axis = np.linalg.svd(v - c, full_matrices=False)[2][0]
+    s = (v - c) @ axis
+    if (towards - c) @ axis < 0:
+        s = -s
+    limit = s.max() - keep * np.ptp(s)
+    inside = s[f].min(axis=1) >= limit
+    used = np.unique(f[inside])
+    remap = np.full(len(v), -1)
+    remap[used] = np.arange(len(used))
+    return v[used], remap[f[inside]]
+
+
+def lowerlimb_cases(kind: str, seeds: int):
+    """(name, template, target (v, f), truth bones, bones scored b_to_a only)."""
+    pairs = [(a, b) for a in SUBJECTS for b in SUBJECTS if a != b]
+    if kind != "lowerlimb-perturbed":
+        pairs = pairs[::3]  # 4 of the 12 pairs
+    for a, b in pairs:
+        bones = tuple(pair_bones(a, b))
+        template = make_template(a, bones)
+        truth = _bones_of(b, bones)
+        size = float(np.ptp(_merged(truth)[0], axis=0).max())
+        for seed in range(seeds):
+            rng = np.random.default_rng(1000 + seed)
+            name = f"{kind} {a}->{b} seed {seed}"
+            partial: tuple[str, ...] = ()
+            tpl, tru = template, dict(truth)
+            if kind == "lowerlimb-missing":
+                tru.pop("talus_r", None)
+            elif kind == "lowerlimb-extra" and "pelvis" in bones:
+                tpl = template.select_bones([n for n in bones if n != "pelvis"])
+            elif kind == "lowerlimb-extra":
+                continue
+            elif kind == "lowerlimb-cropped":
+                knee = truth["patella_r"][0].mean(axis=0)
+                for n in ("femur_r", "tibia_r"):
+                    tru[n] = _crop(*truth[n], knee, 0.5)
+                partial = ("femur_r", "tibia_r")
+            elif kind == "lowerlimb-mirrored":
+                M = np.diag([-1.0, 1.0, 1.0, 1.0])
+                M[0, 3] = 2 * _merged(truth)[0][:, 0].mean()
+                tru = _moved(tru, M)
+            T = _random_rigid(rng, size) if kind == "lowerlimb-perturbed" else np.eye(4)
+            tru = _moved(tru, T)
+            target = _merged(tru)
+            if kind == "lowerlimb-extra":
+                tru = {n: m for n, m in tru.items() if n != "pelvis"}
+            yield name, tpl, target, tru, partial
+
+
+def synthetic_cases(kind: str, seeds: int):
+    if kind == "hand-posed":
+        template = datasets.decimate(datasets.myohand(), 2500)
+        voxel, n_target = 1.0, 8000
+    else:
+        template = datasets.decimate(datasets.dog(), 12000)
+        voxel, n_target = 1.5, 30000
+    for seed in range(seeds):
+        s = synthetic_subject(template, seed=100 + seed, pose="within", voxel_mm=voxel,
+                              target_vertices=n_target)
+        yield (f"{kind} seed {seed}", template, (s.target_vertices, s.target_faces),
+               s.truth_bones(), ())
+
+
+def score(result, template, truth: dict, partial) -> dict:
+    """Per-bone mean (mm), mislabelled share and success against the truth; a template
+    bone the target lacks (absent from ``truth``) is a bone the verdict must flag."""
+    x = result.template.rest
+    rows = per_bone_surface_metrics(x, template, truth, n_samples=1500)
+    tree = cKDTree(x)
+    for r in rows:
+        if r["bone"] in partial:  # the visible part only: truth crop -> result
+            va, fa = template.bone_mesh(r["bone"], x)
+            crop = truth[r["bone"]][0]
+            r["mean"] = float(surface_distances(crop, va, fa).mean())
+            nearest = template.vertex_bone[tree.query(crop)[1]]
+            r["mislabelled"] = float(np.mean(nearest != template.bone_index(r["bone"])))
+    good = {r["bone"]: bool(r["mean"] <= MEAN_MM and r["mislabelled"] <= MISLABELLED)
+            for r in rows}
+    missing = [n for n in template.bone_names if n not in truth]
+    flagged = {b.bone for b in result.verdict.bones if b.status != "ok"}
+    return {"bones": {r["bone"]: [round(r["mean"], 3), round(r["mislabelled"], 3)]
+                      for r in rows},
+            "worst_mean_mm": max(r["mean"] for r in rows),
+            "worst_mislabelled": max(r["mislabelled"] for r in rows),
+            "mean_of_bones_mm": float(np.mean([r["mean"] for r in rows])),
+            "success": all(good.values()),
+            # per bone: (bad and flagged, bad, good and flagged, good); missing bones are bad
+            "bad_bones": sum(not g for g in good.values()) + len(missing),
+            "bad_bones_flagged": sum(not g and n in flagged for n, g in good.items())
+            + sum(n in flagged for n in missing),
+            "good_bones": sum(good.values()),
+            "good_bones_flagged": sum(g and n in flagged for n, g in good.items())}
+
+
+def run(kinds=KINDS, seeds: int = 1, default: bool = False, verbose: bool = True) -> dict:
+    rows = []
+    for kind in kinds:
+        cases = (lowerlimb_cases(kind, seeds) if kind.startswith("lowerlimb")
+                 else synthetic_cases(kind, seeds))
+        config = None if (default or not kind.startswith("lowerlimb")) else "lowerlimb"
+        if kind == "dog-posed":
+            config = {"schedule": {"max_iterations": 8}}
+        for name, template, target, truth, partial in cases:
+            t0 = time.perf_counter()
+            try:
+                res = register(template, target, config)
+            except TemplateError as exc:
+                rows.append({"case": name, "kind": kind, "error": str(exc), "success": False,
+                             "flagged": True, "verdict": "error", "bad_bones": 1,
+                             "bad_bones_flagged": 1, "good_bones": 0,
+                             "good_bones_flagged": 0})
+                continue
+            row = {"case": name, "kind": kind, "time_s": time.perf_counter() - t0,
+                   "verdict": res.verdict.status,
+                   "flagged": res.verdict.status != "ok",
+                   "verdict_lines": res.verdict.lines()[:6], **score(res, template, truth,
+                                                                      partial)}
+            rows.append(row)
+            if verbose:
+                print(f"{name:44s} {'ok ' if row['success'] else 'BAD'} worst "
+                      f"{row['worst_mean_mm']:7.2f} mm {100 * row['worst_mislabelled']:5.1f} % "
+                      f"verdict {row['verdict']:8s} {row['time_s']:5.1f} s", flush=True)
+    return {"rows": rows, "detection": detection(rows), "config": "default" if default
+            else "lowerlimb preset for lower limbs"}
+
+
+def detection(rows: list[dict]) -> dict:
+    """Runs: failed ones flagged, good ones flagged (false alarms); the same per bone."""
+    bad = [r for r in rows if not r["success"]]
+    good = [r for r in rows if r["success"]]
+    return {"runs": len(rows), "success_rate": len(good) / max(len(rows), 1),
+            "failed_runs": len(bad), "failed_flagged": sum(r["flagged"] for r in bad),
+            "good_runs": len(good), "good_flagged": sum(r["flagged"] for r in good),
+            **{k: sum(r[k] for r in rows)
+               for k in ("bad_bones", "bad_bones_flagged", "good_bones",
+                         "good_bones_flagged")}}
+
+
+def print_tables(result: dict) -> None:
+    print(f"\nconfiguration: {result['config']}")
+    print("flagged bad / false alarms: runs (any bone flagged), then bones (a bone the "
+          "target lacks counts as bad)")
+    print(f"{'kind':22s} {'runs':>4s} {'success':>8s} {'mean of bones':>14s} "
+          f"{'worst bone':>10s} {'flagged bad':>11s} {'false alarms':>12s} "
+          f"{'bones: bad flagged':>18s} {'false alarms':>12s}")
+    by_kind: dict[str, list] = {}
+    for r in result["rows"]:
+        by_kind.setdefault(r["kind"], []).append(r)
+    for kind, rows in by_kind.items():
+        d = detection(rows)
+        ok = [r for r in rows if "mean_of_bones_mm" in r]
+        mob = np.median([r["mean_of_bones_mm"] for r in ok]) if ok else float("nan")
+        worst = np.median([r["worst_mean_mm"] for r in ok]) if ok else float("nan")
+        print(f"{kind:22s} {d['runs']:4d} {100 * d['success_rate']:7.0f}% {mob:11.2f} mm "
+              f"{worst:7.2f} mm {_counts(d)}")
+    d = result["detection"]
+    print(f"{'all':22s} {d['runs']:4d} {100 * d['success_rate']:7.0f}%{'':28s} {_counts(d)}")
+
+
+def _counts(d: dict) -> str:
+    return (f"{d['failed_flagged']:5d}/{d['failed_runs']:<5d} {d['good_flagged']:6d}/"
+            f"{d['good_runs']:<5d} {d['bad_bones_flagged']:12d}/{d['bad_bones']:<5d} "
+            f"{d['good_bones_flagged']:6d}/{d['good_bones']:<5d}")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seeds", type=int, default=1, help="random draws per case")
+    p.add_argument("--only", help="comma-separated kinds: " + ",".join(KINDS))
+    p.add_argument("--default", action="store_true", help="the default schedule everywhere")
+    p.add_argument("--json", type=Path, default=None)
+    args = p.parse_args(argv)
+    kinds = args.only.split(",") if args.only else KINDS
+    result = run(kinds, args.seeds, args.default)
+    print_tables(result)
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=1, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
