@@ -96,3 +96,14 @@ def test_image_config_uses_the_same_validator():
         with pytest.raises(TemplateError) as exc:
             image_config(config)
         assert word in str(exc.value)
+
+
+def test_the_schedule_is_chosen_from_the_template(lowerlimb):
+    """Without a configuration: the long-bone preset for a real lower limb, the defaults
+    for MyoHand."""
+    from skelmorph import datasets
+    from skelmorph.registration.config import automatic_schedule
+
+    leg = datasets.lowerlimb("LHDL_CT", lowerlimb, ["femur_r", "tibia_r", "patella_r"])
+    assert automatic_schedule(leg)[0] == "lowerlimb"
+    assert automatic_schedule(datasets.decimate(datasets.myohand(), 600))[0] == "default"

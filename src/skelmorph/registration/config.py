@@ -47,6 +47,30 @@ def presets() -> list[str]:
     return sorted(p.stem for p in (default_config_path().parent / "presets").glob("*.toml"))
 
 
+#: A template whose median bone (bounding-box diagonal) is at least this long (mm) gets
+#: the long-bone preset ``lowerlimb`` when no schedule is given (:func:`automatic_schedule`).
+LONG_BONE_MM = 100.0
+
+
+def automatic_schedule(template) -> tuple[str, str]:
+    """The schedule for a template when none is given: ``(name, why)``.
+
+    Long bones (median bone diagonal >= :data:`LONG_BONE_MM`: lower limbs, arms, whole
+    bodies) get the preset ``lowerlimb``: finer clusters (down to 3 mm on a femur), the
+    rigid start (their subjects stand in one scanned pose), no constrained pose (their
+    OpenSim joints encode the template subject's scanned pose). Small bones (hands, feet,
+    the dog) get the default: the joint search start, proportions, the constrained pose.
+    Measured: ``benchmarks/lowerlimb.py`` (12 pairs, preset 0.29 mm vs default ~1.5 mm on
+    the pair ICL_MRI -> LHDL_CT), ``benchmarks/bench_posed.py`` (the default on hands).
+    """
+    from .target import bone_scale
+
+    scale = bone_scale(template)
+    if scale >= LONG_BONE_MM:
+        return "lowerlimb", f"long bones (median bone size {scale:.0f} mm >= {LONG_BONE_MM:.0f})"
+    return "default", f"small bones (median bone size {scale:.0f} mm < {LONG_BONE_MM:.0f})"
+
+
 def read_config(config: str | Path | Mapping | None) -> dict:
     """The user's configuration as a dict (a deep copy), unvalidated: from a TOML path, a
     preset name (:func:`presets`), a mapping, or None (empty)."""

@@ -38,7 +38,7 @@ from ..model import Template, TemplateError
 from ..pose import constrain_positions, place_frames_within_limits
 from ..statistics import regularised_goals
 from ..verdict import assess
-from .config import load_config
+from .config import automatic_schedule, load_config
 from .level import Level, RegistrationState
 from .levels import LEVELS
 from .pose_search import PoseSearch, PoseSearchOptions
@@ -66,7 +66,10 @@ def register(
     target : ``(vertices (M,3) mm, faces (K,3))`` or any object with ``vertices`` and
         ``faces`` attributes (trimesh.Trimesh, a synthetic subject). May be None when
         ``correspondences`` is given.
-    config : a TOML path, preset name or dict over the defaults (``skelmorph config``).
+    config : a TOML path, preset name or dict over the defaults (``skelmorph config``);
+        None: chosen from the template (:func:`skelmorph.registration.config.automatic_schedule`:
+        the long-bone preset for lower limbs, the defaults for hands and the dog), named in
+        ``result.schedule``.
     correspondences : instead of a surface, any callable ``(positions (N,3), progress
         in [0, 1]) -> matches`` with ``displacement (N,3)``, ``valid (N,)`` and
         ``residual`` (mm), e.g. image correspondences along normals
@@ -79,8 +82,13 @@ def register(
     progress : True for a progress bar, or a callable receiving each history row.
     """
     t_start = time.perf_counter()
-    cfg = load_config(config)
     template.validate()
+    schedule = "given"
+    if config is None:
+        schedule, why = automatic_schedule(template)
+        config = None if schedule == "default" else schedule
+        schedule = f"{schedule} (automatic: {why})"
+    cfg = load_config(config)
     target = _target(template, target, correspondences, target_labels, cfg)
     if correspondences is not None and initial_transform is None:
         cfg["initial"]["method"] = "identity"
@@ -124,8 +132,10 @@ def register(
             history[-1]["joints_valid"] = bool(np.all(state.pose_result.valid))
     report(None)
 
-    return _result(state, start, start_positions, target, history, t_start, t_init,
-                   t_levels)
+    result = _result(state, start, start_positions, target, history, t_start, t_init,
+                     t_levels)
+    result.schedule = schedule
+    return result
 
 
 def _result(state: RegistrationState, start: Any, start_positions: np.ndarray, target: Target,

@@ -30,6 +30,7 @@ class RegistrationResult:
     timings : seconds of each stage.
     verdict : how far the result can be trusted, without ground truth
         (:class:`skelmorph.verdict.Verdict`; None with custom correspondences).
+    schedule : which schedule ran: ``"given"`` or the automatic choice and why.
     """
 
     template: Template
@@ -41,6 +42,7 @@ class RegistrationResult:
     config: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
     verdict: Any = None
+    schedule: str = "given"
 
     @property
     def positions(self) -> np.ndarray:
@@ -77,5 +79,6 @@ class RegistrationResult:
             "final_residual_mm": h[-1]["residual"] if h else None,
             "joints_valid": None if self.pose is None else bool(np.all(self.pose.valid)),
             "verdict": None if self.verdict is None else self.verdict.status,
+            "schedule": self.schedule,
             **self.timings,
         }

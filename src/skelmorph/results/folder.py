@@ -52,6 +52,7 @@ def registration_metrics(result, target, truth=None) -> dict:
         "timings": result.timings,
         "iterations": len(result.history),
         "verdict": None if result.verdict is None else result.verdict.as_dict(),
+        "schedule": result.schedule,
     }
     if truth is not None:
         err = vertex_errors(t.rest, truth.truth_positions, t.vertex_bone, t.bone_names)
@@ -100,6 +101,7 @@ def write_registration(result, target, out: str | Path, truth=None) -> dict:
 def print_summary(result, metrics: dict) -> None:
     """A short table of per-bone distances and per-step timings."""
     h = result.history
+    print(f"schedule {result.schedule}")
     print(f"iterations {len(h)}  levels {len({r['level'] for r in h})}  "
           f"total {result.timings['total_s']:.2f} s")
     steps = [r for r in h if "deformation_ms" in r]  # iterations (not the joint searches)
