@@ -17,6 +17,20 @@ Cases (real bone geometry from ``../shared/data``; the phantoms' truth is exact)
   and brought back by image registration with reference = the same scan (features learnt
   at the label surfaces). Distances to the label surfaces before / after.
 
+* **cross_vertebra_ct / cross_vertebra_mri** (the real-image, cross-shape cases): the
+  template is one vertebra's label surface in the real CT (TotalSegmentator, 3 mm voxels)
+  or MRI (its merged vertebra label split into connected pieces), the target is *another*
+  vertebra of the scan: a different bone shape, as across subjects. Start: the template
+  moved onto the target vertebra's label centroid plus a (2, -2, 1) mm error (3 mm; a hand
+  placement, as ``--initial-transform`` gives it). Scored against the target vertebra's
+  labels in physical space, beside two baselines on the same case and start: threshold
+  (200 HU CT; 110 for the MRI, between the vertebrae's median 153 and their rim's 62) +
+  iso-surface + skelmorph's surface ``register``, and threshold + iso-surface +
+  similarity ICP. Settings were chosen on the pair ``L3 -> L2`` (the tuning case,
+  reported but left out of the held-out means) and on the CT phantom; the other pairs
+  are held out. No public scan at <= 1.5 mm with bone labels was cached here, so the
+  1 mm target of issue 15 is not measured on real images.
+
 Run ``python benchmarks/bench_segment.py [--json OUT] [--cases a,b]``; ``run() -> dict``.
 """
 
@@ -165,8 +179,150 @@ def real_ct_vertebrae(feature="moments") -> dict:
                              "spacing_mm": image.spacing.tolist()})
 
 
+CT_PAIRS = [("vertebrae_L3", "vertebrae_L2"),  # tuning pair (settings chosen on it)
+            ("vertebrae_L2", "vertebrae_L1"), ("vertebrae_L4", "vertebrae_L3"),
+            ("vertebrae_L5", "vertebrae_L4"), ("vertebrae_L1", "vertebrae_T12"),
+            ("vertebrae_L1", "vertebrae_L2")]
+START_ERROR_MM = np.array([2.0, -2.0, 1.0])
+
+
+def _label_template(labels, label_id: int, name: str = "vertebra"):
+    from skelmorph.formats.images import labels_to_meshes
+    from skelmorph.model import Template
+
+    v, f = labels_to_meshes(labels, {int(label_id): name})[name]
+    return Template.from_bones([(name, v, f)])
+
+
+def _crop_around(image, points, margin_mm: float):
+    """The sub-volume of ``image`` over the box of ``points`` (LPS mm) + ``margin_mm``."""
+    from skelmorph.formats.images import Volume
+
+    idx = image.world_to_index(np.asarray(points, float))
+    margin = margin_mm / image.spacing
+    lo = np.clip(np.floor(idx.min(0) - margin).astype(int), 0, None)
+    hi = np.minimum(np.ceil(idx.max(0) + margin).astype(int) + 1, image.shape)
+    A = image.affine.copy()
+    A[:3, 3] = image.index_to_world(lo.astype(float))
+    return Volume(np.asarray(image.data)[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]], A)
+
+
+def baselines(template, target_image, level: float, T0: np.ndarray, truth_meshes) -> dict:
+    """Threshold + iso-surface (a box 15 mm around the start) + (a) skelmorph's surface
+    ``register`` from ``T0``, (b) similarity ICP from ``T0``: mean surface distance (mm)."""
+    from skelmorph.geometry.closest import TriangleBVH
+    from skelmorph.geometry.rigid import apply
+    from skelmorph.metrics import per_bone_surface_metrics
+    from skelmorph.registration import register
+    from skelmorph.registration.align import similarity_icp
+    from skelmorph.segment import isosurface
+
+    box = _crop_around(target_image, apply(T0, template.rest), 15.0)
+    iv, jf = isosurface(box, level)
+    out = {}
+    t0 = time.perf_counter()
+    icp = similarity_icp(template.rest, template.faces, TriangleBVH(iv, jf), iv, T0,
+                         iterations=40, scale=True)
+    rows = per_bone_surface_metrics(apply(icp.matrix, template.rest), template, truth_meshes)
+    out["threshold_icp_mm"] = round(float(np.mean([r["mean"] for r in rows])), 3)
+    out["threshold_icp_s"] = round(time.perf_counter() - t0, 2)
+    t0 = time.perf_counter()
+    try:
+        reg = register(template, (iv, jf), None, initial_transform=T0)
+        rows = per_bone_surface_metrics(reg.template.rest, template, truth_meshes)
+        out["threshold_register_mm"] = round(float(np.mean([r["mean"] for r in rows])), 3)
+    except Exception as exc:  # noqa: BLE001 - a baseline's failure is a result
+        out["threshold_register_mm"] = f"failed: {str(exc).splitlines()[0][:80]}"
+    out["threshold_register_s"] = round(time.perf_counter() - t0, 2)
+    return out
+
+
+def _cross_case(image, labels, ref_id: int, tgt_id: int, level: float, sigma0: float,
+                feature: str, config: dict | None) -> dict:
+    from skelmorph.formats.images import labels_to_meshes
+    from skelmorph.metrics import per_bone_surface_metrics
+    from skelmorph.segment import segment
+
+    template = _label_template(labels, ref_id)
+    truth = labels_to_meshes(labels, {int(tgt_id): "vertebra"})
+    T0 = np.eye(4)
+    T0[:3, 3] = (truth["vertebra"][0].mean(0) - template.rest.mean(0)) + START_ERROR_MM
+    cfg = {"segment": {"sigma0_mm": sigma0}}
+    for k, v in (config or {}).items():
+        cfg.setdefault(k, {}).update(v)
+    from skelmorph.geometry.rigid import apply
+
+    start_rows = per_bone_surface_metrics(apply(T0, template.rest), template, truth)
+    t0 = time.perf_counter()
+    res = segment(template, image, image, feature=feature, config=cfg, ground_truth=labels,
+                  truth_ids={int(tgt_id): "vertebra"}, initial_transform=T0)
+    out = {"start_mm": round(float(start_rows[0]["mean"]), 3),
+           "result_mm": round(float(res.metrics["mean_distance"]), 3),
+           "dice": round(float(res.metrics["mean_dice"]), 3),
+           "verdict": res.metrics.get("verdict", "-"),
+           "template_extent_mm": round(float(np.ptp(template.rest, axis=0).max()), 1),
+           "result_extent_mm": round(float(np.ptp(res.template.rest, axis=0).max()), 1),
+           "correspondences_ms_median": round(res.metrics["correspondences_ms_median"], 1),
+           "features_s": round(res.timings.get("features_s", float("nan")), 2),
+           "segment_s": round(time.perf_counter() - t0, 1)}
+    out.update(baselines(template, image, level, T0, truth))
+    return out
+
+
+def cross_vertebra_ct(feature: str = "moments", pairs=CT_PAIRS, config=None) -> dict:
+    """Template = one vertebra's label surface, target = another vertebra (real CT)."""
+    from skelmorph.formats.images import load_image
+
+    image = load_image(SHARED / "ct" / "example_ct.nii.gz")
+    labels = load_image(SHARED / "ct" / "example_ct_totalseg.nii.gz")
+    ids = {v: k for k, v in VERTEBRAE.items()}
+    rows = {}
+    for a, b in pairs:
+        rows[f"{a[10:]}->{b[10:]}"] = _cross_case(image, labels, ids[a], ids[b], 200.0, 3.0,
+                                                  feature, config)
+    return _cross_summary(f"cross_vertebra_ct_{feature}", rows)
+
+
+def _cross_summary(name: str, rows: dict) -> dict:
+    held = [r for k, r in rows.items() if k != "L3->L2"]
+    out = {"case": name, "pairs": rows}
+    if "L3->L2" in rows:
+        out["tuning"] = "L3->L2"
+    for key in ("start_mm", "result_mm", "threshold_icp_mm", "threshold_register_mm"):
+        vals = [r[key] for r in held if isinstance(r[key], float)]
+        out[f"held_out_mean_{key}"] = round(float(np.mean(vals)), 3) if vals else None
+    out["held_out_worse_than_start"] = sum(r["result_mm"] > r["start_mm"] for r in held)
+    return out
+
+
+def mri_vertebrae_labels():
+    """(MRI, label volume with ids 1, 2): TotalSegmentator's MRI and its merged vertebra
+    label (19) split into connected pieces, largest first."""
+    from scipy import ndimage
+
+    from skelmorph.formats.images import load_image
+
+    image = load_image(SHARED / "ct" / "example_mr_sm.nii.gz")
+    seg = np.asarray(load_image(SHARED / "ct" / "example_seg_mr.nii.gz").data)
+    lab, n = ndimage.label(seg == 19)
+    order = np.argsort(-np.bincount(lab.ravel())[1:])[:2] + 1
+    out = np.zeros(seg.shape, np.uint8)
+    for i, c in enumerate(order):
+        out[lab == c] = i + 1
+    return image, image.like(out)
+
+
+def cross_vertebra_mri(feature: str = "moments", config=None) -> dict:
+    """Template = one MRI vertebra's label surface, target = its neighbour (both ways)."""
+    image, labels = mri_vertebrae_labels()
+    rows = {f"{a}->{b}": _cross_case(image, labels, a, b, 110.0, 3.0, feature, config)
+            for a, b in ((1, 2), (2, 1))}
+    return _cross_summary(f"cross_vertebra_mri_{feature}", rows)
+
+
 CASES = {"ct_lowerlimb": ct_lowerlimb, "mri_lowerlimb": mri_lowerlimb,
-         "real_ct_vertebrae": real_ct_vertebrae}
+         "real_ct_vertebrae": real_ct_vertebrae, "cross_vertebra_ct": cross_vertebra_ct,
+         "cross_vertebra_mri": cross_vertebra_mri}
 
 
 def run(cases=tuple(CASES)) -> dict:

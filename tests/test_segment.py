@@ -147,21 +147,95 @@ class _Fixed:
         return self.m
 
 
-def test_robust_correspondences_match_a_loop():
+def _median(xs):
+    xs = sorted(xs)
+    n = len(xs)
+    return xs[n // 2] if n % 2 else 0.5 * (xs[n // 2 - 1] + xs[n // 2])
+
+
+@pytest.mark.parametrize("floor", [0.0, 3.0])
+def test_robust_correspondences_match_a_loop(floor: float):
+    """Median / MAD rejection (issue 15) against a plain-Python loop."""
     rng = np.random.default_rng(3)
     disp = rng.normal(size=(200, 3))
     disp[:5] = 50.0 * disp[:5] / np.linalg.norm(disp[:5], axis=1)[:, None]  # outliers
     valid = rng.random(200) > 0.1
     valid[:5] = True
-    m = RobustCorrespondences(_Fixed(disp, valid), kappa=2.0)(np.zeros((200, 3)))
+    m = RobustCorrespondences(_Fixed(disp, valid), kappa=2.0, floor_mm=floor)(
+        np.zeros((200, 3)))
     lengths = [float(np.sqrt(sum(c * c for c in d))) for d, v in zip(disp, valid, strict=True) if v]
-    mean = sum(lengths) / len(lengths)
-    std = (sum((x - mean) ** 2 for x in lengths) / len(lengths)) ** 0.5
+    med = _median(lengths)
+    mad = 1.4826 * _median([abs(x - med) for x in lengths])
+    gate = med + max(2.0 * mad, floor)
     for i in range(200):
-        keep = bool(valid[i]) and float(np.linalg.norm(disp[i])) <= mean + 2.0 * std + 1e-9
+        keep = bool(valid[i]) and float(np.linalg.norm(disp[i])) <= gate + 1e-9
         assert m.valid[i] == keep
         assert np.allclose(m.displacement[i], disp[i] if keep else 0.0)
     assert not m.valid[:5].any()
+
+
+def test_robust_statistics_resist_a_neighbouring_bone():
+    """A third of the matches on a bone 12 mm away: mean + 2.5 std lets them through, the
+    median / MAD gate does not."""
+    rng = np.random.default_rng(4)
+    n = 300
+    disp = np.zeros((n, 3))
+    disp[:, 0] = rng.normal(1.0, 0.3, n)
+    disp[:100, 0] = 12.0 + rng.normal(0, 0.3, 100)
+    lengths = np.abs(disp[:, 0])
+    assert (lengths[:100] <= lengths.mean() + 2.5 * lengths.std()).all()  # the old rule
+    m = RobustCorrespondences(_Fixed(disp, np.ones(n, bool)), kappa=2.5)(np.zeros((n, 3)))
+    assert not m.valid[:100].any() and m.valid[100:].mean() > 0.95
+
+
+def test_scale_guard_keeps_the_skeleton_scale():
+    """Matches that would shrink the template to 45 %: the guard limits the fitted scale
+    to 0.7 of the start and keeps the rotation and translation of the fit."""
+    from skelmorph.geometry.rigid import kabsch
+    from skelmorph.geometry.rotations import rotvec_to_matrix
+
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(400, 3)) * [20.0, 12.0, 8.0]
+    R = rotvec_to_matrix(np.array([0.05, -0.02, 0.03]))
+    goal = 0.45 * x @ R.T + [1.0, 2.0, -1.0]
+    valid = np.ones(len(x), bool)
+    guard = RobustCorrespondences(_Fixed(goal - x, valid), kappa=0.0, start=x,
+                                  scale_bounds=(0.7, 1.4), guard=lambda p: True)
+    m = guard(x)
+    S = kabsch(x, x + m.displacement, scale=True)
+    s = np.cbrt(np.linalg.det(S[:3, :3]))
+    S_free = kabsch(x, goal, scale=True)
+    assert s == pytest.approx(0.7, abs=1e-9)
+    assert np.allclose(S[:3, :3] / s, S_free[:3, :3] / 0.45, atol=1e-9)  # same rotation
+    c = x.mean(0)
+    assert np.allclose(S[:3, :3] @ c + S[:3, 3], S_free[:3, :3] @ c + S_free[:3, 3])
+    # outside the guarded level, or within the bounds, the matches are untouched
+    off = RobustCorrespondences(_Fixed(goal - x, valid), kappa=0.0, start=x,
+                                scale_bounds=(0.7, 1.4), guard=lambda p: False)(x)
+    assert np.allclose(off.displacement, goal - x)
+    near = 0.9 * x @ R.T
+    inside = RobustCorrespondences(_Fixed(near - x, valid), kappa=0.0, start=x,
+                                   scale_bounds=(0.7, 1.4), guard=lambda p: True)(x)
+    assert np.allclose(inside.displacement, near - x)
+
+
+def test_level_ranges_follow_clusters_and_voxels():
+    from skelmorph.segment import LevelRange, level_ranges
+
+    _, opts = image_config(None)
+    ranges = level_ranges(IMAGE_LEVELS, 60.0, 1.0, opts)
+    assert ranges[0] == ranges[1] == opts["range_start_mm"]  # skeleton, bones
+    assert ranges[2:] == pytest.approx([min(10.0, 0.25 * r * 60.0) if 0.25 * r * 60 > 2
+                                        else 2.0 for r in (0.6, 0.35, 0.2, 0.12, 0.07)])
+    assert ranges[-1] == 2.0  # 2 voxels at 1 mm
+    coarse = level_ranges(IMAGE_LEVELS, 60.0, 3.0, opts)
+    assert min(coarse) == 6.0 and max(coarse) == 10.0  # 2 voxels at 3 mm, start range
+    assert all(a >= b for a, b in zip(ranges[:-1], ranges[1:], strict=True))  # never widens
+    lr = LevelRange(ranges)
+    n = len(ranges)
+    for li in range(n):
+        for it, n_it in ((0, 30), (29, 30), (3, 7)):
+            assert lr((li + it / n_it) / n) == ranges[li]
 
 
 def test_real_ct_vertebrae_cli(shared_data: Path, tmp_path: Path):

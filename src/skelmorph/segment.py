@@ -54,16 +54,30 @@ from .model import Template, TemplateError
 #: Options of the ``[segment]`` configuration section.
 SEGMENT_DEFAULTS: dict[str, Any] = {
     "feature": "moments",         # "moments" (paper) or "profiles" (SOFA's NCC profiles)
-    "sigma0_mm": 1.0,             # histogram moments: ball radii (1, 2.5, 4.5) * sigma0
+    "sigma0_mm": 1.0,             # histogram moments: ball radii (1, 2.5, 4.5) * sigma0,
+                                  # sigma0 raised to the coarsest voxel size (>= 2 voxels wide)
     "moments_method": "fft",      # exact balls by FFT, or "gaussian" (separable approx.)
+    "directional": True,          # moments: + inside / outside means along the normal
+    "intensity": "auto",          # "ct" (HU as is), "mri" (per scan, band around the
+                                  # template), "none", or "auto" (ct when air < -500 is seen)
+    "band_mm": 8.0,               # half-width of that band and of the feature-range band
     "profile_samples": 11,        # profiles: samples along the normal
     "profile_length_mm": 10.0,    # profiles: length along the normal
     "profile_sigma_mm": 0.0,      # profiles: Gaussian pre-smoothing of the image
-    "range_start_mm": 20.0,       # search half-range at the start of the schedule
-    "range_end_mm": 2.5,          # ... and at its end (paper: 20 -> 5 mm; 2.5 measured better)
+    "range_mode": "levels",       # "levels": half-range per level (below); "linear": the
+                                  # paper's range_start_mm -> range_end_mm over the schedule
+    "range_start_mm": 10.0,       # search half-range of the skeleton and bones levels
+    "range_end_mm": 2.5,          # range_mode = "linear": half-range at the end
+    "range_cluster_factor": 0.25,  # clusters levels: range = factor x cluster size ...
+    "range_min_voxels": 2.0,      # ... clamped to [this x the coarsest voxel, range_start]
     "n_samples": 20,              # candidates along each normal
+    "refine": True,               # sub-sample (parabolic) refinement of the best offset
     "threshold": 0.2,             # minimal similarity of an accepted candidate
-    "kappa": 0.0,                 # > 0: reject displacements longer than mean + kappa * std
+    "kappa": 2.5,                 # > 0: reject displacements longer than
+                                  # median + kappa * 1.4826 MAD (at least + 1 voxel)
+    "scale_min": 0.7,             # whole-skeleton level: its scale is kept in
+    "scale_max": 1.4,             # [scale_min, scale_max] of the start's
+    "crop": True,                 # features only in a box around the template (+ margin)
     "start": "identity",          # "identity" or "threshold" (see module docstring)
     "start_threshold": None,      # iso-level of the target image for start = "threshold"
     "start_scale": True,          # the threshold start may scale the template
@@ -98,7 +112,20 @@ def image_config(config: str | Path | Mapping | None = None) -> tuple[dict, dict
         raise TemplateError(f"unknown feature {seg['feature']!r}; use 'moments' or 'profiles'")
     if seg["start"] not in ("identity", "threshold"):
         raise TemplateError(f"unknown start {seg['start']!r}; use 'identity' or 'threshold'")
-    base = {"levels": copy.deepcopy(IMAGE_LEVELS), "schedule": {"max_iterations": 30}}
+    for key, choices in (("intensity", ("auto", "ct", "mri", "none")),
+                         ("range_mode", ("levels", "linear"))):
+        if seg[key] not in choices:
+            raise TemplateError(f"segment.{key} = {seg[key]!r} unknown: use one of "
+                                f"{', '.join(map(repr, choices))}")
+    if not 0 < seg["scale_min"] <= 1.0 <= seg["scale_max"]:
+        raise TemplateError("segment.scale_min must be in (0, 1] and scale_max >= 1 "
+                            f"(got {seg['scale_min']}, {seg['scale_max']})")
+    if seg["kappa"] < 0 or seg["band_mm"] <= 0 or seg["range_start_mm"] <= 0:
+        raise TemplateError("segment.kappa must be >= 0, band_mm and range_start_mm > 0")
+    # the whole-skeleton level is rigid unless [initial] scale is set: the start (a given
+    # transform or the threshold start) carries the scale
+    base = {"levels": copy.deepcopy(IMAGE_LEVELS), "schedule": {"max_iterations": 30},
+            "initial": {"scale": False}}
     return load_config(user, base=base), seg
 
 
@@ -210,10 +237,104 @@ def make_features(image: Volume, options: Mapping, ranges: np.ndarray | None = N
 
     if options["feature"] == "moments":
         return HistogramMomentFeatures(image, float(options["sigma0_mm"]),
-                                       method=options["moments_method"], ranges=ranges)
+                                       method=options["moments_method"], ranges=ranges,
+                                       directional=bool(options.get("directional", False)))
     return IntensityProfileFeatures(image, int(options["profile_samples"]),
                                     float(options["profile_length_mm"]),
                                     sigma_mm=float(options["profile_sigma_mm"]))
+
+
+def crop_volume(image: Volume, points: np.ndarray, margin_mm: float) -> Volume:
+    """The sub-volume of ``image`` over the index box of ``points`` (LPS mm) plus
+    ``margin_mm`` on every side (same voxels, affine moved to the box's first voxel)."""
+    idx = image.world_to_index(np.asarray(points, float).reshape(-1, 3))
+    margin = float(margin_mm) / image.spacing
+    lo = np.clip(np.floor(idx.min(0) - margin).astype(int), 0, np.array(image.shape) - 2)
+    hi = np.clip(np.ceil(idx.max(0) + margin).astype(int) + 1, lo + 2, image.shape)
+    affine = image.affine.copy()
+    affine[:3, 3] = image.index_to_world(lo.astype(float))
+    data = np.asarray(image.data)[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+    return Volume(data, affine)
+
+
+def band_samples(image: Volume, positions: np.ndarray, faces: np.ndarray,
+                 half_width_mm: float, n_steps: int = 9) -> np.ndarray:
+    """Intensities (trilinear) at ``positions + t n``, ``t`` in ``[-w, w]`` mm along the
+    vertex normals (LPS mm): the band around a placed template; values outside dropped."""
+    from .correspond.image import sample_lines
+    from .geometry.mesh import vertex_normals
+
+    n = vertex_normals(positions, faces)
+    n = n / np.maximum(np.linalg.norm(n, axis=1), 1e-12)[:, None]
+    stack = np.ascontiguousarray(np.asarray(image.data, np.float32)[..., None])
+    vals = sample_lines(stack, np.linalg.inv(image.affine), positions, n,
+                        np.linspace(-half_width_mm, half_width_mm, int(n_steps))).ravel()
+    return vals[np.isfinite(vals)]
+
+
+def intensity_mode(image: Volume, mode: str) -> str:
+    """``mode``, or for ``"auto"``: ``"ct"`` when the image's 0.1st percentile is below
+    -500 (air in Hounsfield units), else ``"mri"``."""
+    if mode != "auto":
+        return mode
+    data = np.asarray(image.data).ravel()
+    sub = data[:: max(1, data.size // 200_000)]
+    return "ct" if np.percentile(sub, 0.1) < -500 else "mri"
+
+
+def normalise_intensity(image: Volume, mode: str, positions: np.ndarray, faces: np.ndarray,
+                        band_mm: float) -> tuple[Volume, dict]:
+    """(image for the features, how): CT (``"ct"``) and ``"none"`` as given (Hounsfield
+    units are absolute across scans); MRI (``"mri"``) mapped per scan to
+    ``1000 (I - p2) / (p98 - p2)``, ``p2``/``p98`` the 2nd / 98th percentiles of the
+    intensities in the band ``band_mm`` around the template placed at ``positions`` (LPS
+    mm), i.e. around this scan's bone edge."""
+    if mode in ("ct", "none"):
+        return image, {"intensity": mode}
+    vals = band_samples(image, positions, faces, band_mm)
+    if len(vals) < 10:
+        raise ImageError("MRI normalisation: the band around the template lies outside the "
+                         "image; place the template in the image first")
+    lo, hi = np.percentile(vals, [2.0, 98.0])
+    if not hi > lo:
+        raise ImageError(f"MRI normalisation: the image is flat around the template "
+                         f"({lo:.4g}); check the placement")
+    data = (np.asarray(image.data, np.float32) - np.float32(lo)) * np.float32(1000.0 / (hi - lo))
+    return image.like(data), {"intensity": "mri", "band_p2": float(lo), "band_p98": float(hi)}
+
+
+def level_ranges(levels: list[dict], bone_scale_mm: float, voxel_mm: float,
+                 options: Mapping) -> list[float]:
+    """Search half-range (mm) of each level: ``range_start_mm`` for whole-skeleton and
+    per-bone levels; for ``clusters`` levels ``clamp(range_cluster_factor x cluster size,
+    range_min_voxels x voxel_mm, range_start_mm)``, cluster size =
+    ``cluster_size_relative x bone_scale_mm`` (the finer the level, the shorter the search:
+    it cannot reach a neighbouring bone)."""
+    top = float(options["range_start_mm"])
+    low = min(top, float(options["range_min_voxels"]) * float(voxel_mm))
+    out = []
+    for spec in levels:
+        if spec.get("kind") == "clusters":
+            size = float(spec["cluster_size_relative"]) * float(bone_scale_mm)
+            out.append(float(np.clip(float(options["range_cluster_factor"]) * size, low, top)))
+        else:
+            out.append(top)
+    return out
+
+
+class LevelRange:
+    """``progress -> half-range (mm)`` of the level that ``progress`` falls in; the driver
+    reports ``progress = (level + iteration / iterations) / n_levels``."""
+
+    def __init__(self, ranges: list[float]) -> None:
+        self.ranges = [float(r) for r in ranges]
+
+    def level(self, progress: float) -> int:
+        n = len(self.ranges)
+        return int(min(max(np.floor(float(progress) * n + 1e-9), 0), n - 1))
+
+    def __call__(self, progress: float) -> float:
+        return self.ranges[self.level(progress)]
 
 
 def _truth_meshes(truth: Volume, ids: Mapping[int, str]) -> dict[str, tuple]:
@@ -224,6 +345,11 @@ def _truth_meshes(truth: Volume, ids: Mapping[int, str]) -> dict[str, tuple]:
             raise ImageError(f"ground truth: label {int(label)} (bone {name!r}) is empty; "
                              "check the label ids (--truth-ids) or drop that bone")
     return labels_to_meshes(truth, ids)
+
+
+def _bone_size(points: np.ndarray) -> float:
+    """RMS distance (mm) of a bone's vertices to their centroid."""
+    return float(np.sqrt(((points - points.mean(0)) ** 2).sum(1).mean()))
 
 
 def _same_grid(a: Volume, b: Volume) -> bool:
@@ -262,26 +388,94 @@ def evaluate(template: Template, positions: np.ndarray, labels: Volume, truth: V
 
 
 class RobustCorrespondences:
-    """Wrap a correspondences callable: reject accepted displacements whose length exceeds
-    ``mean + kappa * std`` of the accepted lengths (one pass), like the surface pairs'
-    rejection (method.md section 6). Matches keep ``displacement``, ``valid``, ``residual``.
+    """Wrap a correspondences callable: outlier rejection and a scale guard.
+
+    Rejection: accepted displacements longer than ``median + max(kappa * 1.4826 MAD,
+    floor_mm)`` of the accepted lengths are dropped (one pass; robust statistics, so a
+    share of matches on a neighbouring bone cannot widen the gate); ``kappa = 0`` keeps
+    all. Scale guard: while ``guard(progress)`` is true (the whole-skeleton level), the
+    matches' weighted similarity scale (``masses`` x valid, Umeyama) is limited so that the
+    template's scale relative to ``start`` (N, 3) stays in ``scale_bounds``: the radial
+    part ``(s - s') R (x - c)`` is taken off every accepted displacement, which leaves the
+    rotation and translation of the fit unchanged and its scale ``s'``. Matches keep
+    ``displacement``, ``valid``, ``similarity``.
     """
 
-    def __init__(self, inner, kappa: float = 2.5) -> None:
+    def __init__(self, inner, kappa: float = 2.5, *, floor_mm: float = 0.0,
+                 masses: np.ndarray | None = None, start: np.ndarray | None = None,
+                 scale_bounds: tuple[float, float] | None = None, guard=None) -> None:
         self.inner = inner
         self.kappa = float(kappa)
+        self.floor_mm = float(floor_mm)
+        self.masses = None if masses is None else np.asarray(masses, float)
+        self.start = None if start is None else np.asarray(start, float)
+        self.scale_bounds = scale_bounds
+        self.guard = guard
 
     def __call__(self, positions: np.ndarray, progress: float = 0.0):
         from .correspond.image import ImageMatches
 
         m = self.inner(positions, progress)
-        length = np.linalg.norm(m.displacement, axis=1)
+        disp = np.asarray(m.displacement, float)
+        length = np.linalg.norm(disp, axis=1)
         ok = m.valid.copy()
-        if ok.sum() > 2:
+        if self.kappa > 0 and ok.sum() > 2:
             d = length[ok]
-            ok &= length <= d.mean() + self.kappa * d.std() + 1e-9
-        return ImageMatches(np.where(ok[:, None], m.displacement, 0.0), ok,
-                            np.asarray(m.similarity))
+            med = np.median(d)
+            mad = 1.4826 * np.median(np.abs(d - med))
+            ok &= length <= med + max(self.kappa * mad, self.floor_mm) + 1e-9
+        disp = np.where(ok[:, None], disp, 0.0)
+        if (self.scale_bounds is not None and self.guard is not None and self.guard(progress)
+                and ok.sum() > 3):
+            disp = self._guard_scale(np.asarray(positions, float), disp, ok)
+        return ImageMatches(disp, ok, np.asarray(m.similarity))
+
+    def _guard_scale(self, x: np.ndarray, disp: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        from .geometry.rigid import kabsch
+
+        w = (np.ones(len(x)) if self.masses is None else self.masses) * ok
+        S = kabsch(x, x + disp, w, scale=True)
+        s = float(np.cbrt(np.linalg.det(S[:3, :3])))
+        s_now = 1.0
+        if self.start is not None:
+            A = kabsch(self.start, x, self.masses, scale=True)
+            s_now = float(np.cbrt(np.linalg.det(A[:3, :3])))
+        lo, hi = self.scale_bounds
+        s_new = float(np.clip(s * s_now, lo, hi) / s_now)
+        if abs(s_new - s) < 1e-12 or s <= 0:
+            return disp
+        R = S[:3, :3] / s
+        c = (w[:, None] * x).sum(0) / w.sum()
+        return disp - np.where(ok[:, None], (s - s_new) * (x - c) @ R.T, 0.0)
+
+
+def _bone_scores(features, reference_features: np.ndarray, positions: np.ndarray,
+                 faces: np.ndarray, vertex_bone: np.ndarray, n_bones: int) -> np.ndarray:
+    """Mean image similarity (n_bones,) of each bone's vertices where they are (offset 0)."""
+    from .geometry.mesh import vertex_normals
+
+    n = vertex_normals(positions, faces)
+    sim = features.search(positions, n, reference_features, range_mm=0.0, n_samples=1,
+                          threshold=-np.inf, refine=False).similarity
+    sim = np.where(np.isfinite(sim), sim, 0.0)
+    return np.array([sim[vertex_bone == b].mean() for b in range(n_bones)])
+
+
+def verdicts(start_scores: np.ndarray, final_scores: np.ndarray, size_ratio: np.ndarray,
+             valid_share: float) -> list[str]:
+    """Per bone ``"ok"`` / ``"suspect"`` / ``"failed"`` without any ground truth:
+    ``failed`` when the bone's image similarity at the result is below its similarity at
+    the start (the registration made it worse by its own measure); ``suspect`` when its
+    size changed by more than 15 % or fewer than half of the last matches were accepted."""
+    out = []
+    for s0, s1, r in zip(start_scores, final_scores, size_ratio, strict=True):
+        if s1 < s0 - 1e-6:
+            out.append("failed")
+        elif not (0.85 <= r <= 1.0 / 0.85) or valid_share < 0.5:
+            out.append("suspect")
+        else:
+            out.append("ok")
+    return out
 
 
 # ---------------------------------------------------------------------------- segment
@@ -312,6 +506,7 @@ def segment(template: Template, reference_image: Volume | str | Path,
     from .geometry.mesh import vertex_normals
     from .geometry.rigid import apply
     from .registration import register
+    from .registration.target import bone_scale
 
     times: dict[str, float] = {}
     t_all = time.perf_counter()
@@ -351,16 +546,7 @@ def segment(template: Template, reference_image: Volume | str | Path,
     min_inside = float(opts["min_inside"])
     _check_inside(ref_pos, ref_img, "reference image", min_inside)
 
-    # reference features at the template in the reference image
-    t0 = time.perf_counter()
-    ref_feat = make_features(ref_img, opts)
-    normals = vertex_normals(ref_pos, template.faces)
-    reference_features = ref_feat.reference(ref_pos, normals)
-    ranges = getattr(ref_feat, "ranges", None)
-    tgt_feat = ref_feat if tgt_img is ref_img else make_features(tgt_img, opts, ranges)
-    times["features_s"] = time.perf_counter() - t0
-
-    # start
+    # start (before the features: the target's features are made around it)
     t0 = time.perf_counter()
     if isinstance(initial_transform, str) or (initial_transform is None
                                               and opts["start"] == "threshold"):
@@ -383,17 +569,65 @@ def segment(template: Template, reference_image: Volume | str | Path,
     start = apply(T0, template.rest)
     _check_inside(start, tgt_img, "target image", min_inside)
 
+    # features: kernels at least two voxels wide, only in a box around the template,
+    # intensities CT-absolute or MRI-normalised around the bone edge, ranges from the band
+    t0 = time.perf_counter()
+    voxel = float(max(ref_img.spacing.max(), tgt_img.spacing.max()))
+    opts["sigma0_mm"] = max(float(opts["sigma0_mm"]), voxel)
+    band = float(opts["band_mm"])
+    same = tgt_img is ref_img and np.allclose(T0, np.eye(4))  # one image, one feature box
+    margin = (float(opts["range_start_mm"]) + 7.0 * float(opts["sigma0_mm"])
+              + 0.5 * float(opts["profile_length_mm"]) + band)
+    box_pts = np.concatenate([ref_pos, start]) if same else ref_pos
+    ref_c = crop_volume(ref_img, box_pts, margin) if opts["crop"] else ref_img
+    tgt_c = (ref_c if same else crop_volume(tgt_img, start, margin)) if opts["crop"] else tgt_img
+    mode_ref = intensity_mode(ref_img, opts["intensity"])
+    mode_tgt = intensity_mode(tgt_img, opts["intensity"])
+    if mode_ref != mode_tgt:
+        raise ImageError(f"the reference image looks like {mode_ref.upper()} and the target "
+                         f"like {mode_tgt.upper()}; set [segment] intensity to compare them")
+    ref_n, how_ref = normalise_intensity(ref_c, mode_ref, ref_pos, template.faces, band)
+    tgt_n, how_tgt = (ref_n, how_ref) if same else normalise_intensity(
+        tgt_c, mode_tgt, start, template.faces, band)
+    ref_feat = make_features(ref_n, opts)
+    normals = vertex_normals(ref_pos, template.faces)
+    if hasattr(ref_feat, "learn_ranges"):
+        ref_feat.learn_ranges(ref_pos, normals, band)
+    reference_features = ref_feat.reference(ref_pos, normals)
+    ranges = getattr(ref_feat, "ranges", None)
+    tgt_feat = ref_feat if same else make_features(tgt_n, opts, ranges)
+    times["features_s"] = time.perf_counter() - t0
+
+    levels = cfg["levels"]
+    if opts["range_mode"] == "levels":
+        range_fn = LevelRange(level_ranges(levels, bone_scale(template), voxel, opts))
+    else:
+        range_fn = None
     corr = ImageCorrespondences(tgt_feat, reference_features, template.faces,
                                 range_start_mm=float(opts["range_start_mm"]),
                                 range_end_mm=float(opts["range_end_mm"]),
                                 n_samples=int(opts["n_samples"]),
-                                threshold=float(opts["threshold"]))
-    if float(opts["kappa"]) > 0:
-        corr = RobustCorrespondences(corr, float(opts["kappa"]))
+                                threshold=float(opts["threshold"]), range_fn=range_fn,
+                                refine=bool(opts["refine"]))
+    n_lv = len(levels)
+    skeleton_levels = {i for i, spec in enumerate(levels) if spec.get("kind") == "skeleton"}
+    corr = RobustCorrespondences(
+        corr, float(opts["kappa"]), floor_mm=voxel, masses=template.vertex_masses(),
+        start=start, scale_bounds=(float(opts["scale_min"]), float(opts["scale_max"])),
+        guard=lambda p: LevelRange([0.0] * n_lv).level(p) in skeleton_levels)
     t0 = time.perf_counter()
     reg = register(template, None, cfg, correspondences=corr, initial_transform=T0,
                    progress=progress)
     times["registration_s"] = time.perf_counter() - t0
+    start_scores = _bone_scores(tgt_feat, reference_features, start, template.faces,
+                                template.vertex_bone, template.n_bones)
+    final_scores = _bone_scores(tgt_feat, reference_features, reg.template.rest,
+                                template.faces, template.vertex_bone, template.n_bones)
+    size_ratio = np.array([_bone_size(reg.template.rest[template.vertex_bone == b])
+                           / _bone_size(start[template.vertex_bone == b])
+                           for b in range(template.n_bones)])
+    valid_last = reg.history[-1]["valid_share"] if reg.history else 0.0
+    bone_verdicts = verdicts(start_scores, final_scores, size_ratio, valid_last)
 
     t0 = time.perf_counter()
     result_t = reg.template
@@ -408,6 +642,14 @@ def segment(template: Template, reference_image: Volume | str | Path,
         "final_valid_share": reg.history[-1]["valid_share"] if reg.history else float("nan"),
         "initial_transform": T0.tolist(),
         "target_shape": list(tgt_img.shape), "target_spacing_mm": tgt_img.spacing.tolist(),
+        "feature_box_shape": list(tgt_n.shape), "sigma0_mm": float(opts["sigma0_mm"]),
+        "intensity": {"reference": how_ref, "target": how_tgt},
+        "search_ranges_mm": (range_fn.ranges if range_fn is not None else None),
+        "verdicts": dict(zip(template.bone_names, bone_verdicts, strict=True)),
+        "verdict": ("failed" if "failed" in bone_verdicts else
+                    "suspect" if "suspect" in bone_verdicts else "ok"),
+        "similarity_start": start_scores.tolist(), "similarity_final": final_scores.tolist(),
+        "size_ratio": size_ratio.tolist(),
     }
     truth_meshes = truth_b = None
     if truth is not None:

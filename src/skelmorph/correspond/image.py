@@ -141,11 +141,16 @@ def trilinear(stack: np.ndarray, index: np.ndarray) -> np.ndarray:
 
 @njit(parallel=True, cache=True)
 def _moment_similarity_kernel(stack, inv, positions, normals, offsets, ref, lo, scale, shift,
-                              out):
-    """Fused ``prod_j (1 - |ref_nj - clip((f_j(p) - lo_j) * scale_j, 0, 1)|)`` per candidate."""
+                              side, out):
+    """Fused ``prod_j (1 - |ref_nj - clip((f_j(p) - lo_j) * scale_j, 0, 1)|)`` per candidate.
+
+    ``side > 0`` adds the two directional features: the smallest ball's mean at
+    ``p - side n`` (inside) and ``p + side n`` (outside), features 9 and 10.
+    """
     n_r = stack.shape[3] // 2
+    n_f = ref.shape[1]
     for n in prange(positions.shape[0]):
-        means = np.empty((1, stack.shape[3]))
+        means = np.empty((3, stack.shape[3]))
         for s in range(offsets.shape[0]):
             x, y, z = _line_index(inv, positions, normals, n, offsets[s])
             _interpolate(stack, x, y, z, means, 0)
@@ -164,6 +169,16 @@ def _moment_similarity_kernel(stack, inv, positions, normals, offsets, ref, lo, 
                     j = 3 * k + order
                     v = min(max((f - lo[j]) * scale[j], 0.0), 1.0)
                     sim *= 1.0 - abs(ref[n, j] - v)
+            if n_f > N_FEATURES:
+                for e in range(2):
+                    t = offsets[s] + (side if e == 1 else -side)
+                    x, y, z = _line_index(inv, positions, normals, n, t)
+                    _interpolate(stack, x, y, z, means, 1 + e)
+                    j = N_FEATURES + e
+                    v = min(max((means[1 + e, 0] + shift - lo[j]) * scale[j], 0.0), 1.0)
+                    sim *= 1.0 - abs(ref[n, j] - v)
+                if np.isnan(means[1, 0]) or np.isnan(means[2, 0]):
+                    sim = np.nan
             out[n, s] = np.nan if np.isnan(mu0) else sim
 
 
@@ -216,6 +231,32 @@ def search_offsets(range_mm: float, n_samples: int) -> np.ndarray:
     return t
 
 
+def refine_offsets(sim: np.ndarray, offsets: np.ndarray, best: np.ndarray) -> np.ndarray:
+    """Sub-sample offsets (N,) mm: the vertex of the parabola through the similarities at
+    samples ``best - 1``, ``best``, ``best + 1`` (any spacing), kept between the midpoints
+    to those neighbours; the best sample itself at the ends of the range, where a
+    neighbour is undefined, or where the three samples are not strictly concave."""
+    offsets = np.asarray(offsets, dtype=float)
+    n, n_s = sim.shape
+    t0 = offsets[best]
+    if n_s < 3:
+        return t0
+    rows = np.arange(n)
+    b = np.clip(best, 1, n_s - 2)
+    tm, tp = offsets[b - 1], offsets[b + 1]
+    s_m, s_0, s_p = sim[rows, b - 1], sim[rows, b], sim[rows, b + 1]
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        dm, dp = t0 - tm, t0 - tp
+        num = dm * dm * (s_0 - s_p) - dp * dp * (s_0 - s_m)
+        den = dm * (s_0 - s_p) - dp * (s_0 - s_m)
+        # strictly concave: the best is above at least one neighbour and not below either
+        ok = ((best > 0) & (best < n_s - 1) & np.isfinite(s_m) & np.isfinite(s_p)
+              & (s_0 >= s_m) & (s_0 >= s_p) & ((s_0 > s_m) | (s_0 > s_p))
+              & (np.abs(den) > 1e-15))
+        t = np.clip(t0 - 0.5 * num / np.where(ok, den, 1.0), 0.5 * (tm + t0), 0.5 * (t0 + tp))
+    return np.where(ok, t, t0)
+
+
 class _NormalSearch:
     """The shared driver: subclasses give ``_similarities(positions, normals, t, ref)``."""
 
@@ -227,12 +268,14 @@ class _NormalSearch:
 
     def search(self, positions: np.ndarray, normals: np.ndarray,
                reference_features: np.ndarray, *, range_mm: float, n_samples: int = 20,
-               threshold: float = 0.2) -> ImageMatches:
+               threshold: float = 0.2, refine: bool = True) -> ImageMatches:
         """Best candidate along each unit normal within ``+-range_mm``, if above threshold.
 
         ``positions``, ``normals`` (N, 3) mm / any length (zero normals are invalid);
         ``reference_features`` (N, F) from :meth:`reference`. Ties go to the smallest
-        ``|t|``. Vectorised over all N x S candidates.
+        ``|t|``; ``refine`` moves the best offset to the vertex of the parabola through the
+        best sample and its two neighbours (:func:`refine_offsets`). Vectorised over all
+        N x S candidates.
         """
         positions = _as_points(positions, "positions")
         normals = _as_points(normals, "normals")
@@ -251,7 +294,8 @@ class _NormalSearch:
         rows = np.arange(len(positions))
         best_sim = sim[rows, best]
         valid = best_sim > threshold
-        displacement = np.where(valid[:, None], offsets[best][:, None] * unit, 0.0)
+        t_best = refine_offsets(sim, offsets, best) if refine else offsets[best]
+        displacement = np.where(valid[:, None], t_best[:, None] * unit, 0.0)
         similarity = np.where(np.isfinite(best_sim), best_sim, np.nan)
         return ImageMatches(displacement, valid, similarity)
 
@@ -375,15 +419,22 @@ class HistogramMomentFeatures(_NormalSearch):
     would be the constant ``N``); orders 1, 2 are about the smallest ball's mean
     (method.md section 6, **(choice)**).
 
-    Normalisation to [0, 1]: ``clip((f - lo) / (hi - lo), 0, 1)`` per feature, ``lo``/``hi``
-    the 0.5th / 99.5th percentiles of that feature over the volume's voxels (a fixed random
-    subsample of ``max_voxels`` when larger); a feature constant over the volume (order 1 at the
-    smallest radius is 0 by construction) maps to 0. Pass ``ranges`` (9, 2) — e.g. the
-    reference image's ``.ranges`` — to normalise a target image the same way.
+    ``directional=True`` adds two features that tell inside from outside (the nine above
+    are rotation invariant): the smallest ball's mean at ``p - 2 sigma0 n`` (inside) and at
+    ``p + 2 sigma0 n`` (outside), ``n`` the unit normal; features 9 and 10.
+
+    Normalisation to [0, 1]: ``clip((f - lo) / (hi - lo), 0, 1)`` per feature. ``lo``/``hi``
+    are by default the 0.5th / 99.5th percentiles of that feature over the volume's voxels
+    (a fixed random subsample of ``max_voxels`` when larger); :meth:`learn_ranges` replaces
+    them by the 1st / 99th percentiles in a band around a placed template (the bone edge's
+    contrast, not the whole body's). A feature constant there maps to 0. Pass ``ranges``
+    (F, 2) — e.g. the reference image's ``.ranges`` — to normalise a target image the same
+    way. Intensities are used as given (CT in Hounsfield units is absolute).
     """
 
     def __init__(self, volume: Volume, sigma0_mm: float = 1.0, *, method: str = "fft",
-                 ranges: np.ndarray | None = None, max_voxels: int = 250_000) -> None:
+                 ranges: np.ndarray | None = None, max_voxels: int = 250_000,
+                 directional: bool = False) -> None:
         if not isinstance(volume, Volume):
             raise ImageError(f"HistogramMomentFeatures needs a Volume, got {type(volume)}")
         if not (np.isfinite(sigma0_mm) and sigma0_mm > 0):
@@ -391,6 +442,9 @@ class HistogramMomentFeatures(_NormalSearch):
         self.volume = volume
         self.sigma0_mm = float(sigma0_mm)
         self.radii_mm = [f * self.sigma0_mm for f in RADIUS_FACTORS]
+        self.directional = bool(directional)
+        self.side_mm = 2.0 * self.sigma0_mm if self.directional else 0.0
+        self.n_features = N_FEATURES + (2 if self.directional else 0)
         data = volume.data.astype(np.float64)
         self._shift = float(data.mean())  # centring keeps E[I^2] well conditioned
         x = data - self._shift
@@ -408,20 +462,53 @@ class HistogramMomentFeatures(_NormalSearch):
             flat = self.stack.reshape(-1, self.stack.shape[-1])
             if len(flat) > max_voxels:  # a fixed random subsample (no aliasing with the grid)
                 flat = flat[np.random.default_rng(0).integers(0, len(flat), int(max_voxels))]
-            raw = moments_from_means(flat.astype(np.float64))
-            raw[:, 0::3] += self._shift
+            raw = self._raw(flat.astype(np.float64))
+            if self.directional:  # inside / outside means: the order-0 statistics
+                raw = np.concatenate([raw, raw[:, :1], raw[:, :1]], axis=1)
             ranges = np.stack([np.percentile(raw, 0.5, axis=0),
                                np.percentile(raw, 99.5, axis=0)], axis=1)
-        ranges = np.asarray(ranges, dtype=float)
-        if ranges.shape != (N_FEATURES, 2):
-            raise ImageError(f"ranges must have shape ({N_FEATURES}, 2), got {ranges.shape}")
-        self.ranges = ranges
+        self.ranges = self._check_ranges(ranges)
 
-    def raw_at(self, points: np.ndarray) -> np.ndarray:
-        """Unnormalised features (P, 9) at LPS points (P, 3) mm; NaN outside the volume."""
+    def _check_ranges(self, ranges) -> np.ndarray:
+        ranges = np.asarray(ranges, dtype=float)
+        if ranges.shape != (self.n_features, 2):
+            raise ImageError(f"ranges must have shape ({self.n_features}, 2), got "
+                             f"{ranges.shape}")
+        return ranges
+
+    def learn_ranges(self, points: np.ndarray, normals: np.ndarray, half_width_mm: float,
+                     n_steps: int = 9) -> np.ndarray:
+        """Set (and return) ``ranges`` (F, 2) from the 1st / 99th percentiles of the raw
+        features at ``points + t n``, ``t`` in ``[-half_width_mm, half_width_mm]`` (LPS mm),
+        i.e. in a band around a template placed in this image."""
+        points = _as_points(points, "points")
+        unit = _unit(_as_points(normals, "normals"))
+        t = np.linspace(-half_width_mm, half_width_mm, int(n_steps))
+        cand = (points[:, None, :] + t[None, :, None] * unit[:, None, :])
+        raw = self.raw_at(cand.reshape(-1, 3), np.repeat(unit, len(t), axis=0))
+        raw = raw[np.all(np.isfinite(raw), axis=1)]
+        if len(raw) < 10:
+            raise ImageError("the band around the template holds fewer than 10 points "
+                             "inside the image; place the template in the image first")
+        self.ranges = self._check_ranges(np.stack([np.percentile(raw, 1.0, axis=0),
+                                                   np.percentile(raw, 99.0, axis=0)], axis=1))
+        return self.ranges
+
+    def raw_at(self, points: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
+        """Unnormalised features (P, F) at LPS points (P, 3) mm; NaN outside the volume.
+
+        The directional features need ``normals`` (P, 3) (unit or not)."""
         points = _as_points(points, "points")
         means = sample_lines(self.stack, self._inv, points, np.zeros_like(points), np.zeros(1))
-        return self._raw(means[:, 0, :])
+        raw = self._raw(means[:, 0, :])
+        if not self.directional:
+            return raw
+        if normals is None:
+            raise ImageError("directional moment features need the normals at the points")
+        unit = _unit(_as_points(normals, "normals"))
+        side = sample_lines(self.stack[..., :1], self._inv, points, unit,
+                            np.array([-self.side_mm, self.side_mm]))[:, :, 0] + self._shift
+        return np.concatenate([raw, side], axis=1)
 
     def _raw(self, means: np.ndarray) -> np.ndarray:
         feats = moments_from_means(means)
@@ -429,24 +516,25 @@ class HistogramMomentFeatures(_NormalSearch):
         return feats
 
     def normalise(self, raw: np.ndarray) -> np.ndarray:
-        """Raw features (..., 9) -> [0, 1] with this image's ``ranges`` (NaN stays NaN)."""
+        """Raw features (..., F) -> [0, 1] with this image's ``ranges`` (NaN stays NaN)."""
         lo, hi = self.ranges[:, 0], self.ranges[:, 1]
         width = hi - lo
         scaled = (raw - lo) / np.where(width > 1e-12 * (1 + np.abs(hi)), width, np.inf)
         return np.clip(scaled, 0.0, 1.0)
 
-    def at(self, points: np.ndarray) -> np.ndarray:
-        """Features (P, 9) in [0, 1] at LPS points (P, 3) mm; NaN rows outside the volume."""
-        return self.normalise(self.raw_at(points))
+    def at(self, points: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
+        """Features (P, F) in [0, 1] at LPS points (P, 3) mm; NaN rows outside the volume."""
+        return self.normalise(self.raw_at(points, normals))
 
     def reference(self, points: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
-        """Reference feature vectors (N, 9); rotation invariant, so ``normals`` is unused."""
-        return self.at(points)
+        """Reference feature vectors (N, F); the nine moments are rotation invariant, the
+        directional features need ``normals``."""
+        return self.at(points, normals)
 
     def _check(self, ref: np.ndarray) -> None:
-        if ref.shape[1] != N_FEATURES:
-            raise ImageError(f"histogram-moment reference features must be (N, {N_FEATURES}), "
-                             f"got {ref.shape}")
+        if ref.shape[1] != self.n_features:
+            raise ImageError(f"histogram-moment reference features must be "
+                             f"(N, {self.n_features}), got {ref.shape}")
 
     def _similarities(self, positions, normals, offsets, ref):
         """(N, S) similarities, one fused numba pass (interpolate, features, product)."""
@@ -459,15 +547,21 @@ class HistogramMomentFeatures(_NormalSearch):
         _moment_similarity_kernel(self.stack, self._inv, np.ascontiguousarray(positions),
                                   np.ascontiguousarray(normals), np.ascontiguousarray(offsets),
                                   np.ascontiguousarray(ref), np.ascontiguousarray(lo), scale,
-                                  self._shift, out)
+                                  self._shift, self.side_mm, out)
         return out
 
     def similarities_reference(self, positions, normals, offsets, ref):
         """Slow reference of the fused kernel: :meth:`at` at every candidate, then the product."""
         self._check(ref)
         cand = positions[:, None, :] + np.asarray(offsets)[None, :, None] * normals[:, None, :]
-        feats = self.at(cand.reshape(-1, 3)).reshape(len(positions), len(offsets), N_FEATURES)
+        nrm = np.repeat(normals, len(offsets), axis=0)
+        feats = self.at(cand.reshape(-1, 3), nrm).reshape(len(positions), len(offsets),
+                                                          self.n_features)
         return np.prod(1.0 - np.abs(ref[:, None, :] - feats), axis=2)
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.maximum(np.linalg.norm(v, axis=1), 1e-12)[:, None]
 
 
 # ---------------------------------------------------------------------------------------
@@ -553,14 +647,17 @@ class ImageCorrespondences:
     """The registration's ``correspondences`` callable for an image target.
 
     ``__call__(positions (N, 3), progress in [0, 1]) -> ImageMatches``: vertex normals of
-    the current template surface (``faces``), then :meth:`ImageFeatures.search` with a
-    range shrinking linearly from ``range_start_mm`` to ``range_end_mm`` as ``progress``
-    goes from 0 to 1 (paper, section 4.3: 20 samples, 20 mm down to 5 mm).
+    the current template surface (``faces``), then :meth:`ImageFeatures.search` with the
+    half-range ``range_fn(progress)`` (mm) when given, else a range shrinking linearly from
+    ``range_start_mm`` to ``range_end_mm`` as ``progress`` goes from 0 to 1 (paper, section
+    4.3: 20 samples, 20 mm down to 5 mm). ``refine``: sub-sample refinement of the best
+    offset (:func:`refine_offsets`).
     """
 
     def __init__(self, features: ImageFeatures, reference_features: np.ndarray,
                  faces: np.ndarray, *, range_start_mm: float = 20.0, range_end_mm: float = 5.0,
-                 n_samples: int = 20, threshold: float = 0.2) -> None:
+                 n_samples: int = 20, threshold: float = 0.2, range_fn=None,
+                 refine: bool = True) -> None:
         self.features = features
         self.reference_features = np.asarray(reference_features, dtype=float)
         self.faces = np.asarray(faces, dtype=np.int64)
@@ -568,9 +665,13 @@ class ImageCorrespondences:
         self.range_end_mm = float(range_end_mm)
         self.n_samples = int(n_samples)
         self.threshold = float(threshold)
+        self.range_fn = range_fn
+        self.refine = bool(refine)
 
     def range_at(self, progress: float) -> float:
         """Search half-range (mm) at ``progress`` in [0, 1]."""
+        if self.range_fn is not None:
+            return float(self.range_fn(progress))
         p = min(max(float(progress), 0.0), 1.0)
         return self.range_start_mm + p * (self.range_end_mm - self.range_start_mm)
 
@@ -581,4 +682,4 @@ class ImageCorrespondences:
         normals = vertex_normals(positions, self.faces)
         return self.features.search(positions, normals, self.reference_features,
                                     range_mm=self.range_at(progress), n_samples=self.n_samples,
-                                    threshold=self.threshold)
+                                    threshold=self.threshold, refine=self.refine)
