@@ -240,3 +240,108 @@ def test_profiles_and_ncc():
 @pytest.fixture(scope="module")
 def real_ct_path(shared_data: Path) -> Path:
     return shared_data / "ct" / "example_ct.nii.gz"
+
+
+# --------------------------------------------------------------------------------------
+# Issue 15: directional features, band ranges, sub-sample refinement
+# --------------------------------------------------------------------------------------
+
+
+def test_directional_kernel_matches_numpy(phantoms):
+    """The fused kernel with the inside / outside features against :meth:`at` per
+    candidate, on a CT phantom of a real patella."""
+    reference, target, surface, _, normals = phantoms
+    rng = np.random.default_rng(7)
+    pick = rng.choice(len(surface), 200, replace=False)
+    pos = surface[pick] + rng.normal(0, 1.5, (200, 3))
+    pos[:4] = reference.bounds()[1] + 3.0
+    dirs = normals[pick]
+    feats = HistogramMomentFeatures(target, 1.0, directional=True)
+    assert feats.n_features == N_FEATURES + 2
+    feats.learn_ranges(surface, normals, 6.0)
+    ref = feats.reference(surface[pick], dirs)
+    t = search_offsets(5.0, 15)
+    fast = feats._similarities(pos, dirs, t, ref)
+    slow = feats.similarities_reference(pos, dirs, t, ref)
+    assert np.isnan(fast[:4]).all() and np.isfinite(fast[4:]).mean() > 0.95
+    assert np.allclose(fast, slow, rtol=1e-9, atol=1e-9, equal_nan=True)
+    # the two directional features are the smallest ball's mean at p -+ 2 sigma0 n
+    raw = feats.raw_at(surface[pick], dirs)
+    inner = HistogramMomentFeatures(target, 1.0).raw_at(surface[pick] - 2.0 * dirs)[:, 0]
+    assert np.allclose(raw[:, N_FEATURES], inner, rtol=1e-6, atol=1e-3)
+    # inside is bone (bright), outside soft tissue: the features tell them apart
+    assert np.median(raw[:, N_FEATURES] - raw[:, N_FEATURES + 1]) > 100.0
+
+
+def test_band_ranges_keep_the_bone_edge_contrast(phantoms):
+    """Ranges learnt in a band around the bone are narrower than the whole volume's and
+    every reference feature spreads over [0, 1] there."""
+    reference, _, surface, _, normals = phantoms
+    whole = HistogramMomentFeatures(reference, 1.0, directional=True)
+    band = HistogramMomentFeatures(reference, 1.0, directional=True)
+    band.learn_ranges(surface, normals, 6.0)
+    w_whole = whole.ranges[:, 1] - whole.ranges[:, 0]
+    w_band = band.ranges[:, 1] - band.ranges[:, 0]
+    assert np.all(w_band[[0, 3, 6, 9, 10]] < w_whole[[0, 3, 6, 9, 10]])
+    f = band.reference(surface, normals)
+    g = whole.reference(surface, normals)
+    assert np.all((f >= 0) & (f <= 1))
+    # the same surface features spread over more of [0, 1]: contrast not compressed
+    assert np.all(np.std(f, axis=0)[[0, 3, 9]] > np.std(g, axis=0)[[0, 3, 9]])
+    with pytest.raises(ImageError, match="band around the template"):
+        band.learn_ranges(surface + 1e4, normals, 6.0)
+
+
+def _refine_loop(sim, offsets, best):
+    """Plain reference: np.polyfit of a parabola through the three samples, per row."""
+    out = []
+    for row, b in zip(sim, best, strict=True):
+        t0 = offsets[b]
+        if b == 0 or b == len(offsets) - 1 or not np.isfinite(row[[b - 1, b + 1]]).all():
+            out.append(t0)
+            continue
+        ts, ss = offsets[b - 1:b + 2], row[b - 1:b + 2]
+        a2, a1, _ = np.polyfit(ts, ss, 2)
+        if not (a2 < -1e-12 and ss[1] >= ss[0] and ss[1] >= ss[2]):
+            out.append(t0)
+            continue
+        t = -a1 / (2 * a2)
+        out.append(min(max(t, 0.5 * (ts[0] + t0)), 0.5 * (t0 + ts[2])))
+    return np.array(out)
+
+
+def test_refine_offsets_matches_a_parabola_loop():
+    from skelmorph.correspond.image import refine_offsets
+
+    rng = np.random.default_rng(8)
+    offsets = search_offsets(5.0, 20)  # 20 + the stay sample: uneven around 0
+    true = rng.uniform(-4.6, 4.6, 300)
+    sim = 1.0 - 0.05 * (offsets[None, :] - true[:, None]) ** 2 + rng.normal(0, 1e-3, (300, 21))
+    sim[:3, 4] = np.nan
+    best = np.argmax(np.where(np.isfinite(sim), sim, -np.inf), axis=1)
+    fast = refine_offsets(sim, offsets, best)
+    assert np.allclose(fast, _refine_loop(sim, offsets, best), atol=1e-6)
+    # an exact parabola is recovered to well below the sample step (0.5 mm)
+    exact = 1.0 - 0.05 * (offsets[None, :] - true[:, None]) ** 2
+    b = np.argmax(exact, axis=1)
+    inner = (b > 0) & (b < len(offsets) - 1)
+    assert np.abs(refine_offsets(exact, offsets, b) - true)[inner].max() < 1e-9
+
+
+def test_search_refines_to_sub_voxel(phantoms):
+    """A 0.37 mm shift of a CT phantom: the refined search finds it more closely than the
+    best sample alone (0.53 mm steps)."""
+    reference, target, surface, moved, normals = phantoms
+    feats_r = HistogramMomentFeatures(reference, 1.0, directional=True)
+    feats_r.learn_ranges(surface, normals, 6.0)
+    ref = feats_r.reference(surface, normals)
+    feats_t = HistogramMomentFeatures(target, 1.0, ranges=feats_r.ranges, directional=True)
+    truth = np.einsum("ij,ij->i", moved - surface, normals / np.linalg.norm(
+        normals, axis=1)[:, None])
+    errs = {}
+    for refine in (False, True):
+        m = feats_t.search(surface, normals, ref, range_mm=5.0, n_samples=20, refine=refine)
+        along = np.einsum("ij,ij->i", m.displacement, normals / np.linalg.norm(
+            normals, axis=1)[:, None])
+        errs[refine] = np.median(np.abs(along - truth)[m.valid])
+    assert errs[True] < errs[False]

@@ -48,6 +48,7 @@ from .formats.images import (
     labels_to_meshes,
     load_image,
     rasterize_labels,
+    resample_labels,
 )
 from .model import Template, TemplateError
 
@@ -75,6 +76,9 @@ SEGMENT_DEFAULTS: dict[str, Any] = {
     "threshold": 0.2,             # minimal similarity of an accepted candidate
     "kappa": 2.5,                 # > 0: reject displacements longer than
                                   # median + kappa * 1.4826 MAD (at least + 1 voxel)
+    "leash_mm": -1.0,             # reject goals farther than this from the vertex's start
+                                  # position (< 0: range_start_mm; 0: no leash), so that
+                                  # the search cannot walk onto a neighbouring bone
     "scale_min": 0.7,             # whole-skeleton level: its scale is kept in
     "scale_max": 1.4,             # [scale_min, scale_max] of the start's
     "crop": True,                 # features only in a box around the template (+ margin)
@@ -360,15 +364,15 @@ def evaluate(template: Template, positions: np.ndarray, labels: Volume, truth: V
              truth_ids: Mapping[int, str], *, n_samples: int = 5000) -> tuple[dict, dict, Volume]:
     """(metrics, truth meshes, truth labels as ``b + 1``) of a segmentation vs a truth.
 
-    Per bone: Dice of the label volumes (truth resampled onto nothing: both must share the
-    target grid), symmetric mean / p95 surface distance (mm) of the registered bone to the
+    Per bone: Dice of the label volumes (a truth on another grid or axis direction is first
+    resampled onto the labels' grid, nearest neighbour in physical space), symmetric
+    mean / p95 surface distance (mm) of the registered bone to the
     truth label's marching-cubes surface, mislabelled share.
     """
     from .metrics import per_bone_surface_metrics, summarise
 
     if not _same_grid(labels, truth):
-        raise ImageError(f"ground truth grid {truth.shape} differs from the target image's "
-                         f"{labels.shape} (or its affine); give labels on the target grid")
+        truth = resample_labels(truth, labels)
     meshes = _truth_meshes(truth, truth_ids)
     remapped = np.zeros(truth.shape, dtype=np.uint8)
     data = np.asarray(truth.data)
@@ -393,7 +397,10 @@ class RobustCorrespondences:
     Rejection: accepted displacements longer than ``median + max(kappa * 1.4826 MAD,
     floor_mm)`` of the accepted lengths are dropped (one pass; robust statistics, so a
     share of matches on a neighbouring bone cannot widen the gate); ``kappa = 0`` keeps
-    all. Scale guard: while ``guard(progress)`` is true (the whole-skeleton level), the
+    all. Leash (``leash_mm > 0``): a goal farther than ``leash_mm`` from the vertex's
+    ``start`` position is dropped (the search trusts the start to that distance and
+    cannot walk, iteration by iteration, onto a neighbouring bone). Scale guard: while
+    ``guard(progress)`` is true (the whole-skeleton level), the
     matches' weighted similarity scale (``masses`` x valid, Umeyama) is limited so that the
     template's scale relative to ``start`` (N, 3) stays in ``scale_bounds``: the radial
     part ``(s - s') R (x - c)`` is taken off every accepted displacement, which leaves the
@@ -403,8 +410,10 @@ class RobustCorrespondences:
 
     def __init__(self, inner, kappa: float = 2.5, *, floor_mm: float = 0.0,
                  masses: np.ndarray | None = None, start: np.ndarray | None = None,
-                 scale_bounds: tuple[float, float] | None = None, guard=None) -> None:
+                 scale_bounds: tuple[float, float] | None = None, guard=None,
+                 leash_mm: float = 0.0) -> None:
         self.inner = inner
+        self.leash_mm = float(leash_mm)
         self.kappa = float(kappa)
         self.floor_mm = float(floor_mm)
         self.masses = None if masses is None else np.asarray(masses, float)
@@ -424,6 +433,9 @@ class RobustCorrespondences:
             med = np.median(d)
             mad = 1.4826 * np.median(np.abs(d - med))
             ok &= length <= med + max(self.kappa * mad, self.floor_mm) + 1e-9
+        if self.leash_mm > 0 and self.start is not None:
+            goal = np.asarray(positions, float) + disp
+            ok &= np.linalg.norm(goal - self.start, axis=1) <= self.leash_mm
         disp = np.where(ok[:, None], disp, 0.0)
         if (self.scale_bounds is not None and self.guard is not None and self.guard(progress)
                 and ok.sum() > 3):
@@ -462,14 +474,18 @@ def _bone_scores(features, reference_features: np.ndarray, positions: np.ndarray
 
 
 def verdicts(start_scores: np.ndarray, final_scores: np.ndarray, size_ratio: np.ndarray,
-             valid_share: float) -> list[str]:
+             valid_share: float, *, moved_mm: np.ndarray | None = None,
+             trusted_mm: float = np.inf) -> list[str]:
     """Per bone ``"ok"`` / ``"suspect"`` / ``"failed"`` without any ground truth:
     ``failed`` when the bone's image similarity at the result is below its similarity at
-    the start (the registration made it worse by its own measure); ``suspect`` when its
-    size changed by more than 15 % or fewer than half of the last matches were accepted."""
+    the start (the registration made it worse by its own measure) or its centroid moved
+    farther than ``trusted_mm`` from the start (it left the region the start is trusted
+    to: likely a neighbouring bone); ``suspect`` when its size changed by more than 15 %,
+    or fewer than half of the last matches were accepted."""
     out = []
-    for s0, s1, r in zip(start_scores, final_scores, size_ratio, strict=True):
-        if s1 < s0 - 1e-6:
+    moved = np.zeros(len(start_scores)) if moved_mm is None else np.asarray(moved_mm)
+    for s0, s1, r, d in zip(start_scores, final_scores, size_ratio, moved, strict=True):
+        if s1 < s0 - 1e-6 or d > trusted_mm:
             out.append("failed")
         elif not (0.85 <= r <= 1.0 / 0.85) or valid_share < 0.5:
             out.append("suspect")
@@ -526,6 +542,7 @@ def segment(template: Template, reference_image: Volume | str | Path,
         raise TemplateError(f"reference_positions must have shape {template.rest.shape} (one "
                             f"row per template vertex), got {ref_pos.shape}")
     truth = ids = None
+    truth_resampled = False
     if ground_truth is not None:  # checked before the (long) registration
         truth = _volume(ground_truth, "ground truth")
         ids = ({b + 1: name for b, name in enumerate(template.bone_names)} if truth_ids is None
@@ -534,15 +551,17 @@ def segment(template: Template, reference_image: Volume | str | Path,
         if unknown:
             raise TemplateError(f"truth ids name bones the template lacks: {unknown[:3]}; "
                                 f"the template's bones: {', '.join(template.bone_names[:6])}")
+        if not _same_grid(tgt_img, truth):  # compare in physical space: onto the target grid
+            truth = resample_labels(truth, tgt_img)
+            truth_resampled = True
         present = set(np.unique(np.asarray(truth.data)).tolist())
         for label, name in ids.items():
             if label not in present:
-                raise ImageError(f"ground truth: label {label} (bone {name!r}) is empty; "
-                                 "check the label ids (--truth-ids) or drop that bone")
-        if not _same_grid(tgt_img, truth):
-            raise ImageError(f"ground truth grid {truth.shape} differs from the target "
-                             f"image's {tgt_img.shape} (or its affine); give labels on the "
-                             "target grid")
+                raise ImageError(f"ground truth: label {label} (bone {name!r}) is empty"
+                                 + (" on the target grid (resampled in physical space: do "
+                                    "the label map and the image overlap?)"
+                                    if truth_resampled else "")
+                                 + "; check the label ids (--truth-ids) or drop that bone")
     min_inside = float(opts["min_inside"])
     _check_inside(ref_pos, ref_img, "reference image", min_inside)
 
@@ -610,11 +629,13 @@ def segment(template: Template, reference_image: Volume | str | Path,
                                 threshold=float(opts["threshold"]), range_fn=range_fn,
                                 refine=bool(opts["refine"]))
     n_lv = len(levels)
+    leash = float(opts["range_start_mm"]) if opts["leash_mm"] < 0 else float(opts["leash_mm"])
     skeleton_levels = {i for i, spec in enumerate(levels) if spec.get("kind") == "skeleton"}
     corr = RobustCorrespondences(
         corr, float(opts["kappa"]), floor_mm=voxel, masses=template.vertex_masses(),
         start=start, scale_bounds=(float(opts["scale_min"]), float(opts["scale_max"])),
-        guard=lambda p: LevelRange([0.0] * n_lv).level(p) in skeleton_levels)
+        guard=lambda p: LevelRange([0.0] * n_lv).level(p) in skeleton_levels,
+        leash_mm=leash)
     t0 = time.perf_counter()
     reg = register(template, None, cfg, correspondences=corr, initial_transform=T0,
                    progress=progress)
@@ -627,7 +648,11 @@ def segment(template: Template, reference_image: Volume | str | Path,
                            / _bone_size(start[template.vertex_bone == b])
                            for b in range(template.n_bones)])
     valid_last = reg.history[-1]["valid_share"] if reg.history else 0.0
-    bone_verdicts = verdicts(start_scores, final_scores, size_ratio, valid_last)
+    moved = np.array([np.linalg.norm(reg.template.rest[template.vertex_bone == b].mean(0)
+                                     - start[template.vertex_bone == b].mean(0))
+                      for b in range(template.n_bones)])
+    bone_verdicts = verdicts(start_scores, final_scores, size_ratio, valid_last,
+                             moved_mm=moved, trusted_mm=leash if leash > 0 else np.inf)
 
     t0 = time.perf_counter()
     result_t = reg.template
@@ -656,6 +681,7 @@ def segment(template: Template, reference_image: Volume | str | Path,
         t0 = time.perf_counter()
         extra, truth_meshes, truth_b = evaluate(result_t, result_t.rest, labels, truth, ids)
         metrics.update(extra)
+        metrics["truth_resampled"] = truth_resampled
         times["metrics_s"] = time.perf_counter() - t0
     times["total_s"] = time.perf_counter() - t_all
     metrics["timings_s"] = dict(times)
@@ -719,11 +745,40 @@ def render_overlay(image: Volume, labels: Volume, path: str | Path, *,
 
 
 
+def label_table(template: Template) -> dict:
+    """The label map's names: ``{"labels": [{"value": b + 1, "name", "color" (RGB 0-255)}],
+    ...}``, the shape of 3D Slicer's segmentation / color-table conventions."""
+    import matplotlib
+
+    cmap = matplotlib.colormaps["tab20"]
+    rows = []
+    for b, name in enumerate(template.bone_names):
+        rgb = [int(round(255 * c)) for c in cmap(b % 20)[:3]]
+        rows.append({"value": b + 1, "name": name, "color": rgb})
+    return {"labels": rows, "background": 0, "frame": "image grid (LPS mm affine)"}
+
+
+def write_slicer_color_table(table: dict, path: str | Path) -> Path:
+    """3D Slicer's color-table text (``.ctbl``): ``value name R G B A`` per line."""
+    lines = ["# Color table file (3D Slicer); skelmorph segment labels", "0 background 0 0 0 0"]
+    for row in table["labels"]:
+        r, g, b = row["color"]
+        lines.append(f"{row['value']} {row['name'].replace(' ', '_')} {r} {g} {b} 255")
+    path = Path(path)
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return path
+
+
 def write_segmentation(result: SegmentationResult, out_dir: str | Path, *,
-                       pictures: bool = True) -> Path:
-    """Write ``out_dir`` atomically: ``model/`` (native), ``labels.nii.gz``, ``meshes/``
-    (one PLY per bone), ``metrics.json``, and pictures (``registration.png``,
+                       pictures: bool = True, mesh_frame: str = "lps") -> Path:
+    """Write ``out_dir`` atomically: ``model/`` (native), the label map on the target grid
+    (``labels.nii.gz`` and ``labels.nrrd``, ``b + 1`` in bone ``b``) with its names
+    (``labels.json``, :func:`label_table`; ``labels.ctbl``, a 3D Slicer color table),
+    ``meshes/`` (one PLY per bone in the image's physical frame: LPS mm, or RAS with
+    ``mesh_frame="ras"``), ``metrics.json``, and pictures (``registration.png``,
     ``convergence.png``, ``overlay.png``). Returns ``out_dir``."""
+    if mesh_frame not in ("lps", "ras"):
+        raise ImageError(f"unknown mesh frame {mesh_frame!r}; use 'lps' or 'ras'")
     from .formats.images import save_image
     from .formats.meshes import save_mesh
     from .formats.native import save_native
@@ -734,10 +789,16 @@ def write_segmentation(result: SegmentationResult, out_dir: str | Path, *,
     with atomic_directory(out_dir, marker="metrics.json") as tmp:
         save_native(result.template, tmp / "model")
         save_image(result.labels, tmp / "labels.nii.gz")
+        save_image(result.labels, tmp / "labels.nrrd")
+        table = label_table(result.template)
+        (tmp / "labels.json").write_text(json.dumps(table, indent=1), encoding="utf-8")
+        write_slicer_color_table(table, tmp / "labels.ctbl")
         (tmp / "meshes").mkdir()
+        flip = np.array([-1.0, -1.0, 1.0]) if mesh_frame == "ras" else np.ones(3)
         for b, (name, (v, f)) in enumerate(result.meshes.items()):
             safe = "".join(c if c.isalnum() or c in "._-" else "_" for c in name)
-            save_mesh(tmp / "meshes" / f"{b:03d}_{safe}.ply", v, f)
+            # x, y sign flips keep the orientation (det +1): faces stay as they are
+            save_mesh(tmp / "meshes" / f"{b:03d}_{safe}.ply", v * flip, f)
         if pictures:
             t = result.template
             if result.truth_meshes:
@@ -761,6 +822,7 @@ def write_segmentation(result: SegmentationResult, out_dir: str | Path, *,
                 plot_convergence(result.registration.history, tmp / "convergence.png")
             render_overlay(result.target_image, result.labels, tmp / "overlay.png",
                            truth=result.truth_labels)
+        result.metrics["mesh_frame"] = mesh_frame.upper()
         text = json.dumps(to_jsonable(result.metrics), indent=1)
         (tmp / "metrics.json").write_text(text, encoding="utf-8")
     return out_dir

@@ -48,13 +48,21 @@ def _cmd_segment(args: argparse.Namespace) -> int:
         base.setdefault("segment", {}).update(start="threshold",
                                               start_threshold=float(args.start_threshold))
         config = base
+    initial = None
+    if args.initial_transform:
+        from ..formats.images import load_transform
+
+        initial = load_transform(args.initial_transform, frame=args.transform_frame,
+                                 invert=args.invert_transform)
     result = segment(template, args.reference, args.target, reference_positions=ref_positions,
                      feature=args.feature, config=config, ground_truth=args.truth,
-                     truth_ids=truth_ids, progress=True)
-    write_segmentation(result, args.output, pictures=not args.no_pictures)
+                     truth_ids=truth_ids, initial_transform=initial, progress=True)
+    write_segmentation(result, args.output, pictures=not args.no_pictures,
+                       mesh_frame="ras" if args.ras else "lps")
     m = result.metrics
     line = (f"segmented {m['n_bones']} bones ({m['n_vertices']} vertices) in "
             f"{result.timings['total_s']:.1f} s, {m['iterations']} iterations")
+    line += f", verdict {m['verdict']}"
     if "mean_distance" in m:
         line += (f"; mean surface distance {m['mean_distance']:.2f} mm, "
                  f"mean Dice {m['mean_dice']:.3f}")
@@ -78,7 +86,20 @@ def add_commands(subparsers) -> None:
                    help="the same model placed in the reference image (default: TEMPLATE)")
     p.add_argument("--feature", choices=("moments", "profiles"), default=None,
                    help="image feature (default: [segment] feature, 'moments')")
-    p.add_argument("--truth", metavar="LABELS", help="ground-truth labels on the target grid")
+    p.add_argument("--initial-transform", metavar="FILE",
+                   help="placement of TEMPLATE in TARGET_IMAGE: a 4x4 text matrix "
+                        "(x_target = M x_template, LPS mm; see --transform-frame) or an ITK "
+                        "transform file (.tfm/.h5/.mat, 3D Slicer's saved transforms: LPS, "
+                        "resampling direction, inverted on reading)")
+    p.add_argument("--transform-frame", choices=("lps", "ras"), default="lps",
+                   help="frame of a 4x4 text matrix (default lps; ras: 3D Slicer's scene)")
+    p.add_argument("--invert-transform", action="store_true",
+                   help="invert the --initial-transform (a file written the other way)")
+    p.add_argument("--ras", action="store_true",
+                   help="write the bone meshes in RAS (default: LPS, the image frame)")
+    p.add_argument("--truth", metavar="LABELS",
+                   help="ground-truth labels (any grid: resampled onto the target's in "
+                        "physical space, nearest neighbour)")
     p.add_argument("--truth-ids", metavar="JSON",
                    help="JSON {label id: bone name} for --truth (default: b+1 -> bone b)")
     p.add_argument("--start-threshold", type=float, default=None, metavar="LEVEL",

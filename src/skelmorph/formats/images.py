@@ -35,6 +35,7 @@ import gzip
 import re
 import struct
 import uuid
+import zlib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -239,12 +240,49 @@ def _nifti_header(path: Path) -> dict:
         if len(head) >= 348 and struct.unpack(endian + "i", head[:4])[0] == 348:
             return {"pixdim": struct.unpack(endian + "8f", head[76:108]),
                     "qform": struct.unpack(endian + "h", head[252:254])[0],
-                    "sform": struct.unpack(endian + "h", head[254:256])[0]}
+                    "sform": struct.unpack(endian + "h", head[254:256])[0],
+                    "dim": struct.unpack(endian + "8h", head[40:56]),
+                    "bitpix": struct.unpack(endian + "h", head[72:74])[0],
+                    "vox_offset": struct.unpack(endian + "f", head[108:112])[0]}
         if len(head) >= 540 and struct.unpack(endian + "i", head[:4])[0] == 540:
             return {"pixdim": struct.unpack(endian + "8d", head[104:168]),
                     "qform": struct.unpack(endian + "i", head[344:348])[0],
-                    "sform": struct.unpack(endian + "i", head[348:352])[0]}
+                    "sform": struct.unpack(endian + "i", head[348:352])[0],
+                    "dim": struct.unpack(endian + "8q", head[16:80]),
+                    "bitpix": struct.unpack(endian + "h", head[14:16])[0],
+                    "vox_offset": struct.unpack(endian + "q", head[168:176])[0]}
     raise ImageError(f"{path.name}: not a NIfTI-1/2 file (bad header size field)")
+
+
+def _nifti_expected_bytes(h: dict) -> int:
+    """Bytes a NIfTI file must hold: ``vox_offset`` + the voxels of ``dim`` at ``bitpix``."""
+    dim = h["dim"]
+    n_dim = int(dim[0])
+    if not 1 <= n_dim <= 7:
+        raise ImageError(f"NIfTI header dim[0] = {n_dim} is not in 1..7")
+    n_vox = int(np.prod([max(int(d), 1) for d in dim[1:n_dim + 1]]))
+    return int(h["vox_offset"]) + n_vox * int(h["bitpix"]) // 8
+
+
+def _check_nifti_size(path: Path, h: dict) -> None:
+    """Refuse a NIfTI file (``.nii`` or ``.nii.gz``) holding fewer bytes than its header
+    announces: a truncated download or copy (ITK would fill the rest with zeros)."""
+    need = _nifti_expected_bytes(h)
+    if path.name.lower().endswith(".gz"):
+        have = 0
+        try:
+            with gzip.open(path, "rb") as fh:
+                while chunk := fh.read(1 << 22):
+                    have += len(chunk)
+                    if have >= need:
+                        break
+        except (EOFError, OSError, zlib.error):
+            pass  # a truncated stream: ``have`` is what could be read
+    else:
+        have = path.stat().st_size
+    if have < need:
+        raise ImageError(f"{path.name}: truncated ({have} of the {need} bytes its header "
+                         "announces); download or copy it again")
 
 
 def _text_header(path: Path, stop: str) -> dict[str, str]:
@@ -290,6 +328,7 @@ def _check_header(path: Path, fmt: str) -> None:
         if h["qform"] <= 0 and h["sform"] <= 0:
             raise ImageError(f"{name}: unknown direction (NIfTI qform_code = sform_code = 0); "
                              "set a qform/sform, or pass convention_check=False for identity")
+        _check_nifti_size(path, h)
     elif fmt == "nrrd":
         f = _text_header(path, "")
         if _has_zero(f.get("spacings", "")) or _has_zero_vector(f.get("space directions", "")):
@@ -388,6 +427,8 @@ def load_image(path: str | Path, *, convention_check: bool = True,
     fmt = _format_of(path)
     if convention_check and fmt in ("nifti", "nrrd", "meta"):
         _check_header(path, fmt)
+    elif fmt == "nifti":
+        _check_nifti_size(path, _nifti_header(path))
     if backend == "nibabel":
         if fmt != "nifti":
             raise ImageError(f"{path.name}: backend='nibabel' reads NIfTI only; use "
@@ -663,3 +704,87 @@ def dice_per_label(a: Volume | np.ndarray, b: Volume | np.ndarray) -> dict[int, 
     A, B = _label_array(a), _label_array(b)
     labels = np.union1d(np.unique(A), np.unique(B))
     return {int(k): dice(A, B, int(k)) for k in labels if k != 0}
+
+
+# ---------------------------------------------------------------------------------------
+# Physical-space resampling and transforms
+# ---------------------------------------------------------------------------------------
+
+
+def resample_labels(labels: Volume, grid: Volume) -> Volume:
+    """``labels`` resampled onto ``grid``'s voxels (nearest neighbour, physical LPS space):
+    each voxel of ``grid`` takes the label of the ``labels`` voxel nearest to its centre,
+    0 outside. Any grid, spacing or axis direction on either side."""
+    M = np.linalg.inv(labels.affine) @ grid.affine  # grid index -> labels index
+    data = np.asarray(labels.data)
+    out = ndimage.affine_transform(data, M[:3, :3], offset=M[:3, 3], output_shape=grid.shape,
+                                   order=0, mode="constant", cval=0, prefilter=False)
+    return grid.like(out.astype(data.dtype, copy=False))
+
+
+#: RAS <-> LPS for 4x4 point transforms (its own inverse).
+_FLIP = np.diag([-1.0, -1.0, 1.0, 1.0])
+
+
+def _itk_transform_matrix(path: Path) -> np.ndarray:
+    """The 4x4 (LPS mm) of a linear ITK transform file, as stored (ITK's resampling
+    direction: it maps points of the fixed / output space to the moving / input space)."""
+    sitk = _sitk()
+    try:
+        tx = sitk.ReadTransform(str(path))
+    except RuntimeError as exc:
+        raise ImageError(f"cannot read transform {path.name}: {_itk_message(exc)}") from None
+    probe = np.array([[0.0, 0, 0], [100.0, 0, 0], [0, 100.0, 0], [0, 0, 100.0],
+                      [37.0, -52.0, 81.0]])
+    mapped = np.array([tx.TransformPoint(tuple(float(c) for c in p)) for p in probe])
+    T = np.eye(4)
+    T[:3, 3] = mapped[0]
+    T[:3, :3] = (mapped[1:4] - mapped[0]).T / 100.0
+    if not np.allclose(T[:3, :3] @ probe[4] + T[:3, 3], mapped[4], atol=1e-6 * 100):
+        raise ImageError(f"{path.name}: the transform ({tx.GetName()}) is not linear; give "
+                         "a linear (rigid, similarity or affine) transform")
+    return T
+
+
+def load_transform(path: str | Path, *, frame: str = "lps", invert: bool = False
+                   ) -> np.ndarray:
+    """A 4x4 placement ``x_target = M x_template`` (LPS mm) from a file.
+
+    * ``.tfm`` / ``.h5`` / ``.hdf5`` / ``.mat`` / a ``.txt`` starting with ``#Insight``:
+      an ITK transform file (SimpleITK ``ReadTransform``; 3D Slicer's saved linear
+      transforms are such files). ITK files are in **LPS** and hold the *resampling*
+      transform, target -> template; the placement is its inverse. So a transform that
+      moves the template onto the target in 3D Slicer (its "to parent" in Slicer's RAS
+      scene), saved from Slicer, gives that placement here. ``frame`` is ignored.
+    * any other text file: 16 numbers, the 4x4 placement row by row (``#`` comments), in
+      LPS, or in RAS with ``frame="ras"`` (then ``M_lps = F M_ras F``, ``F =
+      diag(-1, -1, 1, 1)``).
+
+    ``invert=True`` inverts the result (a file written the other way round).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ImageError(f"transform file not found: {path}")
+    if frame not in ("lps", "ras"):
+        raise ImageError(f"unknown transform frame {frame!r}; use 'lps' or 'ras'")
+    name = path.name.lower()
+    head = path.read_bytes()[:64]
+    if name.endswith((".tfm", ".h5", ".hdf5", ".mat")) or head.startswith(b"#Insight"):
+        M = np.linalg.inv(_itk_transform_matrix(path))
+    else:
+        try:
+            values = np.loadtxt(path, comments="#", delimiter=None, ndmin=1,
+                                converters=None).ravel()
+        except ValueError as exc:
+            raise ImageError(f"{path.name}: not a 4x4 matrix of numbers ({exc})") from None
+        if values.size != 16:
+            raise ImageError(f"{path.name}: {values.size} numbers; a 4x4 matrix (16 numbers, "
+                             "row by row) is needed")
+        M = values.reshape(4, 4)
+        if frame == "ras":
+            M = _FLIP @ M @ _FLIP
+    if not np.all(np.isfinite(M)) or not np.allclose(M[3], [0, 0, 0, 1]) or \
+            abs(np.linalg.det(M[:3, :3])) < 1e-9:
+        raise ImageError(f"{path.name}: not an invertible 4x4 transform with last row "
+                         "[0, 0, 0, 1]")
+    return np.linalg.inv(M) if invert else M
