@@ -320,9 +320,43 @@ def cross_vertebra_mri(feature: str = "moments", config=None) -> dict:
     return _cross_summary(f"cross_vertebra_mri_{feature}", rows)
 
 
+PAPER_MS = 350  # the paper's image correspondences per iteration (hand size, 2010 C code)
+
+
+def speed(n_vertices: int = 7200, shape=(512, 512, 300)) -> dict:
+    """Feature preparation for a ``shape`` CT (1 mm; CT phantoms of ICL_MRI's tibia, talus,
+    calcaneus embedded in air) and image correspondences per iteration at ``n_vertices``,
+    beside the paper's 350 ms. Reference = the phantom itself, template = its bones."""
+    from skelmorph.datasets import decimate
+    from skelmorph.formats.images import Volume
+    from skelmorph.segment import segment
+    from skelmorph.simulate.phantom import ct_phantom
+
+    bones = ("tibia_r", "talus_r", "calcn_r")
+    ref = _subject("ICL_MRI", bones)
+    template = decimate(ref, n_vertices)
+    small, _ = ct_phantom(_meshes(ref), spacing=1.0, seed=1)
+    big = np.full(shape, -1000, np.int16)
+    n = np.minimum(small.shape, shape)
+    off = (np.array(shape) - n) // 2
+    big[off[0]:off[0] + n[0], off[1]:off[1] + n[1], off[2]:off[2] + n[2]] = np.rint(
+        np.asarray(small.data)[:n[0], :n[1], :n[2]]).astype(np.int16)
+    A = small.affine.copy()
+    A[:3, 3] = small.index_to_world(-off.astype(float))
+    target = Volume(big, A)
+    cfg = {"schedule": {"max_iterations": 5}}
+    t0 = time.perf_counter()
+    res = segment(template, small, target, config=cfg)
+    return {"case": "speed", "target_shape": list(shape), "n_vertices": template.n_vertices,
+            "feature_box_shape": res.metrics["feature_box_shape"],
+            "features_s (reference + target)": round(res.timings["features_s"], 2),
+            "correspondences_ms_median": round(res.metrics["correspondences_ms_median"], 1),
+            "paper_ms": PAPER_MS, "total_s": round(time.perf_counter() - t0, 1)}
+
+
 CASES = {"ct_lowerlimb": ct_lowerlimb, "mri_lowerlimb": mri_lowerlimb,
          "real_ct_vertebrae": real_ct_vertebrae, "cross_vertebra_ct": cross_vertebra_ct,
-         "cross_vertebra_mri": cross_vertebra_mri}
+         "cross_vertebra_mri": cross_vertebra_mri, "speed": speed}
 
 
 def run(cases=tuple(CASES)) -> dict:

@@ -16,6 +16,9 @@ Sections (each also runs alone: ``python benchmarks/<name>.py``):
 * ``fig2`` — the paper's Fig. 2 comparison (independent bones / one body / skelmorph);
 * ``posed`` — issue 4's subjects posed over, near and beyond the joint limits, from the
   rigid start and from the joint search start;
+* ``segment`` — image registration: feature preparation for a 512 x 512 x 300 CT and
+  image correspondences per iteration at 7.2k vertices beside the paper's 350 ms, and
+  (without ``--quick``) the cross-vertebra real-CT case of ``bench_segment.py``;
 * ``lowerlimb`` — leave-one-out on the four real lower-limb subjects against peers.
 
 Numbers are medians of this run on this machine; the README quotes them with the machine.
@@ -121,6 +124,13 @@ def _section(name: str, quick: bool):
         import bench_posed
 
         return bench_posed.run(seeds=(0,) if quick else (0, 1))
+    if name == "segment":
+        import bench_segment
+
+        out = {"speed": bench_segment.speed()}
+        if not quick:
+            out["cross_vertebra_ct"] = bench_segment.cross_vertebra_ct()
+        return out
     if name == "lowerlimb":
         import lowerlimb
 
@@ -131,8 +141,18 @@ def _section(name: str, quick: bool):
     return module.run(repeats=3 if quick else 5) if name != "fig2" else module.run()
 
 
-SECTIONS = ("registration", "closest", "deform", "pose", "statistics", "image", "demo",
-            "fig2", "posed", "lowerlimb")
+SECTIONS = ("registration", "closest", "deform", "pose", "statistics", "image", "segment",
+            "demo", "fig2", "posed", "lowerlimb")
+
+
+def _print_segment(r: dict) -> None:
+    v = r["speed"]
+    print(f"\nImage registration (skelmorph segment), {v['n_vertices']} vertices, target CT "
+          f"{'x'.join(map(str, v['target_shape']))}:")
+    print(f"  feature preparation {v['features_s (reference + target)']:.2f} s (box "
+          f"{'x'.join(map(str, v['feature_box_shape']))}; target <= 3 s)")
+    print(f"  image correspondences {v['correspondences_ms_median']:.1f} ms / iteration "
+          f"(target <= 50 ms; paper {v['paper_ms']} ms)")
 
 
 def _print_registration(r: dict) -> None:
@@ -167,6 +187,8 @@ def main(argv=None) -> int:
         results[name + "_seconds"] = time.perf_counter() - t0
         if name == "registration":
             _print_registration(results[name])
+        elif name == "segment":
+            _print_segment(results[name])
         elif name == "posed":
             import bench_posed
 
