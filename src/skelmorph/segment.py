@@ -3,27 +3,45 @@
 ``segment(template, reference_image, target_image)`` (method.md section 6, paper section
 3.2): the template is registered in a *reference* image (its rest positions, or
 ``reference_positions``, in that image's physical LPS mm); at each vertex ``i`` the
-reference image gives a feature vector ``a_i`` (histogram moments in three balls, or an
-intensity profile along the normal). In the *target* image the registration schedule
-(:func:`skelmorph.registration.register`) then moves every vertex along its normal to the
-candidate whose features best match ``a_i`` (search range shrinking from
-``range_start_mm`` to ``range_end_mm``), and the deformation model (shape matching,
-constrained pose) regularises those goals. Output: the subject-specific model, a label
-volume on the target grid (label ``b + 1`` inside bone ``b``), bone meshes, and, given a
-ground-truth label volume, Dice per bone and surface distances.
+reference image gives a feature vector ``a_i`` (histogram moments in three balls plus the
+inside / outside means along the normal, or an intensity profile along the normal). In the
+*target* image the registration schedule (:func:`skelmorph.registration.register`) then
+moves every vertex along its normal to the candidate whose features best match ``a_i``,
+and the deformation model (shape matching, constrained pose) regularises those goals.
+Output: the subject-specific model, a label volume on the target grid (label ``b + 1``
+inside bone ``b``; NIfTI + NRRD with names in ``labels.json`` / a 3D Slicer color table),
+bone meshes in the image's physical frame (LPS, or RAS on request), and, given a
+ground-truth label volume (any grid: resampled onto the target's in physical space),
+Dice per bone and surface distances.
 
-Schedule for images (:data:`IMAGE_LEVELS`, **(choice)**): a whole-skeleton similarity level
-(fixes residual global scale / placement of the start), one rigid transform per bone (with
-the constrained pose), then shape matching on clusters of 0.6, 0.35, 0.2, 0.12, 0.07 x bone
-scale, 30 iterations at most per level (the image matches are noisy, so levels rarely reach
-the 0.02 mm tolerance; the two finest levels took the lower-limb CT phantom from 1.60 to
-1.46 mm mean surface distance). The
-start is the identity (both images in one physical frame), a given 4x4 similarity, or
-``"threshold"``: the template is similarity-aligned
-(:func:`skelmorph.registration.align.align_skeleton`) onto the target image's own
-iso-surface at ``start_threshold`` (marching cubes of the image itself, no ground
-truth), for subjects scanned in different frames. The surface inertia alignment of
-``[initial] method`` is never run on the template itself.
+Features that carry across scans (issue 15): CT intensities are Hounsfield units, used as
+they are; MRI is mapped per scan to the 2nd-98th percentiles of the intensities in a band
+of ``band_mm`` around the placed template (its bone edge); the feature ranges come from
+that band in the reference image (not whole-volume percentiles); the ball radii are at
+least one voxel (``sigma0_mm`` raised to the coarsest voxel size); features are computed
+only in a box around the template (``crop``: its start position plus the search, kernel
+and band margins; a vertex that leaves it gets no match).
+
+A search that cannot jump bones: per level a half-range (:func:`level_ranges`:
+``range_start_mm`` for the whole-skeleton and per-bone levels, ``range_cluster_factor``
+x the cluster size, at least ``range_min_voxels`` voxels, for the clusters levels),
+parabolic sub-sample refinement of the best offset, outlier rejection on by default
+(median + ``kappa`` MAD, :class:`RobustCorrespondences`), a leash (no goal farther than
+``leash_mm`` from the vertex's start), and a rigid whole-skeleton level (``[initial]
+scale = false`` by default: the start carries the scale) whose scale, if freed, is held
+in ``[scale_min, scale_max]`` of the start's. Each bone gets a label-free verdict
+(:func:`verdicts`: ``ok`` / ``suspect`` / ``failed``) in ``metrics["verdicts"]``.
+
+Schedule for images (:data:`IMAGE_LEVELS`, **(choice)**): a whole-skeleton level, one
+rigid transform per bone (with the constrained pose), then shape matching on clusters of
+0.6, 0.35, 0.2, 0.12, 0.07 x bone scale, 30 iterations at most per level. The start is
+the identity (both images in one physical frame), a given 4x4 placement (LPS mm; the CLI
+reads text matrices and ITK / 3D Slicer transform files,
+:func:`skelmorph.formats.images.load_transform`), or ``"threshold"``: the template is
+similarity-aligned (:func:`skelmorph.registration.align.align_skeleton`) onto the target
+image's own iso-surface at ``start_threshold`` (marching cubes of the image itself, no
+ground truth). The surface inertia alignment of ``[initial] method`` is never run on the
+template itself.
 
 Options (the ``[segment]`` section of a configuration; the other sections go to
 :func:`skelmorph.registration.load_config`): see :data:`SEGMENT_DEFAULTS`.
