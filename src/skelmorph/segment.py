@@ -3,27 +3,45 @@
 ``segment(template, reference_image, target_image)`` (method.md section 6, paper section
 3.2): the template is registered in a *reference* image (its rest positions, or
 ``reference_positions``, in that image's physical LPS mm); at each vertex ``i`` the
-reference image gives a feature vector ``a_i`` (histogram moments in three balls, or an
-intensity profile along the normal). In the *target* image the registration schedule
-(:func:`skelmorph.registration.register`) then moves every vertex along its normal to the
-candidate whose features best match ``a_i`` (search range shrinking from
-``range_start_mm`` to ``range_end_mm``), and the deformation model (shape matching,
-constrained pose) regularises those goals. Output: the subject-specific model, a label
-volume on the target grid (label ``b + 1`` inside bone ``b``), bone meshes, and, given a
-ground-truth label volume, Dice per bone and surface distances.
+reference image gives a feature vector ``a_i`` (histogram moments in three balls plus the
+inside / outside means along the normal, or an intensity profile along the normal). In the
+*target* image the registration schedule (:func:`skelmorph.registration.register`) then
+moves every vertex along its normal to the candidate whose features best match ``a_i``,
+and the deformation model (shape matching, constrained pose) regularises those goals.
+Output: the subject-specific model, a label volume on the target grid (label ``b + 1``
+inside bone ``b``; NIfTI + NRRD with names in ``labels.json`` / a 3D Slicer color table),
+bone meshes in the image's physical frame (LPS, or RAS on request), and, given a
+ground-truth label volume (any grid: resampled onto the target's in physical space),
+Dice per bone and surface distances.
 
-Schedule for images (:data:`IMAGE_LEVELS`, **(choice)**): a whole-skeleton similarity level
-(fixes residual global scale / placement of the start), one rigid transform per bone (with
-the constrained pose), then shape matching on clusters of 0.6, 0.35, 0.2, 0.12, 0.07 x bone
-scale, 30 iterations at most per level (the image matches are noisy, so levels rarely reach
-the 0.02 mm tolerance; the two finest levels took the lower-limb CT phantom from 1.60 to
-1.46 mm mean surface distance). The
-start is the identity (both images in one physical frame), a given 4x4 similarity, or
-``"threshold"``: the template is similarity-aligned
-(:func:`skelmorph.registration.align.align_skeleton`) onto the target image's own
-iso-surface at ``start_threshold`` (marching cubes of the image itself, no ground
-truth), for subjects scanned in different frames. The surface inertia alignment of
-``[initial] method`` is never run on the template itself.
+Features that carry across scans (issue 15): CT intensities are Hounsfield units, used as
+they are; MRI is mapped per scan to the 2nd-98th percentiles of the intensities in a band
+of ``band_mm`` around the placed template (its bone edge); the feature ranges come from
+that band in the reference image (not whole-volume percentiles); the ball radii are at
+least one voxel (``sigma0_mm`` raised to the coarsest voxel size); features are computed
+only in a box around the template (``crop``: its start position plus the search, kernel
+and band margins; a vertex that leaves it gets no match).
+
+A search that cannot jump bones: per level a half-range (:func:`level_ranges`:
+``range_start_mm`` for the whole-skeleton and per-bone levels, ``range_cluster_factor``
+x the cluster size, at least ``range_min_voxels`` voxels, for the clusters levels),
+parabolic sub-sample refinement of the best offset, outlier rejection on by default
+(median + ``kappa`` MAD, :class:`RobustCorrespondences`), a leash (no goal farther than
+``leash_mm`` from the vertex's start), and a rigid whole-skeleton level (``[initial]
+scale = false`` by default: the start carries the scale) whose scale, if freed, is held
+in ``[scale_min, scale_max]`` of the start's. Each bone gets a label-free verdict
+(:func:`verdicts`: ``ok`` / ``suspect`` / ``failed``) in ``metrics["verdicts"]``.
+
+Schedule for images (:data:`IMAGE_LEVELS`, **(choice)**): a whole-skeleton level, one
+rigid transform per bone (with the constrained pose), then shape matching on clusters of
+0.6, 0.35, 0.2, 0.12, 0.07 x bone scale, 30 iterations at most per level. The start is
+the identity (both images in one physical frame), a given 4x4 placement (LPS mm; the CLI
+reads text matrices and ITK / 3D Slicer transform files,
+:func:`skelmorph.formats.images.load_transform`), or ``"threshold"``: the template is
+similarity-aligned (:func:`skelmorph.registration.align.align_skeleton`) onto the target
+image's own iso-surface at ``start_threshold`` (marching cubes of the image itself, no
+ground truth). The surface inertia alignment of ``[initial] method`` is never run on the
+template itself.
 
 Options (the ``[segment]`` section of a configuration; the other sections go to
 :func:`skelmorph.registration.load_config`): see :data:`SEGMENT_DEFAULTS`.
@@ -48,22 +66,40 @@ from .formats.images import (
     labels_to_meshes,
     load_image,
     rasterize_labels,
+    resample_labels,
 )
 from .model import Template, TemplateError
 
 #: Options of the ``[segment]`` configuration section.
 SEGMENT_DEFAULTS: dict[str, Any] = {
     "feature": "moments",         # "moments" (paper) or "profiles" (SOFA's NCC profiles)
-    "sigma0_mm": 1.0,             # histogram moments: ball radii (1, 2.5, 4.5) * sigma0
+    "sigma0_mm": 1.0,             # histogram moments: ball radii (1, 2.5, 4.5) * sigma0,
+                                  # sigma0 raised to the coarsest voxel size (>= 2 voxels wide)
     "moments_method": "fft",      # exact balls by FFT, or "gaussian" (separable approx.)
+    "directional": True,          # moments: + inside / outside means along the normal
+    "intensity": "auto",          # "ct" (HU as is), "mri" (per scan, band around the
+                                  # template), "none", or "auto" (ct when air < -500 is seen)
+    "band_mm": 8.0,               # half-width of that band and of the feature-range band
     "profile_samples": 11,        # profiles: samples along the normal
     "profile_length_mm": 10.0,    # profiles: length along the normal
     "profile_sigma_mm": 0.0,      # profiles: Gaussian pre-smoothing of the image
-    "range_start_mm": 20.0,       # search half-range at the start of the schedule
-    "range_end_mm": 2.5,          # ... and at its end (paper: 20 -> 5 mm; 2.5 measured better)
+    "range_mode": "levels",       # "levels": half-range per level (below); "linear": the
+                                  # paper's range_start_mm -> range_end_mm over the schedule
+    "range_start_mm": 10.0,       # search half-range of the skeleton and bones levels
+    "range_end_mm": 2.5,          # range_mode = "linear": half-range at the end
+    "range_cluster_factor": 0.25,  # clusters levels: range = factor x cluster size ...
+    "range_min_voxels": 2.0,      # ... clamped to [this x the coarsest voxel, range_start]
     "n_samples": 20,              # candidates along each normal
+    "refine": True,               # sub-sample (parabolic) refinement of the best offset
     "threshold": 0.2,             # minimal similarity of an accepted candidate
-    "kappa": 0.0,                 # > 0: reject displacements longer than mean + kappa * std
+    "kappa": 2.5,                 # > 0: reject displacements longer than
+                                  # median + kappa * 1.4826 MAD (at least + 1 voxel)
+    "leash_mm": -1.0,             # reject goals farther than this from the vertex's start
+                                  # position (< 0: range_start_mm; 0: no leash), so that
+                                  # the search cannot walk onto a neighbouring bone
+    "scale_min": 0.7,             # whole-skeleton level: its scale is kept in
+    "scale_max": 1.4,             # [scale_min, scale_max] of the start's
+    "crop": True,                 # features only in a box around the template (+ margin)
     "start": "identity",          # "identity" or "threshold" (see module docstring)
     "start_threshold": None,      # iso-level of the target image for start = "threshold"
     "start_scale": True,          # the threshold start may scale the template
@@ -98,7 +134,20 @@ def image_config(config: str | Path | Mapping | None = None) -> tuple[dict, dict
         raise TemplateError(f"unknown feature {seg['feature']!r}; use 'moments' or 'profiles'")
     if seg["start"] not in ("identity", "threshold"):
         raise TemplateError(f"unknown start {seg['start']!r}; use 'identity' or 'threshold'")
-    base = {"levels": copy.deepcopy(IMAGE_LEVELS), "schedule": {"max_iterations": 30}}
+    for key, choices in (("intensity", ("auto", "ct", "mri", "none")),
+                         ("range_mode", ("levels", "linear"))):
+        if seg[key] not in choices:
+            raise TemplateError(f"segment.{key} = {seg[key]!r} unknown: use one of "
+                                f"{', '.join(map(repr, choices))}")
+    if not 0 < seg["scale_min"] <= 1.0 <= seg["scale_max"]:
+        raise TemplateError("segment.scale_min must be in (0, 1] and scale_max >= 1 "
+                            f"(got {seg['scale_min']}, {seg['scale_max']})")
+    if seg["kappa"] < 0 or seg["band_mm"] <= 0 or seg["range_start_mm"] <= 0:
+        raise TemplateError("segment.kappa must be >= 0, band_mm and range_start_mm > 0")
+    # the whole-skeleton level is rigid unless [initial] scale is set: the start (a given
+    # transform or the threshold start) carries the scale
+    base = {"levels": copy.deepcopy(IMAGE_LEVELS), "schedule": {"max_iterations": 30},
+            "initial": {"scale": False}}
     return load_config(user, base=base), seg
 
 
@@ -210,10 +259,104 @@ def make_features(image: Volume, options: Mapping, ranges: np.ndarray | None = N
 
     if options["feature"] == "moments":
         return HistogramMomentFeatures(image, float(options["sigma0_mm"]),
-                                       method=options["moments_method"], ranges=ranges)
+                                       method=options["moments_method"], ranges=ranges,
+                                       directional=bool(options.get("directional", False)))
     return IntensityProfileFeatures(image, int(options["profile_samples"]),
                                     float(options["profile_length_mm"]),
                                     sigma_mm=float(options["profile_sigma_mm"]))
+
+
+def crop_volume(image: Volume, points: np.ndarray, margin_mm: float) -> Volume:
+    """The sub-volume of ``image`` over the index box of ``points`` (LPS mm) plus
+    ``margin_mm`` on every side (same voxels, affine moved to the box's first voxel)."""
+    idx = image.world_to_index(np.asarray(points, float).reshape(-1, 3))
+    margin = float(margin_mm) / image.spacing
+    lo = np.clip(np.floor(idx.min(0) - margin).astype(int), 0, np.array(image.shape) - 2)
+    hi = np.clip(np.ceil(idx.max(0) + margin).astype(int) + 1, lo + 2, image.shape)
+    affine = image.affine.copy()
+    affine[:3, 3] = image.index_to_world(lo.astype(float))
+    data = np.asarray(image.data)[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+    return Volume(data, affine)
+
+
+def band_samples(image: Volume, positions: np.ndarray, faces: np.ndarray,
+                 half_width_mm: float, n_steps: int = 9) -> np.ndarray:
+    """Intensities (trilinear) at ``positions + t n``, ``t`` in ``[-w, w]`` mm along the
+    vertex normals (LPS mm): the band around a placed template; values outside dropped."""
+    from .correspond.image import sample_lines
+    from .geometry.mesh import vertex_normals
+
+    n = vertex_normals(positions, faces)
+    n = n / np.maximum(np.linalg.norm(n, axis=1), 1e-12)[:, None]
+    stack = np.ascontiguousarray(np.asarray(image.data, np.float32)[..., None])
+    vals = sample_lines(stack, np.linalg.inv(image.affine), positions, n,
+                        np.linspace(-half_width_mm, half_width_mm, int(n_steps))).ravel()
+    return vals[np.isfinite(vals)]
+
+
+def intensity_mode(image: Volume, mode: str) -> str:
+    """``mode``, or for ``"auto"``: ``"ct"`` when the image's 0.1st percentile is below
+    -500 (air in Hounsfield units), else ``"mri"``."""
+    if mode != "auto":
+        return mode
+    data = np.asarray(image.data).ravel()
+    sub = data[:: max(1, data.size // 200_000)]
+    return "ct" if np.percentile(sub, 0.1) < -500 else "mri"
+
+
+def normalise_intensity(image: Volume, mode: str, positions: np.ndarray, faces: np.ndarray,
+                        band_mm: float) -> tuple[Volume, dict]:
+    """(image for the features, how): CT (``"ct"``) and ``"none"`` as given (Hounsfield
+    units are absolute across scans); MRI (``"mri"``) mapped per scan to
+    ``1000 (I - p2) / (p98 - p2)``, ``p2``/``p98`` the 2nd / 98th percentiles of the
+    intensities in the band ``band_mm`` around the template placed at ``positions`` (LPS
+    mm), i.e. around this scan's bone edge."""
+    if mode in ("ct", "none"):
+        return image, {"intensity": mode}
+    vals = band_samples(image, positions, faces, band_mm)
+    if len(vals) < 10:
+        raise ImageError("MRI normalisation: the band around the template lies outside the "
+                         "image; place the template in the image first")
+    lo, hi = np.percentile(vals, [2.0, 98.0])
+    if not hi > lo:
+        raise ImageError(f"MRI normalisation: the image is flat around the template "
+                         f"({lo:.4g}); check the placement")
+    data = (np.asarray(image.data, np.float32) - np.float32(lo)) * np.float32(1000.0 / (hi - lo))
+    return image.like(data), {"intensity": "mri", "band_p2": float(lo), "band_p98": float(hi)}
+
+
+def level_ranges(levels: list[dict], bone_scale_mm: float, voxel_mm: float,
+                 options: Mapping) -> list[float]:
+    """Search half-range (mm) of each level: ``range_start_mm`` for whole-skeleton and
+    per-bone levels; for ``clusters`` levels ``clamp(range_cluster_factor x cluster size,
+    range_min_voxels x voxel_mm, range_start_mm)``, cluster size =
+    ``cluster_size_relative x bone_scale_mm`` (the finer the level, the shorter the search:
+    it cannot reach a neighbouring bone)."""
+    top = float(options["range_start_mm"])
+    low = min(top, float(options["range_min_voxels"]) * float(voxel_mm))
+    out = []
+    for spec in levels:
+        if spec.get("kind") == "clusters":
+            size = float(spec["cluster_size_relative"]) * float(bone_scale_mm)
+            out.append(float(np.clip(float(options["range_cluster_factor"]) * size, low, top)))
+        else:
+            out.append(top)
+    return out
+
+
+class LevelRange:
+    """``progress -> half-range (mm)`` of the level that ``progress`` falls in; the driver
+    reports ``progress = (level + iteration / iterations) / n_levels``."""
+
+    def __init__(self, ranges: list[float]) -> None:
+        self.ranges = [float(r) for r in ranges]
+
+    def level(self, progress: float) -> int:
+        n = len(self.ranges)
+        return int(min(max(np.floor(float(progress) * n + 1e-9), 0), n - 1))
+
+    def __call__(self, progress: float) -> float:
+        return self.ranges[self.level(progress)]
 
 
 def _truth_meshes(truth: Volume, ids: Mapping[int, str]) -> dict[str, tuple]:
@@ -226,6 +369,11 @@ def _truth_meshes(truth: Volume, ids: Mapping[int, str]) -> dict[str, tuple]:
     return labels_to_meshes(truth, ids)
 
 
+def _bone_size(points: np.ndarray) -> float:
+    """RMS distance (mm) of a bone's vertices to their centroid."""
+    return float(np.sqrt(((points - points.mean(0)) ** 2).sum(1).mean()))
+
+
 def _same_grid(a: Volume, b: Volume) -> bool:
     return a.shape == b.shape and np.allclose(a.affine, b.affine, atol=1e-4)
 
@@ -234,15 +382,15 @@ def evaluate(template: Template, positions: np.ndarray, labels: Volume, truth: V
              truth_ids: Mapping[int, str], *, n_samples: int = 5000) -> tuple[dict, dict, Volume]:
     """(metrics, truth meshes, truth labels as ``b + 1``) of a segmentation vs a truth.
 
-    Per bone: Dice of the label volumes (truth resampled onto nothing: both must share the
-    target grid), symmetric mean / p95 surface distance (mm) of the registered bone to the
+    Per bone: Dice of the label volumes (a truth on another grid or axis direction is first
+    resampled onto the labels' grid, nearest neighbour in physical space), symmetric
+    mean / p95 surface distance (mm) of the registered bone to the
     truth label's marching-cubes surface, mislabelled share.
     """
     from .metrics import per_bone_surface_metrics, summarise
 
     if not _same_grid(labels, truth):
-        raise ImageError(f"ground truth grid {truth.shape} differs from the target image's "
-                         f"{labels.shape} (or its affine); give labels on the target grid")
+        truth = resample_labels(truth, labels)
     meshes = _truth_meshes(truth, truth_ids)
     remapped = np.zeros(truth.shape, dtype=np.uint8)
     data = np.asarray(truth.data)
@@ -262,26 +410,106 @@ def evaluate(template: Template, positions: np.ndarray, labels: Volume, truth: V
 
 
 class RobustCorrespondences:
-    """Wrap a correspondences callable: reject accepted displacements whose length exceeds
-    ``mean + kappa * std`` of the accepted lengths (one pass), like the surface pairs'
-    rejection (method.md section 6). Matches keep ``displacement``, ``valid``, ``residual``.
+    """Wrap a correspondences callable: outlier rejection and a scale guard.
+
+    Rejection: accepted displacements longer than ``median + max(kappa * 1.4826 MAD,
+    floor_mm)`` of the accepted lengths are dropped (one pass; robust statistics, so a
+    share of matches on a neighbouring bone cannot widen the gate); ``kappa = 0`` keeps
+    all. Leash (``leash_mm > 0``): a goal farther than ``leash_mm`` from the vertex's
+    ``start`` position is dropped (the search trusts the start to that distance and
+    cannot walk, iteration by iteration, onto a neighbouring bone). Scale guard: while
+    ``guard(progress)`` is true (the whole-skeleton level), the
+    matches' weighted similarity scale (``masses`` x valid, Umeyama) is limited so that the
+    template's scale relative to ``start`` (N, 3) stays in ``scale_bounds``: the radial
+    part ``(s - s') R (x - c)`` is taken off every accepted displacement, which leaves the
+    rotation and translation of the fit unchanged and its scale ``s'``. Matches keep
+    ``displacement``, ``valid``, ``similarity``.
     """
 
-    def __init__(self, inner, kappa: float = 2.5) -> None:
+    def __init__(self, inner, kappa: float = 2.5, *, floor_mm: float = 0.0,
+                 masses: np.ndarray | None = None, start: np.ndarray | None = None,
+                 scale_bounds: tuple[float, float] | None = None, guard=None,
+                 leash_mm: float = 0.0) -> None:
         self.inner = inner
+        self.leash_mm = float(leash_mm)
         self.kappa = float(kappa)
+        self.floor_mm = float(floor_mm)
+        self.masses = None if masses is None else np.asarray(masses, float)
+        self.start = None if start is None else np.asarray(start, float)
+        self.scale_bounds = scale_bounds
+        self.guard = guard
 
     def __call__(self, positions: np.ndarray, progress: float = 0.0):
         from .correspond.image import ImageMatches
 
         m = self.inner(positions, progress)
-        length = np.linalg.norm(m.displacement, axis=1)
+        disp = np.asarray(m.displacement, float)
+        length = np.linalg.norm(disp, axis=1)
         ok = m.valid.copy()
-        if ok.sum() > 2:
+        if self.kappa > 0 and ok.sum() > 2:
             d = length[ok]
-            ok &= length <= d.mean() + self.kappa * d.std() + 1e-9
-        return ImageMatches(np.where(ok[:, None], m.displacement, 0.0), ok,
-                            np.asarray(m.similarity))
+            med = np.median(d)
+            mad = 1.4826 * np.median(np.abs(d - med))
+            ok &= length <= med + max(self.kappa * mad, self.floor_mm) + 1e-9
+        if self.leash_mm > 0 and self.start is not None:
+            goal = np.asarray(positions, float) + disp
+            ok &= np.linalg.norm(goal - self.start, axis=1) <= self.leash_mm
+        disp = np.where(ok[:, None], disp, 0.0)
+        if (self.scale_bounds is not None and self.guard is not None and self.guard(progress)
+                and ok.sum() > 3):
+            disp = self._guard_scale(np.asarray(positions, float), disp, ok)
+        return ImageMatches(disp, ok, np.asarray(m.similarity))
+
+    def _guard_scale(self, x: np.ndarray, disp: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        from .geometry.rigid import kabsch
+
+        w = (np.ones(len(x)) if self.masses is None else self.masses) * ok
+        S = kabsch(x, x + disp, w, scale=True)
+        s = float(np.cbrt(np.linalg.det(S[:3, :3])))
+        s_now = 1.0
+        if self.start is not None:
+            A = kabsch(self.start, x, self.masses, scale=True)
+            s_now = float(np.cbrt(np.linalg.det(A[:3, :3])))
+        lo, hi = self.scale_bounds
+        s_new = float(np.clip(s * s_now, lo, hi) / s_now)
+        if abs(s_new - s) < 1e-12 or s <= 0:
+            return disp
+        R = S[:3, :3] / s
+        c = (w[:, None] * x).sum(0) / w.sum()
+        return disp - np.where(ok[:, None], (s - s_new) * (x - c) @ R.T, 0.0)
+
+
+def _bone_scores(features, reference_features: np.ndarray, positions: np.ndarray,
+                 faces: np.ndarray, vertex_bone: np.ndarray, n_bones: int) -> np.ndarray:
+    """Mean image similarity (n_bones,) of each bone's vertices where they are (offset 0)."""
+    from .geometry.mesh import vertex_normals
+
+    n = vertex_normals(positions, faces)
+    sim = features.search(positions, n, reference_features, range_mm=0.0, n_samples=1,
+                          threshold=-np.inf, refine=False).similarity
+    sim = np.where(np.isfinite(sim), sim, 0.0)
+    return np.array([sim[vertex_bone == b].mean() for b in range(n_bones)])
+
+
+def verdicts(start_scores: np.ndarray, final_scores: np.ndarray, size_ratio: np.ndarray,
+             valid_share: float, *, moved_mm: np.ndarray | None = None,
+             trusted_mm: float = np.inf) -> list[str]:
+    """Per bone ``"ok"`` / ``"suspect"`` / ``"failed"`` without any ground truth:
+    ``failed`` when the bone's image similarity at the result is below its similarity at
+    the start (the registration made it worse by its own measure) or its centroid moved
+    farther than ``trusted_mm`` from the start (it left the region the start is trusted
+    to: likely a neighbouring bone); ``suspect`` when its size changed by more than 15 %,
+    or fewer than half of the last matches were accepted."""
+    out = []
+    moved = np.zeros(len(start_scores)) if moved_mm is None else np.asarray(moved_mm)
+    for s0, s1, r, d in zip(start_scores, final_scores, size_ratio, moved, strict=True):
+        if s1 < s0 - 1e-6 or d > trusted_mm:
+            out.append("failed")
+        elif not (0.85 <= r <= 1.0 / 0.85) or valid_share < 0.5:
+            out.append("suspect")
+        else:
+            out.append("ok")
+    return out
 
 
 # ---------------------------------------------------------------------------- segment
@@ -312,6 +540,7 @@ def segment(template: Template, reference_image: Volume | str | Path,
     from .geometry.mesh import vertex_normals
     from .geometry.rigid import apply
     from .registration import register
+    from .registration.target import bone_scale
 
     times: dict[str, float] = {}
     t_all = time.perf_counter()
@@ -331,6 +560,7 @@ def segment(template: Template, reference_image: Volume | str | Path,
         raise TemplateError(f"reference_positions must have shape {template.rest.shape} (one "
                             f"row per template vertex), got {ref_pos.shape}")
     truth = ids = None
+    truth_resampled = False
     if ground_truth is not None:  # checked before the (long) registration
         truth = _volume(ground_truth, "ground truth")
         ids = ({b + 1: name for b, name in enumerate(template.bone_names)} if truth_ids is None
@@ -339,28 +569,21 @@ def segment(template: Template, reference_image: Volume | str | Path,
         if unknown:
             raise TemplateError(f"truth ids name bones the template lacks: {unknown[:3]}; "
                                 f"the template's bones: {', '.join(template.bone_names[:6])}")
+        if not _same_grid(tgt_img, truth):  # compare in physical space: onto the target grid
+            truth = resample_labels(truth, tgt_img)
+            truth_resampled = True
         present = set(np.unique(np.asarray(truth.data)).tolist())
         for label, name in ids.items():
             if label not in present:
-                raise ImageError(f"ground truth: label {label} (bone {name!r}) is empty; "
-                                 "check the label ids (--truth-ids) or drop that bone")
-        if not _same_grid(tgt_img, truth):
-            raise ImageError(f"ground truth grid {truth.shape} differs from the target "
-                             f"image's {tgt_img.shape} (or its affine); give labels on the "
-                             "target grid")
+                raise ImageError(f"ground truth: label {label} (bone {name!r}) is empty"
+                                 + (" on the target grid (resampled in physical space: do "
+                                    "the label map and the image overlap?)"
+                                    if truth_resampled else "")
+                                 + "; check the label ids (--truth-ids) or drop that bone")
     min_inside = float(opts["min_inside"])
     _check_inside(ref_pos, ref_img, "reference image", min_inside)
 
-    # reference features at the template in the reference image
-    t0 = time.perf_counter()
-    ref_feat = make_features(ref_img, opts)
-    normals = vertex_normals(ref_pos, template.faces)
-    reference_features = ref_feat.reference(ref_pos, normals)
-    ranges = getattr(ref_feat, "ranges", None)
-    tgt_feat = ref_feat if tgt_img is ref_img else make_features(tgt_img, opts, ranges)
-    times["features_s"] = time.perf_counter() - t0
-
-    # start
+    # start (before the features: the target's features are made around it)
     t0 = time.perf_counter()
     if isinstance(initial_transform, str) or (initial_transform is None
                                               and opts["start"] == "threshold"):
@@ -383,17 +606,71 @@ def segment(template: Template, reference_image: Volume | str | Path,
     start = apply(T0, template.rest)
     _check_inside(start, tgt_img, "target image", min_inside)
 
+    # features: kernels at least two voxels wide, only in a box around the template,
+    # intensities CT-absolute or MRI-normalised around the bone edge, ranges from the band
+    t0 = time.perf_counter()
+    voxel = float(max(ref_img.spacing.max(), tgt_img.spacing.max()))
+    opts["sigma0_mm"] = max(float(opts["sigma0_mm"]), voxel)
+    band = float(opts["band_mm"])
+    same = tgt_img is ref_img and np.allclose(T0, np.eye(4))  # one image, one feature box
+    margin = (float(opts["range_start_mm"]) + 7.0 * float(opts["sigma0_mm"])
+              + 0.5 * float(opts["profile_length_mm"]) + band)
+    box_pts = np.concatenate([ref_pos, start]) if same else ref_pos
+    ref_c = crop_volume(ref_img, box_pts, margin) if opts["crop"] else ref_img
+    tgt_c = (ref_c if same else crop_volume(tgt_img, start, margin)) if opts["crop"] else tgt_img
+    mode_ref = intensity_mode(ref_img, opts["intensity"])
+    mode_tgt = intensity_mode(tgt_img, opts["intensity"])
+    if mode_ref != mode_tgt:
+        raise ImageError(f"the reference image looks like {mode_ref.upper()} and the target "
+                         f"like {mode_tgt.upper()}; set [segment] intensity to compare them")
+    ref_n, how_ref = normalise_intensity(ref_c, mode_ref, ref_pos, template.faces, band)
+    tgt_n, how_tgt = (ref_n, how_ref) if same else normalise_intensity(
+        tgt_c, mode_tgt, start, template.faces, band)
+    ref_feat = make_features(ref_n, opts)
+    normals = vertex_normals(ref_pos, template.faces)
+    if hasattr(ref_feat, "learn_ranges"):
+        ref_feat.learn_ranges(ref_pos, normals, band)
+    reference_features = ref_feat.reference(ref_pos, normals)
+    ranges = getattr(ref_feat, "ranges", None)
+    tgt_feat = ref_feat if same else make_features(tgt_n, opts, ranges)
+    times["features_s"] = time.perf_counter() - t0
+
+    levels = cfg["levels"]
+    if opts["range_mode"] == "levels":
+        range_fn = LevelRange(level_ranges(levels, bone_scale(template), voxel, opts))
+    else:
+        range_fn = None
     corr = ImageCorrespondences(tgt_feat, reference_features, template.faces,
                                 range_start_mm=float(opts["range_start_mm"]),
                                 range_end_mm=float(opts["range_end_mm"]),
                                 n_samples=int(opts["n_samples"]),
-                                threshold=float(opts["threshold"]))
-    if float(opts["kappa"]) > 0:
-        corr = RobustCorrespondences(corr, float(opts["kappa"]))
+                                threshold=float(opts["threshold"]), range_fn=range_fn,
+                                refine=bool(opts["refine"]))
+    n_lv = len(levels)
+    leash = float(opts["range_start_mm"]) if opts["leash_mm"] < 0 else float(opts["leash_mm"])
+    skeleton_levels = {i for i, spec in enumerate(levels) if spec.get("kind") == "skeleton"}
+    corr = RobustCorrespondences(
+        corr, float(opts["kappa"]), floor_mm=voxel, masses=template.vertex_masses(),
+        start=start, scale_bounds=(float(opts["scale_min"]), float(opts["scale_max"])),
+        guard=lambda p: LevelRange([0.0] * n_lv).level(p) in skeleton_levels,
+        leash_mm=leash)
     t0 = time.perf_counter()
     reg = register(template, None, cfg, correspondences=corr, initial_transform=T0,
                    progress=progress)
     times["registration_s"] = time.perf_counter() - t0
+    start_scores = _bone_scores(tgt_feat, reference_features, start, template.faces,
+                                template.vertex_bone, template.n_bones)
+    final_scores = _bone_scores(tgt_feat, reference_features, reg.template.rest,
+                                template.faces, template.vertex_bone, template.n_bones)
+    size_ratio = np.array([_bone_size(reg.template.rest[template.vertex_bone == b])
+                           / _bone_size(start[template.vertex_bone == b])
+                           for b in range(template.n_bones)])
+    valid_last = reg.history[-1]["valid_share"] if reg.history else 0.0
+    moved = np.array([np.linalg.norm(reg.template.rest[template.vertex_bone == b].mean(0)
+                                     - start[template.vertex_bone == b].mean(0))
+                      for b in range(template.n_bones)])
+    bone_verdicts = verdicts(start_scores, final_scores, size_ratio, valid_last,
+                             moved_mm=moved, trusted_mm=leash if leash > 0 else np.inf)
 
     t0 = time.perf_counter()
     result_t = reg.template
@@ -408,12 +685,21 @@ def segment(template: Template, reference_image: Volume | str | Path,
         "final_valid_share": reg.history[-1]["valid_share"] if reg.history else float("nan"),
         "initial_transform": T0.tolist(),
         "target_shape": list(tgt_img.shape), "target_spacing_mm": tgt_img.spacing.tolist(),
+        "feature_box_shape": list(tgt_n.shape), "sigma0_mm": float(opts["sigma0_mm"]),
+        "intensity": {"reference": how_ref, "target": how_tgt},
+        "search_ranges_mm": (range_fn.ranges if range_fn is not None else None),
+        "verdicts": dict(zip(template.bone_names, bone_verdicts, strict=True)),
+        "verdict": ("failed" if "failed" in bone_verdicts else
+                    "suspect" if "suspect" in bone_verdicts else "ok"),
+        "similarity_start": start_scores.tolist(), "similarity_final": final_scores.tolist(),
+        "size_ratio": size_ratio.tolist(),
     }
     truth_meshes = truth_b = None
     if truth is not None:
         t0 = time.perf_counter()
         extra, truth_meshes, truth_b = evaluate(result_t, result_t.rest, labels, truth, ids)
         metrics.update(extra)
+        metrics["truth_resampled"] = truth_resampled
         times["metrics_s"] = time.perf_counter() - t0
     times["total_s"] = time.perf_counter() - t_all
     metrics["timings_s"] = dict(times)
@@ -477,11 +763,40 @@ def render_overlay(image: Volume, labels: Volume, path: str | Path, *,
 
 
 
+def label_table(template: Template) -> dict:
+    """The label map's names: ``{"labels": [{"value": b + 1, "name", "color" (RGB 0-255)}],
+    ...}``, the shape of 3D Slicer's segmentation / color-table conventions."""
+    import matplotlib
+
+    cmap = matplotlib.colormaps["tab20"]
+    rows = []
+    for b, name in enumerate(template.bone_names):
+        rgb = [int(round(255 * c)) for c in cmap(b % 20)[:3]]
+        rows.append({"value": b + 1, "name": name, "color": rgb})
+    return {"labels": rows, "background": 0, "frame": "image grid (LPS mm affine)"}
+
+
+def write_slicer_color_table(table: dict, path: str | Path) -> Path:
+    """3D Slicer's color-table text (``.ctbl``): ``value name R G B A`` per line."""
+    lines = ["# Color table file (3D Slicer); skelmorph segment labels", "0 background 0 0 0 0"]
+    for row in table["labels"]:
+        r, g, b = row["color"]
+        lines.append(f"{row['value']} {row['name'].replace(' ', '_')} {r} {g} {b} 255")
+    path = Path(path)
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return path
+
+
 def write_segmentation(result: SegmentationResult, out_dir: str | Path, *,
-                       pictures: bool = True) -> Path:
-    """Write ``out_dir`` atomically: ``model/`` (native), ``labels.nii.gz``, ``meshes/``
-    (one PLY per bone), ``metrics.json``, and pictures (``registration.png``,
+                       pictures: bool = True, mesh_frame: str = "lps") -> Path:
+    """Write ``out_dir`` atomically: ``model/`` (native), the label map on the target grid
+    (``labels.nii.gz`` and ``labels.nrrd``, ``b + 1`` in bone ``b``) with its names
+    (``labels.json``, :func:`label_table`; ``labels.ctbl``, a 3D Slicer color table),
+    ``meshes/`` (one PLY per bone in the image's physical frame: LPS mm, or RAS with
+    ``mesh_frame="ras"``), ``metrics.json``, and pictures (``registration.png``,
     ``convergence.png``, ``overlay.png``). Returns ``out_dir``."""
+    if mesh_frame not in ("lps", "ras"):
+        raise ImageError(f"unknown mesh frame {mesh_frame!r}; use 'lps' or 'ras'")
     from .formats.images import save_image
     from .formats.meshes import save_mesh
     from .formats.native import save_native
@@ -492,10 +807,16 @@ def write_segmentation(result: SegmentationResult, out_dir: str | Path, *,
     with atomic_directory(out_dir, marker="metrics.json") as tmp:
         save_native(result.template, tmp / "model")
         save_image(result.labels, tmp / "labels.nii.gz")
+        save_image(result.labels, tmp / "labels.nrrd")
+        table = label_table(result.template)
+        (tmp / "labels.json").write_text(json.dumps(table, indent=1), encoding="utf-8")
+        write_slicer_color_table(table, tmp / "labels.ctbl")
         (tmp / "meshes").mkdir()
+        flip = np.array([-1.0, -1.0, 1.0]) if mesh_frame == "ras" else np.ones(3)
         for b, (name, (v, f)) in enumerate(result.meshes.items()):
             safe = "".join(c if c.isalnum() or c in "._-" else "_" for c in name)
-            save_mesh(tmp / "meshes" / f"{b:03d}_{safe}.ply", v, f)
+            # x, y sign flips keep the orientation (det +1): faces stay as they are
+            save_mesh(tmp / "meshes" / f"{b:03d}_{safe}.ply", v * flip, f)
         if pictures:
             t = result.template
             if result.truth_meshes:
@@ -519,6 +840,7 @@ def write_segmentation(result: SegmentationResult, out_dir: str | Path, *,
                 plot_convergence(result.registration.history, tmp / "convergence.png")
             render_overlay(result.target_image, result.labels, tmp / "overlay.png",
                            truth=result.truth_labels)
+        result.metrics["mesh_frame"] = mesh_frame.upper()
         text = json.dumps(to_jsonable(result.metrics), indent=1)
         (tmp / "metrics.json").write_text(text, encoding="utf-8")
     return out_dir
