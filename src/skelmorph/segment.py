@@ -30,7 +30,8 @@ parabolic sub-sample refinement of the best offset, outlier rejection on by defa
 ``leash_mm`` from the vertex's start), and a rigid whole-skeleton level (``[initial]
 scale = false`` by default: the start carries the scale) whose scale, if freed, is held
 in ``[scale_min, scale_max]`` of the start's. Each bone gets a label-free verdict
-(:func:`verdicts`: ``ok`` / ``suspect`` / ``failed``) in ``metrics["verdicts"]``.
+(:func:`skelmorph.verdict.image_verdicts`: ``ok`` / ``suspect`` / ``failed``) in
+``metrics["verdicts"]``.
 
 Schedule for images (:data:`IMAGE_LEVELS`, **(choice)**): a whole-skeleton level, one
 rigid transform per bone (with the constrained pose), then shape matching on clusters of
@@ -69,6 +70,7 @@ from .formats.images import (
     resample_labels,
 )
 from .model import Template, TemplateError
+from .verdict import image_verdicts
 
 #: Options of the ``[segment]`` configuration section.
 SEGMENT_DEFAULTS: dict[str, Any] = {
@@ -491,27 +493,6 @@ def _bone_scores(features, reference_features: np.ndarray, positions: np.ndarray
     return np.array([sim[vertex_bone == b].mean() for b in range(n_bones)])
 
 
-def verdicts(start_scores: np.ndarray, final_scores: np.ndarray, size_ratio: np.ndarray,
-             valid_share: float, *, moved_mm: np.ndarray | None = None,
-             trusted_mm: float = np.inf) -> list[str]:
-    """Per bone ``"ok"`` / ``"suspect"`` / ``"failed"`` without any ground truth:
-    ``failed`` when the bone's image similarity at the result is below its similarity at
-    the start (the registration made it worse by its own measure) or its centroid moved
-    farther than ``trusted_mm`` from the start (it left the region the start is trusted
-    to: likely a neighbouring bone); ``suspect`` when its size changed by more than 15 %,
-    or fewer than half of the last matches were accepted."""
-    out = []
-    moved = np.zeros(len(start_scores)) if moved_mm is None else np.asarray(moved_mm)
-    for s0, s1, r, d in zip(start_scores, final_scores, size_ratio, moved, strict=True):
-        if s1 < s0 - 1e-6 or d > trusted_mm:
-            out.append("failed")
-        elif not (0.85 <= r <= 1.0 / 0.85) or valid_share < 0.5:
-            out.append("suspect")
-        else:
-            out.append("ok")
-    return out
-
-
 # ---------------------------------------------------------------------------- segment
 
 
@@ -669,7 +650,7 @@ def segment(template: Template, reference_image: Volume | str | Path,
     moved = np.array([np.linalg.norm(reg.template.rest[template.vertex_bone == b].mean(0)
                                      - start[template.vertex_bone == b].mean(0))
                       for b in range(template.n_bones)])
-    bone_verdicts = verdicts(start_scores, final_scores, size_ratio, valid_last,
+    bone_verdicts = image_verdicts(start_scores, final_scores, size_ratio, valid_last,
                              moved_mm=moved, trusted_mm=leash if leash > 0 else np.inf)
 
     t0 = time.perf_counter()

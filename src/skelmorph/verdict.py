@@ -24,6 +24,9 @@ keep a small residual over its last 5 % of pairs. The verdict therefore looks at
 the target (its resolution), at least ``min_tol_mm``. Each bone gets ``ok``, ``suspect``
 or ``failed`` with its reasons (:data:`THRESHOLDS`); the run is ``failed`` when any bone
 failed or the result is worse than the start, ``suspect`` when any bone is suspect.
+
+Image registrations (no target surface) are rated by :func:`image_verdicts`, from the
+image similarity at the start and at the result.
 """
 
 from __future__ import annotations
@@ -239,3 +242,25 @@ def _rate(bv: BoneVerdict, tol: float) -> None:
             level = max(level, 2 if bad_fail else 1)
             bv.reasons.append(message)
     bv.status = STATUSES[level]
+
+
+def image_verdicts(start_scores: np.ndarray, final_scores: np.ndarray, size_ratio: np.ndarray,
+             valid_share: float, *, moved_mm: np.ndarray | None = None,
+             trusted_mm: float = np.inf) -> list[str]:
+    """Per bone ``"ok"`` / ``"suspect"`` / ``"failed"`` of an *image* registration, without
+    ground truth (there is no target surface to measure against):
+    ``failed`` when the bone's image similarity at the result is below its similarity at
+    the start (the registration made it worse by its own measure) or its centroid moved
+    farther than ``trusted_mm`` from the start (it left the region the start is trusted
+    to: likely a neighbouring bone); ``suspect`` when its size changed by more than 15 %,
+    or fewer than half of the last matches were accepted."""
+    out = []
+    moved = np.zeros(len(start_scores)) if moved_mm is None else np.asarray(moved_mm)
+    for s0, s1, r, d in zip(start_scores, final_scores, size_ratio, moved, strict=True):
+        if s1 < s0 - 1e-6 or d > trusted_mm:
+            out.append("failed")
+        elif not (0.85 <= r <= 1.0 / 0.85) or valid_share < 0.5:
+            out.append("suspect")
+        else:
+            out.append("ok")
+    return out
