@@ -430,40 +430,37 @@ def _apply_stored(stored: dict, m, data, joints: list[Joint], frames: list[Frame
     Only entries that still match the model (same parent and child bones) are used.
     """
     mujoco = _mujoco()
+    body_of_bone = {b: body for body, b in bone_of_body.items()}
     by_pair = {}
     for info in stored.get("joints", []):
         if isinstance(info, dict):
-            by_pair[(info.get("parent"), info.get("child"))] = info
-    frame_by_name = {f.name: f for f in frames}
-    renamed_joints = {}
+            rev = bool(info.get("reversed"))
+            ends = (info.get("child"), info.get("parent")) if rev else (info.get("parent"),
+                                                                         info.get("child"))
+            by_pair[ends] = info
     for jt in joints:
         info = by_pair.get((jt.parent, jt.child))
-        if info is None:
+        restored = None if info is None else _restored_joint(m, data, jt, info, mj_joints,
+                                                             body_of_bone, length_scale)
+        if restored is None:
             continue
-        try:
-            angles = np.asarray(info["angles"], dtype=float).reshape(3, 2)
-            shift = float(info["shift"])
-            dofs = list(info["dofs"])
-            names = (str(info["name"]), str(info["parent_frame"]), str(info["child_frame"]))
-        except (KeyError, TypeError, ValueError):
-            continue
-        if [d is None for d in dofs] != [d is None for d in jt.dofs]:
-            continue
-        for axis in range(3):  # DoF axes: only the rounding of the written range
-            if jt.dofs[axis] is None or np.abs(angles[axis] - jt.limits.angles[axis]).max() < 1e-6:
-                jt.limits.angles[axis] = angles[axis]
-        jt.limits.shift = shift
-        renamed_joints[jt.name] = names[0]
-        frame_by_name[jt.parent_frame].name = names[1]
-        frame_by_name[jt.child_frame].name = names[2]
-        jt.name, jt.parent_frame, jt.child_frame = names
-        jt.dofs = dofs
-    for key, (jname, axis) in list(qpos_map.items()):
-        if jname in renamed_joints:
-            qpos_map[key] = (renamed_joints[jname], axis)
-    for rec in mj_joints:
-        if rec["joint"] in renamed_joints:
-            rec["joint"] = renamed_joints[rec["joint"]]
+        new, new_frames, hinge_axes = restored
+        gone = {jt.parent_frame, jt.child_frame}
+        frames[:] = [f for f in frames if f.name not in gone] + new_frames
+        child_T = new_frames[1].matrix
+        for k, rec in enumerate(mj_joints):
+            if rec["joint"] != jt.name:
+                continue
+            axis = hinge_axes[rec["name"]]
+            j = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, rec["name"])
+            # a tree edge written from the joint's child: MuJoCo moves the parent bone, which
+            # a template motion cannot say (motion_from_qpos lists it as ignored)
+            owner = None if info.get("reversed") else new.name
+            mj_joints[k] = _joint_record(m, data, j, owner, axis, child_T, length_scale)
+            qpos_map[rec["name"]] = (new.name, axis)
+        jt.name, jt.parent, jt.child = new.name, new.parent, new.child
+        jt.parent_frame, jt.child_frame = new.parent_frame, new.child_frame
+        jt.limits, jt.dofs = new.limits, new.dofs
     # extra frames, written as sites
     kinds = stored.get("frames", {})
     taken = {f.name for f in frames}
@@ -495,6 +492,56 @@ def _apply_stored(stored: dict, m, data, joints: list[Joint], frames: list[Frame
     if isinstance(order, list) and sorted(order) == sorted(j.name for j in joints):
         pos = {n: i for i, n in enumerate(order)}
         joints.sort(key=lambda jt: pos[jt.name])
+
+
+def _restored_joint(m, data, jt: Joint, info: dict, mj_joints: list[dict],
+                    body_of_bone: dict[str, int], length_scale: float
+                    ) -> tuple[Joint, list[Frame], dict[str, int]] | None:
+    """The joint :func:`save_mjcf` recorded in ``info`` (name, direction, frames, dofs,
+    limits), if the model still has it: the same bones, and one hinge per recorded DoF, in
+    axis order, along that axis of the body's frame. Returns ``(joint, [parent frame,
+    child frame], {hinge: frame axis})`` or None. DoF limits come from the model's ranges
+    unless they differ from the record by rounding only (< 1e-6 rad)."""
+    try:
+        angles = np.asarray(info["angles"], dtype=float).reshape(3, 2)
+        shift = float(info["shift"])
+        dofs = [None if d is None else str(d) for d in info["dofs"]]
+        name, parent, child = str(info["name"]), str(info["parent"]), str(info["child"])
+        pf, cf = str(info["parent_frame"]), str(info["child_frame"])
+        local = {n: np.asarray(info["frames_local"][n][1], dtype=float).reshape(4, 4)
+                 for n in (pf, cf)}
+        kinds = {n: str(info["frames_local"][n][0]) for n in (pf, cf)}
+        reverse = bool(info.get("reversed"))
+    except (KeyError, TypeError, ValueError, IndexError):
+        return None
+    if len(dofs) != 3 or parent not in body_of_bone or child not in body_of_bone:
+        return None
+
+    def world(bone: str, L: np.ndarray) -> np.ndarray:
+        body = body_of_bone[bone]
+        B = np.eye(4)
+        B[:3, :3] = data.xmat[body].reshape(3, 3)
+        B[:3, 3] = data.xpos[body] * length_scale
+        return B @ L
+
+    Tp, Tc = world(parent, local[pf]), world(child, local[cf])
+    body_frame = Tp if reverse else Tc  # the frame of the body that carries the hinges
+    hinges = [r for r in mj_joints if r["joint"] == jt.name]
+    dof_axes = [a for a in range(3) if dofs[a] is not None]
+    if len(hinges) != len(dof_axes) or any(r["type"] != "hinge" for r in hinges):
+        return None
+    hinge_axes = {}
+    for rec, axis in zip(hinges, dof_axes, strict=True):
+        j = _mujoco().mj_name2id(m, _mujoco().mjtObj.mjOBJ_JOINT, rec["name"])
+        if abs(float(np.asarray(data.xaxis[j]) @ body_frame[:3, axis])) < 1 - 1e-9:
+            return None
+        hinge_axes[rec["name"]] = axis
+        lo, hi = rec["range"]
+        pair = np.array(_limit_pair(lo, hi) if rec["limited"] else (np.pi, np.pi))
+        if np.abs(pair - angles[axis]).max() > 1e-6:  # an edited range wins
+            angles[axis] = pair
+    joint = Joint(name, parent, child, pf, cf, JointLimits(angles, shift), dofs)
+    return joint, [Frame(pf, parent, Tp, kinds[pf]), Frame(cf, child, Tc, kinds[cf])], hinge_axes
 
 
 def _stored_info(m) -> dict:
@@ -699,11 +746,19 @@ def _write_mjcf(template: Template, path: Path) -> None:
                 "angles": j.limits.angles.tolist(), "shift": j.limits.shift,
                 "dofs": list(j.dofs)}
 
-    forward = [template.joints[k] for k, _, rev, _ in edges if not rev]
+    def tree_joint_info(k: int, rev: bool) -> dict:
+        """A tree joint with its direction and its frames in their bones' body frames."""
+        j = template.joints[k]
+        local = {f: [template.frames[f].kind,
+                     np.linalg.solve(body_T[names.index(template.frames[f].bone)],
+                                     template.frames[f].matrix).tolist()]
+                 for f in (j.parent_frame, j.child_frame)}
+        return dict(joint_info(j), reversed=rev, frames_local=local)
+
     info = {
         "skelmorph": 1,
         "bones": names,
-        "joints": [joint_info(j) for j in forward],
+        "joints": [tree_joint_info(k, rev) for k, _, rev, _ in edges],
         "other_joints": [joint_info(template.joints[k]) for k in others],
         "frames": {f.name: f.kind for f in site_frames},
         "joint_order": [j.name for j in template.joints],

@@ -594,6 +594,59 @@ def _skelmorph_extra(text: str) -> dict:
         return {}
 
 
+def _restore_names(extra: dict, frames: list[Frame], joints: list[Joint],
+                   joints_meta: dict[str, dict], joint_order: list[str]) -> None:
+    """Undo what :func:`save_osim` had to change (in place): frame names OpenSim cannot hold,
+    the frames it added (each root's frame on its joint to ground), and each tree joint's
+    name, direction, dofs and the limits the file cannot say (axes
+    without a coordinate, the shift). A record entry is used only where the joint still
+    joins the same bones through the same frames; limits of axes that have a coordinate
+    come from the file unless they differ from the record by rounding only (< 1e-6)."""
+    added = set(extra.get("added_frames") or [])
+    frames[:] = [f for f in frames if f.name not in added]
+    for jm in joints_meta.values():
+        for key in ("parent_frame", "child_frame"):
+            if jm[key] in added:
+                jm[key] = None
+    names = {f.name for f in frames}
+    frame_map = {o: n for o, n in (extra.get("frame_names") or {}).items()
+                 if isinstance(o, str) and isinstance(n, str) and o in names and n not in names}
+    for f in frames:
+        f.name = frame_map.get(f.name, f.name)
+    for j in joints:
+        j.parent_frame = frame_map.get(j.parent_frame, j.parent_frame)
+        j.child_frame = frame_map.get(j.child_frame, j.child_frame)
+    for jm in joints_meta.values():
+        for key in ("parent_frame", "child_frame"):
+            jm[key] = frame_map.get(jm[key], jm[key])
+    records = extra.get("tree_joints") or {}
+    for j in joints:
+        rec = records.get(j.name)
+        try:
+            reverse = bool(rec["reversed"])
+            parent, child = str(rec["parent"]), str(rec["child"])
+            pf, cf = str(rec["parent_frame"]), str(rec["child_frame"])
+            angles = np.asarray(rec["angles"], dtype=float).reshape(3, 2)
+            shift, dofs, name = float(rec["shift"]), list(rec["dofs"]), str(rec["name"])
+        except (KeyError, TypeError, ValueError):
+            continue
+        ends = ((child, parent, cf, pf) if reverse else (parent, child, pf, cf))
+        if (j.parent, j.child, j.parent_frame, j.child_frame) != ends:
+            continue
+        file_angles = j.limits.angles[:, ::-1] if reverse else j.limits.angles
+        for axis in range(3):  # an axis with a coordinate: the file wins over the record
+            if j.dofs[axis] is not None and np.abs(file_angles[axis] - angles[axis]).max() > 1e-6:
+                angles[axis] = file_angles[axis]
+        if j.limits.shift > 0 and not np.isclose(j.limits.shift, shift, rtol=1e-6, atol=1e-9):
+            shift = j.limits.shift
+        if name != j.name and name not in joints_meta:
+            joints_meta[name] = joints_meta.pop(j.name)
+            joint_order[joint_order.index(j.name)] = name
+        j.name, j.parent, j.child, j.parent_frame, j.child_frame = name, parent, child, pf, cf
+        j.limits = JointLimits(angles, shift)
+        j.dofs = dofs
+
+
 def _frame_chain(ref: str, owner: str, known: dict, offset_frames: dict, what_name: str,
                  path: Path, what: str = "joint") -> tuple[str, np.ndarray]:
     """Follow offset frames from ``ref`` to a body: (body name, transform in body, mm)."""
@@ -852,6 +905,8 @@ def load_osim(path, *, geometry_dir=None, missing_geometry: str = "error",
             kind = model["extra"].get("frame_kinds", {}).get(fname) or (
                 "joint" if re.search(r"_(parent|child)$", fname) else "anatomical")
             frames.append(Frame(fname, primary[body.name], pose[body.name] @ T, kind))
+    joint_order = [j["name"] for j in joints]
+    _restore_names(model["extra"], frames, tjoints, joints_meta, joint_order)
     meta = {
         "source": str(path),
         "format": "opensim",
@@ -862,7 +917,7 @@ def load_osim(path, *, geometry_dir=None, missing_geometry: str = "error",
                            "bones": ([primary[b]] if b in primary else []) + extra.get(b, [])}
                        for b in bodies},
             "geometry": geometry_meta, "joints": joints_meta,
-            "joint_order": [j["name"] for j in joints],
+            "joint_order": joint_order,
             "frame_only_joints": frame_only, "missing_geometry": missing,
             "ignored_geometry": model["ignored"],
         },
@@ -997,6 +1052,15 @@ def _rotation_axes_from_meta(jm: dict | None) -> tuple[list[int], list[float], l
     return [0, 1, 2], [1.0, 1.0, 1.0], [None, None, None]
 
 
+def _joint_record(j: Joint) -> dict:
+    """A template joint as JSON (for ``<publications>``; an infinite shift as "inf")."""
+    return {"name": j.name, "parent": j.parent, "child": j.child,
+            "parent_frame": j.parent_frame, "child_frame": j.child_frame,
+            "angles": j.limits.angles.tolist(),
+            "shift": j.limits.shift if np.isfinite(j.limits.shift) else "inf",
+            "dofs": list(j.dofs)}
+
+
 def _inertia(v_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Centroid and inertia (about it) of unit mass spread on the vertices (m, kg m^2)."""
     c = v_m.mean(axis=0)
@@ -1004,6 +1068,22 @@ def _inertia(v_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     C = d.T @ d / len(d)
     Iten = np.trace(C) * np.eye(3) - C + 1e-9 * np.eye(3)
     return c, np.array([Iten[0, 0], Iten[1, 1], Iten[2, 2], Iten[0, 1], Iten[0, 2], Iten[1, 2]])
+
+
+_OSIM_NAME = re.compile(r"[A-Za-z0-9_.\-]+")
+
+
+def _osim_names(names: list[str], taken: set[str]) -> dict[str, str]:
+    """A valid OpenSim name for each of ``names`` (itself when valid, else its other
+    characters as '_'), unique against ``taken`` and one another."""
+    out: dict[str, str] = {}
+    used = set(taken) | {n for n in names if _OSIM_NAME.fullmatch(n)}
+    for n in names:
+        if _OSIM_NAME.fullmatch(n) and n not in taken:
+            out[n] = n
+        else:
+            out[n] = _unique(re.sub(r"[^A-Za-z0-9_.\-]", "_", n) or "frame", used)
+    return out
 
 
 def save_osim(template: Template, path, *, geometry_format: str = "vtp",
@@ -1025,11 +1105,10 @@ def save_osim(template: Template, path, *, geometry_format: str = "vtp",
         if not re.fullmatch(r"[A-Za-z0-9_.\-]+", name):
             raise TemplateError(f"bone name {name!r} cannot be an OpenSim body/file name: use "
                                 "letters, digits, '_', '-', '.'")
-    bad = [f for f in t.frames if not re.fullmatch(r"[A-Za-z0-9_.\-]+", f)]
-    if bad:
-        raise TemplateError(f"frame name {bad[0]!r} cannot be an OpenSim frame name: use "
-                            "letters, digits, '_', '-', '.'")
     t.validate()
+    # OpenSim names are letters, digits, '_', '-', '.': other frame and joint names (MJCF's
+    # 'radius_r:parent') are written with '_' and recorded, so load_osim restores them
+    osim_frame = _osim_names(list(t.frames), set(t.bone_names) | {"ground"})
     pos = t.rest if positions is None else np.asarray(positions, dtype=float).reshape(-1, 3)
     if pos.shape != t.rest.shape:
         raise TemplateError(f"positions must have shape {t.rest.shape}, got {pos.shape}")
@@ -1075,14 +1154,15 @@ def save_osim(template: Template, path, *, geometry_format: str = "vtp",
             frames_used.add(jm["child_frame"])
     # frame kinds and cycle-closing joints, for load_osim (OpenSim has no place for them)
     extra = {
-        "frame_kinds": {f.name: f.kind for f in t.frames.values() if f.name not in frames_used},
-        "joints": [{"name": j.name, "parent": j.parent, "child": j.child,
-                    "parent_frame": j.parent_frame, "child_frame": j.child_frame,
-                    "angles": j.limits.angles.tolist(),
-                    "shift": j.limits.shift if np.isfinite(j.limits.shift) else "inf",
-                    "dofs": list(j.dofs)} for j in off_tree],
+        "frame_kinds": {osim_frame[f.name]: f.kind for f in t.frames.values()
+                        if f.name not in frames_used},
+        "joints": [_joint_record(j) for j in off_tree],
+        # OpenSim name -> the template's: frames renamed, and every tree joint as it was
+        # (name, bones, frames, limits, dofs; reversed: written from its child to its parent)
+        "frame_names": {},
+        "tree_joints": {},
+        "added_frames": [],
     }
-    publications.text = _EXTRA_PREFIX + json.dumps(extra)
     geometry: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for b, name in enumerate(t.bone_names):
         v, f = t.bone_mesh(b, pos)
@@ -1101,10 +1181,13 @@ def save_osim(template: Template, path, *, geometry_format: str = "vtp",
         if comps:
             ce = _sub(body, "components")
             for fr in comps:
-                _offset_frame(ce, fr.name, "..", to_m(fr.matrix))
+                _offset_frame(ce, osim_frame[fr.name], "..", to_m(fr.matrix))
+                if osim_frame[fr.name] != fr.name:
+                    extra["frame_names"][osim_frame[fr.name]] = fr.name
     jointset = _sub(model, "JointSet", name="jointset")
     jobjs = _sub(jointset, "objects")
-    taken = set(t.bone_names) | {"ground"} | {f for f in t.frames if f not in frames_used}
+    taken = set(t.bone_names) | {"ground"} | {osim_frame[f] for f in t.frames
+                                              if f not in frames_used}
     coord_names: set[str] = set()
 
     def coord_name(wanted: str | None, fallback: str) -> str:
@@ -1117,7 +1200,11 @@ def save_osim(template: Template, path, *, geometry_format: str = "vtp",
         jn = _unique(jn, taken)
         cj = _sub(jobjs, "CustomJoint", name=jn)
         g_off = _unique(f"{jn}_ground", taken)
-        r_off = _unique(jm["child_frame"] if jm else f"{jn}_child", taken)
+        r_off = _unique(osim_frame[jm["child_frame"]] if jm else f"{jn}_child", taken)
+        if jm and r_off != jm["child_frame"]:
+            extra["frame_names"][r_off] = jm["child_frame"]
+        elif not jm:  # a frame of skelmorph's own, not the template's
+            extra["added_frames"].append(r_off)
         _sub(cj, "socket_parent_frame", g_off)
         _sub(cj, "socket_child_frame", r_off)
         coords = _sub(cj, "coordinates")
@@ -1161,12 +1248,14 @@ def save_osim(template: Template, path, *, geometry_format: str = "vtp",
         pfn, cfn = (j.child_frame, j.parent_frame) if reverse else (j.parent_frame, j.child_frame)
         pT, cT = t.frames[pfn].matrix, t.frames[cfn].matrix
         jm = src_joints.get(j.name)
-        jn = _unique(j.name, taken)
+        jn = _unique(re.sub(r"[^A-Za-z0-9_.\-]", "_", j.name), taken)
+        extra["tree_joints"][jn] = dict(_joint_record(j), reversed=bool(reverse))
         J = _inv(pT) @ cT  # mm
         lim = j.limits
         if reverse:  # the inverse joint: limits swap their signs (r -> -r)
             lim = JointLimits(lim.angles[:, ::-1], lim.shift)
-        p_off, c_off = _unique(pfn, taken), _unique(cfn, taken)
+        p_off, c_off = _unique(osim_frame[pfn], taken), _unique(osim_frame[cfn], taken)
+        extra["frame_names"].update({o: n for o, n in ((p_off, pfn), (c_off, cfn)) if o != n})
         if not np.any(lim.angles > 0) and lim.shift == 0:
             # no degree of freedom: a WeldJoint (a CustomJoint without coordinates
             # crashes OpenSim); its frames must coincide
@@ -1230,6 +1319,7 @@ def save_osim(template: Template, path, *, geometry_format: str = "vtp",
         st = _sub(cj, "SpatialTransform")
         for item in st_items:
             _transform_axis(st, *item)
+    publications.text = _EXTRA_PREFIX + json.dumps(extra)
     ET.indent(doc, space="\t")
     xml_bytes = b'<?xml version="1.0" encoding="UTF-8" ?>\n' + ET.tostring(doc, encoding="utf-8")
 
