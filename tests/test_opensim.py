@@ -281,9 +281,10 @@ def check_in_opensim(path: Path, t: Template) -> None:
 def test_real_round_trip(lowerlimb: Path, tmp_path: Path, name: str, fmt: str):
     t = load(lowerlimb, name)
     p = save_osim(t, tmp_path / "out" / "model.osim", geometry_format=fmt)
-    assert sorted(x.name for x in (tmp_path / "out" / "Geometry").iterdir()) == \
+    assert sorted(x.name for x in (tmp_path / "out" / "model_Geometry").iterdir()) == \
         sorted(f"{b}.{fmt}" for b in t.bone_names)
-    assert sorted(x.name for x in (tmp_path / "out").iterdir()) == ["Geometry", "model.osim"]
+    assert sorted(x.name for x in (tmp_path / "out").iterdir()) == ["model.osim",
+                                                                   "model_Geometry"]
     t2 = load_osim(p, clean=False)
     compare_templates(t, t2)
     for j in t.joints:
@@ -346,6 +347,36 @@ def test_synthetic_round_trip(tmp_path: Path):
     # the rest rotation of "ab" (0.1 rad about x) is the flex coordinate's default
     model = osim.Model(str(p))
     assert model.getCoordinateSet().get("flex").getDefaultValue() == pytest.approx(0.1)
+
+
+def rename_frame(t: Template, old: str, new: str) -> None:
+    """Rename frame ``old`` to ``new`` in ``t`` and in the joints that use it."""
+    fr = t.frames.pop(old)
+    fr.name = new
+    t.frames[new] = fr
+    for j in t.joints:
+        j.parent_frame = new if j.parent_frame == old else j.parent_frame
+        j.child_frame = new if j.child_frame == old else j.child_frame
+
+
+def test_names_opensim_cannot_hold_round_trip(tmp_path: Path):
+    # MJCF's frame names ('radius_r:parent'), a space, and a joint named like a bone
+    t = synthetic_template()
+    rename_frame(t, "ab_p", "b:parent")
+    rename_frame(t, "ab_c", "b:child")
+    rename_frame(t, "a_axes", "a axes")
+    rename_frame(t, "ca_c", "ca:child")  # a frame of the cycle-closing joint
+    t.joints[0].name = "b"
+    t.validate()
+    with pytest.warns(UserWarning, match="close cycles"):
+        p = save_osim(t, tmp_path / "names.osim")
+    names = {fr.get("name") for fr in ET.parse(p).iter("PhysicalOffsetFrame")}
+    assert {"b_parent", "b_child", "a_axes", "ca_child"} <= names
+    check_in_opensim(p, t2 := load_osim(p))
+    compare_templates(t, t2)
+    assert set(t2.frames) == set(t.frames)
+    assert t2.joint("b").dofs == t.joint("b").dofs
+    assert t2.frames["a axes"].kind == "anatomical"
 
 
 def test_other_joint_types_against_opensim(tmp_path: Path):
@@ -465,11 +496,6 @@ def test_save_errors_and_atomic(tmp_path: Path, monkeypatch):
     bad = t.copy()
     bad.bone_names[0] = "bone a"
     with pytest.raises(TemplateError, match="cannot be an OpenSim"):
-        save_osim(bad, tmp_path / "m.osim")
-    bad = t.copy()
-    bad.frames["a_axes"].name = "a axes"
-    bad.frames["a axes"] = bad.frames.pop("a_axes")
-    with pytest.raises(TemplateError, match="'a axes' cannot be an OpenSim frame name"):
         save_osim(bad, tmp_path / "m.osim")
 
     from skelmorph.formats import opensim as O

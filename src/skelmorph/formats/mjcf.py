@@ -69,10 +69,14 @@ uses (landmarks, anatomical frames, frames of cycle joints) become ``<site>`` el
 
 MJCF cannot say everything a template holds (shift limits, limits of non-DoF axes,
 joint and frame names, cycle joints, bone order), so ``save_mjcf`` also records them as
-JSON in ``<custom><text name="skelmorph">``. :func:`load_mjcf` uses that record only
-where it still matches the model (same parent and child bones, same DoF axes; DoF
-limits only to absorb the rounding of the written range, < 1e-6 rad), so an edited XML
-wins over a stale record. With it, ``load_mjcf(save_mjcf(t))`` gives back ``t``'s bones
+JSON in ``<custom><text name="skelmorph">``: every tree joint (name, direction, bones,
+frames in their bones' body frames, dofs, limits) and every site's frame. :func:`load_mjcf`
+uses that record only where it still matches the model (same bones; one hinge per
+recorded DoF, along that axis of the body frame; DoF limits only to absorb the rounding
+of the written range, < 1e-6 rad; a site only where it did not move), so an edited XML
+wins over a stale record. A joint written from its child to its parent comes back in
+its own direction; its MuJoCo hinges then move the parent bone, which a template motion
+cannot say (:func:`~skelmorph.formats.motion.motion_from_qpos` lists them as ignored). With it, ``load_mjcf(save_mjcf(t))`` gives back ``t``'s bones
 (names, order, faces; vertices to float32 precision in body coordinates, ~1e-5 mm),
 frames (to ~1e-12 mm) and joints. Without it (the record deleted), a template read from
 MJCF still comes back with the same frames and DoF limits; joints whose DoFs are not on
@@ -472,6 +476,13 @@ def _apply_stored(stored: dict, m, data, joints: list[Joint], frames: list[Frame
         T = np.eye(4)
         T[:3, :3] = data.site_xmat[i].reshape(3, 3)
         T[:3, 3] = data.site_xpos[i] * length_scale
+        B = _body_world(data, body, length_scale)
+        try:  # the recorded frame, unless the site was moved (MuJoCo rounds its quat, 1e-6)
+            local = np.asarray(stored["sites_local"][name], dtype=float).reshape(4, 4)
+            if np.abs(B @ local - T).max() < 1e-4:
+                T = B @ local
+        except (KeyError, TypeError, ValueError):
+            pass
         frames.append(Frame(name, bone_of_body[body], T, kind=str(kinds[name])))
         taken.add(name)
     frame_bone = {f.name: f.bone for f in frames}
@@ -492,6 +503,14 @@ def _apply_stored(stored: dict, m, data, joints: list[Joint], frames: list[Frame
     if isinstance(order, list) and sorted(order) == sorted(j.name for j in joints):
         pos = {n: i for i, n in enumerate(order)}
         joints.sort(key=lambda jt: pos[jt.name])
+
+
+def _body_world(data, body: int, length_scale: float) -> np.ndarray:
+    """World pose (4x4, mm) of a MuJoCo body at the posed ``data``."""
+    B = np.eye(4)
+    B[:3, :3] = data.xmat[body].reshape(3, 3)
+    B[:3, 3] = data.xpos[body] * length_scale
+    return B
 
 
 def _restored_joint(m, data, jt: Joint, info: dict, mj_joints: list[dict],
@@ -517,14 +536,8 @@ def _restored_joint(m, data, jt: Joint, info: dict, mj_joints: list[dict],
     if len(dofs) != 3 or parent not in body_of_bone or child not in body_of_bone:
         return None
 
-    def world(bone: str, L: np.ndarray) -> np.ndarray:
-        body = body_of_bone[bone]
-        B = np.eye(4)
-        B[:3, :3] = data.xmat[body].reshape(3, 3)
-        B[:3, 3] = data.xpos[body] * length_scale
-        return B @ L
-
-    Tp, Tc = world(parent, local[pf]), world(child, local[cf])
+    Tp = _body_world(data, body_of_bone[parent], length_scale) @ local[pf]
+    Tc = _body_world(data, body_of_bone[child], length_scale) @ local[cf]
     body_frame = Tp if reverse else Tc  # the frame of the body that carries the hinges
     hinges = [r for r in mj_joints if r["joint"] == jt.name]
     dof_axes = [a for a in range(3) if dofs[a] is not None]
@@ -761,6 +774,8 @@ def _write_mjcf(template: Template, path: Path) -> None:
         "joints": [tree_joint_info(k, rev) for k, _, rev, _ in edges],
         "other_joints": [joint_info(template.joints[k]) for k in others],
         "frames": {f.name: f.kind for f in site_frames},
+        "sites_local": {f.name: np.linalg.solve(body_T[names.index(f.bone)], f.matrix).tolist()
+                        for f in site_frames},
         "joint_order": [j.name for j in template.joints],
     }
     text = json.dumps(info, separators=(",", ":"))

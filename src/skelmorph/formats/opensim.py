@@ -58,8 +58,9 @@ Writing (:func:`save_osim`)
 ---------------------------
 An OpenSim 4 model: one body per bone, body frames coincide with ground at the
 default pose (the bone's vertices are written in world mm with scale factors 0.001,
-like the STAPLE models), geometry in ``Geometry/<bone>.vtp`` (ASCII VTP, which
-OpenSim 4 reads, or ``.obj``). The joints used are a spanning tree of the joint
+like the STAPLE models), geometry in ``<stem>_Geometry/<bone>.vtp`` (ASCII VTP, which
+OpenSim 4 reads, or ``.obj``; one folder per model, so that two models written into one
+folder keep their own meshes). The joints used are a spanning tree of the joint
 graph (breadth first from the root); a joint that would close a cycle cannot be an
 OpenSim joint (joints are taken in the template's order, each unless it closes a
 cycle): it is left out of the OpenSim model with a warning, its two frames are kept
@@ -731,7 +732,7 @@ def _limits_and_axes(axes: list[dict], coords: dict[str, dict], jname: str, to_m
 
 # ----------------------------------------------------------------------------- load
 def load_osim(path, *, geometry_dir=None, missing_geometry: str = "error",
-              mesh_scale: float | None = None, clean: bool = True) -> Template:
+              mesh_scale: float | None = None, clean: bool | None = None) -> Template:
     """Read an OpenSim model (3.3 or 4.x) as a template in mm (see module doc).
 
     Parameters
@@ -743,7 +744,9 @@ def load_osim(path, *, geometry_dir=None, missing_geometry: str = "error",
         that are not found.
     mesh_scale : replaces every mesh's ``scale_factors`` (mesh units -> model units),
         e.g. ``0.001`` for mm meshes declared with scale 1.
-    clean : clean each mesh (degenerate/repeated faces, unused vertices; see meshes).
+    clean : clean each mesh (degenerate/repeated faces, unused vertices; see meshes);
+        default: clean, except a model written by :func:`save_osim` (its meshes are a
+        template's and come back face for face).
     """
     path = Path(path)
     if not path.is_file():
@@ -751,6 +754,8 @@ def load_osim(path, *, geometry_dir=None, missing_geometry: str = "error",
     if missing_geometry not in ("error", "warn", "skip"):
         raise TemplateError("missing_geometry must be 'error', 'warn' or 'skip'")
     model = _parse_model(path)
+    if clean is None:
+        clean = not model["extra"]
     to_mm, ground = model["to_mm"], model["ground"]
     bodies: dict[str, _Body] = model["bodies"]
     joints: list[dict] = model["joints"]
@@ -931,6 +936,10 @@ def load_osim(path, *, geometry_dir=None, missing_geometry: str = "error",
                                  ej["child_frame"],
                                  JointLimits(np.asarray(ej["angles"], dtype=float),
                                              float(ej["shift"])), list(ej["dofs"])))
+    order = model["extra"].get("joint_order")
+    if isinstance(order, list) and sorted(map(str, order)) == sorted(j.name for j in tjoints):
+        rank = {str(n): k for k, n in enumerate(order)}
+        tjoints.sort(key=lambda jt: rank[jt.name])
     t = Template.from_bones(bones, frames=frames, joints=tjoints, metadata=meta)
     check_units(t.rest, f"{path.name} (whole skeleton)")
     return t
@@ -1088,13 +1097,15 @@ def _osim_names(names: list[str], taken: set[str]) -> dict[str, str]:
 
 def save_osim(template: Template, path, *, geometry_format: str = "vtp",
               positions: np.ndarray | None = None, model_name: str | None = None,
-              geometry_folder: str = "Geometry") -> Path:
+              geometry_folder: str | None = None) -> Path:
     """Write ``template`` as an OpenSim 4 model (see module doc); returns ``path``.
 
     ``positions`` (default ``template.rest``, mm) are the bone vertices written; the
-    frames are the template's. Geometry goes to ``<folder of path>/<geometry_folder>``.
+    frames are the template's. Geometry goes to ``<folder of path>/<geometry_folder>``
+    (default ``<stem>_Geometry``, the model's own).
     """
     path = Path(path)
+    geometry_folder = geometry_folder or f"{path.stem}_Geometry"
     fmt = geometry_format.lower().lstrip(".")
     if fmt not in ("vtp", "obj"):
         raise TemplateError(f"geometry_format must be 'vtp' or 'obj' (got {geometry_format!r})")
@@ -1162,6 +1173,7 @@ def save_osim(template: Template, path, *, geometry_format: str = "vtp",
         "frame_names": {},
         "tree_joints": {},
         "added_frames": [],
+        "joint_order": [j.name for j in t.joints],  # the template's order, restored on load
     }
     geometry: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for b, name in enumerate(t.bone_names):
