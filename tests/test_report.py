@@ -110,3 +110,40 @@ def test_view_basis_is_a_rotation(small_hand):
     p = small_hand.rest @ view_basis(small_hand.rest, "front").T
     ext = np.ptp(p, axis=0)
     assert ext[1] >= ext[0] and ext[1] >= ext[2]
+
+
+@pytest.mark.parametrize("name,top,bottom", [
+    ("automatic_LHDL_CT.osim", "pelvis", "calcn_r"),  # OpenSim: y up
+    ("manual_ICL_MRI.osim", "pelvis", "calcn_r"),
+])
+def test_lower_limb_drawn_upright(lowerlimb, name, top, bottom):
+    # the case: the foot was drawn at the top (density rule); now the model's up
+    import warnings
+
+    from skelmorph.formats import load
+    from skelmorph.model import up_vector
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        t = load(lowerlimb / name)
+    np.testing.assert_array_equal(up_vector(t), [0.0, 1.0, 0.0])
+    for view in ("front", "side"):
+        B = view_basis(t.rest, view, up_vector(t))
+        assert np.linalg.det(B) == pytest.approx(1.0)
+        screen_up = {b: float(t.rest[t.bone_vertices(b)].mean(axis=0) @ B[1])
+                     for b in (top, bottom)}
+        assert screen_up[top] > screen_up[bottom] + 500.0  # mm: a whole leg apart
+
+
+def test_mjcf_models_drawn_feet_down():
+    # MuJoCo: z up; the dog stands on its paws, its skull above them
+    from skelmorph import datasets
+    from skelmorph.model import up_vector
+
+    dog = datasets.dog()
+    np.testing.assert_array_equal(up_vector(dog), [0.0, 0.0, 1.0])
+    B = view_basis(dog.rest, "front", up_vector(dog))
+    height = dog.rest @ B[1]
+    paws = [b for b in dog.bone_names if b.startswith("Phalanx")]
+    paw_height = np.mean([height[dog.bone_vertices(b)].mean() for b in paws])
+    assert paw_height < np.percentile(height, 10)

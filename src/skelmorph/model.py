@@ -30,6 +30,20 @@ UNITS = "mm"
 FORMAT_VERSION = 1
 
 
+#: A model's world up axis by its ``metadata["up_axis"]`` (set by the loaders).
+UP_AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
+
+
+def up_vector(template: Template) -> np.ndarray | None:
+    """The world's up direction (3,) of a model: ``metadata["up_axis"]`` ('y' for OpenSim,
+    'z' for MuJoCo, set by the loaders; else told by ``source_format``/``format``), None
+    when nothing says (meshes)."""
+    meta = template.metadata if isinstance(template.metadata, dict) else {}
+    axis = meta.get("up_axis") or {"mjcf": "z", "opensim": "y"}.get(
+        meta.get("source_format") or meta.get("format"))
+    return np.array(UP_AXES[axis]) if axis in UP_AXES else None
+
+
 class TemplateError(ValueError):
     """A template (or an input that should become one) is invalid.
 

@@ -165,7 +165,8 @@ def save_gltf(template: Template, path, *, motion=None, fps: float = 30.0,
         raise TemplateError(f"{path.name}: a glTF binary file must end in .glb")
     template.validate()
     if up_axis is None:
-        up_axis = "z" if template.metadata.get("source_format") == "mjcf" else "y"
+        up_axis = "z" if template.metadata.get("up_axis", template.metadata.get(
+            "source_format")) in ("z", "mjcf") else "y"
     U = _up_rotation(up_axis)
     parent, N, ordered = node_frames(template, root)
     B = template.n_bones

@@ -76,7 +76,8 @@ recorded DoF, along that axis of the body frame; DoF limits only to absorb the r
 of the written range, < 1e-6 rad; a site only where it did not move), so an edited XML
 wins over a stale record. A joint written from its child to its parent comes back in
 its own direction; its MuJoCo hinges then move the parent bone, which a template motion
-cannot say (:func:`~skelmorph.formats.motion.motion_from_qpos` lists them as ignored). With it, ``load_mjcf(save_mjcf(t))`` gives back ``t``'s bones
+cannot say (:func:`~skelmorph.formats.motion.motion_from_qpos` lists them as ignored).
+With it, ``load_mjcf(save_mjcf(t))`` gives back ``t``'s bones
 (names, order, faces; vertices to float32 precision in body coordinates, ~1e-5 mm),
 frames (to ~1e-12 mm) and joints. Without it (the record deleted), a template read from
 MJCF still comes back with the same frames and DoF limits; joints whose DoFs are not on
@@ -411,6 +412,7 @@ def load_mjcf(
         "source": path if path is not None else "MjModel",
         "source_format": "mjcf",
         "source_units": "m",
+        "up_axis": "z",  # MuJoCo's world: z up
         "length_scale": float(length_scale),
         "roots": list(roots) if roots is not None else None,
         "mesh_files": {bones[i][0]: mesh_files[int(m.geom_dataid[bone_geom[i]])]

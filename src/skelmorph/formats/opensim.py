@@ -915,6 +915,7 @@ def load_osim(path, *, geometry_dir=None, missing_geometry: str = "error",
     meta = {
         "source": str(path),
         "format": "opensim",
+        "up_axis": "y",  # OpenSim's ground: y up
         "length_scale": to_mm,
         "opensim": {
             "model": model["name"], "version": model["version"], "ground": ground,

@@ -42,13 +42,18 @@ _TEMPLATE_RGB = (0.93, 0.55, 0.20)
 
 
 # ------------------------------------------------------------------------------ geometry
-def view_basis(points: np.ndarray, view: str | tuple[float, float] = "front") -> np.ndarray:
+def view_basis(points: np.ndarray, view: str | tuple[float, float] = "front",
+               up: np.ndarray | None = None) -> np.ndarray:
     """A 3x3 matrix whose rows are the screen's right, up and towards-viewer axes.
 
     Named views use the principal axes ``e1 >= e2 >= e3`` of ``points``: 'front' is
     (right, up, depth) = (e2, e1, e3), 'side' = (e3, e1, -e2), 'top' = (e2, e3, e1).
-    ``e1`` is oriented towards the denser end (a hand's fingers rather than its forearm),
-    and the basis is always right-handed. A tuple ``(elev, azim)`` gives mplot3d's camera.
+    Without ``up``, ``e1`` is oriented towards the denser end (a hand's fingers rather than
+    its forearm). With the model's world ``up`` (3,) (:func:`skelmorph.model.up_vector`:
+    OpenSim y, MuJoCo z), the screen's up is the principal axis closest to it, pointing
+    up (a standing leg's pelvis at the top, a dog on its feet), and the other two take
+    the places of ``e2, e3`` in size order. The basis is always right-handed. A tuple
+    ``(elev, azim)`` gives mplot3d's camera.
     """
     p = np.asarray(points, dtype=float).reshape(-1, 3)
     if isinstance(view, tuple | list) and len(view) == 2:
@@ -70,6 +75,11 @@ def view_basis(points: np.ndarray, view: str | tuple[float, float] = "front") ->
     mid = 0.5 * (s.min() + s.max())
     if np.mean(s) < mid:  # more points above the mid-range: that end goes up
         e1 = -e1
+    if up is not None:  # the principal axis closest to the world's up goes up
+        u = np.asarray(up, dtype=float)
+        k = int(np.argmax(np.abs(axes @ u)))
+        e1 = axes[k] if axes[k] @ u > 0 else -axes[k]
+        e2, e3 = (axes[i] for i in range(3) if i != k)
     if np.mean((c @ e2) ** 3) < 0:
         e2 = -e2
     e3 = np.cross(e1, e2)  # right-handed
@@ -219,11 +229,11 @@ def _figure(n_panels: int, panel_inches: float = 4.2, extra_width: float = 0.0, 
     return fig
 
 
-def _aspect(points: np.ndarray, views) -> float:
+def _aspect(points: np.ndarray, views, up: np.ndarray | None = None) -> float:
     """Mean width/height of the projected bounding boxes of ``points`` in ``views``."""
     r = []
     for view in views:
-        p = np.asarray(points, dtype=float) @ view_basis(points, view)[:2].T
+        p = np.asarray(points, dtype=float) @ view_basis(points, view, up)[:2].T
         ext = np.ptp(p, axis=0)
         r.append(ext[0] / max(ext[1], 1e-9))
     return float(np.mean(r))
@@ -270,11 +280,14 @@ def render_template(template: Template, path: str | Path, *, positions: np.ndarr
     colors : 'bone', a matplotlib colour, or (N,) values
         Per-bone palette, one colour, or a per-vertex scalar drawn with a colour bar.
     views : sequence of views
-        One panel each (see :func:`view_basis`).
+        One panel each (see :func:`view_basis`), upright in the model's world
+        (:func:`skelmorph.model.up_vector`) when its source format says which way is up.
     max_faces : int
         Bones are decimated (in proportion) for drawing above this many triangles.
     """
     from matplotlib.colors import to_rgba
+
+    from ..model import up_vector
 
     pos = _check_positions(positions, template.n_vertices, "positions")
     shown = template if pos is None else with_positions(template, pos)
@@ -302,10 +315,11 @@ def render_template(template: Template, path: str | Path, *, positions: np.ndarr
     scale = 0.4 * float(np.median(sizes)) if frame_scale_mm is None else float(frame_scale_mm)
     mats = [f.matrix for f in shown.frames.values()] if frames else []
     fig = _figure(len(views), extra_width=1.0 if values is not None else 0.0,
-                  aspect=_aspect(V, views))
+                  aspect=_aspect(V, views, up_vector(template)))
     for k, view in enumerate(views):
         ax = fig.add_subplot(1, len(views), k + 1)
-        _draw_layers(ax, [_Layer(Vd, Fd, rgba)], view_basis(V, view), mats, scale)
+        _draw_layers(ax, [_Layer(Vd, Fd, rgba)], view_basis(V, view, up_vector(template)),
+                     mats, scale)
         ax.set_title(view if isinstance(view, str) else f"elev {view[0]}, azim {view[1]}",
                      fontsize=9)
     if values is not None:
@@ -322,13 +336,14 @@ def render_registration(template_positions_before: np.ndarray, positions_after: 
                         faces: np.ndarray, target_vertices: np.ndarray, target_faces: np.ndarray,
                         vertex_error_mm: np.ndarray, path: str | Path, *,
                         title: str | None = None, view: str | tuple[float, float] = "front",
-                        vmax_mm: float | None = None, max_faces: int = MAX_DRAW_FACES) -> Path:
+                        vmax_mm: float | None = None, max_faces: int = MAX_DRAW_FACES,
+                        up: np.ndarray | None = None) -> Path:
     """Before / after / error panels of a registration (PNG).
 
     Panels: the template before (orange) over the target (translucent grey); the same
     after; the registered template coloured by ``vertex_error_mm`` (N,) with a colour bar
     in mm (default range 0 to the 99th percentile, or ``vmax_mm``). All panels share one
-    view, computed from the target.
+    view, computed from the target, upright along ``up`` (the world's up, (3,)) if given.
     """
     before = np.asarray(template_positions_before, dtype=float)
     after = _check_positions(positions_after, len(before), "positions_after")
@@ -346,9 +361,9 @@ def render_registration(template_positions_before: np.ndarray, positions_after: 
     Va, Fa, _, src = decimate_for_drawing(after, F, group, max_faces // 2)
     Vt, Ft, _, _ = decimate_for_drawing(TV, TF, np.zeros(len(TF), dtype=np.int64),
                                          max_faces // 2)
-    basis = view_basis(TV, view)
+    basis = view_basis(TV, view, up)
     tgt = np.tile(np.array(_TARGET_RGBA), (len(Ft), 1))
-    fig = _figure(3, extra_width=0.8, aspect=_aspect(TV, [view]))
+    fig = _figure(3, extra_width=0.8, aspect=_aspect(TV, [view], up))
     panels = [("before", Vb, Fb), ("after", Va, Fa)]
     for k, (label, Vx, Fx) in enumerate(panels):
         ax = fig.add_subplot(1, 3, k + 1)

@@ -24,6 +24,7 @@ import numpy as np
 from ..fsutil import atomic_directory, to_jsonable
 from ..geometry.closest import TriangleBVH
 from ..geometry.rigid import apply
+from ..model import up_vector
 
 
 def registration_metrics(result, target, truth=None) -> dict:
@@ -91,7 +92,8 @@ def write_registration(result, target, out: str | Path, truth=None) -> dict:
             t.rest).distance
         before = apply(result.initial_transform, result.source.rest)
         render_registration(before, t.rest, t.faces, target[0], target[1], err,
-                             tmp / "before_after.png", title="skelmorph registration")
+                             tmp / "before_after.png", title="skelmorph registration",
+                             up=up_vector(t))
         plot_convergence(result.history, tmp / "convergence.png")
     return metrics
 
