@@ -27,6 +27,7 @@ from skelmorph.cohort import (
 from skelmorph.formats.meshes import save_mesh
 from skelmorph.formats.native import load_native
 from skelmorph.model import Frame, Template, TemplateError
+from skelmorph.registration import config_hash, load_config
 from skelmorph.statistics import ShapeModel, pose_like_template, synthesise
 
 distributed = pytest.importorskip("dask.distributed")
@@ -166,6 +167,27 @@ def test_failed_subject_is_redone_once_fixed(cohort, cluster, tmp_path):
     assert (out / "subj0" / "metrics.json").stat().st_mtime_ns == stamp
 
 
+def test_changed_config_redoes_the_subjects(cohort, tmp_path):
+    # a folder registered under one schedule is not "resumed" under another
+    import shutil
+
+    out = tmp_path / "out"
+    shutil.copytree(cohort["out"], out)
+    stored = json.loads((out / "subj0" / "metrics.json").read_text())
+    assert stored["config_sha256"] == config_hash(load_config(CONFIG))
+    other = dict(CONFIG, schedule={"max_iterations": 6})
+    targets = {k: cohort["targets"][k] for k in ("subj0", "arrays")}
+    res = register_cohort(cohort["template"], targets, out, config=other,
+                          scheduler="inline", progress=False)
+    assert [r["status"] for r in res.rows] == ["done", "done"]
+    redone = json.loads((out / "subj0" / "metrics.json").read_text())
+    assert redone["config_sha256"] == config_hash(load_config(other)) != stored["config_sha256"]
+    # and the same schedule again resumes them
+    res = register_cohort(cohort["template"], targets, out, config=other,
+                          scheduler="inline", progress=False)
+    assert [r["status"] for r in res.rows] == ["resumed", "resumed"]
+
+
 def test_default_local_cluster_and_bad_inputs(cohort, tmp_path):
     template = cohort["template"]
     # a cluster of its own (n_workers=1), closed at the end; the one subject fails
@@ -300,9 +322,12 @@ def test_cohort_cli_reports_failures(cohort, cluster, capsys):
 
 
 def _write_config(folder) -> str:
+    """CONFIG as a TOML file (the cohort fixture's schedule, so its subjects resume)."""
     path = folder / "quick.toml"
     path.write_text(
         "[initial]\nicp_iterations = 6\n[schedule]\nmax_iterations = 12\n"
         "[[levels]]\nkind = \"skeleton\"\n[[levels]]\nkind = \"bones\"\n"
+        "[[levels]]\nkind = \"clusters\"\ncluster_size_relative = 0.5\n"
     )
+    assert load_config(str(path)) == load_config(CONFIG)
     return str(path)

@@ -17,8 +17,10 @@
   skelmorph and see ``OUT`` and the target files at the same paths).
   ``scheduler="inline"`` runs the subjects one after the other in this process.
 * **Resumable**: a subject whose folder already holds ``metrics.json`` (written last and
-  atomically, so a complete result) is not redone; a failed one (``error.txt`` only) is
-  retried.
+  atomically, so a complete result) made under the same configuration (its
+  ``config_sha256``, :func:`skelmorph.registration.config_hash`) is not redone; one made
+  under another configuration (or before fingerprints were kept) is redone; a failed one
+  (``error.txt`` only) is retried.
 * **Robust**: one failing subject (unreadable mesh, NaN coordinates, a crash of its
   worker) is reported in the summary and in ``<subject>/error.txt``; the others go on.
 
@@ -333,8 +335,8 @@ def register_cohort(
     progress : a bar over the subjects as they complete (tqdm).
     truths : optional ground truth per target (objects with ``truth_positions``,
         e.g. :class:`skelmorph.simulate.SyntheticSubject`), for truth errors in metrics.
-    resume : skip subjects whose folder has a complete result (``metrics.json``); the
-        schedule it was made with is not compared (use a new folder for a new schedule).
+    resume : skip subjects whose folder has a complete result (``metrics.json``) made
+        under the same configuration; results of another configuration are redone.
     retry_failed : run again the subjects that failed before (``error.txt`` only); with
         False they are reported as failed from their ``error.txt`` without running.
 
@@ -344,13 +346,14 @@ def register_cohort(
         One row per subject; ``summary.csv`` and ``summary.json`` hold the same.
     """
     from .formats import load as load_model
-    from .registration import load_config
+    from .registration import config_hash, load_config
 
     t_start = time.perf_counter()
     if not isinstance(template, Template):
         template = load_model(template)
     template.validate()
     cfg = load_config(config)
+    cfg_hash = config_hash(cfg)
     subjects = _subject_names(targets)
     if not subjects:
         raise TemplateError("register_cohort got no targets: give at least one subject")
@@ -368,10 +371,11 @@ def register_cohort(
         if resume and metrics_path.is_file():
             try:
                 metrics = json.loads(metrics_path.read_text(encoding="utf-8"))
+            except (json.JSONDecodeError, OSError):
+                metrics = None  # unreadable: redo it
+            if isinstance(metrics, dict) and metrics.get("config_sha256") == cfg_hash:
                 rows[name] = _row_from_metrics(name, "resumed", metrics, None)
                 continue
-            except (json.JSONDecodeError, OSError):
-                pass  # unreadable: redo it
         if resume and not retry_failed and (folder / ERROR_FILE).is_file():
             first = (folder / ERROR_FILE).read_text(encoding="utf-8").splitlines()
             rows[name] = _failed_row(name, first[0] if first else "failed", None)

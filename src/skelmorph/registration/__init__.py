@@ -18,7 +18,7 @@ module              what it holds
 """
 
 from .articulation import Articulation
-from .config import default_config_path, load_config, presets
+from .config import config_hash, default_config_path, load_config, presets
 from .driver import register
 from .proportions import Proportions
 from .result import RegistrationResult
@@ -29,6 +29,7 @@ __all__ = [
     "Proportions",
     "RegistrationResult",
     "bone_scale",
+    "config_hash",
     "default_config_path",
     "load_config",
     "prepare_target",

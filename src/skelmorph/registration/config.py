@@ -190,6 +190,18 @@ def _check_ranges(cfg: dict) -> None:
             raise TemplateError(message)
 
 
+def config_hash(cfg: Mapping) -> str:
+    """A short fingerprint (16 hex digits of SHA-256) of a loaded configuration: equal
+    exactly when every key and value is (key order ignored)."""
+    import hashlib
+    import json
+
+    from ..fsutil import to_jsonable
+
+    text = json.dumps(to_jsonable(dict(cfg)), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
+
+
 def load_config(config: str | Path | Mapping | None = None, *,
                 base: Mapping | None = None) -> dict[str, Any]:
     """The registration configuration as a dict, validated (module docstring).

@@ -7,7 +7,9 @@
       source/           the input template (native format), for reports and transfer
       target.ply        the target surface as registered against (mm)
       meshes/           one PLY per registered bone
-      metrics.json      distances to the target per bone, pose validity, timings
+      metrics.json      distances to the target per bone, pose validity, timings,
+                        ``config_sha256`` (the configuration's fingerprint,
+                        :func:`skelmorph.registration.config_hash`)
                         (+ errors against the ground truth when it is known)
       history.json      one row per iteration (step times, displacement, residual)
       before_after.png  template vs target before and after, per-vertex error map (mm)
@@ -34,6 +36,7 @@ def registration_metrics(result, target, truth=None) -> dict:
     (e.g. a :class:`skelmorph.simulate.SyntheticSubject`).
     """
     from ..metrics import joint_angle_summary, per_bone_surface_metrics, summarise, vertex_errors
+    from ..registration.config import config_hash
 
     tv, tf = np.asarray(target[0], float), np.asarray(target[1], np.int64)
     t = result.template
@@ -52,6 +55,7 @@ def registration_metrics(result, target, truth=None) -> dict:
         "joints_within_limits": None if result.pose is None else bool(np.all(result.pose.valid)),
         "timings": result.timings,
         "iterations": len(result.history),
+        "config_sha256": config_hash(result.config) if result.config is not None else None,
     }
     if truth is not None:
         err = vertex_errors(t.rest, truth.truth_positions, t.vertex_bone, t.bone_names)
