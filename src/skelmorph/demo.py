@@ -18,8 +18,10 @@ DEMO_VERTICES = 7200
 DEMO_POSE_FRACTION = 0.3
 
 
-def run_demo(output: str | Path = "skelmorph-demo", *, seed: int = 0, quiet: bool = False):
-    """Run the demo; returns (result, metrics)."""
+def run_demo(output: str | Path = "skelmorph-demo", *, seed: int = 0, quiet: bool = False,
+             progress=None):
+    """Run the demo; returns (result, metrics). ``progress``: what the registration reports
+    (see :func:`skelmorph.registration.register`; default: a bar unless ``quiet``)."""
     import numpy as np
 
     from . import datasets
@@ -39,7 +41,7 @@ def run_demo(output: str | Path = "skelmorph-demo", *, seed: int = 0, quiet: boo
         print(f"subject:  fused surface of {len(subject.target_vertices)} vertices "
               f"(made in {t1 - t0:.1f} s, seed {seed})")
     target = (subject.target_vertices, subject.target_faces)
-    result = register(template, target, progress=not quiet)
+    result = register(template, target, progress=not quiet if progress is None else progress)
     metrics = write_registration(result, target, output, truth=subject)
     if not quiet:
         print_summary(result, metrics)

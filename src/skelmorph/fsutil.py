@@ -86,6 +86,23 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
     return Path(path)
 
 
+def check_output_directory(out: str | Path, *, marker: str | None) -> None:
+    """Raise a one-line :class:`TemplateError` when :func:`atomic_directory` could not write
+    the folder ``out`` (an ancestor is a file; ``out`` is a file; with a ``marker``, ``out``
+    holds other data): callers check before long work."""
+    out = Path(out)
+    _check_parents(out)
+    if out.exists():
+        if marker is None and not out.is_dir():
+            raise TemplateError(f"{out} exists and is a file, not a folder: choose another path")
+        if marker is not None and (not out.is_dir() or (any(out.iterdir())
+                                                        and not (out / marker).exists())):
+            raise TemplateError(
+                f"{out} exists and is not an earlier skelmorph output (no {marker}): "
+                "choose another path"
+            )
+
+
 @contextmanager
 def atomic_directory(out: str | Path, *, marker: str | None) -> Iterator[Path]:
     """Yield a staging folder that replaces the folder ``out`` only if the block succeeds.
@@ -98,16 +115,7 @@ def atomic_directory(out: str | Path, *, marker: str | None) -> Iterator[Path]:
     it was.
     """
     out = Path(out)
-    _check_parents(out)
-    if out.exists():
-        if marker is None and not out.is_dir():
-            raise TemplateError(f"{out} exists and is a file, not a folder: choose another path")
-        if marker is not None and (not out.is_dir() or (any(out.iterdir())
-                                                        and not (out / marker).exists())):
-            raise TemplateError(
-                f"{out} exists and is not an earlier skelmorph output (no {marker}): "
-                "choose another path"
-            )
+    check_output_directory(out, marker=marker)
     tmp = _staging_folder(out)
     try:
         yield tmp

@@ -50,6 +50,32 @@ def _one_line_warning(message, category, filename, lineno, line=None) -> str:
     return f"skelmorph: warning: {message}\n"
 
 
+#: Library advice (Python keywords) -> what the command line offers instead.
+CLI_ADVICE = (
+    ("pass length_scale=1000 (or check_units=False for a truly tiny object)",
+     "pass --units m if it is a target mesh in metres"),
+    ("pass geometry_dir= to", "pass --geometry-dir set to"),
+)
+
+
+def cli_message(exc: BaseException) -> str:
+    """The error's one line, its advice worded for the command line."""
+    text = " ".join(str(exc).split())
+    for python, cli in CLI_ADVICE:
+        text = text.replace(python, cli)
+    return text
+
+
+def _interrupted(exc: BaseException) -> bool:
+    """A Ctrl-C that surfaced inside compiled code as a ``SystemError``."""
+    seen = exc
+    while seen is not None:
+        if isinstance(seen, KeyboardInterrupt):
+            return True
+        seen = seen.__cause__ or seen.__context__
+    return False
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run ``skelmorph`` with ``argv`` (default: ``sys.argv[1:]``); returns the exit code."""
     import warnings
@@ -60,13 +86,18 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except TemplateError as exc:
-        print(f"skelmorph: error: {exc}", file=sys.stderr)
+        print(f"skelmorph: error: {cli_message(exc)}", file=sys.stderr)
         return 2
     except FileNotFoundError as exc:
         print(f"skelmorph: error: file not found: {exc.filename}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("skelmorph: interrupted", file=sys.stderr)
+        print("skelmorph: interrupted (nothing half-written is left)", file=sys.stderr)
+        return 130
+    except SystemError as exc:
+        if not _interrupted(exc):
+            raise
+        print("skelmorph: interrupted (nothing half-written is left)", file=sys.stderr)
         return 130
 
 

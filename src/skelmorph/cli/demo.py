@@ -8,8 +8,16 @@ import argparse
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     from ..demo import run_demo
+    from ..fsutil import check_output_directory
+    from .common import registration_progress
 
-    run_demo(args.output, seed=args.seed, quiet=args.quiet)
+    check_output_directory(args.output, marker="metrics.json")
+    progress = registration_progress(args.quiet)
+    try:
+        run_demo(args.output, seed=args.seed, quiet=args.quiet, progress=progress)
+    finally:
+        if hasattr(progress, "close"):
+            progress.close()
     return 0
 
 

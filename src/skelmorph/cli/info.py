@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from ..model import Template
+from .common import add_geometry_dir, load_model
 
 
 def info_text(template: Template, name: str = "") -> str:
@@ -44,9 +45,8 @@ def info_text(template: Template, name: str = "") -> str:
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
-    from .. import formats
 
-    print(info_text(formats.load(args.model), args.model))
+    print(info_text(load_model(args.model, args.geometry_dir), args.model))
     return 0
 
 
@@ -54,4 +54,5 @@ def add_commands(subparsers) -> None:
     """Add ``info``."""
     s = subparsers.add_parser("info", help="bones, joints, limits, cycles, units of a model")
     s.add_argument("model", help="model folder, .osim, MJCF .xml, mesh(es), or myohand/dog")
+    add_geometry_dir(s)
     s.set_defaults(func=_cmd_info)

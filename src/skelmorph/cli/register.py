@@ -5,15 +5,26 @@ from __future__ import annotations
 
 import argparse
 
+from .common import UNITS_TO_MM, add_geometry_dir, load_model, registration_progress
+
 
 def _cmd_register(args: argparse.Namespace) -> int:
     from .. import formats
-    from ..registration import register
+    from ..fsutil import check_output_directory
+    from ..registration import load_config, register
     from ..results.folder import print_summary, write_registration
 
-    template = formats.load(args.template)
-    target = formats.load_target(args.target)
-    result = register(template, target, args.config, progress=not args.quiet)
+    # everything that can be refused is checked before the registration runs
+    check_output_directory(args.output, marker="metrics.json")
+    config = load_config(args.config)
+    template = load_model(args.template, args.geometry_dir)
+    target = formats.load_target(args.target, length_scale=UNITS_TO_MM[args.units])
+    progress = registration_progress(args.quiet)
+    try:
+        result = register(template, target, config, progress=progress)
+    finally:
+        if hasattr(progress, "close"):
+            progress.close()
     metrics = write_registration(result, target, args.output)
     print_summary(result, metrics)
     print(f"wrote {args.output}")
@@ -27,5 +38,8 @@ def add_commands(subparsers) -> None:
     s.add_argument("target", help="a mesh file (e.g. a CT isosurface) or a model (merged)")
     s.add_argument("-o", "--output", required=True, help="output folder")
     s.add_argument("--config", help="TOML schedule (see `skelmorph config`)")
+    s.add_argument("--units", choices=sorted(UNITS_TO_MM), default="mm",
+                   help="length unit of a target mesh file (default mm; m for metres)")
+    add_geometry_dir(s)
     s.add_argument("-q", "--quiet", action="store_true")
     s.set_defaults(func=_cmd_register)

@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..model import Template, TemplateError
+from .common import add_geometry_dir, load_model
 
 if TYPE_CHECKING:
     from ..formats.motion import Motion
@@ -102,11 +103,9 @@ def _cmd_transfer_motion(args: argparse.Namespace) -> int:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from .. import formats
-
     if args.motion and Path(args.output).suffix.lower() != ".glb":
         raise TemplateError("--motion goes only with a .glb output")
-    template = formats.load(args.model)
+    template = load_model(args.model, args.geometry_dir)
     motion = _load_motion(args.motion, template, args.fps) if args.motion else None
     out = _write_motion_output(template, motion, args.output, args.fps)
     print(f"wrote {out}")
@@ -137,4 +136,5 @@ def add_commands(subparsers) -> None:
     e.add_argument("output", help="OUT.osim, OUT.xml or OUT.glb")
     e.add_argument("--motion", help="with .glb: a motion to animate (see `transfer motion`)")
     e.add_argument("--fps", type=float, default=30.0)
+    add_geometry_dir(e)
     e.set_defaults(func=_cmd_export)

@@ -91,16 +91,25 @@ def save(template: Template, path: str | Path) -> Path:
         raise TemplateError(
             f"{p}: a single mesh file cannot hold a skeleton; give a folder (native format)"
         )
+    if suffix:
+        raise TemplateError(
+            f"{p}: unknown model suffix {p.suffix!r}; write a folder (native, no suffix), "
+            ".osim (OpenSim) or .xml (MJCF)"
+        )
     from .native import save_native
 
     return save_native(template, p)
 
 
-def load_target(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """A registration target surface ``(vertices (M, 3) mm, faces (K, 3))``: a mesh file,
-    or any model :func:`load` reads, its bones merged (unlabelled)."""
+def load_target(path: str | Path, length_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """A registration target surface ``(vertices (M, 3) mm, faces (K, 3))``: a mesh file
+    (its units times ``length_scale`` give mm: 1000 for metres), or any model :func:`load`
+    reads, its bones merged (unlabelled; models carry their own units)."""
     p = Path(path)
     if p.suffix.lower() in MESH_SUFFIXES and p.is_file():
-        return load_mesh(p)
+        return load_mesh(p, length_scale=length_scale)
+    if length_scale != 1.0:
+        raise TemplateError(f"{p}: a length scale (units) applies to a mesh file; models "
+                            "carry their own units")
     t = load(path)
     return t.rest, t.faces

@@ -94,8 +94,31 @@ def save_native(template: Template, path: str | Path) -> Path:
     return Path(path)
 
 
+def _numbers(value, shape: tuple[int, ...], where: str, desc: Path) -> np.ndarray:
+    """``value`` as a float array of ``shape``, or a one-line :class:`TemplateError`."""
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        arr = None
+    if arr is None or arr.shape != shape:
+        want = " x ".join(map(str, shape))
+        raise TemplateError(f"{desc}: {where} must be {want} numbers, got {str(value)[:40]!r}")
+    return arr
+
+
 def load_native(path: str | Path) -> Template:
     """Read a native model folder (or its ``skeleton.json``)."""
+    p = Path(path)
+    desc = (p.parent if p.name == DESCRIPTION else p) / DESCRIPTION
+    try:
+        return _load_native(path)
+    except KeyError as exc:
+        raise TemplateError(f"{desc}: an entry lacks the key {exc.args[0]!r}") from None
+    except (TypeError, AttributeError) as exc:
+        raise TemplateError(f"{desc}: an entry has the wrong type ({exc})") from None
+
+
+def _load_native(path: str | Path) -> Template:
     p = Path(path)
     folder = p.parent if p.name == DESCRIPTION else p
     desc = folder / DESCRIPTION
@@ -124,17 +147,26 @@ def load_native(path: str | Path) -> Template:
     frames = []
     for fr in doc.get("frames", []):
         M = np.eye(4)
-        M[:3, :3] = np.asarray(fr["axes"], dtype=float).T
-        M[:3, 3] = fr["origin"]
+        where = f"frame {fr['name']!r}"
+        M[:3, :3] = _numbers(fr["axes"], (3, 3), f"{where} axes", desc).T
+        M[:3, 3] = _numbers(fr["origin"], (3,), f"{where} origin", desc)
         frames.append(Frame(fr["name"], fr["bone"], M, fr.get("kind", "joint")))
     joints = []
     for j in doc.get("joints", []):
         lim = j.get("limits", {})
-        deg = np.asarray(lim.get("angles_deg", np.full((3, 2), 180.0)), dtype=float)
-        rad = np.asarray(lim.get("angles_rad", np.radians(deg)), dtype=float)
+        where = f"joint {j['name']!r} limits"
+        deg = _numbers(lim.get("angles_deg", np.full((3, 2), 180.0)), (3, 2),
+                       f"{where} angles_deg", desc)
+        rad = _numbers(lim.get("angles_rad", np.radians(deg)), (3, 2), f"{where} angles_rad",
+                       desc)
         if np.abs(np.radians(deg) - rad).max() > 1e-9:
             rad = np.radians(deg)  # a person edited the degrees
         shift = lim.get("shift_mm", "inf")
+        try:
+            shift = float(shift)
+        except (TypeError, ValueError):
+            raise TemplateError(f"{desc}: {where} shift_mm must be a number (mm) or \"inf\", "
+                                f"got {shift!r}") from None
         joints.append(Joint(j["name"], j["parent"], j["child"], j["parent_frame"],
                             j["child_frame"], JointLimits(rad, float(shift)),
                             list(j.get("dofs", [None, None, None]))))
