@@ -69,10 +69,15 @@ uses (landmarks, anatomical frames, frames of cycle joints) become ``<site>`` el
 
 MJCF cannot say everything a template holds (shift limits, limits of non-DoF axes,
 joint and frame names, cycle joints, bone order), so ``save_mjcf`` also records them as
-JSON in ``<custom><text name="skelmorph">``. :func:`load_mjcf` uses that record only
-where it still matches the model (same parent and child bones, same DoF axes; DoF
-limits only to absorb the rounding of the written range, < 1e-6 rad), so an edited XML
-wins over a stale record. With it, ``load_mjcf(save_mjcf(t))`` gives back ``t``'s bones
+JSON in ``<custom><text name="skelmorph">``: every tree joint (name, direction, bones,
+frames in their bones' body frames, dofs, limits) and every site's frame. :func:`load_mjcf`
+uses that record only where it still matches the model (same bones; one hinge per
+recorded DoF, along that axis of the body frame; DoF limits only to absorb the rounding
+of the written range, < 1e-6 rad; a site only where it did not move), so an edited XML
+wins over a stale record. A joint written from its child to its parent comes back in
+its own direction; its MuJoCo hinges then move the parent bone, which a template motion
+cannot say (:func:`~skelmorph.formats.motion.motion_from_qpos` lists them as ignored).
+With it, ``load_mjcf(save_mjcf(t))`` gives back ``t``'s bones
 (names, order, faces; vertices to float32 precision in body coordinates, ~1e-5 mm),
 frames (to ~1e-12 mm) and joints. Without it (the record deleted), a template read from
 MJCF still comes back with the same frames and DoF limits; joints whose DoFs are not on
@@ -407,6 +412,7 @@ def load_mjcf(
         "source": path if path is not None else "MjModel",
         "source_format": "mjcf",
         "source_units": "m",
+        "up_axis": "z",  # MuJoCo's world: z up
         "length_scale": float(length_scale),
         "roots": list(roots) if roots is not None else None,
         "mesh_files": {bones[i][0]: mesh_files[int(m.geom_dataid[bone_geom[i]])]
@@ -430,40 +436,37 @@ def _apply_stored(stored: dict, m, data, joints: list[Joint], frames: list[Frame
     Only entries that still match the model (same parent and child bones) are used.
     """
     mujoco = _mujoco()
+    body_of_bone = {b: body for body, b in bone_of_body.items()}
     by_pair = {}
     for info in stored.get("joints", []):
         if isinstance(info, dict):
-            by_pair[(info.get("parent"), info.get("child"))] = info
-    frame_by_name = {f.name: f for f in frames}
-    renamed_joints = {}
+            rev = bool(info.get("reversed"))
+            ends = (info.get("child"), info.get("parent")) if rev else (info.get("parent"),
+                                                                         info.get("child"))
+            by_pair[ends] = info
     for jt in joints:
         info = by_pair.get((jt.parent, jt.child))
-        if info is None:
+        restored = None if info is None else _restored_joint(m, data, jt, info, mj_joints,
+                                                             body_of_bone, length_scale)
+        if restored is None:
             continue
-        try:
-            angles = np.asarray(info["angles"], dtype=float).reshape(3, 2)
-            shift = float(info["shift"])
-            dofs = list(info["dofs"])
-            names = (str(info["name"]), str(info["parent_frame"]), str(info["child_frame"]))
-        except (KeyError, TypeError, ValueError):
-            continue
-        if [d is None for d in dofs] != [d is None for d in jt.dofs]:
-            continue
-        for axis in range(3):  # DoF axes: only the rounding of the written range
-            if jt.dofs[axis] is None or np.abs(angles[axis] - jt.limits.angles[axis]).max() < 1e-6:
-                jt.limits.angles[axis] = angles[axis]
-        jt.limits.shift = shift
-        renamed_joints[jt.name] = names[0]
-        frame_by_name[jt.parent_frame].name = names[1]
-        frame_by_name[jt.child_frame].name = names[2]
-        jt.name, jt.parent_frame, jt.child_frame = names
-        jt.dofs = dofs
-    for key, (jname, axis) in list(qpos_map.items()):
-        if jname in renamed_joints:
-            qpos_map[key] = (renamed_joints[jname], axis)
-    for rec in mj_joints:
-        if rec["joint"] in renamed_joints:
-            rec["joint"] = renamed_joints[rec["joint"]]
+        new, new_frames, hinge_axes = restored
+        gone = {jt.parent_frame, jt.child_frame}
+        frames[:] = [f for f in frames if f.name not in gone] + new_frames
+        child_T = new_frames[1].matrix
+        for k, rec in enumerate(mj_joints):
+            if rec["joint"] != jt.name:
+                continue
+            axis = hinge_axes[rec["name"]]
+            j = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, rec["name"])
+            # a tree edge written from the joint's child: MuJoCo moves the parent bone, which
+            # a template motion cannot say (motion_from_qpos lists it as ignored)
+            owner = None if info.get("reversed") else new.name
+            mj_joints[k] = _joint_record(m, data, j, owner, axis, child_T, length_scale)
+            qpos_map[rec["name"]] = (new.name, axis)
+        jt.name, jt.parent, jt.child = new.name, new.parent, new.child
+        jt.parent_frame, jt.child_frame = new.parent_frame, new.child_frame
+        jt.limits, jt.dofs = new.limits, new.dofs
     # extra frames, written as sites
     kinds = stored.get("frames", {})
     taken = {f.name for f in frames}
@@ -475,6 +478,13 @@ def _apply_stored(stored: dict, m, data, joints: list[Joint], frames: list[Frame
         T = np.eye(4)
         T[:3, :3] = data.site_xmat[i].reshape(3, 3)
         T[:3, 3] = data.site_xpos[i] * length_scale
+        B = _body_world(data, body, length_scale)
+        try:  # the recorded frame, unless the site was moved (MuJoCo rounds its quat, 1e-6)
+            local = np.asarray(stored["sites_local"][name], dtype=float).reshape(4, 4)
+            if np.abs(B @ local - T).max() < 1e-4:
+                T = B @ local
+        except (KeyError, TypeError, ValueError):
+            pass
         frames.append(Frame(name, bone_of_body[body], T, kind=str(kinds[name])))
         taken.add(name)
     frame_bone = {f.name: f.bone for f in frames}
@@ -495,6 +505,58 @@ def _apply_stored(stored: dict, m, data, joints: list[Joint], frames: list[Frame
     if isinstance(order, list) and sorted(order) == sorted(j.name for j in joints):
         pos = {n: i for i, n in enumerate(order)}
         joints.sort(key=lambda jt: pos[jt.name])
+
+
+def _body_world(data, body: int, length_scale: float) -> np.ndarray:
+    """World pose (4x4, mm) of a MuJoCo body at the posed ``data``."""
+    B = np.eye(4)
+    B[:3, :3] = data.xmat[body].reshape(3, 3)
+    B[:3, 3] = data.xpos[body] * length_scale
+    return B
+
+
+def _restored_joint(m, data, jt: Joint, info: dict, mj_joints: list[dict],
+                    body_of_bone: dict[str, int], length_scale: float
+                    ) -> tuple[Joint, list[Frame], dict[str, int]] | None:
+    """The joint :func:`save_mjcf` recorded in ``info`` (name, direction, frames, dofs,
+    limits), if the model still has it: the same bones, and one hinge per recorded DoF, in
+    axis order, along that axis of the body's frame. Returns ``(joint, [parent frame,
+    child frame], {hinge: frame axis})`` or None. DoF limits come from the model's ranges
+    unless they differ from the record by rounding only (< 1e-6 rad)."""
+    try:
+        angles = np.asarray(info["angles"], dtype=float).reshape(3, 2)
+        shift = float(info["shift"])
+        dofs = [None if d is None else str(d) for d in info["dofs"]]
+        name, parent, child = str(info["name"]), str(info["parent"]), str(info["child"])
+        pf, cf = str(info["parent_frame"]), str(info["child_frame"])
+        local = {n: np.asarray(info["frames_local"][n][1], dtype=float).reshape(4, 4)
+                 for n in (pf, cf)}
+        kinds = {n: str(info["frames_local"][n][0]) for n in (pf, cf)}
+        reverse = bool(info.get("reversed"))
+    except (KeyError, TypeError, ValueError, IndexError):
+        return None
+    if len(dofs) != 3 or parent not in body_of_bone or child not in body_of_bone:
+        return None
+
+    Tp = _body_world(data, body_of_bone[parent], length_scale) @ local[pf]
+    Tc = _body_world(data, body_of_bone[child], length_scale) @ local[cf]
+    body_frame = Tp if reverse else Tc  # the frame of the body that carries the hinges
+    hinges = [r for r in mj_joints if r["joint"] == jt.name]
+    dof_axes = [a for a in range(3) if dofs[a] is not None]
+    if len(hinges) != len(dof_axes) or any(r["type"] != "hinge" for r in hinges):
+        return None
+    hinge_axes = {}
+    for rec, axis in zip(hinges, dof_axes, strict=True):
+        j = _mujoco().mj_name2id(m, _mujoco().mjtObj.mjOBJ_JOINT, rec["name"])
+        if abs(float(np.asarray(data.xaxis[j]) @ body_frame[:3, axis])) < 1 - 1e-9:
+            return None
+        hinge_axes[rec["name"]] = axis
+        lo, hi = rec["range"]
+        pair = np.array(_limit_pair(lo, hi) if rec["limited"] else (np.pi, np.pi))
+        if np.abs(pair - angles[axis]).max() > 1e-6:  # an edited range wins
+            angles[axis] = pair
+    joint = Joint(name, parent, child, pf, cf, JointLimits(angles, shift), dofs)
+    return joint, [Frame(pf, parent, Tp, kinds[pf]), Frame(cf, child, Tc, kinds[cf])], hinge_axes
 
 
 def _stored_info(m) -> dict:
@@ -699,13 +761,23 @@ def _write_mjcf(template: Template, path: Path) -> None:
                 "angles": j.limits.angles.tolist(), "shift": j.limits.shift,
                 "dofs": list(j.dofs)}
 
-    forward = [template.joints[k] for k, _, rev, _ in edges if not rev]
+    def tree_joint_info(k: int, rev: bool) -> dict:
+        """A tree joint with its direction and its frames in their bones' body frames."""
+        j = template.joints[k]
+        local = {f: [template.frames[f].kind,
+                     np.linalg.solve(body_T[names.index(template.frames[f].bone)],
+                                     template.frames[f].matrix).tolist()]
+                 for f in (j.parent_frame, j.child_frame)}
+        return dict(joint_info(j), reversed=rev, frames_local=local)
+
     info = {
         "skelmorph": 1,
         "bones": names,
-        "joints": [joint_info(j) for j in forward],
+        "joints": [tree_joint_info(k, rev) for k, _, rev, _ in edges],
         "other_joints": [joint_info(template.joints[k]) for k in others],
         "frames": {f.name: f.kind for f in site_frames},
+        "sites_local": {f.name: np.linalg.solve(body_T[names.index(f.bone)], f.matrix).tolist()
+                        for f in site_frames},
         "joint_order": [j.name for j in template.joints],
     }
     text = json.dumps(info, separators=(",", ":"))

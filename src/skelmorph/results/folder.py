@@ -7,7 +7,9 @@
       source/           the input template (native format), for reports and transfer
       target.ply        the target surface as registered against (mm)
       meshes/           one PLY per registered bone
-      metrics.json      distances to the target per bone, pose validity, timings
+      metrics.json      distances to the target per bone, pose validity, timings,
+                        ``config_sha256`` (the configuration's fingerprint,
+                        :func:`skelmorph.registration.config_hash`)
                         (+ errors against the ground truth when it is known)
       history.json      one row per iteration (step times, displacement, residual)
       before_after.png  template vs target before and after, per-vertex error map (mm)
@@ -24,6 +26,7 @@ import numpy as np
 from ..fsutil import atomic_directory, to_jsonable
 from ..geometry.closest import TriangleBVH
 from ..geometry.rigid import apply
+from ..model import up_vector
 
 
 def registration_metrics(result, target, truth=None) -> dict:
@@ -33,6 +36,7 @@ def registration_metrics(result, target, truth=None) -> dict:
     (e.g. a :class:`skelmorph.simulate.SyntheticSubject`).
     """
     from ..metrics import joint_angle_summary, per_bone_surface_metrics, summarise, vertex_errors
+    from ..registration.config import config_hash
 
     tv, tf = np.asarray(target[0], float), np.asarray(target[1], np.int64)
     t = result.template
@@ -53,6 +57,7 @@ def registration_metrics(result, target, truth=None) -> dict:
         "iterations": len(result.history),
         "verdict": None if result.verdict is None else result.verdict.as_dict(),
         "schedule": result.schedule,
+        "config_sha256": config_hash(result.config) if result.config is not None else None,
     }
     if truth is not None:
         err = vertex_errors(t.rest, truth.truth_positions, t.vertex_bone, t.bone_names)
@@ -93,7 +98,8 @@ def write_registration(result, target, out: str | Path, truth=None) -> dict:
             t.rest).distance
         before = apply(result.initial_transform, result.source.rest)
         render_registration(before, t.rest, t.faces, target[0], target[1], err,
-                             tmp / "before_after.png", title="skelmorph registration")
+                             tmp / "before_after.png", title="skelmorph registration",
+                             up=up_vector(t))
         plot_convergence(result.history, tmp / "convergence.png")
     return metrics
 
