@@ -17,10 +17,12 @@ Cases (``--seeds N`` random draws each; the first lower-limb cases of each kind)
 * ``lowerlimb-perturbed``: template = subject A's bones (8k vertices, expert frames),
   target = subject B's bones merged, turned by a random rotation of up to 180 deg about a
   random axis and moved by up to half the skeleton's size; 12 ordered pairs;
-* ``lowerlimb-missing``: the target without the talus (a bone the template has);
+* ``lowerlimb-missing``: the target without the talus (a bone the template has: the run
+  fails by definition; the verdict must flag that bone);
 * ``lowerlimb-extra``: the template without the pelvis (anatomy only the target has);
 * ``lowerlimb-cropped``: the femur and tibia of the target cut to the half nearest the
-  knee (a field of view); their score is the truth crop -> result distance only;
+  knee (a field of view); their score is the truth crop -> result distance only, and
+  a flag on them is neither a detection nor a false alarm;
 * ``lowerlimb-mirrored``: the target mirrored (a left limb for a right template);
 * ``hand-posed``: MyoHand (2.5k vertices) onto synthetic subjects at random poses within
   the limits, fused at 1 mm, default schedule;
@@ -173,18 +175,24 @@ def score(result, template, truth: dict, partial) -> dict:
             for r in rows}
     missing = [n for n in template.bone_names if n not in truth]
     flagged = {b.bone for b in result.verdict.bones if b.status != "ok"}
+    whole = {n: g for n, g in good.items() if n not in partial}
     return {"bones": {r["bone"]: [round(r["mean"], 3), round(r["mislabelled"], 3)]
                       for r in rows},
             "worst_mean_mm": max(r["mean"] for r in rows),
             "worst_mislabelled": max(r["mislabelled"] for r in rows),
             "mean_of_bones_mm": float(np.mean([r["mean"] for r in rows])),
-            "success": all(good.values()),
-            # per bone: (bad and flagged, bad, good and flagged, good); missing bones are bad
-            "bad_bones": sum(not g for g in good.values()) + len(missing),
-            "bad_bones_flagged": sum(not g and n in flagged for n, g in good.items())
+            # a run succeeds when every bone it can place is right and none is missing
+            "success": all(good.values()) and not missing,
+            "missing": missing,
+            # per bone: bad ones (a bone the target lacks is bad) and how many were flagged,
+            # good ones and how many were flagged (false alarms); a cropped bone counts in
+            # neither: "only x % on the target" is what it should say
+            "bad_bones": sum(not g for g in whole.values()) + len(missing),
+            "bad_bones_flagged": sum(not g and n in flagged for n, g in whole.items())
             + sum(n in flagged for n in missing),
-            "good_bones": sum(good.values()),
-            "good_bones_flagged": sum(g and n in flagged for n, g in good.items())}
+            "good_bones": sum(whole.values()),
+            "good_bones_flagged": sum(g and n in flagged for n, g in whole.items()),
+            "partial_flagged": sum(n in flagged for n in partial)}
 
 
 def run(kinds=KINDS, seeds: int = 1, default: bool = False, verbose: bool = True) -> dict:

@@ -120,7 +120,8 @@ def test_the_readme_python_example_runs(finger, tmp_path, monkeypatch):
     landmarks = finger.rest[::40]
     namespace = {"landmarks_on_template": landmarks}
     exec(compile(code, "README.md", "exec"), namespace)  # noqa: S102 - the README's own code
-    assert (tmp_path / "subject.xml").is_file()
+    saved = re.search(r'formats\.save\(subject, "([^"]+)"\)', code).group(1)
+    assert (tmp_path / saved).is_file(), saved
     assert namespace["subject"].bone_names == FINGER
     moved = namespace["landmarks_on_subject"] - landmarks
     assert np.abs(moved - SHIFT_MM).max() < 1.0  # measured below 0.1 mm

@@ -6,8 +6,17 @@ similarity transform ``x -> s R x + t`` of the whole skeleton:
 1. area-weighted centroids and principal axes of inertia of both surfaces;
 2. the sign flips of the axes: 4 proper rotations (det +1), and the 4 reflections
    only on request (a right limb must not become a left one);
-3. each candidate refined by a short similarity ICP with closest points both ways;
-4. the candidate with the smallest symmetric mean distance wins.
+3. each candidate refined by a short similarity ICP with closest points both ways, from
+   the centroids and from starts shifted along the target's long axis (``shifts`` x its
+   length: a target with anatomy the template lacks, or cut by the field of view, has
+   its centroid elsewhere);
+4. the candidate with the smallest *median* symmetric distance wins (``score``: robust to
+   up to half of either surface having no counterpart).
+
+Measured on the held-out lower limbs of ``benchmarks/robustness.py`` (template without
+the pelvis onto a target with it): the mean-distance pick started the skeleton upside
+down (520-590 mm off), the median pick of the shifted starts 50-80 mm off; on the whole
+lower-limb targets (perturbed, or without a bone) both pick the same candidate.
 """
 
 from __future__ import annotations
@@ -31,6 +40,7 @@ class Alignment:
     candidates: list[float]
     candidate_matrices: list[np.ndarray] | None = None
     mirrored_residual: float | None = None  # best of the mirrored candidates (mm)
+    score: float = np.inf  # median symmetric distance (mm), what the candidates compete on
 
 
 def surface_moments(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -103,23 +113,29 @@ def similarity_icp(
         T = step @ T
     x = apply(T, src_v)
     src_bvh.refit(x)
-    residual = 0.5 * (dst_bvh.query(x[sub]).distance.mean()
-                      + src_bvh.query(dst_v).distance.mean())
-    return Alignment(T, float(residual), [])
+    d_fwd, d_bwd = dst_bvh.query(x[sub]).distance, src_bvh.query(dst_v).distance
+    residual = 0.5 * (d_fwd.mean() + d_bwd.mean())
+    return Alignment(T, float(residual), [],
+                     score=float(0.5 * (np.median(d_fwd) + np.median(d_bwd))))
 
 
 def align_skeleton(
     src_v: np.ndarray, src_f: np.ndarray, dst_v: np.ndarray, dst_f: np.ndarray,
     *, allow_reflection: bool = False, scale: bool = True, iterations: int = 15,
     dst_bvh: TriangleBVH | None = None, check_mirror: bool = True,
+    shifts: tuple[float, ...] = (-0.3, -0.15, 0.15, 0.3),
 ) -> Alignment:
     """Best similarity transform of the whole template onto the target (see module doc).
 
     With ``check_mirror`` (and reflections not allowed) the 4 mirrored candidates are
     refined too, and the best of their residuals is ``mirrored_residual``: a target much
     better fitted mirrored is the other side (a left limb for a right template).
+    ``candidate_matrices`` (the joint search's starts) are the unshifted candidates.
     """
     bvh = dst_bvh or TriangleBVH(dst_v, dst_f)
+    _, cov = surface_moments(dst_v, dst_f)
+    ev, evec = np.linalg.eigh(cov)
+    length = 2.0 * np.sqrt(3.0 * ev[-1])  # of a uniform rod with the target's long moment
     best: Alignment | None = None
     mirrored = None
     scores = []
@@ -135,7 +151,13 @@ def align_skeleton(
             continue
         scores.append(a.residual)
         mats.append(a.matrix)
-        if best is None or a.residual < best.residual:
+        for shift in shifts:
+            T = T0.copy()
+            T[:3, 3] += shift * length * evec[:, -1]
+            b = similarity_icp(src_v, src_f, bvh, dst_v, T, iterations=iterations,
+                               scale=scale)
+            a = b if b.score < a.score else a
+        if best is None or a.score < best.score:
             best = a
     assert best is not None
     best.candidates = scores

@@ -81,12 +81,12 @@ def initial_placement(template: Template, target: Target, initial: dict,
         scale=initial["scale"], iterations=initial["icp_iterations"],
         dst_bvh=target.correspondences.target_bvh)
     warnings = []
-    m = alignment.mirrored_residual
-    if m is not None and m < MIRROR_RATIO * alignment.residual:
+    m, proper = alignment.mirrored_residual, min(alignment.candidates)
+    if m is not None and m < MIRROR_RATIO * proper:
         warnings.append(
             f"the target looks mirrored (the other side: fitted mirrored {m:.1f} mm vs "
-            f"{alignment.residual:.1f} mm): register a template of the same side (mirror "
-            "the template or the target)")
+            f"{proper:.1f} mm): register a template of the same side (mirror the template "
+            "or the target)")
     if method == "search" and template.joints and searcher is not None:
         posed = searcher().run(alignment.candidate_matrices).bone_transforms
         return Start(posed[spanning_tree(template)[1]], posed, warnings)
