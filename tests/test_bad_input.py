@@ -67,6 +67,11 @@ def _case(name: str, tmp: Path, native_model: Path) -> tuple[list[str], Path, st
         v = np.array([[0.0, 0, 0], [10, 0, 0], [20, 0, 0]])
         return (["register", hand, _obj(tmp / "flat.obj", v, [[0, 1, 2]]), "-o", str(out)], out,
                 "")
+    if name == "non-manifold":  # three triangles on one edge
+        v = np.array([[0.0, 0, 0], [0, 0, 40], [40, 0, 0], [-30, 30, 0], [-30, -30, 0]])
+        f = [[0, 1, 2], [0, 1, 3], [0, 1, 4]]
+        return (["register", hand, _obj(tmp / "fan.obj", v, f), "-o", str(out)], out,
+                "non-manifold")
     if name == "truncated PLY":
         full = Path(_ply(tmp / "full.ply")).read_bytes()
         (tmp / "cut.ply").write_bytes(full[: len(full) // 2])
@@ -121,9 +126,7 @@ def _case(name: str, tmp: Path, native_model: Path) -> tuple[list[str], Path, st
     raise AssertionError(name)
 
 
-# not yet caught: a non-manifold target of three triangles on one edge is registered
-# (residual inf) instead of refused
-CASES = ["missing file", "empty mesh", "NaN vertices", "metres", "degenerate",
+CASES = ["non-manifold", "missing file", "empty mesh", "NaN vertices", "metres", "degenerate",
          "truncated PLY", "broken XML", "missing geometry", "bad JSON", "unknown bone",
          "angles_deg lots", "frame origin of 2 numbers", "bad TOML", "tolerance abc",
          "output under a file", "output folder of other data", "unknown output suffix",

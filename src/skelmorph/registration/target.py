@@ -14,7 +14,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..correspond.surface import CorrespondenceOptions, SurfaceCorrespondences
-from ..geometry.mesh import connected_components, face_areas
+from ..geometry.mesh import connected_components, edge_face_counts, face_areas
 from ..model import Template, TemplateError
 
 
@@ -29,9 +29,13 @@ def bone_scale(template: Template) -> float:
 
 
 def prepare_target(
-    vertices: np.ndarray, faces: np.ndarray, template: Template, *, min_area_share: float = 1e-4
+    vertices: np.ndarray, faces: np.ndarray, template: Template, *, min_area_share: float = 1e-4,
+    max_non_manifold_share: float = 0.01,
 ) -> tuple[np.ndarray, np.ndarray, dict]:
     """Check a target surface and drop specks; raise one-line errors for bad input.
+
+    A mesh with more than ``max_non_manifold_share`` of its edges shared by three or more
+    triangles is refused (a few, as CT meshing leaves them, are accepted).
 
     Components whose area is below ``min_area_share`` of the total (CT noise specks)
     are removed. Returns (vertices, faces, report).
@@ -50,6 +54,13 @@ def prepare_target(
     area = face_areas(v, f)
     if area.sum() <= 0:
         raise TemplateError("the target surface has zero area: check the mesh")
+    _, uses = edge_face_counts(f)
+    non_manifold = int((uses >= 3).sum())
+    if non_manifold > max_non_manifold_share * len(uses):
+        raise TemplateError(
+            f"the target has {non_manifold} non-manifold edges (shared by 3 or more "
+            f"triangles) of {len(uses)}: it is not a surface; repair it (e.g. "
+            "trimesh: mesh.process(validate=True), or re-extract the isosurface)")
     ratio = float(np.ptp(v, axis=0).max() / np.ptp(template.rest, axis=0).max())
     if ratio < 1 / 200 or ratio > 200:
         guess = "metres (multiply by 1000)" if ratio < 1 else "micrometres or mm x1000"
