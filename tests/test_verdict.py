@@ -91,3 +91,21 @@ def test_register_cli_exits_3_on_a_failed_verdict(tmp_path, hand, capsys):
     assert (tmp_path / "out" / "metrics.json").is_file()
     warnings = [line for line in err.splitlines() if line.startswith("warning: failed: bone")]
     assert len(warnings) == hand.n_bones
+
+
+def test_a_bone_stretched_beyond_a_similarity_is_flagged(hand, subject):
+    """The third metacarpal's far half stretched to twice its length (as a bone
+    pulled onto anatomy the template lacks): its deformation beyond a similarity is
+    reported; the true bones' stays below the suspect threshold."""
+    v0 = assess(hand, subject.truth_positions, subject.target_vertices, subject.target_faces)
+    assert max(b.deformation for b in v0.bones) < THRESHOLDS["deformation"]["suspect"]
+    x = subject.truth_positions.copy()
+    b = hand.bone_names.index("3mc_r")
+    sel = hand.vertex_bone == b
+    c = x[sel].mean(axis=0)
+    axis = np.linalg.svd(x[sel] - c, full_matrices=False)[2][0]
+    s = (x[sel] - c) @ axis
+    x[sel] += np.maximum(s, 0.0)[:, None] * axis
+    bv = assess(hand, x, subject.target_vertices, subject.target_faces).bones[b]
+    assert bv.deformation > THRESHOLDS["deformation"]["suspect"], bv.deformation
+    assert bv.status != "ok" and any("shape changed" in r for r in bv.reasons), bv.reasons

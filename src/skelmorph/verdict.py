@@ -13,6 +13,10 @@ keep a small residual over its last 5 % of pairs. The verdict therefore looks at
     ``overlap_mm``) or inside another bone (deeper than ``overlap_mm``, by the side of the
     closest face) — a bone captured by its neighbour sits on it; bones that meet at a
     joint keep a gap;
+  - ``deformation``: the RMS distance of its vertices from the best similarity of the
+    template's bone (x -> s R x + t, per bone) over its diagonal — how much its shape, not
+    its pose or size, changed; a bone stretched onto anatomy the template lacks changes
+    far more than subjects differ (true subjects: <= 0.026);
   - ``coverage``: the target area claimed by the bone (its surface the nearest, within
     ``tol``) over its own area — a bone on its neighbour's place claims little (a fused
     target hides the faces at the joints: true bones claim 0.6-1.0 of their area);
@@ -37,6 +41,7 @@ import numpy as np
 
 from .geometry.closest import TriangleBVH
 from .geometry.mesh import face_areas, face_normals
+from .geometry.rigid import apply, kabsch
 from .model import Template
 
 #: Status thresholds. A bone is ``failed`` past a ``fail`` value, ``suspect`` past a
@@ -47,6 +52,7 @@ THRESHOLDS = {
     "matched": {"suspect": 0.8, "fail": 0.5},          # share of vertices on the target
     "overlap": {"suspect": 0.25, "fail": 0.4},         # share on or inside another bone
     "coverage": {"suspect": 0.55, "fail": 0.4},        # target area claimed / own area
+    "deformation": {"suspect": 0.04, "fail": 0.08},    # non-similar change / bone size
     "to_target_mean": {"suspect": 1.0, "fail": 3.0},   # x tol
     "to_target_p95": {"suspect": 4.0, "fail": 10.0},   # x tol
 }
@@ -64,6 +70,7 @@ class BoneVerdict:
     matched: float
     overlap: float
     coverage: float
+    deformation: float
     overlaps: str | None
     status: str = "ok"
     reasons: list[str] = field(default_factory=list)
@@ -186,6 +193,9 @@ def assess(template: Template, positions: np.ndarray, target_vertices: np.ndarra
     bones = []
     for b, name in enumerate(template.bone_names):
         sel = vb == b
+        S = kabsch(template.rest[sel], x[sel], scale=True)
+        residual = np.linalg.norm(apply(S, template.rest[sel]) - x[sel], axis=1)
+        diagonal = float(np.linalg.norm(np.ptp(x[sel], axis=0))) if sel.any() else 1.0
         partner = other[sel & overlapping]
         partner = partner[partner >= 0]
         bones.append(BoneVerdict(
@@ -193,6 +203,7 @@ def assess(template: Template, positions: np.ndarray, target_vertices: np.ndarra
             to_target_p95=float(np.percentile(d_fwd[sel], 95)) if sel.any() else 0.0,
             matched=float(matched_b[b]), overlap=float(overlap_b[b]),
             coverage=float(claimed[b] / bone_area[b]) if bone_area[b] > 0 else 0.0,
+            deformation=float(np.sqrt((residual ** 2).mean()) / max(diagonal, 1e-9)),
             overlaps=(template.bone_names[int(np.bincount(partner).argmax())]
                       if len(partner) else None)))
     for bv in bones:
@@ -228,6 +239,9 @@ def _rate(bv: BoneVerdict, tol: float) -> None:
         ("coverage", bv.coverage, False,
          f"it is the nearest bone to only {100 * bv.coverage:.0f} % of its own area of "
          "target (its place taken by another bone, or outside the target)"),
+        ("deformation", bv.deformation, True,
+         f"its shape changed by {100 * bv.deformation:.1f} % of its size beyond a similarity "
+         "(stretched onto anatomy the template lacks?)"),
         ("to_target_mean", bv.to_target_mean / tol, True,
          f"mean distance to the target {bv.to_target_mean:.2f} mm"),
         ("to_target_p95", bv.to_target_p95 / tol, True,
