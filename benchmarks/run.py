@@ -88,6 +88,7 @@ def registration(quick: bool = False) -> dict:
             "pose_ms": _median(h, "pose_ms"),
             "per_iteration_ms": (corr or 0) + (deform or 0),
             "initial_alignment_s": res.timings["initial_alignment_s"],
+            "verdict_s": res.timings["verdict_s"],
             "total_s": total, "subject_s": t_subject,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         }
@@ -135,6 +136,11 @@ def _section(name: str, quick: bool):
         import lowerlimb
 
         return lowerlimb.run(pairs=2 if quick else "all", verbose=False)
+    if name == "robustness":
+        import robustness
+
+        kinds = ("lowerlimb-mirrored", "hand-posed") if quick else robustness.KINDS
+        return robustness.run(kinds, seeds=1, verbose=False)
     module = __import__({"closest": "bench_closest", "deform": "bench_deform",
                          "pose": "bench_pose", "statistics": "bench_statistics",
                          "image": "bench_image", "fig2": "fig2"}[name])
@@ -142,7 +148,7 @@ def _section(name: str, quick: bool):
 
 
 SECTIONS = ("registration", "closest", "deform", "pose", "statistics", "image", "segment",
-            "demo", "fig2", "posed", "lowerlimb")
+            "demo", "fig2", "posed", "lowerlimb", "robustness")
 
 
 def _print_segment(r: dict) -> None:
@@ -158,14 +164,15 @@ def _print_segment(r: dict) -> None:
 def _print_registration(r: dict) -> None:
     print("\nPer iteration, median ms (this run) vs the paper's Table 1 (2010, quad-core C):")
     print(f"{'case':16s} {'verts':>6s} {'target':>7s} {'corresp.':>9s} {'deform':>7s} "
-          f"{'pose':>6s} {'paper corr.':>11s} {'paper def.':>10s} {'total s':>8s} "
-          f"{'peak MB':>8s}")
+          f"{'pose':>6s} {'paper corr.':>11s} {'paper def.':>10s} {'start s':>8s} "
+          f"{'verdict s':>9s} {'total s':>8s} {'peak MB':>8s}")
     for name, v in r.items():
         p = PAPER_TABLE1["hand" if name == "hand" else "rat"]
         print(f"{name:16s} {v['template_vertices']:6d} {v['target_vertices']:7d} "
               f"{v['correspondences_ms']:9.1f} {v['deformation_ms'] or 0:7.1f} "
               f"{v['pose_ms'] or 0:6.1f} {p['correspondences']:11d} {p['deformation']:10d} "
-              f"{v['total_s']:8.1f} {v['peak_rss_mb']:8.0f}")
+              f"{v['initial_alignment_s']:8.1f} {v['verdict_s']:9.2f} {v['total_s']:8.1f} "
+              f"{v['peak_rss_mb']:8.0f}")
 
 
 def main(argv=None) -> int:
@@ -193,6 +200,10 @@ def main(argv=None) -> int:
             import bench_posed
 
             bench_posed.print_table(results[name])
+        elif name == "robustness":
+            import robustness
+
+            robustness.print_tables(results[name])
         else:
             print(json.dumps(results[name], indent=1, default=float)[:4000])
     out = Path(args.json)
