@@ -114,3 +114,16 @@ def test_the_parser_imports_no_heavy_module():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_config_prints_the_defaults_and_presets(capsys):
+    """``skelmorph config`` prints the defaults, ``config lowerlimb`` (or ``--config``) the
+    preset; an unknown preset is one line."""
+    assert main(["config"]) == 0
+    assert "[[levels]]" in capsys.readouterr().out
+    for argv in (["config", "lowerlimb"], ["config", "--config", "lowerlimb"]):
+        assert main(argv) == 0
+        assert "frame_locality = 0.1" in capsys.readouterr().out
+    assert main(["config", "nope"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown preset" in err[0]
