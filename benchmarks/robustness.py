@@ -215,7 +215,9 @@ def run(kinds=KINDS, seeds: int = 1, default: bool = False, verbose: bool = True
                 continue
             row = {"case": name, "kind": kind, "time_s": time.perf_counter() - t0,
                    "verdict": res.verdict.status,
-                   "flagged": res.verdict.status != "ok",
+                   # a cropped bone "only x % on the target" is right: not a flag of the run
+                   "flagged": any(b.status != "ok" for b in res.verdict.bones
+                                  if b.bone not in partial) or bool(res.verdict.reasons),
                    "verdict_lines": res.verdict.lines()[:6], **score(res, template, truth,
                                                                       partial)}
             rows.append(row)
