@@ -68,6 +68,11 @@ def test_report_is_one_self_contained_page(result_dir, tmp_path):
     for j in model.joints:
         assert f"<td>{j.name}</td>" in text
     assert len(data["frames"]) == len(model.joints)
+    # the verdict of metrics.json is on the page, per bone
+    verdict = data["metrics"]["verdict"]
+    assert f"{verdict['status']} — match tolerance" in text
+    for b in verdict["bones"]:
+        assert f"<td>{b['bone']}</td><td>" in text and f"<td>{b['status']}</td>" in text
     # the colours are the distances to the target, consistent with metrics.json
     assert data["error"]["mean"] == pytest.approx(data["metrics"]["to_target_mean_mm"], rel=1e-6)
 

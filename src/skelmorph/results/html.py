@@ -345,6 +345,17 @@ draw();
 """
 
 
+def _bone_table(rows: list[list]) -> str:
+    """The per-bone table, rows of suspect and failed bones marked."""
+    out = _table(rows, ["bone", "mean (mm)", "p95 (mm)", "verdict", "on target", "overlap",
+                        "coverage", "why"])
+    for r in rows:
+        if r[3] in ("suspect", "failed"):
+            out = out.replace(f"<tr><td>{html.escape(r[0])}</td>",
+                              f'<tr class="bad"><td>{html.escape(r[0])}</td>', 1)
+    return out
+
+
 def _page(data: dict) -> str:
     esc = html.escape
     m = data["metrics"]
@@ -364,7 +375,22 @@ def _page(data: dict) -> str:
                 "joint_angle_error_max_deg", "joint_angle_error_fixed_max_deg"):
         if key in truth:
             summary.append([f"vs ground truth: {key.replace('_', ' ')}", _fmt(truth[key])])
-    bones = [[b["bone"], _fmt(b.get("mean_mm")), _fmt(b.get("p95_mm"))] for b in data["bones"]]
+    verdict = m.get("verdict") or {}
+    if verdict:
+        summary.insert(0, ["verdict (without ground truth)",
+                           f"{verdict['status']} — match tolerance "
+                           f"{_fmt(verdict.get('tolerance_mm'), 2)} mm"])
+        for reason in verdict.get("reasons", []):
+            summary.insert(1, ["verdict: run", reason])
+    if m.get("schedule"):
+        summary.append(["schedule", m["schedule"]])
+    rated = {b["bone"]: b for b in verdict.get("bones", [])}
+    bones = []
+    for b in data["bones"]:
+        v = rated.get(b["bone"], {})
+        bones.append([b["bone"], _fmt(b.get("mean_mm")), _fmt(b.get("p95_mm")),
+                      v.get("status", "-"), _fmt(v.get("matched"), 2), _fmt(v.get("overlap"), 2),
+                      _fmt(v.get("coverage"), 2), "; ".join(v.get("reasons", []))])
     joints = []
     for j in data["joints"]:
         joints.append([j["joint"], j["parent"], j["child"], j["dofs"],
@@ -407,8 +433,8 @@ frames (x red, y green, z blue)</label></div>
 p95 {err['p95']:.3f} mm. Drag to turn, wheel to zoom.</div>
 <h2>Summary</h2>{_table(summary, ["quantity", "value"])}
 <h2>Convergence</h2>{_svg_convergence(data['history'])}
-<h2>Per bone: distance to the target</h2><div class="scroll">
-{_table(bones, ["bone", "mean (mm)", "p95 (mm)"])}</div>
+<h2>Per bone: distance to the target and verdict</h2><div class="scroll">
+{_bone_table(bones)}</div>
 <h2>Per joint: the result's rotation and limits</h2><div class="scroll">{joint_table}</div>
 <h2>Pictures</h2>{images or '<p>No PNG pictures in the folder.</p>'}
 <script type="application/json" id="skelmorph-data">{payload}</script>
