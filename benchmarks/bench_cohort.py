@@ -224,7 +224,7 @@ def run(out_dir: Path | None = None, *, quick: bool = False, studies=("lower_lim
     return _round(res)
 
 
-def _print(res: dict) -> None:
+def print_tables(res: dict) -> None:
     ll = res.get("lower_limb")
     if isinstance(ll, dict):
         print(f"\nLOWER LIMB: template ICL_MRI, {ll['template_vertices']} vertices; "
@@ -284,6 +284,6 @@ if __name__ == "__main__":
     result = run(a.folder, quick=a.quick,
                  studies=tuple(a.study or ("lower_limb", "synthetic_hand",
                                            "noisy_projection")))
-    _print(result)
+    print_tables(result)
     Path(a.out).write_text(json.dumps(result, indent=1))
     print(f"\nwrote {a.out}")

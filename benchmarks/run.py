@@ -136,6 +136,10 @@ def _section(name: str, quick: bool):
         import lowerlimb
 
         return lowerlimb.run(pairs=2 if quick else "all", verbose=False)
+    if name == "cohort":
+        import bench_cohort
+
+        return bench_cohort.run(quick=quick, progress=False)
     if name == "robustness":
         import robustness
 
@@ -148,7 +152,7 @@ def _section(name: str, quick: bool):
 
 
 SECTIONS = ("registration", "closest", "deform", "pose", "statistics", "image", "segment",
-            "demo", "fig2", "posed", "lowerlimb", "robustness")
+            "demo", "fig2", "posed", "lowerlimb", "cohort", "robustness")
 
 
 def _print_segment(r: dict) -> None:
@@ -204,6 +208,10 @@ def main(argv=None) -> int:
             import robustness
 
             robustness.print_tables(results[name])
+        elif name == "cohort":
+            import bench_cohort
+
+            bench_cohort.print_tables(results[name])
         else:
             print(json.dumps(results[name], indent=1, default=float)[:4000])
     out = Path(args.json)
