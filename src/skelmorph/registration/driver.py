@@ -24,6 +24,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -42,6 +43,7 @@ from .config import automatic_schedule, load_config
 from .level import Level, RegistrationState
 from .levels import LEVELS
 from .pose_search import PoseSearch, PoseSearchOptions
+from .reseed import reseed_captured
 from .result import RegistrationResult
 from .start import initial_placement, starting_state
 from .target import Target, bone_scale, surface_target
@@ -105,42 +107,78 @@ def register(
     t_levels = time.perf_counter()
     history: list[dict] = []
     report = _progress_reporter(progress, cfg)
-    levels = [LEVELS[spec["kind"]](spec) for spec in cfg["levels"]]
-    for li, level in enumerate(levels):
-        _level_correspondences(target.correspondences, level_options, level)
-        t_build = time.perf_counter()
-        if not level.build(state):
-            continue
-        build_ms = 1e3 * (time.perf_counter() - t_build)
-        n_it = level.iterations(state)
-        for it in range(n_it):
-            row = _iterate(state, level, target.correspondences, shape_model,
-                           progress=(li + it / n_it) / len(levels))
-            row.update(level=li, kind=level.kind, iteration=it)
-            if it == 0:
-                row["cluster_build_ms"] = build_ms
-            history.append(row)
-            report(row)
-            if row["mean_displacement"] < cfg["schedule"]["tolerance"]:
-                break
-        level.finish(state)
-        if state.pose_on and level.pose_follows():
-            tp = time.perf_counter()
-            state.x, state.pose_result = constrain_positions(state.work, state.x, state.masses)
-            state.take_rest(level.plasticity(state))
-            history[-1]["pose_ms"] = 1e3 * (time.perf_counter() - tp)
-            history[-1]["joints_valid"] = bool(np.all(state.pose_result.valid))
+    run = functools.partial(_run_level, state=state, target=target, history=history,
+                            report=report, level_options=level_options,
+                            shape_model=shape_model, n_levels=len(cfg["levels"]))
+    for li, spec in enumerate(cfg["levels"]):
+        run(LEVELS[spec["kind"]](spec), li)
+    verdict = _reseed(state, target, start_positions, run, history) \
+        if target.has_surface else None
     report(None)
 
     result = _result(state, start, start_positions, target, history, t_start, t_init,
-                     t_levels)
+                     t_levels, verdict)
     result.schedule = schedule
     return result
 
 
+def _run_level(level: Level, li: int, *, state: RegistrationState, target: Target,
+               history: list[dict], report: Callable, level_options: Any, shape_model: Any,
+               n_levels: int) -> None:
+    """One level: build; iterate (correspondences, goals, fit, row) to convergence; finish
+    (plasticity, frames follow); then the constrained pose when the level declares it."""
+    _level_correspondences(target.correspondences, level_options, level)
+    t_build = time.perf_counter()
+    if not level.build(state):
+        return
+    build_ms = 1e3 * (time.perf_counter() - t_build)
+    n_it = level.iterations(state)
+    for it in range(n_it):
+        row = _iterate(state, level, target.correspondences, shape_model,
+                       progress=(li + it / n_it) / n_levels)
+        row.update(level=li, kind=level.kind, iteration=it)
+        if it == 0:
+            row["cluster_build_ms"] = build_ms
+        history.append(row)
+        report(row)
+        if row["mean_displacement"] < state.schedule["tolerance"]:
+            break
+    level.finish(state)
+    if state.pose_on and level.pose_follows():
+        tp = time.perf_counter()
+        state.x, state.pose_result = constrain_positions(state.work, state.x, state.masses)
+        state.take_rest(level.plasticity(state))
+        history[-1]["pose_ms"] = 1e3 * (time.perf_counter() - tp)
+        history[-1]["joints_valid"] = bool(np.all(state.pose_result.valid))
+
+
+def _reseed(state: RegistrationState, target: Target, start_positions: np.ndarray,
+            run: Callable, history: list[dict]):
+    """The verdict of the levels' result; with ``schedule.reseed``, the captured bones
+    moved onto their uncovered place (:mod:`.reseed`) and the last level run again from
+    there (its rows marked ``reseeded``). Returns the verdict when nothing moved, else
+    None (the result's verdict is then made anew)."""
+    verdict = assess(state.template, state.x, target.vertices, target.faces,
+                     start_positions=start_positions,
+                     target_bvh=target.correspondences.target_bvh)
+    if not state.schedule["reseed"]:
+        return verdict
+    state.x, moved = reseed_captured(state.template, state.x, target.vertices, target.faces,
+                                     verdict, target_bvh=target.correspondences.target_bvh)
+    if not moved:
+        return verdict
+    state.take_rest(1.0)
+    n_rows = len(history)
+    spec = state.config["levels"][-1]
+    run(LEVELS[spec["kind"]](spec), len(state.config["levels"]) - 1)
+    for row in history[n_rows:]:
+        row["reseeded"] = moved
+    return None
+
+
 def _result(state: RegistrationState, start: Any, start_positions: np.ndarray, target: Target,
-            history: list[dict], t_start: float, t_init: float, t_levels: float
-            ) -> RegistrationResult:
+            history: list[dict], t_start: float, t_init: float, t_levels: float,
+            verdict: Any = None) -> RegistrationResult:
     """The registered template (frames carried un-posed, then within the limits) and its
     verdict (:func:`skelmorph.verdict.assess`, on a target surface)."""
     template, x = state.template, state.x
@@ -155,14 +193,13 @@ def _result(state: RegistrationState, start: Any, start_positions: np.ndarray, t
     bone_T = per_label_kabsch(template.rest, x, template.vertex_masses(),
                               template.vertex_bone, template.n_bones)
     t_verdict = time.perf_counter()
-    verdict = None
-    if target.has_surface:
+    if target.has_surface and verdict is None:
         verdict = assess(template, x, target.vertices, target.faces,
                          start_positions=start_positions,
                          target_bvh=target.correspondences.target_bvh)
-        if start.warnings:
-            verdict.reasons += start.warnings
-            verdict.status = "failed"
+    if verdict is not None and start.warnings:
+        verdict.reasons += start.warnings
+        verdict.status = "failed"
     t_verdict = time.perf_counter() - t_verdict
     timings = {
         "initial_alignment_s": t_init,
