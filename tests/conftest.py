@@ -50,6 +50,24 @@ def fast_schedule() -> dict:
     }
 
 
+@pytest.fixture(scope="session")
+def hand2500():
+    """The real MyoHand decimated to 2.5k vertices."""
+    from skelmorph import datasets
+
+    return datasets.decimate(datasets.myohand(), 2500)
+
+
+@pytest.fixture(scope="session")
+def fused_hand_subject(hand2500):
+    """A synthetic subject of ``hand2500`` over its whole joint range (seed 4), fused at
+    1 mm voxels to an 8k-vertex target: its truth is known exactly."""
+    from skelmorph.simulate import synthetic_subject
+
+    return synthetic_subject(hand2500, seed=4, pose="within", voxel_mm=1.0,
+                             target_vertices=8000)
+
+
 @pytest.fixture(scope="module")
 def cluster():
     """A local Dask cluster of two single-threaded worker processes (skips without dask)."""

@@ -6,20 +6,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from skelmorph import datasets
 from skelmorph.registration.reseed import reseed_captured
-from skelmorph.simulate import synthetic_subject
 from skelmorph.verdict import assess
 
 
 @pytest.fixture(scope="module")
-def hand():
-    return datasets.decimate(datasets.myohand(), 2500)
+def hand(hand2500):
+    return hand2500
 
 
 @pytest.fixture(scope="module")
-def subject(hand):
-    return synthetic_subject(hand, seed=4, pose="within", voxel_mm=1.0, target_vertices=8000)
+def subject(fused_hand_subject):
+    return fused_hand_subject
 
 
 @pytest.mark.parametrize("bone, onto", [("3distph_r", "3midph_r"),

@@ -7,22 +7,20 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from skelmorph import datasets
 from skelmorph.cli import main
 from skelmorph.formats.meshes import save_mesh
 from skelmorph.formats.native import save_native
-from skelmorph.simulate import synthetic_subject
 from skelmorph.verdict import THRESHOLDS, assess
 
 
 @pytest.fixture(scope="module")
-def hand():
-    return datasets.decimate(datasets.myohand(), 2500)
+def hand(hand2500):
+    return hand2500
 
 
 @pytest.fixture(scope="module")
-def subject(hand):
-    return synthetic_subject(hand, seed=4, pose="within", voxel_mm=1.0, target_vertices=8000)
+def subject(fused_hand_subject):
+    return fused_hand_subject
 
 
 def _status(verdict) -> dict[str, str]:
