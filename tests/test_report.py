@@ -147,3 +147,19 @@ def test_mjcf_models_drawn_feet_down():
     paws = [b for b in dog.bone_names if b.startswith("Phalanx")]
     paw_height = np.mean([height[dog.bone_vertices(b)].mean() for b in paws])
     assert paw_height < np.percentile(height, 10)
+
+
+def test_a_model_flat_along_its_up_keeps_its_long_axis_upright():
+    """MyoHand lies horizontal in its MuJoCo world (z up): drawn with its world up it
+    would be a thin strip, so its long axis stays the screen's up, fingers at the top."""
+    from skelmorph import datasets
+    from skelmorph.model import up_vector
+
+    hand = datasets.decimate(datasets.myohand(), 2500)
+    B = view_basis(hand.rest, "front", up_vector(hand))
+    height = hand.rest @ B[1]
+    assert np.ptp(height) > 0.9 * np.ptp(hand.rest @ np.linalg.svd(
+        hand.rest - hand.rest.mean(axis=0), full_matrices=False)[2][0])
+    finger = height[hand.bone_vertices("3distph_r")].mean()
+    forearm = height[hand.bone_vertices("radius_r")].mean()
+    assert finger > forearm

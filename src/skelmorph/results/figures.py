@@ -42,6 +42,11 @@ _TEMPLATE_RGB = (0.93, 0.55, 0.20)
 
 
 # ------------------------------------------------------------------------------ geometry
+#: The world's up is the screen's up only when the model is at least this tall there,
+#: as a share of its length (else the long axis is drawn upright).
+UPRIGHT_SHARE = 0.3
+
+
 def view_basis(points: np.ndarray, view: str | tuple[float, float] = "front",
                up: np.ndarray | None = None) -> np.ndarray:
     """A 3x3 matrix whose rows are the screen's right, up and towards-viewer axes.
@@ -52,7 +57,10 @@ def view_basis(points: np.ndarray, view: str | tuple[float, float] = "front",
     its forearm). With the model's world ``up`` (3,) (:func:`skelmorph.model.up_vector`:
     OpenSim y, MuJoCo z), the screen's up is the principal axis closest to it, pointing
     up (a standing leg's pelvis at the top, a dog on its feet), and the other two take
-    the places of ``e2, e3`` in size order. The basis is always right-handed. A tuple
+    the places of ``e2, e3`` in size order — unless the model is flat along it (its
+    extent there below :data:`UPRIGHT_SHARE` of its length: MyoHand's forearm lies
+    horizontal in its world), where the long axis stays up so the picture is not a thin
+    strip. The basis is always right-handed. A tuple
     ``(elev, azim)`` gives mplot3d's camera.
     """
     p = np.asarray(points, dtype=float).reshape(-1, 3)
@@ -75,9 +83,11 @@ def view_basis(points: np.ndarray, view: str | tuple[float, float] = "front",
     mid = 0.5 * (s.min() + s.max())
     if np.mean(s) < mid:  # more points above the mid-range: that end goes up
         e1 = -e1
-    if up is not None:  # the principal axis closest to the world's up goes up
-        u = np.asarray(up, dtype=float)
-        k = int(np.argmax(np.abs(axes @ u)))
+    u = None if up is None else np.asarray(up, dtype=float)
+    k = None if u is None else int(np.argmax(np.abs(axes @ u)))
+    extent = np.ptp(c @ axes.T, axis=0)
+    if k is not None and extent[k] >= UPRIGHT_SHARE * extent[0]:
+        # the principal axis closest to the world's up goes up (a standing leg, a dog)
         e1 = axes[k] if axes[k] @ u > 0 else -axes[k]
         e2, e3 = (axes[i] for i in range(3) if i != k)
     if np.mean((c @ e2) ** 3) < 0:
