@@ -45,9 +45,10 @@ from .geometry.rigid import apply, kabsch
 from .model import Template
 
 #: Status thresholds. A bone is ``failed`` past a ``fail`` value, ``suspect`` past a
-#: ``suspect`` value (lengths in multiples of ``tol``). Chosen on the MyoHand demo
-#: subjects and posed-hand failures of the rigid start (``benchmarks/robustness.py``
-#: validates them on held-out cases: lower limbs, the dog, partial and mirrored targets).
+#: ``suspect`` value (lengths in multiples of ``tol``). Chosen on the MyoHand demo and
+#: ``near`` results, simulated captures and one lower-limb pair; ``deformation`` after the
+#: first robustness run's extra-anatomy cases (``benchmarks/robustness.py`` measures them
+#: on held-out cases: lower limbs, the dog, partial and mirrored targets).
 THRESHOLDS = {
     "matched": {"suspect": 0.8, "fail": 0.5},          # share of vertices on the target
     "overlap": {"suspect": 0.25, "fail": 0.4},         # share on or inside another bone
