@@ -158,10 +158,10 @@ def synthetic_cases(kind: str, seeds: int):
                s.truth_bones(), ())
 
 
-def score(result, template, truth: dict, partial) -> dict:
-    """Per-bone mean (mm), mislabelled share and success against the truth; a template
-    bone the target lacks (absent from ``truth``) is a bone the verdict must flag."""
-    x = result.template.rest
+def score(x: np.ndarray, template, truth: dict, partial, verdict=None) -> dict:
+    """Per-bone mean (mm), mislabelled share and success of positions ``x`` against the
+    truth; a template bone the target lacks (absent from ``truth``) is a bone the verdict
+    (when given) must flag."""
     rows = per_bone_surface_metrics(x, template, truth, n_samples=1500)
     tree = cKDTree(x)
     for r in rows:
@@ -174,7 +174,8 @@ def score(result, template, truth: dict, partial) -> dict:
     good = {r["bone"]: bool(r["mean"] <= MEAN_MM and r["mislabelled"] <= MISLABELLED)
             for r in rows}
     missing = [n for n in template.bone_names if n not in truth]
-    flagged = {b.bone for b in result.verdict.bones if b.status != "ok"}
+    flagged = set() if verdict is None else {b.bone for b in verdict.bones
+                                             if b.status != "ok"}
     whole = {n: g for n, g in good.items() if n not in partial}
     return {"bones": {r["bone"]: [round(r["mean"], 3), round(r["mislabelled"], 3)]
                       for r in rows},
@@ -195,8 +196,30 @@ def score(result, template, truth: dict, partial) -> dict:
             "partial_flagged": sum(n in flagged for n in partial)}
 
 
-def run(kinds=KINDS, seeds: int = 1, default: bool = False, verbose: bool = True) -> dict:
+def peer_rows(name: str, kind: str, template, target, truth, partial) -> list[dict]:
+    """The fast peers (``tests/helpers.py`` PEERS: trimesh rigid ICP with scale, then per
+    bone) from skelmorph's own rigid start (the same for both), scored alike."""
+    from helpers import rigid_icp_per_bone, rigid_icp_skeleton
+
+    from skelmorph.registration import load_config
+    from skelmorph.registration.start import initial_placement
+    from skelmorph.registration.target import surface_target
+
+    cfg = load_config("lowerlimb")
+    tgt = surface_target(template, target, cfg["correspondences"])
+    start = initial_placement(template, tgt, cfg["initial"], None).matrix
     rows = []
+    for peer, fit in (("rigid ICP + scale", rigid_icp_skeleton),
+                      ("per-bone rigid ICP", rigid_icp_per_bone)):
+        x = fit(template, tgt.vertices, tgt.faces, start)
+        rows.append({"case": name, "kind": kind, "peer": peer,
+                     **score(x, template, truth, partial)})
+    return rows
+
+
+def run(kinds=KINDS, seeds: int = 1, default: bool = False, verbose: bool = True,
+        peers: bool = False) -> dict:
+    rows, peer_results = [], []
     for kind in kinds:
         cases = (lowerlimb_cases(kind, seeds) if kind.startswith("lowerlimb")
                  else synthetic_cases(kind, seeds))
@@ -218,15 +241,17 @@ def run(kinds=KINDS, seeds: int = 1, default: bool = False, verbose: bool = True
                    # a cropped bone "only x % on the target" is right: not a flag of the run
                    "flagged": any(b.status != "ok" for b in res.verdict.bones
                                   if b.bone not in partial) or bool(res.verdict.reasons),
-                   "verdict_lines": res.verdict.lines()[:6], **score(res, template, truth,
-                                                                      partial)}
+                   "verdict_lines": res.verdict.lines()[:6],
+                   **score(res.template.rest, template, truth, partial, res.verdict)}
             rows.append(row)
+            if peers and kind.startswith("lowerlimb"):
+                peer_results += peer_rows(name, kind, template, target, truth, partial)
             if verbose:
                 print(f"{name:44s} {'ok ' if row['success'] else 'BAD'} worst "
                       f"{row['worst_mean_mm']:7.2f} mm {100 * row['worst_mislabelled']:5.1f} % "
                       f"verdict {row['verdict']:8s} {row['time_s']:5.1f} s", flush=True)
-    return {"rows": rows, "detection": detection(rows), "config": "default" if default
-            else "lowerlimb preset for lower limbs"}
+    return {"rows": rows, "detection": detection(rows), "peers": peer_results,
+            "config": "default" if default else "lowerlimb preset for lower limbs"}
 
 
 def detection(rows: list[dict]) -> dict:
@@ -260,6 +285,15 @@ def print_tables(result: dict) -> None:
               f"{worst:7.2f} mm {_counts(d)}")
     d = result["detection"]
     print(f"{'all':22s} {d['runs']:4d} {100 * d['success_rate']:7.0f}%{'':28s} {_counts(d)}")
+    if result.get("peers"):
+        print("\npeers on the same lower-limb runs (skelmorph's rigid start), success rate:")
+        kinds = sorted({r["kind"] for r in result["peers"]})
+        for peer in sorted({r["peer"] for r in result["peers"]}):
+            cells = []
+            for kind in kinds:
+                rs = [r for r in result["peers"] if r["peer"] == peer and r["kind"] == kind]
+                cells.append(f"{kind} {sum(r['success'] for r in rs)}/{len(rs)}")
+            print(f"  {peer:20s} " + "  ".join(cells))
 
 
 def _counts(d: dict) -> str:
@@ -273,10 +307,12 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=int, default=1, help="random draws per case")
     p.add_argument("--only", help="comma-separated kinds: " + ",".join(KINDS))
     p.add_argument("--default", action="store_true", help="the default schedule everywhere")
+    p.add_argument("--peers", action="store_true",
+                   help="also the fast peers on the lower-limb runs")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
     kinds = args.only.split(",") if args.only else KINDS
-    result = run(kinds, args.seeds, args.default)
+    result = run(kinds, args.seeds, args.default, peers=args.peers)
     print_tables(result)
     if args.json:
         args.json.write_text(json.dumps(result, indent=1, default=float))
