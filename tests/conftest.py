@@ -51,7 +51,7 @@ def fast_schedule() -> dict:
 
 
 @pytest.fixture(scope="session")
-def hand2500():
+def small_hand():
     """The real MyoHand decimated to 2.5k vertices."""
     from skelmorph import datasets
 
@@ -59,12 +59,12 @@ def hand2500():
 
 
 @pytest.fixture(scope="session")
-def fused_hand_subject(hand2500):
-    """A synthetic subject of ``hand2500`` over its whole joint range (seed 4), fused at
+def fused_subject(small_hand):
+    """A synthetic subject of ``small_hand`` over its whole joint range (seed 4), fused at
     1 mm voxels to an 8k-vertex target: its truth is known exactly."""
     from skelmorph.simulate import synthetic_subject
 
-    return synthetic_subject(hand2500, seed=4, pose="within", voxel_mm=1.0,
+    return synthetic_subject(small_hand, seed=4, pose="within", voxel_mm=1.0,
                              target_vertices=8000)
 
 

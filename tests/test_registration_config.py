@@ -73,7 +73,7 @@ def test_every_level_kind_declares_its_keys():
         assert load_config({"levels": [spec]})["levels"][0]["kind"] == kind
 
 
-def test_a_bad_config_fails_before_any_work(monkeypatch):
+def test_a_bad_config_fails_before_any_work():
     """register checks the configuration before it reads the target: a bad key with an
     absurd target still reports the key."""
     from skelmorph import datasets

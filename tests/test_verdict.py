@@ -13,37 +13,28 @@ from skelmorph.formats.native import save_native
 from skelmorph.verdict import THRESHOLDS, assess
 
 
-@pytest.fixture(scope="module")
-def hand(hand2500):
-    return hand2500
-
-
-@pytest.fixture(scope="module")
-def subject(fused_hand_subject):
-    return fused_hand_subject
-
-
 def _status(verdict) -> dict[str, str]:
     return {b.bone: b.status for b in verdict.bones}
 
 
-def test_the_true_bones_are_ok(hand, subject):
-    v = assess(hand, subject.truth_positions, subject.target_vertices, subject.target_faces)
+def test_the_true_bones_are_ok(small_hand, fused_subject):
+    s = fused_subject
+    v = assess(small_hand, s.truth_positions, s.target_vertices, s.target_faces)
     assert v.status == "ok", v.lines()
     assert all(b.matched > THRESHOLDS["matched"]["suspect"] for b in v.bones)
     assert v.uncovered < 0.05 and v.symmetric_mean < 0.5 * v.tolerance_mm
 
 
 @pytest.mark.parametrize("bone, onto", [("2distph_r", "2midph_r"), ("lunate_r", "scaphoid_r")])
-def test_a_captured_bone_fails(hand, subject, bone, onto):
+def test_a_captured_bone_fails(small_hand, fused_subject, bone, onto):
     """A bone moved onto its neighbour (its centroid on the neighbour's) keeps a small
     distance to the fused target, but sits on the neighbour: it fails, naming it."""
-    x = subject.truth_positions.copy()
-    vb, names = hand.vertex_bone, hand.bone_names
+    x = fused_subject.truth_positions.copy()
+    vb, names = small_hand.vertex_bone, small_hand.bone_names
     b, c = names.index(bone), names.index(onto)
     x[vb == b] += x[vb == c].mean(axis=0) - x[vb == b].mean(axis=0)
-    v = assess(hand, x, subject.target_vertices, subject.target_faces,
-               start_positions=subject.truth_positions)
+    v = assess(small_hand, x, fused_subject.target_vertices, fused_subject.target_faces,
+               start_positions=fused_subject.truth_positions)
     bv = v.bones[b]
     assert bv.status == "failed" and bv.overlaps == onto, bv
     assert any("captured" in r or "place taken" in r for r in bv.reasons), bv.reasons
@@ -53,33 +44,33 @@ def test_a_captured_bone_fails(hand, subject, bone, onto):
     assert all(_status(v)[n] == "ok" for n in far)
 
 
-def test_a_diverged_run_fails_and_is_worse_than_its_start(hand, subject):
-    x = subject.truth_positions + [60.0, -20.0, 10.0]
-    v = assess(hand, x, subject.target_vertices, subject.target_faces,
-               start_positions=subject.truth_positions)
+def test_a_diverged_run_fails_and_is_worse_than_its_start(small_hand, fused_subject):
+    x = fused_subject.truth_positions + [60.0, -20.0, 10.0]
+    v = assess(small_hand, x, fused_subject.target_vertices, fused_subject.target_faces,
+               start_positions=fused_subject.truth_positions)
     assert v.status == "failed"
     assert any("farther from the target than its start" in r for r in v.reasons)
-    assert sum(b.status == "failed" for b in v.bones) >= 0.8 * hand.n_bones
+    assert sum(b.status == "failed" for b in v.bones) >= 0.8 * small_hand.n_bones
 
 
-def test_a_bone_missing_from_the_target_is_flagged(hand, subject):
+def test_a_bone_missing_from_the_target_is_flagged(small_hand, fused_subject):
     """The target without the thumb's distal phalanx (as if outside the field of view):
     that bone is not ok, and says it lies off the target."""
-    tv, tf = subject.target_vertices, subject.target_faces
-    b = hand.bone_names.index("thumbdist_r")
-    centre = subject.truth_positions[hand.vertex_bone == b].mean(axis=0)
-    radius = 0.6 * np.ptp(subject.truth_positions[hand.vertex_bone == b], axis=0).max()
+    tv, tf = fused_subject.target_vertices, fused_subject.target_faces
+    b = small_hand.bone_names.index("thumbdist_r")
+    centre = fused_subject.truth_positions[small_hand.vertex_bone == b].mean(axis=0)
+    radius = 0.6 * np.ptp(fused_subject.truth_positions[small_hand.vertex_bone == b], axis=0).max()
     keep = np.linalg.norm(tv[tf].mean(axis=1) - centre, axis=1) > radius
-    v = assess(hand, subject.truth_positions, tv, tf[keep])
+    v = assess(small_hand, fused_subject.truth_positions, tv, tf[keep])
     bv = v.bones[b]
     assert bv.status != "ok" and any("on the target" in r for r in bv.reasons), bv
 
 
-def test_register_cli_exits_3_on_a_failed_verdict(tmp_path, hand, capsys):
+def test_register_cli_exits_3_on_a_failed_verdict(tmp_path, small_hand, capsys):
     """A registration that cannot reach its target (a start on nothing, one short rigid
     level): the folder is written, one warning per failed bone, exit code 3."""
-    save_native(hand, tmp_path / "hand")
-    save_mesh(tmp_path / "far.ply", hand.rest + [0.0, 0.0, 400.0], hand.faces)
+    save_native(small_hand, tmp_path / "hand")
+    save_mesh(tmp_path / "far.ply", small_hand.rest + [0.0, 0.0, 400.0], small_hand.faces)
     (tmp_path / "cfg.toml").write_text(
         '[initial]\nmethod = "identity"\n[[levels]]\nkind = "bones"\nmax_iterations = 1\n')
     rc = main(["register", str(tmp_path / "hand"), str(tmp_path / "far.ply"), "-o",
@@ -88,22 +79,23 @@ def test_register_cli_exits_3_on_a_failed_verdict(tmp_path, hand, capsys):
     assert rc == 3
     assert (tmp_path / "out" / "metrics.json").is_file()
     warnings = [line for line in err.splitlines() if line.startswith("warning: failed: bone")]
-    assert len(warnings) == hand.n_bones
+    assert len(warnings) == small_hand.n_bones
 
 
-def test_a_bone_stretched_beyond_a_similarity_is_flagged(hand, subject):
+def test_a_bone_stretched_beyond_a_similarity_is_flagged(small_hand, fused_subject):
     """The third metacarpal's far half stretched to twice its length (as a bone
     pulled onto anatomy the template lacks): its deformation beyond a similarity is
     reported; the true bones' stays below the suspect threshold."""
-    v0 = assess(hand, subject.truth_positions, subject.target_vertices, subject.target_faces)
+    s = fused_subject
+    v0 = assess(small_hand, s.truth_positions, s.target_vertices, s.target_faces)
     assert max(b.deformation for b in v0.bones) < THRESHOLDS["deformation"]["suspect"]
-    x = subject.truth_positions.copy()
-    b = hand.bone_names.index("3mc_r")
-    sel = hand.vertex_bone == b
+    x = fused_subject.truth_positions.copy()
+    b = small_hand.bone_names.index("3mc_r")
+    sel = small_hand.vertex_bone == b
     c = x[sel].mean(axis=0)
     axis = np.linalg.svd(x[sel] - c, full_matrices=False)[2][0]
-    s = (x[sel] - c) @ axis
-    x[sel] += np.maximum(s, 0.0)[:, None] * axis
-    bv = assess(hand, x, subject.target_vertices, subject.target_faces).bones[b]
+    along = (x[sel] - c) @ axis
+    x[sel] += np.maximum(along, 0.0)[:, None] * axis
+    bv = assess(small_hand, x, fused_subject.target_vertices, fused_subject.target_faces).bones[b]
     assert bv.deformation > THRESHOLDS["deformation"]["suspect"], bv.deformation
     assert bv.status != "ok" and any("shape changed" in r for r in bv.reasons), bv.reasons

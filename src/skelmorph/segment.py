@@ -346,16 +346,20 @@ def level_ranges(levels: list[dict], bone_scale_mm: float, voxel_mm: float,
     return out
 
 
+def level_of(progress: float, n_levels: int) -> int:
+    """The level that ``progress`` falls in; the driver reports
+    ``progress = (level + iteration / iterations) / n_levels``."""
+    return int(min(max(np.floor(float(progress) * n_levels + 1e-9), 0), n_levels - 1))
+
+
 class LevelRange:
-    """``progress -> half-range (mm)`` of the level that ``progress`` falls in; the driver
-    reports ``progress = (level + iteration / iterations) / n_levels``."""
+    """``progress -> half-range (mm)`` of the level that ``progress`` falls in."""
 
     def __init__(self, ranges: list[float]) -> None:
         self.ranges = [float(r) for r in ranges]
 
     def level(self, progress: float) -> int:
-        n = len(self.ranges)
-        return int(min(max(np.floor(float(progress) * n + 1e-9), 0), n - 1))
+        return level_of(progress, len(self.ranges))
 
     def __call__(self, progress: float) -> float:
         return self.ranges[self.level(progress)]
@@ -633,7 +637,7 @@ def segment(template: Template, reference_image: Volume | str | Path,
     corr = RobustCorrespondences(
         corr, float(opts["kappa"]), floor_mm=voxel, masses=template.vertex_masses(),
         start=start, scale_bounds=(float(opts["scale_min"]), float(opts["scale_max"])),
-        guard=lambda p: LevelRange([0.0] * n_lv).level(p) in skeleton_levels,
+        guard=lambda p: level_of(p, n_lv) in skeleton_levels,
         leash_mm=leash)
     t0 = time.perf_counter()
     reg = register(template, None, cfg, correspondences=corr, initial_transform=T0,

@@ -75,6 +75,7 @@ class BoneVerdict:
     overlaps: str | None
     status: str = "ok"
     reasons: list[str] = field(default_factory=list)
+    failed_checks: list[str] = field(default_factory=list)  # THRESHOLDS keys past "fail"
 
 
 @dataclass
@@ -256,6 +257,8 @@ def _rate(bv: BoneVerdict, tol: float) -> None:
         if bad_fail or bad_suspect:
             level = max(level, 2 if bad_fail else 1)
             bv.reasons.append(message)
+        if bad_fail:
+            bv.failed_checks.append(key)
     bv.status = STATUSES[level]
 
 

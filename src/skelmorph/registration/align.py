@@ -123,14 +123,16 @@ def align_skeleton(
     src_v: np.ndarray, src_f: np.ndarray, dst_v: np.ndarray, dst_f: np.ndarray,
     *, allow_reflection: bool = False, scale: bool = True, iterations: int = 15,
     dst_bvh: TriangleBVH | None = None, check_mirror: bool = True,
-    shifts: tuple[float, ...] = (-0.3, -0.15, 0.15, 0.3),
+    shifts: tuple[float, ...] = (),
 ) -> Alignment:
     """Best similarity transform of the whole template onto the target (see module doc).
 
     With ``check_mirror`` (and reflections not allowed) the 4 mirrored candidates are
     refined too, and the best of their residuals is ``mirrored_residual``: a target much
     better fitted mirrored is the other side (a left limb for a right template).
-    ``candidate_matrices`` (the joint search's starts) are the unshifted candidates.
+    ``shifts``: also start each candidate moved by these fractions of the target's length
+    along its long axis (:data:`skelmorph.registration.start.SHIFTS`); the best by
+    ``score`` wins. ``candidate_matrices`` (the joint search's starts) are unshifted.
     """
     bvh = dst_bvh or TriangleBVH(dst_v, dst_f)
     _, cov = surface_moments(dst_v, dst_f)

@@ -24,8 +24,8 @@ from ..geometry.rigid import apply, kabsch
 from ..model import Template
 from ..verdict import Verdict, assess
 
-#: Verdict keys whose failure means "captured": the bone is re-seeded.
-CAPTURE_KEYS = ("overlap", "coverage")
+#: Verdict checks whose failure means "captured": the bone is re-seeded.
+CAPTURE_CHECKS = ("overlap", "coverage")
 
 
 def _uncovered(template: Template, x: np.ndarray, tv: np.ndarray, tol: float) -> np.ndarray:
@@ -46,11 +46,6 @@ def _rigid_icp(points: np.ndarray, target: np.ndarray, iterations: int = 20,
     return T
 
 
-def _captured(bone) -> bool:
-    return bone.status == "failed" and any(
-        word in r for r in bone.reasons for word in ("captured", "place taken"))
-
-
 def reseed_captured(template: Template, x: np.ndarray, tv: np.ndarray, tf: np.ndarray,
                     verdict: Verdict, *, reach: float = 3.0, min_area: float = 0.3,
                     target_bvh: TriangleBVH | None = None) -> tuple[np.ndarray, list[str]]:
@@ -60,7 +55,7 @@ def reseed_captured(template: Template, x: np.ndarray, tv: np.ndarray, tf: np.nd
     vb = template.vertex_bone
     moved = []
     for bv in verdict.bones:
-        if not _captured(bv):
+        if not set(bv.failed_checks) & set(CAPTURE_CHECKS):
             continue
         b = template.bone_index(bv.bone)
         sel = vb == b

@@ -36,6 +36,9 @@ from .target import Target
 #: the best proper fit's.
 MIRROR_RATIO = 0.6
 
+#: Starts shifted along the target's long axis (x its length) for the rigid start.
+SHIFTS = (-0.3, -0.15, 0.15, 0.3)
+
 
 @dataclass
 class Start:
@@ -76,10 +79,12 @@ def initial_placement(template: Template, target: Target, initial: dict,
                 "template and target do not overlap (their bounding boxes are disjoint): "
                 "use initial.method = 'inertia' or give an initial transform")
         return Start(np.eye(4))
+    search = method == "search" and bool(template.joints) and searcher is not None
     alignment = align_skeleton(
         template.rest, template.faces, tv, tf, allow_reflection=initial["allow_reflection"],
         scale=initial["scale"], iterations=initial["icp_iterations"],
-        dst_bvh=target.correspondences.target_bvh)
+        dst_bvh=target.correspondences.target_bvh,
+        shifts=() if search else SHIFTS)  # the joint search starts from the unshifted ones
     warnings = []
     m, proper = alignment.mirrored_residual, min(alignment.candidates)
     if m is not None and m < MIRROR_RATIO * proper:
@@ -87,7 +92,7 @@ def initial_placement(template: Template, target: Target, initial: dict,
             f"the target looks mirrored (the other side: fitted mirrored {m:.1f} mm vs "
             f"{proper:.1f} mm): register a template of the same side (mirror the template "
             "or the target)")
-    if method == "search" and template.joints and searcher is not None:
+    if search:
         posed = searcher().run(alignment.candidate_matrices).bone_transforms
         return Start(posed[spanning_tree(template)[1]], posed, warnings)
     return Start(alignment.matrix, warnings=warnings)
