@@ -91,6 +91,7 @@ class Verdict:
     start_symmetric_mean: float | None = None
     symmetric_mean: float = 0.0
     reasons: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)  # what the user should know (mirrored)
 
     @property
     def failed(self) -> list[BoneVerdict]:
@@ -104,10 +105,11 @@ class Verdict:
         return asdict(self)
 
     def lines(self) -> list[str]:
-        """One line per bone that is not ok, then the run's own reasons."""
+        """One line per bone that is not ok, then the run's own reasons and notes."""
         out = [f"{b.status}: bone {b.bone}: {'; '.join(b.reasons)}"
                for b in self.bones if b.status != "ok"]
-        return out + [f"{self.status}: {r}" for r in self.reasons]
+        return (out + [f"{self.status}: {r}" for r in self.reasons]
+                + [f"note: {n}" for n in self.notes])
 
 
 def match_tolerance(target_vertices: np.ndarray, target_faces: np.ndarray, *,

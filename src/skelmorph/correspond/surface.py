@@ -12,7 +12,18 @@ Per iteration (method.md section 1), with ``x`` the current template positions:
 
 Outlier rejection, each way: distance above ``mean + kappa * std``; normals that
 disagree (``n_template . n_target < normal_min``); a closest point on an open border
-of the other surface; different bone labels when the target is labelled.
+of the other surface; different bone labels when the target is labelled. Backward pairs
+come from **reciprocal** target parts: the template point ``z_k`` that target vertex
+``k`` hits has its own forward closest point ``y(z_k)`` (the forward points of its
+triangle's corners, weighted by ``w``); vertex ``k`` is reciprocal when ``|y_k - y(z_k)|
+<= reciprocal |y_k - z_k| + s`` (``s``: the target's median edge). A connected part of the
+target (a separate bone of a segmentation) that is **unclaimed** — the template area whose
+forward closest points land on it is below a third of its own area — and mostly (over
+half) not reciprocal is anatomy the template lacks (a pelvis beyond a femur, a fibula
+beside a tibia): it is nearest to a template bone whose own closest target lies elsewhere,
+and would otherwise pull that bone over it; its backward pairs are dropped. Within a kept
+part every pair stays (a bone end the template does not reach yet is not reciprocal but
+must pull). A target fused into one part keeps all its pairs.
 All exact point-to-triangle distances, float64, mm.
 
 Speed: the two tree queries (each hinted by the last iteration's faces) plus fused numba
@@ -31,7 +42,9 @@ import numpy as np
 from ..geometry.closest import ClosestPoints, TriangleBVH
 from ..geometry.mesh import (
     boundary_vertices,
+    connected_components,
     face_and_vertex_normals,
+    face_areas,
     face_normals,
     vertex_normals,
 )
@@ -68,6 +81,7 @@ class CorrespondenceOptions:
     bone_aware: bool = False  # unlabelled target: reject forward pairs to target points
     #                          whose nearest template bone is another bone
     max_distance: float = np.inf  # absolute cap (mm)
+    reciprocal: float = 0.5  # keep backward pairs with |y_k - y(z_k)| <= this |y_k - z_k| + s
 
 
 def _on_border(hit: ClosestPoints, faces: np.ndarray, border: np.ndarray) -> np.ndarray:
@@ -82,6 +96,18 @@ def _on_border(hit: ClosestPoints, faces: np.ndarray, border: np.ndarray) -> np.
     corner_border = border[faces[f]]
     weighted = hit.barycentric > 1e-9
     return np.all(corner_border | ~weighted, axis=1) & (hit.face >= 0)
+
+
+def reciprocal_pairs(target_vertices: np.ndarray, bwd: ClosestPoints,
+                     forward_points: np.ndarray, template_faces: np.ndarray,
+                     ratio: float, slack: float) -> np.ndarray:
+    """(M,) True where target vertex ``k``'s backward pair is reciprocal (module docstring):
+    ``|y_k - sum_j w_j y(c_j)| <= ratio |y_k - z_k| + slack`` over the corners ``c_j`` of
+    the template triangle it hits (mm)."""
+    f = np.where(bwd.face >= 0, bwd.face, 0)
+    back = np.einsum("mj,mjd->md", bwd.barycentric, forward_points[template_faces[f]])
+    gap = np.linalg.norm(target_vertices - back, axis=1)
+    return (gap <= ratio * bwd.distance + slack) & (bwd.face >= 0)
 
 
 def _statistical_inliers(d: np.ndarray, kappa: float, cap: float) -> np.ndarray:
@@ -282,6 +308,13 @@ class SurfaceCorrespondences:
         self.target_face_normals = face_normals(self.target_vertices, self.target_faces)
         self.target_vertex_normals = vertex_normals(self.target_vertices, self.target_faces)
         self.target_border = boundary_vertices(self.target_faces, len(self.target_vertices))
+        tri = self.target_vertices[self.target_faces]
+        self.target_edge = float(np.median(np.linalg.norm(tri - np.roll(tri, 1, axis=1),
+                                                          axis=2))) if len(tri) else 0.0
+        self.target_parts = connected_components(self.target_faces, len(self.target_vertices))
+        self.target_part_areas = np.bincount(
+            self.target_parts[self.target_faces[:, 0]],
+            weights=face_areas(self.target_vertices, self.target_faces))
         n = len(self.vertex_bone)
         self.template_border = boundary_vertices(self.template_faces, n)
         self._template_bvh: TriangleBVH | None = None
@@ -369,6 +402,26 @@ class SurfaceCorrespondences:
         hit_vertex = self.target_faces[ff, np.argmax(fwd.barycentric, axis=1)]
         return label[hit_vertex] == self.vertex_bone
 
+    def _reciprocal(self, positions: np.ndarray, fwd: ClosestPoints, bwd: ClosestPoints,
+                    bok: np.ndarray) -> None:
+        """In place ``bok &=``: not on a target part the template lacks (unclaimed and
+        mostly not reciprocal, module docstring; nothing dropped when ``reciprocal`` is
+        inf or the target is one part)."""
+        parts = self.target_parts
+        if not np.isfinite(self.options.reciprocal) or parts.max() == 0:
+            return
+        n_parts = len(self.target_part_areas)
+        ff = np.where(fwd.face >= 0, fwd.face, 0)
+        hit_part = parts[self.target_faces[ff, 0]]
+        area = np.bincount(self.template_faces[:, 0], minlength=len(positions),
+                           weights=face_areas(positions, self.template_faces))
+        claimed = np.bincount(hit_part, weights=area, minlength=n_parts)
+        recip = reciprocal_pairs(self.target_vertices, bwd, fwd.points, self.template_faces,
+                                 self.options.reciprocal, self.target_edge)
+        share = np.bincount(parts, weights=recip, minlength=n_parts) / np.bincount(parts)
+        lacking = (claimed < self.target_part_areas / 3.0) & (share < 0.5)
+        bok &= ~lacking[parts]
+
     # -------------------------------------------------------------- blended
     def __call__(self, positions: np.ndarray, progress: float = 0.0) -> SurfaceMatches:
         """Blended displacements for the template at ``positions`` (``progress`` unused)."""
@@ -378,6 +431,7 @@ class SurfaceCorrespondences:
         fnormals, vnormals = face_and_vertex_normals(positions, self.template_faces, check=False)
         fwd, fok = self.forward(positions, vnormals)
         bwd, bok = self.backward(positions, template_face_normals=fnormals)
+        self._reciprocal(positions, fwd, bwd, bok)
         if self.options.bone_aware and self.target_labels is None:
             _claimed_tests(
                 fok, fwd.face, fwd.barycentric, bwd.face, bwd.barycentric, self.target_faces,
@@ -437,6 +491,7 @@ class SurfaceCorrespondences:
         normals = vertex_normals(positions, self.template_faces)
         fwd, fok = self.forward_reference(positions, normals)
         bwd, bok = self.backward_reference(positions)
+        self._reciprocal(positions, fwd, bwd, bok)
         if self.options.bone_aware and self.target_labels is None:
             fok &= self._claimed_by_own_bone(fwd, bwd)
 

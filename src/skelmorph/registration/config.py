@@ -32,6 +32,7 @@ MOVED_KEYS = {
 #: Allowed values of the string keys.
 CHOICES = {
     ("initial", "method"): ("search", "inertia", "identity", "none"),
+    ("initial", "mirror"): ("auto", "refuse"),
     ("schedule", "cluster_metric"): ("euclidean", "geodesic"),
     ("schedule", "shape_matching"): ("fast", "sparse"),
 }

@@ -35,6 +35,7 @@ import numpy as np
 from ..correspond.surface import CorrespondenceOptions
 from ..frames import with_positions
 from ..geometry.rigid import per_label_kabsch
+from ..mirror import lateral_axis, mirrored, reflection
 from ..model import Template, TemplateError
 from ..pose import constrain_positions, place_frames_within_limits
 from ..statistics import regularised_goals
@@ -91,6 +92,7 @@ def register(
         config = None if schedule == "default" else schedule
         schedule = f"{schedule} (automatic: {why})"
     cfg = load_config(config)
+    target_input = target
     target = _target(template, target, correspondences, target_labels, cfg)
     if correspondences is not None and initial_transform is None:
         cfg["initial"]["method"] = "identity"
@@ -100,6 +102,16 @@ def register(
 
     t0 = time.perf_counter()
     start = initial_placement(template, target, cfg["initial"], searcher, initial_transform)
+    mirror = None
+    if start.mirrored and cfg["initial"]["mirror"] == "auto":  # the other side: mirror it
+        template, mirror = mirrored(template), reflection(lateral_axis(template),
+                                                            template.rest.mean(axis=0))
+        target = _target(template, target_input, correspondences, target_labels, cfg)
+        searcher = _searcher(template, target, scale_mm, cfg)
+        start = dataclasses.replace(
+            initial_placement(template, target, cfg["initial"], searcher), mirrored=(
+                f"{start.mirrored}: registered the template mirrored (skelmorph.mirror; "
+                "initial.mirror = 'refuse' fails instead)"))
     t_init = time.perf_counter() - t0
     state = starting_state(template, start, cfg, scale_mm, searcher)
     start_positions = state.x.copy()
@@ -117,8 +129,8 @@ def register(
     report(None)
 
     result = _result(state, start, start_positions, target, history, t_start, t_init,
-                     t_levels, verdict)
-    result.schedule = schedule
+                     t_levels, verdict, refuse_mirrored=mirror is None)
+    result.schedule, result.mirror = schedule, mirror
     return result
 
 
@@ -178,9 +190,10 @@ def _reseed(state: RegistrationState, target: Target, start_positions: np.ndarra
 
 def _result(state: RegistrationState, start: Any, start_positions: np.ndarray, target: Target,
             history: list[dict], t_start: float, t_init: float, t_levels: float,
-            verdict: Any = None) -> RegistrationResult:
+            verdict: Any = None, refuse_mirrored: bool = True) -> RegistrationResult:
     """The registered template (frames carried un-posed, then within the limits) and its
-    verdict (:func:`skelmorph.verdict.assess`, on a target surface)."""
+    verdict (:func:`skelmorph.verdict.assess`, on a target surface): failed when the start
+    found the target mirrored and ``refuse_mirrored``, else noting the mirror."""
     template, x = state.template, state.x
     t_final = time.perf_counter()
     result_template = with_positions(template, x, posed=True, locality=state.locality)
@@ -197,9 +210,12 @@ def _result(state: RegistrationState, start: Any, start_positions: np.ndarray, t
         verdict = assess(template, x, target.vertices, target.faces,
                          start_positions=start_positions,
                          target_bvh=target.correspondences.target_bvh)
-    if verdict is not None and start.warnings:
-        verdict.reasons += start.warnings
+    if verdict is not None and start.mirrored and refuse_mirrored:
+        verdict.reasons.append(f"{start.mirrored}: register a template of the same side "
+                               "(initial.mirror = 'auto' mirrors it)")
         verdict.status = "failed"
+    elif verdict is not None and start.mirrored:
+        verdict.notes.append(start.mirrored)
     t_verdict = time.perf_counter() - t_verdict
     timings = {
         "initial_alignment_s": t_init,

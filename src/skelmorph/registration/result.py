@@ -18,7 +18,8 @@ class RegistrationResult:
     Attributes
     ----------
     template : the subject-specific template (rest = registered positions, frames moved).
-    source : the input template (unchanged).
+    source : the template registered: the input (unchanged), or its mirror when the target
+        was the other side (``mirror``).
     bone_transforms : (B, 4, 4) each bone's optimal rigid (similarity for the initial
         alignment included) transform from the source's rest to the result.
     initial_transform : (4, 4) the initial whole-skeleton similarity transform (with the
@@ -31,6 +32,8 @@ class RegistrationResult:
     verdict : how far the result can be trusted, without ground truth
         (:class:`skelmorph.verdict.Verdict`; None with custom correspondences).
     schedule : which schedule ran: ``"given"`` or the automatic choice and why.
+    mirror : (4, 4) the reflection that made ``source`` from the input template when the
+        start found the target mirrored (``[initial] mirror = "auto"``), else None.
     """
 
     template: Template
@@ -43,19 +46,28 @@ class RegistrationResult:
     timings: dict = field(default_factory=dict)
     verdict: Any = None
     schedule: str = "given"
+    mirror: np.ndarray | None = None
 
     @property
     def positions(self) -> np.ndarray:
         return self.template.rest
 
+    @property
+    def mirrored(self) -> bool:
+        """Whether the template was registered mirrored (the target is the other side)."""
+        return self.mirror is not None
+
     def map_points(self, points: np.ndarray, *, k: int = 8) -> np.ndarray:
-        """Carry other points (landmarks, soft tissue; mm) through the fitted deformation.
+        """Carry other points (landmarks, soft tissue; mm, in the input template's frame)
+        through the fitted deformation (reflected first when ``mirrored``).
 
         Each point moves by the rigid transform of the bone of its nearest template
         vertex, plus the inverse-distance-weighted non-rigid residual
         ``x_i - T_b(i) xr_i`` of its ``k`` nearest template vertices.
         """
         pts = np.asarray(points, dtype=float).reshape(-1, 3)
+        if self.mirror is not None:
+            pts = pts @ self.mirror[:3, :3].T + self.mirror[:3, 3]
         src = self.source.rest
         tree = cKDTree(src)
         k = min(k, len(src))
@@ -80,5 +92,6 @@ class RegistrationResult:
             "joints_valid": None if self.pose is None else bool(np.all(self.pose.valid)),
             "verdict": None if self.verdict is None else self.verdict.status,
             "schedule": self.schedule,
+            "mirrored": self.mirrored,
             **self.timings,
         }

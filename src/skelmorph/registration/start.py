@@ -13,14 +13,15 @@
 
 A caller's own ``initial_transform`` (4x4 similarity) replaces all of them. The automatic
 starts also fit the template mirrored: when the mirrored fit is much better
-(:data:`MIRROR_RATIO`) the target is the other side, and the start says so
-(:attr:`Start.warnings`; the registration's verdict then fails).
+(:data:`MIRROR_RATIO`) the target is the other side and the start says so
+(:attr:`Start.mirrored`); the registration then registers the mirrored template
+(``[initial] mirror = "auto"``, :mod:`skelmorph.mirror`) or fails (``"refuse"``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -46,12 +47,12 @@ class Start:
 
     ``matrix``: (4, 4) the whole skeleton's similarity (with the joint search: the root
     bone's); ``bone_transforms``: (B, 4, 4) per-bone transforms of the joint search (the
-    bones posed), or None; ``warnings``: what the start found wrong (a mirrored target).
+    bones posed), or None; ``mirrored``: why the target looks like the other side, or None.
     """
 
     matrix: np.ndarray
     bone_transforms: np.ndarray | None = None
-    warnings: list[str] = field(default_factory=list)
+    mirrored: str | None = None
 
 
 def initial_placement(template: Template, target: Target, initial: dict,
@@ -85,17 +86,17 @@ def initial_placement(template: Template, target: Target, initial: dict,
         scale=initial["scale"], iterations=initial["icp_iterations"],
         dst_bvh=target.correspondences.target_bvh,
         shifts=() if search else SHIFTS)  # the joint search starts from the unshifted ones
-    warnings = []
     m, proper = alignment.mirrored_residual, min(alignment.candidates)
+    mirrored = None
     if m is not None and m < MIRROR_RATIO * proper:
-        warnings.append(
-            f"the target looks mirrored (the other side: fitted mirrored {m:.1f} mm vs "
-            f"{proper:.1f} mm): register a template of the same side (mirror the template "
-            "or the target)")
+        mirrored = (f"the target looks mirrored (the other side: fitted mirrored {m:.1f} mm "
+                    f"vs {proper:.1f} mm)")
+        if initial["mirror"] == "auto":  # the caller registers the mirrored template
+            return Start(alignment.matrix, mirrored=mirrored)
     if search:
         posed = searcher().run(alignment.candidate_matrices).bone_transforms
-        return Start(posed[spanning_tree(template)[1]], posed, warnings)
-    return Start(alignment.matrix, warnings=warnings)
+        return Start(posed[spanning_tree(template)[1]], posed, mirrored)
+    return Start(alignment.matrix, mirrored=mirrored)
 
 
 def starting_state(template: Template, start: Start, config: dict, bone_scale_mm: float,

@@ -382,6 +382,8 @@ def _page(data: dict) -> str:
                            f"{_fmt(verdict.get('tolerance_mm'), 2)} mm"])
         for reason in verdict.get("reasons", []):
             summary.insert(1, ["verdict: run", reason])
+        for note in verdict.get("notes", []):
+            summary.insert(1, ["verdict: note", note])
     if m.get("schedule"):
         summary.append(["schedule", m["schedule"]])
     rated = {b["bone"]: b for b in verdict.get("bones", [])}

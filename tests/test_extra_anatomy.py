@@ -1,0 +1,62 @@
+"""Target anatomy the template lacks (issue 14): reciprocal backward pairs
+(:func:`skelmorph.correspond.surface.reciprocal_pairs`) keep a real femur off the pelvis
+that only the target has."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from helpers import load_subject, make_template, pair_bones
+
+from skelmorph.correspond.surface import SurfaceCorrespondences, reciprocal_pairs
+from skelmorph.metrics import per_bone_surface_metrics
+from skelmorph.registration import load_config, register
+
+PAIR = ("ICL_MRI", "JIA_MRI")
+
+
+def test_reciprocal_pairs_match_a_loop_reference(small_hand, fused_subject):
+    corr = SurfaceCorrespondences(fused_subject.target_vertices, fused_subject.target_faces,
+                                  small_hand.faces, small_hand.vertex_bone)
+    x = small_hand.rest + np.array([1.5, -0.5, 0.8])
+    fwd = corr.target_bvh.query(x)
+    corr.backward(x)  # builds the template tree at x
+    bwd = corr._template_bvh.query(corr.target_vertices)
+    fast = reciprocal_pairs(corr.target_vertices, bwd, fwd.points, small_hand.faces, 0.5, 0.7)
+    for k in range(0, len(fast), 37):
+        corners = small_hand.faces[bwd.face[k]]
+        back = sum(bwd.barycentric[k, j] * fwd.points[corners[j]] for j in range(3))
+        gap = float(np.sqrt(np.sum((corr.target_vertices[k] - back) ** 2)))
+        assert fast[k] == (gap <= 0.5 * bwd.distance[k] + 0.7)
+    assert 0.05 < fast.mean() < 1.0  # some pairs are not reciprocal, most are
+
+
+@pytest.mark.slow
+def test_a_femur_is_not_pulled_over_a_pelvis_the_template_lacks(lowerlimb):
+    """ICL_MRI's bones without the pelvis onto JIA_MRI's with it: the femur stays on its
+    true bone (it was stretched 34 mm over the pelvis without reciprocal pairs)."""
+    a, b = PAIR
+    bones = tuple(pair_bones(a, b))
+    template = make_template(a, bones).select_bones(
+        [n for n in bones if n != "pelvis"])
+    s = load_subject(b)
+    verts, faces, off = [], [], 0
+    for n in bones:
+        v, f = s.bones[n]
+        verts.append(v)
+        faces.append(f + off)
+        off += len(v)
+    target = (np.concatenate(verts), np.concatenate(faces))
+    truth = {n: s.bones[n] for n in bones if n != "pelvis"}
+
+    def femur_error(reciprocal: float) -> tuple[float, object]:
+        cfg = load_config("lowerlimb")
+        cfg["correspondences"]["reciprocal"] = reciprocal
+        res = register(template, target, cfg)
+        rows = per_bone_surface_metrics(res.template.rest, template, truth, n_samples=800)
+        return next(r["mean"] for r in rows if r["bone"] == "femur_r"), res.verdict
+
+    error, verdict = femur_error(0.5)
+    assert error < 1.0  # measured 0.26 mm
+    assert next(v for v in verdict.bones if v.bone == "femur_r").status == "ok"
+    assert femur_error(np.inf)[0] > 5.0  # measured 34.5 mm: the test can fail
