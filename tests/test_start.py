@@ -92,8 +92,8 @@ def test_a_mirrored_target_is_detected(hand, cfg):
     mirrored = surface_target(hand, (apply(M, hand.rest), hand.faces[:, ::-1]),
                               cfg["correspondences"])
     start = initial_placement(hand, mirrored, {**cfg["initial"], "method": "inertia"}, None)
-    assert any("mirrored" in w for w in start.warnings), start.warnings
+    assert start.mirrored and "mirrored" in start.mirrored
     T = _moved(hand, 120.0, [1.0, 0.2, 0.0], [50.0, 0.0, 0.0])
     proper = surface_target(hand, (apply(T, hand.rest), hand.faces), cfg["correspondences"])
-    assert not initial_placement(hand, proper, {**cfg["initial"], "method": "inertia"},
-                                 None).warnings
+    assert initial_placement(hand, proper, {**cfg["initial"], "method": "inertia"},
+                             None).mirrored is None

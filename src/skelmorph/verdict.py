@@ -25,7 +25,11 @@ keep a small residual over its last 5 % of pairs. The verdict therefore looks at
   bones that missed their place) and, given the start, whether the result got worse.
 
 ``tol`` is the *match tolerance*: ``tol_factor`` (default 2) x the median edge length of
-the target (its resolution), at least ``min_tol_mm``. Each bone gets ``ok``, ``suspect``
+the target (its resolution), within ``[min_tol_mm, max_tol_mm]``: distances are exact
+point-to-triangle ones, and a coarse target's chords stray from the surface they sample
+by only ``e^2 / 8 R`` (0.2 mm for 4 mm edges at a 10 mm radius), so the tolerance stops
+growing with the edge at 1.5 mm (a 4 mm-edge MRI mesh gave 8.5 mm, and a femur 3.4 mm off
+its bone passed as ok). Each bone gets ``ok``, ``suspect``
 or ``failed`` with its reasons (:data:`THRESHOLDS`); the run is ``failed`` when any bone
 failed or the result is worse than the start, ``suspect`` when any bone is suspect.
 
@@ -113,11 +117,14 @@ class Verdict:
 
 
 def match_tolerance(target_vertices: np.ndarray, target_faces: np.ndarray, *,
-                    tol_factor: float = 2.0, min_tol_mm: float = 0.5) -> float:
-    """``tol_factor`` x the target's median edge length (mm), at least ``min_tol_mm``."""
+                    tol_factor: float = 2.0, min_tol_mm: float = 0.5,
+                    max_tol_mm: float = 1.5) -> float:
+    """``tol_factor`` x the target's median edge length (mm), within ``[min_tol_mm,
+    max_tol_mm]``."""
     tri = np.asarray(target_vertices, dtype=float)[np.asarray(target_faces)]
     length = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2)  # each edge once per face
-    return max(float(tol_factor) * float(np.median(length)), float(min_tol_mm))
+    return min(max(float(tol_factor) * float(np.median(length)), float(min_tol_mm)),
+               float(max_tol_mm))
 
 
 def _vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
