@@ -2,6 +2,9 @@
 
 * :func:`myohand` -- the MyoHand right forearm and hand (``myo-sim==0.2.4``): 29 bones,
   23 limited hinges.
+* :func:`myoleg` -- the MyoLeg right lower limb (``myo-sim==0.2.4``, ``myolegs``): pelvis
+  (both halves), femur, tibia, patella, talus, foot; its muscles stay in the source model
+  (:func:`myoleg_spec`, :mod:`skelmorph.musculoskeletal`).
 * :func:`dog` -- the dm_control dog (``dm_control/suite/dog.xml``): 160 bones, with its
   skin as a :class:`~skelmorph.model.Surface`.
 
@@ -14,6 +17,7 @@ Both are built once per process and cached; every call returns a fresh copy.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import functools
 import warnings
@@ -24,8 +28,9 @@ import numpy as np
 
 from .model import Surface, Template, TemplateError
 
-__all__ = ["LOWERLIMB_SUBJECTS", "dog", "dog_model_path", "lowerlimb", "myohand",
-           "myohand_keyframes", "myohand_model"]
+__all__ = ["LOWERLIMB_SUBJECTS", "MYOLEG_BONES", "dog", "dog_model_path", "lowerlimb",
+           "myohand", "myohand_keyframes", "myohand_model", "myoleg", "myoleg_spec",
+           "quiet_mujoco"]
 
 MYOHAND_HINT = (
     "MyoHand needs myo-sim: pip install 'skelmorph[models]' (myo-sim==0.2.4, mujoco>=3.4,<4)"
@@ -38,28 +43,44 @@ LOWERLIMB_SUBJECTS = ("ICL_MRI", "JIA_MRI", "LHDL_CT", "TLEM2_CT")
 
 
 # ------------------------------------------------------------------------------ MyoHand
-def myohand_model():
-    """The compiled MyoHand ``mujoco.MjModel`` (whole ``myohand_r`` spec: torso to fingers)."""
-    try:
-        from myo_sim.build.compose import build_spec
-    except ImportError:
-        raise TemplateError(MYOHAND_HINT) from None
+@contextlib.contextmanager
+def quiet_mujoco():
+    """Silence myo-sim's harmless MuJoCo warning ("Attaching a spec with an empty prefix
+    ...") while building or compiling, so that MuJoCo does not append it to
+    MUJOCO_LOG.TXT in the working directory."""
     import mujoco
 
-    # myo-sim's composer triggers a harmless MuJoCo warning ("Attaching a spec with an
-    # empty prefix ..."); catch it so that MuJoCo does not append it to MUJOCO_LOG.TXT
-    # in the working directory.
     previous = mujoco.get_mju_user_warning()
     mujoco.set_mju_user_warning(lambda message: None)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            return build_spec("myohand_r").compile()
-    except Exception as exc:  # noqa: BLE001 - report any build failure in one line
-        msg = " ".join(str(exc).split())
-        raise TemplateError(f"cannot build MyoHand ({msg}); {MYOHAND_HINT}") from None
+            yield
     finally:
         mujoco.set_mju_user_warning(previous)
+
+
+def _myo_spec(name: str, compiled: bool = False):
+    """A fresh ``mujoco.MjSpec`` of one composed myo-sim model (``build_spec(name)``), or
+    its compiled ``MjModel``."""
+    try:
+        from myo_sim.build.compose import build_spec
+    except ImportError:
+        raise TemplateError(MYOHAND_HINT) from None
+    with quiet_mujoco():
+        try:
+            spec = build_spec(name)
+            model = spec.compile()  # fails here, not later, on a broken install
+        except Exception as exc:  # noqa: BLE001 - report any build failure in one line
+            msg = " ".join(str(exc).split())
+            raise TemplateError(
+                f"cannot build myo-sim's {name!r} ({msg}); {MYOHAND_HINT}") from None
+    return model if compiled else spec
+
+
+def myohand_model():
+    """The compiled MyoHand ``mujoco.MjModel`` (whole ``myohand_r`` spec: torso to fingers)."""
+    return _myo_spec("myohand_r", compiled=True)
 
 
 @functools.lru_cache(maxsize=1)
@@ -85,6 +106,43 @@ def myohand() -> Template:
 def myohand_keyframes() -> dict[str, list[float]]:
     """Keyframes (name -> qpos) of the MyoHand model; myo-sim 0.2.4 ships none (empty dict)."""
     return dict(_myohand().metadata["keyframes"])
+
+
+# ------------------------------------------------------------------------------ MyoLeg
+#: MyoLeg's right-leg bones (mesh names) that :func:`myoleg` keeps: those the lower-limb
+#: subjects have (pelvis = both halves; the fibula and toes are carried, not registered).
+MYOLEG_BONES = ("r_pelvis", "l_pelvis", "r_femur", "r_tibia", "r_patella", "r_talus",
+                "r_foot")
+
+
+def myoleg_spec():
+    """A fresh, editable ``mujoco.MjSpec`` of MyoLeg (myo-sim 0.2.4 ``build_spec('myolegs')``:
+    torso, both legs, 80 muscles on spatial tendons with wrapping geoms), lengths in metres."""
+    return _myo_spec("myolegs")
+
+
+@functools.lru_cache(maxsize=1)
+def _myoleg() -> Template:
+    from .formats.mjcf import load_mjcf
+    from .musculoskeletal.mjcf_model import reference_qpos
+
+    model = _myo_spec("myolegs", compiled=True)
+    t = load_mjcf(model, roots=["pelvis"], qpos=reference_qpos(model)).select_bones(MYOLEG_BONES)
+    t.metadata["source"] = "myo_sim.build.compose.build_spec('myolegs') (myo-sim 0.2.4)"
+    t.metadata["name"] = "myoleg"
+    t.metadata["builtin"] = "myoleg"
+    return t.validate()
+
+
+def myoleg() -> Template:
+    """The MyoLeg right lower limb as a template (mm, MuJoCo world frame z up) at its reference
+    pose (``qpos0`` with the knee's and patella's coupled joints set by their equality
+    constraints, :func:`skelmorph.musculoskeletal.mjcf_model.reference_qpos`):
+    bones :data:`MYOLEG_BONES` (7 meshes, 2,057 vertices), joints hip (3 DoFs), knee,
+    ankle, subtalar, patella. ``metadata["builtin"] = "myoleg"`` tells
+    :mod:`skelmorph.musculoskeletal` to take its muscles from :func:`myoleg_spec`.
+    Cached; returns a copy."""
+    return _myoleg().copy()
 
 
 # ------------------------------------------------------------------------------ dog

@@ -10,7 +10,7 @@ bone meshes        a folder of STL/PLY/OBJ/OFF/VTP, one each  :mod:`.meshes`
 labelled mesh      one ``*.vtp``/``*.ply`` with a bone label  :mod:`.meshes`
 =================  =========================================  ==========================
 
-Built-in names: ``myohand`` and ``dog`` load the real models that PyPI packages ship
+Built-in names: ``myohand``, ``myoleg`` and ``dog`` load the real models that PyPI packages ship
 (:mod:`skelmorph.datasets`).
 
 :func:`load_target` reads a registration target: a mesh file, or any model with its bones
@@ -32,7 +32,7 @@ __all__ = ["BUILTIN", "MESH_SUFFIXES", "load", "load_mesh", "load_target", "mesh
            "save_mesh"]
 
 MESH_SUFFIXES = {".stl", ".ply", ".obj", ".off", ".vtp"}
-BUILTIN = ("myohand", "dog")
+BUILTIN = ("myohand", "myoleg", "dog")
 
 
 def load(path: str | Path, **kwargs) -> Template:

@@ -196,6 +196,7 @@ def load_mjcf(
     weld_limit_deg: float = 2.0,
     weld_shift_mm: float = 0.5,
     length_scale: float = 1000.0,
+    qpos: Sequence[float] | None = None,
 ) -> Template:
     """Read a MuJoCo model's bones and joints as a :class:`Template` (mm, world frame at qpos0).
 
@@ -208,6 +209,9 @@ def load_mjcf(
     weld_limit_deg : limit (deg, both sides) of the axes that are no degree of freedom.
     weld_shift_mm : maximal joint shift (mm).
     length_scale : model units -> mm (1000 for metres).
+    qpos : pose the model at this configuration instead of ``qpos0`` (``m.nq`` values;
+        e.g. with coupled joints set by their equality constraints, which ``qpos0`` ignores).
+        ``metadata["qpos0"]`` records the pose used.
 
     See the module docstring for the rules (joint frames, limits, names, metadata).
     """
@@ -221,7 +225,11 @@ def load_mjcf(
     model, path = _compile(source)
     m = model
     data = mujoco.MjData(m)
-    data.qpos[:] = m.qpos0
+    if qpos is not None:
+        qpos = np.asarray(qpos, dtype=float).ravel()
+        if qpos.shape != (m.nq,) or not np.all(np.isfinite(qpos)):
+            raise TemplateError(f"qpos must hold {m.nq} finite values (got {qpos.shape[0]})")
+    data.qpos[:] = m.qpos0 if qpos is None else qpos
     mujoco.mj_kinematics(m, data)
 
     body_names = [m.body(b).name for b in range(m.nbody)]
@@ -421,7 +429,7 @@ def load_mjcf(
                       for i in range(len(bones))},
         "mujoco_joints": mj_joints,
         "qpos_map": qpos_map,
-        "qpos0": [float(q) for q in m.qpos0],
+        "qpos0": [float(q) for q in (m.qpos0 if qpos is None else qpos)],
         "keyframes": keyframes,
     }
     return Template.from_bones(bones, frames=frames, joints=joints, metadata=metadata)

@@ -1,0 +1,218 @@
+"""Carry what is attached to a bone (points, frames, radii, mass) with the bone's deformation.
+
+A bone deformed from template positions ``X`` (n, 3) to subject positions ``Y`` (n, 3), mm,
+is described near a point ``p`` by a **local affine fit** of its ``k`` nearest vertices:
+
+    w_j = exp(-(d_j / h)^2),  h = mean_j d_j          (d_j: distance of vertex j to p)
+    c_x = sum w_j x_j / W,  c_y = sum w_j y_j / W
+    C_xx = sum w_j (x_j - c_x)(x_j - c_x)^T,  C_yx = sum w_j (y_j - c_y)(x_j - c_x)^T
+    A = (C_yx + l S)(C_xx + l I)^-1,   l = eps tr(C_xx) / 3
+
+where ``S = s R`` is the weighted similarity (Procrustes) fit of the same vertices: where
+the neighbourhood is flat (``C_xx`` near rank 2) the affine falls back to the similarity
+instead of to the identity. The point moves to ``p' = c_y + A (p - c_x)``: exact for any
+affine deformation, a point on the surface stays on it to the fit's accuracy, and a point
+off it keeps its offset in the bone's local deformation. A frame follows the rotation of
+the polar decomposition ``A = R P`` and a radius along a frame axis ``e`` is scaled by
+``|A e|``. Everything is vectorised over the points (no Python loop over them).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..geometry.polar import polar_rotations
+from ..geometry.rigid import affine_fit
+from .data import MusculoskeletalModel
+
+__all__ = ["body_affine", "carry_frames", "carry_model", "carry_points", "local_affines",
+           "mesh_volume"]
+
+#: Neighbours of each local fit (capped at the bone's vertex count).
+NEIGHBOURS = 48
+#: Weight of the similarity fall-back in the local affine (relative to ``tr(C_xx) / 3``).
+SIMILARITY_WEIGHT = 1e-2
+
+
+def _similarity(Cyx: np.ndarray, Cxx: np.ndarray) -> np.ndarray:
+    """Weighted similarity ``s R`` from the cross-covariance ``C_yx`` (m, 3, 3) and ``C_xx``:
+    ``R`` = rotation of the polar decomposition of ``C_yx``, ``s = tr(R^T C_yx) / tr(C_xx)``."""
+    R = polar_rotations(Cyx)
+    s = np.einsum("nji,nji->n", R, Cyx) / np.maximum(np.trace(Cxx, axis1=1, axis2=2), 1e-300)
+    return s[:, None, None] * R
+
+
+def local_affines(source: np.ndarray, target: np.ndarray, points: np.ndarray,
+                  k: int = NEIGHBOURS) -> tuple[np.ndarray, np.ndarray]:
+    """The local affine deformation at each point: ``(A (m, 3, 3), t (m, 3))`` with
+    ``p' = A p + t`` (mm), from the ``k`` nearest ``source`` vertices moved to ``target``
+    (see the module docstring for the weights and the similarity fall-back)."""
+    X = np.asarray(source, dtype=float).reshape(-1, 3)
+    Y = np.asarray(target, dtype=float).reshape(-1, 3)
+    P = np.asarray(points, dtype=float).reshape(-1, 3)
+    if len(P) == 0:
+        return np.zeros((0, 3, 3)), np.zeros((0, 3))
+    k = int(min(k, len(X)))
+    d, idx = cKDTree(X).query(P, k=k)
+    d, idx = d.reshape(len(P), k), idx.reshape(len(P), k)
+    h = np.maximum(d.mean(axis=1, keepdims=True), 1e-9)
+    w = np.exp(-(d / h) ** 2)
+    w /= w.sum(axis=1, keepdims=True)
+    xs, ys = X[idx], Y[idx]
+    cx = np.einsum("nk,nkj->nj", w, xs)
+    cy = np.einsum("nk,nkj->nj", w, ys)
+    dx, dy = xs - cx[:, None], ys - cy[:, None]
+    Cxx = np.einsum("nk,nki,nkj->nij", w, dx, dx)
+    Cyx = np.einsum("nk,nki,nkj->nij", w, dy, dx)
+    lam = SIMILARITY_WEIGHT * np.trace(Cxx, axis1=1, axis2=2) / 3.0
+    S = _similarity(Cyx, Cxx)
+    lhs = Cxx + lam[:, None, None] * np.eye(3)
+    rhs = Cyx + lam[:, None, None] * S
+    # A lhs = rhs  <=>  lhs^T A^T = rhs^T (lhs symmetric)
+    A = np.transpose(np.linalg.solve(lhs, np.transpose(rhs, (0, 2, 1))), (0, 2, 1))
+    t = cy - np.einsum("nij,nj->ni", A, cx)
+    return A, t
+
+
+def body_affine(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The least-squares affine ``(A (3, 3), t (3,))`` of a whole bone, ``y ~ A x + t`` over
+    all its vertices (uniform weights; :func:`skelmorph.geometry.rigid.affine_fit`)."""
+    X = np.asarray(source, dtype=float).reshape(-1, 3)
+    T = affine_fit(X, np.asarray(target, dtype=float).reshape(-1, 3), np.ones(len(X)))
+    return T[:3, :3], T[:3, 3]
+
+
+def carry_points(source: np.ndarray, target: np.ndarray, points: np.ndarray,
+                 k: int = NEIGHBOURS) -> np.ndarray:
+    """``points`` (m, 3) mm moved by the bone's local affine deformation at each of them."""
+    A, t = local_affines(source, target, points, k)
+    return np.einsum("nij,nj->ni", A, np.asarray(points, dtype=float).reshape(-1, 3)) + t
+
+
+def carry_frames(source: np.ndarray, target: np.ndarray, frames: np.ndarray,
+                 k: int = NEIGHBOURS) -> tuple[np.ndarray, np.ndarray]:
+    """Frames (m, 4, 4) mm carried by the local deformation at their origins: origin moved
+    as a point, axes rotated by the polar rotation ``R`` of ``A``. Also returns each
+    frame axis's stretch ``|A e_i|`` (m, 3), by which radii along that axis scale."""
+    F = np.asarray(frames, dtype=float).reshape(-1, 4, 4)
+    A, t = local_affines(source, target, F[:, :3, 3], k)
+    out = F.copy()
+    out[:, :3, 3] = np.einsum("nij,nj->ni", A, F[:, :3, 3]) + t
+    out[:, :3, :3] = polar_rotations(A) @ F[:, :3, :3]
+    stretch = np.linalg.norm(A @ F[:, :3, :3], axis=1)
+    return out, stretch
+
+
+def mesh_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Enclosed volume (mm^3) by the divergence theorem about the vertex centroid
+    ``|sum (a - c) . ((b - c) x (d - c))| / 6``; about the centroid, a mesh with small holes
+    still gives a volume that changes as the bone does."""
+    v = np.asarray(vertices, dtype=float)
+    c = v.mean(axis=0)
+    a, b, d = v[faces[:, 0]] - c, v[faces[:, 1]] - c, v[faces[:, 2]] - c
+    return float(abs(np.einsum("ij,ij->i", a, np.cross(b, d)).sum()) / 6.0)
+
+
+def _scaled_size(kind: str | None, size: np.ndarray, stretch: np.ndarray) -> np.ndarray:
+    """A geom's sizes (mm) scaled by its frame axes' stretches (see :func:`carry_frames`)."""
+    out = np.array(size, dtype=float, copy=True)
+    if kind == "sphere":
+        out[0] *= stretch.mean()
+    elif kind in ("capsule", "cylinder"):
+        out[0] *= 0.5 * (stretch[0] + stretch[1])
+        out[1] *= stretch[2]
+    elif kind in ("ellipsoid", "box"):
+        out[:3] *= stretch
+    return out
+
+
+def carry_model(model: MusculoskeletalModel, bones: dict[str, tuple[np.ndarray, np.ndarray,
+                                                                      np.ndarray]]
+                ) -> MusculoskeletalModel:
+    """``model`` (mm, world) carried with its bones' deformation.
+
+    ``bones``: bone name -> ``(template vertices (n, 3), subject vertices (n, 3), faces)``,
+    both in the model's world frame (mm). A body with bones (``BodyState.bones`` among
+    ``bones``) deforms by all their vertices together:
+
+    * its frame: origin by the local affine there, axes by the polar rotation ``R`` of the
+      body's whole affine fit ``(A, t)`` (:func:`body_affine`);
+    * sites and joint anchors: points by the local affine (:func:`carry_points`); geoms
+      (wrap objects, contacts): frames and sizes by :func:`carry_frames`;
+    * mass ``m' = m V' / V`` (volumes of its closed bone meshes: the template's density);
+      centre of mass ``A c + t``; second moment ``C' = (m'/m) A C A^T`` with
+      ``C = tr(I)/2 E - I``, so ``I' = tr(C') E - C'`` (kg mm^2).
+
+    A body without bones moves rigidly: with its parent's change, except that its origin
+    follows the parent's local affine when the parent has bones (MyoLeg's toes at the
+    foot). Couplings of translations scale by the parent's size ratio ``det(A)^(1/3)``.
+    Tendons and muscles are copied (:func:`skelmorph.musculoskeletal.mjcf_model.refit_muscles`
+    re-derives the muscles).
+    """
+    import copy
+
+    out = copy.deepcopy(model)
+    fits: dict[str, tuple] = {}
+    for name, bs in model.bodies.items():
+        own = [b for b in bs.bones if b in bones]
+        if own:
+            X = np.concatenate([bones[b][0] for b in own])
+            Y = np.concatenate([bones[b][1] for b in own])
+            A, t = body_affine(X, Y)
+            vol0 = sum(mesh_volume(bones[b][0], bones[b][2]) for b in own)
+            vol1 = sum(mesh_volume(bones[b][1], bones[b][2]) for b in own)
+            fits[name] = (X, Y, A, t, vol1 / vol0 if vol0 > 0 else float(np.linalg.det(A)))
+    rigid: dict[str, np.ndarray] = {}  # body -> world change of a body without bones
+    for name, bs in model.bodies.items():
+        new = out.bodies[name]
+        if name in fits:
+            X, Y, A, t, ratio = fits[name]
+            R = polar_rotations(A[None])[0]
+            new.frame = bs.frame.copy()
+            new.frame[:3, 3] = carry_points(X, Y, bs.frame[:3, 3])[0]
+            new.frame[:3, :3] = R @ bs.frame[:3, :3]
+            if bs.mass > 0:
+                C = 0.5 * np.trace(bs.inertia) * np.eye(3) - bs.inertia
+                C1 = ratio * A @ C @ A.T
+                new.mass = bs.mass * ratio
+                new.com = A @ bs.com + t
+                new.inertia = np.trace(C1) * np.eye(3) - C1
+            continue
+        parent = bs.parent
+        if parent in fits:
+            X, Y, A, _, _ = fits[parent]
+            F = bs.frame.copy()
+            F[:3, 3] = carry_points(X, Y, bs.frame[:3, 3])[0]
+            F[:3, :3] = polar_rotations(A[None])[0] @ bs.frame[:3, :3]
+        elif parent in rigid:
+            F = rigid[parent] @ bs.frame
+        else:
+            continue
+        rigid[name] = F @ np.linalg.inv(bs.frame)
+        new.frame = F
+        G = rigid[name]
+        new.com = G[:3, :3] @ bs.com + G[:3, 3]
+        new.inertia = G[:3, :3] @ bs.inertia @ G[:3, :3].T
+    for k, a in enumerate(model.attachments):
+        new = out.attachments[k]
+        if a.body in fits:
+            X, Y, A, _, _ = fits[a.body]
+            if a.kind == "geom":
+                F, stretch = carry_frames(X, Y, a.frame[None])
+                new.frame = F[0]
+                new.size = _scaled_size(a.geom_type, a.size, stretch[0])
+            else:
+                new.frame = a.frame.copy()
+                new.frame[:3, 3] = carry_points(X, Y, a.frame[:3, 3])[0]
+                new.frame[:3, :3] = polar_rotations(A[None])[0] @ a.frame[:3, :3]
+        elif a.body in rigid:
+            new.frame = rigid[a.body] @ a.frame
+    joint_body = {a.name: a.body for a in model.attachments if a.kind == "joint"}
+    for c in out.couplings:
+        body = joint_body.get(c.joint)
+        parent = model.bodies[body].parent if body in model.bodies else None
+        src = parent if parent in fits else (body if body in fits else None)
+        if c.translation and src is not None:
+            c.coefficients = c.coefficients * float(np.cbrt(np.linalg.det(fits[src][2])))
+    return out

@@ -1,0 +1,184 @@
+"""A subject-specific musculoskeletal model in one call: :func:`personalise`.
+
+1. The template's bones (a MuJoCo model with muscles: ``"myoleg"`` or an MJCF ``.xml``)
+   are registered onto the subject's bone surfaces (:func:`skelmorph.registration.register`,
+   the schedule chosen from the template unless given).
+2. The registered bones are brought back into the template's world by the rigid fit of
+   the root bone (the one nearest the model's root body): the subject model stands where
+   the template stood (same floor, same up), its own shape and proportions.
+3. Everything attached to the bones is carried (:func:`.carry.carry_model`), written into
+   a copy of the source model (:func:`.mjcf_model.patch_mjcf`), the muscles' length ranges
+   re-derived (:func:`.mjcf_model.refit_muscles`, Modenese et al. 2016) and the result
+   checked in MuJoCo (:func:`.mjcf_model.check_mjcf`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..model import Template, TemplateError
+from .data import MusculoskeletalModel
+
+__all__ = ["PersonaliseResult", "carry_registered", "load_msk_template", "personalise"]
+
+
+@dataclass
+class PersonaliseResult:
+    """What :func:`personalise` returns (lengths mm).
+
+    spec : the subject's ``mujoco.MjSpec`` (write it with :meth:`save`).
+    model : the compiled subject ``mujoco.MjModel``.
+    template_model, subject_model : what is attached to the bones, before and after.
+    registration : the registration result (``None`` when positions were given).
+    muscles : per muscle, :func:`.mjcf_model.refit_muscles`'s numbers.
+    check : :func:`.mjcf_model.check_mjcf` on the subject model.
+    alignment : 4x4 rigid transform from the registration's frame (the subject's scan) to
+        the template's world.
+    """
+
+    spec: Any
+    model: Any
+    template_model: MusculoskeletalModel
+    subject_model: MusculoskeletalModel
+    registration: Any
+    muscles: dict
+    check: dict
+    alignment: np.ndarray
+    timings: dict = field(default_factory=dict)
+
+    def changed_muscles(self, n: int = 5) -> list[tuple[str, float, float]]:
+        """The ``n`` muscles whose mean musculotendon length over the sampled range of
+        motion changed most: ``(name, relative length change, relative L0 change)``."""
+        rows = [(k, v["length_subject_mm"] / v["length_template_mm"] - 1.0,
+                 v["L0_subject_mm"] / v["L0_template_mm"] - 1.0) for k, v in self.muscles.items()]
+        return sorted(rows, key=lambda r: -abs(r[1]))[:n]
+
+    def save(self, path: str | Path) -> Path:
+        """Write the subject model as MJCF (``.xml``; the bone meshes inline)."""
+        from .mjcf_model import save_spec
+
+        path = Path(path)
+        if path.suffix.lower() != ".xml":
+            raise TemplateError(f"{path}: the subject model is MuJoCo MJCF: give an .xml path "
+                                "(OpenSim .osim output is not written yet)")
+        return save_spec(self.spec, path)
+
+
+def load_msk_template(source: str | Path) -> tuple[Template, Any]:
+    """The template's bones and its source ``MjSpec``: ``"myoleg"`` (the built-in,
+    :func:`skelmorph.datasets.myoleg`) or an MJCF ``.xml`` with muscles (every mesh geom a
+    bone, posed at :func:`.mjcf_model.reference_qpos`)."""
+    from .. import datasets
+
+    if str(source) == "myoleg":
+        return datasets.myoleg(), datasets.myoleg_spec()
+    path = Path(source)
+    if path.suffix.lower() != ".xml":
+        raise TemplateError(f"{source}: a musculoskeletal template is 'myoleg' or a MuJoCo "
+                            "MJCF .xml with muscles (OpenSim .osim templates: not yet)")
+    if not path.is_file():
+        raise TemplateError(f"{source} does not exist")
+    import mujoco
+
+    from ..formats.mjcf import load_mjcf
+    from .mjcf_model import compile_spec, reference_qpos
+
+    try:
+        spec = mujoco.MjSpec.from_file(str(path))
+    except ValueError as exc:
+        raise TemplateError(f"MuJoCo cannot read {source}: {' '.join(str(exc).split())}"
+                            ) from None
+    m = compile_spec(spec)
+    return load_mjcf(m, qpos=reference_qpos(m)).validate(), spec
+
+
+def _root_bone(template: Template, model: MusculoskeletalModel) -> str:
+    """The template bone on the body nearest the model's root (fewest ancestors)."""
+    def depth(body: str) -> int:
+        k = 0
+        while model.bodies[body].parent is not None:
+            body, k = model.bodies[body].parent, k + 1
+        return k
+
+    bone_body = template.metadata["bone_body"]
+    return min(template.bone_names, key=lambda b: (depth(bone_body[b]),
+                                                   template.bone_names.index(b)))
+
+
+def carry_registered(template: Template, spec, positions: np.ndarray, *,
+                     align: bool = True, poses: int = 300, seed: int = 0) -> PersonaliseResult:
+    """The subject model from the template's bones moved to ``positions`` (N, 3) mm (the
+    registered template's vertices, same order): steps 2 and 3 of the module docstring.
+    ``align=False`` takes ``positions`` as already in the template's world."""
+    from ..geometry.rigid import apply, kabsch
+    from .carry import carry_model
+    from .mjcf_model import (check_mjcf, compile_spec, patch_mjcf, read_mjcf_model,
+                             refit_muscles)
+
+    t0 = time.perf_counter()
+    Y = np.asarray(positions, dtype=float).reshape(-1, 3)
+    if Y.shape != template.rest.shape or not np.all(np.isfinite(Y)):
+        raise TemplateError(f"positions must be {template.n_vertices} finite points (mm)")
+    bone_body = {b: template.metadata["bone_body"][b] for b in template.bone_names}
+    msk = read_mjcf_model(spec, bone_body)
+    missing = sorted(set(bone_body.values()) - set(msk.bodies))
+    if missing:
+        raise TemplateError(f"the model has no bodies {', '.join(missing)} for the template's "
+                            "bones: give the template's own source model")
+    T = np.eye(4)
+    if align:
+        root = template.bone_vertices(_root_bone(template, msk))
+        T = kabsch(Y[root], template.rest[root])
+        Y = apply(T, Y)
+    bones = {}
+    meshes = {}
+    mesh_names = {x.name for x in spec.meshes}
+    for b in template.bone_names:
+        vid = template.bone_vertices(b)
+        _, faces = template.bone_mesh(b)
+        bones[b] = (template.rest[vid], Y[vid], faces)
+        if b in mesh_names:
+            meshes[b] = (bone_body[b], Y[vid])
+    subject = carry_model(msk, bones)
+    t1 = time.perf_counter()
+    out = patch_mjcf(spec, msk, subject, meshes)
+    t2 = time.perf_counter()
+    muscles = refit_muscles(out, compile_spec(spec), poses=poses, seed=seed)
+    model = compile_spec(out)
+    t3 = time.perf_counter()
+    check = check_mjcf(model)
+    t4 = time.perf_counter()
+    return PersonaliseResult(out, model, msk, subject, None, muscles, check, T,
+                             {"carry_s": t1 - t0, "patch_s": t2 - t1, "muscles_s": t3 - t2,
+                              "check_s": t4 - t3})
+
+
+def personalise(template: str | Path, target, *, config=None, bones=None, progress=False,
+                poses: int = 300) -> PersonaliseResult:
+    """Register a musculoskeletal template onto a subject's bone surfaces and carry its
+    muscles, wrapping, joints and mass properties (module docstring).
+
+    template : ``"myoleg"`` or an MJCF ``.xml`` with muscles.
+    target : the subject's bones ``(vertices (M, 3) mm, faces (K, 3))``, merged.
+    config : registration schedule (``skelmorph config``); None: chosen from the template.
+    bones : register only these template bones (the others are dropped: their bodies
+        move rigidly with their parents).
+    poses : poses sampled over the range of motion for the muscle parameters.
+    """
+    from ..registration import register
+
+    tmpl, spec = load_msk_template(template)
+    if bones:
+        tmpl = tmpl.select_bones(list(bones))
+    t0 = time.perf_counter()
+    reg = register(tmpl, target, config, progress=progress)
+    t1 = time.perf_counter()
+    out = carry_registered(tmpl, spec, reg.template.rest, poses=poses)
+    out.registration = reg
+    out.timings = {"registration_s": t1 - t0, **out.timings}
+    return out
