@@ -15,6 +15,7 @@ module          subcommands
 :mod:`.transfer` ``transfer geometry | motion``, ``export``
 :mod:`.report`  ``report``
 :mod:`.segment` ``segment``
+:mod:`.personalise` ``personalise``
 ==============  ==========================================
 
 Handlers import the library lazily, so ``skelmorph --help`` stays fast. Every
@@ -27,11 +28,12 @@ import argparse
 import sys
 
 from ..model import TemplateError
-from . import cohort, config, convert, demo, info, register, render, report, segment, transfer
+from . import (cohort, config, convert, demo, info, personalise, register, render, report,
+               segment, transfer)
 
 #: The subcommand modules, in the order ``skelmorph --help`` lists them.
 COMMAND_MODULES = (info, convert, render, register, config, demo, cohort, transfer, report,
-                   segment)
+                   segment, personalise)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,81 @@
+"""``skelmorph personalise TEMPLATE BONES -o subject.xml``: a subject-specific musculoskeletal
+model (:func:`skelmorph.musculoskeletal.personalise.personalise`).
+
+TEMPLATE: ``myoleg`` or a MuJoCo MJCF ``.xml`` with muscles. BONES: the subject's bone
+surfaces -- one mesh file, a folder of meshes, or a model (e.g. an ``.osim``), merged.
+Prints the per-bone fit, the verdict, the MuJoCo check and the muscles whose paths changed
+most. Exit codes: 0 ok; 3 the registration's verdict is ``failed`` or the model did not
+simulate (the model is written all the same); 2 bad input (one line, nothing written).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from .common import UNITS_TO_MM, registration_progress
+
+
+def _cmd_personalise(args: argparse.Namespace) -> int:
+    from .. import formats
+    from ..model import TemplateError
+    from ..musculoskeletal.personalise import load_msk_template, personalise
+    from ..registration import load_config
+    from .register import verdict_exit_code
+
+    out = Path(args.output)
+    if out.suffix.lower() != ".xml":
+        raise TemplateError(f"{out}: write the subject model as MuJoCo MJCF (.xml); OpenSim "
+                            ".osim output is not available yet")
+    if out.exists() and out.is_dir():
+        raise TemplateError(f"{out} is a folder: give the .xml file to write")
+    load_config(args.config)
+    load_msk_template(args.template)  # refuse a bad template before reading the bones
+    bones = [b for b in args.bones.split(",") if b] if args.bones else None
+    target = formats.load_target(args.bones_input, length_scale=UNITS_TO_MM[args.units])
+    progress = registration_progress(args.quiet)
+    try:
+        result = personalise(args.template, target, config=args.config, bones=bones,
+                             progress=progress, poses=args.poses)
+    finally:
+        if hasattr(progress, "close"):
+            progress.close()
+    result.save(out)
+    reg = result.registration
+    print(f"schedule {reg.schedule}")
+    print(f"{'bone':<12} {'to target mm':>12}  verdict")
+    for b in reg.verdict.bones if reg.verdict is not None else []:
+        print(f"{b.bone:<12} {b.to_target_mean:>12.2f}  {b.status}")
+    if reg.verdict is not None:
+        print(f"verdict: {reg.verdict.status}")
+    chk = result.check
+    print(f"MuJoCo: {chk['steps']} steps under gravity {chk['gravity']} with muscles at "
+          f"{chk['activation']}: {'finite' if chk['finite'] else 'NOT FINITE'}; shortest "
+          f"tendon {chk['tendon_min_mm']:.1f} mm")
+    print("muscles whose paths changed most (mean length over the range of motion, L0):")
+    for name, dl, dl0 in result.changed_muscles(args.top):
+        print(f"  {name:<16} length {100 * dl:+6.1f} %   L0 {100 * dl0:+6.1f} %")
+    t = result.timings
+    print("time: " + ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in t.items()))
+    print(f"wrote {out}")
+    code = verdict_exit_code(reg.verdict)
+    return 3 if not chk["finite"] else code
+
+
+def add_commands(subparsers) -> None:
+    """Add ``personalise``."""
+    s = subparsers.add_parser("personalise",
+                              help="a subject-specific musculoskeletal model (MuJoCo)")
+    s.add_argument("template", help="myoleg, or a MuJoCo MJCF .xml with muscles")
+    s.add_argument("bones_input", metavar="BONES",
+                   help="the subject's bones: a mesh file, a folder of meshes or a model")
+    s.add_argument("-o", "--output", required=True, help="the subject model (.xml)")
+    s.add_argument("--config", help="TOML schedule (see `skelmorph config`)")
+    s.add_argument("--bones", help="register only these template bones (comma-separated)")
+    s.add_argument("--units", choices=sorted(UNITS_TO_MM), default="mm",
+                   help="length unit of a bone mesh file (default mm)")
+    s.add_argument("--poses", type=int, default=300,
+                   help="poses sampled over the range of motion for the muscles (300)")
+    s.add_argument("--top", type=int, default=5, help="muscles listed (5)")
+    s.add_argument("-q", "--quiet", action="store_true")
+    s.set_defaults(func=_cmd_personalise)
