@@ -30,7 +30,7 @@ __all__ = ["body_affine", "carry_frames", "carry_model", "carry_points", "local_
            "mesh_volume"]
 
 #: Neighbours of each local fit (capped at the bone's vertex count).
-NEIGHBOURS = 48
+NEIGHBOURS = 16
 #: Weight of the similarity fall-back in the local affine (relative to ``tr(C_xx) / 3``).
 SIMILARITY_WEIGHT = 1e-2
 

@@ -39,6 +39,8 @@ __all__ = ["GEOM_KINDS", "actuator_lengths", "check_mjcf", "compile_spec", "patc
 #: MuJoCo primitive geom types carried as wrap objects / contact geometry.
 GEOM_KINDS = {2: "sphere", 3: "capsule", 4: "ellipsoid", 5: "cylinder", 6: "box"}
 MM = 1000.0  # MuJoCo models are in metres
+#: Largest RMS residual (normalised fibre length) of a muscle's Modenese fit that is kept.
+MAX_FIT_RMS = 0.1
 
 
 def _mujoco():
@@ -353,7 +355,11 @@ def refit_muscles(spec_subject, m_template, poses: int = 300, seed: int = 0) -> 
     matches the template's (Modenese et al. 2016, :func:`.params.fit_fibre_and_slack`;
     MuJoCo: ``l = LT + L0 n``). The same independent joint values are used on both models
     (coupled joints from each model's own couplings). Returns per muscle name the template
-    and subject ``L0``, ``LT`` (mm), mean lengths (mm) and the fit's RMS residual in ``n``."""
+    and subject ``L0``, ``LT`` (mm), mean lengths (mm) and the fit's RMS residual in ``n``.
+    A muscle the fit cannot match (``L0'/L0`` outside (0.5, 2) or RMS residual >=
+    :data:`MAX_FIT_RMS`: its subject path does not follow the template's, e.g. a wrap that
+    jumps) is scaled linearly instead (``L0``, ``LT`` times the ratio of mean lengths) and
+    flagged ``scaled_instead``."""
     m_subject = compile_spec(spec_subject)
     ids = _muscle_ids(m_template)
     if [m_template.actuator(a).name for a in ids] != [m_subject.actuator(a).name
@@ -367,9 +373,17 @@ def refit_muscles(spec_subject, m_template, poses: int = 300, seed: int = 0) -> 
     r = m_template.actuator_gainprm[ids, :2]
     n = mujoco_normalised_length(lT, lr, r)
     L0, LT = fit_fibre_and_slack(lS, n)
-    new_lr = LT[:, None] + L0[:, None] * r
     L0_T = (lr[:, 1] - lr[:, 0]) / (r[:, 1] - r[:, 0])
+    LT_T = lr[:, 0] - r[:, 0] * L0_T
+    new_lr = LT[:, None] + L0[:, None] * r
     residual = np.sqrt(np.mean((mujoco_normalised_length(lS, new_lr, r) - n) ** 2, axis=0))
+    # no fit (a path that jumps: a wrap lost, a muscle through a bone): linear scaling
+    ratio = L0 / L0_T
+    bad = ~((ratio > 0.5) & (ratio < 2.0) & (residual < MAX_FIT_RMS))
+    scale = lS.mean(axis=0) / lT.mean(axis=0)
+    L0 = np.where(bad, L0_T * scale, L0)
+    LT = np.where(bad, LT_T * scale, LT)
+    new_lr = LT[:, None] + L0[:, None] * r
     report = {}
     for k, a in enumerate(ids):
         name = m_template.actuator(a).name
@@ -379,7 +393,8 @@ def refit_muscles(spec_subject, m_template, poses: int = 300, seed: int = 0) -> 
                         "LT_subject_mm": float(LT[k]),
                         "length_template_mm": float(lT[:, k].mean()),
                         "length_subject_mm": float(lS[:, k].mean()),
-                        "fit_rms_normalised": float(residual[k])}
+                        "fit_rms_normalised": float(residual[k]),
+                        "scaled_instead": bool(bad[k])}
     return report
 
 

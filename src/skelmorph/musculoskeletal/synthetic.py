@@ -1,0 +1,84 @@
+"""A synthetic subject with a known truth for what is attached to the bones.
+
+Every body's bones are scaled about their centroid by ``S_b = Q diag(s) Q^T`` (``s`` drawn in
+``scale_range``, ``Q`` a random rotation), then the whole limb is warped by the smooth
+field ``w(x) = x + a sin(K x + phi)`` (per axis ``i``: ``w_i = x_i + a sin(k_i . x + phi_i)``,
+``|k_i| = 2 pi / wavelength``). A point attached to body ``b`` truly moves to
+``w(c_b + S_b (x - c_b))``; a frame there follows the polar rotation of the Jacobian
+``J = (I + a cos(K y + phi) K) S_b`` and its radii scale by ``|J e|``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..geometry.polar import polar_rotations
+from ..model import Template
+from .data import MusculoskeletalModel
+
+__all__ = ["KnownDeformation", "known_deformation"]
+
+
+@dataclass
+class KnownDeformation:
+    """Per-body scalings ``(centre (3,), S (3, 3))`` and the warp ``(a mm, K (3, 3), phi (3,))``."""
+
+    scalings: dict[str, tuple[np.ndarray, np.ndarray]]
+    amplitude: float
+    K: np.ndarray
+    phase: np.ndarray
+
+    def _scaled(self, body: str, points: np.ndarray) -> np.ndarray:
+        c, S = self.scalings[body]
+        return c + (np.asarray(points, dtype=float).reshape(-1, 3) - c) @ S.T
+
+    def points(self, body: str, points: np.ndarray) -> np.ndarray:
+        """Where points (n, 3) mm attached to ``body`` truly go."""
+        y = self._scaled(body, points)
+        return y + self.amplitude * np.sin(y @ self.K.T + self.phase)
+
+    def jacobian(self, body: str, points: np.ndarray) -> np.ndarray:
+        """The deformation's Jacobian (n, 3, 3) at points attached to ``body``."""
+        y = self._scaled(body, points)
+        c = self.amplitude * np.cos(y @ self.K.T + self.phase)  # (n, 3)
+        return (np.eye(3) + c[:, :, None] * self.K[None]) @ self.scalings[body][1]
+
+    def frames(self, body: str, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """True frames (n, 4, 4) and axis stretches (n, 3) of frames attached to ``body``."""
+        F = np.asarray(frames, dtype=float).reshape(-1, 4, 4)
+        J = self.jacobian(body, F[:, :3, 3])
+        out = F.copy()
+        out[:, :3, 3] = self.points(body, F[:, :3, 3])
+        out[:, :3, :3] = polar_rotations(J) @ F[:, :3, :3]
+        return out, np.linalg.norm(J @ F[:, :3, :3], axis=1)
+
+
+def known_deformation(template: Template, model: MusculoskeletalModel, seed: int = 0,
+                      scale_range: tuple[float, float] = (0.9, 1.15),
+                      amplitude_mm: float = 3.0, wavelength_mm: float = 400.0
+                      ) -> tuple[np.ndarray, KnownDeformation]:
+    """The template's vertices moved by a known deformation (module docstring), and the
+    deformation. Bodies of ``model`` without template bones get the identity scaling."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    scalings = {}
+    body_of = template.metadata["bone_body"]
+    for name, bs in model.bodies.items():
+        own = [template.bone_vertices(b) for b in template.bone_names if body_of[b] == name]
+        if not own:
+            scalings[name] = (np.zeros(3), np.eye(3))
+            continue
+        Q = Rotation.random(random_state=rng).as_matrix()
+        s = rng.uniform(*scale_range, 3)
+        scalings[name] = (template.rest[np.concatenate(own)].mean(axis=0), Q @ np.diag(s) @ Q.T)
+    dirs = Rotation.random(random_state=rng).as_matrix()
+    K = dirs * (2.0 * np.pi / wavelength_mm)
+    deformation = KnownDeformation(scalings, float(amplitude_mm), K, rng.uniform(0, 2 * np.pi, 3))
+    positions = template.rest.copy()
+    for b in template.bone_names:
+        vid = template.bone_vertices(b)
+        positions[vid] = deformation.points(body_of[b], template.rest[vid])
+    return positions, deformation
