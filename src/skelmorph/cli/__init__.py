@@ -28,8 +28,19 @@ import argparse
 import sys
 
 from ..model import TemplateError
-from . import (cohort, config, convert, demo, info, personalise, register, render, report,
-               segment, transfer)
+from . import (
+    cohort,
+    config,
+    convert,
+    demo,
+    info,
+    personalise,
+    register,
+    render,
+    report,
+    segment,
+    transfer,
+)
 
 #: The subcommand modules, in the order ``skelmorph --help`` lists them.
 COMMAND_MODULES = (info, convert, render, register, config, demo, cohort, transfer, report,

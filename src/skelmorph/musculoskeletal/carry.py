@@ -6,15 +6,17 @@ is described near a point ``p`` by a **local affine fit** of its ``k`` nearest v
     w_j = exp(-(d_j / h)^2),  h = mean_j d_j          (d_j: distance of vertex j to p)
     c_x = sum w_j x_j / W,  c_y = sum w_j y_j / W
     C_xx = sum w_j (x_j - c_x)(x_j - c_x)^T,  C_yx = sum w_j (y_j - c_y)(x_j - c_x)^T
-    A = (C_yx + l S)(C_xx + l I)^-1,   l = eps tr(C_xx) / 3
+    A = (C_yx + S Λ)(C_xx + Λ)^-1,   Λ = V diag(max(0, tau e_mean - e_i)) V^T
 
-where ``S = s R`` is the weighted similarity (Procrustes) fit of the same vertices: where
-the neighbourhood is flat (``C_xx`` near rank 2) the affine falls back to the similarity
-instead of to the identity. The point moves to ``p' = c_y + A (p - c_x)``: exact for any
-affine deformation, a point on the surface stays on it to the fit's accuracy, and a point
-off it keeps its offset in the bone's local deformation. A frame follows the rotation of
-the polar decomposition ``A = R P`` and a radius along a frame axis ``e`` is scaled by
-``|A e|``. Everything is vectorised over the points (no Python loop over them).
+with ``C_xx = V diag(e) V^T`` and ``S = s R`` the weighted similarity (Procrustes) fit of
+the same vertices: along directions where the neighbourhood is flat (``e_i < tau e_mean``,
+a patch of surface seen along its normal) the affine falls back to the similarity instead of
+to the identity; elsewhere ``Λ = 0`` and the fit is the plain weighted affine. The point
+moves to ``p' = c_y + A (p - c_x)``: exact for any affine deformation, a point on the
+surface stays on it to the fit's accuracy, and a point off it keeps its offset in the
+bone's local deformation. A frame follows the rotation of the polar decomposition
+``A = R P`` and a radius along a frame axis ``e`` is scaled by ``|A e|``. Everything is
+vectorised over the points (no Python loop over them).
 """
 
 from __future__ import annotations
@@ -31,8 +33,9 @@ __all__ = ["body_affine", "carry_frames", "carry_model", "carry_points", "local_
 
 #: Neighbours of each local fit (capped at the bone's vertex count).
 NEIGHBOURS = 16
-#: Weight of the similarity fall-back in the local affine (relative to ``tr(C_xx) / 3``).
-SIMILARITY_WEIGHT = 1e-2
+#: ``tau``: a direction whose spread is below ``tau`` x the mean spread of the neighbours
+#: falls back to the similarity.
+FLAT = 0.05
 
 
 def _similarity(Cyx: np.ndarray, Cxx: np.ndarray) -> np.ndarray:
@@ -65,10 +68,12 @@ def local_affines(source: np.ndarray, target: np.ndarray, points: np.ndarray,
     dx, dy = xs - cx[:, None], ys - cy[:, None]
     Cxx = np.einsum("nk,nki,nkj->nij", w, dx, dx)
     Cyx = np.einsum("nk,nki,nkj->nij", w, dy, dx)
-    lam = SIMILARITY_WEIGHT * np.trace(Cxx, axis1=1, axis2=2) / 3.0
+    e, V = np.linalg.eigh(Cxx)
+    lam = np.maximum(0.0, FLAT * e.mean(axis=1, keepdims=True) - e)
+    Lam = np.einsum("nik,nk,njk->nij", V, lam, V)
     S = _similarity(Cyx, Cxx)
-    lhs = Cxx + lam[:, None, None] * np.eye(3)
-    rhs = Cyx + lam[:, None, None] * S
+    lhs = Cxx + Lam
+    rhs = Cyx + S @ Lam
     # A lhs = rhs  <=>  lhs^T A^T = rhs^T (lhs symmetric)
     A = np.transpose(np.linalg.solve(lhs, np.transpose(rhs, (0, 2, 1))), (0, 2, 1))
     t = cy - np.einsum("nij,nj->ni", A, cx)
@@ -79,8 +84,9 @@ def body_affine(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.
     """The least-squares affine ``(A (3, 3), t (3,))`` of a whole bone, ``y ~ A x + t`` over
     all its vertices (uniform weights; :func:`skelmorph.geometry.rigid.affine_fit`)."""
     X = np.asarray(source, dtype=float).reshape(-1, 3)
-    T = affine_fit(X, np.asarray(target, dtype=float).reshape(-1, 3), np.ones(len(X)))
-    return T[:3, :3], T[:3, 3]
+    c = X.mean(axis=0)  # fitted about the centroid: well conditioned far from the origin
+    T = affine_fit(X - c, np.asarray(target, dtype=float).reshape(-1, 3) - c, np.ones(len(X)))
+    return T[:3, :3], T[:3, 3] + c - T[:3, :3] @ c
 
 
 def carry_points(source: np.ndarray, target: np.ndarray, points: np.ndarray,

@@ -11,8 +11,9 @@ so every tendon, actuator, contact, sensor, keyframe-free default and class surv
   in mm; joint couplings; tendons' paths; muscle actuators' length ranges.
 * patch (:func:`patch_mjcf`): each changed element written back in its (new) body frame:
   site ``pos``/``quat``, geom ``pos``/``quat``/``size`` (``fromto`` cleared), joint
-  ``pos``, body ``pos``/``quat`` and explicit ``mass``/``ipos``/``iquat``/``inertia`` (principal), coupling
-  polynomials of translations, bone meshes as inline vertices in their geom frame.
+  ``pos``, body ``pos``/``quat`` and explicit ``mass``/``ipos``/``iquat``/``inertia``
+  (principal axes), coupling polynomials of translations, bone meshes as inline vertices
+  in their geom frame.
   A body's ``pos``/``quat`` is the frame at ``qpos0``; the reference pose moves coupled
   bodies (the patella) by their joints' motion ``J`` (in the body frame, independent of
   ``pos``/``quat``), so the local frame written is ``L = P'^-1 B' J'^-1`` with ``J'``
@@ -325,9 +326,9 @@ def sample_poses(m, n: int = 300, seed: int = 0) -> np.ndarray:
     rng = np.random.default_rng(seed)
     q = np.tile(reference_qpos(m), (n, 1))
     driven = {j1 for _, j1, _, _ in _couplings(m)}
+    moving = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
     for j in range(m.njnt):
-        if (j in driven or not m.jnt_limited[j]
-                or m.jnt_type[j] not in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))):
+        if j in driven or not m.jnt_limited[j] or int(m.jnt_type[j]) not in moving:
             continue
         lo, hi = m.jnt_range[j]
         q[1:, m.jnt_qposadr[j]] = rng.uniform(lo, hi, n - 1)
@@ -426,7 +427,9 @@ def save_spec(spec, path) -> Path:
     from ..fsutil import atomic_file
 
     path = Path(path)
-    xml = spec.to_xml()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # myo-sim's "empty prefix" notice
+        xml = spec.to_xml()
     count = iter(range(1, 1 << 30))
     xml = re.sub(r"^( {3,})<default>$",
                  lambda mt: f'{mt.group(1)}<default class="skelmorph_unnamed_{next(count)}">',

@@ -117,8 +117,7 @@ def carry_registered(template: Template, spec, positions: np.ndarray, *,
     ``align=False`` takes ``positions`` as already in the template's world."""
     from ..geometry.rigid import apply, kabsch
     from .carry import carry_model
-    from .mjcf_model import (check_mjcf, compile_spec, patch_mjcf, read_mjcf_model,
-                             refit_muscles)
+    from .mjcf_model import check_mjcf, compile_spec, patch_mjcf, read_mjcf_model, refit_muscles
 
     t0 = time.perf_counter()
     Y = np.asarray(positions, dtype=float).reshape(-1, 3)

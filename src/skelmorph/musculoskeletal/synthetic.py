@@ -66,7 +66,7 @@ def known_deformation(template: Template, model: MusculoskeletalModel, seed: int
     rng = np.random.default_rng(seed)
     scalings = {}
     body_of = template.metadata["bone_body"]
-    for name, bs in model.bodies.items():
+    for name in model.bodies:
         own = [template.bone_vertices(b) for b in template.bone_names if body_of[b] == name]
         if not own:
             scalings[name] = (np.zeros(3), np.eye(3))

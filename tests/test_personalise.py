@@ -1,0 +1,269 @@
+"""Musculoskeletal models carried with the registration (skelmorph.musculoskeletal): the
+local fits against a slow reference, the Modenese fit, the real MyoLeg read / written /
+carried, a known synthetic deformation, and ``skelmorph personalise`` on a real subject."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from skelmorph.model import TemplateError
+from skelmorph.musculoskeletal import carry as carry_mod
+from skelmorph.musculoskeletal.params import fit_fibre_and_slack, mujoco_normalised_length
+
+pytest.importorskip("mujoco")
+
+
+# ------------------------------------------------------------------ local affine fits
+def _slow_local_affine(X, Y, p, k):
+    """One point, plain loops: the module docstring's formulas written out."""
+    d = np.sqrt(((X - p) ** 2).sum(axis=1))
+    idx = np.argsort(d, kind="stable")[:k]
+    h = d[idx].mean()
+    w = np.array([np.exp(-(d[j] / h) ** 2) for j in idx])
+    w = w / w.sum()
+    cx = sum(w[i] * X[j] for i, j in enumerate(idx))
+    cy = sum(w[i] * Y[j] for i, j in enumerate(idx))
+    Cxx = sum(w[i] * np.outer(X[j] - cx, X[j] - cx) for i, j in enumerate(idx))
+    Cyx = sum(w[i] * np.outer(Y[j] - cy, X[j] - cx) for i, j in enumerate(idx))
+    U, _, Vt = np.linalg.svd(Cyx)
+    R = U @ np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    s = np.trace(R.T @ Cyx) / np.trace(Cxx)
+    e, V = np.linalg.eigh(Cxx)
+    Lam = np.zeros((3, 3))
+    for i in range(3):
+        Lam += max(0.0, carry_mod.FLAT * e.mean() - e[i]) * np.outer(V[:, i], V[:, i])
+    A = (Cyx + s * R @ Lam) @ np.linalg.inv(Cxx + Lam)
+    return A, cy - A @ cx
+
+
+def test_local_affines_equal_the_slow_reference():
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(300, 3)) * [40.0, 20.0, 10.0]
+    Y = X @ rng.normal(0.2, 0.1, (3, 3)).T + X + 3.0 * np.sin(X / 25.0)
+    P = rng.normal(size=(40, 3)) * 30.0
+    A, t = carry_mod.local_affines(X, Y, P, k=16)
+    for i, p in enumerate(P):
+        A0, t0 = _slow_local_affine(X, Y, p, 16)
+        assert np.allclose(A[i], A0, atol=1e-9)
+        assert np.allclose(t[i], t0, atol=1e-7)
+
+
+def test_points_follow_any_affine_exactly_and_flat_patches_fall_back_to_the_similarity():
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(500, 3)) * 30.0
+    M = np.array([[1.1, 0.1, 0.0], [-0.05, 0.9, 0.2], [0.0, 0.1, 1.2]])
+    Y = X @ M.T + [5.0, -3.0, 10.0]
+    P = rng.normal(size=(30, 3)) * 20.0
+    assert np.abs(carry_mod.carry_points(X, Y, P) - (P @ M.T + [5.0, -3.0, 10.0])).max() < 1e-6
+    # a flat patch (z = 0) under a uniform scaling: off-plane points scale along z too
+    flat = np.c_[rng.uniform(-50, 50, (400, 2)), np.zeros(400)]
+    moved = carry_mod.carry_points(flat, 1.2 * flat, [[0.0, 0.0, 10.0]])
+    assert np.abs(moved - [0.0, 0.0, 12.0]).max() < 1e-6
+
+
+def test_frames_rotate_with_the_polar_rotation_and_radii_scale_along_their_axes():
+    rng = np.random.default_rng(1)
+    X = rng.normal(size=(400, 3)) * 30.0
+    c, s = np.cos(0.3), np.sin(0.3)
+    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    S = np.diag([1.2, 1.0, 0.8])
+    Y = X @ (R @ S).T
+    F = np.eye(4)[None].repeat(2, axis=0)
+    F[1, :3, 3] = [5.0, 1.0, -2.0]
+    out, stretch = carry_mod.carry_frames(X, Y, F)
+    assert np.allclose(out[:, :3, :3], R, atol=1e-9)
+    assert np.allclose(stretch, [1.2, 1.0, 0.8], atol=1e-9)
+    assert np.allclose(out[1, :3, 3], R @ S @ F[1, :3, 3], atol=1e-9)
+
+
+def test_mesh_volume_of_a_cube():
+    import trimesh
+
+    box = trimesh.creation.box(extents=(10.0, 20.0, 30.0))
+    assert carry_mod.mesh_volume(box.vertices, box.faces) == pytest.approx(6000.0)
+
+
+# ------------------------------------------------------------------ Modenese fit
+def test_fibre_and_slack_fit_recovers_known_parameters():
+    rng = np.random.default_rng(2)
+    n = rng.uniform(0.6, 1.4, (200, 5))  # template normalised fibre lengths
+    l_opt, l_ts = rng.uniform(50, 150, 5), rng.uniform(20, 300, 5)
+    cos_a = np.cos(rng.uniform(0, 0.3, (200, 5)))
+    L0, LT = fit_fibre_and_slack(l_ts + l_opt * n * cos_a, n, cos_a)
+    assert np.allclose(L0, l_opt) and np.allclose(LT, l_ts)
+    with pytest.raises(TemplateError):
+        fit_fibre_and_slack(np.ones((10, 2)), np.ones((10, 2)))
+
+
+def test_mujoco_normalised_length_maps_the_length_range_onto_the_operating_range():
+    lr, r = np.array([[100.0, 160.0]]), np.array([[0.75, 1.05]])
+    assert np.allclose(mujoco_normalised_length([[100.0], [160.0]], lr, r), [[0.75], [1.05]])
+
+
+# ------------------------------------------------------------------ real MyoLeg
+@pytest.fixture(scope="module")
+def myoleg():
+    from skelmorph import datasets
+    from skelmorph.musculoskeletal.mjcf_model import read_mjcf_model
+
+    t = datasets.myoleg()
+    spec = datasets.myoleg_spec()
+    msk = read_mjcf_model(spec, {b: t.metadata["bone_body"][b] for b in t.bone_names})
+    return t, spec, msk
+
+
+def test_myoleg_has_its_muscles_wraps_and_a_patella_in_place(myoleg):
+    t, _, msk = myoleg
+    assert t.bone_names == ["r_pelvis", "l_pelvis", "r_femur", "r_tibia", "r_patella",
+                            "r_talus", "r_foot"]
+    assert len(msk.muscles) == 80 and len(msk.tendons) == 80
+    kinds = {a.geom_type for a in msk.attachments if a.kind == "geom"}
+    assert {"cylinder", "sphere", "ellipsoid"} <= kinds
+    assert len(msk.couplings) == 14
+    # at the coupled reference pose the patella lies in front of the femur, not inside it
+    fem, _ = t.bone_mesh("r_femur")
+    pat, _ = t.bone_mesh("r_patella")
+    d, _ = cKDTree(fem).query(pat)
+    assert np.median(d) > 5.0
+
+
+def _same(a, b, tol):
+    assert a.bodies.keys() == b.bodies.keys()
+    for k in a.bodies:
+        for f in ("frame", "com", "inertia", "mass"):
+            x, y = np.asarray(getattr(a.bodies[k], f)), np.asarray(getattr(b.bodies[k], f))
+            size = max(np.abs(x).max(), 1e-300) if f == "inertia" else 1.0  # relative
+            assert np.abs(x - y).max() < tol[f] * size, (k, f)
+    assert len(a.attachments) == len(b.attachments)
+    for x, y in zip(a.attachments, b.attachments, strict=True):
+        assert (x.body, x.kind, x.index, x.name) == (y.body, y.kind, y.index, y.name)
+        assert np.abs(x.frame - y.frame).max() < tol["frame"], x.name
+        assert np.abs(x.size - y.size).max() < tol["frame"], x.name
+    for x, y in zip(a.muscles, b.muscles, strict=True):
+        assert x.name == y.name and np.abs(x.lengthrange - y.lengthrange).max() < tol["frame"]
+    for x, y in zip(a.couplings, b.couplings, strict=True):
+        assert np.abs(x.coefficients - y.coefficients).max() < 1e-9
+    assert [t.path for t in a.tendons] == [t.path for t in b.tendons]
+
+
+def test_round_trip_of_the_muscle_data_through_mjcf(myoleg, tmp_path):
+    import mujoco
+
+    from skelmorph.musculoskeletal.mjcf_model import read_mjcf_model, save_spec
+
+    t, spec, msk = myoleg
+    save_spec(spec, tmp_path / "myoleg.xml")
+    again = read_mjcf_model(mujoco.MjSpec.from_file(str(tmp_path / "myoleg.xml")),
+                            {b: t.metadata["bone_body"][b] for b in t.bone_names})
+    # MuJoCo's XML writer prints 6-8 significant digits: ~1e-4 mm on a model 1 m tall
+    _same(msk, again, {"frame": 1e-3, "com": 1e-3, "inertia": 1e-6, "mass": 1e-6})
+
+
+def test_identity_registration_leaves_everything_unchanged(myoleg):
+    from skelmorph.musculoskeletal.mjcf_model import read_mjcf_model
+    from skelmorph.musculoskeletal.personalise import carry_registered
+
+    t, spec, msk = myoleg
+    out = carry_registered(t, spec, t.rest.copy(), poses=60)
+    _same(msk, out.subject_model, {"frame": 1e-6, "com": 1e-6, "inertia": 1e-7, "mass": 1e-9})
+    _same(msk, read_mjcf_model(out.spec, {b: t.metadata["bone_body"][b] for b in t.bone_names}),
+          {"frame": 1e-6, "com": 1e-6, "inertia": 1e-7, "mass": 1e-9})
+    assert all(abs(v["L0_subject_mm"] - v["L0_template_mm"]) < 1e-6 for v in out.muscles.values())
+    assert out.check["finite"]
+
+
+def test_uniform_scaling_scales_every_length_and_the_mass_by_its_volume(myoleg):
+    from skelmorph.musculoskeletal.personalise import carry_registered
+
+    t, spec, msk = myoleg
+    out = carry_registered(t, spec, 1.1 * t.rest, align=False, poses=60)
+    kept = [n for n, b in msk.bodies.items() if b.bones]
+    for n in kept:
+        assert out.subject_model.bodies[n].mass == pytest.approx(1.331 * msk.bodies[n].mass)
+    # a muscle whose path runs on bodies with bones only scales by 1.1 exactly; those to
+    # the toes (a body without a template bone, moved rigidly) do not
+    site_body = {a.name: a.body for a in msk.attachments if a.kind == "site"}
+    geom_body = {a.name: a.body for a in msk.attachments if a.kind == "geom"}
+    tendon_bodies = {t_.name: {site_body[e[1]] if e[0] == "site" else geom_body[e[1]]
+                               for e in t_.path if e[0] in ("site", "geom")}
+                     for t_ in msk.tendons}
+    scaled = [m for m in msk.muscles if tendon_bodies[m.tendon] <= set(kept)]
+    assert len(scaled) >= 30  # of the right leg's 40
+    for m in scaled:
+        v = out.muscles[m.name]
+        assert v["L0_subject_mm"] / v["L0_template_mm"] == pytest.approx(1.1, rel=1e-6), m.name
+    assert out.check["finite"]
+
+
+def test_known_deformation_is_carried_within_half_a_millimetre(myoleg):
+    """Template warped by a known smooth deformation and per-bone scaling: path points
+    within 10 mm of their bone and wrap centres <= 0.5 mm; every site within 3.5 mm
+    (sites 30-80 mm off the bone extrapolate the warp's curvature)."""
+    from skelmorph.musculoskeletal.personalise import carry_registered
+    from skelmorph.musculoskeletal.synthetic import known_deformation
+
+    t, spec, msk = myoleg
+    Y, truth = known_deformation(t, msk, seed=0)
+    out = carry_registered(t, spec, Y, align=False, poses=60)
+    near, far, wraps = [], [], []
+    for a0, a1 in zip(msk.attachments, out.subject_model.attachments, strict=True):
+        bones = msk.bodies[a0.body].bones
+        if not bones:
+            continue
+        if a0.kind == "geom":
+            F, _ = truth.frames(a0.body, a0.frame[None])
+            wraps.append(np.linalg.norm(F[0, :3, 3] - a1.frame[:3, 3]))
+        elif a0.kind == "site":
+            X = np.concatenate([t.rest[t.bone_vertices(b)] for b in bones])
+            d = cKDTree(X).query(a0.frame[:3, 3])[0]
+            e = np.linalg.norm(truth.points(a0.body, a0.frame[:3, 3])[0] - a1.frame[:3, 3])
+            (near if d < 10.0 else far).append(e)
+    # measured 2026-12-16 (seed 0): near max 0.20 mm, wraps max 0.35 mm, far max 2.1 mm
+    assert len(near) > 100 and max(near) <= 0.5
+    assert max(wraps) <= 0.5
+    assert max(far) <= 3.5
+    assert out.check["finite"]
+
+
+# ------------------------------------------------------------------ real subject, CLI
+def test_personalise_cli_on_a_real_subject(lowerlimb, tmp_path, capsys):
+    import mujoco
+
+    from skelmorph.cli import main
+
+    # the lowerlimb preset, shortened (8 iterations a level, three cluster levels)
+    cfg = tmp_path / "fast.toml"
+    cfg.write_text('[initial]\nmethod = "inertia"\n[schedule]\npose = false\n'
+                   'frame_locality = 0.1\nmax_iterations = 8\n'
+                   '[[levels]]\nkind = "skeleton"\n[[levels]]\nkind = "bones"\n'
+                   + "".join(f'[[levels]]\nkind = "clusters"\ncluster_size_relative = {c}\n'
+                             for c in (0.3, 0.1, 0.04)))
+    out = tmp_path / "subject.xml"
+    rc = main(["personalise", "myoleg", str(lowerlimb / "automatic_LHDL_CT.osim"), "-o",
+               str(out), "--config", str(cfg), "--poses", "60", "-q"])
+    text = capsys.readouterr().out
+    assert rc in (0, 3), text
+    assert "MuJoCo: 500 steps under gravity" in text and "finite" in text
+    assert "muscles whose paths changed most" in text
+    m = mujoco.MjModel.from_xml_path(str(out))
+    assert m.nu == 80
+    d = mujoco.MjData(m)
+    d.ctrl[:] = 0.3
+    for _ in range(100):
+        mujoco.mj_step(m, d)
+    assert np.all(np.isfinite(d.qpos))
+    assert np.all(d.ten_length > 0)
+
+
+def test_personalise_cli_refuses_bad_input_in_one_line(tmp_path, capsys):
+    from skelmorph.cli import main
+
+    assert main(["personalise", "myoleg", "nope.stl", "-o", str(tmp_path / "s.osim")]) == 2
+    assert main(["personalise", "myohand", "nope.stl", "-o", str(tmp_path / "s.xml")]) == 2
+    assert main(["personalise", "myoleg", str(tmp_path / "missing.stl"), "-o",
+                 str(tmp_path / "s.xml")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and all(e.startswith("skelmorph: error:") for e in err)
+    assert not (tmp_path / "s.xml").exists()
