@@ -29,7 +29,7 @@ from ..geometry.rigid import affine_fit
 from .data import MusculoskeletalModel
 
 __all__ = ["body_affine", "carry_frames", "carry_model", "carry_points", "local_affines",
-           "mesh_volume"]
+           "mesh_volume", "scaled_size"]
 
 #: Neighbours of each local fit (capped at the bone's vertex count).
 NEIGHBOURS = 16
@@ -120,7 +120,7 @@ def mesh_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     return float(abs(np.einsum("ij,ij->i", a, np.cross(b, d)).sum()) / 6.0)
 
 
-def _scaled_size(kind: str | None, size: np.ndarray, stretch: np.ndarray) -> np.ndarray:
+def scaled_size(kind: str | None, size: np.ndarray, stretch: np.ndarray) -> np.ndarray:
     """A geom's sizes (mm) scaled by its frame axes' stretches (see :func:`carry_frames`)."""
     out = np.array(size, dtype=float, copy=True)
     if kind == "sphere":
@@ -207,7 +207,7 @@ def carry_model(model: MusculoskeletalModel, bones: dict[str, tuple[np.ndarray, 
             if a.kind == "geom":
                 F, stretch = carry_frames(X, Y, a.frame[None])
                 new.frame = F[0]
-                new.size = _scaled_size(a.geom_type, a.size, stretch[0])
+                new.size = scaled_size(a.geom_type, a.size, stretch[0])
             else:
                 new.frame = a.frame.copy()
                 new.frame[:3, 3] = carry_points(X, Y, a.frame[:3, 3])[0]

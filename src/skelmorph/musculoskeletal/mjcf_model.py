@@ -34,8 +34,9 @@ from ..model import TemplateError
 from .data import Attachment, BodyState, Coupling, Muscle, MusculoskeletalModel, Tendon
 from .params import fit_fibre_and_slack, mujoco_normalised_length
 
-__all__ = ["GEOM_KINDS", "actuator_lengths", "check_mjcf", "compile_spec", "patch_mjcf",
-           "read_mjcf_model", "reference_qpos", "refit_muscles", "sample_poses", "save_spec"]
+__all__ = ["GEOM_KINDS", "actuator_lengths", "apply_couplings", "check_mjcf", "compile_spec",
+           "patch_mjcf", "read_mjcf_model", "reference_qpos", "refit_muscles", "sample_poses",
+           "save_spec"]
 
 #: MuJoCo primitive geom types carried as wrap objects / contact geometry.
 GEOM_KINDS = {2: "sphere", 3: "capsule", 4: "ellipsoid", 5: "cylinder", 6: "box"}
@@ -78,7 +79,7 @@ def _couplings(m) -> list[tuple[int, int, int, np.ndarray]]:
     return out
 
 
-def _apply_couplings(m, qpos: np.ndarray) -> np.ndarray:
+def apply_couplings(m, qpos: np.ndarray) -> np.ndarray:
     """``qpos`` (S, nq) with each coupled joint set from its driver:
     ``q1 = q1_0 + sum_i c_i (q2 - q2_0)^i`` (MuJoCo's joint equality)."""
     q = np.array(qpos, dtype=float, copy=True)
@@ -91,7 +92,7 @@ def _apply_couplings(m, qpos: np.ndarray) -> np.ndarray:
 
 def reference_qpos(m) -> np.ndarray:
     """``qpos0`` with the coupled joints set by their equality polynomials (nq,)."""
-    return _apply_couplings(m, np.asarray(m.qpos0, dtype=float)[None])[0]
+    return apply_couplings(m, np.asarray(m.qpos0, dtype=float)[None])[0]
 
 
 def _posed(m, qpos: np.ndarray):
@@ -332,7 +333,7 @@ def sample_poses(m, n: int = 300, seed: int = 0) -> np.ndarray:
             continue
         lo, hi = m.jnt_range[j]
         q[1:, m.jnt_qposadr[j]] = rng.uniform(lo, hi, n - 1)
-    return _apply_couplings(m, q)
+    return apply_couplings(m, q)
 
 
 def actuator_lengths(m, qpos: np.ndarray) -> np.ndarray:
@@ -367,7 +368,7 @@ def refit_muscles(spec_subject, m_template, poses: int = 300, seed: int = 0) -> 
                                                       for a in _muscle_ids(m_subject)]:
         raise TemplateError("the subject model's muscles differ from the template's")
     qT = sample_poses(m_template, poses, seed)
-    qS = _apply_couplings(m_subject, qT)  # the same independent joints, own couplings
+    qS = apply_couplings(m_subject, qT)  # the same independent joints, own couplings
     lT = actuator_lengths(m_template, qT)[:, ids]
     lS = actuator_lengths(m_subject, qS)[:, ids]
     lr = m_template.actuator_lengthrange[ids] * MM

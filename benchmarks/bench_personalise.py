@@ -1,0 +1,332 @@
+"""Issue 17: a subject-specific musculoskeletal model (MyoLeg) onto the lower-limb subjects.
+
+    python benchmarks/bench_personalise.py [--subjects LHDL_CT,...] [--seeds 3] [--json F]
+        [--pictures DIR]
+
+(a) **Known truth** (``synthetic``): MyoLeg's bones warped by a known smooth deformation
+    and per-bone anisotropic scaling (:mod:`skelmorph.musculoskeletal.synthetic`); what is
+    carried (sites near / far from their bone, wrap and contact geom centres, their axes,
+    radii, joint anchors) against the truth. Target: <= 0.5 mm.
+(b) **Real subjects** (``real``): ``personalise("myoleg", subject bones)`` for each of the
+    four subjects (STAPLE meshes of ``automatic_<subject>.osim``, merged; TLEM2_CT has no
+    pelvis, so the pelvis halves are left out of its template): the per-bone fit; hip,
+    knee and ankle centres (MyoLeg's ``hip_flexion_r``, ``knee_angle_r``,
+    ``ankle_angle_r`` anchors, mapped back to the scanner frame) against the experts'
+    frames (``manual_<subject>.osim``: ``hip_r_child``, ``knee_r_parent``,
+    ``ankle_r_child``, mapped to the scanner frame as in ``benchmarks/lowerlimb.py``);
+    moment arms of the right leg's muscles over hip flexion, knee and ankle angles,
+    divided by the joint's size factor, against the template's -- and the same for a
+    **linearly scaled model** (Scale-tool style: each body scaled by its bone length
+    ratio, :func:`skelmorph.musculoskeletal.analysis.linearly_scaled_positions`, placed on
+    the subject by the rigid fit of its root bone).
+(c) **Time** end to end per subject (registration + carry + muscles + check), on this
+    busy 2-core machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from helpers import LOWERLIMB_DATA, load_subject  # noqa: E402
+
+from skelmorph import datasets  # noqa: E402
+from skelmorph.geometry.rigid import apply, invert, kabsch  # noqa: E402
+
+JOINTS = {"hip": "hip_flexion_r", "knee": "knee_angle_r", "ankle": "ankle_angle_r"}
+EXPERT = {"hip": "hip_r_child", "knee": "knee_r_parent", "ankle": "ankle_r_child"}
+#: joint -> (MuJoCo joint, sampled angles rad, the bodies whose size factors normalise it)
+MOMENT_JOINTS = {"hip_flexion": ("hip_flexion_r", np.radians(np.linspace(-20, 90, 12)),
+                                 ("pelvis", "femur_r")),
+                 "knee": ("knee_angle_r", np.radians(np.linspace(-110, 0, 12)),
+                          ("femur_r", "tibia_r")),
+                 "ankle": ("ankle_angle_r", np.radians(np.linspace(-30, 30, 12)),
+                           ("tibia_r", "talus_r"))}
+#: moment arms smaller than this (template, mm, at every angle) are not scored
+MIN_MOMENT_ARM_MM = 5.0
+GROUPS = {"hip_flexion": {"hip flexors": ("iliacus_r", "psoas_r", "recfem_r", "sart_r",
+                                          "tfl_r"),
+                          "hip extensors": ("glmax1_r", "glmax2_r", "glmax3_r", "bflh_r",
+                                            "semimem_r", "semiten_r")},
+          "knee": {"knee extensors": ("recfem_r", "vaslat_r", "vasmed_r", "vasint_r"),
+                   "knee flexors": ("bflh_r", "bfsh_r", "semimem_r", "semiten_r",
+                                    "gaslat_r", "gasmed_r")},
+          "ankle": {"plantarflexors": ("soleus_r", "gaslat_r", "gasmed_r"),
+                    "dorsiflexors": ("tibant_r", "edl_r", "ehl_r")}}
+
+
+def synthetic(seeds=(0, 1, 2)) -> dict:
+    """(a): errors of everything carried under a known deformation, per seed."""
+    from skelmorph.musculoskeletal.carry import scaled_size
+    from skelmorph.musculoskeletal.mjcf_model import read_mjcf_model
+    from skelmorph.musculoskeletal.personalise import carry_registered
+    from skelmorph.musculoskeletal.synthetic import known_deformation
+
+    t, spec = datasets.myoleg(), datasets.myoleg_spec()
+    msk = read_mjcf_model(spec, {b: t.metadata["bone_body"][b] for b in t.bone_names})
+    rows = []
+    for seed in seeds:
+        Y, truth = known_deformation(t, msk, seed=seed)
+        out = carry_registered(t, spec, Y, align=False, poses=100)
+        err = {"site_near": [], "site_far": [], "geom_centre": [], "geom_axis_deg": [],
+               "geom_radius_rel": [], "joint_anchor": []}
+        for a0, a1 in zip(msk.attachments, out.subject_model.attachments, strict=True):
+            bones = msk.bodies[a0.body].bones
+            if not bones:
+                continue
+            if a0.kind == "geom":
+                F, stretch = truth.frames(a0.body, a0.frame[None])
+                err["geom_centre"].append(np.linalg.norm(F[0, :3, 3] - a1.frame[:3, 3]))
+                c = (np.trace(F[0, :3, :3].T @ a1.frame[:3, :3]) - 1) / 2
+                err["geom_axis_deg"].append(np.degrees(np.arccos(np.clip(c, -1, 1))))
+                true_size = scaled_size(a0.geom_type, a0.size, stretch[0])
+                k = {"sphere": 1, "capsule": 2, "cylinder": 2}.get(a0.geom_type, 3)
+                err["geom_radius_rel"].append(float(np.abs(a1.size[:k] / true_size[:k] - 1).max()))
+                continue
+            e = np.linalg.norm(truth.points(a0.body, a0.frame[:3, 3])[0] - a1.frame[:3, 3])
+            if a0.kind == "joint":
+                err["joint_anchor"].append(e)
+                continue
+            X = np.concatenate([t.rest[t.bone_vertices(b)] for b in bones])
+            d = cKDTree(X).query(a0.frame[:3, 3])[0]
+            err["site_near" if d < 10.0 else "site_far"].append(e)
+        rows.append({"seed": seed, "finite": out.check["finite"],
+                     **{k: {"n": len(v), "mean": float(np.mean(v)),
+                            "p95": float(np.percentile(v, 95)), "max": float(np.max(v))}
+                        for k, v in err.items()}})
+    return {"rows": rows}
+
+
+def _align_scaled(template, scaled, registered, root_bones) -> np.ndarray:
+    vid = np.concatenate([template.bone_vertices(b) for b in root_bones])
+    return kabsch(scaled[vid], registered[vid])
+
+
+def _moment_scores(mT, mX, factors, names) -> dict:
+    """Per joint and muscle group: RMS over angles and muscles of r_model / s - r_template
+    (mm) for the scored muscles; the group's curves (template, model) for the pictures."""
+    from skelmorph.musculoskeletal.analysis import moment_arms
+
+    out = {}
+    for label, (joint, angles, bodies) in MOMENT_JOINTS.items():
+        s = float(np.mean([factors.get(b, 1.0) for b in bodies]))
+        rT = moment_arms(mT, [joint], angles)[:, 0]
+        rX = moment_arms(mX, [joint], angles)[:, 0] / s
+        groups = {}
+        for group, muscles in GROUPS[label].items():
+            idx = [names.index(m) for m in muscles if m in names]
+            idx = [i for i in idx if np.abs(rT[:, i]).min() >= MIN_MOMENT_ARM_MM]
+            if not idx:
+                continue
+            d = rX[:, idx] - rT[:, idx]
+            groups[group] = {"muscles": [names[i] for i in idx],
+                             "rms_mm": float(np.sqrt(np.mean(d ** 2))),
+                             "rel": float(np.sqrt(np.mean(d ** 2)) / np.abs(rT[:, idx]).mean()),
+                             "angles_deg": np.degrees(angles).tolist(),
+                             "template": rT[:, idx].mean(axis=1).tolist(),
+                             "model": rX[:, idx].mean(axis=1).tolist()}
+        out[label] = {"size_factor": s, "groups": groups}
+    return out
+
+
+def real(subjects, verbose: bool = True) -> dict:
+    """(b) and (c) on the real subjects."""
+    from skelmorph.musculoskeletal.analysis import (
+        bone_scale_factors,
+        joint_centres,
+        linearly_scaled_positions,
+    )
+    from skelmorph.musculoskeletal.personalise import carry_registered, personalise
+
+    spec_T = datasets.myoleg_spec()
+    from skelmorph.musculoskeletal.mjcf_model import compile_spec
+
+    mT = compile_spec(spec_T)
+    names = [mT.actuator(a).name for a in range(mT.nu)]
+    rows = {}
+    results = {}
+    for name in subjects:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            subj = load_subject(name)
+            auto = datasets.lowerlimb(name, LOWERLIMB_DATA)
+        template = datasets.myoleg()
+        bones = list(template.bone_names)
+        if "pelvis" not in subj.bones:
+            bones = [b for b in bones if not b.endswith("_pelvis")]
+        t0 = time.perf_counter()
+        res = personalise("myoleg", (auto.rest, auto.faces), bones=bones)
+        total = time.perf_counter() - t0
+        tmpl = res.registration.source
+        reg = res.registration.template.rest
+        back = invert(res.alignment)  # template world -> scanner
+        centres = joint_centres(res.subject_model, JOINTS)
+        expert = {k: subj.expert[v].origin for k, v in EXPERT.items() if v in subj.expert}
+        err = {k: float(np.linalg.norm(apply(back, centres[k][None])[0] - expert[k]))
+               for k in expert}
+        # the linearly scaled model, placed on the subject by its root bone
+        factors = bone_scale_factors(tmpl, reg, res.template_model)
+        scaled_pos = linearly_scaled_positions(tmpl, res.template_model, factors)
+        scaled = carry_registered(tmpl, spec_T, scaled_pos, align=False, poses=100)
+        root = [b for b in bones if b.endswith("_pelvis")] or ["r_femur"]
+        place = _align_scaled(tmpl, scaled_pos, reg, root)
+        sc = joint_centres(scaled.subject_model, JOINTS)
+        err_scaled = {k: float(np.linalg.norm(apply(place, sc[k][None])[0] - expert[k]))
+                      for k in expert}
+        template_centres = joint_centres(res.template_model, JOINTS)
+        place_t = _align_scaled(tmpl, tmpl.rest, reg, root)
+        err_template = {k: float(np.linalg.norm(apply(place_t, template_centres[k][None])[0]
+                                                - expert[k])) for k in expert}
+        ms = _moment_scores(mT, res.model, factors, names)
+        ms_scaled = _moment_scores(mT, scaled.model, factors, names)
+        v = res.registration.verdict
+        rows[name] = {
+            "bones": bones, "verdict": v.status if v else None,
+            "bone_fit_mm": {b.bone: b.to_target_mean for b in v.bones} if v else {},
+            "joint_centre_error_mm": err, "joint_centre_error_scaled_mm": err_scaled,
+            "joint_centre_error_template_rigid_mm": err_template,
+            "size_factors": factors, "moment_arms": ms, "moment_arms_scaled": ms_scaled,
+            "mujoco_check": {k: v_ for k, v_ in res.check.items() if k != "tendon_length_mm"},
+            "muscles_scaled_instead": [k for k, x in res.muscles.items() if x["scaled_instead"]],
+            "changed_most": res.changed_muscles(5),
+            "time_s": total, "timings": res.timings,
+        }
+        results[name] = (res, scaled)
+        if verbose:
+            print_subject(name, rows[name])
+    return {"rows": rows, "_results": results}
+
+
+def print_subject(name: str, r: dict) -> None:
+    print(f"\n{name}: verdict {r['verdict']}, {r['time_s']:.1f} s end to end "
+          f"(registration {r['timings']['registration_s']:.1f} s)")
+    print("  bone fit (mm): " + ", ".join(f"{b} {d:.2f}" for b, d in r["bone_fit_mm"].items()))
+    for k in r["joint_centre_error_mm"]:
+        print(f"  {k:6s} centre vs expert: personalised {r['joint_centre_error_mm'][k]:6.1f} mm,"
+              f" linearly scaled {r['joint_centre_error_scaled_mm'][k]:6.1f} mm, template "
+              f"(rigid) {r['joint_centre_error_template_rigid_mm'][k]:6.1f} mm")
+    for label, v in r["moment_arms"].items():
+        for g, x in v["groups"].items():
+            y = r["moment_arms_scaled"][label]["groups"].get(g)
+            print(f"  moment arms {label:11s} {g:15s}: personalised vs template "
+                  f"{x['rms_mm']:5.1f} mm RMS ({100 * x['rel']:4.0f} %), linearly scaled "
+                  f"{y['rms_mm'] if y else float('nan'):5.1f} mm")
+    print(f"  MuJoCo: finite {r['mujoco_check']['finite']}; muscles scaled instead of fitted: "
+          f"{len(r['muscles_scaled_instead'])}")
+
+
+def pictures(results: dict, folder: Path) -> list[Path]:
+    """Muscles on the template and on one subject side by side; moment-arm curves."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import mujoco
+
+    from skelmorph.musculoskeletal.mjcf_model import compile_spec, reference_qpos
+
+    folder.mkdir(parents=True, exist_ok=True)
+    name, (res, _) = next(iter(results.items()))
+    mT = compile_spec(datasets.myoleg_spec())
+    fig = plt.figure(figsize=(10, 8))
+    for k, (title, m) in enumerate((("MyoLeg template", mT), (f"personalised: {name}",
+                                                              res.model))):
+        ax = fig.add_subplot(1, 2, k + 1)
+        d = mujoco.MjData(m)
+        d.qpos[:] = reference_qpos(m)
+        mujoco.mj_fwdPosition(m, d)
+        for g in range(m.ngeom):  # bone meshes of the right leg, front view (x, z)
+            if m.geom_type[g] != int(mujoco.mjtGeom.mjGEOM_MESH):
+                continue
+            body = m.body(m.geom_bodyid[g]).name
+            if not (body.endswith("_r") or body == "pelvis"):
+                continue
+            mid = m.geom_dataid[g]
+            v = m.mesh_vert[m.mesh_vertadr[mid]:m.mesh_vertadr[mid] + m.mesh_vertnum[mid]]
+            w = v @ d.geom_xmat[g].reshape(3, 3).T + d.geom_xpos[g]
+            ax.scatter(w[:, 0] * 1000, w[:, 2] * 1000, s=0.3, c="0.7")
+        for t in range(m.ntendon):
+            if not m.tendon(t).name.endswith("_r_tendon") and not m.tendon(t).name.endswith("_r"):
+                continue
+            p = d.wrap_xpos[d.ten_wrapadr[t]:d.ten_wrapadr[t] + d.ten_wrapnum[t]] * 1000
+            p = p[np.abs(p).sum(axis=1) > 0]
+            ax.plot(p[:, 0], p[:, 2], lw=0.8, color=plt.cm.tab20(t % 20))
+        ax.set_title(title)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x (mm)")
+        ax.set_ylabel("z (mm)")
+    fig.tight_layout()
+    a = folder / "personalise_muscles.png"
+    fig.savefig(a, dpi=110)
+    plt.close(fig)
+    return [a]
+
+
+def moment_picture(row: dict, name: str, folder: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [(label, g) for label, v in row["moment_arms"].items() for g in v["groups"]]
+    fig, axes = plt.subplots(2, (len(panels) + 1) // 2, figsize=(13, 6.5))
+    for ax, (label, g) in zip(axes.ravel(), panels, strict=False):
+        x = row["moment_arms"][label]["groups"][g]
+        y = row["moment_arms_scaled"][label]["groups"].get(g)
+        ax.plot(x["angles_deg"], x["template"], "k-", label="template")
+        ax.plot(x["angles_deg"], x["model"], "r-", label="personalised / s")
+        if y:
+            ax.plot(y["angles_deg"], y["model"], "b--", label="linearly scaled / s")
+        ax.set_title(f"{g} ({label})", fontsize=9)
+        ax.set_xlabel("angle (deg)")
+        ax.set_ylabel("mean moment arm (mm)")
+    axes.ravel()[0].legend(fontsize=8)
+    fig.suptitle(f"MyoLeg onto {name}: moment arms divided by the joint's size factor s")
+    fig.tight_layout()
+    out = folder / "personalise_moment_arms.png"
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+def run(subjects=("LHDL_CT", "ICL_MRI", "JIA_MRI", "TLEM2_CT"), seeds=(0, 1, 2),
+        pictures_dir: Path | None = None, verbose: bool = True) -> dict:
+    out = {"synthetic": synthetic(seeds)}
+    if verbose:
+        for r in out["synthetic"]["rows"]:
+            print(f"seed {r['seed']}: " + ", ".join(
+                f"{k} mean {v['mean']:.3f} max {v['max']:.3f}" for k, v in r.items()
+                if isinstance(v, dict)))
+    real_out = real(subjects, verbose)
+    if pictures_dir is not None and real_out["_results"]:
+        pictures(real_out["_results"], pictures_dir)
+        first = next(iter(real_out["rows"]))
+        moment_picture(real_out["rows"][first], first, pictures_dir)
+    out["real"] = real_out["rows"]
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--subjects", default="LHDL_CT,ICL_MRI,JIA_MRI,TLEM2_CT")
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--json")
+    ap.add_argument("--pictures", help="folder for the pictures")
+    args = ap.parse_args(argv)
+    out = run(tuple(s for s in args.subjects.split(",") if s), tuple(range(args.seeds)),
+              Path(args.pictures) if args.pictures else None)
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
