@@ -6,7 +6,9 @@
 (a) **Known truth** (``synthetic``): MyoLeg's bones warped by a known smooth deformation
     and per-bone anisotropic scaling (:mod:`skelmorph.musculoskeletal.synthetic`); what is
     carried (sites near / far from their bone, wrap and contact geom centres, their axes,
-    radii, joint anchors) against the truth. Target: <= 0.5 mm.
+    radii, joint anchors) against the truth. Target: <= 0.5 mm. Per-bone scaling pulls a
+    joint's two bones apart, so a pivot's truth is taken as its nearer bone's (the rule
+    the carry follows).
 (b) **Real subjects** (``real``): ``personalise("myoleg", subject bones)`` for each of the
     four subjects (STAPLE meshes of ``automatic_<subject>.osim``, merged; TLEM2_CT has no
     pelvis, so the pelvis halves are left out of its template): the per-bone fit; hip,
@@ -43,13 +45,11 @@ from skelmorph.geometry.rigid import apply, invert, kabsch  # noqa: E402
 
 JOINTS = {"hip": "hip_flexion_r", "knee": "knee_angle_r", "ankle": "ankle_angle_r"}
 EXPERT = {"hip": "hip_r_child", "knee": "knee_r_parent", "ankle": "ankle_r_child"}
-#: joint -> (MuJoCo joint, sampled angles rad, the bodies whose size factors normalise it)
-MOMENT_JOINTS = {"hip_flexion": ("hip_flexion_r", np.radians(np.linspace(-20, 90, 12)),
-                                 ("pelvis", "femur_r")),
-                 "knee": ("knee_angle_r", np.radians(np.linspace(-110, 0, 12)),
-                          ("femur_r", "tibia_r")),
-                 "ankle": ("ankle_angle_r", np.radians(np.linspace(-30, 30, 12)),
-                           ("tibia_r", "talus_r"))}
+#: joint -> (MuJoCo joint, the bodies whose size factors normalise it); 12 angles over the
+#: joint's range in the model
+MOMENT_JOINTS = {"hip_flexion": ("hip_flexion_r", ("pelvis", "femur_r")),
+                 "knee": ("knee_angle_r", ("femur_r", "tibia_r")),
+                 "ankle": ("ankle_angle_r", ("tibia_r", "talus_r"))}
 #: moment arms smaller than this (template, mm, at every angle) are not scored
 MIN_MOMENT_ARM_MM = 5.0
 GROUPS = {"hip_flexion": {"hip flexors": ("iliacus_r", "psoas_r", "recfem_r", "sart_r",
@@ -61,6 +61,18 @@ GROUPS = {"hip_flexion": {"hip flexors": ("iliacus_r", "psoas_r", "recfem_r", "s
                                     "gaslat_r", "gasmed_r")},
           "ankle": {"plantarflexors": ("soleus_r", "gaslat_r", "gasmed_r"),
                     "dorsiflexors": ("tibant_r", "edl_r", "ehl_r")}}
+
+
+def _nearer_body(t, msk, a) -> str:
+    """Of a joint's body and its parent, the one whose bones lie nearer the anchor."""
+    def dist(body):
+        bones = [b for b in msk.bodies[body].bones if b in t.bone_names] if body else []
+        if not bones:
+            return np.inf
+        X = np.concatenate([t.rest[t.bone_vertices(b)] for b in bones])
+        return float(np.min(np.linalg.norm(X - a.frame[:3, 3], axis=1)))
+
+    return min((a.body, msk.bodies[a.body].parent), key=dist)
 
 
 def synthetic(seeds=(0, 1, 2)) -> dict:
@@ -91,10 +103,12 @@ def synthetic(seeds=(0, 1, 2)) -> dict:
                 k = {"sphere": 1, "capsule": 2, "cylinder": 2}.get(a0.geom_type, 3)
                 err["geom_radius_rel"].append(float(np.abs(a1.size[:k] / true_size[:k] - 1).max()))
                 continue
-            e = np.linalg.norm(truth.points(a0.body, a0.frame[:3, 3])[0] - a1.frame[:3, 3])
-            if a0.kind == "joint":
+            if a0.kind == "joint":  # the truth of a pivot: the nearer bone's (as carried)
+                body = _nearer_body(t, msk, a0)
+                e = np.linalg.norm(truth.points(body, a0.frame[:3, 3])[0] - a1.frame[:3, 3])
                 err["joint_anchor"].append(e)
                 continue
+            e = np.linalg.norm(truth.points(a0.body, a0.frame[:3, 3])[0] - a1.frame[:3, 3])
             X = np.concatenate([t.rest[t.bone_vertices(b)] for b in bones])
             d = cKDTree(X).query(a0.frame[:3, 3])[0]
             err["site_near" if d < 10.0 else "site_far"].append(e)
@@ -116,7 +130,8 @@ def _moment_scores(mT, mX, factors, names) -> dict:
     from skelmorph.musculoskeletal.analysis import moment_arms
 
     out = {}
-    for label, (joint, angles, bodies) in MOMENT_JOINTS.items():
+    for label, (joint, bodies) in MOMENT_JOINTS.items():
+        angles = np.linspace(*mT.jnt_range[mT.joint(joint).id], 12)
         s = float(np.mean([factors.get(b, 1.0) for b in bodies]))
         rT = moment_arms(mT, [joint], angles)[:, 0]
         rX = moment_arms(mX, [joint], angles)[:, 0] / s
@@ -234,35 +249,42 @@ def pictures(results: dict, folder: Path) -> list[Path]:
     from skelmorph.musculoskeletal.mjcf_model import compile_spec, reference_qpos
 
     folder.mkdir(parents=True, exist_ok=True)
+    from matplotlib.collections import PolyCollection
+
     name, (res, _) = next(iter(results.items()))
     mT = compile_spec(datasets.myoleg_spec())
-    fig = plt.figure(figsize=(10, 8))
+    fig, axes = plt.subplots(1, 4, figsize=(14, 8))
+    views = (("front", 0), ("side", 1))
     for k, (title, m) in enumerate((("MyoLeg template", mT), (f"personalised: {name}",
                                                               res.model))):
-        ax = fig.add_subplot(1, 2, k + 1)
         d = mujoco.MjData(m)
         d.qpos[:] = reference_qpos(m)
         mujoco.mj_fwdPosition(m, d)
-        for g in range(m.ngeom):  # bone meshes of the right leg, front view (x, z)
-            if m.geom_type[g] != int(mujoco.mjtGeom.mjGEOM_MESH):
-                continue
-            body = m.body(m.geom_bodyid[g]).name
-            if not (body.endswith("_r") or body == "pelvis"):
-                continue
-            mid = m.geom_dataid[g]
-            v = m.mesh_vert[m.mesh_vertadr[mid]:m.mesh_vertadr[mid] + m.mesh_vertnum[mid]]
-            w = v @ d.geom_xmat[g].reshape(3, 3).T + d.geom_xpos[g]
-            ax.scatter(w[:, 0] * 1000, w[:, 2] * 1000, s=0.3, c="0.7")
-        for t in range(m.ntendon):
-            if not m.tendon(t).name.endswith("_r_tendon") and not m.tendon(t).name.endswith("_r"):
-                continue
-            p = d.wrap_xpos[d.ten_wrapadr[t]:d.ten_wrapadr[t] + d.ten_wrapnum[t]] * 1000
-            p = p[np.abs(p).sum(axis=1) > 0]
-            ax.plot(p[:, 0], p[:, 2], lw=0.8, color=plt.cm.tab20(t % 20))
-        ax.set_title(title)
-        ax.set_aspect("equal")
-        ax.set_xlabel("x (mm)")
-        ax.set_ylabel("z (mm)")
+        right = [int(m.actuator_trnid[a, 0]) for a in range(m.nu)
+                 if m.actuator(a).name.endswith("_r")]
+        for v, (view, axis) in enumerate(views):
+            ax = axes[2 * k + v]
+            for g in range(m.ngeom):  # the right leg's bone meshes
+                if m.geom_type[g] != int(mujoco.mjtGeom.mjGEOM_MESH):
+                    continue
+                body = m.body(m.geom_bodyid[g]).name
+                if not (body.endswith("_r") or body == "pelvis"):
+                    continue
+                mid = m.geom_dataid[g]
+                vert = m.mesh_vert[m.mesh_vertadr[mid]:m.mesh_vertadr[mid] + m.mesh_vertnum[mid]]
+                face = m.mesh_face[m.mesh_faceadr[mid]:m.mesh_faceadr[mid] + m.mesh_facenum[mid]]
+                w = (vert @ d.geom_xmat[g].reshape(3, 3).T + d.geom_xpos[g]) * 1000
+                ax.add_collection(PolyCollection(w[face][:, :, [axis, 2]], facecolor="0.85",
+                                                 edgecolor="none", alpha=0.5))
+            for i, t in enumerate(right):
+                p = d.wrap_xpos[d.ten_wrapadr[t]:d.ten_wrapadr[t] + d.ten_wrapnum[t]] * 1000
+                p = p[np.abs(p).sum(axis=1) > 0]
+                ax.plot(p[:, axis], p[:, 2], lw=0.9, color=plt.cm.tab20(i % 20))
+            ax.set_title(f"{title} ({view})", fontsize=9)
+            ax.set_aspect("equal")
+            ax.autoscale_view()
+            ax.set_xlabel(f"{'xy'[axis]} (mm)")
+            ax.set_ylabel("z (mm)")
     fig.tight_layout()
     a = folder / "personalise_muscles.png"
     fig.savefig(a, dpi=110)

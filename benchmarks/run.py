@@ -19,7 +19,10 @@ Sections (each also runs alone: ``python benchmarks/<name>.py``):
 * ``segment`` — image registration: feature preparation for a 512 x 512 x 300 CT and
   image correspondences per iteration at 7.2k vertices beside the paper's 350 ms, and
   (without ``--quick``) the cross-vertebra real-CT case of ``bench_segment.py``;
-* ``lowerlimb`` — leave-one-out on the four real lower-limb subjects against peers.
+* ``lowerlimb`` — leave-one-out on the four real lower-limb subjects against peers;
+* ``personalise`` — issue 17: MyoLeg's muscles, wraps and inertia carried onto the four
+  lower-limb subjects (``bench_personalise.py``): known-truth errors, joint centres vs the
+  experts, moment arms vs the template and a linearly scaled model, time end to end.
 
 Numbers are medians of this run on this machine; the README quotes them with the machine.
 """
@@ -136,6 +139,12 @@ def _section(name: str, quick: bool):
         import lowerlimb
 
         return lowerlimb.run(pairs=2 if quick else "all", verbose=False)
+    if name == "personalise":
+        import bench_personalise
+
+        return bench_personalise.run(subjects=("LHDL_CT",) if quick else
+                                     ("LHDL_CT", "ICL_MRI", "JIA_MRI", "TLEM2_CT"),
+                                     seeds=(0,) if quick else (0, 1, 2), verbose=True)
     if name == "cohort":
         import bench_cohort
 
@@ -152,7 +161,7 @@ def _section(name: str, quick: bool):
 
 
 SECTIONS = ("registration", "closest", "deform", "pose", "statistics", "image", "segment",
-            "demo", "fig2", "posed", "lowerlimb", "cohort", "robustness")
+            "demo", "fig2", "posed", "lowerlimb", "cohort", "robustness", "personalise")
 
 
 def _print_segment(r: dict) -> None:
@@ -212,6 +221,8 @@ def main(argv=None) -> int:
             import bench_cohort
 
             bench_cohort.print_tables(results[name])
+        elif name == "personalise":
+            pass  # bench_personalise printed its tables as it ran
         else:
             print(json.dumps(results[name], indent=1, default=float)[:4000])
     out = Path(args.json)

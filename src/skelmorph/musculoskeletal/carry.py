@@ -133,6 +133,14 @@ def scaled_size(kind: str | None, size: np.ndarray, stretch: np.ndarray) -> np.n
     return out
 
 
+def _nearer(fits: dict, bodies: list, point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The (template, subject) vertices of whichever of ``bodies`` (with bones) has the
+    vertex nearest to ``point``."""
+    best = min((b for b in bodies if b in fits),
+               key=lambda b: float(np.min(np.sum((fits[b][0] - point) ** 2, axis=1))))
+    return fits[best][0], fits[best][1]
+
+
 def carry_model(model: MusculoskeletalModel, bones: dict[str, tuple[np.ndarray, np.ndarray,
                                                                       np.ndarray]]
                 ) -> MusculoskeletalModel:
@@ -144,8 +152,10 @@ def carry_model(model: MusculoskeletalModel, bones: dict[str, tuple[np.ndarray, 
 
     * its frame: origin by the local affine there, axes by the polar rotation ``R`` of the
       body's whole affine fit ``(A, t)`` (:func:`body_affine`);
-    * sites and joint anchors: points by the local affine (:func:`carry_points`); geoms
-      (wrap objects, contacts): frames and sizes by :func:`carry_frames`;
+    * sites and joint anchors: points by the local affine (:func:`carry_points`; a joint
+      anchor by its body's or its parent body's bones, whichever lies nearer: the knee's
+      pivot sits in the femoral condyles, not on the tibia); geoms (wrap objects,
+      contacts): frames and sizes by :func:`carry_frames`;
     * mass ``m' = m V' / V`` (volumes of its closed bone meshes: the template's density);
       centre of mass ``A c + t``; second moment ``C' = (m'/m) A C A^T`` with
       ``C = tr(I)/2 E - I``, so ``I' = tr(C') E - C'`` (kg mm^2).
@@ -209,6 +219,8 @@ def carry_model(model: MusculoskeletalModel, bones: dict[str, tuple[np.ndarray, 
                 new.frame = F[0]
                 new.size = scaled_size(a.geom_type, a.size, stretch[0])
             else:
+                if a.kind == "joint":  # the nearer of the joint's two bodies carries it
+                    X, Y = _nearer(fits, [a.body, model.bodies[a.body].parent], a.frame[:3, 3])
                 new.frame = a.frame.copy()
                 new.frame[:3, 3] = carry_points(X, Y, a.frame[:3, 3])[0]
                 new.frame[:3, :3] = polar_rotations(A[None])[0] @ a.frame[:3, :3]
