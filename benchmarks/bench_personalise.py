@@ -7,8 +7,8 @@
     and per-bone anisotropic scaling (:mod:`skelmorph.musculoskeletal.synthetic`); what is
     carried (sites near / far from their bone, wrap and contact geom centres, their axes,
     radii, joint anchors) against the truth. Target: <= 0.5 mm. Per-bone scaling pulls a
-    joint's two bones apart, so a pivot's truth is taken as its nearer bone's (the rule
-    the carry follows).
+    joint's two bones apart, so a pivot's truth is taken as the bone's that carries it (the
+    one around it, else the nearer: the rule the carry follows).
 (b) **Real subjects** (``real``): ``personalise("myoleg", subject bones)`` for each of the
     four subjects (STAPLE meshes of ``automatic_<subject>.osim``, merged; TLEM2_CT has no
     pelvis, so the pelvis halves are left out of its template): the per-bone fit; hip,
@@ -19,8 +19,9 @@
     moment arms of the right leg's muscles over hip flexion, knee and ankle angles,
     divided by the joint's size factor, against the template's -- and the same for a
     **linearly scaled model** (Scale-tool style: each body scaled by its bone length
-    ratio, :func:`skelmorph.musculoskeletal.analysis.linearly_scaled_positions`, placed on
-    the subject by the rigid fit of its root bone).
+    ratio, :func:`skelmorph.musculoskeletal.analysis.linearly_scaled_positions`); its
+    joint centres (and the unscaled template's) are placed on the subject by the rigid fit
+    of the bone that carries each (as inverse kinematics would pose the model).
 (c) **Time** end to end per subject (registration + carry + muscles + check), on this
     busy 2-core machine.
 """
@@ -63,16 +64,20 @@ GROUPS = {"hip_flexion": {"hip flexors": ("iliacus_r", "psoas_r", "recfem_r", "s
                     "dorsiflexors": ("tibant_r", "edl_r", "ehl_r")}}
 
 
-def _nearer_body(t, msk, a) -> str:
-    """Of a joint's body and its parent, the one whose bones lie nearer the anchor."""
-    def dist(body):
-        bones = [b for b in msk.bodies[body].bones if b in t.bone_names] if body else []
-        if not bones:
-            return np.inf
-        X = np.concatenate([t.rest[t.bone_vertices(b)] for b in bones])
-        return float(np.min(np.linalg.norm(X - a.frame[:3, 3], axis=1)))
+def _pivot_body(t, msk, a) -> str:
+    """Of a joint's body and its parent, the one that carries its pivot (the carry's rule,
+    :func:`skelmorph.musculoskeletal.carry.pivot_body`)."""
+    from skelmorph.musculoskeletal.carry import pivot_body
 
-    return min((a.body, msk.bodies[a.body].parent), key=dist)
+    cands = {}
+    for body in (a.body, msk.bodies[a.body].parent):
+        bones = [b for b in msk.bodies[body].bones if b in t.bone_names] if body else []
+        if bones:
+            v = [t.bone_mesh(b) for b in bones]
+            off = np.cumsum([0] + [len(x) for x, _ in v])
+            cands[body] = (np.concatenate([x for x, _ in v]),
+                           [f + o for (_, f), o in zip(v, off[:-1], strict=True)])
+    return pivot_body(cands, a.frame[:3, 3])
 
 
 def synthetic(seeds=(0, 1, 2)) -> dict:
@@ -104,7 +109,7 @@ def synthetic(seeds=(0, 1, 2)) -> dict:
                 err["geom_radius_rel"].append(float(np.abs(a1.size[:k] / true_size[:k] - 1).max()))
                 continue
             if a0.kind == "joint":  # the truth of a pivot: the nearer bone's (as carried)
-                body = _nearer_body(t, msk, a0)
+                body = _pivot_body(t, msk, a0)
                 e = np.linalg.norm(truth.points(body, a0.frame[:3, 3])[0] - a1.frame[:3, 3])
                 err["joint_anchor"].append(e)
                 continue
@@ -117,11 +122,6 @@ def synthetic(seeds=(0, 1, 2)) -> dict:
                             "p95": float(np.percentile(v, 95)), "max": float(np.max(v))}
                         for k, v in err.items()}})
     return {"rows": rows}
-
-
-def _align_scaled(template, scaled, registered, root_bones) -> np.ndarray:
-    vid = np.concatenate([template.bone_vertices(b) for b in root_bones])
-    return kabsch(scaled[vid], registered[vid])
 
 
 def _moment_scores(mT, mX, factors, names) -> dict:
@@ -187,19 +187,24 @@ def real(subjects, verbose: bool = True) -> dict:
         expert = {k: subj.expert[v].origin for k, v in EXPERT.items() if v in subj.expert}
         err = {k: float(np.linalg.norm(apply(back, centres[k][None])[0] - expert[k]))
                for k in expert}
-        # the linearly scaled model, placed on the subject by its root bone
+        # the linearly scaled model and the template, each joint centre placed on the
+        # subject by the rigid fit of the bone that carries it (as inverse kinematics would
+        # pose a scaled model onto the subject's bones)
         factors = bone_scale_factors(tmpl, reg, res.template_model)
         scaled_pos = linearly_scaled_positions(tmpl, res.template_model, factors)
         scaled = carry_registered(tmpl, spec_T, scaled_pos, align=False, poses=100)
-        root = [b for b in bones if b.endswith("_pelvis")] or ["r_femur"]
-        place = _align_scaled(tmpl, scaled_pos, reg, root)
         sc = joint_centres(scaled.subject_model, JOINTS)
-        err_scaled = {k: float(np.linalg.norm(apply(place, sc[k][None])[0] - expert[k]))
-                      for k in expert}
-        template_centres = joint_centres(res.template_model, JOINTS)
-        place_t = _align_scaled(tmpl, tmpl.rest, reg, root)
-        err_template = {k: float(np.linalg.norm(apply(place_t, template_centres[k][None])[0]
-                                                - expert[k])) for k in expert}
+        tc = joint_centres(res.template_model, JOINTS)
+        err_scaled, err_template = {}, {}
+        for k in expert:
+            att = next(a for a in res.template_model.attachments
+                       if a.kind == "joint" and a.name == JOINTS[k])
+            body = _pivot_body(tmpl, res.template_model, att)
+            vid = np.concatenate([tmpl.bone_vertices(b) for b in tmpl.bone_names
+                                  if tmpl.metadata["bone_body"][b] == body])
+            for pos, c, out in ((scaled_pos, sc, err_scaled), (tmpl.rest, tc, err_template)):
+                T = kabsch(pos[vid], reg[vid])
+                out[k] = float(np.linalg.norm(apply(T, c[k][None])[0] - expert[k]))
         ms = _moment_scores(mT, res.model, factors, names)
         ms_scaled = _moment_scores(mT, scaled.model, factors, names)
         v = res.registration.verdict

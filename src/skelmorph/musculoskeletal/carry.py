@@ -29,7 +29,7 @@ from ..geometry.rigid import affine_fit
 from .data import MusculoskeletalModel
 
 __all__ = ["body_affine", "carry_frames", "carry_model", "carry_points", "local_affines",
-           "mesh_volume", "scaled_size"]
+           "mesh_volume", "pivot_body", "scaled_size", "winding_number"]
 
 #: Neighbours of each local fit (capped at the bone's vertex count).
 NEIGHBOURS = 16
@@ -133,12 +133,29 @@ def scaled_size(kind: str | None, size: np.ndarray, stretch: np.ndarray) -> np.n
     return out
 
 
-def _nearer(fits: dict, bodies: list, point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The (template, subject) vertices of whichever of ``bodies`` (with bones) has the
-    vertex nearest to ``point``."""
-    best = min((b for b in bodies if b in fits),
-               key=lambda b: float(np.min(np.sum((fits[b][0] - point) ** 2, axis=1))))
-    return fits[best][0], fits[best][1]
+def winding_number(vertices: np.ndarray, faces: np.ndarray, point: np.ndarray) -> float:
+    """Generalised winding number of a triangle mesh about ``point``: the solid angles of its
+    triangles (Van Oosterom & Strackee) over 4 pi; ~1 inside a closed mesh, ~0 outside,
+    in between near the holes of an open one."""
+    a, b, c = (np.asarray(vertices, dtype=float)[faces[:, i]] - point for i in range(3))
+    la, lb, lc = (np.linalg.norm(x, axis=1) for x in (a, b, c))
+    num = np.einsum("ij,ij->i", a, np.cross(b, c))
+    den = (la * lb * lc + np.einsum("ij,ij->i", a, b) * lc + np.einsum("ij,ij->i", b, c) * la
+           + np.einsum("ij,ij->i", c, a) * lb)
+    return float(abs(2.0 * np.arctan2(num, den).sum()) / (4.0 * np.pi))
+
+
+def pivot_body(candidates: dict[str, tuple[np.ndarray, list[np.ndarray]]],
+               point: np.ndarray) -> str:
+    """Which body carries a joint's pivot: of ``candidates`` (body -> (vertices (n, 3) mm,
+    [faces of each bone])), the one whose bones enclose ``point`` (winding number > 1/2:
+    the femoral head around the hip centre), else the one with the nearest vertex."""
+    def key(b):
+        v, faces = candidates[b]
+        inside = max(winding_number(v, f, point) for f in faces)
+        return (inside <= 0.5, float(np.min(np.sum((v - point) ** 2, axis=1))))
+
+    return min(candidates, key=key)
 
 
 def carry_model(model: MusculoskeletalModel, bones: dict[str, tuple[np.ndarray, np.ndarray,
@@ -153,8 +170,9 @@ def carry_model(model: MusculoskeletalModel, bones: dict[str, tuple[np.ndarray, 
     * its frame: origin by the local affine there, axes by the polar rotation ``R`` of the
       body's whole affine fit ``(A, t)`` (:func:`body_affine`);
     * sites and joint anchors: points by the local affine (:func:`carry_points`; a joint
-      anchor by its body's or its parent body's bones, whichever lies nearer: the knee's
-      pivot sits in the femoral condyles, not on the tibia); geoms (wrap objects,
+      anchor by the bones of whichever of its two bodies encloses it -- the femoral head
+      around the hip centre -- else lies nearer: the knee's pivot sits in the femoral
+      condyles, not on the tibia); geoms (wrap objects,
       contacts): frames and sizes by :func:`carry_frames`;
     * mass ``m' = m V' / V`` (volumes of its closed bone meshes: the template's density);
       centre of mass ``A c + t``; second moment ``C' = (m'/m) A C A^T`` with
@@ -178,12 +196,16 @@ def carry_model(model: MusculoskeletalModel, bones: dict[str, tuple[np.ndarray, 
             A, t = body_affine(X, Y)
             vol0 = sum(mesh_volume(bones[b][0], bones[b][2]) for b in own)
             vol1 = sum(mesh_volume(bones[b][1], bones[b][2]) for b in own)
-            fits[name] = (X, Y, A, t, vol1 / vol0 if vol0 > 0 else float(np.linalg.det(A)))
+            # faces re-indexed into the body's concatenated vertices, one array per bone
+            offsets = np.cumsum([0] + [len(bones[b][0]) for b in own])
+            faces = [bones[b][2] + o for b, o in zip(own, offsets[:-1], strict=True)]
+            fits[name] = (X, Y, A, t, vol1 / vol0 if vol0 > 0 else float(np.linalg.det(A)),
+                          faces)
     rigid: dict[str, np.ndarray] = {}  # body -> world change of a body without bones
     for name, bs in model.bodies.items():
         new = out.bodies[name]
         if name in fits:
-            X, Y, A, t, ratio = fits[name]
+            X, Y, A, t, ratio, _ = fits[name]
             R = polar_rotations(A[None])[0]
             new.frame = bs.frame.copy()
             new.frame[:3, 3] = carry_points(X, Y, bs.frame[:3, 3])[0]
@@ -197,7 +219,7 @@ def carry_model(model: MusculoskeletalModel, bones: dict[str, tuple[np.ndarray, 
             continue
         parent = bs.parent
         if parent in fits:
-            X, Y, A, _, _ = fits[parent]
+            X, Y, A, _, _, _ = fits[parent]
             F = bs.frame.copy()
             F[:3, 3] = carry_points(X, Y, bs.frame[:3, 3])[0]
             F[:3, :3] = polar_rotations(A[None])[0] @ bs.frame[:3, :3]
@@ -213,14 +235,17 @@ def carry_model(model: MusculoskeletalModel, bones: dict[str, tuple[np.ndarray, 
     for k, a in enumerate(model.attachments):
         new = out.attachments[k]
         if a.body in fits:
-            X, Y, A, _, _ = fits[a.body]
+            X, Y, A, _, _, _ = fits[a.body]
             if a.kind == "geom":
                 F, stretch = carry_frames(X, Y, a.frame[None])
                 new.frame = F[0]
                 new.size = scaled_size(a.geom_type, a.size, stretch[0])
             else:
-                if a.kind == "joint":  # the nearer of the joint's two bodies carries it
-                    X, Y = _nearer(fits, [a.body, model.bodies[a.body].parent], a.frame[:3, 3])
+                if a.kind == "joint":  # the bone around the pivot, else the nearer, carries it
+                    pair = [a.body, model.bodies[a.body].parent]
+                    b = pivot_body({b: (fits[b][0], fits[b][5]) for b in pair if b in fits},
+                                   a.frame[:3, 3])
+                    X, Y = fits[b][0], fits[b][1]
                 new.frame = a.frame.copy()
                 new.frame[:3, 3] = carry_points(X, Y, a.frame[:3, 3])[0]
                 new.frame[:3, :3] = polar_rotations(A[None])[0] @ a.frame[:3, :3]

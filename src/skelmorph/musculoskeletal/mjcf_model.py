@@ -35,8 +35,8 @@ from .data import Attachment, BodyState, Coupling, Muscle, MusculoskeletalModel,
 from .params import fit_fibre_and_slack, mujoco_normalised_length
 
 __all__ = ["GEOM_KINDS", "actuator_lengths", "apply_couplings", "check_mjcf", "compile_spec",
-           "patch_mjcf", "read_mjcf_model", "reference_qpos", "refit_muscles", "sample_poses",
-           "save_spec"]
+           "muscle_ids", "patch_mjcf", "read_mjcf_model", "reference_qpos", "refit_muscles",
+           "sample_poses", "save_spec"]
 
 #: MuJoCo primitive geom types carried as wrap objects / contact geometry.
 GEOM_KINDS = {2: "sphere", 3: "capsule", 4: "ellipsoid", 5: "cylinder", 6: "box"}
@@ -180,12 +180,13 @@ def read_mjcf_model(spec, bone_body: dict[str, str] | None = None) -> Musculoske
     muscles = [Muscle(m.actuator(a).name, m.tendon(int(m.actuator_trnid[a, 0])).name,
                       m.actuator_lengthrange[a] * MM, m.actuator_gainprm[a, :2].copy(),
                       float(m.actuator_gainprm[a, 2]))
-               for a in _muscle_ids(m)]
+               for a in muscle_ids(m)]
     return MusculoskeletalModel(bodies, attachments, couplings, tendons, muscles, q,
                                 {"source_format": "mjcf", "length_scale": MM})
 
 
-def _muscle_ids(m) -> list[int]:
+def muscle_ids(m) -> list[int]:
+    """Actuator ids of the muscles (muscle gain on a tendon)."""
     mujoco = _mujoco()
     return [a for a in range(m.nu) if m.actuator_gaintype[a] == int(mujoco.mjtGain.mjGAIN_MUSCLE)
             and m.actuator_trntype[a] == int(mujoco.mjtTrn.mjTRN_TENDON)]
@@ -363,9 +364,9 @@ def refit_muscles(spec_subject, m_template, poses: int = 300, seed: int = 0) -> 
     jumps) is scaled linearly instead (``L0``, ``LT`` times the ratio of mean lengths) and
     flagged ``scaled_instead``."""
     m_subject = compile_spec(spec_subject)
-    ids = _muscle_ids(m_template)
+    ids = muscle_ids(m_template)
     if [m_template.actuator(a).name for a in ids] != [m_subject.actuator(a).name
-                                                      for a in _muscle_ids(m_subject)]:
+                                                      for a in muscle_ids(m_subject)]:
         raise TemplateError("the subject model's muscles differ from the template's")
     qT = sample_poses(m_template, poses, seed)
     qS = apply_couplings(m_subject, qT)  # the same independent joints, own couplings
