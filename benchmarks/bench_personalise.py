@@ -22,6 +22,9 @@
     ratio, :func:`skelmorph.musculoskeletal.analysis.linearly_scaled_positions`); its
     joint centres (and the unscaled template's) are placed on the subject by the rigid fit
     of the bone that carries each (as inverse kinematics would pose the model).
+    The subject model is also written as OpenSim (the right leg,
+    :func:`skelmorph.musculoskeletal.opensim_model.mjcf_to_osim`) and its muscle lengths
+    compared with MuJoCo's over 50 sampled poses.
 (c) **Time** end to end per subject (registration + carry + muscles + check), on this
     busy 2-core machine.
 """
@@ -205,6 +208,15 @@ def real(subjects, verbose: bool = True) -> dict:
             for pos, c, out in ((scaled_pos, sc, err_scaled), (tmpl.rest, tc, err_template)):
                 T = kabsch(pos[vid], reg[vid])
                 out[k] = float(np.linalg.norm(apply(T, c[k][None])[0] - expert[k]))
+        # the same subject model in OpenSim: muscle lengths vs MuJoCo's over sampled poses
+        import tempfile
+
+        from skelmorph.musculoskeletal.mjcf_model import sample_poses
+        from skelmorph.musculoskeletal.opensim_model import compare_lengths, mjcf_to_osim
+
+        with tempfile.TemporaryDirectory() as tmp:
+            osim_path = mjcf_to_osim(res.model, Path(tmp) / f"{name}.osim")
+            opensim_cmp = compare_lengths(res.model, osim_path, sample_poses(res.model, 50, 1))
         ms = _moment_scores(mT, res.model, factors, names)
         ms_scaled = _moment_scores(mT, scaled.model, factors, names)
         v = res.registration.verdict
@@ -218,6 +230,10 @@ def real(subjects, verbose: bool = True) -> dict:
             "muscles_scaled_instead": [k for k, x in res.muscles.items() if x["scaled_instead"]],
             "changed_most": res.changed_muscles(5),
             "time_s": total, "timings": res.timings,
+            "opensim_lengths": {k: opensim_cmp[k] for k in ("within_1pct", "n",
+                                                           "median_relative")},
+            "opensim_worst": sorted(zip(opensim_cmp["muscles"], opensim_cmp["max_relative"],
+                                        strict=True), key=lambda x: -x[1])[:8],
         }
         results[name] = (res, scaled)
         if verbose:
@@ -241,6 +257,10 @@ def print_subject(name: str, r: dict) -> None:
                   f"{y['rms_mm'] if y else float('nan'):5.1f} mm")
     print(f"  MuJoCo: finite {r['mujoco_check']['finite']}; muscles scaled instead of fitted: "
           f"{len(r['muscles_scaled_instead'])}")
+    o = r["opensim_lengths"]
+    print(f"  OpenSim (right leg): {o['within_1pct']} of {o['n']} muscle lengths within 1 % of "
+          f"MuJoCo's over 50 poses (median difference {100 * o['median_relative']:.2g} %); "
+          "worst: " + ", ".join(f"{n} {100 * w:.1f} %" for n, w in r["opensim_worst"][:4]))
 
 
 def pictures(results: dict, folder: Path) -> list[Path]:
@@ -351,6 +371,7 @@ def main(argv=None) -> int:
     out = run(tuple(s for s in args.subjects.split(",") if s), tuple(range(args.seeds)),
               Path(args.pictures) if args.pictures else None)
     if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(out, indent=1, default=float))
     return 0
 

@@ -1,5 +1,5 @@
-"""``skelmorph personalise TEMPLATE BONES -o subject.xml``: a subject-specific musculoskeletal
-model (:func:`skelmorph.musculoskeletal.personalise.personalise`).
+"""``skelmorph personalise TEMPLATE BONES -o subject.xml|.osim``: a subject-specific
+musculoskeletal model (:func:`skelmorph.musculoskeletal.personalise.personalise`).
 
 TEMPLATE: ``myoleg`` or a MuJoCo MJCF ``.xml`` with muscles. BONES: the subject's bone
 surfaces -- one mesh file, a folder of meshes, or a model (e.g. an ``.osim``), merged.
@@ -24,9 +24,9 @@ def _cmd_personalise(args: argparse.Namespace) -> int:
     from .register import verdict_exit_code
 
     out = Path(args.output)
-    if out.suffix.lower() != ".xml":
-        raise TemplateError(f"{out}: write the subject model as MuJoCo MJCF (.xml); OpenSim "
-                            ".osim output is not available yet")
+    if out.suffix.lower() not in (".xml", ".osim"):
+        raise TemplateError(f"{out}: write the subject model as MuJoCo MJCF (.xml) or "
+                            "OpenSim (.osim, the right leg)")
     if out.exists() and out.is_dir():
         raise TemplateError(f"{out} is a folder: give the .xml file to write")
     load_config(args.config)
@@ -41,6 +41,13 @@ def _cmd_personalise(args: argparse.Namespace) -> int:
         if hasattr(progress, "close"):
             progress.close()
     result.save(out)
+    if out.suffix.lower() == ".osim":
+        from ..musculoskeletal.mjcf_model import sample_poses
+        from ..musculoskeletal.opensim_model import compare_lengths
+
+        cmp = compare_lengths(result.model, out, sample_poses(result.model, 30, 1))
+        print(f"OpenSim: loads, initSystem; {cmp['within_1pct']} of {cmp['n']} muscle lengths "
+              "within 1 % of MuJoCo's over 30 poses (the others: wrapping differs)")
     reg = result.registration
     print(f"schedule {reg.schedule}")
     print(f"{'bone':<12} {'to target mm':>12}  verdict")
@@ -69,7 +76,8 @@ def add_commands(subparsers) -> None:
     s.add_argument("template", help="myoleg, or a MuJoCo MJCF .xml with muscles")
     s.add_argument("bones_input", metavar="BONES",
                    help="the subject's bones: a mesh file, a folder of meshes or a model")
-    s.add_argument("-o", "--output", required=True, help="the subject model (.xml)")
+    s.add_argument("-o", "--output", required=True,
+                   help="the subject model: .xml (MuJoCo) or .osim (OpenSim, right leg)")
     s.add_argument("--config", help="TOML schedule (see `skelmorph config`)")
     s.add_argument("--bones", help="register only these template bones (comma-separated)")
     s.add_argument("--units", choices=sorted(UNITS_TO_MM), default="mm",

@@ -41,6 +41,7 @@ def _osim():
         import opensim
     except ImportError:
         raise TemplateError("OpenSim output needs the opensim package (4.x)") from None
+    opensim.Logger.setLevelString("warn")  # not one [info] line per muscle
     return opensim
 
 
@@ -85,11 +86,24 @@ def mjcf_to_osim(m, path, root: str = "pelvis", side: str | None = "_r") -> Path
     """Write the OpenSim model of ``m``'s subtree at body ``root`` (``side``: keep only
     child bodies whose name ends with it, e.g. the right leg) to ``path`` (.osim), meshes
     in ``<stem>_Geometry/``. See the module docstring. Returns the path."""
-    import mujoco
 
     from ..formats.meshes import save_mesh
     osim = _osim()
     path = Path(path)
+    if path.suffix.lower() != ".osim":
+        raise TemplateError(f"{path}: an OpenSim model is written as .osim")
+    from ..fsutil import atomic_file
+
+    with atomic_file(path) as staged:
+        _write_osim(osim, m, Path(staged), root, side, save_mesh)
+    return path
+
+
+def _write_osim(osim, m, path: Path, root: str, side: str | None, save_mesh) -> None:
+    """Build and print the model at ``path`` (a staged path: the geometry folder beside it
+    moves with it)."""
+    import mujoco
+
     geo = path.parent / f"{path.stem}_Geometry"
     geo.mkdir(parents=True, exist_ok=True)
     bodies = [b for b in _subtree(m, root)
@@ -147,7 +161,6 @@ def mjcf_to_osim(m, path, root: str = "pelvis", side: str | None = "_r") -> Path
     _add_muscles(osim, model, m, bodies, ob)
     model.finalizeConnections()
     model.printToXML(str(path))
-    return path
 
 
 def _add_joint(osim, model, m, b, ob, couplings, proxies) -> None:

@@ -59,13 +59,20 @@ class PersonaliseResult:
         return sorted(rows, key=lambda r: -abs(r[1]))[:n]
 
     def save(self, path: str | Path) -> Path:
-        """Write the subject model as MJCF (``.xml``; the bone meshes inline)."""
+        """Write the subject model: MJCF (``.xml``; whole model, bone meshes inline) or
+        OpenSim (``.osim``: the right leg from the pelvis, meshes in ``<stem>_Geometry/``;
+        :func:`.opensim_model.mjcf_to_osim`)."""
         from .mjcf_model import save_spec
 
         path = Path(path)
-        if path.suffix.lower() != ".xml":
-            raise TemplateError(f"{path}: the subject model is MuJoCo MJCF: give an .xml path "
-                                "(OpenSim .osim output is not written yet)")
+        suffix = path.suffix.lower()
+        if suffix == ".osim":
+            from .opensim_model import mjcf_to_osim
+
+            return mjcf_to_osim(self.model, path)
+        if suffix != ".xml":
+            raise TemplateError(f"{path}: write the subject model as MJCF (.xml) or OpenSim "
+                                "(.osim)")
         return save_spec(self.spec, path)
 
 
