@@ -267,3 +267,40 @@ def test_personalise_cli_refuses_bad_input_in_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 3 and all(e.startswith("skelmorph: error:") for e in err)
     assert not (tmp_path / "s.xml").exists()
+
+
+# ------------------------------------------------------------------ OpenSim
+def test_opensim_model_loads_and_matches_mujoco_lengths(myoleg, tmp_path):
+    """The right leg of MyoLeg written as .osim: loads, initSystem()s; its muscle lengths
+    equal MuJoCo's over random poses wherever no wrap is active (rounding only), and
+    within 1 % for most muscles (measured 2026-12-16: 33 of 40; iliacus, the knee extensors
+    over the patella, adductor magnus ischial and lateral gastrocnemius wrap differently)."""
+    pytest.importorskip("opensim")
+    from skelmorph.musculoskeletal.mjcf_model import compile_spec, sample_poses
+    from skelmorph.musculoskeletal.opensim_model import compare_lengths, mjcf_to_osim
+
+    _, spec, _ = myoleg
+    m = compile_spec(spec)
+    path = mjcf_to_osim(m, tmp_path / "leg.osim")
+    assert (tmp_path / "leg_Geometry" / "r_femur.stl").exists()
+    out = compare_lengths(m, path, sample_poses(m, 20, seed=3))
+    assert out["n"] == 40
+    assert out["within_1pct"] >= 30
+    assert out["median_relative"] < 1e-9  # the same kinematics: exact where nothing wraps
+
+
+def test_personalised_model_exports_to_opensim(myoleg, tmp_path):
+    pytest.importorskip("opensim")
+    from skelmorph.musculoskeletal.mjcf_model import sample_poses
+    from skelmorph.musculoskeletal.opensim_model import compare_lengths
+    from skelmorph.musculoskeletal.personalise import carry_registered
+    from skelmorph.musculoskeletal.synthetic import known_deformation
+
+    t, spec, msk = myoleg
+    Y, _ = known_deformation(t, msk, seed=1)
+    out = carry_registered(t, spec, Y, align=False, poses=60)
+    path = out.save(tmp_path / "subject.osim")
+    cmp = compare_lengths(out.model, path, sample_poses(out.model, 20, seed=3))
+    assert cmp["within_1pct"] >= 28 and cmp["median_relative"] < 1e-9
+    with pytest.raises(TemplateError):
+        out.save(tmp_path / "subject.txt")
