@@ -94,8 +94,14 @@ def mjcf_to_osim(m, path, root: str = "pelvis", side: str | None = "_r") -> Path
         raise TemplateError(f"{path}: an OpenSim model is written as .osim")
     from ..fsutil import atomic_file
 
-    with atomic_file(path) as staged:
-        _write_osim(osim, m, Path(staged), root, side, save_mesh)
+    # while building, the meshes' relative paths do not resolve yet (OpenSim warns once
+    # per mesh); the written model finds them beside itself
+    osim.Logger.setLevelString("error")
+    try:
+        with atomic_file(path) as staged:
+            _write_osim(osim, m, Path(staged), root, side, save_mesh)
+    finally:
+        osim.Logger.setLevelString("warn")
     return path
 
 
@@ -119,6 +125,7 @@ def _write_osim(osim, m, path: Path, root: str, side: str | None, save_mesh) -> 
         body = osim.Body(m.body(b).name, float(max(m.body_mass[b], 1e-6)),
                          osim.Vec3(*m.body_ipos[b]),
                          osim.Inertia(I[0, 0], I[1, 1], I[2, 2], I[0, 1], I[0, 2], I[1, 2]))
+        model.addBody(body)  # before its geometry: a mesh needs the body in a model
         for g in range(m.body_geomadr[b], m.body_geomadr[b] + m.body_geomnum[b]):
             if m.geom_type[g] != int(mujoco.mjtGeom.mjGEOM_MESH):
                 continue
@@ -129,7 +136,6 @@ def _write_osim(osim, m, path: Path, root: str, side: str | None, save_mesh) -> 
             name = f"{m.mesh(mid).name}.stl"
             save_mesh(geo / name, local, f)
             body.attachGeometry(osim.Mesh(f"{geo.name}/{name}"))
-        model.addBody(body)
         ob[b] = body
     data = mujoco.MjData(m)
     data.qpos[:] = m.qpos0
