@@ -302,7 +302,8 @@ def pictures(results: dict, folder: Path) -> list[Path]:
                 ax.add_collection(PolyCollection(w[face][:, :, [axis, 2]], facecolor="0.85",
                                                  edgecolor="none", alpha=0.5))
             for i, t in enumerate(right):
-                p = d.wrap_xpos[d.ten_wrapadr[t]:d.ten_wrapadr[t] + d.ten_wrapnum[t]] * 1000
+                wx = d.wrap_xpos.reshape(-1, 3)  # (nwrap, 6): two points a row
+                p = wx[d.ten_wrapadr[t]:d.ten_wrapadr[t] + d.ten_wrapnum[t]] * 1000
                 p = p[np.abs(p).sum(axis=1) > 0]
                 ax.plot(p[:, axis], p[:, 2], lw=0.9, color=plt.cm.tab20(i % 20))
             ax.set_title(f"{title} ({view})", fontsize=9)

@@ -272,9 +272,8 @@ def test_personalise_cli_refuses_bad_input_in_one_line(tmp_path, capsys):
 # ------------------------------------------------------------------ OpenSim
 def test_opensim_model_loads_and_matches_mujoco_lengths(myoleg, tmp_path):
     """The right leg of MyoLeg written as .osim: loads, initSystem()s; its muscle lengths
-    equal MuJoCo's over random poses wherever no wrap is active (rounding only), and
-    within 1 % for most muscles (measured 2026-12-16: 33 of 40; iliacus, the knee extensors
-    over the patella, adductor magnus ischial and lateral gastrocnemius wrap differently)."""
+    equal MuJoCo's over random poses wherever no wrap is active (rounding only), and every
+    one within 1 % (the wraps: measured worst 0.35 %)."""
     pytest.importorskip("opensim")
     from skelmorph.musculoskeletal.mjcf_model import compile_spec, sample_poses
     from skelmorph.musculoskeletal.opensim_model import compare_lengths, mjcf_to_osim
@@ -285,7 +284,7 @@ def test_opensim_model_loads_and_matches_mujoco_lengths(myoleg, tmp_path):
     assert (tmp_path / "leg_Geometry" / "r_femur.stl").exists()
     out = compare_lengths(m, path, sample_poses(m, 20, seed=3))
     assert out["n"] == 40
-    assert out["within_1pct"] >= 30
+    assert out["within_1pct"] == 40
     assert out["median_relative"] < 1e-9  # the same kinematics: exact where nothing wraps
 
 
@@ -301,6 +300,8 @@ def test_personalised_model_exports_to_opensim(myoleg, tmp_path):
     out = carry_registered(t, spec, Y, align=False, poses=60)
     path = out.save(tmp_path / "subject.osim")
     cmp = compare_lengths(out.model, path, sample_poses(out.model, 20, seed=3))
-    assert cmp["within_1pct"] >= 28 and cmp["median_relative"] < 1e-9
+    # measured 2026-12-16: 39 of 40; gluteus maximus 3 wraps its cylinder the other way
+    # round in one of the two tools at some poses of this distorted subject (46 %)
+    assert cmp["n"] == 40 and cmp["within_1pct"] >= 39 and cmp["median_relative"] < 1e-9
     with pytest.raises(TemplateError):
         out.save(tmp_path / "subject.txt")

@@ -18,11 +18,14 @@
 * muscles: every muscle actuator whose tendon runs only on exported bodies becomes a
   ``Millard2012EquilibriumMuscle`` (maximal force, ``l_opt = L0``, ``l_ts = max(LT, 1 mm)``
   from MuJoCo's length range, no pennation) on the tendon's sites as path points; its
-  wrapping geoms become ``WrapCylinder`` / ``WrapSphere`` / ``WrapEllipsoid`` on their
-  bodies, applied to the path points around them, the quadrant taken from the side site.
+  wrapping geoms become ``WrapCylinder`` / ``WrapSphere`` (as MuJoCo wraps them: an
+  ellipsoid geom wraps as a sphere of its first radius) on their bodies, applied to the
+  path points around them, quadrant ``all`` (OpenSim takes the shorter way round).
 
-MuJoCo's and OpenSim's wrapping algorithms differ (side sites vs quadrants), so muscle
-lengths agree exactly only where no wrap is active; :func:`compare_lengths` measures it.
+MuJoCo picks the side of a wrap by its side site, OpenSim by the quadrant: with ``all`` the
+two agree on MyoLeg at every sampled pose (40 of 40 muscle lengths within 1 %, the largest
+difference ~0.2 %), while quadrants taken from the side sites' directions made 6 muscles
+wrap the long way (iliacus 110 % too long). :func:`compare_lengths` measures it.
 """
 
 from __future__ import annotations
@@ -282,56 +285,36 @@ def _add_muscles(osim, model, m, bodies, ob) -> None:
                 n_points += 1
                 continue
             if o not in wraps:
-                wraps[o] = _wrap_object(osim, m, o, ob)
+                wraps[o] = _wrap_object(osim, m, o, ob,
+                                        "sphere" if k == sphere else "cylinder")
             pending.append((o, n_points, prm))  # wraps between point n_points and the next
         gp = mus.updGeometryPath()
-        for o, before, side in pending:
+        for o, before, _side in pending:
             gp.addPathWrap(wraps[o])
             pw = gp.updWrapSet().get(gp.getWrapSet().getSize() - 1)
             pw.set_range(0, int(before))
             pw.set_range(1, int(before + 1))
-            if side >= 0:
-                wraps[o].set_quadrant(_quadrant(m, o, side))
         model.addForce(mus)
 
 
-def _wrap_object(osim, m, g: int, ob):
-    """An OpenSim wrap object of MuJoCo geom ``g`` on its body."""
-    import mujoco
-
-    kind = int(m.geom_type[g])
+def _wrap_object(osim, m, g: int, ob, kind: str):
+    """An OpenSim wrap object of MuJoCo geom ``g`` on its body, of the kind MuJoCo wraps it
+    as (``"sphere"``: radius ``size[0]``, MuJoCo's treatment of an ellipsoid too;
+    ``"cylinder"``: radius and half-length)."""
     size = m.geom_size[g]
-    if kind == int(mujoco.mjtGeom.mjGEOM_CYLINDER):
+    if kind == "cylinder":
         w = osim.WrapCylinder()
         w.set_radius(float(size[0]))
         w.set_length(float(2 * size[1]))
-    elif kind == int(mujoco.mjtGeom.mjGEOM_SPHERE):
+    else:
         w = osim.WrapSphere()
         w.set_radius(float(size[0]))
-    elif kind == int(mujoco.mjtGeom.mjGEOM_ELLIPSOID):
-        w = osim.WrapEllipsoid()
-        w.set_dimensions(osim.Vec3(*size[:3]))
-    else:
-        raise TemplateError(f"geom {m.geom(g).name!r}: no OpenSim wrap object for its type")
     w.setName(m.geom(g).name or f"wrap{g}")
+    w.set_quadrant("all")
     w.set_translation(osim.Vec3(*m.geom_pos[g]))
     w.set_xyz_body_rotation(osim.Vec3(*_xyz_body_fixed(_R(m.geom_quat[g]))))
     ob[int(m.geom_bodyid[g])].addWrapObject(w)
     return w
-
-
-def _quadrant(m, g: int, side: int) -> str:
-    """OpenSim's wrap quadrant nearest the direction of MuJoCo's side site from the geom
-    centre (in the geom frame; a cylinder's axis z excluded)."""
-    import mujoco
-
-    d = _R(m.geom_quat[g]).T @ (m.site_pos[side] - m.geom_pos[g]) \
-        if m.site_bodyid[side] == m.geom_bodyid[g] else np.array([1.0, 0, 0])
-    if m.geom_type[g] == int(mujoco.mjtGeom.mjGEOM_CYLINDER):
-        d = d.copy()
-        d[2] = 0.0
-    k = int(np.argmax(np.abs(d)))
-    return ("+" if d[k] >= 0 else "-") + "xyz"[k]
 
 
 def osim_lengths(path, coordinates: list[dict[str, float]]) -> tuple[list[str], np.ndarray]:
