@@ -260,7 +260,7 @@ def test_personalise_cli_on_a_real_subject(lowerlimb, tmp_path, capsys):
 def test_personalise_cli_refuses_bad_input_in_one_line(tmp_path, capsys):
     from skelmorph.cli import main
 
-    assert main(["personalise", "myoleg", "nope.stl", "-o", str(tmp_path / "s.osim")]) == 2
+    assert main(["personalise", "myoleg", "nope.stl", "-o", str(tmp_path / "s.txt")]) == 2
     assert main(["personalise", "myohand", "nope.stl", "-o", str(tmp_path / "s.xml")]) == 2
     assert main(["personalise", "myoleg", str(tmp_path / "missing.stl"), "-o",
                  str(tmp_path / "s.xml")]) == 2
