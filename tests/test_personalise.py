@@ -305,3 +305,27 @@ def test_personalised_model_exports_to_opensim(myoleg, tmp_path):
     assert cmp["n"] == 40 and cmp["within_1pct"] >= 39 and cmp["median_relative"] < 1e-9
     with pytest.raises(TemplateError):
         out.save(tmp_path / "subject.txt")
+
+
+def test_bones_from_a_label_map(tmp_path):
+    pytest.importorskip("SimpleITK")
+    from skelmorph.formats.images import Volume, save_image
+    from skelmorph.musculoskeletal.personalise import load_bones
+
+    data = np.zeros((30, 20, 20), dtype=np.uint8)
+    data[3:12, 4:16, 4:16] = 1
+    data[16:27, 5:15, 5:15] = 2
+    affine = np.diag([0.5, 0.5, 0.5, 1.0])
+    path = save_image(Volume(data, affine), tmp_path / "labels.nii.gz")
+    v, f = load_bones(path)
+    # two closed boxes, 4.5 x 6 x 6 mm and 5.5 x 5 x 5 mm (0.5 mm voxels)
+    from skelmorph.musculoskeletal.carry import mesh_volume
+    from skelmorph.geometry.mesh import connected_components
+
+    comp = connected_components(f, len(v))
+    assert len(np.unique(comp)) == 2
+    vols = sorted(mesh_volume(v[comp == c], np.searchsorted(np.flatnonzero(comp == c),
+                                                            f[comp[f[:, 0]] == c]))
+                  for c in np.unique(comp))
+    assert vols[0] == pytest.approx(5.5 * 5 * 5, rel=0.15)
+    assert vols[1] == pytest.approx(4.5 * 6 * 6, rel=0.15)

@@ -2,7 +2,8 @@
 musculoskeletal model (:func:`skelmorph.musculoskeletal.personalise.personalise`).
 
 TEMPLATE: ``myoleg`` or a MuJoCo MJCF ``.xml`` with muscles. BONES: the subject's bone
-surfaces -- one mesh file, a folder of meshes, or a model (e.g. an ``.osim``), merged.
+surfaces -- one mesh file, a folder of meshes, a model (e.g. an ``.osim``), or a label map
+from a segmented CT / MRI (``.nii.gz``, ``.nrrd``, ``.mha``: every label's surface), merged.
 Prints the per-bone fit, the verdict, the MuJoCo check and the muscles whose paths changed
 most. Exit codes: 0 ok; 3 the registration's verdict is ``failed`` or the model did not
 simulate (the model is written all the same); 2 bad input (one line, nothing written).
@@ -17,9 +18,8 @@ from .common import UNITS_TO_MM, registration_progress
 
 
 def _cmd_personalise(args: argparse.Namespace) -> int:
-    from .. import formats
     from ..model import TemplateError
-    from ..musculoskeletal.personalise import load_msk_template, personalise
+    from ..musculoskeletal.personalise import load_bones, load_msk_template, personalise
     from ..registration import load_config
     from .register import verdict_exit_code
 
@@ -32,7 +32,7 @@ def _cmd_personalise(args: argparse.Namespace) -> int:
     load_config(args.config)
     load_msk_template(args.template)  # refuse a bad template before reading the bones
     bones = [b for b in args.bones.split(",") if b] if args.bones else None
-    target = formats.load_target(args.bones_input, length_scale=UNITS_TO_MM[args.units])
+    target = load_bones(args.bones_input, length_scale=UNITS_TO_MM[args.units])
     progress = registration_progress(args.quiet)
     try:
         result = personalise(args.template, target, config=args.config, bones=bones,
@@ -75,7 +75,8 @@ def add_commands(subparsers) -> None:
                               help="a subject-specific musculoskeletal model (MuJoCo)")
     s.add_argument("template", help="myoleg, or a MuJoCo MJCF .xml with muscles")
     s.add_argument("bones_input", metavar="BONES",
-                   help="the subject's bones: a mesh file, a folder of meshes or a model")
+                   help="the subject's bones: a mesh file, a folder of meshes, a model or "
+                        "a label map (.nii.gz, .nrrd, .mha)")
     s.add_argument("-o", "--output", required=True,
                    help="the subject model: .xml (MuJoCo) or .osim (OpenSim, right leg)")
     s.add_argument("--config", help="TOML schedule (see `skelmorph config`)")

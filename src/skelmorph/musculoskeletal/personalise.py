@@ -24,7 +24,11 @@ import numpy as np
 from ..model import Template, TemplateError
 from .data import MusculoskeletalModel
 
-__all__ = ["PersonaliseResult", "carry_registered", "load_msk_template", "personalise"]
+__all__ = ["LABEL_MAP_SUFFIXES", "PersonaliseResult", "carry_registered", "load_bones",
+           "load_msk_template", "personalise"]
+
+#: Files read as a label map (a segmented CT / MRI: one integer label per bone).
+LABEL_MAP_SUFFIXES = (".nii.gz", ".nii", ".nrrd", ".nhdr", ".mha", ".mhd")
 
 
 @dataclass
@@ -102,6 +106,23 @@ def load_msk_template(source: str | Path) -> tuple[Template, Any]:
                             ) from None
     m = compile_spec(spec)
     return load_mjcf(m, qpos=reference_qpos(m)).validate(), spec
+
+
+def load_bones(path: str | Path, length_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """A subject's bone surfaces as one merged mesh ``(vertices (M, 3) mm, faces)``: a label
+    map (:data:`LABEL_MAP_SUFFIXES`: every non-zero label's marching-cubes surface, LPS mm,
+    :func:`skelmorph.formats.images.labels_to_meshes`), a mesh file (its units times
+    ``length_scale``), a folder of meshes or a model (:func:`skelmorph.formats.load_target`)."""
+    from .. import formats
+
+    if str(path).lower().endswith(LABEL_MAP_SUFFIXES):
+        from ..formats.images import labels_to_meshes, load_image
+
+        meshes = list(labels_to_meshes(load_image(path)).values())
+        offsets = np.cumsum([0] + [len(v) for v, _ in meshes])
+        return (np.concatenate([v for v, _ in meshes]),
+                np.concatenate([f + o for (_, f), o in zip(meshes, offsets[:-1], strict=True)]))
+    return formats.load_target(path, length_scale=length_scale)
 
 
 def _root_bone(template: Template, model: MusculoskeletalModel) -> str:
