@@ -212,11 +212,17 @@ def real(subjects, verbose: bool = True) -> dict:
         import tempfile
 
         from skelmorph.musculoskeletal.mjcf_model import sample_poses
-        from skelmorph.musculoskeletal.opensim_model import compare_lengths, mjcf_to_osim
+        from skelmorph.musculoskeletal.opensim_model import (
+            compare_lengths,
+            compare_moment_arms,
+            mjcf_to_osim,
+        )
 
         with tempfile.TemporaryDirectory() as tmp:
             osim_path = mjcf_to_osim(res.model, Path(tmp) / f"{name}.osim")
             opensim_cmp = compare_lengths(res.model, osim_path, sample_poses(res.model, 50, 1))
+            opensim_arms = compare_moment_arms(res.model, osim_path,
+                                               [j for j, _ in MOMENT_JOINTS.values()])
         ms = _moment_scores(mT, res.model, factors, names)
         ms_scaled = _moment_scores(mT, scaled.model, factors, names)
         v = res.registration.verdict
@@ -232,6 +238,7 @@ def real(subjects, verbose: bool = True) -> dict:
             "time_s": total, "timings": res.timings,
             "opensim_lengths": {k: opensim_cmp[k] for k in ("within_1pct", "n",
                                                            "median_relative")},
+            "opensim_moment_arms": opensim_arms,
             "opensim_worst": sorted(zip(opensim_cmp["muscles"], opensim_cmp["max_relative"],
                                         strict=True), key=lambda x: -x[1])[:8],
         }
@@ -261,6 +268,9 @@ def print_subject(name: str, r: dict) -> None:
     print(f"  OpenSim (right leg): {o['within_1pct']} of {o['n']} muscle lengths within 1 % of "
           f"MuJoCo's over 50 poses (median difference {100 * o['median_relative']:.2g} %); "
           "worst: " + ", ".join(f"{n} {100 * w:.1f} %" for n, w in r["opensim_worst"][:4]))
+    print("  OpenSim moment arms vs MuJoCo's: " + ", ".join(
+        f"{j} max {v['max_abs_mm']:.2f} mm (median {100 * v['median_rel']:.2g} %)"
+        for j, v in r["opensim_moment_arms"].items()))
 
 
 def pictures(results: dict, folder: Path) -> list[Path]:

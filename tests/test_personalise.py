@@ -276,7 +276,11 @@ def test_opensim_model_loads_and_matches_mujoco_lengths(myoleg, tmp_path):
     one within 1 % (the wraps: measured worst 0.35 %)."""
     pytest.importorskip("opensim")
     from skelmorph.musculoskeletal.mjcf_model import compile_spec, sample_poses
-    from skelmorph.musculoskeletal.opensim_model import compare_lengths, mjcf_to_osim
+    from skelmorph.musculoskeletal.opensim_model import (
+        compare_lengths,
+        compare_moment_arms,
+        mjcf_to_osim,
+    )
 
     _, spec, _ = myoleg
     m = compile_spec(spec)
@@ -286,6 +290,12 @@ def test_opensim_model_loads_and_matches_mujoco_lengths(myoleg, tmp_path):
     assert out["n"] == 40
     assert out["within_1pct"] == 40
     assert out["median_relative"] < 1e-9  # the same kinematics: exact where nothing wraps
+    # moment arms over each joint's range, OpenSim's computeMomentArm vs MuJoCo's finite
+    # differences (measured: max 0.38 / 0.45 mm at the hip / knee; at the ankle one
+    # muscle at one angle differs by 9 mm, a wrap changing side within MuJoCo's step)
+    arms = compare_moment_arms(m, path, ["hip_flexion_r", "knee_angle_r", "ankle_angle_r"])
+    assert arms["hip_flexion_r"]["max_abs_mm"] < 0.5 and arms["knee_angle_r"]["max_abs_mm"] < 0.5
+    assert all(v["median_rel"] < 1e-3 and len(v["muscles"]) >= 10 for v in arms.values())
 
 
 def test_personalised_model_exports_to_opensim(myoleg, tmp_path):
@@ -319,8 +329,8 @@ def test_bones_from_a_label_map(tmp_path):
     path = save_image(Volume(data, affine), tmp_path / "labels.nii.gz")
     v, f = load_bones(path)
     # two closed boxes, 4.5 x 6 x 6 mm and 5.5 x 5 x 5 mm (0.5 mm voxels)
-    from skelmorph.musculoskeletal.carry import mesh_volume
     from skelmorph.geometry.mesh import connected_components
+    from skelmorph.musculoskeletal.carry import mesh_volume
 
     comp = connected_components(f, len(v))
     assert len(np.unique(comp)) == 2

@@ -43,11 +43,15 @@ def _cmd_personalise(args: argparse.Namespace) -> int:
     result.save(out)
     if out.suffix.lower() == ".osim":
         from ..musculoskeletal.mjcf_model import sample_poses
-        from ..musculoskeletal.opensim_model import compare_lengths
+        from ..musculoskeletal.opensim_model import compare_lengths, compare_moment_arms
 
         cmp = compare_lengths(result.model, out, sample_poses(result.model, 30, 1))
         print(f"OpenSim: loads, initSystem; {cmp['within_1pct']} of {cmp['n']} muscle lengths "
-              "within 1 % of MuJoCo's over 30 poses (the others: wrapping differs)")
+              "within 1 % of MuJoCo's over 30 poses")
+        arms = compare_moment_arms(result.model, out, ["hip_flexion_r", "knee_angle_r",
+                                                       "ankle_angle_r"])
+        print("OpenSim moment arms vs MuJoCo's (largest difference): " + ", ".join(
+            f"{j} {v['max_abs_mm']:.2f} mm" for j, v in arms.items()))
     reg = result.registration
     print(f"schedule {reg.schedule}")
     print(f"{'bone':<12} {'to target mm':>12}  verdict")

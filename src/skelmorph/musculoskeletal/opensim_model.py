@@ -36,7 +36,7 @@ import numpy as np
 
 from ..model import TemplateError
 
-__all__ = ["compare_lengths", "mjcf_to_osim", "osim_lengths"]
+__all__ = ["compare_lengths", "compare_moment_arms", "mjcf_to_osim", "osim_lengths"]
 
 
 def _osim():
@@ -335,27 +335,30 @@ def osim_lengths(path, coordinates: list[dict[str, float]]) -> tuple[list[str], 
     return names, out
 
 
+def _coordinate_sets(m, path, poses: np.ndarray) -> list[dict[str, float]]:
+    """The .osim's coordinate values at MuJoCo poses (S, nq): a coordinate named after a
+    MuJoCo joint takes its qpos; a proxy ``<driver>_<body>`` its driver's."""
+    osim = _osim()
+    model = osim.Model(str(path))
+    joints = {m.joint(j).name for j in range(m.njnt)}
+    names_c = [model.getCoordinateSet().get(i).getName()
+               for i in range(model.getCoordinateSet().getSize())]
+    source = {}
+    for c in names_c:
+        base = c
+        while base and base not in joints:
+            base = base.rsplit("_", 1)[0] if "_" in base else ""
+        source[c] = m.jnt_qposadr[m.joint(base).id]
+    return [{c: float(q[a]) for c, a in source.items()} for q in poses]
+
+
 def compare_lengths(m, path, poses: np.ndarray) -> dict:
     """MuJoCo actuator lengths vs the .osim's muscle lengths (mm) at the same ``poses``
     (S, nq; coupled joints set): per muscle the largest relative difference, and how many
     agree within 1 %. Proxy coordinates (``<driver>_<body>``) take their driver's value."""
     from .mjcf_model import actuator_lengths
 
-    osim = _osim()
-    model = osim.Model(str(path))
-    names_c = [model.getCoordinateSet().get(i).getName()
-               for i in range(model.getCoordinateSet().getSize())]
-    sets = []
-    for q in poses:
-        values = {}
-        for c in names_c:
-            base = c
-            if base not in [m.joint(j).name for j in range(m.njnt)]:
-                base = c.rsplit("_", 1)[0]
-                while base and base not in [m.joint(j).name for j in range(m.njnt)]:
-                    base = base.rsplit("_", 1)[0]
-            values[c] = float(q[m.jnt_qposadr[m.joint(base).id]])
-        sets.append(values)
+    sets = _coordinate_sets(m, path, poses)
     names, lo = osim_lengths(path, sets)
     lm = actuator_lengths(m, poses)[:, [m.actuator(n).id for n in names]]
     rel = np.abs(lo - lm) / lm
@@ -363,3 +366,44 @@ def compare_lengths(m, path, poses: np.ndarray) -> dict:
     return {"muscles": names, "max_relative": worst.tolist(),
             "within_1pct": int(np.sum(worst <= 0.01)), "n": len(names),
             "median_relative": float(np.median(rel))}
+
+
+def compare_moment_arms(m, path, joints: list[str], n_angles: int = 7,
+                        min_mm: float = 5.0) -> dict:
+    """Moment arms (mm) of the .osim's muscles about ``joints`` (OpenSim's
+    ``computeMomentArm``, over ``n_angles`` angles across each joint's range, the other
+    coordinates at the reference pose, coupled ones with their drivers) against MuJoCo's
+    (:func:`.analysis.moment_arms`): per joint the largest absolute difference and the
+    median relative difference over the muscles whose moment arm reaches ``min_mm``."""
+    from .analysis import moment_arms
+    from .mjcf_model import apply_couplings, reference_qpos
+
+    osim = _osim()
+    model = osim.Model(str(path))
+    state = model.initSystem()
+    muscles = model.getMuscles()
+    names = [muscles.get(i).getName() for i in range(muscles.getSize())]
+    ids = [m.actuator(n).id for n in names]
+    cs = model.getCoordinateSet()
+    out = {}
+    for joint in joints:
+        angles = np.linspace(*m.jnt_range[m.joint(joint).id], n_angles + 2)[1:-1]
+        q = np.tile(reference_qpos(m), (n_angles, 1))
+        q[:, m.jnt_qposadr[m.joint(joint).id]] = angles
+        sets = _coordinate_sets(m, path, apply_couplings(m, q))
+        r_o = np.empty((n_angles, len(names)))
+        for s, values in enumerate(sets):
+            for k, v in values.items():
+                cs.get(k).setValue(state, v, False)
+            model.realizePosition(state)
+            coord = cs.get(joint)
+            r_o[s] = [muscles.get(i).computeMomentArm(state, coord) * 1000.0
+                      for i in range(len(names))]
+        r_m = moment_arms(m, [joint], angles)[:, 0][:, ids]
+        big = np.abs(r_m).max(axis=0) >= min_mm
+        d = np.abs(r_o - r_m)[:, big]
+        rel = d / np.maximum(np.abs(r_m[:, big]), min_mm)
+        out[joint] = {"muscles": [n for n, b in zip(names, big, strict=True) if b],
+                      "max_abs_mm": float(d.max()) if d.size else 0.0,
+                      "median_rel": float(np.median(rel)) if rel.size else 0.0}
+    return out
