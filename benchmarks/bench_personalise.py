@@ -48,6 +48,8 @@ from skelmorph import datasets  # noqa: E402
 from skelmorph.geometry.rigid import apply, invert, kabsch  # noqa: E402
 
 JOINTS = {"hip": "hip_flexion_r", "knee": "knee_angle_r", "ankle": "ankle_angle_r"}
+#: joints whose hinge axis is scored against the expert frame's z axis
+AXIS_SCORED = ("knee", "ankle")
 EXPERT = {"hip": "hip_r_child", "knee": "knee_r_parent", "ankle": "ankle_r_child"}
 #: joint -> (MuJoCo joint, the bodies whose size factors normalise it); 12 angles over the
 #: joint's range in the model
@@ -127,6 +129,18 @@ def synthetic(seeds=(0, 1, 2)) -> dict:
     return {"rows": rows}
 
 
+def _world_axes(m) -> dict[str, np.ndarray]:
+    """Each joint's world axis at the reference pose."""
+    import mujoco
+
+    from skelmorph.musculoskeletal.mjcf_model import reference_qpos
+
+    d = mujoco.MjData(m)
+    d.qpos[:] = reference_qpos(m)
+    mujoco.mj_kinematics(m, d)
+    return {m.joint(j).name: np.array(d.xaxis[j]) for j in range(m.njnt)}
+
+
 def _moment_scores(mT, mX, factors, names) -> dict:
     """Per joint and muscle group: RMS over angles and muscles of r_model / s - r_template
     (mm) for the scored muscles; the group's curves (template, model) for the pictures."""
@@ -199,6 +213,9 @@ def real(subjects, verbose: bool = True) -> dict:
         sc = joint_centres(scaled.subject_model, JOINTS)
         tc = joint_centres(res.template_model, JOINTS)
         err_scaled, err_template = {}, {}
+        axis_err = {"personalised": {}, "linearly scaled": {}, "template": {}}
+        axes_p = _world_axes(res.model)
+        axes_t = _world_axes(mT)
         for k in expert:
             att = next(a for a in res.template_model.attachments
                        if a.kind == "joint" and a.name == JOINTS[k])
@@ -208,6 +225,13 @@ def real(subjects, verbose: bool = True) -> dict:
             for pos, c, out in ((scaled_pos, sc, err_scaled), (tmpl.rest, tc, err_template)):
                 T = kabsch(pos[vid], reg[vid])
                 out[k] = float(np.linalg.norm(apply(T, c[k][None])[0] - expert[k]))
+            if k in AXIS_SCORED:  # hinge axis vs the expert frame's z (sign-insensitive)
+                ez = subj.expert[EXPERT[k]].matrix[:3, 2]
+                T = kabsch(tmpl.rest[vid], reg[vid])  # scaled: the same rotation
+                for label, ax in (("personalised", back[:3, :3] @ axes_p[JOINTS[k]]),
+                                  ("template", T[:3, :3] @ axes_t[JOINTS[k]])):
+                    axis_err[label][k] = float(np.degrees(np.arccos(min(1.0, abs(ax @ ez)))))
+                axis_err["linearly scaled"][k] = axis_err["template"][k]
         # the same subject model in OpenSim: muscle lengths vs MuJoCo's over sampled poses
         import tempfile
 
@@ -231,6 +255,7 @@ def real(subjects, verbose: bool = True) -> dict:
             "bone_fit_mm": {b.bone: b.to_target_mean for b in v.bones} if v else {},
             "joint_centre_error_mm": err, "joint_centre_error_scaled_mm": err_scaled,
             "joint_centre_error_template_rigid_mm": err_template,
+            "joint_axis_error_deg": axis_err,
             "size_factors": factors, "moment_arms": ms, "moment_arms_scaled": ms_scaled,
             "mujoco_check": {k: v_ for k, v_ in res.check.items() if k != "tendon_length_mm"},
             "muscles_scaled_instead": [k for k, x in res.muscles.items() if x["scaled_instead"]],
@@ -256,6 +281,10 @@ def print_subject(name: str, r: dict) -> None:
         print(f"  {k:6s} centre vs expert: personalised {r['joint_centre_error_mm'][k]:6.1f} mm,"
               f" linearly scaled {r['joint_centre_error_scaled_mm'][k]:6.1f} mm, template "
               f"(rigid) {r['joint_centre_error_template_rigid_mm'][k]:6.1f} mm")
+    ax = r["joint_axis_error_deg"]
+    print("  axis vs expert z (deg): " + ", ".join(
+        f"{k} personalised {ax['personalised'][k]:.1f} / template {ax['template'][k]:.1f}"
+        for k in ax["personalised"]))
     for label, v in r["moment_arms"].items():
         for g, x in v["groups"].items():
             y = r["moment_arms_scaled"][label]["groups"].get(g)

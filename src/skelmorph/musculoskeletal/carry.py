@@ -33,6 +33,8 @@ __all__ = ["body_affine", "carry_frames", "carry_model", "carry_points", "local_
 
 #: Neighbours of each local fit (capped at the bone's vertex count).
 NEIGHBOURS = 16
+#: Neighbours of the fit that turns a joint's axes (a wider patch of the joint's surfaces).
+AXIS_NEIGHBOURS = 48
 #: ``tau``: a direction whose spread is below ``tau`` x the mean spread of the neighbours
 #: falls back to the similarity.
 FLAT = 0.05
@@ -167,8 +169,12 @@ def carry_model(model: MusculoskeletalModel, bones: dict[str, tuple[np.ndarray, 
     both in the model's world frame (mm). A body with bones (``BodyState.bones`` among
     ``bones``) deforms by all their vertices together:
 
-    * its frame: origin by the local affine there, axes by the polar rotation ``R`` of the
-      body's whole affine fit ``(A, t)`` (:func:`body_affine`);
+    * its frame: origin by the local affine there; axes -- and with them its joints' axes
+      -- by the polar rotation of the *parent's* local affine at the body's joint pivot
+      (:data:`AXIS_NEIGHBOURS` vertices: the femoral condyles set the knee's axis, the
+      tibia's mortise the ankle's; the child's own whole-bone rotation turned LHDL_CT's
+      knee axis 19 deg off the experts', this 4 deg), or for a root the polar rotation of
+      the body's whole affine fit ``(A, t)`` (:func:`body_affine`);
     * sites and joint anchors: points by the local affine (:func:`carry_points`; a joint
       anchor by the bones of whichever of its two bodies encloses it -- the femoral head
       around the hip centre -- else lies nearer: the knee's pivot sits in the femoral
@@ -202,11 +208,20 @@ def carry_model(model: MusculoskeletalModel, bones: dict[str, tuple[np.ndarray, 
             fits[name] = (X, Y, A, t, vol1 / vol0 if vol0 > 0 else float(np.linalg.det(A)),
                           faces)
     rigid: dict[str, np.ndarray] = {}  # body -> world change of a body without bones
+    rotation: dict[str, np.ndarray] = {}  # body -> rotation of its frame (and joint axes)
+    pivots = {a.body: a.frame[:3, 3] for a in reversed(model.attachments)
+              if a.kind == "joint"}  # each body's first joint's pivot
     for name, bs in model.bodies.items():
         new = out.bodies[name]
         if name in fits:
             X, Y, A, t, ratio, _ = fits[name]
             R = polar_rotations(A[None])[0]
+            pivot = pivots.get(name)
+            if pivot is not None and bs.parent in fits:  # the parent's surfaces set the axes
+                Ap, _ = local_affines(fits[bs.parent][0], fits[bs.parent][1], pivot[None],
+                                      AXIS_NEIGHBOURS)
+                R = polar_rotations(Ap)[0]
+            rotation[name] = R
             new.frame = bs.frame.copy()
             new.frame[:3, 3] = carry_points(X, Y, bs.frame[:3, 3])[0]
             new.frame[:3, :3] = R @ bs.frame[:3, :3]
@@ -248,7 +263,7 @@ def carry_model(model: MusculoskeletalModel, bones: dict[str, tuple[np.ndarray, 
                     X, Y = fits[b][0], fits[b][1]
                 new.frame = a.frame.copy()
                 new.frame[:3, 3] = carry_points(X, Y, a.frame[:3, 3])[0]
-                new.frame[:3, :3] = polar_rotations(A[None])[0] @ a.frame[:3, :3]
+                new.frame[:3, :3] = rotation[a.body] @ a.frame[:3, :3]
         elif a.body in rigid:
             new.frame = rigid[a.body] @ a.frame
     joint_body = {a.name: a.body for a in model.attachments if a.kind == "joint"}
