@@ -197,6 +197,32 @@ def test_uniform_scaling_scales_every_length_and_the_mass_by_its_volume(myoleg):
     assert out.check["finite"]
 
 
+def test_a_rigid_motion_moves_every_body_site_and_geom_of_the_compiled_model(myoleg):
+    """The whole template turned 20 deg and shifted: the patched, compiled model's bodies,
+    sites and geoms lie where the motion takes them (MyoLeg's pelvis is oriented by an
+    ``euler`` that must not win over the new ``quat``)."""
+    from scipy.spatial.transform import Rotation
+
+    from skelmorph.musculoskeletal.mjcf_model import read_mjcf_model
+    from skelmorph.musculoskeletal.personalise import carry_registered
+
+    t, spec, msk = myoleg
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec([0.1, -0.2, 0.3]).as_matrix()
+    T[:3, 3] = [30.0, -20.0, 15.0]
+    out = carry_registered(t, spec, t.rest @ T[:3, :3].T + T[:3, 3], align=False, poses=40)
+    again = read_mjcf_model(out.spec, {b: t.metadata["bone_body"][b] for b in t.bone_names})
+    moved = {n for n, b in msk.bodies.items() if b.bones}
+    for n in moved:
+        assert np.abs(again.bodies[n].frame - T @ msk.bodies[n].frame).max() < 1e-6, n
+        assert np.abs(again.bodies[n].com - (T[:3, :3] @ msk.bodies[n].com + T[:3, 3])
+                      ).max() < 1e-6, n
+    for a0, a1 in zip(msk.attachments, again.attachments, strict=True):
+        if a0.body in moved and a0.kind in ("site", "geom"):
+            assert np.abs(a1.frame[:3, 3] - (T @ a0.frame)[:3, 3]).max() < 1e-6, a0.name
+    assert out.check["finite"]
+
+
 def test_known_deformation_is_carried_within_half_a_millimetre(myoleg):
     """Template warped by a known smooth deformation and per-bone scaling: path points
     within 10 mm of their bone and wrap centres <= 0.5 mm; every site within 3.5 mm

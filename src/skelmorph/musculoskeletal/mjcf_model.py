@@ -124,6 +124,13 @@ def _R_to_quat(R) -> np.ndarray:
     return q
 
 
+def _set_quat(elem, quat: np.ndarray) -> None:
+    """Set an element's orientation as a quaternion (an ``euler`` / ``axisangle`` given in the
+    source would otherwise win over ``quat``: MyoLeg's pelvis has one)."""
+    elem.quat = quat
+    elem.alt.type = _mujoco().mjtOrientation.mjORIENTATION_QUAT
+
+
 def read_mjcf_model(spec, bone_body: dict[str, str] | None = None) -> MusculoskeletalModel:
     """What is attached to the bones of an MJCF model (see the module docstring), in mm at
     the reference pose. ``bone_body`` (template bone -> body) fills ``BodyState.bones``."""
@@ -229,7 +236,7 @@ def patch_mjcf(spec, template: MusculoskeletalModel, subject: MusculoskeletalMod
         elem.pos = L[:3, 3] / MM
         if a.kind == "joint":
             continue
-        elem.quat = _R_to_quat(L[:3, :3])
+        _set_quat(elem, _R_to_quat(L[:3, :3]))
         if a.kind == "geom":
             elem.fromto = np.array([np.nan, 0, 0, 0, 0, 0])
             size = np.zeros(3)
@@ -250,6 +257,7 @@ def patch_mjcf(spec, template: MusculoskeletalModel, subject: MusculoskeletalMod
             evecs[:, 2] *= -1.0
         sb.inertia = evals
         sb.iquat = _R_to_quat(evecs)
+        sb.ialt.type = _mujoco().mjtOrientation.mjORIENTATION_QUAT
         sb.explicitinertial = True
     by_name = {c.name: c for c in template.couplings}
     for c in subject.couplings:
@@ -316,7 +324,7 @@ def _patch_body_frames(spec, template: MusculoskeletalModel,
         P_new = subject.bodies[pname].frame if pname in subject.bodies else P_now
         L = np.linalg.solve(P_new, bs.frame) @ np.linalg.inv(J)
         sb.pos = L[:3, 3] / MM
-        sb.quat = _R_to_quat(L[:3, :3])
+        _set_quat(sb, _R_to_quat(L[:3, :3]))
 
 
 # ------------------------------------------------------------------------------ muscles
