@@ -39,7 +39,6 @@ import warnings
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from helpers import LOWERLIMB_DATA, load_subject  # noqa: E402
@@ -69,28 +68,11 @@ GROUPS = {"hip_flexion": {"hip flexors": ("iliacus_r", "psoas_r", "recfem_r", "s
                     "dorsiflexors": ("tibant_r", "edl_r", "ehl_r")}}
 
 
-def _pivot_body(t, msk, a) -> str:
-    """Of a joint's body and its parent, the one that carries its pivot (the carry's rule,
-    :func:`skelmorph.musculoskeletal.carry.pivot_body`)."""
-    from skelmorph.musculoskeletal.carry import pivot_body
-
-    cands = {}
-    for body in (a.body, msk.bodies[a.body].parent):
-        bones = [b for b in msk.bodies[body].bones if b in t.bone_names] if body else []
-        if bones:
-            v = [t.bone_mesh(b) for b in bones]
-            off = np.cumsum([0] + [len(x) for x, _ in v])
-            cands[body] = (np.concatenate([x for x, _ in v]),
-                           [f + o for (_, f), o in zip(v, off[:-1], strict=True)])
-    return pivot_body(cands, a.frame[:3, 3])
-
-
 def synthetic(seeds=(0, 1, 2)) -> dict:
     """(a): errors of everything carried under a known deformation, per seed."""
-    from skelmorph.musculoskeletal.carry import scaled_size
     from skelmorph.musculoskeletal.mjcf_model import read_mjcf_model
     from skelmorph.musculoskeletal.personalise import carry_registered
-    from skelmorph.musculoskeletal.synthetic import known_deformation
+    from skelmorph.musculoskeletal.synthetic import carry_errors, known_deformation
 
     t, spec = datasets.myoleg(), datasets.myoleg_spec()
     msk = read_mjcf_model(spec, {b: t.metadata["bone_body"][b] for b in t.bone_names})
@@ -98,30 +80,7 @@ def synthetic(seeds=(0, 1, 2)) -> dict:
     for seed in seeds:
         Y, truth = known_deformation(t, msk, seed=seed)
         out = carry_registered(t, spec, Y, align=False, poses=100)
-        err = {"site_near": [], "site_far": [], "geom_centre": [], "geom_axis_deg": [],
-               "geom_radius_rel": [], "joint_anchor": []}
-        for a0, a1 in zip(msk.attachments, out.subject_model.attachments, strict=True):
-            bones = msk.bodies[a0.body].bones
-            if not bones:
-                continue
-            if a0.kind == "geom":
-                F, stretch = truth.frames(a0.body, a0.frame[None])
-                err["geom_centre"].append(np.linalg.norm(F[0, :3, 3] - a1.frame[:3, 3]))
-                c = (np.trace(F[0, :3, :3].T @ a1.frame[:3, :3]) - 1) / 2
-                err["geom_axis_deg"].append(np.degrees(np.arccos(np.clip(c, -1, 1))))
-                true_size = scaled_size(a0.geom_type, a0.size, stretch[0])
-                k = {"sphere": 1, "capsule": 2, "cylinder": 2}.get(a0.geom_type, 3)
-                err["geom_radius_rel"].append(float(np.abs(a1.size[:k] / true_size[:k] - 1).max()))
-                continue
-            if a0.kind == "joint":  # the truth of a pivot: the nearer bone's (as carried)
-                body = _pivot_body(t, msk, a0)
-                e = np.linalg.norm(truth.points(body, a0.frame[:3, 3])[0] - a1.frame[:3, 3])
-                err["joint_anchor"].append(e)
-                continue
-            e = np.linalg.norm(truth.points(a0.body, a0.frame[:3, 3])[0] - a1.frame[:3, 3])
-            X = np.concatenate([t.rest[t.bone_vertices(b)] for b in bones])
-            d = cKDTree(X).query(a0.frame[:3, 3])[0]
-            err["site_near" if d < 10.0 else "site_far"].append(e)
+        err = carry_errors(t, msk, out.subject_model, truth)
         rows.append({"seed": seed, "finite": out.check["finite"],
                      **{k: {"n": len(v), "mean": float(np.mean(v)),
                             "p95": float(np.percentile(v, 95)), "max": float(np.max(v))}
@@ -177,6 +136,7 @@ def real(subjects, verbose: bool = True) -> dict:
         linearly_scaled_positions,
     )
     from skelmorph.musculoskeletal.personalise import carry_registered, personalise
+    from skelmorph.musculoskeletal.synthetic import pivot_body_of
 
     spec_T = datasets.myoleg_spec()
     from skelmorph.musculoskeletal.mjcf_model import compile_spec
@@ -219,7 +179,7 @@ def real(subjects, verbose: bool = True) -> dict:
         for k in expert:
             att = next(a for a in res.template_model.attachments
                        if a.kind == "joint" and a.name == JOINTS[k])
-            body = _pivot_body(tmpl, res.template_model, att)
+            body = pivot_body_of(tmpl, res.template_model, att)
             vid = np.concatenate([tmpl.bone_vertices(b) for b in tmpl.bone_names
                                   if tmpl.metadata["bone_body"][b] == body])
             for pos, c, out in ((scaled_pos, sc, err_scaled), (tmpl.rest, tc, err_template)):

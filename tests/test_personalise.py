@@ -228,25 +228,14 @@ def test_known_deformation_is_carried_within_half_a_millimetre(myoleg):
     within 10 mm of their bone and wrap centres <= 0.5 mm; every site within 3.5 mm
     (sites 30-80 mm off the bone extrapolate the warp's curvature)."""
     from skelmorph.musculoskeletal.personalise import carry_registered
-    from skelmorph.musculoskeletal.synthetic import known_deformation
+    from skelmorph.musculoskeletal.synthetic import carry_errors, known_deformation
 
     t, spec, msk = myoleg
     Y, truth = known_deformation(t, msk, seed=0)
     out = carry_registered(t, spec, Y, align=False, poses=60)
-    near, far, wraps = [], [], []
-    for a0, a1 in zip(msk.attachments, out.subject_model.attachments, strict=True):
-        bones = msk.bodies[a0.body].bones
-        if not bones:
-            continue
-        if a0.kind == "geom":
-            F, _ = truth.frames(a0.body, a0.frame[None])
-            wraps.append(np.linalg.norm(F[0, :3, 3] - a1.frame[:3, 3]))
-        elif a0.kind == "site":
-            X = np.concatenate([t.rest[t.bone_vertices(b)] for b in bones])
-            d = cKDTree(X).query(a0.frame[:3, 3])[0]
-            e = np.linalg.norm(truth.points(a0.body, a0.frame[:3, 3])[0] - a1.frame[:3, 3])
-            (near if d < 10.0 else far).append(e)
-    # measured 2026-12-16 (seed 0): near max 0.20 mm, wraps max 0.35 mm, far max 2.1 mm
+    err = carry_errors(t, msk, out.subject_model, truth)
+    near, far, wraps = err["site_near"], err["site_far"], err["geom_centre"]
+    # measured 2026-12-16 (seed 0): near max 0.19 mm, wraps max 0.14 mm, far max 2.1 mm
     assert len(near) > 100 and max(near) <= 0.5
     assert max(wraps) <= 0.5
     assert max(far) <= 3.5

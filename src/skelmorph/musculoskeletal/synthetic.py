@@ -18,7 +18,7 @@ from ..geometry.polar import polar_rotations
 from ..model import Template
 from .data import MusculoskeletalModel
 
-__all__ = ["KnownDeformation", "known_deformation"]
+__all__ = ["KnownDeformation", "carry_errors", "known_deformation", "pivot_body_of"]
 
 
 @dataclass
@@ -82,3 +82,58 @@ def known_deformation(template: Template, model: MusculoskeletalModel, seed: int
         vid = template.bone_vertices(b)
         positions[vid] = deformation.points(body_of[b], template.rest[vid])
     return positions, deformation
+
+
+def pivot_body_of(template: Template, model: MusculoskeletalModel, att) -> str:
+    """Of a joint's body and its parent, the one that carries its pivot
+    (:func:`.carry.pivot_body`, the carry's rule)."""
+    from .carry import pivot_body
+
+    candidates = {}
+    for body in (att.body, model.bodies[att.body].parent):
+        bones = [b for b in model.bodies[body].bones if b in template.bone_names] if body else []
+        if bones:
+            meshes = [template.bone_mesh(b) for b in bones]
+            off = np.cumsum([0] + [len(v) for v, _ in meshes])
+            candidates[body] = (np.concatenate([v for v, _ in meshes]),
+                                [f + o for (_, f), o in zip(meshes, off[:-1], strict=True)])
+    return pivot_body(candidates, att.frame[:3, 3])
+
+
+def carry_errors(template: Template, model: MusculoskeletalModel,
+                 carried: MusculoskeletalModel, truth: KnownDeformation,
+                 near_mm: float = 10.0) -> dict[str, np.ndarray]:
+    """What :func:`.carry.carry_model` carried against the known truth, on the bodies with
+    bones: ``site_near`` / ``site_far`` (mm; sites nearer / farther than ``near_mm`` from
+    their body's bones), ``geom_centre`` (mm), ``geom_axis_deg``, ``geom_radius_rel`` (the
+    largest relative radius error), ``joint_anchor`` (mm; per-bone scaling pulls a joint's
+    two bones apart, so a pivot's truth is that of the bone that carries it)."""
+    from scipy.spatial import cKDTree
+
+    from .carry import scaled_size
+
+    err: dict[str, list[float]] = {k: [] for k in ("site_near", "site_far", "geom_centre",
+                                                   "geom_axis_deg", "geom_radius_rel",
+                                                   "joint_anchor")}
+    for a0, a1 in zip(model.attachments, carried.attachments, strict=True):
+        bones = [b for b in model.bodies[a0.body].bones if b in template.bone_names]
+        if not bones:
+            continue
+        p0, p1 = a0.frame[:3, 3], a1.frame[:3, 3]
+        if a0.kind == "geom":
+            F, stretch = truth.frames(a0.body, a0.frame[None])
+            err["geom_centre"].append(float(np.linalg.norm(F[0, :3, 3] - p1)))
+            c = (np.trace(F[0, :3, :3].T @ a1.frame[:3, :3]) - 1.0) / 2.0
+            err["geom_axis_deg"].append(float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))))
+            true_size = scaled_size(a0.geom_type, a0.size, stretch[0])
+            k = {"sphere": 1, "capsule": 2, "cylinder": 2}.get(a0.geom_type, 3)
+            err["geom_radius_rel"].append(float(np.abs(a1.size[:k] / true_size[:k] - 1).max()))
+        elif a0.kind == "joint":
+            body = pivot_body_of(template, model, a0)
+            err["joint_anchor"].append(float(np.linalg.norm(truth.points(body, p0)[0] - p1)))
+        else:
+            X = np.concatenate([template.rest[template.bone_vertices(b)] for b in bones])
+            d = cKDTree(X).query(p0)[0]
+            e = float(np.linalg.norm(truth.points(a0.body, p0)[0] - p1))
+            err["site_near" if d < near_mm else "site_far"].append(e)
+    return {k: np.asarray(v) for k, v in err.items()}
