@@ -41,17 +41,6 @@ def _cmd_personalise(args: argparse.Namespace) -> int:
         if hasattr(progress, "close"):
             progress.close()
     result.save(out)
-    if out.suffix.lower() == ".osim":
-        from ..musculoskeletal.mjcf_model import sample_poses
-        from ..musculoskeletal.opensim_model import compare_lengths, compare_moment_arms
-
-        cmp = compare_lengths(result.model, out, sample_poses(result.model, 30, 1))
-        print(f"OpenSim: loads, initSystem; {cmp['within_1pct']} of {cmp['n']} muscle lengths "
-              "within 1 % of MuJoCo's over 30 poses")
-        arms = compare_moment_arms(result.model, out, ["hip_flexion_r", "knee_angle_r",
-                                                       "ankle_angle_r"])
-        print("OpenSim moment arms vs MuJoCo's (largest difference): " + ", ".join(
-            f"{j} {v['max_abs_mm']:.2f} mm" for j, v in arms.items()))
     reg = result.registration
     print(f"schedule {reg.schedule}")
     print(f"{'bone':<12} {'to target mm':>12}  verdict")
@@ -63,6 +52,17 @@ def _cmd_personalise(args: argparse.Namespace) -> int:
     print(f"MuJoCo: {chk['steps']} steps under gravity {chk['gravity']} with muscles at "
           f"{chk['activation']}: {'finite' if chk['finite'] else 'NOT FINITE'}; shortest "
           f"tendon {chk['tendon_min_mm']:.1f} mm")
+    if out.suffix.lower() == ".osim":
+        from ..musculoskeletal.mjcf_model import sample_poses
+        from ..musculoskeletal.opensim_model import compare_lengths, compare_moment_arms
+
+        cmp = compare_lengths(result.model, out, sample_poses(result.model, 30, 1))
+        print(f"OpenSim: loads, initSystem; {cmp['within_1pct']} of {cmp['n']} muscle lengths "
+              "within 1 % of MuJoCo's over 30 poses")
+        arms = compare_moment_arms(result.model, out, ["hip_flexion_r", "knee_angle_r",
+                                                       "ankle_angle_r"])
+        print("OpenSim moment arms vs MuJoCo's (largest difference): " + ", ".join(
+            f"{j} {v['max_abs_mm']:.2f} mm" for j, v in arms.items()))
     print("muscles whose paths changed most (mean length over the range of motion, L0):")
     for name, dl, dl0 in result.changed_muscles(args.top):
         print(f"  {name:<16} length {100 * dl:+6.1f} %   L0 {100 * dl0:+6.1f} %")
@@ -76,7 +76,7 @@ def _cmd_personalise(args: argparse.Namespace) -> int:
 def add_commands(subparsers) -> None:
     """Add ``personalise``."""
     s = subparsers.add_parser("personalise",
-                              help="a subject-specific musculoskeletal model (MuJoCo)")
+                              help="a subject-specific musculoskeletal model (MuJoCo, OpenSim)")
     s.add_argument("template", help="myoleg, or a MuJoCo MJCF .xml with muscles")
     s.add_argument("bones_input", metavar="BONES",
                    help="the subject's bones: a mesh file, a folder of meshes, a model or "
