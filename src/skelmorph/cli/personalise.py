@@ -29,6 +29,10 @@ def _cmd_personalise(args: argparse.Namespace) -> int:
                             "OpenSim (.osim, the right leg)")
     if out.exists() and out.is_dir():
         raise TemplateError(f"{out} is a folder: give the .xml file to write")
+    if out.suffix.lower() == ".osim":  # refused before the registration runs
+        from ..musculoskeletal.opensim_model import require_opensim
+
+        require_opensim()
     load_config(args.config)
     load_msk_template(args.template)  # refuse a bad template before reading the bones
     bones = [b for b in args.bones.split(",") if b] if args.bones else None

@@ -36,7 +36,8 @@ import numpy as np
 
 from ..model import TemplateError
 
-__all__ = ["compare_lengths", "compare_moment_arms", "mjcf_to_osim", "osim_lengths"]
+__all__ = ["compare_lengths", "compare_moment_arms", "mjcf_to_osim", "osim_lengths",
+           "require_opensim"]
 
 
 def _osim():
@@ -46,6 +47,11 @@ def _osim():
         raise TemplateError("OpenSim output needs the opensim package (4.x)") from None
     opensim.Logger.setLevelString("warn")  # not one [info] line per muscle
     return opensim
+
+
+def require_opensim() -> None:
+    """Raise :class:`TemplateError` (one line) when the ``opensim`` package is missing."""
+    _osim()
 
 
 def _R(q) -> np.ndarray:
