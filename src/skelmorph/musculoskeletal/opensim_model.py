@@ -46,6 +46,7 @@ def _osim():
     except ImportError:
         raise TemplateError("OpenSim output needs the opensim package (4.x)") from None
     opensim.Logger.setLevelString("warn")  # not one [info] line per muscle
+    opensim.Logger.removeFileSink()  # no opensim.log in the working directory
     return opensim
 
 
