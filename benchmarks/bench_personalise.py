@@ -1,0 +1,380 @@
+"""Issue 17: a subject-specific musculoskeletal model (MyoLeg) onto the lower-limb subjects.
+
+    python benchmarks/bench_personalise.py [--subjects LHDL_CT,...] [--seeds 3] [--json F]
+        [--pictures DIR]
+
+(a) **Known truth** (``synthetic``): MyoLeg's bones warped by a known smooth deformation
+    and per-bone anisotropic scaling (:mod:`skelmorph.musculoskeletal.synthetic`); what is
+    carried (sites near / far from their bone, wrap and contact geom centres, their axes,
+    radii, joint anchors) against the truth. Target: <= 0.5 mm. Per-bone scaling pulls a
+    joint's two bones apart, so a pivot's truth is taken as the bone's that carries it (the
+    one around it, else the nearer: the rule the carry follows).
+(b) **Real subjects** (``real``): ``personalise("myoleg", subject bones)`` for each of the
+    four subjects (STAPLE meshes of ``automatic_<subject>.osim``, merged; TLEM2_CT has no
+    pelvis, so the pelvis halves are left out of its template): the per-bone fit; hip,
+    knee and ankle centres (MyoLeg's ``hip_flexion_r``, ``knee_angle_r``,
+    ``ankle_angle_r`` anchors, mapped back to the scanner frame) against the experts'
+    frames (``manual_<subject>.osim``: ``hip_r_child``, ``knee_r_parent``,
+    ``ankle_r_child``, mapped to the scanner frame as in ``benchmarks/lowerlimb.py``);
+    moment arms of the right leg's muscles over hip flexion, knee and ankle angles,
+    divided by the joint's size factor, against the template's -- and the same for a
+    **linearly scaled model** (Scale-tool style: each body scaled by its bone length
+    ratio, :func:`skelmorph.musculoskeletal.analysis.linearly_scaled_positions`); its
+    joint centres (and the unscaled template's) are placed on the subject by the rigid fit
+    of the bone that carries each (as inverse kinematics would pose the model).
+    The subject model is also written as OpenSim (the right leg,
+    :func:`skelmorph.musculoskeletal.opensim_model.mjcf_to_osim`) and its muscle lengths
+    compared with MuJoCo's over 50 sampled poses.
+(c) **Time** end to end per subject (registration + carry + muscles + check), on this
+    busy 2-core machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from helpers import LOWERLIMB_DATA, load_subject  # noqa: E402
+
+from skelmorph import datasets  # noqa: E402
+from skelmorph.geometry.rigid import apply, invert, kabsch  # noqa: E402
+
+JOINTS = {"hip": "hip_flexion_r", "knee": "knee_angle_r", "ankle": "ankle_angle_r"}
+#: joints whose hinge axis is scored against the expert frame's z axis
+AXIS_SCORED = ("knee", "ankle")
+EXPERT = {"hip": "hip_r_child", "knee": "knee_r_parent", "ankle": "ankle_r_child"}
+#: joint -> (MuJoCo joint, the bodies whose size factors normalise it); 12 angles over the
+#: joint's range in the model
+MOMENT_JOINTS = {"hip_flexion": ("hip_flexion_r", ("pelvis", "femur_r")),
+                 "knee": ("knee_angle_r", ("femur_r", "tibia_r")),
+                 "ankle": ("ankle_angle_r", ("tibia_r", "talus_r"))}
+#: moment arms smaller than this (template, mm, at every angle) are not scored
+MIN_MOMENT_ARM_MM = 5.0
+GROUPS = {"hip_flexion": {"hip flexors": ("iliacus_r", "psoas_r", "recfem_r", "sart_r",
+                                          "tfl_r"),
+                          "hip extensors": ("glmax1_r", "glmax2_r", "glmax3_r", "bflh_r",
+                                            "semimem_r", "semiten_r")},
+          "knee": {"knee extensors": ("recfem_r", "vaslat_r", "vasmed_r", "vasint_r"),
+                   "knee flexors": ("bflh_r", "bfsh_r", "semimem_r", "semiten_r",
+                                    "gaslat_r", "gasmed_r")},
+          "ankle": {"plantarflexors": ("soleus_r", "gaslat_r", "gasmed_r"),
+                    "dorsiflexors": ("tibant_r", "edl_r", "ehl_r")}}
+
+
+def synthetic(seeds=(0, 1, 2)) -> dict:
+    """(a): errors of everything carried under a known deformation, per seed."""
+    from skelmorph.musculoskeletal.mjcf_model import read_mjcf_model
+    from skelmorph.musculoskeletal.personalise import carry_registered
+    from skelmorph.musculoskeletal.synthetic import carry_errors, known_deformation
+
+    t, spec = datasets.myoleg(), datasets.myoleg_spec()
+    msk = read_mjcf_model(spec, {b: t.metadata["bone_body"][b] for b in t.bone_names})
+    rows = []
+    for seed in seeds:
+        Y, truth = known_deformation(t, msk, seed=seed)
+        out = carry_registered(t, spec, Y, align=False, poses=100)
+        err = carry_errors(t, msk, out.subject_model, truth)
+        rows.append({"seed": seed, "finite": out.check["finite"],
+                     **{k: {"n": len(v), "mean": float(np.mean(v)),
+                            "p95": float(np.percentile(v, 95)), "max": float(np.max(v))}
+                        for k, v in err.items()}})
+    return {"rows": rows}
+
+
+def _world_axes(m) -> dict[str, np.ndarray]:
+    """Each joint's world axis at the reference pose."""
+    import mujoco
+
+    from skelmorph.musculoskeletal.mjcf_model import reference_qpos
+
+    d = mujoco.MjData(m)
+    d.qpos[:] = reference_qpos(m)
+    mujoco.mj_kinematics(m, d)
+    return {m.joint(j).name: np.array(d.xaxis[j]) for j in range(m.njnt)}
+
+
+def _moment_scores(mT, mX, factors, names) -> dict:
+    """Per joint and muscle group: RMS over angles and muscles of r_model / s - r_template
+    (mm) for the scored muscles; the group's curves (template, model) for the pictures."""
+    from skelmorph.musculoskeletal.analysis import moment_arms
+
+    out = {}
+    for label, (joint, bodies) in MOMENT_JOINTS.items():
+        angles = np.linspace(*mT.jnt_range[mT.joint(joint).id], 12)
+        s = float(np.mean([factors.get(b, 1.0) for b in bodies]))
+        rT = moment_arms(mT, [joint], angles)[:, 0]
+        rX = moment_arms(mX, [joint], angles)[:, 0] / s
+        groups = {}
+        for group, muscles in GROUPS[label].items():
+            idx = [names.index(m) for m in muscles if m in names]
+            idx = [i for i in idx if np.abs(rT[:, i]).min() >= MIN_MOMENT_ARM_MM]
+            if not idx:
+                continue
+            d = rX[:, idx] - rT[:, idx]
+            groups[group] = {"muscles": [names[i] for i in idx],
+                             "rms_mm": float(np.sqrt(np.mean(d ** 2))),
+                             "rel": float(np.sqrt(np.mean(d ** 2)) / np.abs(rT[:, idx]).mean()),
+                             "angles_deg": np.degrees(angles).tolist(),
+                             "template": rT[:, idx].mean(axis=1).tolist(),
+                             "model": rX[:, idx].mean(axis=1).tolist()}
+        out[label] = {"size_factor": s, "groups": groups}
+    return out
+
+
+def real(subjects, verbose: bool = True) -> dict:
+    """(b) and (c) on the real subjects."""
+    from skelmorph.musculoskeletal.analysis import (
+        bone_scale_factors,
+        joint_centres,
+        linearly_scaled_positions,
+    )
+    from skelmorph.musculoskeletal.personalise import carry_registered, personalise
+    from skelmorph.musculoskeletal.synthetic import pivot_body_of
+
+    spec_T = datasets.myoleg_spec()
+    from skelmorph.musculoskeletal.mjcf_model import compile_spec
+
+    mT = compile_spec(spec_T)
+    names = [mT.actuator(a).name for a in range(mT.nu)]
+    rows = {}
+    results = {}
+    for name in subjects:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            subj = load_subject(name)
+            auto = datasets.lowerlimb(name, LOWERLIMB_DATA)
+        template = datasets.myoleg()
+        bones = list(template.bone_names)
+        if "pelvis" not in subj.bones:
+            bones = [b for b in bones if not b.endswith("_pelvis")]
+        t0 = time.perf_counter()
+        res = personalise("myoleg", (auto.rest, auto.faces), bones=bones)
+        total = time.perf_counter() - t0
+        tmpl = res.registration.source
+        reg = res.registration.template.rest
+        back = invert(res.alignment)  # template world -> scanner
+        centres = joint_centres(res.subject_model, JOINTS)
+        expert = {k: subj.expert[v].origin for k, v in EXPERT.items() if v in subj.expert}
+        err = {k: float(np.linalg.norm(apply(back, centres[k][None])[0] - expert[k]))
+               for k in expert}
+        # the linearly scaled model and the template, each joint centre placed on the
+        # subject by the rigid fit of the bone that carries it (as inverse kinematics would
+        # pose a scaled model onto the subject's bones)
+        factors = bone_scale_factors(tmpl, reg, res.template_model)
+        scaled_pos = linearly_scaled_positions(tmpl, res.template_model, factors)
+        scaled = carry_registered(tmpl, spec_T, scaled_pos, align=False, poses=100)
+        sc = joint_centres(scaled.subject_model, JOINTS)
+        tc = joint_centres(res.template_model, JOINTS)
+        err_scaled, err_template = {}, {}
+        axis_err = {"personalised": {}, "linearly scaled": {}, "template": {}}
+        axes_p = _world_axes(res.model)
+        axes_t = _world_axes(mT)
+        for k in expert:
+            att = next(a for a in res.template_model.attachments
+                       if a.kind == "joint" and a.name == JOINTS[k])
+            body = pivot_body_of(tmpl, res.template_model, att)
+            vid = np.concatenate([tmpl.bone_vertices(b) for b in tmpl.bone_names
+                                  if tmpl.metadata["bone_body"][b] == body])
+            for pos, c, out in ((scaled_pos, sc, err_scaled), (tmpl.rest, tc, err_template)):
+                T = kabsch(pos[vid], reg[vid])
+                out[k] = float(np.linalg.norm(apply(T, c[k][None])[0] - expert[k]))
+            if k in AXIS_SCORED:  # hinge axis vs the expert frame's z (sign-insensitive)
+                ez = subj.expert[EXPERT[k]].matrix[:3, 2]
+                T = kabsch(tmpl.rest[vid], reg[vid])  # scaled: the same rotation
+                for label, ax in (("personalised", back[:3, :3] @ axes_p[JOINTS[k]]),
+                                  ("template", T[:3, :3] @ axes_t[JOINTS[k]])):
+                    axis_err[label][k] = float(np.degrees(np.arccos(min(1.0, abs(ax @ ez)))))
+                axis_err["linearly scaled"][k] = axis_err["template"][k]
+        # the same subject model in OpenSim: muscle lengths vs MuJoCo's over sampled poses
+        import tempfile
+
+        from skelmorph.musculoskeletal.mjcf_model import sample_poses
+        from skelmorph.musculoskeletal.opensim_model import (
+            compare_lengths,
+            compare_moment_arms,
+            mjcf_to_osim,
+        )
+
+        with tempfile.TemporaryDirectory() as tmp:
+            osim_path = mjcf_to_osim(res.model, Path(tmp) / f"{name}.osim")
+            opensim_cmp = compare_lengths(res.model, osim_path, sample_poses(res.model, 50, 1))
+            opensim_arms = compare_moment_arms(res.model, osim_path,
+                                               [j for j, _ in MOMENT_JOINTS.values()])
+        ms = _moment_scores(mT, res.model, factors, names)
+        ms_scaled = _moment_scores(mT, scaled.model, factors, names)
+        v = res.registration.verdict
+        rows[name] = {
+            "bones": bones, "verdict": v.status if v else None,
+            "bone_fit_mm": {b.bone: b.to_target_mean for b in v.bones} if v else {},
+            "joint_centre_error_mm": err, "joint_centre_error_scaled_mm": err_scaled,
+            "joint_centre_error_template_rigid_mm": err_template,
+            "joint_axis_error_deg": axis_err,
+            "size_factors": factors, "moment_arms": ms, "moment_arms_scaled": ms_scaled,
+            "mujoco_check": {k: v_ for k, v_ in res.check.items() if k != "tendon_length_mm"},
+            "muscles_scaled_instead": [k for k, x in res.muscles.items() if x["scaled_instead"]],
+            "changed_most": res.changed_muscles(5),
+            "time_s": total, "timings": res.timings,
+            "opensim_lengths": {k: opensim_cmp[k] for k in ("within_1pct", "n",
+                                                           "median_relative")},
+            "opensim_moment_arms": opensim_arms,
+            "opensim_worst": sorted(zip(opensim_cmp["muscles"], opensim_cmp["max_relative"],
+                                        strict=True), key=lambda x: -x[1])[:8],
+        }
+        results[name] = (res, scaled)
+        if verbose:
+            print_subject(name, rows[name])
+    return {"rows": rows, "_results": results}
+
+
+def print_subject(name: str, r: dict) -> None:
+    print(f"\n{name}: verdict {r['verdict']}, {r['time_s']:.1f} s end to end "
+          f"(registration {r['timings']['registration_s']:.1f} s)")
+    print("  bone fit (mm): " + ", ".join(f"{b} {d:.2f}" for b, d in r["bone_fit_mm"].items()))
+    for k in r["joint_centre_error_mm"]:
+        print(f"  {k:6s} centre vs expert: personalised {r['joint_centre_error_mm'][k]:6.1f} mm,"
+              f" linearly scaled {r['joint_centre_error_scaled_mm'][k]:6.1f} mm, template "
+              f"(rigid) {r['joint_centre_error_template_rigid_mm'][k]:6.1f} mm")
+    ax = r["joint_axis_error_deg"]
+    print("  axis vs expert z (deg): " + ", ".join(
+        f"{k} personalised {ax['personalised'][k]:.1f} / template {ax['template'][k]:.1f}"
+        for k in ax["personalised"]))
+    for label, v in r["moment_arms"].items():
+        for g, x in v["groups"].items():
+            y = r["moment_arms_scaled"][label]["groups"].get(g)
+            print(f"  moment arms {label:11s} {g:15s}: personalised vs template "
+                  f"{x['rms_mm']:5.1f} mm RMS ({100 * x['rel']:4.0f} %), linearly scaled "
+                  f"{y['rms_mm'] if y else float('nan'):5.1f} mm")
+    print(f"  MuJoCo: finite {r['mujoco_check']['finite']}; muscles scaled instead of fitted: "
+          f"{len(r['muscles_scaled_instead'])}")
+    o = r["opensim_lengths"]
+    print(f"  OpenSim (right leg): {o['within_1pct']} of {o['n']} muscle lengths within 1 % of "
+          f"MuJoCo's over 50 poses (median difference {100 * o['median_relative']:.2g} %); "
+          "worst: " + ", ".join(f"{n} {100 * w:.1f} %" for n, w in r["opensim_worst"][:4]))
+    print("  OpenSim moment arms vs MuJoCo's: " + ", ".join(
+        f"{j} max {v['max_abs_mm']:.2f} mm (median {100 * v['median_rel']:.2g} %)"
+        for j, v in r["opensim_moment_arms"].items()))
+
+
+def pictures(results: dict, folder: Path) -> list[Path]:
+    """Muscles on the template and on one subject side by side; moment-arm curves."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import mujoco
+
+    from skelmorph.musculoskeletal.mjcf_model import compile_spec, reference_qpos
+
+    folder.mkdir(parents=True, exist_ok=True)
+    from matplotlib.collections import PolyCollection
+
+    name, (res, _) = next(iter(results.items()))
+    mT = compile_spec(datasets.myoleg_spec())
+    fig, axes = plt.subplots(1, 4, figsize=(14, 8))
+    views = (("front", 0), ("side", 1))
+    for k, (title, m) in enumerate((("MyoLeg template", mT), (f"personalised: {name}",
+                                                              res.model))):
+        d = mujoco.MjData(m)
+        d.qpos[:] = reference_qpos(m)
+        mujoco.mj_fwdPosition(m, d)
+        right = [int(m.actuator_trnid[a, 0]) for a in range(m.nu)
+                 if m.actuator(a).name.endswith("_r")]
+        for v, (view, axis) in enumerate(views):
+            ax = axes[2 * k + v]
+            for g in range(m.ngeom):  # the right leg's bone meshes
+                if m.geom_type[g] != int(mujoco.mjtGeom.mjGEOM_MESH):
+                    continue
+                body = m.body(m.geom_bodyid[g]).name
+                if not (body.endswith("_r") or body == "pelvis"):
+                    continue
+                mid = m.geom_dataid[g]
+                vert = m.mesh_vert[m.mesh_vertadr[mid]:m.mesh_vertadr[mid] + m.mesh_vertnum[mid]]
+                face = m.mesh_face[m.mesh_faceadr[mid]:m.mesh_faceadr[mid] + m.mesh_facenum[mid]]
+                w = (vert @ d.geom_xmat[g].reshape(3, 3).T + d.geom_xpos[g]) * 1000
+                ax.add_collection(PolyCollection(w[face][:, :, [axis, 2]], facecolor="0.85",
+                                                 edgecolor="none", alpha=0.5))
+            for i, t in enumerate(right):
+                wx = d.wrap_xpos.reshape(-1, 3)  # (nwrap, 6): two points a row
+                p = wx[d.ten_wrapadr[t]:d.ten_wrapadr[t] + d.ten_wrapnum[t]] * 1000
+                p = p[np.abs(p).sum(axis=1) > 0]
+                ax.plot(p[:, axis], p[:, 2], lw=0.9, color=plt.cm.tab20(i % 20))
+            ax.set_title(f"{title} ({view})", fontsize=9)
+            ax.set_aspect("equal")
+            ax.autoscale_view()
+            ax.set_xlabel(f"{'xy'[axis]} (mm)")
+            ax.set_ylabel("z (mm)")
+    fig.tight_layout()
+    a = folder / "personalise_muscles.png"
+    fig.savefig(a, dpi=110)
+    plt.close(fig)
+    return [a]
+
+
+def moment_picture(row: dict, name: str, folder: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [(label, g) for label, v in row["moment_arms"].items() for g in v["groups"]]
+    fig, axes = plt.subplots(2, (len(panels) + 1) // 2, figsize=(13, 6.5))
+    for ax, (label, g) in zip(axes.ravel(), panels, strict=False):
+        x = row["moment_arms"][label]["groups"][g]
+        y = row["moment_arms_scaled"][label]["groups"].get(g)
+        ax.plot(x["angles_deg"], x["template"], "k-", label="template")
+        ax.plot(x["angles_deg"], x["model"], "r-", label="personalised / s")
+        if y:
+            ax.plot(y["angles_deg"], y["model"], "b--", label="linearly scaled / s")
+        ax.set_title(f"{g} ({label})", fontsize=9)
+        ax.set_xlabel("angle (deg)")
+        ax.set_ylabel("mean moment arm (mm)")
+    axes.ravel()[0].legend(fontsize=8)
+    fig.suptitle(f"MyoLeg onto {name}: moment arms divided by the joint's size factor s")
+    fig.tight_layout()
+    out = folder / "personalise_moment_arms.png"
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+def run(subjects=("LHDL_CT", "ICL_MRI", "JIA_MRI", "TLEM2_CT"), seeds=(0, 1, 2),
+        pictures_dir: Path | None = None, verbose: bool = True) -> dict:
+    out = {"synthetic": synthetic(seeds)}
+    if verbose:
+        for r in out["synthetic"]["rows"]:
+            print(f"seed {r['seed']}: " + ", ".join(
+                f"{k} mean {v['mean']:.3f} max {v['max']:.3f}" for k, v in r.items()
+                if isinstance(v, dict)))
+    real_out = real(subjects, verbose)
+    if pictures_dir is not None and real_out["_results"]:
+        pictures(real_out["_results"], pictures_dir)
+        first = next(iter(real_out["rows"]))
+        moment_picture(real_out["rows"][first], first, pictures_dir)
+    out["real"] = real_out["rows"]
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--subjects", default="LHDL_CT,ICL_MRI,JIA_MRI,TLEM2_CT")
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--json")
+    ap.add_argument("--pictures", help="folder for the pictures")
+    args = ap.parse_args(argv)
+    out = run(tuple(s for s in args.subjects.split(",") if s), tuple(range(args.seeds)),
+              Path(args.pictures) if args.pictures else None)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(out, indent=1, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
