@@ -1,6 +1,6 @@
-"""Target anatomy the template lacks (issue 14): reciprocal backward pairs
-(:func:`skelmorph.correspond.surface.reciprocal_pairs`) keep a real femur off the pelvis
-that only the target has."""
+"""Targets that are not the template's anatomy exactly (issue 14): anatomy only the target
+has (reciprocal backward pairs, :func:`skelmorph.correspond.surface.reciprocal_pairs`, keep
+a real femur off the pelvis), and bones cut by the field of view."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 from helpers import load_subject, make_template, pair_bones
 
 from skelmorph.correspond.surface import SurfaceCorrespondences, reciprocal_pairs
-from skelmorph.metrics import per_bone_surface_metrics
+from skelmorph.metrics import per_bone_surface_metrics, surface_distances
 from skelmorph.registration import load_config, register
 
 PAIR = ("ICL_MRI", "JIA_MRI")
@@ -60,3 +60,39 @@ def test_a_femur_is_not_pulled_over_a_pelvis_the_template_lacks(lowerlimb):
     assert error < 1.0  # measured 0.26 mm
     assert next(v for v in verdict.bones if v.bone == "femur_r").status == "ok"
     assert femur_error(np.inf)[0] > 5.0  # measured 34.5 mm: the test can fail
+
+
+@pytest.mark.slow
+def test_a_target_cut_by_the_field_of_view(lowerlimb):
+    """LHDL_CT's bones with the femur and tibia cut to the half nearest the knee (a knee
+    scan's field of view): ICL_MRI's template fits the visible parts within 1 mm, and the
+    verdict says the cut bones are not wholly on the target (never ``ok``) while the whole
+    bones are."""
+    a, b = "ICL_MRI", "LHDL_CT"
+    bones = tuple(pair_bones(a, b))
+    template = make_template(a, bones, n_vertices=4000)
+    s = load_subject(b)
+    knee = s.bones["patella_r"][0].mean(axis=0)
+    parts = {n: s.bones[n] for n in bones}
+    for n in ("femur_r", "tibia_r"):
+        v, f = parts[n]
+        axis = np.linalg.svd(v - v.mean(axis=0), full_matrices=False)[2][0]
+        t = (v - v.mean(axis=0)) @ axis * np.sign((knee - v.mean(axis=0)) @ axis)
+        keep = t[f].min(axis=1) >= t.max() - 0.5 * np.ptp(t)
+        used = np.unique(f[keep])
+        remap = np.full(len(v), -1)
+        remap[used] = np.arange(len(used))
+        parts[n] = (v[used], remap[f[keep]])
+    verts, faces, off = [], [], 0
+    for v, f in parts.values():
+        verts.append(v)
+        faces.append(f + off)
+        off += len(v)
+    res = register(template, (np.concatenate(verts), np.concatenate(faces)), "lowerlimb")
+    rated = {v.bone: v for v in res.verdict.bones}
+    for n in ("femur_r", "tibia_r"):
+        va, fa = template.bone_mesh(n, res.template.rest)
+        assert surface_distances(parts[n][0], va, fa).mean() < 1.0  # visible part
+        assert rated[n].status != "ok" and rated[n].matched < 0.8
+    for n in ("patella_r", "talus_r", "calcn_r"):
+        assert rated[n].status == "ok", rated[n].reasons
