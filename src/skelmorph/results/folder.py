@@ -57,6 +57,7 @@ def registration_metrics(result, target, truth=None) -> dict:
         "iterations": len(result.history),
         "verdict": None if result.verdict is None else result.verdict.as_dict(),
         "schedule": result.schedule,
+        "mirrored": result.mirrored,
         "config_sha256": config_hash(result.config) if result.config is not None else None,
     }
     if truth is not None:
@@ -108,6 +109,8 @@ def print_summary(result, metrics: dict) -> None:
     """A short table of per-bone distances and per-step timings."""
     h = result.history
     print(f"schedule {result.schedule}")
+    if result.mirrored:
+        print("the target is the other side: the template was registered mirrored")
     print(f"iterations {len(h)}  levels {len({r['level'] for r in h})}  "
           f"total {result.timings['total_s']:.2f} s")
     steps = [r for r in h if "deformation_ms" in r]  # iterations (not the joint searches)
