@@ -345,13 +345,55 @@ def speed(n_vertices: int = 7200, shape=(512, 512, 300)) -> dict:
     A[:3, 3] = small.index_to_world(-off.astype(float))
     target = Volume(big, A)
     cfg = {"schedule": {"max_iterations": 5}}
+    segment(template, small, target, config={"schedule": {"max_iterations": 1}})  # compile
     t0 = time.perf_counter()
     res = segment(template, small, target, config=cfg)
+    corr = [h["correspondences_ms"] for h in res.registration.history]
+    kernel = _kernel_times(template, target, res)
     return {"case": "speed", "target_shape": list(shape), "n_vertices": template.n_vertices,
+            "kernels (wall and CPU, same run)": kernel,
             "feature_box_shape": res.metrics["feature_box_shape"],
             "features_s (reference + target)": round(res.timings["features_s"], 2),
+            "features_cpu_s": round(res.timings["features_cpu_s"], 2),
+            "feature_band": res.metrics["feature_band"],
             "correspondences_ms_median": round(res.metrics["correspondences_ms_median"], 1),
+            "correspondences_ms_mean": round(float(np.mean(corr)), 1),
+            "correspondences_ms_max": round(float(np.max(corr)), 1),
+            "iterations": len(corr),
             "paper_ms": PAPER_MS, "total_s": round(time.perf_counter() - t0, 1)}
+
+
+def _kernel_times(template, target, res, repeats: int = 7) -> dict:
+    """The two stages alone on the 512 x 512 x 300 target, wall and CPU seconds (CPU /
+    cores is what an idle machine's wall clock would show): the band of a 10 mm search
+    from the template's start (fresh features), and one image-correspondence call of the
+    registration (normals, search, 20 samples) at the result, median of ``repeats``."""
+    from skelmorph.correspond.image import HistogramMomentFeatures, ImageCorrespondences
+    from skelmorph.geometry.mesh import vertex_normals
+
+    opts = res.options
+    feats = HistogramMomentFeatures(target, opts["sigma0_mm"], directional=True)
+    n0 = vertex_normals(res.start_positions, template.faces)
+    c0, w0 = time.process_time(), time.perf_counter()
+    feats.prepare(res.start_positions, n0, float(opts["range_start_mm"]))
+    prep = {"wall_s": round(time.perf_counter() - w0, 3),
+            "cpu_s": round(time.process_time() - c0, 3),
+            "bricks": feats.bricks.n_computed, "of": feats.bricks.n_bricks}
+    ref = feats.reference(res.start_positions, n0)
+    corr = ImageCorrespondences(feats, ref, template.faces,
+                                range_fn=lambda p: float(opts["range_start_mm"]))
+    x = res.template.rest
+    corr(x)
+    walls, cpus = [], []
+    for _ in range(repeats):
+        c0, w0 = time.process_time(), time.perf_counter()
+        corr(x)
+        walls.append(1e3 * (time.perf_counter() - w0))
+        cpus.append(1e3 * (time.process_time() - c0))
+    return {"feature_band_10mm": prep,
+            "correspondences_ms": {"wall": round(float(np.median(walls)), 1),
+                                   "cpu": round(float(np.median(cpus)), 1)},
+            "cores": os.cpu_count(), "load_average": list(os.getloadavg())}
 
 
 CASES = {"ct_lowerlimb": ct_lowerlimb, "mri_lowerlimb": mri_lowerlimb,

@@ -345,3 +345,64 @@ def test_search_refines_to_sub_voxel(phantoms):
             normals, axis=1)[:, None])
         errs[refine] = np.median(np.abs(along - truth)[m.valid])
     assert errs[True] < errs[False]
+
+
+# --------------------------------------------------------------------------------------
+# Narrow-band features: bricks computed on demand, equal to the whole-volume FFT
+# --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("sigma0", [1.0, 1.6])
+def test_band_bricks_equal_the_whole_volume_fft(sigma0: float):
+    """Ball means computed brick by brick (anisotropic, flipped frame, borders included)
+    equal the FFT of the whole volume at every voxel of every computed brick."""
+    from skelmorph.correspond.bricks import BRICK
+
+    vol = _noisy_volume(shape=(30, 21, 17))
+    band = HistogramMomentFeatures(vol, sigma0)
+    whole = HistogramMomentFeatures(vol, sigma0, method="fft")
+    assert band.bricks.n_computed == 0  # nothing computed before it is read
+    rng = np.random.default_rng(11)
+    pts = vol.index_to_world(rng.uniform(0, np.array(vol.shape) - 1, (40, 3)))
+    fast = band.raw_at(pts)
+    assert 0 < band.bricks.n_computed < band.bricks.n_bricks
+    assert np.allclose(fast, whole.raw_at(pts), rtol=1e-5, atol=1e-3)
+    for brick in np.argwhere(band.bricks.table >= 0):
+        lo = brick * BRICK
+        hi = np.minimum(lo + BRICK, vol.shape)
+        got = band.bricks.pool[band.bricks.table[tuple(brick)]][
+            : hi[0] - lo[0], : hi[1] - lo[1], : hi[2] - lo[2]]
+        want = whole._dense[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+        assert np.allclose(got, want, rtol=1e-5, atol=1e-2)
+    # the explicit histogram reference at voxel centres, borders included
+    idx = np.array([[0, 0, 0], [29, 20, 16], [0, 20, 5], [13, 7, 9]])
+    slow = np.array([histogram_moments_reference(vol, p, sigma0)
+                     for p in vol.index_to_world(idx.astype(float))])
+    got = band.raw_at(vol.index_to_world(idx.astype(float)))
+    assert np.all(np.abs(got - slow) <= 1e-5 * (np.abs(slow).max(0) + 1.0))
+
+
+def test_band_search_extends_lazily_and_matches_the_whole_volume(phantoms):
+    """A search computes only the bricks its samples read; moving the surface computes
+    more; the similarities equal those of the whole-volume features throughout."""
+    reference, target, surface, _, normals = phantoms
+    whole = HistogramMomentFeatures(target, 1.0, method="fft", directional=True)
+    whole.learn_ranges(surface, normals, 6.0)
+    band = HistogramMomentFeatures(target, 1.0, directional=True, ranges=whole.ranges)
+    ref = whole.reference(surface, normals)
+    unit = normals / np.linalg.norm(normals, axis=1)[:, None]
+    t = search_offsets(4.0, 20)
+    counts = []
+    for shift in (0.0, 3.0, 6.0):  # the surface moves outwards: the band follows
+        pos = surface + shift * unit
+        fast = band._similarities(pos, unit, t, ref)
+        slow = whole._similarities(pos, unit, t, ref)
+        assert np.allclose(fast, slow, rtol=1e-5, atol=1e-5, equal_nan=True)
+        counts.append(band.bricks.n_computed)
+    assert counts[0] < counts[1] < counts[2] < band.bricks.n_bricks
+    # nothing new for a search already covered
+    assert band.prepare(surface, normals, 4.0) == 0
+    m_fast = band.search(surface, normals, ref, range_mm=4.0)
+    m_slow = whole.search(surface, normals, ref, range_mm=4.0)
+    assert np.array_equal(m_fast.valid, m_slow.valid)
+    assert np.abs(m_fast.displacement - m_slow.displacement).max() < 1e-3

@@ -77,7 +77,8 @@ SEGMENT_DEFAULTS: dict[str, Any] = {
     "feature": "moments",         # "moments" (paper) or "profiles" (SOFA's NCC profiles)
     "sigma0_mm": 1.0,             # histogram moments: ball radii (1, 2.5, 4.5) * sigma0,
                                   # sigma0 raised to the coarsest voxel size (>= 2 voxels wide)
-    "moments_method": "fft",      # exact balls by FFT, or "gaussian" (separable approx.)
+    "moments_method": "band",     # exact balls computed lazily in the narrow band the
+                                  # search reads; "fft" (whole volume) or "gaussian"
     "directional": True,          # moments: + inside / outside means along the normal
     "intensity": "auto",          # "ct" (HU as is), "mri" (per scan, band around the
                                   # template), "none", or "auto" (ct when air < -500 is seen)
@@ -485,6 +486,19 @@ class RobustCorrespondences:
         return disp - np.where(ok[:, None], (s - s_new) * (x - c) @ R.T, 0.0)
 
 
+def _band_stats(reference, target) -> dict | None:
+    """How much of the feature volumes the band features computed (None: not bricked)."""
+    out = {}
+    for name, feat in (("reference", reference), ("target", target)):
+        b = getattr(feat, "bricks", None)
+        if b is None:
+            return None
+        out[name] = {"bricks_computed": b.n_computed, "bricks": b.n_bricks,
+                     "voxels_computed": b.n_computed * b.pool.shape[1] ** 3,
+                     "compute_s": round(b.compute_s, 3)}
+    return out
+
+
 def _bone_scores(features, reference_features: np.ndarray, positions: np.ndarray,
                  faces: np.ndarray, vertex_bone: np.ndarray, n_bones: int) -> np.ndarray:
     """Mean image similarity (n_bones,) of each bone's vertices where they are (offset 0)."""
@@ -593,7 +607,7 @@ def segment(template: Template, reference_image: Volume | str | Path,
 
     # features: kernels at least two voxels wide, only in a box around the template,
     # intensities CT-absolute or MRI-normalised around the bone edge, ranges from the band
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     voxel = float(max(ref_img.spacing.max(), tgt_img.spacing.max()))
     opts["sigma0_mm"] = max(float(opts["sigma0_mm"]), voxel)
     band = float(opts["band_mm"])
@@ -618,13 +632,18 @@ def segment(template: Template, reference_image: Volume | str | Path,
     reference_features = ref_feat.reference(ref_pos, normals)
     ranges = getattr(ref_feat, "ranges", None)
     tgt_feat = ref_feat if same else make_features(tgt_n, opts, ranges)
-    times["features_s"] = time.perf_counter() - t0
-
     levels = cfg["levels"]
     if opts["range_mode"] == "levels":
         range_fn = LevelRange(level_ranges(levels, bone_scale(template), voxel, opts))
     else:
         range_fn = None
+    if hasattr(tgt_feat, "prepare"):  # the band the first level's search reads
+        first = range_fn(0.0) if range_fn is not None else float(opts["range_start_mm"])
+        tgt_feat.prepare(start, vertex_normals(start, template.faces), first,
+                         int(opts["n_samples"]))
+    times["features_s"] = time.perf_counter() - t0
+    times["features_cpu_s"] = time.process_time() - c0
+
     corr = ImageCorrespondences(tgt_feat, reference_features, template.faces,
                                 range_start_mm=float(opts["range_start_mm"]),
                                 range_end_mm=float(opts["range_end_mm"]),
@@ -671,6 +690,7 @@ def segment(template: Template, reference_image: Volume | str | Path,
         "initial_transform": T0.tolist(),
         "target_shape": list(tgt_img.shape), "target_spacing_mm": tgt_img.spacing.tolist(),
         "feature_box_shape": list(tgt_n.shape), "sigma0_mm": float(opts["sigma0_mm"]),
+        "feature_band": _band_stats(ref_feat, tgt_feat),
         "intensity": {"reference": how_ref, "target": how_tgt},
         "search_ranges_mm": (range_fn.ranges if range_fn is not None else None),
         "verdicts": dict(zip(template.bone_names, bone_verdicts, strict=True)),

@@ -29,6 +29,7 @@ from scipy import fft as sfft
 from scipy import ndimage
 
 from ..formats.images import ImageError, Volume
+from .bricks import BRICK, BrickVolume, brick_interpolate, dense_to_bricks, line_index
 
 RADIUS_FACTORS = (1.0, 2.5, 4.5)
 N_FEATURES = 3 * len(RADIUS_FACTORS)
@@ -93,23 +94,13 @@ def _interpolate(stack, x, y, z, out, row):
                        + w111 * stack[i0 + 1, j0 + 1, k0 + 1, c])
 
 
-@njit(inline="always")
-def _line_index(inv, positions, directions, n, t):
-    px = positions[n, 0] + t * directions[n, 0]
-    py = positions[n, 1] + t * directions[n, 1]
-    pz = positions[n, 2] + t * directions[n, 2]
-    return (inv[0, 0] * px + inv[0, 1] * py + inv[0, 2] * pz + inv[0, 3],
-            inv[1, 0] * px + inv[1, 1] * py + inv[1, 2] * pz + inv[1, 3],
-            inv[2, 0] * px + inv[2, 1] * py + inv[2, 2] * pz + inv[2, 3])
-
-
 @njit(parallel=True, cache=True)
 def _sample_lines_kernel(stack, inv, positions, directions, offsets, out):
     """``out[n * T + t] = stack(inv @ (positions[n] + offsets[t] * directions[n]))``."""
     n_t = offsets.shape[0]
     for n in prange(positions.shape[0]):
         for t in range(n_t):
-            x, y, z = _line_index(inv, positions, directions, n, offsets[t])
+            x, y, z = line_index(inv, positions, directions, n, offsets[t])
             _interpolate(stack, x, y, z, out, n * n_t + t)
 
 
@@ -140,20 +131,24 @@ def trilinear(stack: np.ndarray, index: np.ndarray) -> np.ndarray:
 
 
 @njit(parallel=True, cache=True)
-def _moment_similarity_kernel(stack, inv, positions, normals, offsets, ref, lo, scale, shift,
-                              side, out):
-    """Fused ``prod_j (1 - |ref_nj - clip((f_j(p) - lo_j) * scale_j, 0, 1)|)`` per candidate.
+def _moment_similarity_kernel(pool, table, n_i, n_j, n_k, inv, positions, normals, offsets,
+                              ref, lo, scale, shift, side, out, missing):
+    """Fused ``prod_j (1 - |ref_nj - clip((f_j(p) - lo_j) * scale_j, 0, 1)|)`` per candidate,
+    reading the ball means from the bricks (:mod:`skelmorph.correspond.bricks`);
+    ``missing[n] = 1`` when a sample of vertex ``n`` needs a brick not computed yet.
 
     ``side > 0`` adds the two directional features: the smallest ball's mean at
     ``p - side n`` (inside) and ``p + side n`` (outside), features 9 and 10.
     """
-    n_r = stack.shape[3] // 2
+    n_c = pool.shape[4]
+    n_r = n_c // 2
     n_f = ref.shape[1]
     for n in prange(positions.shape[0]):
-        means = np.empty((3, stack.shape[3]))
+        means = np.empty((3, n_c))
         for s in range(offsets.shape[0]):
-            x, y, z = _line_index(inv, positions, normals, n, offsets[s])
-            _interpolate(stack, x, y, z, means, 0)
+            x, y, z = line_index(inv, positions, normals, n, offsets[s])
+            if not brick_interpolate(pool, table, n_i, n_j, n_k, x, y, z, means, 0, n_c):
+                missing[n] = 1
             mu0 = means[0, 0]
             sim = 1.0
             for k in range(n_r):
@@ -172,14 +167,142 @@ def _moment_similarity_kernel(stack, inv, positions, normals, offsets, ref, lo, 
             if n_f > N_FEATURES:
                 for e in range(2):
                     t = offsets[s] + (side if e == 1 else -side)
-                    x, y, z = _line_index(inv, positions, normals, n, t)
-                    _interpolate(stack, x, y, z, means, 1 + e)
+                    x, y, z = line_index(inv, positions, normals, n, t)
+                    if not brick_interpolate(pool, table, n_i, n_j, n_k, x, y, z, means,
+                                             1 + e, 1):
+                        missing[n] = 1
                     j = N_FEATURES + e
                     v = min(max((means[1 + e, 0] + shift - lo[j]) * scale[j], 0.0), 1.0)
                     sim *= 1.0 - abs(ref[n, j] - v)
                 if np.isnan(means[1, 0]) or np.isnan(means[2, 0]):
                     sim = np.nan
             out[n, s] = np.nan if np.isnan(mu0) else sim
+
+
+@njit(inline="always")
+def _ball_sums(data, i, j, k, offsets, counts, shift, acc, interior):
+    """Sums of ``x = I - shift`` and ``x^2`` over nested balls around voxel (i, j, k):
+    ``offsets`` (M, 3) sorted by length, ball ``r`` = the first ``counts[r]`` of them;
+    indices clamped to the volume (edge values) unless ``interior``. Into ``acc[2r]``,
+    ``acc[2r + 1]``."""
+    n_i, n_j, n_k = data.shape
+    s = 0.0
+    q = 0.0
+    r = 0
+    for m in range(offsets.shape[0]):
+        ii = i + offsets[m, 0]
+        jj = j + offsets[m, 1]
+        kk = k + offsets[m, 2]
+        if not interior:
+            ii = min(max(ii, 0), n_i - 1)
+            jj = min(max(jj, 0), n_j - 1)
+            kk = min(max(kk, 0), n_k - 1)
+        x = data[ii, jj, kk] - shift
+        s += x
+        q += x * x
+        if m + 1 == counts[r]:
+            acc[2 * r] = s
+            acc[2 * r + 1] = q
+            r += 1
+
+
+@njit(parallel=True, cache=True)
+def _ball_means_bricks(data, bricks, slots, chords, chord_end, counts, reach, shift, pool):
+    """Ball means of every voxel of the given bricks into the pool, one k-column of a
+    brick at a time, by the balls' chords ``c = (di, dj, h)`` (ball ``r``: chords
+    ``chord_end[r-1] .. chord_end[r]-1``, each the run ``|dk| <= h``): the column's first
+    voxel sums its chords' runs, then each step in k adds ``x[i+di, j+dj, k+h]`` and
+    removes ``x[i+di, j+dj, k-1-h]`` per chord (a sliding window, which also holds with
+    edge-clamped indices: a telescoping sum). Reads run along k (contiguous in memory)."""
+    n_i, n_j, n_k = data.shape
+    n_r = counts.shape[0]
+    per = BRICK * BRICK
+    for v in prange(bricks.shape[0] * per):
+        b = v // per
+        local = v - b * per
+        li = local // BRICK
+        lj = local % BRICK
+        i = bricks[b, 0] * BRICK + li
+        j = bricks[b, 1] * BRICK + lj
+        k0 = bricks[b, 2] * BRICK
+        interior = (i - reach[0] >= 0 and i + reach[0] < n_i and j - reach[1] >= 0
+                    and j + reach[1] < n_j and k0 - reach[2] >= 0
+                    and k0 + BRICK - 1 + reach[2] < n_k)
+        sums = np.zeros((BRICK, 2 * n_r))  # per step: the first voxel's sums, then deltas
+        c0 = 0
+        for r in range(n_r):
+            for c in range(c0, chord_end[r]):
+                ii = i + chords[c, 0]
+                jj = j + chords[c, 1]
+                h = chords[c, 2]
+                if not interior:
+                    ii = min(max(ii, 0), n_i - 1)
+                    jj = min(max(jj, 0), n_j - 1)
+                for dk in range(-h, h + 1):
+                    kk = k0 + dk if interior else min(max(k0 + dk, 0), n_k - 1)
+                    x = data[ii, jj, kk] - shift
+                    sums[0, 2 * r] += x
+                    sums[0, 2 * r + 1] += x * x
+                for lk in range(1, BRICK):
+                    ka = k0 + lk + h
+                    kb = k0 + lk - 1 - h
+                    if not interior:
+                        ka = min(max(ka, 0), n_k - 1)
+                        kb = min(max(kb, 0), n_k - 1)
+                    xa = data[ii, jj, ka] - shift
+                    xb = data[ii, jj, kb] - shift
+                    sums[lk, 2 * r] += xa - xb
+                    sums[lk, 2 * r + 1] += xa * xa - xb * xb
+            c0 = chord_end[r]
+        row = pool[slots[b], li, lj]
+        for lk in range(BRICK):
+            for r in range(n_r):
+                if lk > 0:
+                    sums[lk, 2 * r] += sums[lk - 1, 2 * r]
+                    sums[lk, 2 * r + 1] += sums[lk - 1, 2 * r + 1]
+                row[lk, 2 * r] = sums[lk, 2 * r] / counts[r]
+                row[lk, 2 * r + 1] = sums[lk, 2 * r + 1] / counts[r]
+
+
+@njit(parallel=True, cache=True)
+def _ball_means_voxels(data, voxels, offsets, counts, shift, out):
+    """Ball means (:func:`_ball_sums`) at a list of voxels (P, 3) into ``out`` (P, 2R)."""
+    n_r = counts.shape[0]
+    for p in prange(voxels.shape[0]):
+        acc = np.empty(2 * n_r)
+        _ball_sums(data, voxels[p, 0], voxels[p, 1], voxels[p, 2], offsets, counts, shift,
+                   acc, False)
+        for r in range(n_r):
+            out[p, 2 * r] = acc[2 * r] / counts[r]
+            out[p, 2 * r + 1] = acc[2 * r + 1] / counts[r]
+
+
+def ball_chords(offsets: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(chords (Q, 3) int64 ``(di, dj, h)``, ends (R,)): ball ``r`` (the first ``counts[r]``
+    of ``offsets``) is the union over its chords of ``(di, dj, dk)``, ``|dk| <= h``; its
+    chords are rows ``ends[r-1] .. ends[r]-1``."""
+    rows, ends = [], []
+    for n in counts:
+        ball = offsets[: int(n)]
+        keys, inverse = np.unique(ball[:, :2], axis=0, return_inverse=True)
+        h = np.zeros(len(keys), np.int64)
+        np.maximum.at(h, inverse.ravel(), np.abs(ball[:, 2]))
+        rows.append(np.column_stack([keys, h]))
+        ends.append(sum(len(r) for r in rows))
+    return (np.ascontiguousarray(np.concatenate(rows), dtype=np.int64),
+            np.array(ends, dtype=np.int64))
+
+
+def nested_ball_offsets(radii_mm, spacing: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(offsets (M, 3) int64 sorted by length in mm, counts (R,)): ball ``r`` of radius
+    ``radii_mm[r]`` (increasing) is the first ``counts[r]`` offsets (:func:`ball_offsets`)."""
+    spacing = np.asarray(spacing, dtype=float)
+    off = ball_offsets(max(radii_mm), spacing)
+    length = np.linalg.norm(off * spacing, axis=1)
+    order = np.argsort(length, kind="stable")
+    off, length = off[order], length[order]
+    counts = np.array([int(np.sum(length <= r * (1 + 1e-9))) for r in radii_mm], np.int64)
+    return np.ascontiguousarray(off, dtype=np.int64), counts
 
 
 @njit(parallel=True, cache=True)
@@ -191,7 +314,7 @@ def _profile_ncc_kernel(stack, inv, positions, normals, offsets, profile_offsets
         vals = np.empty((n_l, 1))
         for s in range(offsets.shape[0]):
             for m in range(n_l):
-                x, y, z = _line_index(inv, positions, normals, n, offsets[s] + profile_offsets[m])
+                x, y, z = line_index(inv, positions, normals, n, offsets[s] + profile_offsets[m])
                 _interpolate(stack, x, y, z, vals, m)
             mean = 0.0
             for m in range(n_l):
@@ -410,10 +533,15 @@ def histogram_moments_reference(volume: Volume, point: np.ndarray,
 class HistogramMomentFeatures(_NormalSearch):
     """Histogram moments of orders 0-2 in balls of radii ``(1, 2.5, 4.5) * sigma0_mm``.
 
-    Precomputation (once per image): ball means of ``I`` and ``I^2`` at three radii (six
-    convolutions; ``method="fft"`` exact balls, ``"gaussian"`` a separable approximation
-    with the ball's second moment), stored as a (I, J, K, 6) float32 stack. A point's
-    features are then one trilinear interpolation of the stack plus
+    Ball means of ``x = I - shift`` and ``x^2`` at three radii (six channels, float32),
+    stored in 8^3-voxel bricks (:class:`skelmorph.correspond.bricks.BrickVolume`).
+    ``method="band"`` (default) computes a brick only when a search or a lookup first
+    reads it, each voxel by one pass over the largest ball's voxel offsets sorted by length
+    (the smaller balls are its first ``counts[r]``; borders edge-replicated): features in
+    the narrow band around the surface, never the whole volume. ``"fft"`` computes the
+    exact balls of the whole volume by FFT up front (the reference the band path is tested
+    against), ``"gaussian"`` a separable approximation with the ball's second moment. A
+    point's features are then one trilinear interpolation of the bricks plus
     :func:`moments_from_means`; feature ``3k + n`` is order ``n`` at radius ``k``. Order 0 is
     read as the ball's mean intensity (the paper's ``m(p_s, 0) / N``; a zeroth moment proper
     would be the constant ``N``); orders 1, 2 are about the smallest ball's mean
@@ -432,42 +560,97 @@ class HistogramMomentFeatures(_NormalSearch):
     way. Intensities are used as given (CT in Hounsfield units is absolute).
     """
 
-    def __init__(self, volume: Volume, sigma0_mm: float = 1.0, *, method: str = "fft",
+    def __init__(self, volume: Volume, sigma0_mm: float = 1.0, *, method: str = "band",
                  ranges: np.ndarray | None = None, max_voxels: int = 250_000,
                  directional: bool = False) -> None:
         if not isinstance(volume, Volume):
             raise ImageError(f"HistogramMomentFeatures needs a Volume, got {type(volume)}")
         if not (np.isfinite(sigma0_mm) and sigma0_mm > 0):
             raise ImageError(f"sigma0_mm must be > 0 mm, got {sigma0_mm}")
+        if method not in ("band", "fft", "gaussian"):
+            raise ImageError(f"unknown method {method!r}; use 'band', 'fft' or 'gaussian'")
         self.volume = volume
         self.sigma0_mm = float(sigma0_mm)
         self.radii_mm = [f * self.sigma0_mm for f in RADIUS_FACTORS]
         self.directional = bool(directional)
         self.side_mm = 2.0 * self.sigma0_mm if self.directional else 0.0
         self.n_features = N_FEATURES + (2 if self.directional else 0)
-        data = volume.data.astype(np.float64)
-        self._shift = float(data.mean())  # centring keeps E[I^2] well conditioned
-        x = data - self._shift
-        if method == "fft":
-            means = _ball_means_fft(x, volume.spacing, self.radii_mm)
-        elif method == "gaussian":
-            means = _ball_means_gaussian(x, volume.spacing, self.radii_mm)
-        else:
-            raise ImageError(f"unknown method {method!r}; use 'fft' or 'gaussian'")
         self.method = method
-        self.stack = np.ascontiguousarray(np.stack(means, axis=-1))
+        self._max_voxels = int(max_voxels)
         self._inv = np.linalg.inv(volume.affine)
-        del means
-        if ranges is None:
-            flat = self.stack.reshape(-1, self.stack.shape[-1])
-            if len(flat) > max_voxels:  # a fixed random subsample (no aliasing with the grid)
-                flat = flat[np.random.default_rng(0).integers(0, len(flat), int(max_voxels))]
-            raw = self._raw(flat.astype(np.float64))
+        data = np.asarray(volume.data)
+        self._shift = float(data.mean(dtype=np.float64))  # centring: E[I^2] well conditioned
+        n_c = 2 * len(RADIUS_FACTORS)
+        if method == "band":  # ball means computed only in the bricks a search reads
+            self._data = data
+            self._offsets, self._counts = nested_ball_offsets(self.radii_mm, volume.spacing)
+            self._reach = np.abs(self._offsets).max(0).astype(np.int64)
+            self._chords, self._chord_end = ball_chords(self._offsets, self._counts)
+            self.bricks = BrickVolume(volume.shape, n_c, self._fill, self._inv)
+        else:  # the whole volume at once (the reference path)
+            x = data.astype(np.float64) - self._shift
+            ball = _ball_means_fft if method == "fft" else _ball_means_gaussian
+            stack = np.stack(ball(x, volume.spacing, self.radii_mm), axis=-1)
+            del x
+            self._dense = stack
+            self.bricks = BrickVolume(volume.shape, n_c, dense_to_bricks(stack), self._inv)
+            self.bricks.ensure_bricks(np.argwhere(self.bricks.table < 0))
+        self._ranges = None if ranges is None else self._check_ranges(ranges)
+
+    def _fill(self, bricks: np.ndarray, slots: np.ndarray, pool: np.ndarray) -> None:
+        _ball_means_bricks(self._data, bricks, slots, self._chords, self._chord_end,
+                           self._counts, self._reach, self._shift, pool)
+
+    def _voxel_means(self, voxels: np.ndarray, n_balls: int = len(RADIUS_FACTORS)
+                     ) -> np.ndarray:
+        """Ball means (P, 2 n_balls) of the smallest ``n_balls`` balls at integer voxels
+        (P, 3), without the bricks."""
+        voxels = np.ascontiguousarray(voxels, dtype=np.int64).reshape(-1, 3)
+        if self.method != "band":
+            return self._dense[tuple(voxels.T)][:, : 2 * n_balls].astype(np.float64)
+        counts = self._counts[:n_balls]
+        out = np.empty((len(voxels), 2 * n_balls))
+        _ball_means_voxels(self._data, voxels, self._offsets[: counts[-1]], counts,
+                           self._shift, out)
+        return out
+
+    @property
+    def ranges(self) -> np.ndarray:
+        """Normalisation ranges (F, 2) ``[lo, hi]`` per feature: given, learnt
+        (:meth:`learn_ranges`) or, on first use, the volume's 0.5th / 99.5th percentiles
+        (over a fixed random subsample of ``max_voxels`` voxels when larger)."""
+        if self._ranges is None:
+            n = int(np.prod(self.volume.shape))
+            flat = np.arange(n)
+            if n > self._max_voxels:  # a fixed random subsample (no aliasing with the grid)
+                flat = np.random.default_rng(0).integers(0, n, self._max_voxels)
+            voxels = np.stack(np.unravel_index(flat, self.volume.shape), axis=1)
+            raw = self._raw(self._voxel_means(voxels))
             if self.directional:  # inside / outside means: the order-0 statistics
                 raw = np.concatenate([raw, raw[:, :1], raw[:, :1]], axis=1)
-            ranges = np.stack([np.percentile(raw, 0.5, axis=0),
-                               np.percentile(raw, 99.5, axis=0)], axis=1)
-        self.ranges = self._check_ranges(ranges)
+            self._ranges = np.stack([np.percentile(raw, 0.5, axis=0),
+                                     np.percentile(raw, 99.5, axis=0)], axis=1)
+        return self._ranges
+
+    @ranges.setter
+    def ranges(self, value: np.ndarray) -> None:
+        self._ranges = self._check_ranges(value)
+
+    def prepare(self, positions: np.ndarray, normals: np.ndarray, range_mm: float,
+                n_samples: int = 20) -> int:
+        """Compute the bricks that a search within ``+-range_mm`` from ``positions`` reads
+        (feature preparation up front); returns how many were computed."""
+        unit = _unit(_as_points(normals, "normals"))
+        return self.bricks.ensure_lines(_as_points(positions, "positions"), unit,
+                                        self._line_offsets(search_offsets(range_mm,
+                                                                          n_samples)))
+
+    def _line_offsets(self, offsets: np.ndarray) -> np.ndarray:
+        """Every offset along the normal that candidates at ``offsets`` read."""
+        offsets = np.asarray(offsets, dtype=float)
+        if not self.directional:
+            return offsets
+        return np.concatenate([offsets, offsets - self.side_mm, offsets + self.side_mm])
 
     def _check_ranges(self, ranges) -> np.ndarray:
         ranges = np.asarray(ranges, dtype=float)
@@ -480,12 +663,13 @@ class HistogramMomentFeatures(_NormalSearch):
                      n_steps: int = 9) -> np.ndarray:
         """Set (and return) ``ranges`` (F, 2) from the 1st / 99th percentiles of the raw
         features at ``points + t n``, ``t`` in ``[-half_width_mm, half_width_mm]`` (LPS mm),
-        i.e. in a band around a template placed in this image."""
+        i.e. in a band around a template placed in this image (each at its nearest voxel:
+        a statistic of the band needs no interpolation, nor the bricks of the band)."""
         points = _as_points(points, "points")
         unit = _unit(_as_points(normals, "normals"))
         t = np.linspace(-half_width_mm, half_width_mm, int(n_steps))
         cand = (points[:, None, :] + t[None, :, None] * unit[:, None, :])
-        raw = self.raw_at(cand.reshape(-1, 3), np.repeat(unit, len(t), axis=0))
+        raw = self._raw_nearest(cand.reshape(-1, 3), np.repeat(unit, len(t), axis=0))
         raw = raw[np.all(np.isfinite(raw), axis=1)]
         if len(raw) < 10:
             raise ImageError("the band around the template holds fewer than 10 points "
@@ -494,20 +678,38 @@ class HistogramMomentFeatures(_NormalSearch):
                                                    np.percentile(raw, 99.0, axis=0)], axis=1))
         return self.ranges
 
+    def _raw_nearest(self, points: np.ndarray, unit: np.ndarray) -> np.ndarray:
+        """Unnormalised features (P, F) at the voxels nearest to LPS points (P, 3) mm (the
+        directional ones at the voxels nearest ``p -+ side n``); NaN outside the volume."""
+        top = np.array(self.volume.shape) - 1
+
+        def nearest(p):
+            idx = np.rint(self.volume.world_to_index(p))
+            ok = np.all((idx >= 0) & (idx <= top), axis=1)
+            return idx[ok].astype(np.int64), ok
+
+        raw = np.full((len(points), self.n_features), np.nan)
+        idx, ok = nearest(points)
+        raw[ok, :N_FEATURES] = self._raw(self._voxel_means(idx))
+        for e, sign in enumerate((-1.0, 1.0) if self.directional else ()):
+            idx, ok = nearest(points + sign * self.side_mm * unit)
+            raw[ok, N_FEATURES + e] = self._voxel_means(idx, n_balls=1)[:, 0] + self._shift
+        return raw
+
     def raw_at(self, points: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
         """Unnormalised features (P, F) at LPS points (P, 3) mm; NaN outside the volume.
 
         The directional features need ``normals`` (P, 3) (unit or not)."""
         points = _as_points(points, "points")
-        means = sample_lines(self.stack, self._inv, points, np.zeros_like(points), np.zeros(1))
+        means = self.bricks.sample_lines(points, np.zeros_like(points), np.zeros(1))
         raw = self._raw(means[:, 0, :])
         if not self.directional:
             return raw
         if normals is None:
             raise ImageError("directional moment features need the normals at the points")
         unit = _unit(_as_points(normals, "normals"))
-        side = sample_lines(self.stack[..., :1], self._inv, points, unit,
-                            np.array([-self.side_mm, self.side_mm]))[:, :, 0] + self._shift
+        side = self.bricks.sample_lines(points, unit, np.array([-self.side_mm, self.side_mm]),
+                                        n_channels=1)[:, :, 0] + self._shift
         return np.concatenate([raw, side], axis=1)
 
     def _raw(self, means: np.ndarray) -> np.ndarray:
@@ -543,11 +745,25 @@ class HistogramMomentFeatures(_NormalSearch):
         width = hi - lo
         scale = np.where(width > 1e-12 * (1 + np.abs(hi)), 1.0 / np.where(width > 0, width, 1),
                          0.0)
-        out = np.empty((len(positions), len(offsets)))
-        _moment_similarity_kernel(self.stack, self._inv, np.ascontiguousarray(positions),
-                                  np.ascontiguousarray(normals), np.ascontiguousarray(offsets),
-                                  np.ascontiguousarray(ref), np.ascontiguousarray(lo), scale,
-                                  self._shift, self.side_mm, out)
+        positions = np.ascontiguousarray(positions, dtype=np.float64)
+        normals = np.ascontiguousarray(normals, dtype=np.float64)
+        offsets = np.ascontiguousarray(offsets, dtype=np.float64)
+        ref = np.ascontiguousarray(ref, dtype=np.float64)
+        lo = np.ascontiguousarray(lo)
+        b = self.bricks
+
+        def run(p, n, r):
+            out = np.empty((len(p), len(offsets)))
+            missing = np.zeros(len(p), dtype=np.uint8)
+            _moment_similarity_kernel(b.pool, b.table, *b.shape, b.inv, p, n, offsets, r, lo,
+                                      scale, self._shift, self.side_mm, out, missing)
+            return out, missing
+
+        out, missing = run(positions, normals, ref)
+        if missing.any():  # the surface moved out of the band: extend it, redo those rows
+            rows = np.flatnonzero(missing)
+            b.ensure_lines(positions[rows], normals[rows], self._line_offsets(offsets))
+            out[rows] = run(positions[rows], normals[rows], ref[rows])[0]
         return out
 
     def similarities_reference(self, positions, normals, offsets, ref):
