@@ -280,3 +280,51 @@ def test_real_ct_vertebrae_cli(shared_data: Path, tmp_path: Path):
                    "-o", str(tmp_path / "out2"), "--reference-positions",
                    str(tmp_path / "placed"), "--no-pictures"])
     assert rc == 2
+
+
+def test_worse_than_its_start_fails_with_exit_code_3(shared_data: Path, tmp_path: Path,
+                                                     capsys):
+    """Real 3 mm CT: the template starts *on* its true label surfaces but its features are
+    learnt 3 mm off them (a wrong reference placement), so the registration walks away
+    from the truth: with ``--truth`` every bone that ends farther from the truth than its
+    start is ``failed`` (never ok), one warning line each, exit code 3."""
+    ct = shared_data / "ct" / "example_ct.nii.gz"
+    seg = shared_data / "ct" / "example_ct_totalseg.nii.gz"
+    ids = {29: "vertebrae_L3", 30: "vertebrae_L2"}
+    meshes = labels_to_meshes(load_image(seg), ids)
+    placed = Template.from_bones([(n, v, f) for n, (v, f) in meshes.items()])
+    save_native(placed, tmp_path / "template")
+    save_native(with_positions(placed, placed.rest + np.array([3.0, -2.0, 2.0])),
+                tmp_path / "wrong")
+    (tmp_path / "ids.json").write_text(json.dumps({str(k): v for k, v in ids.items()}))
+    (tmp_path / "cfg.toml").write_text(
+        "[segment]\nsigma0_mm = 3.0\n[schedule]\nmax_iterations = 8\n"
+        "[[levels]]\nkind = \"bones\"\n")
+    out = tmp_path / "out"
+    rc = cli_main(["segment", str(tmp_path / "template"), "--reference", str(ct), str(ct),
+                   "-o", str(out), "--reference-positions", str(tmp_path / "wrong"),
+                   "--truth", str(seg), "--truth-ids", str(tmp_path / "ids.json"),
+                   "--config", str(tmp_path / "cfg.toml"), "--no-pictures"])
+    metrics = json.loads((out / "metrics.json").read_text())
+    worse = [r["bone"] for r in metrics["bones"] if r["mean"] > r["start_mean"]]
+    assert worse, metrics["bones"]  # the wrong reference did drive bones off the truth
+    for name in worse:
+        assert metrics["verdicts"][name] == "failed"
+        assert "worse than its start" in metrics["verdict_reasons"][name]
+    assert metrics["verdict"] == "failed" and rc == 3
+    err = capsys.readouterr().err
+    assert sum(line.startswith("warning: ") for line in err.splitlines()) >= len(worse)
+
+
+def test_image_checks_truth_overrides_the_label_free_measures():
+    from skelmorph.verdict import image_bone_checks, image_verdicts
+
+    sim0, sim1 = np.array([0.1, 0.1, 0.1]), np.array([0.3, 0.3, 0.05])
+    size = np.array([1.0, 1.0, 1.0])
+    # label-free: similarity fell for bone 2 only
+    assert image_verdicts(sim0, sim1, size, 0.9) == ["ok", "ok", "failed"]
+    # with a truth: bone 1 improved its similarity but ended farther than it started
+    checks = image_bone_checks(sim0, sim1, size, 0.9, start_truth_mm=np.array([2.0, 1.7, 3.0]),
+                               final_truth_mm=np.array([1.0, 2.5, np.nan]))
+    assert [c[0] for c in checks] == ["ok", "failed", "failed"]
+    assert "1.70 -> 2.50 mm" in checks[1][1] and "similarity fell" in checks[2][1]

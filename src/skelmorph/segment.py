@@ -30,7 +30,8 @@ parabolic sub-sample refinement of the best offset, outlier rejection on by defa
 ``leash_mm`` from the vertex's start), and a rigid whole-skeleton level (``[initial]
 scale = false`` by default: the start carries the scale) whose scale, if freed, is held
 in ``[scale_min, scale_max]`` of the start's. Each bone gets a label-free verdict
-(:func:`skelmorph.verdict.image_verdicts`: ``ok`` / ``suspect`` / ``failed``) in
+(:func:`skelmorph.verdict.image_bone_checks`: ``ok`` / ``suspect`` / ``failed``, with
+a ground truth also ``failed`` when worse than the start) in
 ``metrics["verdicts"]``.
 
 Schedule for images (:data:`IMAGE_LEVELS`, **(choice)**): a whole-skeleton level, one
@@ -70,7 +71,7 @@ from .formats.images import (
     resample_labels,
 )
 from .model import Template, TemplateError
-from .verdict import image_verdicts
+from .verdict import image_bone_checks
 
 #: Options of the ``[segment]`` configuration section.
 SEGMENT_DEFAULTS: dict[str, Any] = {
@@ -673,14 +674,31 @@ def segment(template: Template, reference_image: Volume | str | Path,
     moved = np.array([np.linalg.norm(reg.template.rest[template.vertex_bone == b].mean(0)
                                      - start[template.vertex_bone == b].mean(0))
                       for b in range(template.n_bones)])
-    bone_verdicts = image_verdicts(start_scores, final_scores, size_ratio, valid_last,
-                             moved_mm=moved, trusted_mm=leash if leash > 0 else np.inf)
 
     t0 = time.perf_counter()
     result_t = reg.template
     labels = rasterize_labels(result_t.rest, result_t.faces, result_t.vertex_bone, tgt_img)
     meshes = {name: result_t.bone_mesh(b) for b, name in enumerate(result_t.bone_names)}
     times["labels_s"] = time.perf_counter() - t0
+    truth_meshes = truth_b = extra = None
+    d_start = d_final = None
+    if truth is not None:  # the truth also rates the result against its start
+        from .metrics import per_bone_surface_metrics
+
+        t0 = time.perf_counter()
+        extra, truth_meshes, truth_b = evaluate(result_t, result_t.rest, labels, truth, ids)
+        start_rows = {r["bone"]: r["mean"] for r in
+                      per_bone_surface_metrics(start, template, truth_meshes)}
+        for row in extra["bones"]:
+            row["start_mean"] = start_rows.get(row["bone"], float("nan"))
+        final_rows = {r["bone"]: r["mean"] for r in extra["bones"]}
+        d_start = np.array([start_rows.get(n, np.nan) for n in template.bone_names])
+        d_final = np.array([final_rows.get(n, np.nan) for n in template.bone_names])
+        times["metrics_s"] = time.perf_counter() - t0
+    checks = image_bone_checks(start_scores, final_scores, size_ratio, valid_last,
+                               moved_mm=moved, trusted_mm=leash if leash > 0 else np.inf,
+                               start_truth_mm=d_start, final_truth_mm=d_final)
+    bone_verdicts = [c[0] for c in checks]
     corr_ms = [h["correspondences_ms"] for h in reg.history]
     metrics: dict = {
         "feature": opts["feature"], "n_vertices": template.n_vertices,
@@ -694,18 +712,16 @@ def segment(template: Template, reference_image: Volume | str | Path,
         "intensity": {"reference": how_ref, "target": how_tgt},
         "search_ranges_mm": (range_fn.ranges if range_fn is not None else None),
         "verdicts": dict(zip(template.bone_names, bone_verdicts, strict=True)),
+        "verdict_reasons": {n: c[1] for n, c in zip(template.bone_names, checks, strict=True)
+                            if c[0] != "ok"},
         "verdict": ("failed" if "failed" in bone_verdicts else
                     "suspect" if "suspect" in bone_verdicts else "ok"),
         "similarity_start": start_scores.tolist(), "similarity_final": final_scores.tolist(),
         "size_ratio": size_ratio.tolist(),
     }
-    truth_meshes = truth_b = None
-    if truth is not None:
-        t0 = time.perf_counter()
-        extra, truth_meshes, truth_b = evaluate(result_t, result_t.rest, labels, truth, ids)
+    if extra is not None:
         metrics.update(extra)
         metrics["truth_resampled"] = truth_resampled
-        times["metrics_s"] = time.perf_counter() - t0
     times["total_s"] = time.perf_counter() - t_all
     metrics["timings_s"] = dict(times)
     return SegmentationResult(

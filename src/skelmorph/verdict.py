@@ -264,21 +264,52 @@ def _rate(bv: BoneVerdict, tol: float) -> None:
 
 def image_verdicts(start_scores: np.ndarray, final_scores: np.ndarray, size_ratio: np.ndarray,
              valid_share: float, *, moved_mm: np.ndarray | None = None,
-             trusted_mm: float = np.inf) -> list[str]:
-    """Per bone ``"ok"`` / ``"suspect"`` / ``"failed"`` of an *image* registration, without
-    ground truth (there is no target surface to measure against):
-    ``failed`` when the bone's image similarity at the result is below its similarity at
-    the start (the registration made it worse by its own measure) or its centroid moved
-    farther than ``trusted_mm`` from the start (it left the region the start is trusted
-    to: likely a neighbouring bone); ``suspect`` when its size changed by more than 15 %,
-    or fewer than half of the last matches were accepted."""
+             trusted_mm: float = np.inf, start_truth_mm: np.ndarray | None = None,
+             final_truth_mm: np.ndarray | None = None) -> list[str]:
+    """Per bone ``"ok"`` / ``"suspect"`` / ``"failed"`` of an *image* registration (the
+    statuses of :func:`image_bone_checks`)."""
+    return [status for status, _ in image_bone_checks(
+        start_scores, final_scores, size_ratio, valid_share, moved_mm=moved_mm,
+        trusted_mm=trusted_mm, start_truth_mm=start_truth_mm, final_truth_mm=final_truth_mm)]
+
+
+def image_bone_checks(start_scores: np.ndarray, final_scores: np.ndarray,
+                      size_ratio: np.ndarray, valid_share: float, *,
+                      moved_mm: np.ndarray | None = None, trusted_mm: float = np.inf,
+                      start_truth_mm: np.ndarray | None = None,
+                      final_truth_mm: np.ndarray | None = None) -> list[tuple[str, str]]:
+    """Per bone ``(status, reason)`` of an image registration.
+
+    Without ground truth (there is no target surface to measure against): ``failed`` when
+    the bone's image similarity at the result is below its similarity at the start (the
+    registration made it worse by its own measure) or its centroid moved farther than
+    ``trusted_mm`` from the start (it left the region the start is trusted to: likely a
+    neighbouring bone); ``suspect`` when its size changed by more than 15 %, or fewer
+    than half of the last matches were accepted. With a ground truth (``start_truth_mm``,
+    ``final_truth_mm``: mean surface distance (mm) of the bone to its true surface at the
+    start and at the result, NaN where the truth lacks the bone): ``failed`` whenever the
+    result is farther from the truth than the start, whatever the label-free checks say
+    (a result worse than its start is never reported ok)."""
+    n = len(start_scores)
+    moved = np.zeros(n) if moved_mm is None else np.asarray(moved_mm, float)
+    d0 = np.full(n, np.nan) if start_truth_mm is None else np.asarray(start_truth_mm, float)
+    d1 = np.full(n, np.nan) if final_truth_mm is None else np.asarray(final_truth_mm, float)
     out = []
-    moved = np.zeros(len(start_scores)) if moved_mm is None else np.asarray(moved_mm)
-    for s0, s1, r, d in zip(start_scores, final_scores, size_ratio, moved, strict=True):
-        if s1 < s0 - 1e-6 or d > trusted_mm:
-            out.append("failed")
-        elif not (0.85 <= r <= 1.0 / 0.85) or valid_share < 0.5:
-            out.append("suspect")
+    for b in range(n):
+        s0, s1, r = float(start_scores[b]), float(final_scores[b]), float(size_ratio[b])
+        if np.isfinite(d0[b]) and np.isfinite(d1[b]) and d1[b] > d0[b]:
+            out.append(("failed", f"worse than its start against the ground truth "
+                                  f"({d0[b]:.2f} -> {d1[b]:.2f} mm)"))
+        elif s1 < s0 - 1e-6:
+            out.append(("failed", f"image similarity fell from {s0:.3f} to {s1:.3f}"))
+        elif moved[b] > trusted_mm:
+            out.append(("failed", f"moved {moved[b]:.1f} mm from its start (trusted to "
+                                  f"{trusted_mm:.1f} mm): likely on a neighbouring bone"))
+        elif not (0.85 <= r <= 1.0 / 0.85):
+            out.append(("suspect", f"size changed by {100 * (r - 1):+.0f} %"))
+        elif valid_share < 0.5:
+            out.append(("suspect", f"only {100 * valid_share:.0f} % of the last image matches "
+                                   "were accepted"))
         else:
-            out.append("ok")
+            out.append(("ok", ""))
     return out

@@ -1,10 +1,15 @@
 """``skelmorph segment TEMPLATE --reference REF TARGET -o OUT``: bones segmented in a CT /
-MRI image by registration with image correspondences (:mod:`skelmorph.segment`)."""
+MRI image by registration with image correspondences (:mod:`skelmorph.segment`).
+
+Exit codes: 0 ok or suspect; 3 the verdict is ``failed`` (a bone's image similarity fell,
+it left the region its start is trusted to, or, with ``--truth``, it ended farther from
+the truth than its start); 2 bad input. One ``warning:`` line per bad bone (stderr)."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -67,7 +72,9 @@ def _cmd_segment(args: argparse.Namespace) -> int:
         line += (f"; mean surface distance {m['mean_distance']:.2f} mm, "
                  f"mean Dice {m['mean_dice']:.3f}")
     print(line + f" -> {args.output}")
-    return 0
+    for name, reason in m.get("verdict_reasons", {}).items():
+        print(f"warning: {name}: {m['verdicts'][name]} ({reason})", file=sys.stderr)
+    return 3 if m["verdict"] == "failed" else 0
 
 
 def add_commands(subparsers) -> None:

@@ -601,17 +601,13 @@ class HistogramMomentFeatures(_NormalSearch):
         _ball_means_bricks(self._data, bricks, slots, self._chords, self._chord_end,
                            self._counts, self._reach, self._shift, pool)
 
-    def _voxel_means(self, voxels: np.ndarray, n_balls: int = len(RADIUS_FACTORS)
-                     ) -> np.ndarray:
-        """Ball means (P, 2 n_balls) of the smallest ``n_balls`` balls at integer voxels
-        (P, 3), without the bricks."""
+    def _voxel_means(self, voxels: np.ndarray) -> np.ndarray:
+        """Ball means (P, 6) at integer voxels (P, 3), without the bricks."""
         voxels = np.ascontiguousarray(voxels, dtype=np.int64).reshape(-1, 3)
         if self.method != "band":
-            return self._dense[tuple(voxels.T)][:, : 2 * n_balls].astype(np.float64)
-        counts = self._counts[:n_balls]
-        out = np.empty((len(voxels), 2 * n_balls))
-        _ball_means_voxels(self._data, voxels, self._offsets[: counts[-1]], counts,
-                           self._shift, out)
+            return self._dense[tuple(voxels.T)].astype(np.float64)
+        out = np.empty((len(voxels), 2 * len(RADIUS_FACTORS)))
+        _ball_means_voxels(self._data, voxels, self._offsets, self._counts, self._shift, out)
         return out
 
     @property
@@ -663,13 +659,12 @@ class HistogramMomentFeatures(_NormalSearch):
                      n_steps: int = 9) -> np.ndarray:
         """Set (and return) ``ranges`` (F, 2) from the 1st / 99th percentiles of the raw
         features at ``points + t n``, ``t`` in ``[-half_width_mm, half_width_mm]`` (LPS mm),
-        i.e. in a band around a template placed in this image (each at its nearest voxel:
-        a statistic of the band needs no interpolation, nor the bricks of the band)."""
+        i.e. in a band around a template placed in this image."""
         points = _as_points(points, "points")
         unit = _unit(_as_points(normals, "normals"))
         t = np.linspace(-half_width_mm, half_width_mm, int(n_steps))
         cand = (points[:, None, :] + t[None, :, None] * unit[:, None, :])
-        raw = self._raw_nearest(cand.reshape(-1, 3), np.repeat(unit, len(t), axis=0))
+        raw = self.raw_at(cand.reshape(-1, 3), np.repeat(unit, len(t), axis=0))
         raw = raw[np.all(np.isfinite(raw), axis=1)]
         if len(raw) < 10:
             raise ImageError("the band around the template holds fewer than 10 points "
@@ -677,24 +672,6 @@ class HistogramMomentFeatures(_NormalSearch):
         self.ranges = self._check_ranges(np.stack([np.percentile(raw, 1.0, axis=0),
                                                    np.percentile(raw, 99.0, axis=0)], axis=1))
         return self.ranges
-
-    def _raw_nearest(self, points: np.ndarray, unit: np.ndarray) -> np.ndarray:
-        """Unnormalised features (P, F) at the voxels nearest to LPS points (P, 3) mm (the
-        directional ones at the voxels nearest ``p -+ side n``); NaN outside the volume."""
-        top = np.array(self.volume.shape) - 1
-
-        def nearest(p):
-            idx = np.rint(self.volume.world_to_index(p))
-            ok = np.all((idx >= 0) & (idx <= top), axis=1)
-            return idx[ok].astype(np.int64), ok
-
-        raw = np.full((len(points), self.n_features), np.nan)
-        idx, ok = nearest(points)
-        raw[ok, :N_FEATURES] = self._raw(self._voxel_means(idx))
-        for e, sign in enumerate((-1.0, 1.0) if self.directional else ()):
-            idx, ok = nearest(points + sign * self.side_mm * unit)
-            raw[ok, N_FEATURES + e] = self._voxel_means(idx, n_balls=1)[:, 0] + self._shift
-        return raw
 
     def raw_at(self, points: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
         """Unnormalised features (P, F) at LPS points (P, 3) mm; NaN outside the volume.
