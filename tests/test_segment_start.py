@@ -190,3 +190,85 @@ def test_cli_new_scan_with_transform_truth_and_outputs(shared_data: Path, tmp_pa
 
     res = load_native(out / "model")
     assert np.allclose(mv, res.rest * [-1, -1, 1], atol=1e-4)
+
+
+def test_landmark_files_and_the_landmark_placement(tmp_path: Path):
+    """3D Slicer markups (.mrk.json in LPS, .fcsv in RAS) and text landmarks give the same
+    LPS points; the least-squares similarity recovers a known placement; bad landmark
+    sets are one-line errors."""
+    from skelmorph.formats.images import landmark_transform, load_landmarks
+    from skelmorph.geometry.rigid import apply
+
+    rng = np.random.default_rng(3)
+    src = rng.normal(0, 30, (5, 3))
+    M = _placement(1)
+    dst = apply(M, src)
+    ras = dst * [-1, -1, 1]
+    (tmp_path / "a.mrk.json").write_text(json.dumps({"markups": [{
+        "type": "Fiducial", "coordinateSystem": "LPS",
+        "controlPoints": [{"label": f"p{i}", "position": list(p)} for i, p in enumerate(dst)]}]}))
+    lines = ["# Markups fiducial file version = 4.11", "# CoordinateSystem = RAS",
+             "# columns = id,x,y,z,ow,ox,oy,oz,vis,sel,lock,label,desc,associatedNodeID"]
+    lines += [f"vtkMRMLMarkupsFiducialNode_{i},{x},{y},{z},0,0,0,1,1,1,0,p{i},," for i, (x, y, z)
+              in enumerate(ras)]
+    (tmp_path / "b.fcsv").write_text("\n".join(lines) + "\n")
+    np.savetxt(tmp_path / "c.txt", ras, header="RAS text")
+    np.savetxt(tmp_path / "src.txt", src, delimiter=",")
+    a, labels = load_landmarks(tmp_path / "a.mrk.json")
+    b, labels_b = load_landmarks(tmp_path / "b.fcsv")
+    c, _ = load_landmarks(tmp_path / "c.txt", frame="ras")
+    assert labels == labels_b == [f"p{i}" for i in range(5)]
+    assert np.allclose(a, dst) and np.allclose(b, dst) and np.allclose(c, dst)
+    s, _ = load_landmarks(tmp_path / "src.txt")
+    assert np.allclose(landmark_transform(s, a), M, atol=1e-9)
+    rigid = landmark_transform(s, a, scale=False)
+    assert np.isclose(np.linalg.det(rigid[:3, :3]), 1.0)
+    with pytest.raises(ImageError, match="3 template points but 5"):
+        landmark_transform(s[:3], a)
+    with pytest.raises(ImageError, match="at least 3"):
+        landmark_transform(s[:2], a[:2])
+    with pytest.raises(ImageError, match="one line"):
+        landmark_transform(np.outer(np.arange(4.0), [1, 2, 3]), a[:4])
+    (tmp_path / "bad.txt").write_text("1 2\n")
+    with pytest.raises(ImageError, match="bad.txt: not a landmark file"):
+        load_landmarks(tmp_path / "bad.txt")
+    with pytest.raises(ImageError, match="not found"):
+        load_landmarks(tmp_path / "missing.fcsv")
+
+
+def test_cli_landmark_start_on_real_ct(shared_data: Path, tmp_path: Path):
+    """Real CT: the L3 template started by four landmarks marked 3 mm off in the scan (a
+    Slicer .fcsv in RAS): the CLI places it by their similarity and registers it."""
+    from skelmorph.cli import main as cli_main
+    from skelmorph.formats.native import save_native
+    from skelmorph.model import Template
+
+    ct = shared_data / "ct" / "example_ct.nii.gz"
+    labels = load_image(shared_data / "ct" / "example_ct_totalseg.nii.gz")
+    v, f = labels_to_meshes(labels, {29: "vertebrae_L3"})["vertebrae_L3"]
+    save_native(Template.from_bones([("vertebrae_L3", v, f)]), tmp_path / "template")
+    pick = [int(np.argmin(v[:, 0])), int(np.argmax(v[:, 0])), int(np.argmin(v[:, 1])),
+            int(np.argmax(v[:, 2]))]
+    np.savetxt(tmp_path / "template_pts.txt", v[pick])
+    marked = (v[pick] + [2.0, -2.0, 1.0]) * [-1, -1, 1]
+    (tmp_path / "image.fcsv").write_text("# CoordinateSystem = RAS\n" + "".join(
+        f"n{i},{x},{y},{z},0,0,0,1,1,1,0,L{i},,\n" for i, (x, y, z) in enumerate(marked)))
+    (tmp_path / "cfg.toml").write_text("[segment]\nsigma0_mm = 3.0\n[schedule]\n"
+                                       "max_iterations = 8\n")
+    (tmp_path / "ids.json").write_text(json.dumps({"29": "vertebrae_L3"}))
+    out = tmp_path / "out"
+    rc = cli_main(["segment", str(tmp_path / "template"), "--reference", str(ct), str(ct),
+                   "-o", str(out), "--landmarks", str(tmp_path / "template_pts.txt"),
+                   str(tmp_path / "image.fcsv"), "--rigid-landmarks", "--truth",
+                   str(shared_data / "ct" / "example_ct_totalseg.nii.gz"), "--truth-ids",
+                   str(tmp_path / "ids.json"), "--config", str(tmp_path / "cfg.toml"),
+                   "--no-pictures"])
+    metrics = json.loads((out / "metrics.json").read_text())
+    T = np.array(metrics["initial_transform"])
+    assert np.allclose(T[:3, :3], np.eye(3), atol=1e-9)
+    assert np.allclose(T[:3, 3], [2.0, -2.0, 1.0], atol=1e-9)
+    assert rc == 0 and metrics["mean_distance"] < 1.0
+    both = ["segment", str(tmp_path / "template"), "--reference", str(ct), str(ct), "-o",
+            str(tmp_path / "o2"), "--landmarks", str(tmp_path / "template_pts.txt"),
+            str(tmp_path / "image.fcsv"), "--initial-transform", str(tmp_path / "x.txt")]
+    assert cli_main(both) == 2

@@ -54,11 +54,19 @@ def _cmd_segment(args: argparse.Namespace) -> int:
                                               start_threshold=float(args.start_threshold))
         config = base
     initial = None
+    if args.initial_transform and args.landmarks:
+        raise TemplateError("give either --initial-transform or --landmarks, not both")
     if args.initial_transform:
         from ..formats.images import load_transform
 
         initial = load_transform(args.initial_transform, frame=args.transform_frame,
                                  invert=args.invert_transform)
+    if args.landmarks:
+        from ..formats.images import landmark_transform, load_landmarks
+
+        a, _ = load_landmarks(args.landmarks[0], frame=args.transform_frame)
+        b, _ = load_landmarks(args.landmarks[1], frame=args.transform_frame)
+        initial = landmark_transform(a, b, scale=not args.rigid_landmarks)
     result = segment(template, args.reference, args.target, reference_positions=ref_positions,
                      feature=args.feature, config=config, ground_truth=args.truth,
                      truth_ids=truth_ids, initial_transform=initial, progress=True)
@@ -98,8 +106,16 @@ def add_commands(subparsers) -> None:
                         "(x_target = M x_template, LPS mm; see --transform-frame) or an ITK "
                         "transform file (.tfm/.h5/.mat, 3D Slicer's saved transforms: LPS, "
                         "resampling direction, inverted on reading)")
+    p.add_argument("--landmarks", nargs=2, metavar=("TEMPLATE_POINTS", "IMAGE_POINTS"),
+                   help="start from corresponding landmarks (>= 3, same order) on the "
+                        "template and in TARGET_IMAGE: the least-squares similarity between "
+                        "them; 3D Slicer markups (.mrk.json, .fcsv: their coordinate "
+                        "system is read) or text 'x y z' per line (see --transform-frame)")
+    p.add_argument("--rigid-landmarks", action="store_true",
+                   help="the landmark start without scale (rigid)")
     p.add_argument("--transform-frame", choices=("lps", "ras"), default="lps",
-                   help="frame of a 4x4 text matrix (default lps; ras: 3D Slicer's scene)")
+                   help="frame of a 4x4 text matrix or a text landmark file (default lps; "
+                        "ras: 3D Slicer's scene)")
     p.add_argument("--invert-transform", action="store_true",
                    help="invert the --initial-transform (a file written the other way)")
     p.add_argument("--ras", action="store_true",

@@ -788,3 +788,76 @@ def load_transform(path: str | Path, *, frame: str = "lps", invert: bool = False
         raise ImageError(f"{path.name}: not an invertible 4x4 transform with last row "
                          "[0, 0, 0, 1]")
     return np.linalg.inv(M) if invert else M
+
+
+def load_landmarks(path: str | Path, *, frame: str = "lps") -> tuple[np.ndarray, list[str]]:
+    """(points (P, 3) LPS mm, labels) from a landmark file.
+
+    * ``.mrk.json``: a 3D Slicer markups file (its ``coordinateSystem``, LPS or RAS, is
+      read; the first markup's control points);
+    * ``.fcsv``: a 3D Slicer fiducial list (``# CoordinateSystem = RAS`` / ``LPS`` or the
+      older ``0`` / ``1`` header; rows ``id, x, y, z, ..., label, ...``);
+    * any other text file: one ``x y z`` per line (space- or comma-separated, ``#``
+      comments), in LPS, or in RAS with ``frame="ras"``; labels ``1, 2, ...``.
+    """
+    import json
+
+    path = Path(path)
+    if not path.is_file():
+        raise ImageError(f"landmark file not found: {path}")
+    if frame not in ("lps", "ras"):
+        raise ImageError(f"unknown landmark frame {frame!r}; use 'lps' or 'ras'")
+    name = path.name.lower()
+    text = path.read_text(encoding="utf-8", errors="replace")
+    try:
+        if name.endswith(".json"):
+            markup = json.loads(text)["markups"][0]
+            system = str(markup.get("coordinateSystem", "LPS")).lower()
+            rows = markup["controlPoints"]
+            pts = np.array([[float(v) for v in r["position"]] for r in rows]).reshape(-1, 3)
+            labels = [str(r.get("label", i + 1)) for i, r in enumerate(rows)]
+        elif name.endswith(".fcsv"):
+            m = re.search(r"#\s*CoordinateSystem\s*=\s*(\w+)", text)
+            system = {"0": "ras", "1": "lps"}.get(m.group(1), m.group(1).lower()) if m \
+                else "ras"
+            rows = [line.split(",") for line in text.splitlines()
+                    if line.strip() and not line.lstrip().startswith("#")]
+            pts = np.array([[float(v) for v in r[1:4]] for r in rows]).reshape(-1, 3)
+            labels = [r[11].strip() if len(r) > 11 else str(i + 1) for i, r in enumerate(rows)]
+        else:
+            rows = [line.split("#")[0].replace(",", " ").split() for line in text.splitlines()]
+            rows = [r for r in rows if r]
+            if any(len(r) != 3 for r in rows):
+                raise ValueError("every line needs three numbers x y z")
+            pts = np.array([[float(v) for v in r] for r in rows]).reshape(-1, 3)
+            system, labels = frame, [str(i + 1) for i in range(len(rows))]
+    except (KeyError, IndexError, TypeError, ValueError) as exc:
+        raise ImageError(f"{path.name}: not a landmark file ({type(exc).__name__}: {exc})") \
+            from None
+    if system not in ("lps", "ras"):
+        raise ImageError(f"{path.name}: unknown coordinate system {system!r}")
+    if not np.all(np.isfinite(pts)):
+        raise ImageError(f"{path.name}: landmark coordinates must be finite numbers")
+    return (to_lps(pts, "ras") if system == "ras" else pts), labels
+
+
+def landmark_transform(template_points: np.ndarray, image_points: np.ndarray, *,
+                       scale: bool = True) -> np.ndarray:
+    """The 4x4 similarity (``scale``) or rigid placement ``x_image = M x_template`` (LPS mm)
+    that best maps corresponding landmarks (least squares, Umeyama); at least three
+    landmarks, not on one line."""
+    from ..geometry.rigid import kabsch
+
+    a = np.asarray(template_points, float).reshape(-1, 3)
+    b = np.asarray(image_points, float).reshape(-1, 3)
+    if len(a) != len(b):
+        raise ImageError(f"landmarks: {len(a)} template points but {len(b)} image points; "
+                         "give the same landmarks in the same order")
+    if len(a) < 3:
+        raise ImageError(f"landmarks: {len(a)} given; at least 3 (not on one line) are needed")
+    for pts, what in ((a, "template"), (b, "image")):
+        sv = np.linalg.svd(pts - pts.mean(0), compute_uv=False)
+        if sv[1] <= 1e-6 * max(sv[0], 1e-12):
+            raise ImageError(f"landmarks: the {what} points lie on one line; a placement "
+                             "needs at least 3 landmarks spread in a plane")
+    return kabsch(a, b, scale=scale)
