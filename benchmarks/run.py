@@ -157,12 +157,19 @@ SECTIONS = ("registration", "closest", "deform", "pose", "statistics", "image", 
 
 def _print_segment(r: dict) -> None:
     v = r["speed"]
+    k = v["kernels (wall and CPU, same run)"]
+    band = v["feature_band"]
     print(f"\nImage registration (skelmorph segment), {v['n_vertices']} vertices, target CT "
-          f"{'x'.join(map(str, v['target_shape']))}:")
-    print(f"  feature preparation {v['features_s (reference + target)']:.2f} s (box "
-          f"{'x'.join(map(str, v['feature_box_shape']))}; target <= 3 s)")
-    print(f"  image correspondences {v['correspondences_ms_median']:.1f} ms / iteration "
-          f"(target <= 50 ms; paper {v['paper_ms']} ms)")
+          f"{'x'.join(map(str, v['target_shape']))} (load average "
+          f"{k['load_average'][0]:.1f} on {k['cores']} cores):")
+    print(f"  feature preparation {v['features_s (reference + target)']:.2f} s wall, "
+          f"{v['features_cpu_s']:.2f} s CPU (narrow band: reference "
+          f"{band['reference']['bricks_computed']} + target "
+          f"{band['target']['bricks_computed']} bricks of 8^3; target <= 3 s)")
+    print(f"  image correspondences {k['correspondences_ms']['wall']:.1f} ms wall, "
+          f"{k['correspondences_ms']['cpu']:.1f} ms CPU per call; in the registration "
+          f"median {v['correspondences_ms_median']:.1f} ms (target <= 50 ms; paper "
+          f"{v['paper_ms']} ms)")
 
 
 def _print_registration(r: dict) -> None:

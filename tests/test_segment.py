@@ -137,6 +137,24 @@ def test_image_config_defaults():
     assert cfg["schedule"]["tolerance"] == load_config()["schedule"]["tolerance"]
 
 
+def test_image_schedule_follows_the_bone_size(phantoms):
+    """Long bones (the surface registration's rule) get the finer long-bone levels and no
+    constrained pose; small bones the image defaults; given levels win."""
+    from skelmorph.segment import LONG_BONE_IMAGE_LEVELS
+
+    template = phantoms[0]  # talus + foot: median bone size 160 mm
+    cfg, opts = image_config(None, template)
+    assert cfg["levels"] == load_config({"levels": LONG_BONE_IMAGE_LEVELS})["levels"]
+    assert cfg["schedule"]["pose"] is False and opts["image_schedule"].startswith("image long")
+    small = with_positions(template, 0.3 * template.rest)
+    cfg, opts = image_config(None, small)
+    assert len(cfg["levels"]) == len(IMAGE_LEVELS) and cfg["schedule"]["pose"] is True
+    assert opts["image_schedule"] == "image default"
+    cfg, opts = image_config({"levels": [{"kind": "bones"}]}, template)
+    assert [lv["kind"] for lv in cfg["levels"]] == ["bones"]
+    assert opts["image_schedule"] == "given levels"
+
+
 class _Fixed:
     def __init__(self, displacement, valid):
         from skelmorph.correspond.image import ImageMatches

@@ -122,11 +122,31 @@ IMAGE_LEVELS: list[dict] = [
 ]
 
 
-def image_config(config: str | Path | Mapping | None = None) -> tuple[dict, dict]:
+#: Levels for long bones (the surface preset ``lowerlimb``'s clusters, 0.3 -> 0.02 x the
+#: bone scale): on the 1 mm CT phantom of a tibia, talus and foot the default levels stop
+#: at 16 mm clusters (0.07 x 233 mm), too stiff for another subject's foot (1.24 mm).
+LONG_BONE_IMAGE_LEVELS: list[dict] = [
+    {"kind": "skeleton"},
+    {"kind": "bones"},
+    {"kind": "clusters", "cluster_size_relative": 0.3},
+    {"kind": "clusters", "cluster_size_relative": 0.15},
+    {"kind": "clusters", "cluster_size_relative": 0.08},
+    {"kind": "clusters", "cluster_size_relative": 0.04},
+    {"kind": "clusters", "cluster_size_relative": 0.02},
+]
+
+
+def image_config(config: str | Path | Mapping | None = None, template: Template | None = None
+                 ) -> tuple[dict, dict]:
     """(registration configuration, segment options) from a TOML path, a dict or None.
 
     The image defaults (levels :data:`IMAGE_LEVELS`, ``max_iterations = 30``) are laid over
     the registration's, then the user's sections; ``[segment]`` goes to the segment options.
+    With a ``template`` whose bones are long (the surface registration's rule,
+    :func:`skelmorph.registration.config.automatic_schedule`: lower limbs), the levels are
+    :data:`LONG_BONE_IMAGE_LEVELS` and the constrained pose is off, as in the surface
+    preset ``lowerlimb`` and for its reasons (OpenSim joints of these models encode the
+    template subject's scanned pose); the choice is named in ``options["image_schedule"]``.
     Every key and type is checked by the registration's one validator
     (:mod:`skelmorph.registration.config`) before any work starts.
     """
@@ -152,6 +172,18 @@ def image_config(config: str | Path | Mapping | None = None) -> tuple[dict, dict
     # transform or the threshold start) carries the scale
     base = {"levels": copy.deepcopy(IMAGE_LEVELS), "schedule": {"max_iterations": 30},
             "initial": {"scale": False}}
+    schedule = "image default"
+    if template is not None:
+        from .registration.config import automatic_schedule
+
+        name, why = automatic_schedule(template)
+        if name == "lowerlimb":
+            base["levels"] = copy.deepcopy(LONG_BONE_IMAGE_LEVELS)
+            base["schedule"]["pose"] = False
+            schedule = f"image long bones ({why})"
+    if "levels" in user:
+        schedule = "given levels"
+    seg["image_schedule"] = schedule
     return load_config(user, base=base), seg
 
 
@@ -547,7 +579,7 @@ def segment(template: Template, reference_image: Volume | str | Path,
     if not isinstance(template, Template):
         raise TemplateError(f"segment needs a Template, got {type(template).__name__}")
     template.validate()
-    cfg, opts = image_config(config)
+    cfg, opts = image_config(config, template)
     if feature is not None:
         if feature not in ("moments", "profiles"):
             raise TemplateError(f"unknown feature {feature!r}; use 'moments' or 'profiles'")
@@ -701,7 +733,8 @@ def segment(template: Template, reference_image: Volume | str | Path,
     bone_verdicts = [c[0] for c in checks]
     corr_ms = [h["correspondences_ms"] for h in reg.history]
     metrics: dict = {
-        "feature": opts["feature"], "n_vertices": template.n_vertices,
+        "feature": opts["feature"], "image_schedule": opts["image_schedule"],
+        "n_vertices": template.n_vertices,
         "n_bones": template.n_bones, "iterations": len(reg.history),
         "correspondences_ms_median": float(np.median(corr_ms)) if corr_ms else float("nan"),
         "final_valid_share": reg.history[-1]["valid_share"] if reg.history else float("nan"),
