@@ -36,14 +36,15 @@ a ground truth also ``failed`` when worse than the start) in
 
 Schedule for images (:data:`IMAGE_LEVELS`, **(choice)**): a whole-skeleton level, one
 rigid transform per bone (with the constrained pose), then shape matching on clusters of
-0.6, 0.35, 0.2, 0.12, 0.07 x bone scale, 30 iterations at most per level. The start is
-the identity (both images in one physical frame), a given 4x4 placement (LPS mm; the CLI
-reads text matrices and ITK / 3D Slicer transform files,
-:func:`skelmorph.formats.images.load_transform`), or ``"threshold"``: the template is
-similarity-aligned (:func:`skelmorph.registration.align.align_skeleton`) onto the target
+0.6, 0.35, 0.2, 0.12, 0.07 x bone scale, 30 iterations at most per level; long bones
+(lower limbs) get finer clusters and no constrained pose (:data:`LONG_BONE_IMAGE_LEVELS`).
+The start is the identity (both images in one physical frame), a given 4x4 placement (LPS
+mm; the CLI reads text matrices, ITK / 3D Slicer transform files
+(:func:`skelmorph.formats.images.load_transform`) and landmark pairs
+(:func:`skelmorph.formats.images.landmark_transform`)), or ``"threshold"``: the target
 image's own iso-surface at ``start_threshold`` (marching cubes of the image itself, no
-ground truth). The surface inertia alignment of ``[initial] method`` is never run on the
-template itself.
+ground truth) and the surface registration's robust start on it
+(:func:`threshold_start`).
 
 Options (the ``[segment]`` section of a configuration; the other sections go to
 :func:`skelmorph.registration.load_config`): see :data:`SEGMENT_DEFAULTS`.
@@ -272,21 +273,30 @@ def isosurface(image: Volume, level: float, *, step: int = 1
     return image.index_to_world(verts - 1.0), faces.astype(np.int64)
 
 
-def threshold_start(positions: np.ndarray, faces: np.ndarray, image: Volume, level: float, *,
-                    scale: bool = True) -> np.ndarray:
-    """4x4 similarity taking the template (``positions``, mm) onto ``image``'s iso-surface.
+def threshold_start(template: Template, image: Volume, level: float, *, scale: bool = True
+                    ) -> tuple[np.ndarray, list[str]]:
+    """(4x4 similarity taking the template onto ``image``'s bone surface, warnings).
 
     The target's own bone surface: marching cubes of the image at ``level`` (e.g. 200 HU
-    for CT), with a 2-voxel stride above 2e5 voxels (a start needs no sub-voxel detail);
-    then :func:`skelmorph.registration.align.align_skeleton` (inertia axes + similarity
-    ICP). Uses no ground truth.
+    for CT), with a 2-voxel stride above 2e5 voxels (a start needs no sub-voxel detail),
+    checked and cleaned like any target surface; then the surface registration's robust
+    start (:func:`skelmorph.registration.start.initial_placement`, ``method =
+    "inertia"``: inertia candidates, also shifted along the target's long axis, each
+    refined by similarity ICP, the best by median symmetric distance; the mirrored fit
+    compared: a target of the other side is reported in the warnings). Uses no ground
+    truth.
     """
-    from .registration.align import align_skeleton
+    from .registration.config import load_config
+    from .registration.start import initial_placement
+    from .registration.target import surface_target
 
     step = 2 if np.prod(image.shape) > 2e5 else 1
     tv, tf = isosurface(image, level, step=step)
-    return align_skeleton(np.asarray(positions, float), np.asarray(faces, np.int64), tv, tf,
-                          scale=scale).matrix
+    cfg = load_config()
+    target = surface_target(template, (tv, tf), cfg["correspondences"])
+    initial = dict(cfg["initial"], method="inertia", scale=bool(scale))
+    start = initial_placement(template, target, initial, None)
+    return start.matrix, list(start.warnings)
 
 
 def make_features(image: Volume, options: Mapping, ranges: np.ndarray | None = None):
@@ -617,6 +627,7 @@ def segment(template: Template, reference_image: Volume | str | Path,
 
     # start (before the features: the target's features are made around it)
     t0 = time.perf_counter()
+    start_warnings: list[str] = []
     if isinstance(initial_transform, str) or (initial_transform is None
                                               and opts["start"] == "threshold"):
         mode = initial_transform or opts["start"]
@@ -626,8 +637,8 @@ def segment(template: Template, reference_image: Volume | str | Path,
         if opts["start_threshold"] is None:
             raise TemplateError("start = 'threshold' needs [segment] start_threshold (the "
                                 "target's bone intensity level, e.g. 200 for CT in HU)")
-        T0 = threshold_start(template.rest, template.faces, tgt_img,
-                             float(opts["start_threshold"]), scale=bool(opts["start_scale"]))
+        T0, start_warnings = threshold_start(template, tgt_img, float(opts["start_threshold"]),
+                                             scale=bool(opts["start_scale"]))
     elif initial_transform is None:
         T0 = np.eye(4)
     else:
@@ -747,8 +758,9 @@ def segment(template: Template, reference_image: Volume | str | Path,
         "verdicts": dict(zip(template.bone_names, bone_verdicts, strict=True)),
         "verdict_reasons": {n: c[1] for n, c in zip(template.bone_names, checks, strict=True)
                             if c[0] != "ok"},
-        "verdict": ("failed" if "failed" in bone_verdicts else
+        "verdict": ("failed" if "failed" in bone_verdicts or start_warnings else
                     "suspect" if "suspect" in bone_verdicts else "ok"),
+        "start_warnings": start_warnings,
         "similarity_start": start_scores.tolist(), "similarity_final": final_scores.tolist(),
         "size_ratio": size_ratio.tolist(),
     }

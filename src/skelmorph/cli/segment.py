@@ -80,6 +80,8 @@ def _cmd_segment(args: argparse.Namespace) -> int:
         line += (f"; mean surface distance {m['mean_distance']:.2f} mm, "
                  f"mean Dice {m['mean_dice']:.3f}")
     print(line + f" -> {args.output}")
+    for warning in m.get("start_warnings", []):
+        print(f"warning: start: {warning}", file=sys.stderr)
     for name, reason in m.get("verdict_reasons", {}).items():
         print(f"warning: {name}: {m['verdicts'][name]} ({reason})", file=sys.stderr)
     return 3 if m["verdict"] == "failed" else 0
