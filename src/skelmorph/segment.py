@@ -99,6 +99,7 @@ SEGMENT_DEFAULTS: dict[str, Any] = {
     "threshold": 0.2,             # minimal similarity of an accepted candidate
     "kappa": 2.5,                 # > 0: reject displacements longer than
                                   # median + kappa * 1.4826 MAD (at least + 1 voxel)
+    "kappa_levels": "rigid",      # ... in the rigid levels (skeleton, bones), or "all"
     "leash_mm": -1.0,             # reject goals farther than this from the vertex's start
                                   # position (< 0: range_start_mm; 0: no leash), so that
                                   # the search cannot walk onto a neighbouring bone
@@ -160,6 +161,7 @@ def image_config(config: str | Path | Mapping | None = None, template: Template 
     if seg["start"] not in ("identity", "threshold"):
         raise TemplateError(f"unknown start {seg['start']!r}; use 'identity' or 'threshold'")
     for key, choices in (("intensity", ("auto", "ct", "mri", "none")),
+                         ("kappa_levels", ("rigid", "all")),
                          ("range_mode", ("levels", "linear"))):
         if seg[key] not in choices:
             raise TemplateError(f"segment.{key} = {seg[key]!r} unknown: use one of "
@@ -465,22 +467,26 @@ class RobustCorrespondences:
     Rejection: accepted displacements longer than ``median + max(kappa * 1.4826 MAD,
     floor_mm)`` of the accepted lengths are dropped (one pass; robust statistics, so a
     share of matches on a neighbouring bone cannot widen the gate); ``kappa = 0`` keeps
-    all. Leash (``leash_mm > 0``): a goal farther than ``leash_mm`` from the vertex's
-    ``start`` position is dropped (the search trusts the start to that distance and
-    cannot walk, iteration by iteration, onto a neighbouring bone). Scale guard: while
-    ``guard(progress)`` is true (the whole-skeleton level), the
-    matches' weighted similarity scale (``masses`` x valid, Umeyama) is limited so that the
-    template's scale relative to ``start`` (N, 3) stays in ``scale_bounds``: the radial
-    part ``(s - s') R (x - c)`` is taken off every accepted displacement, which leaves the
-    rotation and translation of the fit unchanged and its scale ``s'``. Matches keep
+    all; ``reject(progress)`` false (the clusters levels, by default) keeps all too: there
+    the level's short search range and the leash already keep the matches on the bone,
+    and a gate would cut the parts that still need to move most. Leash (``leash_mm >
+    0``): a goal farther than ``leash_mm`` from the vertex's ``start`` position is dropped
+    (the search trusts the start to that distance and cannot walk, iteration by
+    iteration, onto a neighbouring bone). Scale guard: while ``guard(progress)`` is true
+    (the whole-skeleton level), the matches' weighted similarity scale (``masses`` x
+    valid, Umeyama) is limited so that the template's scale relative to ``start`` (N, 3)
+    stays in ``scale_bounds``: the radial part ``(s - s') R (x - c)`` is taken off every
+    accepted displacement, which leaves the rotation and translation of the fit unchanged
+    and its scale ``s'``. Matches keep
     ``displacement``, ``valid``, ``similarity``.
     """
 
     def __init__(self, inner, kappa: float = 2.5, *, floor_mm: float = 0.0,
                  masses: np.ndarray | None = None, start: np.ndarray | None = None,
                  scale_bounds: tuple[float, float] | None = None, guard=None,
-                 leash_mm: float = 0.0) -> None:
+                 leash_mm: float = 0.0, reject=None) -> None:
         self.inner = inner
+        self.reject = reject
         self.leash_mm = float(leash_mm)
         self.kappa = float(kappa)
         self.floor_mm = float(floor_mm)
@@ -496,7 +502,7 @@ class RobustCorrespondences:
         disp = np.asarray(m.displacement, float)
         length = np.linalg.norm(disp, axis=1)
         ok = m.valid.copy()
-        if self.kappa > 0 and ok.sum() > 2:
+        if self.kappa > 0 and ok.sum() > 2 and (self.reject is None or self.reject(progress)):
             d = length[ok]
             med = np.median(d)
             mad = 1.4826 * np.median(np.abs(d - med))
@@ -697,11 +703,13 @@ def segment(template: Template, reference_image: Volume | str | Path,
     n_lv = len(levels)
     leash = float(opts["range_start_mm"]) if opts["leash_mm"] < 0 else float(opts["leash_mm"])
     skeleton_levels = {i for i, spec in enumerate(levels) if spec.get("kind") == "skeleton"}
+    gated = {i for i, spec in enumerate(levels)
+             if opts["kappa_levels"] == "all" or spec.get("kind") != "clusters"}
     corr = RobustCorrespondences(
         corr, float(opts["kappa"]), floor_mm=voxel, masses=template.vertex_masses(),
         start=start, scale_bounds=(float(opts["scale_min"]), float(opts["scale_max"])),
         guard=lambda p: level_of(p, n_lv) in skeleton_levels,
-        leash_mm=leash)
+        leash_mm=leash, reject=lambda p: level_of(p, n_lv) in gated)
     t0 = time.perf_counter()
     reg = register(template, None, cfg, correspondences=corr, initial_transform=T0,
                    progress=progress)
