@@ -28,8 +28,10 @@ Cases (real bone geometry from ``../shared/data``; the phantoms' truth is exact)
   iso-surface + skelmorph's surface ``register``, and threshold + iso-surface +
   similarity ICP. Settings were chosen on the pair ``L3 -> L2`` (the tuning case,
   reported but left out of the held-out means) and on the CT phantom; the other pairs
-  are held out. No public scan at <= 1.5 mm with bone labels was cached here, so the
-  1 mm target of issue 15 is not measured on real images.
+  are held out. (The CT vertebra label surfaces, L1-L5 with 123-141 mm bounding-box
+  diagonals, fall under the long-bone schedule rule of
+  :func:`skelmorph.segment.image_config`.) No public scan at <= 1.5 mm with bone labels was cached here, so the 1 mm target of
+  issue 15 is not measured on real images.
 
 Run ``python benchmarks/bench_segment.py [--json OUT] [--cases a,b]``; ``run() -> dict``.
 """
@@ -326,7 +328,10 @@ PAPER_MS = 350  # the paper's image correspondences per iteration (hand size, 20
 def speed(n_vertices: int = 7200, shape=(512, 512, 300)) -> dict:
     """Feature preparation for a ``shape`` CT (1 mm; CT phantoms of ICL_MRI's tibia, talus,
     calcaneus embedded in air) and image correspondences per iteration at ``n_vertices``,
-    beside the paper's 350 ms. Reference = the phantom itself, template = its bones."""
+    beside the paper's 350 ms. Reference = the phantom itself, template = its bones.
+    Features exist only in the narrow band the search reads (bricks of 8^3 voxels, counted
+    in ``feature_band``); wall and CPU seconds are both reported (the machine is shared:
+    CPU / cores is what an idle machine would show)."""
     from skelmorph.datasets import decimate
     from skelmorph.formats.images import Volume
     from skelmorph.segment import segment
