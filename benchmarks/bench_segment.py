@@ -30,8 +30,8 @@ Cases (real bone geometry from ``../shared/data``; the phantoms' truth is exact)
   reported but left out of the held-out means) and on the CT phantom; the other pairs
   are held out. (The CT vertebra label surfaces, L1-L5 with 123-141 mm bounding-box
   diagonals, fall under the long-bone schedule rule of
-  :func:`skelmorph.segment.image_config`.) No public scan at <= 1.5 mm with bone labels was cached here, so the 1 mm target of
-  issue 15 is not measured on real images.
+  :func:`skelmorph.segment.image_config`.) No public scan at <= 1.5 mm with bone labels
+  was cached here, so the 1 mm target of issue 15 is not measured on real images.
 
 Run ``python benchmarks/bench_segment.py [--json OUT] [--cases a,b]``; ``run() -> dict``.
 """
