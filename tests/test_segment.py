@@ -204,13 +204,13 @@ def test_robust_statistics_resist_a_neighbouring_bone():
     assert (lengths[:100] <= lengths.mean() + 2.5 * lengths.std()).all()  # the old rule
     m = RobustCorrespondences(_Fixed(disp, np.ones(n, bool)), kappa=2.5)(np.zeros((n, 3)))
     assert not m.valid[:100].any() and m.valid[100:].mean() > 0.95
-    # the gate only where ``reject(progress)`` holds (the rigid levels by default)
+    # the gate only where ``reject(progress)`` holds (kappa_levels = "rigid")
     gated = RobustCorrespondences(_Fixed(disp, np.ones(n, bool)), kappa=2.5,
                                   reject=lambda p: p < 0.5)
     assert not gated(np.zeros((n, 3)), 0.2).valid[:100].any()
     assert gated(np.zeros((n, 3)), 0.8).valid.all()
     _, opts = image_config(None)
-    assert opts["kappa_levels"] == "rigid"
+    assert opts["kappa_levels"] == "all"
     with pytest.raises(TemplateError, match="kappa_levels"):
         image_config({"segment": {"kappa_levels": "some"}})
 

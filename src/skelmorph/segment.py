@@ -99,7 +99,7 @@ SEGMENT_DEFAULTS: dict[str, Any] = {
     "threshold": 0.2,             # minimal similarity of an accepted candidate
     "kappa": 2.5,                 # > 0: reject displacements longer than
                                   # median + kappa * 1.4826 MAD (at least + 1 voxel)
-    "kappa_levels": "rigid",      # ... in the rigid levels (skeleton, bones), or "all"
+    "kappa_levels": "all",        # ... in every level, or "rigid" (skeleton, bones only)
     "leash_mm": -1.0,             # reject goals farther than this from the vertex's start
                                   # position (< 0: range_start_mm; 0: no leash), so that
                                   # the search cannot walk onto a neighbouring bone
@@ -467,9 +467,10 @@ class RobustCorrespondences:
     Rejection: accepted displacements longer than ``median + max(kappa * 1.4826 MAD,
     floor_mm)`` of the accepted lengths are dropped (one pass; robust statistics, so a
     share of matches on a neighbouring bone cannot widen the gate); ``kappa = 0`` keeps
-    all; ``reject(progress)`` false (the clusters levels, by default) keeps all too: there
-    the level's short search range and the leash already keep the matches on the bone,
-    and a gate would cut the parts that still need to move most. Leash (``leash_mm >
+    all; so does ``reject(progress)`` false (``[segment] kappa_levels = "rigid"``: the
+    clusters levels ungated; on the 1 mm CT phantom 0.53 -> 0.45 mm, the foot's parts
+    that must move most are no longer cut, but on the held-out real CT vertebrae 1.24 ->
+    1.48 mm and on the 3 mm MRI 1.47 -> 1.95 mm: the default gates every level). Leash (``leash_mm >
     0``): a goal farther than ``leash_mm`` from the vertex's ``start`` position is dropped
     (the search trusts the start to that distance and cannot walk, iteration by
     iteration, onto a neighbouring bone). Scale guard: while ``guard(progress)`` is true
