@@ -377,8 +377,10 @@ def _kernel_times(template, target, res, repeats: int = 7) -> dict:
     from skelmorph.geometry.mesh import vertex_normals
 
     opts = res.options
-    feats = HistogramMomentFeatures(target, opts["sigma0_mm"], directional=True)
     n0 = vertex_normals(res.start_positions, template.faces)
+    warm = HistogramMomentFeatures(target, opts["sigma0_mm"], directional=True)
+    warm.prepare(res.start_positions[:50], n0[:50], 1.0)  # compile for this array layout
+    feats = HistogramMomentFeatures(target, opts["sigma0_mm"], directional=True)
     c0, w0 = time.process_time(), time.perf_counter()
     feats.prepare(res.start_positions, n0, float(opts["range_start_mm"]))
     prep = {"wall_s": round(time.perf_counter() - w0, 3),
