@@ -128,7 +128,8 @@ def add_commands(subparsers) -> None:
     p.add_argument("--truth-ids", metavar="JSON",
                    help="JSON {label id: bone name} for --truth (default: b+1 -> bone b)")
     p.add_argument("--start-threshold", type=float, default=None, metavar="LEVEL",
-                   help="start by aligning to the target's iso-surface at LEVEL (e.g. 200 HU)")
+                   help="start automatically: the target's iso-surface at LEVEL (e.g. 200 "
+                        "HU), then the surface registration's robust start on it")
     p.add_argument("--config", metavar="FILE", help="TOML: registration sections + [segment]")
     p.add_argument("--no-pictures", action="store_true", help="skip the PNG pictures")
     p.set_defaults(func=_cmd_segment)
