@@ -265,6 +265,15 @@ def test_level_ranges_follow_clusters_and_voxels():
             assert lr((li + it / n_it) / n) == ranges[li]
 
 
+def _segment_with_truth(tmp_path: Path, ct: Path, seg: Path, placed: str, out: Path) -> int:
+    """``skelmorph segment`` of ``tmp_path/template`` in ``ct`` (reference = target), the
+    reference placement ``tmp_path/placed``, truth ``seg`` with ``ids.json``, ``cfg.toml``."""
+    return cli_main(["segment", str(tmp_path / "template"), "--reference", str(ct), str(ct),
+                     "-o", str(out), "--reference-positions", str(tmp_path / placed),
+                     "--truth", str(seg), "--truth-ids", str(tmp_path / "ids.json"),
+                     "--config", str(tmp_path / "cfg.toml"), "--no-pictures"])
+
+
 def test_real_ct_vertebrae_cli(shared_data: Path, tmp_path: Path):
     """Real 3 mm CT: three vertebra label surfaces as the template, moved by a known small
     rigid motion each plus a global shift, brought back by the CLI (reference = the scan)."""
@@ -289,11 +298,7 @@ def test_real_ct_vertebrae_cli(shared_data: Path, tmp_path: Path):
         "[[levels]]\nkind = \"bones\"\n[[levels]]\nkind = \"clusters\"\n"
         "cluster_size_relative = 0.35\n")
     out = tmp_path / "out"
-    rc = cli_main(["segment", str(tmp_path / "template"), "--reference", str(ct), str(ct),
-                   "-o", str(out), "--reference-positions", str(tmp_path / "placed"),
-                   "--truth", str(seg), "--truth-ids", str(tmp_path / "ids.json"),
-                   "--config", str(tmp_path / "cfg.toml"), "--no-pictures"])
-    assert rc == 0
+    assert _segment_with_truth(tmp_path, ct, seg, "placed", out) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     start = per_bone_surface_metrics(moved, placed, meshes)
     start_mean = np.mean([r["mean"] for r in start])
@@ -328,10 +333,7 @@ def test_worse_than_its_start_fails_with_exit_code_3(shared_data: Path, tmp_path
         "[segment]\nsigma0_mm = 3.0\n[schedule]\nmax_iterations = 8\n"
         "[[levels]]\nkind = \"bones\"\n")
     out = tmp_path / "out"
-    rc = cli_main(["segment", str(tmp_path / "template"), "--reference", str(ct), str(ct),
-                   "-o", str(out), "--reference-positions", str(tmp_path / "wrong"),
-                   "--truth", str(seg), "--truth-ids", str(tmp_path / "ids.json"),
-                   "--config", str(tmp_path / "cfg.toml"), "--no-pictures"])
+    rc = _segment_with_truth(tmp_path, ct, seg, "wrong", out)
     metrics = json.loads((out / "metrics.json").read_text())
     worse = [r["bone"] for r in metrics["bones"] if r["mean"] > r["start_mean"]]
     assert worse, metrics["bones"]  # the wrong reference did drive bones off the truth

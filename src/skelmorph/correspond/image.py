@@ -13,7 +13,9 @@ Two features share that driver (the :class:`ImageFeatures` protocol):
 
 * :class:`HistogramMomentFeatures` (the paper, section 3.2): histogram moments in balls of
   radii ``s_k = (1, 2.5, 4.5) * sigma0`` around ``p``; similarity
-  ``A_i(p) = prod_j (1 - |a_ij - a_j(p)|)`` over the nine features in [0, 1].
+  ``A_i(p) = prod_j (1 - |a_ij - a_j(p)|)`` over the nine features in [0, 1]. The ball
+  means are computed only in the narrow band of voxels the searches read, brick by brick
+  on demand (:mod:`skelmorph.correspond.bricks`), never for the whole volume.
 * :class:`IntensityProfileFeatures` (SOFA's choice): intensities sampled along the normal,
   compared by normalised cross-correlation (in [-1, 1]).
 """
@@ -579,6 +581,8 @@ class HistogramMomentFeatures(_NormalSearch):
         self._max_voxels = int(max_voxels)
         self._inv = np.linalg.inv(volume.affine)
         data = np.asarray(volume.data)
+        if data.dtype.kind not in "iuf" or data.dtype == np.float16:  # numba-readable
+            data = data.astype(np.float32)
         self._shift = float(data.mean(dtype=np.float64))  # centring: E[I^2] well conditioned
         n_c = 2 * len(RADIUS_FACTORS)
         if method == "band":  # ball means computed only in the bricks a search reads

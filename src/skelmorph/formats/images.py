@@ -746,6 +746,16 @@ def _itk_transform_matrix(path: Path) -> np.ndarray:
     return T
 
 
+def _frame_file(path: str | Path, frame: str, what: str) -> Path:
+    """``path`` as a Path after checking that it exists and that ``frame`` is known."""
+    path = Path(path)
+    if not path.is_file():
+        raise ImageError(f"{what} file not found: {path}")
+    if frame not in ("lps", "ras"):
+        raise ImageError(f"unknown {what} frame {frame!r}; use 'lps' or 'ras'")
+    return path
+
+
 def load_transform(path: str | Path, *, frame: str = "lps", invert: bool = False
                    ) -> np.ndarray:
     """A 4x4 placement ``x_target = M x_template`` (LPS mm) from a file.
@@ -762,11 +772,7 @@ def load_transform(path: str | Path, *, frame: str = "lps", invert: bool = False
 
     ``invert=True`` inverts the result (a file written the other way round).
     """
-    path = Path(path)
-    if not path.is_file():
-        raise ImageError(f"transform file not found: {path}")
-    if frame not in ("lps", "ras"):
-        raise ImageError(f"unknown transform frame {frame!r}; use 'lps' or 'ras'")
+    path = _frame_file(path, frame, "transform")
     name = path.name.lower()
     head = path.read_bytes()[:64]
     if name.endswith((".tfm", ".h5", ".hdf5", ".mat")) or head.startswith(b"#Insight"):
@@ -802,11 +808,7 @@ def load_landmarks(path: str | Path, *, frame: str = "lps") -> tuple[np.ndarray,
     """
     import json
 
-    path = Path(path)
-    if not path.is_file():
-        raise ImageError(f"landmark file not found: {path}")
-    if frame not in ("lps", "ras"):
-        raise ImageError(f"unknown landmark frame {frame!r}; use 'lps' or 'ras'")
+    path = _frame_file(path, frame, "landmark")
     name = path.name.lower()
     text = path.read_text(encoding="utf-8", errors="replace")
     try:
