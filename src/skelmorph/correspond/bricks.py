@@ -30,10 +30,11 @@ _MASK = BRICK - 1
 
 
 @njit(inline="always")
-def brick_interpolate(pool, table, n_i, n_j, n_k, x, y, z, out, row, n_c):
+def brick_interpolate(flat, n_ch, table, n_i, n_j, n_k, x, y, z, out, row, n_c):
     """Trilinear value of channels ``0 .. n_c - 1`` at continuous index (x, y, z) into
-    ``out[row, :n_c]``; NaN outside the voxel-centre box ``[0, n-1]``. Returns False (and
-    writes NaN) when a corner lies in a brick not computed yet."""
+    ``out[row, :n_c]``; NaN outside the voxel-centre box ``[0, n-1]``. ``flat`` is the
+    pool ``(slots, B, B, B, n_ch)`` as one C-ordered vector (one index per read). Returns
+    False (and writes NaN) when a corner lies in a brick not computed yet."""
     if not (0.0 <= x <= n_i - 1 and 0.0 <= y <= n_j - 1 and 0.0 <= z <= n_k - 1):
         for c in range(n_c):
             out[row, c] = np.nan
@@ -44,6 +45,9 @@ def brick_interpolate(pool, table, n_i, n_j, n_k, x, y, z, out, row, n_c):
     fx, fy, fz = x - i0, y - j0, z - k0
     gx, gy, gz = 1.0 - fx, 1.0 - fy, 1.0 - fz
     li, lj, lk = i0 & _MASK, j0 & _MASK, k0 & _MASK
+    sk = n_ch  # strides of the pool in the flat vector
+    sj = BRICK * sk
+    si = BRICK * sj
     if li < _MASK and lj < _MASK and lk < _MASK:  # the 8 corners in one brick (67 %)
         slot = table[i0 >> BRICK_BITS, j0 >> BRICK_BITS, k0 >> BRICK_BITS]
         if slot < 0:
@@ -52,15 +56,13 @@ def brick_interpolate(pool, table, n_i, n_j, n_k, x, y, z, out, row, n_c):
             return False
         w000, w001, w010, w011 = gx * gy * gz, gx * gy * fz, gx * fy * gz, gx * fy * fz
         w100, w101, w110, w111 = fx * gy * gz, fx * gy * fz, fx * fy * gz, fx * fy * fz
+        base = slot * BRICK * si + li * si + lj * sj + lk * sk
         for c in range(n_c):
-            out[row, c] = (w000 * pool[slot, li, lj, lk, c]
-                           + w001 * pool[slot, li, lj, lk + 1, c]
-                           + w010 * pool[slot, li, lj + 1, lk, c]
-                           + w011 * pool[slot, li, lj + 1, lk + 1, c]
-                           + w100 * pool[slot, li + 1, lj, lk, c]
-                           + w101 * pool[slot, li + 1, lj, lk + 1, c]
-                           + w110 * pool[slot, li + 1, lj + 1, lk, c]
-                           + w111 * pool[slot, li + 1, lj + 1, lk + 1, c])
+            p = base + c
+            out[row, c] = (w000 * flat[p] + w001 * flat[p + sk]
+                           + w010 * flat[p + sj] + w011 * flat[p + sj + sk]
+                           + w100 * flat[p + si] + w101 * flat[p + si + sk]
+                           + w110 * flat[p + si + sj] + w111 * flat[p + si + sj + sk])
         return True
     for c in range(n_c):
         out[row, c] = 0.0
@@ -75,8 +77,9 @@ def brick_interpolate(pool, table, n_i, n_j, n_k, x, y, z, out, row, n_c):
             for c in range(n_c):
                 out[row, c] = np.nan
             return False
+        base = slot * BRICK * si + (i & _MASK) * si + (j & _MASK) * sj + (k & _MASK) * sk
         for c in range(n_c):
-            out[row, c] += w * pool[slot, i & _MASK, j & _MASK, k & _MASK, c]
+            out[row, c] += w * flat[base + c]
     return True
 
 
@@ -112,10 +115,13 @@ def _mark_lines(inv, positions, directions, offsets, n_i, n_j, n_k, mark):
 def _sample_kernel(pool, table, n_i, n_j, n_k, inv, positions, directions, offsets, n_c,
                    out):
     n_t = offsets.shape[0]
+    flat = pool.reshape(-1)
+    n_ch = pool.shape[4]
     for n in prange(positions.shape[0]):
         for t in range(n_t):
             x, y, z = line_index(inv, positions, directions, n, offsets[t])
-            brick_interpolate(pool, table, n_i, n_j, n_k, x, y, z, out, n * n_t + t, n_c)
+            brick_interpolate(flat, n_ch, table, n_i, n_j, n_k, x, y, z, out, n * n_t + t,
+                              n_c)
 
 
 class BrickVolume:

@@ -145,11 +145,12 @@ def _moment_similarity_kernel(pool, table, n_i, n_j, n_k, inv, positions, normal
     n_c = pool.shape[4]
     n_r = n_c // 2
     n_f = ref.shape[1]
+    flat = pool.reshape(-1)
     for n in prange(positions.shape[0]):
         means = np.empty((3, n_c))
         for s in range(offsets.shape[0]):
             x, y, z = line_index(inv, positions, normals, n, offsets[s])
-            if not brick_interpolate(pool, table, n_i, n_j, n_k, x, y, z, means, 0, n_c):
+            if not brick_interpolate(flat, n_c, table, n_i, n_j, n_k, x, y, z, means, 0, n_c):
                 missing[n] = 1
             mu0 = means[0, 0]
             sim = 1.0
@@ -170,8 +171,8 @@ def _moment_similarity_kernel(pool, table, n_i, n_j, n_k, inv, positions, normal
                 for e in range(2):
                     t = offsets[s] + (side if e == 1 else -side)
                     x, y, z = line_index(inv, positions, normals, n, t)
-                    if not brick_interpolate(pool, table, n_i, n_j, n_k, x, y, z, means,
-                                             1 + e, 1):
+                    if not brick_interpolate(flat, n_c, table, n_i, n_j, n_k, x, y, z,
+                                             means, 1 + e, 1):
                         missing[n] = 1
                     j = N_FEATURES + e
                     v = min(max((means[1 + e, 0] + shift - lo[j]) * scale[j], 0.0), 1.0)
