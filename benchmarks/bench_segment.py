@@ -28,8 +28,10 @@ Cases (real bone geometry from ``../shared/data``; the phantoms' truth is exact)
   iso-surface + skelmorph's surface ``register``, and threshold + iso-surface +
   similarity ICP. Settings were chosen on the pair ``L3 -> L2`` (the tuning case,
   reported but left out of the held-out means) and on the CT phantom; the other pairs
-  are held out. No public scan at <= 1.5 mm with bone labels was cached here, so the
-  1 mm target of issue 15 is not measured on real images.
+  are held out. (The CT vertebra label surfaces, L1-L5 with 123-141 mm bounding-box
+  diagonals, fall under the long-bone schedule rule of
+  :func:`skelmorph.segment.image_config`.) No public scan at <= 1.5 mm with bone labels
+  was cached here, so the 1 mm target of issue 15 is not measured on real images.
 
 Run ``python benchmarks/bench_segment.py [--json OUT] [--cases a,b]``; ``run() -> dict``.
 """
@@ -326,7 +328,10 @@ PAPER_MS = 350  # the paper's image correspondences per iteration (hand size, 20
 def speed(n_vertices: int = 7200, shape=(512, 512, 300)) -> dict:
     """Feature preparation for a ``shape`` CT (1 mm; CT phantoms of ICL_MRI's tibia, talus,
     calcaneus embedded in air) and image correspondences per iteration at ``n_vertices``,
-    beside the paper's 350 ms. Reference = the phantom itself, template = its bones."""
+    beside the paper's 350 ms. Reference = the phantom itself, template = its bones.
+    Features exist only in the narrow band the search reads (bricks of 8^3 voxels, counted
+    in ``feature_band``); wall and CPU seconds are both reported (the machine is shared:
+    CPU / cores is what an idle machine would show)."""
     from skelmorph.datasets import decimate
     from skelmorph.formats.images import Volume
     from skelmorph.segment import segment
@@ -345,13 +350,57 @@ def speed(n_vertices: int = 7200, shape=(512, 512, 300)) -> dict:
     A[:3, 3] = small.index_to_world(-off.astype(float))
     target = Volume(big, A)
     cfg = {"schedule": {"max_iterations": 5}}
+    segment(template, small, target, config={"schedule": {"max_iterations": 1}})  # compile
     t0 = time.perf_counter()
     res = segment(template, small, target, config=cfg)
+    corr = [h["correspondences_ms"] for h in res.registration.history]
+    kernel = _kernel_times(template, target, res)
     return {"case": "speed", "target_shape": list(shape), "n_vertices": template.n_vertices,
+            "kernels (wall and CPU, same run)": kernel,
             "feature_box_shape": res.metrics["feature_box_shape"],
             "features_s (reference + target)": round(res.timings["features_s"], 2),
+            "features_cpu_s": round(res.timings["features_cpu_s"], 2),
+            "feature_band": res.metrics["feature_band"],
             "correspondences_ms_median": round(res.metrics["correspondences_ms_median"], 1),
+            "correspondences_ms_mean": round(float(np.mean(corr)), 1),
+            "correspondences_ms_max": round(float(np.max(corr)), 1),
+            "iterations": len(corr),
             "paper_ms": PAPER_MS, "total_s": round(time.perf_counter() - t0, 1)}
+
+
+def _kernel_times(template, target, res, repeats: int = 7) -> dict:
+    """The two stages alone on the 512 x 512 x 300 target, wall and CPU seconds (CPU /
+    cores is what an idle machine's wall clock would show): the band of a 10 mm search
+    from the template's start (fresh features), and one image-correspondence call of the
+    registration (normals, search, 20 samples) at the result, median of ``repeats``."""
+    from skelmorph.correspond.image import HistogramMomentFeatures, ImageCorrespondences
+    from skelmorph.geometry.mesh import vertex_normals
+
+    opts = res.options
+    n0 = vertex_normals(res.start_positions, template.faces)
+    warm = HistogramMomentFeatures(target, opts["sigma0_mm"], directional=True)
+    warm.prepare(res.start_positions[:50], n0[:50], 1.0)  # compile for this array layout
+    feats = HistogramMomentFeatures(target, opts["sigma0_mm"], directional=True)
+    c0, w0 = time.process_time(), time.perf_counter()
+    feats.prepare(res.start_positions, n0, float(opts["range_start_mm"]))
+    prep = {"wall_s": round(time.perf_counter() - w0, 3),
+            "cpu_s": round(time.process_time() - c0, 3),
+            "bricks": feats.bricks.n_computed, "of": feats.bricks.n_bricks}
+    ref = feats.reference(res.start_positions, n0)
+    corr = ImageCorrespondences(feats, ref, template.faces,
+                                range_fn=lambda p: float(opts["range_start_mm"]))
+    x = res.template.rest
+    corr(x)
+    walls, cpus = [], []
+    for _ in range(repeats):
+        c0, w0 = time.process_time(), time.perf_counter()
+        corr(x)
+        walls.append(1e3 * (time.perf_counter() - w0))
+        cpus.append(1e3 * (time.process_time() - c0))
+    return {"feature_band_10mm": prep,
+            "correspondences_ms": {"wall": round(float(np.median(walls)), 1),
+                                   "cpu": round(float(np.median(cpus)), 1)},
+            "cores": os.cpu_count(), "load_average": list(os.getloadavg())}
 
 
 CASES = {"ct_lowerlimb": ct_lowerlimb, "mri_lowerlimb": mri_lowerlimb,

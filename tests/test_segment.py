@@ -137,6 +137,24 @@ def test_image_config_defaults():
     assert cfg["schedule"]["tolerance"] == load_config()["schedule"]["tolerance"]
 
 
+def test_image_schedule_follows_the_bone_size(phantoms):
+    """Long bones (the surface registration's rule) get the finer long-bone levels and no
+    constrained pose; small bones the image defaults; given levels win."""
+    from skelmorph.segment import LONG_BONE_IMAGE_LEVELS
+
+    template = phantoms[0]  # talus + foot: median bone size 160 mm
+    cfg, opts = image_config(None, template)
+    assert cfg["levels"] == load_config({"levels": LONG_BONE_IMAGE_LEVELS})["levels"]
+    assert cfg["schedule"]["pose"] is False and opts["image_schedule"].startswith("image long")
+    small = with_positions(template, 0.3 * template.rest)
+    cfg, opts = image_config(None, small)
+    assert len(cfg["levels"]) == len(IMAGE_LEVELS) and cfg["schedule"]["pose"] is True
+    assert opts["image_schedule"] == "image default"
+    cfg, opts = image_config({"levels": [{"kind": "bones"}]}, template)
+    assert [lv["kind"] for lv in cfg["levels"]] == ["bones"]
+    assert opts["image_schedule"] == "given levels"
+
+
 class _Fixed:
     def __init__(self, displacement, valid):
         from skelmorph.correspond.image import ImageMatches
@@ -186,6 +204,15 @@ def test_robust_statistics_resist_a_neighbouring_bone():
     assert (lengths[:100] <= lengths.mean() + 2.5 * lengths.std()).all()  # the old rule
     m = RobustCorrespondences(_Fixed(disp, np.ones(n, bool)), kappa=2.5)(np.zeros((n, 3)))
     assert not m.valid[:100].any() and m.valid[100:].mean() > 0.95
+    # the gate only where ``reject(progress)`` holds (kappa_levels = "rigid")
+    gated = RobustCorrespondences(_Fixed(disp, np.ones(n, bool)), kappa=2.5,
+                                  reject=lambda p: p < 0.5)
+    assert not gated(np.zeros((n, 3)), 0.2).valid[:100].any()
+    assert gated(np.zeros((n, 3)), 0.8).valid.all()
+    _, opts = image_config(None)
+    assert opts["kappa_levels"] == "all"
+    with pytest.raises(TemplateError, match="kappa_levels"):
+        image_config({"segment": {"kappa_levels": "some"}})
 
 
 def test_scale_guard_keeps_the_skeleton_scale():
@@ -238,6 +265,15 @@ def test_level_ranges_follow_clusters_and_voxels():
             assert lr((li + it / n_it) / n) == ranges[li]
 
 
+def _segment_with_truth(tmp_path: Path, ct: Path, seg: Path, placed: str, out: Path) -> int:
+    """``skelmorph segment`` of ``tmp_path/template`` in ``ct`` (reference = target), the
+    reference placement ``tmp_path/placed``, truth ``seg`` with ``ids.json``, ``cfg.toml``."""
+    return cli_main(["segment", str(tmp_path / "template"), "--reference", str(ct), str(ct),
+                     "-o", str(out), "--reference-positions", str(tmp_path / placed),
+                     "--truth", str(seg), "--truth-ids", str(tmp_path / "ids.json"),
+                     "--config", str(tmp_path / "cfg.toml"), "--no-pictures"])
+
+
 def test_real_ct_vertebrae_cli(shared_data: Path, tmp_path: Path):
     """Real 3 mm CT: three vertebra label surfaces as the template, moved by a known small
     rigid motion each plus a global shift, brought back by the CLI (reference = the scan)."""
@@ -262,11 +298,7 @@ def test_real_ct_vertebrae_cli(shared_data: Path, tmp_path: Path):
         "[[levels]]\nkind = \"bones\"\n[[levels]]\nkind = \"clusters\"\n"
         "cluster_size_relative = 0.35\n")
     out = tmp_path / "out"
-    rc = cli_main(["segment", str(tmp_path / "template"), "--reference", str(ct), str(ct),
-                   "-o", str(out), "--reference-positions", str(tmp_path / "placed"),
-                   "--truth", str(seg), "--truth-ids", str(tmp_path / "ids.json"),
-                   "--config", str(tmp_path / "cfg.toml"), "--no-pictures"])
-    assert rc == 0
+    assert _segment_with_truth(tmp_path, ct, seg, "placed", out) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     start = per_bone_surface_metrics(moved, placed, meshes)
     start_mean = np.mean([r["mean"] for r in start])
@@ -280,3 +312,48 @@ def test_real_ct_vertebrae_cli(shared_data: Path, tmp_path: Path):
                    "-o", str(tmp_path / "out2"), "--reference-positions",
                    str(tmp_path / "placed"), "--no-pictures"])
     assert rc == 2
+
+
+def test_worse_than_its_start_fails_with_exit_code_3(shared_data: Path, tmp_path: Path,
+                                                     capsys):
+    """Real 3 mm CT: the template starts *on* its true label surfaces but its features are
+    learnt 3 mm off them (a wrong reference placement), so the registration walks away
+    from the truth: with ``--truth`` every bone that ends farther from the truth than its
+    start is ``failed`` (never ok), one warning line each, exit code 3."""
+    ct = shared_data / "ct" / "example_ct.nii.gz"
+    seg = shared_data / "ct" / "example_ct_totalseg.nii.gz"
+    ids = {29: "vertebrae_L3", 30: "vertebrae_L2"}
+    meshes = labels_to_meshes(load_image(seg), ids)
+    placed = Template.from_bones([(n, v, f) for n, (v, f) in meshes.items()])
+    save_native(placed, tmp_path / "template")
+    save_native(with_positions(placed, placed.rest + np.array([3.0, -2.0, 2.0])),
+                tmp_path / "wrong")
+    (tmp_path / "ids.json").write_text(json.dumps({str(k): v for k, v in ids.items()}))
+    (tmp_path / "cfg.toml").write_text(
+        "[segment]\nsigma0_mm = 3.0\n[schedule]\nmax_iterations = 8\n"
+        "[[levels]]\nkind = \"bones\"\n")
+    out = tmp_path / "out"
+    rc = _segment_with_truth(tmp_path, ct, seg, "wrong", out)
+    metrics = json.loads((out / "metrics.json").read_text())
+    worse = [r["bone"] for r in metrics["bones"] if r["mean"] > r["start_mean"]]
+    assert worse, metrics["bones"]  # the wrong reference did drive bones off the truth
+    for name in worse:
+        assert metrics["verdicts"][name] == "failed"
+        assert "worse than its start" in metrics["verdict_reasons"][name]
+    assert metrics["verdict"] == "failed" and rc == 3
+    err = capsys.readouterr().err
+    assert sum(line.startswith("warning: ") for line in err.splitlines()) >= len(worse)
+
+
+def test_image_checks_truth_overrides_the_label_free_measures():
+    from skelmorph.verdict import image_bone_checks, image_verdicts
+
+    sim0, sim1 = np.array([0.1, 0.1, 0.1]), np.array([0.3, 0.3, 0.05])
+    size = np.array([1.0, 1.0, 1.0])
+    # label-free: similarity fell for bone 2 only
+    assert image_verdicts(sim0, sim1, size, 0.9) == ["ok", "ok", "failed"]
+    # with a truth: bone 1 improved its similarity but ended farther than it started
+    checks = image_bone_checks(sim0, sim1, size, 0.9, start_truth_mm=np.array([2.0, 1.7, 3.0]),
+                               final_truth_mm=np.array([1.0, 2.5, np.nan]))
+    assert [c[0] for c in checks] == ["ok", "failed", "failed"]
+    assert "1.70 -> 2.50 mm" in checks[1][1] and "similarity fell" in checks[2][1]

@@ -30,19 +30,21 @@ parabolic sub-sample refinement of the best offset, outlier rejection on by defa
 ``leash_mm`` from the vertex's start), and a rigid whole-skeleton level (``[initial]
 scale = false`` by default: the start carries the scale) whose scale, if freed, is held
 in ``[scale_min, scale_max]`` of the start's. Each bone gets a label-free verdict
-(:func:`skelmorph.verdict.image_verdicts`: ``ok`` / ``suspect`` / ``failed``) in
+(:func:`skelmorph.verdict.image_bone_checks`: ``ok`` / ``suspect`` / ``failed``, with
+a ground truth also ``failed`` when worse than the start) in
 ``metrics["verdicts"]``.
 
 Schedule for images (:data:`IMAGE_LEVELS`, **(choice)**): a whole-skeleton level, one
 rigid transform per bone (with the constrained pose), then shape matching on clusters of
-0.6, 0.35, 0.2, 0.12, 0.07 x bone scale, 30 iterations at most per level. The start is
-the identity (both images in one physical frame), a given 4x4 placement (LPS mm; the CLI
-reads text matrices and ITK / 3D Slicer transform files,
-:func:`skelmorph.formats.images.load_transform`), or ``"threshold"``: the template is
-similarity-aligned (:func:`skelmorph.registration.align.align_skeleton`) onto the target
+0.6, 0.35, 0.2, 0.12, 0.07 x bone scale, 30 iterations at most per level; long bones
+(lower limbs) get finer clusters and no constrained pose (:data:`LONG_BONE_IMAGE_LEVELS`).
+The start is the identity (both images in one physical frame), a given 4x4 placement (LPS
+mm; the CLI reads text matrices, ITK / 3D Slicer transform files
+(:func:`skelmorph.formats.images.load_transform`) and landmark pairs
+(:func:`skelmorph.formats.images.landmark_transform`)), or ``"threshold"``: the target
 image's own iso-surface at ``start_threshold`` (marching cubes of the image itself, no
-ground truth). The surface inertia alignment of ``[initial] method`` is never run on the
-template itself.
+ground truth) and the surface registration's robust start on it
+(:func:`threshold_start`).
 
 Options (the ``[segment]`` section of a configuration; the other sections go to
 :func:`skelmorph.registration.load_config`): see :data:`SEGMENT_DEFAULTS`.
@@ -70,14 +72,15 @@ from .formats.images import (
     resample_labels,
 )
 from .model import Template, TemplateError
-from .verdict import image_verdicts
+from .verdict import image_bone_checks
 
 #: Options of the ``[segment]`` configuration section.
 SEGMENT_DEFAULTS: dict[str, Any] = {
     "feature": "moments",         # "moments" (paper) or "profiles" (SOFA's NCC profiles)
     "sigma0_mm": 1.0,             # histogram moments: ball radii (1, 2.5, 4.5) * sigma0,
                                   # sigma0 raised to the coarsest voxel size (>= 2 voxels wide)
-    "moments_method": "fft",      # exact balls by FFT, or "gaussian" (separable approx.)
+    "moments_method": "band",     # exact balls computed lazily in the narrow band the
+                                  # search reads; "fft" (whole volume) or "gaussian"
     "directional": True,          # moments: + inside / outside means along the normal
     "intensity": "auto",          # "ct" (HU as is), "mri" (per scan, band around the
                                   # template), "none", or "auto" (ct when air < -500 is seen)
@@ -96,6 +99,7 @@ SEGMENT_DEFAULTS: dict[str, Any] = {
     "threshold": 0.2,             # minimal similarity of an accepted candidate
     "kappa": 2.5,                 # > 0: reject displacements longer than
                                   # median + kappa * 1.4826 MAD (at least + 1 voxel)
+    "kappa_levels": "all",        # ... in every level, or "rigid" (skeleton, bones only)
     "leash_mm": -1.0,             # reject goals farther than this from the vertex's start
                                   # position (< 0: range_start_mm; 0: no leash), so that
                                   # the search cannot walk onto a neighbouring bone
@@ -120,11 +124,31 @@ IMAGE_LEVELS: list[dict] = [
 ]
 
 
-def image_config(config: str | Path | Mapping | None = None) -> tuple[dict, dict]:
+#: Levels for long bones (the surface preset ``lowerlimb``'s clusters, 0.3 -> 0.02 x the
+#: bone scale): on the 1 mm CT phantom of a tibia, talus and foot the default levels stop
+#: at 16 mm clusters (0.07 x 233 mm), too stiff for another subject's foot (1.24 mm).
+LONG_BONE_IMAGE_LEVELS: list[dict] = [
+    {"kind": "skeleton"},
+    {"kind": "bones"},
+    {"kind": "clusters", "cluster_size_relative": 0.3},
+    {"kind": "clusters", "cluster_size_relative": 0.15},
+    {"kind": "clusters", "cluster_size_relative": 0.08},
+    {"kind": "clusters", "cluster_size_relative": 0.04},
+    {"kind": "clusters", "cluster_size_relative": 0.02},
+]
+
+
+def image_config(config: str | Path | Mapping | None = None, template: Template | None = None
+                 ) -> tuple[dict, dict]:
     """(registration configuration, segment options) from a TOML path, a dict or None.
 
     The image defaults (levels :data:`IMAGE_LEVELS`, ``max_iterations = 30``) are laid over
     the registration's, then the user's sections; ``[segment]`` goes to the segment options.
+    With a ``template`` whose bones are long (the surface registration's rule,
+    :func:`skelmorph.registration.config.automatic_schedule`: lower limbs), the levels are
+    :data:`LONG_BONE_IMAGE_LEVELS` and the constrained pose is off, as in the surface
+    preset ``lowerlimb`` and for its reasons (OpenSim joints of these models encode the
+    template subject's scanned pose); the choice is named in ``options["image_schedule"]``.
     Every key and type is checked by the registration's one validator
     (:mod:`skelmorph.registration.config`) before any work starts.
     """
@@ -137,6 +161,7 @@ def image_config(config: str | Path | Mapping | None = None) -> tuple[dict, dict
     if seg["start"] not in ("identity", "threshold"):
         raise TemplateError(f"unknown start {seg['start']!r}; use 'identity' or 'threshold'")
     for key, choices in (("intensity", ("auto", "ct", "mri", "none")),
+                         ("kappa_levels", ("rigid", "all")),
                          ("range_mode", ("levels", "linear"))):
         if seg[key] not in choices:
             raise TemplateError(f"segment.{key} = {seg[key]!r} unknown: use one of "
@@ -150,6 +175,18 @@ def image_config(config: str | Path | Mapping | None = None) -> tuple[dict, dict
     # transform or the threshold start) carries the scale
     base = {"levels": copy.deepcopy(IMAGE_LEVELS), "schedule": {"max_iterations": 30},
             "initial": {"scale": False}}
+    schedule = "image default"
+    if template is not None:
+        from .registration.config import automatic_schedule
+
+        name, why = automatic_schedule(template)
+        if name == "lowerlimb":
+            base["levels"] = copy.deepcopy(LONG_BONE_IMAGE_LEVELS)
+            base["schedule"]["pose"] = False
+            schedule = f"image long bones ({why})"
+    if "levels" in user:
+        schedule = "given levels"
+    seg["image_schedule"] = schedule
     return load_config(user, base=base), seg
 
 
@@ -238,21 +275,30 @@ def isosurface(image: Volume, level: float, *, step: int = 1
     return image.index_to_world(verts - 1.0), faces.astype(np.int64)
 
 
-def threshold_start(positions: np.ndarray, faces: np.ndarray, image: Volume, level: float, *,
-                    scale: bool = True) -> np.ndarray:
-    """4x4 similarity taking the template (``positions``, mm) onto ``image``'s iso-surface.
+def threshold_start(template: Template, image: Volume, level: float, *, scale: bool = True
+                    ) -> tuple[np.ndarray, list[str]]:
+    """(4x4 similarity taking the template onto ``image``'s bone surface, warnings).
 
     The target's own bone surface: marching cubes of the image at ``level`` (e.g. 200 HU
-    for CT), with a 2-voxel stride above 2e5 voxels (a start needs no sub-voxel detail);
-    then :func:`skelmorph.registration.align.align_skeleton` (inertia axes + similarity
-    ICP). Uses no ground truth.
+    for CT), with a 2-voxel stride above 2e5 voxels (a start needs no sub-voxel detail),
+    checked and cleaned like any target surface; then the surface registration's robust
+    start (:func:`skelmorph.registration.start.initial_placement`, ``method =
+    "inertia"``: inertia candidates, also shifted along the target's long axis, each
+    refined by similarity ICP, the best by median symmetric distance; the mirrored fit
+    compared: a target of the other side is reported in the warnings). Uses no ground
+    truth.
     """
-    from .registration.align import align_skeleton
+    from .registration.config import load_config
+    from .registration.start import initial_placement
+    from .registration.target import surface_target
 
     step = 2 if np.prod(image.shape) > 2e5 else 1
     tv, tf = isosurface(image, level, step=step)
-    return align_skeleton(np.asarray(positions, float), np.asarray(faces, np.int64), tv, tf,
-                          scale=scale).matrix
+    cfg = load_config()
+    target = surface_target(template, (tv, tf), cfg["correspondences"])
+    initial = dict(cfg["initial"], method="inertia", scale=bool(scale))
+    start = initial_placement(template, target, initial, None)
+    return start.matrix, list(start.warnings)
 
 
 def make_features(image: Volume, options: Mapping, ranges: np.ndarray | None = None):
@@ -421,22 +467,27 @@ class RobustCorrespondences:
     Rejection: accepted displacements longer than ``median + max(kappa * 1.4826 MAD,
     floor_mm)`` of the accepted lengths are dropped (one pass; robust statistics, so a
     share of matches on a neighbouring bone cannot widen the gate); ``kappa = 0`` keeps
-    all. Leash (``leash_mm > 0``): a goal farther than ``leash_mm`` from the vertex's
-    ``start`` position is dropped (the search trusts the start to that distance and
-    cannot walk, iteration by iteration, onto a neighbouring bone). Scale guard: while
-    ``guard(progress)`` is true (the whole-skeleton level), the
-    matches' weighted similarity scale (``masses`` x valid, Umeyama) is limited so that the
-    template's scale relative to ``start`` (N, 3) stays in ``scale_bounds``: the radial
-    part ``(s - s') R (x - c)`` is taken off every accepted displacement, which leaves the
-    rotation and translation of the fit unchanged and its scale ``s'``. Matches keep
+    all; so does ``reject(progress)`` false (``[segment] kappa_levels = "rigid"``: the
+    clusters levels ungated; on the 1 mm CT phantom 0.53 -> 0.45 mm, the foot's parts
+    that must move most are no longer cut, but on the held-out real CT vertebrae 1.24 ->
+    1.48 mm and on the 3 mm MRI 1.47 -> 1.95 mm: the default gates every level). Leash (``leash_mm >
+    0``): a goal farther than ``leash_mm`` from the vertex's ``start`` position is dropped
+    (the search trusts the start to that distance and cannot walk, iteration by
+    iteration, onto a neighbouring bone). Scale guard: while ``guard(progress)`` is true
+    (the whole-skeleton level), the matches' weighted similarity scale (``masses`` x
+    valid, Umeyama) is limited so that the template's scale relative to ``start`` (N, 3)
+    stays in ``scale_bounds``: the radial part ``(s - s') R (x - c)`` is taken off every
+    accepted displacement, which leaves the rotation and translation of the fit unchanged
+    and its scale ``s'``. Matches keep
     ``displacement``, ``valid``, ``similarity``.
     """
 
     def __init__(self, inner, kappa: float = 2.5, *, floor_mm: float = 0.0,
                  masses: np.ndarray | None = None, start: np.ndarray | None = None,
                  scale_bounds: tuple[float, float] | None = None, guard=None,
-                 leash_mm: float = 0.0) -> None:
+                 leash_mm: float = 0.0, reject=None) -> None:
         self.inner = inner
+        self.reject = reject
         self.leash_mm = float(leash_mm)
         self.kappa = float(kappa)
         self.floor_mm = float(floor_mm)
@@ -452,7 +503,7 @@ class RobustCorrespondences:
         disp = np.asarray(m.displacement, float)
         length = np.linalg.norm(disp, axis=1)
         ok = m.valid.copy()
-        if self.kappa > 0 and ok.sum() > 2:
+        if self.kappa > 0 and ok.sum() > 2 and (self.reject is None or self.reject(progress)):
             d = length[ok]
             med = np.median(d)
             mad = 1.4826 * np.median(np.abs(d - med))
@@ -483,6 +534,19 @@ class RobustCorrespondences:
         R = S[:3, :3] / s
         c = (w[:, None] * x).sum(0) / w.sum()
         return disp - np.where(ok[:, None], (s - s_new) * (x - c) @ R.T, 0.0)
+
+
+def _band_stats(reference, target) -> dict | None:
+    """How much of the feature volumes the band features computed (None: not bricked)."""
+    out = {}
+    for name, feat in (("reference", reference), ("target", target)):
+        b = getattr(feat, "bricks", None)
+        if b is None:
+            return None
+        out[name] = {"bricks_computed": b.n_computed, "bricks": b.n_bricks,
+                     "voxels_computed": b.n_computed * b.pool.shape[1] ** 3,
+                     "compute_s": round(b.compute_s, 3)}
+    return out
 
 
 def _bone_scores(features, reference_features: np.ndarray, positions: np.ndarray,
@@ -532,7 +596,7 @@ def segment(template: Template, reference_image: Volume | str | Path,
     if not isinstance(template, Template):
         raise TemplateError(f"segment needs a Template, got {type(template).__name__}")
     template.validate()
-    cfg, opts = image_config(config)
+    cfg, opts = image_config(config, template)
     if feature is not None:
         if feature not in ("moments", "profiles"):
             raise TemplateError(f"unknown feature {feature!r}; use 'moments' or 'profiles'")
@@ -570,6 +634,7 @@ def segment(template: Template, reference_image: Volume | str | Path,
 
     # start (before the features: the target's features are made around it)
     t0 = time.perf_counter()
+    start_warnings: list[str] = []
     if isinstance(initial_transform, str) or (initial_transform is None
                                               and opts["start"] == "threshold"):
         mode = initial_transform or opts["start"]
@@ -579,8 +644,8 @@ def segment(template: Template, reference_image: Volume | str | Path,
         if opts["start_threshold"] is None:
             raise TemplateError("start = 'threshold' needs [segment] start_threshold (the "
                                 "target's bone intensity level, e.g. 200 for CT in HU)")
-        T0 = threshold_start(template.rest, template.faces, tgt_img,
-                             float(opts["start_threshold"]), scale=bool(opts["start_scale"]))
+        T0, start_warnings = threshold_start(template, tgt_img, float(opts["start_threshold"]),
+                                             scale=bool(opts["start_scale"]))
     elif initial_transform is None:
         T0 = np.eye(4)
     else:
@@ -593,7 +658,7 @@ def segment(template: Template, reference_image: Volume | str | Path,
 
     # features: kernels at least two voxels wide, only in a box around the template,
     # intensities CT-absolute or MRI-normalised around the bone edge, ranges from the band
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     voxel = float(max(ref_img.spacing.max(), tgt_img.spacing.max()))
     opts["sigma0_mm"] = max(float(opts["sigma0_mm"]), voxel)
     band = float(opts["band_mm"])
@@ -618,13 +683,18 @@ def segment(template: Template, reference_image: Volume | str | Path,
     reference_features = ref_feat.reference(ref_pos, normals)
     ranges = getattr(ref_feat, "ranges", None)
     tgt_feat = ref_feat if same else make_features(tgt_n, opts, ranges)
-    times["features_s"] = time.perf_counter() - t0
-
     levels = cfg["levels"]
     if opts["range_mode"] == "levels":
         range_fn = LevelRange(level_ranges(levels, bone_scale(template), voxel, opts))
     else:
         range_fn = None
+    if hasattr(tgt_feat, "prepare"):  # the band the first level's search reads
+        first = range_fn(0.0) if range_fn is not None else float(opts["range_start_mm"])
+        tgt_feat.prepare(start, vertex_normals(start, template.faces), first,
+                         int(opts["n_samples"]))
+    times["features_s"] = time.perf_counter() - t0
+    times["features_cpu_s"] = time.process_time() - c0
+
     corr = ImageCorrespondences(tgt_feat, reference_features, template.faces,
                                 range_start_mm=float(opts["range_start_mm"]),
                                 range_end_mm=float(opts["range_end_mm"]),
@@ -634,11 +704,13 @@ def segment(template: Template, reference_image: Volume | str | Path,
     n_lv = len(levels)
     leash = float(opts["range_start_mm"]) if opts["leash_mm"] < 0 else float(opts["leash_mm"])
     skeleton_levels = {i for i, spec in enumerate(levels) if spec.get("kind") == "skeleton"}
+    gated = {i for i, spec in enumerate(levels)
+             if opts["kappa_levels"] == "all" or spec.get("kind") != "clusters"}
     corr = RobustCorrespondences(
         corr, float(opts["kappa"]), floor_mm=voxel, masses=template.vertex_masses(),
         start=start, scale_bounds=(float(opts["scale_min"]), float(opts["scale_max"])),
         guard=lambda p: level_of(p, n_lv) in skeleton_levels,
-        leash_mm=leash)
+        leash_mm=leash, reject=lambda p: level_of(p, n_lv) in gated)
     t0 = time.perf_counter()
     reg = register(template, None, cfg, correspondences=corr, initial_transform=T0,
                    progress=progress)
@@ -654,38 +726,56 @@ def segment(template: Template, reference_image: Volume | str | Path,
     moved = np.array([np.linalg.norm(reg.template.rest[template.vertex_bone == b].mean(0)
                                      - start[template.vertex_bone == b].mean(0))
                       for b in range(template.n_bones)])
-    bone_verdicts = image_verdicts(start_scores, final_scores, size_ratio, valid_last,
-                             moved_mm=moved, trusted_mm=leash if leash > 0 else np.inf)
 
     t0 = time.perf_counter()
     result_t = reg.template
     labels = rasterize_labels(result_t.rest, result_t.faces, result_t.vertex_bone, tgt_img)
     meshes = {name: result_t.bone_mesh(b) for b, name in enumerate(result_t.bone_names)}
     times["labels_s"] = time.perf_counter() - t0
+    truth_meshes = truth_b = extra = None
+    d_start = d_final = None
+    if truth is not None:  # the truth also rates the result against its start
+        from .metrics import per_bone_surface_metrics
+
+        t0 = time.perf_counter()
+        extra, truth_meshes, truth_b = evaluate(result_t, result_t.rest, labels, truth, ids)
+        start_rows = {r["bone"]: r["mean"] for r in
+                      per_bone_surface_metrics(start, template, truth_meshes)}
+        for row in extra["bones"]:
+            row["start_mean"] = start_rows.get(row["bone"], float("nan"))
+        final_rows = {r["bone"]: r["mean"] for r in extra["bones"]}
+        d_start = np.array([start_rows.get(n, np.nan) for n in template.bone_names])
+        d_final = np.array([final_rows.get(n, np.nan) for n in template.bone_names])
+        times["metrics_s"] = time.perf_counter() - t0
+    checks = image_bone_checks(start_scores, final_scores, size_ratio, valid_last,
+                               moved_mm=moved, trusted_mm=leash if leash > 0 else np.inf,
+                               start_truth_mm=d_start, final_truth_mm=d_final)
+    bone_verdicts = [c[0] for c in checks]
     corr_ms = [h["correspondences_ms"] for h in reg.history]
     metrics: dict = {
-        "feature": opts["feature"], "n_vertices": template.n_vertices,
+        "feature": opts["feature"], "image_schedule": opts["image_schedule"],
+        "n_vertices": template.n_vertices,
         "n_bones": template.n_bones, "iterations": len(reg.history),
         "correspondences_ms_median": float(np.median(corr_ms)) if corr_ms else float("nan"),
         "final_valid_share": reg.history[-1]["valid_share"] if reg.history else float("nan"),
         "initial_transform": T0.tolist(),
         "target_shape": list(tgt_img.shape), "target_spacing_mm": tgt_img.spacing.tolist(),
         "feature_box_shape": list(tgt_n.shape), "sigma0_mm": float(opts["sigma0_mm"]),
+        "feature_band": _band_stats(ref_feat, tgt_feat),
         "intensity": {"reference": how_ref, "target": how_tgt},
         "search_ranges_mm": (range_fn.ranges if range_fn is not None else None),
         "verdicts": dict(zip(template.bone_names, bone_verdicts, strict=True)),
-        "verdict": ("failed" if "failed" in bone_verdicts else
+        "verdict_reasons": {n: c[1] for n, c in zip(template.bone_names, checks, strict=True)
+                            if c[0] != "ok"},
+        "verdict": ("failed" if "failed" in bone_verdicts or start_warnings else
                     "suspect" if "suspect" in bone_verdicts else "ok"),
+        "start_warnings": start_warnings,
         "similarity_start": start_scores.tolist(), "similarity_final": final_scores.tolist(),
         "size_ratio": size_ratio.tolist(),
     }
-    truth_meshes = truth_b = None
-    if truth is not None:
-        t0 = time.perf_counter()
-        extra, truth_meshes, truth_b = evaluate(result_t, result_t.rest, labels, truth, ids)
+    if extra is not None:
         metrics.update(extra)
         metrics["truth_resampled"] = truth_resampled
-        times["metrics_s"] = time.perf_counter() - t0
     times["total_s"] = time.perf_counter() - t_all
     metrics["timings_s"] = dict(times)
     return SegmentationResult(

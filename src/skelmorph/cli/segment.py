@@ -1,10 +1,15 @@
 """``skelmorph segment TEMPLATE --reference REF TARGET -o OUT``: bones segmented in a CT /
-MRI image by registration with image correspondences (:mod:`skelmorph.segment`)."""
+MRI image by registration with image correspondences (:mod:`skelmorph.segment`).
+
+Exit codes: 0 ok or suspect; 3 the verdict is ``failed`` (a bone's image similarity fell,
+it left the region its start is trusted to, or, with ``--truth``, it ended farther from
+the truth than its start); 2 bad input. One ``warning:`` line per bad bone (stderr)."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -49,11 +54,19 @@ def _cmd_segment(args: argparse.Namespace) -> int:
                                               start_threshold=float(args.start_threshold))
         config = base
     initial = None
+    if args.initial_transform and args.landmarks:
+        raise TemplateError("give either --initial-transform or --landmarks, not both")
     if args.initial_transform:
         from ..formats.images import load_transform
 
         initial = load_transform(args.initial_transform, frame=args.transform_frame,
                                  invert=args.invert_transform)
+    if args.landmarks:
+        from ..formats.images import landmark_transform, load_landmarks
+
+        a, _ = load_landmarks(args.landmarks[0], frame=args.transform_frame)
+        b, _ = load_landmarks(args.landmarks[1], frame=args.transform_frame)
+        initial = landmark_transform(a, b, scale=not args.rigid_landmarks)
     result = segment(template, args.reference, args.target, reference_positions=ref_positions,
                      feature=args.feature, config=config, ground_truth=args.truth,
                      truth_ids=truth_ids, initial_transform=initial, progress=True)
@@ -67,7 +80,11 @@ def _cmd_segment(args: argparse.Namespace) -> int:
         line += (f"; mean surface distance {m['mean_distance']:.2f} mm, "
                  f"mean Dice {m['mean_dice']:.3f}")
     print(line + f" -> {args.output}")
-    return 0
+    for warning in m.get("start_warnings", []):
+        print(f"warning: start: {warning}", file=sys.stderr)
+    for name, reason in m.get("verdict_reasons", {}).items():
+        print(f"warning: {name}: {m['verdicts'][name]} ({reason})", file=sys.stderr)
+    return 3 if m["verdict"] == "failed" else 0
 
 
 def add_commands(subparsers) -> None:
@@ -91,8 +108,16 @@ def add_commands(subparsers) -> None:
                         "(x_target = M x_template, LPS mm; see --transform-frame) or an ITK "
                         "transform file (.tfm/.h5/.mat, 3D Slicer's saved transforms: LPS, "
                         "resampling direction, inverted on reading)")
+    p.add_argument("--landmarks", nargs=2, metavar=("TEMPLATE_POINTS", "IMAGE_POINTS"),
+                   help="start from corresponding landmarks (>= 3, same order) on the "
+                        "template and in TARGET_IMAGE: the least-squares similarity between "
+                        "them; 3D Slicer markups (.mrk.json, .fcsv: their coordinate "
+                        "system is read) or text 'x y z' per line (see --transform-frame)")
+    p.add_argument("--rigid-landmarks", action="store_true",
+                   help="the landmark start without scale (rigid)")
     p.add_argument("--transform-frame", choices=("lps", "ras"), default="lps",
-                   help="frame of a 4x4 text matrix (default lps; ras: 3D Slicer's scene)")
+                   help="frame of a 4x4 text matrix or a text landmark file (default lps; "
+                        "ras: 3D Slicer's scene)")
     p.add_argument("--invert-transform", action="store_true",
                    help="invert the --initial-transform (a file written the other way)")
     p.add_argument("--ras", action="store_true",
@@ -103,7 +128,8 @@ def add_commands(subparsers) -> None:
     p.add_argument("--truth-ids", metavar="JSON",
                    help="JSON {label id: bone name} for --truth (default: b+1 -> bone b)")
     p.add_argument("--start-threshold", type=float, default=None, metavar="LEVEL",
-                   help="start by aligning to the target's iso-surface at LEVEL (e.g. 200 HU)")
+                   help="start automatically: the target's iso-surface at LEVEL (e.g. 200 "
+                        "HU), then the surface registration's robust start on it")
     p.add_argument("--config", metavar="FILE", help="TOML: registration sections + [segment]")
     p.add_argument("--no-pictures", action="store_true", help="skip the PNG pictures")
     p.set_defaults(func=_cmd_segment)
