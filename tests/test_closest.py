@@ -286,3 +286,31 @@ def test_bad_input_raises_one_line_errors():
         bvh.query(np.zeros((1, 3)), max_distance=-1.0)
     with pytest.raises(TemplateError):
         TriangleBVH(V, np.array([[0, 1, 2]]), leaf_size=0)
+
+
+def test_one_thread_and_all_threads_give_the_same_answer(lunate):
+    """Small queries run on one thread (geometry.threads.threads_for): each point's answer
+    is bit-identical to the same point's in a large (parallel) query, and the thread count
+    comes back afterwards."""
+    import numba
+
+    from skelmorph.geometry import threads
+
+    v, f = lunate
+    bvh = TriangleBVH(v, f)
+    rng = np.random.default_rng(3)
+    big = 4 * threads.SERIAL_BELOW
+    p = v[rng.integers(0, len(v), big)] + rng.normal(scale=0.5, size=(big, 3))
+    before = numba.get_num_threads()
+    with threads.threads_for(big) as used:
+        assert used == before
+    with threads.threads_for(10) as used:
+        assert used == 1 and numba.get_num_threads() == 1
+    assert numba.get_num_threads() == before
+    whole = bvh.query(p)  # all threads
+    for n in (1, 100, threads.SERIAL_BELOW - 1):
+        part = bvh.query(p[:n])  # one thread
+        np.testing.assert_array_equal(part.face, whole.face[:n])
+        np.testing.assert_array_equal(part.distance, whole.distance[:n])
+        np.testing.assert_array_equal(part.points, whole.points[:n])
+        np.testing.assert_array_equal(part.barycentric, whole.barycentric[:n])

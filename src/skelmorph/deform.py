@@ -48,6 +48,7 @@ from scipy.spatial import cKDTree
 
 from .geometry.mesh import as_points
 from .geometry.polar import polar_rotations_block
+from .geometry.threads import threads_for
 from .model import TemplateError
 
 __all__ = [
@@ -204,7 +205,8 @@ def _radius_rows(pts: np.ndarray, queries: np.ndarray, radius: float, max_entrie
     counts = np.empty(len(q), dtype=np.int64)
     r2 = radius * radius
     ptr = np.zeros(len(q) + 1, dtype=np.int64)
-    _grid_neighbours(q, pts, order, skeys, lo, cell, dims, r2, ptr, counts, True)
+    with threads_for(len(q)):  # queries are independent: same rows on any threads
+        _grid_neighbours(q, pts, order, skeys, lo, cell, dims, r2, ptr, counts, True)
     np.cumsum(counts, out=ptr[1:])
     if ptr[-1] > max_entries:
         raise TemplateError(
@@ -212,7 +214,8 @@ def _radius_rows(pts: np.ndarray, queries: np.ndarray, radius: float, max_entrie
             f"{max_entries:,}): use a smaller size, size=inf, or centre_spacing"
         )
     out = np.empty(ptr[-1], dtype=np.int64)
-    _grid_neighbours(q, pts, order, skeys, lo, cell, dims, r2, ptr, out, False)
+    with threads_for(len(q)):
+        _grid_neighbours(q, pts, order, skeys, lo, cell, dims, r2, ptr, out, False)
     return ptr, out
 
 

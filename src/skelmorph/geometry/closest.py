@@ -14,7 +14,8 @@ triangle is then evaluated once more with Ericson's region method (Real-Time Col
 Detection, 5.1.5), with an explicit fallback to the three edges for degenerate
 (zero-area, collinear, duplicate-vertex) triangles, which gives the reported point,
 distance and barycentrics. Distances are in the units of the input (mm in skelmorph).
-Everything is float64; the queries run in parallel over points (numba ``prange``).
+Everything is float64; the queries run in parallel over points (numba ``prange``), on one
+thread for small queries (:func:`skelmorph.geometry.threads.threads_for`).
 
 The tree is built once per topology and *refit* (bounds recomputed, O(m)) when vertices
 move, which is what the backward query onto a deforming template needs every iteration.
@@ -28,6 +29,7 @@ import numba as nb
 import numpy as np
 
 from skelmorph.geometry.mesh import as_points
+from skelmorph.geometry.threads import threads_for
 from skelmorph.model import TemplateError
 
 __all__ = [
@@ -894,10 +896,12 @@ class TriangleBVH:
                     f"TriangleBVH.query: hint_faces has {len(hints)} entries for {len(p)} points"
                 )
             use = True
-        q, dist, face, bary = _query(
-            p, self._tri, self._order, self._inv_order, self._box, self._left, self._first,
-            self._count, self.depth, max_d2, hints, use, self.faces, self.vertices,
-        )  # fmt: skip
+        with threads_for(len(p)):  # points are independent: same answer on any threads
+            q, dist, face, bary = _query(
+                p, self._tri, self._order, self._inv_order, self._box, self._left,
+                self._first, self._count, self.depth, max_d2, hints, use, self.faces,
+                self.vertices,
+            )  # fmt: skip
         if np.isfinite(max_distance):
             out = dist > max_distance
             if out.any():
