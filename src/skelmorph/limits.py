@@ -187,6 +187,12 @@ def _angles_array(angles: np.ndarray | JointLimits, n: int | None = None) -> np.
     return a
 
 
+def _kernel_array(a: np.ndarray) -> np.ndarray:
+    """``a`` as the kernels take it: float64, C-contiguous, writable (a copy when read-only),
+    so each kernel is compiled for one array type only (read-only arrays are another)."""
+    return np.require(a, dtype=np.float64, requirements=["C", "W"])
+
+
 def as_vectors(r: np.ndarray, what: str = "rotation vector") -> np.ndarray:
     """``r`` as a float array of 3-vectors (..., 3); a one-line error if not, or not finite."""
     r = np.asarray(r, dtype=float)
@@ -222,9 +228,9 @@ def closest_point_on_limits(v: np.ndarray, angles: np.ndarray | JointLimits) -> 
     """
     v = as_vectors(v)
     if v.ndim == 1:
-        return _closest_point_nb(v.copy(), np.ascontiguousarray(_angles_array(angles)))
+        return _closest_point_nb(v.copy(), _kernel_array(_angles_array(angles)))
     V = np.ascontiguousarray(v.reshape(-1, 3))
-    a = np.ascontiguousarray(_angles_array(angles, len(V)))
+    a = _kernel_array(_angles_array(angles, len(V)))
     return _closest_points_nb(V, a).reshape(v.shape)
 
 
@@ -272,13 +278,13 @@ def project_rotation(r: np.ndarray, angles: np.ndarray | JointLimits) -> np.ndar
     the one with the smaller geodesic rotation change ``angle(R(p)^T R(r))`` is returned.
     """
     r = as_vectors(r).reshape(3).copy()
-    return project_rotation_nb(r, np.ascontiguousarray(_angles_array(angles)))
+    return project_rotation_nb(r, _kernel_array(_angles_array(angles)))
 
 
 def project_rotations(R: np.ndarray, angles: np.ndarray) -> np.ndarray:
     """:func:`project_rotation` of each row of ``R`` (J, 3) with its limits ``angles`` (J, 3, 2)."""
     R = np.ascontiguousarray(as_vectors(R).reshape(-1, 3))
-    a = np.ascontiguousarray(_angles_array(angles, len(R)))
+    a = _kernel_array(_angles_array(angles, len(R)))
     return _project_rotations_nb(R, a)
 
 

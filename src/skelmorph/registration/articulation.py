@@ -62,7 +62,7 @@ def articulated_sweep_nb(T, W, Sr, Sg, C, fixed, moving, is_child, joint, sb_fla
             M = T[moving[s]] @ Fm[s]
             Q = D @ M
             J = np.linalg.inv(P) @ Q if is_child[s] else np.linalg.inv(Q) @ P
-            r = matrix_to_rotvec_nb(J[:3, :3])
+            r = matrix_to_rotvec_nb(np.ascontiguousarray(J[:3, :3]))  # one layout
             rp = project_rotation_nb(r, limits[joint[s]])
             if np.max(np.abs(rp - r)) > 1e-9:
                 Jp = J.copy()
@@ -117,7 +117,8 @@ class Articulation:
         self.subtree_bones = [np.array(below(m)) for _, _, m, _ in self.steps]
         # the tree as arrays for articulated_sweep_nb
         steps = np.array(self.steps, dtype=np.int64).reshape(-1, 4)
-        self._joint, self._fixed, self._moving = steps[:, 0], steps[:, 1], steps[:, 2]
+        self._joint, self._fixed, self._moving = (np.ascontiguousarray(steps[:, k])
+                                                   for k in range(3))
         self._is_child = steps[:, 3].astype(bool)
         self._sb_start = np.cumsum([0] + [len(b) for b in self.subtree_bones]).astype(np.int64)
         self._sb_flat = np.concatenate([np.zeros(0, dtype=np.int64)] + self.subtree_bones
@@ -160,7 +161,7 @@ class Articulation:
         G = kabsch_from_moments(W.sum(), Sx, Sg.sum(axis=0), Cgx)[0]
         T = np.ascontiguousarray(G[None] @ T)
         lim = (np.zeros((1, 3, 2)) if limits is None
-               else np.ascontiguousarray(limits, dtype=float))
+               else np.require(limits, dtype=float, requirements=["C", "W"]))
         articulated_sweep_nb(T, W, Sr, Sg, C, self._fixed, self._moving, self._is_child,
                                   self._joint, self._sb_flat, self._sb_start, self._Ff,
                                   self._Fm, lim, limits is not None)
