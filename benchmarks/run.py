@@ -13,6 +13,10 @@ Sections (each also runs alone: ``python benchmarks/<name>.py``):
 * ``closest``, ``deform``, ``pose``, ``statistics``, ``image`` — the kernels, each with
   its baseline measured in the same run;
 * ``demo`` — the demo's accuracy against its known ground truth, over seeds;
+* ``first_run`` — ``skelmorph demo`` end to end as a user runs it (a fresh process each
+  time): once from an empty numba cache (every kernel compiled: a fresh install) and then
+  warm, wall and CPU (user + sys) seconds, the load average before each run, and the
+  kernels compiled with their extra specialisations (should be none);
 * ``fig2`` — the paper's Fig. 2 comparison (independent bones / one body / skelmorph);
 * ``posed`` — issue 4's subjects posed over, near and beyond the joint limits, from the
   rigid start and from the joint search start;
@@ -116,11 +120,64 @@ def demo_accuracy(seeds=(0, 1, 2)) -> dict:
     return {"seeds": rows}
 
 
+def _demo_process(out: Path, env: dict) -> dict:
+    """One ``skelmorph demo -o out -q`` in a fresh process: wall, CPU (user + sys) s."""
+    import os
+    import shutil
+    import subprocess
+
+    shutil.rmtree(out, ignore_errors=True)
+    load = os.getloadavg()[0]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "skelmorph.cli", "demo", "-o", str(out), "-q"],
+                   env=env, check=True)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    metrics = json.loads((out / "metrics.json").read_text())
+    return {"wall_s": wall, "cpu_s": cpu, "load_before": load,
+            "surface_mean_mm": metrics["truth"]["surface_summary"]["mean"],
+            "registration_s": metrics["timings"]["total_s"]}
+
+
+def first_run(warm_repeats: int = 3) -> dict:
+    """The demo end to end from an empty numba cache (a fresh install), then warm."""
+    import os
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        cache = Path(tmp) / "numba-cache"
+        cache.mkdir()
+        env = dict(os.environ, NUMBA_CACHE_DIR=str(cache), MPLBACKEND="Agg")
+        cold = _demo_process(Path(tmp) / "out", env)
+        kernels = sorted(p.name.split(".py")[0] for p in cache.rglob("*.nbi"))
+        extra = sorted(p.name for p in cache.rglob("*.nbc") if not p.name.endswith(".1.nbc"))
+        warm = [_demo_process(Path(tmp) / "out", env) for _ in range(warm_repeats)]
+    return {"cold": cold, "warm": warm, "kernels_compiled": len(kernels),
+            "extra_specialisations": extra,
+            "warm_median_wall_s": float(np.median([w["wall_s"] for w in warm])),
+            "warm_median_cpu_s": float(np.median([w["cpu_s"] for w in warm]))}
+
+
+def _print_first_run(r: dict) -> None:
+    c = r["cold"]
+    print("\nskelmorph demo end to end (fresh process; load average before each run):")
+    print(f"  cold numba cache: {c['wall_s']:.1f} s wall, {c['cpu_s']:.1f} s CPU "
+          f"(load {c['load_before']:.1f}); {r['kernels_compiled']} kernels compiled, "
+          f"extra specialisations: {r['extra_specialisations'] or 'none'}")
+    for w in r["warm"]:
+        print(f"  warm:             {w['wall_s']:.1f} s wall, {w['cpu_s']:.1f} s CPU "
+              f"(load {w['load_before']:.1f}; registration {w['registration_s']:.1f} s)")
+
+
 def _section(name: str, quick: bool):
     if name == "registration":
         return registration(quick)
     if name == "demo":
         return demo_accuracy((0,) if quick else (0, 1, 2))
+    if name == "first_run":
+        return first_run(1 if quick else 3)
     if name == "posed":
         import bench_posed
 
@@ -152,7 +209,7 @@ def _section(name: str, quick: bool):
 
 
 SECTIONS = ("registration", "closest", "deform", "pose", "statistics", "image", "segment",
-            "demo", "fig2", "posed", "lowerlimb", "cohort", "robustness")
+            "demo", "first_run", "fig2", "posed", "lowerlimb", "cohort", "robustness")
 
 
 def _print_segment(r: dict) -> None:
@@ -200,6 +257,8 @@ def main(argv=None) -> int:
             _print_registration(results[name])
         elif name == "segment":
             _print_segment(results[name])
+        elif name == "first_run":
+            _print_first_run(results[name])
         elif name == "posed":
             import bench_posed
 
