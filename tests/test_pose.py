@@ -811,3 +811,20 @@ def test_central_root(hand, leg):
     assert g[root] == g[hand.bone_index("capitate_r")]  # the palm, not the forearm
     assert root == central_root_reference(hand)
     assert central_root(leg) == central_root_reference(leg)
+
+
+def test_limit_kernels_are_compiled_for_writable_arrays_only():
+    """Read-only limits (e.g. a frozen model's) reach the kernels as writable C arrays, so
+    each kernel has one specialisation (a read-only array type compiled them again)."""
+    from skelmorph import limits
+
+    a = np.full((4, 3, 2), 0.5)
+    a.setflags(write=False)
+    r = np.array([[1.0, 0.0, 0.0]] * 4)
+    expected = limits.project_rotations(r, a.copy())
+    np.testing.assert_array_equal(limits.project_rotations(r, a), expected)
+    np.testing.assert_array_equal(limits.project_rotation(r[0], a[0]), expected[0])
+    for kernel in (limits._project_rotations_nb, limits.project_rotation_nb):
+        for sig in kernel.signatures:
+            arrays = [t for t in sig if hasattr(t, "mutable")]
+            assert all(t.mutable and t.layout == "C" for t in arrays), sig
