@@ -287,3 +287,18 @@ def test_readme_benchmark_commands_exist(line):
             if tok == "--only" and script.name == "run.py":
                 unknown = set(tokens[i + 1].split(",")) - set(_sections(script))
                 assert not unknown, f"README: run.py --only names unknown sections {unknown}"
+
+
+def test_config_prints_under_an_ascii_locale(capsys):
+    """``skelmorph config`` reads its UTF-8 TOML as UTF-8 whatever the locale (a library
+    that sets the C locale, as found by the run above in the whole suite, made the
+    defaults' ``—`` a UnicodeDecodeError)."""
+    import locale
+
+    before = locale.setlocale(locale.LC_ALL)
+    locale.setlocale(locale.LC_ALL, "C")
+    try:
+        assert main(["config"]) == 0 and main(["config", "lowerlimb"]) == 0
+    finally:
+        locale.setlocale(locale.LC_ALL, before)
+    assert "[[levels]]" in capsys.readouterr().out

@@ -10,7 +10,7 @@ def default_config_text() -> str:
     """The default registration schedule, as the TOML text shipped with skelmorph."""
     from ..registration import default_config_path
 
-    return default_config_path().read_text()
+    return default_config_path().read_text(encoding="utf-8")
 
 
 def preset_text(name: str) -> str:
@@ -20,7 +20,7 @@ def preset_text(name: str) -> str:
 
     if name not in presets():
         raise TemplateError(f"unknown preset {name!r}; the presets: {', '.join(presets())}")
-    return (default_config_path().parent / "presets" / f"{name}.toml").read_text()
+    return (default_config_path().parent / "presets" / f"{name}.toml").read_text(encoding="utf-8")
 
 
 def _cmd_config(args: argparse.Namespace) -> int:

@@ -29,7 +29,7 @@ def _cmd_segment(args: argparse.Namespace) -> int:
     truth_ids = None
     if args.truth_ids:
         try:
-            raw = json.loads(Path(args.truth_ids).read_text())
+            raw = json.loads(Path(args.truth_ids).read_text(encoding="utf-8"))
             truth_ids = {int(k): str(v) for k, v in raw.items()}
         except (OSError, ValueError, AttributeError) as exc:
             raise TemplateError(f"--truth-ids {args.truth_ids}: not a JSON object "
@@ -42,7 +42,7 @@ def _cmd_segment(args: argparse.Namespace) -> int:
             if not path.is_file():
                 raise TemplateError(f"configuration file not found: {path}")
             try:
-                base = tomllib.loads(path.read_text())
+                base = tomllib.loads(path.read_text(encoding="utf-8"))
             except tomllib.TOMLDecodeError as exc:
                 raise TemplateError(f"configuration {path} is not valid TOML: {exc}") from None
         base.setdefault("segment", {}).update(start="threshold",

@@ -114,10 +114,10 @@ def report_data(result_dir, *, max_faces: int = 30_000) -> dict:
         raise TemplateError(f"{d} is not a registration result folder (no model/): give the "
                             "folder written by `skelmorph register -o`")
     model = load_native(d / "model")
-    metrics = json.loads((d / "metrics.json").read_text()) if (d / "metrics.json").is_file() \
-        else {}
-    history = json.loads((d / "history.json").read_text()) if (d / "history.json").is_file() \
-        else []
+    metrics = (json.loads((d / "metrics.json").read_text(encoding="utf-8"))
+               if (d / "metrics.json").is_file() else {})
+    history = (json.loads((d / "history.json").read_text(encoding="utf-8"))
+               if (d / "history.json").is_file() else [])
     target = _load_result_target(d)
     if target is not None:
         err = TriangleBVH(np.asarray(target[0], float), np.asarray(target[1], np.int64)).query(
