@@ -2,8 +2,9 @@
 
 A parallel region costs a wake-up and a barrier of every worker thread. On a quiet
 machine that is tens of microseconds; on a busy one (more runnable processes than
-cores) a worker may wait a whole scheduler slice, and a 100-point closest-point query
-measured 8.0 ms on two threads against 1.2 ms on one (2-core machine, load ~3.7,
+cores) a worker may wait a whole scheduler slice: a closest-point query of 100 points
+(inside a 40k-face sphere) measured 8.0 ms on two threads against 1.2 ms on one, and the
+warm demo's CPU time fell from 21.8 to 14.2 s (2-core machine, load ~3.7-4.9,
 2026-12-16). Kernels whose items are independent (no reduction across the ``prange``)
 give bit-identical results on any number of threads, so small calls of those run on the
 calling thread alone.
