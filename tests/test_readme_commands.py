@@ -74,7 +74,7 @@ def _spans(text: str) -> list[str]:
 def readme_commands(prefix: str) -> list[str]:
     """Every README span starting with ``prefix`` (e.g. ``"skelmorph "``), in order, once."""
     seen = dict.fromkeys(s for s in _spans(README.read_text(encoding="utf-8"))
-                         if s.startswith(prefix) or s == prefix.strip())
+                         if s.startswith(prefix))
     return list(seen)
 
 
