@@ -296,9 +296,11 @@ def threshold_start(template: Template, image: Volume, level: float, *, scale: b
     tv, tf = isosurface(image, level, step=step)
     cfg = load_config()
     target = surface_target(template, (tv, tf), cfg["correspondences"])
-    initial = dict(cfg["initial"], method="inertia", scale=bool(scale))
+    initial = dict(cfg["initial"], method="inertia", scale=bool(scale), mirror="refuse")
     start = initial_placement(template, target, initial, None)
-    return start.matrix, list(start.warnings)
+    return start.matrix, [] if start.mirrored is None else [
+        f"{start.mirrored}: image registration does not mirror the template; give a "
+        "template of the same side"]
 
 
 def make_features(image: Volume, options: Mapping, ranges: np.ndarray | None = None):

@@ -17,13 +17,15 @@ come from **reciprocal** target parts: the template point ``z_k`` that target ve
 ``k`` hits has its own forward closest point ``y(z_k)`` (the forward points of its
 triangle's corners, weighted by ``w``); vertex ``k`` is reciprocal when ``|y_k - y(z_k)|
 <= reciprocal |y_k - z_k| + s`` (``s``: the target's median edge). A connected part of the
-target (a separate bone of a segmentation) that is **unclaimed** — the template area whose
-forward closest points land on it is below a third of its own area — and mostly (over
-half) not reciprocal is anatomy the template lacks (a pelvis beyond a femur, a fibula
+target (a separate bone of a segmentation) at least half as large as the template's
+largest bone that is **unclaimed** — the template area whose forward closest points land
+on it is below a third of its own area — and mostly (over half) not reciprocal is anatomy
+the template lacks (a pelvis beyond a femur, a fibula
 beside a tibia): it is nearest to a template bone whose own closest target lies elsewhere,
 and would otherwise pull that bone over it; its backward pairs are dropped. Within a kept
 part every pair stays (a bone end the template does not reach yet is not reciprocal but
-must pull). A target fused into one part keeps all its pairs.
+must pull). A target fused into one part keeps all its pairs, and so does a small part (a
+finger's bone that a wrong pose left uncovered must still pull its template bone back).
 All exact point-to-triangle distances, float64, mm.
 
 Speed: the two tree queries (each hinted by the last iteration's faces) plus fused numba
@@ -413,13 +415,17 @@ class SurfaceCorrespondences:
         n_parts = len(self.target_part_areas)
         ff = np.where(fwd.face >= 0, fwd.face, 0)
         hit_part = parts[self.target_faces[ff, 0]]
+        face_area = face_areas(positions, self.template_faces)
         area = np.bincount(self.template_faces[:, 0], minlength=len(positions),
-                           weights=face_areas(positions, self.template_faces))
+                           weights=face_area)
+        largest_bone = np.bincount(self.vertex_bone[self.template_faces[:, 0]],
+                                   weights=face_area).max()
         claimed = np.bincount(hit_part, weights=area, minlength=n_parts)
         recip = reciprocal_pairs(self.target_vertices, bwd, fwd.points, self.template_faces,
                                  self.options.reciprocal, self.target_edge)
         share = np.bincount(parts, weights=recip, minlength=n_parts) / np.bincount(parts)
-        lacking = (claimed < self.target_part_areas / 3.0) & (share < 0.5)
+        lacking = ((claimed < self.target_part_areas / 3.0) & (share < 0.5)
+                   & (self.target_part_areas >= 0.5 * largest_bone))
         bok &= ~lacking[parts]
 
     # -------------------------------------------------------------- blended
