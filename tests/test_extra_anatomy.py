@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from helpers import load_subject, make_template, pair_bones
+from helpers import load_subject, make_target, make_template, pair_bones
 
 from skelmorph.correspond.surface import SurfaceCorrespondences, reciprocal_pairs
 from skelmorph.metrics import per_bone_surface_metrics, surface_distances
@@ -40,13 +40,7 @@ def test_a_femur_is_not_pulled_over_a_pelvis_the_template_lacks(lowerlimb):
     template = make_template(a, bones).select_bones(
         [n for n in bones if n != "pelvis"])
     s = load_subject(b)
-    verts, faces, off = [], [], 0
-    for n in bones:
-        v, f = s.bones[n]
-        verts.append(v)
-        faces.append(f + off)
-        off += len(v)
-    target = (np.concatenate(verts), np.concatenate(faces))
+    target = make_target(b, bones)
     truth = {n: s.bones[n] for n in bones if n != "pelvis"}
 
     def femur_error(reciprocal: float) -> tuple[float, object]:
