@@ -82,3 +82,18 @@ def test_a_mirrored_lower_limb_is_registered_by_the_mirrored_template(lowerlimb,
         "initial": {"mirror": "refuse"}, "schedule": {"max_iterations": 2},
         "levels": [{"kind": "skeleton"}]})
     assert not refused.mirrored and refused.verdict.status == "failed"
+
+
+@pytest.mark.parametrize("suffix", [".xml", ".osim"])
+def test_a_mirrored_model_is_written_and_read_back(hand, tmp_path, suffix):
+    """The mirror of MyoHand is a valid model for the exporters: MJCF and OpenSim give back
+    its vertices and its (swapped) limits."""
+    from skelmorph import formats
+
+    m = mirrored(hand)
+    path = tmp_path / f"mirror{suffix}"
+    formats.save(m, str(path))
+    back = formats.load(str(path))
+    assert np.abs(back.rest - m.rest).max() < 1e-4  # MJCF writes 6 digits in metres
+    for a, b in zip(back.joints, m.joints, strict=True):
+        assert np.allclose(a.limits.angles, b.limits.angles, atol=1e-9)
