@@ -109,7 +109,8 @@ def register(
         target = _target(template, target_input, correspondences, target_labels, cfg)
         searcher = _searcher(template, target, scale_mm, cfg)
         start = dataclasses.replace(
-            initial_placement(template, target, cfg["initial"], searcher), mirrored=(
+            initial_placement(template, target, {**cfg["initial"], "mirror": "refuse"},
+                              searcher), mirrored=(
                 f"{start.mirrored}: registered the template mirrored (skelmorph.mirror; "
                 "initial.mirror = 'refuse' fails instead)"))
     t_init = time.perf_counter() - t0
