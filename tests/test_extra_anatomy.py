@@ -9,6 +9,7 @@ import pytest
 from helpers import load_subject, make_target, make_template, pair_bones
 
 from skelmorph.correspond.surface import SurfaceCorrespondences, reciprocal_pairs
+from skelmorph.geometry.closest import TriangleBVH
 from skelmorph.metrics import per_bone_surface_metrics, surface_distances
 from skelmorph.registration import load_config, register
 
@@ -20,8 +21,7 @@ def test_reciprocal_pairs_match_a_loop_reference(small_hand, fused_subject):
                                   small_hand.faces, small_hand.vertex_bone)
     x = small_hand.rest + np.array([1.5, -0.5, 0.8])
     fwd = corr.target_bvh.query(x)
-    corr.backward(x)  # builds the template tree at x
-    bwd = corr._template_bvh.query(corr.target_vertices)
+    bwd = TriangleBVH(x, small_hand.faces).query(corr.target_vertices)
     fast = reciprocal_pairs(corr.target_vertices, bwd, fwd.points, small_hand.faces, 0.5, 0.7)
     for k in range(0, len(fast), 37):
         corners = small_hand.faces[bwd.face[k]]

@@ -259,7 +259,7 @@ def test_personalise_cli_on_a_real_subject(lowerlimb, tmp_path, capsys):
     rc = main(["personalise", "myoleg", str(lowerlimb / "automatic_LHDL_CT.osim"), "-o",
                str(out), "--config", str(cfg), "--poses", "60", "-q"])
     text = capsys.readouterr().out
-    assert rc in (0, 3), text
+    assert rc == 0, text  # 3 would be a failed verdict or a model that did not simulate
     assert "MuJoCo: 500 steps under gravity" in text and "finite" in text
     assert "muscles whose paths changed most" in text
     m = mujoco.MjModel.from_xml_path(str(out))

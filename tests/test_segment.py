@@ -140,11 +140,11 @@ def test_image_config_defaults():
 def test_image_schedule_follows_the_bone_size(phantoms):
     """Long bones (the surface registration's rule) get the finer long-bone levels and no
     constrained pose; small bones the image defaults; given levels win."""
-    from skelmorph.segment import LONG_BONE_IMAGE_LEVELS
-
     template = phantoms[0]  # talus + foot: median bone size 160 mm
     cfg, opts = image_config(None, template)
-    assert cfg["levels"] == load_config({"levels": LONG_BONE_IMAGE_LEVELS})["levels"]
+    assert cfg["levels"] == load_config("lowerlimb")["levels"]
+    assert [lv["cluster_size_relative"] for lv in cfg["levels"][2:]] == [
+        0.3, 0.15, 0.08, 0.04, 0.02]
     assert cfg["schedule"]["pose"] is False and opts["image_schedule"].startswith("image long")
     small = with_positions(template, 0.3 * template.rest)
     cfg, opts = image_config(None, small)

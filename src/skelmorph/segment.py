@@ -37,7 +37,8 @@ a ground truth also ``failed`` when worse than the start) in
 Schedule for images (:data:`IMAGE_LEVELS`, **(choice)**): a whole-skeleton level, one
 rigid transform per bone (with the constrained pose), then shape matching on clusters of
 0.6, 0.35, 0.2, 0.12, 0.07 x bone scale, 30 iterations at most per level; long bones
-(lower limbs) get finer clusters and no constrained pose (:data:`LONG_BONE_IMAGE_LEVELS`).
+(lower limbs) get the levels and pose of the surface preset ``lowerlimb`` (finer clusters,
+no constrained pose).
 The start is the identity (both images in one physical frame), a given 4x4 placement (LPS
 mm; the CLI reads text matrices, ITK / 3D Slicer transform files
 (:func:`skelmorph.formats.images.load_transform`) and landmark pairs
@@ -124,18 +125,6 @@ IMAGE_LEVELS: list[dict] = [
 ]
 
 
-#: Levels for long bones (the surface preset ``lowerlimb``'s clusters, 0.3 -> 0.02 x the
-#: bone scale): on the 1 mm CT phantom of a tibia, talus and foot the default levels stop
-#: at 16 mm clusters (0.07 x 233 mm), too stiff for another subject's foot (1.24 mm).
-LONG_BONE_IMAGE_LEVELS: list[dict] = [
-    {"kind": "skeleton"},
-    {"kind": "bones"},
-    {"kind": "clusters", "cluster_size_relative": 0.3},
-    {"kind": "clusters", "cluster_size_relative": 0.15},
-    {"kind": "clusters", "cluster_size_relative": 0.08},
-    {"kind": "clusters", "cluster_size_relative": 0.04},
-    {"kind": "clusters", "cluster_size_relative": 0.02},
-]
 
 
 def image_config(config: str | Path | Mapping | None = None, template: Template | None = None
@@ -145,9 +134,9 @@ def image_config(config: str | Path | Mapping | None = None, template: Template 
     The image defaults (levels :data:`IMAGE_LEVELS`, ``max_iterations = 30``) are laid over
     the registration's, then the user's sections; ``[segment]`` goes to the segment options.
     With a ``template`` whose bones are long (the surface registration's rule,
-    :func:`skelmorph.registration.config.automatic_schedule`: lower limbs), the levels are
-    :data:`LONG_BONE_IMAGE_LEVELS` and the constrained pose is off, as in the surface
-    preset ``lowerlimb`` and for its reasons (OpenSim joints of these models encode the
+    :func:`skelmorph.registration.config.automatic_schedule`: lower limbs), the levels and
+    the pose switch are the surface preset's (``lowerlimb``: finer clusters, the
+    constrained pose off), for its reasons (OpenSim joints of these models encode the
     template subject's scanned pose); the choice is named in ``options["image_schedule"]``.
     Every key and type is checked by the registration's one validator
     (:mod:`skelmorph.registration.config`) before any work starts.
@@ -180,9 +169,12 @@ def image_config(config: str | Path | Mapping | None = None, template: Template 
         from .registration.config import automatic_schedule
 
         name, why = automatic_schedule(template)
-        if name == "lowerlimb":
-            base["levels"] = copy.deepcopy(LONG_BONE_IMAGE_LEVELS)
-            base["schedule"]["pose"] = False
+        if name != "default":  # long bones: the surface preset's finer clusters and pose
+            # (lowerlimb: 0.3 -> 0.02 x the bone scale, no constrained pose; the default
+            # levels stop at 16 mm clusters on a 233 mm foot, too stiff: 1.24 mm)
+            preset = read_config(name)
+            base["levels"] = preset["levels"]
+            base["schedule"]["pose"] = preset.get("schedule", {}).get("pose", True)
             schedule = f"image long bones ({why})"
     if "levels" in user:
         schedule = "given levels"

@@ -44,7 +44,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from .geometry.closest import TriangleBVH
-from .geometry.mesh import face_areas, face_normals
+from .geometry.mesh import face_areas, face_normals, median_edge_length
 from .geometry.rigid import apply, kabsch
 from .model import Template
 
@@ -121,10 +121,8 @@ def match_tolerance(target_vertices: np.ndarray, target_faces: np.ndarray, *,
                     max_tol_mm: float = 1.5) -> float:
     """``tol_factor`` x the target's median edge length (mm), within ``[min_tol_mm,
     max_tol_mm]``."""
-    tri = np.asarray(target_vertices, dtype=float)[np.asarray(target_faces)]
-    length = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2)  # each edge once per face
-    return min(max(float(tol_factor) * float(np.median(length)), float(min_tol_mm)),
-               float(max_tol_mm))
+    edge = median_edge_length(target_vertices, target_faces)
+    return min(max(float(tol_factor) * edge, float(min_tol_mm)), float(max_tol_mm))
 
 
 def _vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

@@ -48,6 +48,7 @@ from ..geometry.mesh import (
     face_and_vertex_normals,
     face_areas,
     face_normals,
+    median_edge_length,
     vertex_normals,
 )
 from ..model import TemplateError
@@ -310,9 +311,7 @@ class SurfaceCorrespondences:
         self.target_face_normals = face_normals(self.target_vertices, self.target_faces)
         self.target_vertex_normals = vertex_normals(self.target_vertices, self.target_faces)
         self.target_border = boundary_vertices(self.target_faces, len(self.target_vertices))
-        tri = self.target_vertices[self.target_faces]
-        self.target_edge = float(np.median(np.linalg.norm(tri - np.roll(tri, 1, axis=1),
-                                                          axis=2))) if len(tri) else 0.0
+        self.target_edge = median_edge_length(self.target_vertices, self.target_faces)
         self.target_parts = connected_components(self.target_faces, len(self.target_vertices))
         self.target_part_areas = np.bincount(
             self.target_parts[self.target_faces[:, 0]],

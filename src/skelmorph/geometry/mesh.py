@@ -18,6 +18,7 @@ __all__ = [
     "face_normals",
     "face_and_vertex_normals",
     "face_areas",
+    "median_edge_length",
     "vertex_normals",
     "edges_unique",
     "edge_face_counts",
@@ -82,6 +83,15 @@ def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Triangle areas ``|(b-a) x (c-a)| / 2`` (m,), mm^2."""
     v, f = _check(vertices, faces)
     return 0.5 * np.linalg.norm(_cross(v, f), axis=1)
+
+
+def median_edge_length(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Median length (mm) of the triangles' edges, each counted once per face (a surface's
+    resolution); 0 without faces."""
+    tri = np.asarray(vertices, dtype=float)[np.asarray(faces)]
+    if not len(tri):
+        return 0.0
+    return float(np.median(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2)))
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
