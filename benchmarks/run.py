@@ -14,9 +14,10 @@ Sections (each also runs alone: ``python benchmarks/<name>.py``):
   its baseline measured in the same run;
 * ``demo`` — the demo's accuracy against its known ground truth, over seeds;
 * ``first_run`` — ``skelmorph demo`` end to end as a user runs it (a fresh process each
-  time): once from an empty numba cache (every kernel compiled: a fresh install) and then
-  warm, wall and CPU (user + sys) seconds, the load average before each run, and the
-  kernels compiled with their extra specialisations (should be none);
+  time): once from an empty numba cache and data cache (every kernel compiled, MyoHand
+  built, the subject made: a fresh install), then warm, and warm with the data cache off;
+  wall and CPU (user + sys) seconds, the load average before each run, and the kernels
+  compiled with their extra specialisations (should be none);
 * ``fig2`` — the paper's Fig. 2 comparison (independent bones / one body / skelmorph);
 * ``posed`` — issue 4's subjects posed over, near and beyond the joint limits, from the
   rigid start and from the joint search start;
@@ -145,20 +146,25 @@ def _demo_process(out: Path, env: dict) -> dict:
 
 
 def first_run(warm_repeats: int = 3) -> dict:
-    """The demo end to end from an empty numba cache (a fresh install), then warm."""
+    """The demo end to end from an empty numba cache and an empty data cache (a fresh
+    install: kernels compiled, MyoHand built and decimated, the subject synthesised),
+    then warm (both caches filled), and warm with the data cache off
+    (``SKELMORPH_CACHE=off``: only the kernels cached)."""
     import os
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:
         cache = Path(tmp) / "numba-cache"
         cache.mkdir()
-        env = dict(os.environ, NUMBA_CACHE_DIR=str(cache), MPLBACKEND="Agg")
+        env = dict(os.environ, NUMBA_CACHE_DIR=str(cache), MPLBACKEND="Agg",
+                   SKELMORPH_CACHE=str(Path(tmp) / "skelmorph-cache"))
         cold = _demo_process(Path(tmp) / "out", env)
         kernels = sorted(p.name.split(".py")[0] for p in cache.rglob("*.nbi"))
         extra = sorted(p.name for p in cache.rglob("*.nbc") if not p.name.endswith(".1.nbc"))
         warm = [_demo_process(Path(tmp) / "out", env) for _ in range(warm_repeats)]
-    return {"cold": cold, "warm": warm, "kernels_compiled": len(kernels),
-            "extra_specialisations": extra,
+        no_data = _demo_process(Path(tmp) / "out", dict(env, SKELMORPH_CACHE="off"))
+    return {"cold": cold, "warm": warm, "warm_without_data_cache": no_data,
+            "kernels_compiled": len(kernels), "extra_specialisations": extra,
             "warm_median_wall_s": float(np.median([w["wall_s"] for w in warm])),
             "warm_median_cpu_s": float(np.median([w["cpu_s"] for w in warm]))}
 
@@ -166,11 +172,13 @@ def first_run(warm_repeats: int = 3) -> dict:
 def _print_first_run(r: dict) -> None:
     c = r["cold"]
     print("\nskelmorph demo end to end (fresh process; load average before each run):")
-    print(f"  cold numba cache: {c['wall_s']:.1f} s wall, {c['cpu_s']:.1f} s CPU "
+    print(f"  cold caches:      {c['wall_s']:.1f} s wall, {c['cpu_s']:.1f} s CPU "
           f"(load {c['load_before']:.1f}); {r['kernels_compiled']} kernels compiled, "
           f"extra specialisations: {r['extra_specialisations'] or 'none'}")
-    for w in r["warm"]:
-        print(f"  warm:             {w['wall_s']:.1f} s wall, {w['cpu_s']:.1f} s CPU "
+    rows = [("warm:", w) for w in r["warm"]]
+    rows.append(("warm, no data cache:", r["warm_without_data_cache"]))
+    for label, w in rows:
+        print(f"  {label:<21}{w['wall_s']:.1f} s wall, {w['cpu_s']:.1f} s CPU "
               f"(load {w['load_before']:.1f}; registration {w['registration_s']:.1f} s)")
 
 

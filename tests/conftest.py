@@ -13,6 +13,19 @@ import pytest
 from helpers import SHARED
 
 
+@pytest.fixture(scope="session", autouse=True)
+def own_data_cache(tmp_path_factory):
+    """A test run's data cache (:func:`skelmorph.fsutil.disk_cached`) is its own: nothing
+    is read from, or left in, the user's cache (subprocesses inherit it)."""
+    before = os.environ.get("SKELMORPH_CACHE")
+    os.environ["SKELMORPH_CACHE"] = str(tmp_path_factory.mktemp("skelmorph-cache"))
+    yield Path(os.environ["SKELMORPH_CACHE"])
+    if before is None:
+        os.environ.pop("SKELMORPH_CACHE", None)
+    else:
+        os.environ["SKELMORPH_CACHE"] = before
+
+
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     """Path of ``../shared/data``; skips (or fails under CI) when it is missing."""

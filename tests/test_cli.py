@@ -67,6 +67,34 @@ def test_demo_end_to_end(tmp_path, capsys):
         assert (tmp_path / "demo" / name).exists()
 
 
+def test_demo_inputs_come_back_from_the_cache():
+    """The demo's template and subject are read back from the data cache as they were made
+    (the registration never is: nothing else of the demo is cached)."""
+    from skelmorph.demo import DEMO_VERTICES, demo_inputs
+
+    tpl, subject, _ = demo_inputs(seed=1)
+    tpl2, again, cached = demo_inputs(seed=1)
+    assert cached and tpl2.n_vertices == tpl.n_vertices and len(tpl.rest) > 0.9 * DEMO_VERTICES
+    np.testing.assert_array_equal(again.target_vertices, subject.target_vertices)
+    np.testing.assert_array_equal(again.target_faces, subject.target_faces)
+    np.testing.assert_array_equal(again.truth_positions, subject.truth_positions)
+    np.testing.assert_array_equal(again.truth.rest, subject.truth.rest)
+
+
+def test_a_closed_stdout_is_one_line_not_a_traceback():
+    """``skelmorph ... | head`` where the reader leaves early: exit 141, one line on stderr."""
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "skelmorph.cli", "config"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()  # the reader is gone before anything is written
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=60) == 141
+    assert "Traceback" not in err and err.strip().count("\n") == 0
+    assert "standard output was closed" in err
+
+
 @pytest.mark.parametrize(
     "args, message",
     [

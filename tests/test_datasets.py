@@ -48,6 +48,35 @@ def test_myohand_cached_copies():
     assert datasets.myohand_keyframes() == {}  # myo-sim 0.2.4 ships no hand keyframes
 
 
+def test_myohand_decimated_is_cached_exactly(monkeypatch):
+    """``myohand(vertices)`` read back from the disk cache is the decimated template itself:
+    vertices, faces, bones, frames, joints, limits and metadata; a cache hit builds nothing."""
+    pytest.importorskip("myo_sim")
+    from skelmorph.fsutil import to_jsonable
+
+    fresh = datasets.decimate(datasets.myohand(), 1500)
+    first = datasets.myohand(1500)
+    monkeypatch.setattr(datasets, "decimate", lambda *a, **k: pytest.fail("rebuilt"))
+    cached = datasets.myohand(1500)
+    for t in (first, cached):
+        np.testing.assert_array_equal(t.rest, fresh.rest)
+        np.testing.assert_array_equal(t.faces, fresh.faces)
+        np.testing.assert_array_equal(t.vertex_bone, fresh.vertex_bone)
+        assert t.bone_names == fresh.bone_names and t.frames.keys() == fresh.frames.keys()
+        for name, fr in fresh.frames.items():
+            assert t.frames[name].bone == fr.bone and t.frames[name].kind == fr.kind
+            np.testing.assert_array_equal(t.frames[name].origin, fr.origin)
+            np.testing.assert_array_equal(t.frames[name].rotation, fr.rotation)
+        for j, k in zip(t.joints, fresh.joints, strict=True):
+            assert (j.name, j.parent, j.child, j.parent_frame, j.child_frame, tuple(j.dofs)) == (
+                k.name, k.parent, k.child, k.parent_frame, k.child_frame, tuple(k.dofs))
+            np.testing.assert_array_equal(j.limits.angles, k.limits.angles)
+            assert j.limits.shift == k.limits.shift
+        assert to_jsonable(t.metadata) == to_jsonable(fresh.metadata)
+    with pytest.raises(TemplateError, match="positive vertex count"):
+        datasets.myohand(0)
+
+
 def test_myohand_missing_package(monkeypatch):
     monkeypatch.setitem(sys.modules, "myo_sim.build.compose", None)
     with pytest.raises(TemplateError, match=r"pip install 'skelmorph\[models\]'.*myo-sim==0.2.4"):

@@ -10,7 +10,16 @@ import numpy as np
 import pytest
 
 from skelmorph.formats import save_mesh
-from skelmorph.fsutil import atomic_directory, atomic_file, write_text_atomic
+from skelmorph.fsutil import (
+    atomic_directory,
+    atomic_file,
+    cache_dir,
+    code_key,
+    disk_cached,
+    read_pickle,
+    write_pickle,
+    write_text_atomic,
+)
 from skelmorph.model import TemplateError
 
 
@@ -85,3 +94,39 @@ def test_a_path_under_a_file_is_a_one_line_error(tmp_path):
             writer()
         assert "\n" not in str(exc.value)
     assert [p.name for p in tmp_path.iterdir()] == ["file"] and blocker.read_text() == "x"
+
+
+def test_disk_cache_builds_once_rebuilds_damage_and_prunes(tmp_path, monkeypatch):
+    monkeypatch.setenv("SKELMORPH_CACHE", str(tmp_path / "cache"))
+    assert cache_dir() == tmp_path / "cache"
+    calls = []
+
+    def build():
+        calls.append(1)
+        return {"x": np.arange(5.0)}
+
+    stale = tmp_path / "cache" / "demo" / f"thing-{'0' * 16}.pickle"
+    stale.parent.mkdir(parents=True)
+    stale.write_bytes(b"from older code")
+    a = disk_cached("demo/thing", build, write_pickle, read_pickle, suffix=".pickle")
+    entry = tmp_path / "cache" / "demo" / f"thing-{code_key()}.pickle"
+    assert entry.is_file() and not stale.exists()  # the other code's entry is removed
+    b = disk_cached("demo/thing", build, write_pickle, read_pickle, suffix=".pickle")
+    assert len(calls) == 1
+    np.testing.assert_array_equal(a["x"], b["x"])
+    entry.write_bytes(b"damaged")  # a damaged entry is built again, not an error
+    c = disk_cached("demo/thing", build, write_pickle, read_pickle, suffix=".pickle")
+    assert len(calls) == 2 and read_pickle(entry)["x"].tolist() == c["x"].tolist()
+
+
+def test_disk_cache_off_and_unwritable(tmp_path, monkeypatch):
+    monkeypatch.setenv("SKELMORPH_CACHE", "off")
+    assert cache_dir() is None
+    assert disk_cached("t", lambda: 3, write_pickle, read_pickle) == 3
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv("SKELMORPH_CACHE", str(blocker))  # cannot be written: only slower
+    assert disk_cached("t", lambda: 4, write_pickle, read_pickle) == 4
+    monkeypatch.delenv("SKELMORPH_CACHE")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cache_dir() == tmp_path / "xdg" / "skelmorph"

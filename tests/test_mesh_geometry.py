@@ -119,6 +119,13 @@ def test_edges_and_counts_vs_python_reference(bone):
     )
     assert dict(zip(map(tuple, edges.tolist()), counts.tolist(), strict=True)) == dict(c)
     assert m.is_watertight == bool(np.all(counts == 2))
+    np.testing.assert_array_equal(edges, e)  # the same rows in the same (lexicographic) order
+    Fd = np.vstack([F, [[5, 5, 7]]])  # a face with a repeated vertex counts (5, 5) as given
+    ed, cd = edge_face_counts(Fd)
+    ref_rows, ref_counts = np.unique(np.sort(np.concatenate(
+        [Fd[:, [0, 1]], Fd[:, [1, 2]], Fd[:, [2, 0]]]), axis=1), axis=0, return_counts=True)
+    np.testing.assert_array_equal(ed, ref_rows)
+    np.testing.assert_array_equal(cd, ref_counts)
 
 
 def test_boundary_vertices_open_mesh(bone):

@@ -137,6 +137,36 @@ def test_obj_fast_path_matches_trimesh(tmp_path: Path):
     assert M.mesh_report(vq, fq)["area"] == pytest.approx(100.0)
 
 
+def test_ply_fast_path_matches_trimesh(tmp_path: Path, monkeypatch):
+    """Binary PLY read without trimesh gives what trimesh's reader gives: vertices, faces,
+    per-vertex and per-face data, header fields; other PLY (ASCII, polygons) goes to
+    trimesh."""
+    v, f = sphere()
+    pl = np.arange(len(v), dtype=np.int64) % 7
+    cl = np.linspace(0.0, 1.0, len(f))
+    p = tmp_path / "s.ply"
+    M._write_ply(p, v, f, {"label": pl}, {"weight": cl}, comments=['label_names ["a", "b"]'])
+    fast = M._read_any(p)
+    monkeypatch.setattr(M, "_read_ply_simple", lambda path: None)
+    slow = M._read_any(p)
+    for a, b in zip(fast[:2], slow[:2], strict=True):
+        np.testing.assert_array_equal(a, b)
+        assert a.dtype == b.dtype
+    for a, b in zip(fast[2:4], slow[2:4], strict=True):
+        assert a.keys() == b.keys()
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key])
+    assert fast[4].keys() == slow[4].keys() == {"label_names"}
+    monkeypatch.undo()
+    q = tmp_path / "quad.ply"
+    q.write_text("ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\n"
+                 "property float z\nelement face 1\nproperty list uchar int vertex_indices\n"
+                 "end_header\n0 0 0\n10 0 0\n10 10 0\n0 10 0\n4 0 1 2 3\n")
+    assert M._read_ply_simple(q) is None
+    vq, fq = M.load_mesh(q)
+    assert fq.shape == (2, 3) and M.mesh_report(vq, fq)["area"] == pytest.approx(100.0)
+
+
 def test_vtp_polygons_are_triangulated(tmp_path: Path):
     import vtk
 

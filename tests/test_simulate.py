@@ -18,7 +18,7 @@ from skelmorph.simulate import (
     taubin_smooth,
     voxelize,
 )
-from skelmorph.simulate.subject import _face_components, _open_edge_count
+from skelmorph.simulate.subject import _face_components, _open_edge_count, fill_cavities
 
 datasets = pytest.importorskip("skelmorph.datasets")
 
@@ -69,6 +69,21 @@ def test_voxelize_matches_winding_number_reference(hand):
     ref = _winding_inside(centres, v, f).reshape(occ.shape)
     assert ref.sum() > 500  # the bone is a few thousand mm^3
     assert np.array_equal(occ, ref)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_fill_cavities_matches_scipy(seed):
+    """One labelling pass fills exactly what scipy's iterated dilation fills: random
+    blobs with cavities, tunnels to the border and regions touching every face."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(seed)
+    occ = ndimage.gaussian_filter(rng.random((23, 31, 17)), 1.5) > 0.5
+    occ[3:12, 3:12, 3:12] = True
+    occ[5:9, 5:9, 5:9] = False  # a closed cavity
+    occ[0, 10:14, 2:5] = False  # open to the border
+    np.testing.assert_array_equal(fill_cavities(occ), ndimage.binary_fill_holes(occ))
+    assert fill_cavities(occ)[6, 6, 6]
 
 
 def test_voxelize_union_does_not_cancel_overlaps(hand):

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .fsutil import disk_cached
 from .model import Surface, Template, TemplateError
 
 __all__ = ["LOWERLIMB_SUBJECTS", "MYOLEG_BONES", "dog", "dog_model_path", "lowerlimb",
@@ -40,6 +41,29 @@ DOG_HINT = "the dog needs dm_control: pip install 'skelmorph[models]' (dm-contro
 
 #: The four subjects of the lower-limb data set.
 LOWERLIMB_SUBJECTS = ("ICL_MRI", "JIA_MRI", "LHDL_CT", "TLEM2_CT")
+
+
+# ------------------------------------------------------------------------------ disk cache
+def cached_template(name: str, build) -> Template:
+    """``build()``'s template, from the disk cache (:func:`skelmorph.fsutil.disk_cached`:
+    a native model folder ``templates/<name>-<code key>``) when there, else built and
+    written there. The native format round-trips vertices, faces, frames, joints, limits
+    and metadata exactly (``tests/test_datasets.py``)."""
+    from .formats.native import load_native, save_native
+
+    t = disk_cached(f"templates/{name}", lambda: build().validate(),
+                    lambda tpl, path: save_native(tpl, path), load_native)
+    return t.copy()
+
+
+def _vertex_count(vertices) -> int:
+    try:
+        n = int(vertices)
+    except (TypeError, ValueError):
+        n = 0
+    if n < 1 or n != vertices:
+        raise TemplateError(f"vertices must be a positive vertex count (got {vertices!r})")
+    return n
 
 
 # ------------------------------------------------------------------------------ MyoHand
@@ -93,14 +117,20 @@ def _myohand() -> Template:
     return t.validate()
 
 
-def myohand() -> Template:
+def myohand(vertices: int | None = None) -> Template:
     """The MyoHand forearm and hand: 29 bones (radius, ulna, 8 carpals, 5 metacarpals,
     14 phalanges), 23 limited hinge DoFs, in mm at the model's reference pose.
 
     Built from ``myo_sim.build.compose.build_spec('myohand_r')`` with the subtree of
-    ``ulna_r`` kept (see :func:`skelmorph.formats.mjcf.load_mjcf`). Cached; returns a copy.
+    ``ulna_r`` kept (see :func:`skelmorph.formats.mjcf.load_mjcf`). ``vertices``: decimated
+    to about that many vertices (:func:`decimate`; ``None``: all 57k), and then cached on
+    disk (:func:`cached_template`: building and decimating take ~2 s, reading the cache
+    0.05 s). Cached in the process too; returns a copy.
     """
-    return _myohand().copy()
+    if vertices is None:
+        return _myohand().copy()
+    n = _vertex_count(vertices)
+    return cached_template(f"myohand-{n}", lambda: decimate(_myohand(), n))
 
 
 def myohand_keyframes() -> dict[str, list[float]]:

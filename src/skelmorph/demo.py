@@ -22,24 +22,18 @@ def run_demo(output: str | Path = "skelmorph-demo", *, seed: int = 0, quiet: boo
              progress=None):
     """Run the demo; returns (result, metrics). ``progress``: what the registration reports
     (see :func:`skelmorph.registration.register`; default: a bar unless ``quiet``)."""
-    import numpy as np
-
-    from . import datasets
     from .registration import register
     from .results.folder import print_summary, write_registration
-    from .simulate import synthetic_subject
-    from .simulate.subject import random_joint_rotvecs
 
     t0 = time.perf_counter()
-    template = datasets.decimate(datasets.myohand(), DEMO_VERTICES)
-    pose = DEMO_POSE_FRACTION * random_joint_rotvecs(template, np.random.default_rng(seed))
-    subject = synthetic_subject(template, seed=seed, pose=pose)
+    template, subject, cached = demo_inputs(seed)
     t1 = time.perf_counter()
     if not quiet:
         print(f"template: MyoHand, {template.n_bones} bones, {template.n_vertices} vertices, "
               f"{len(template.joints)} joints")
+        made = ("read from the cache" if cached else "made") + f" in {t1 - t0:.1f} s"
         print(f"subject:  fused surface of {len(subject.target_vertices)} vertices "
-              f"(made in {t1 - t0:.1f} s, seed {seed})")
+              f"({made}, seed {seed})")
     target = (subject.target_vertices, subject.target_faces)
     result = register(template, target, progress=not quiet if progress is None else progress)
     metrics = write_registration(result, target, output, truth=subject)
@@ -48,3 +42,31 @@ def run_demo(output: str | Path = "skelmorph-demo", *, seed: int = 0, quiet: boo
         print(f"wrote {output}/ (model/, meshes/, metrics.json, before_after.png, "
               "convergence.png)")
     return result, metrics
+
+
+def demo_inputs(seed: int = 0):
+    """The demo's template (MyoHand decimated to :data:`DEMO_VERTICES`) and synthetic
+    subject for ``seed``, and whether the subject came from the disk cache.
+
+    Both are deterministic functions of the seed and the code, so both are kept in the
+    user's cache (:func:`skelmorph.fsutil.disk_cached`, keyed on the code; ~1.7 s of
+    the ~2 s it takes to build them once); the registration itself is never cached.
+    """
+    import numpy as np
+
+    from . import datasets
+    from .fsutil import disk_cached, read_pickle, write_pickle
+    from .simulate import synthetic_subject
+    from .simulate.subject import random_joint_rotvecs
+
+    template = datasets.myohand(DEMO_VERTICES)
+    built = []
+
+    def build():
+        pose = DEMO_POSE_FRACTION * random_joint_rotvecs(template, np.random.default_rng(seed))
+        built.append(True)
+        return synthetic_subject(template, seed=seed, pose=pose)
+
+    subject = disk_cached(f"demo/subject-{DEMO_VERTICES}-seed{int(seed)}", build,
+                          write_pickle, read_pickle, suffix=".pickle")
+    return template, subject, not built

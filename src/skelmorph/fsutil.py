@@ -3,7 +3,10 @@
 * :func:`atomic_file`: write a file (and any side files it refers to) in a hidden staging
   folder beside it, then move it into place with ``os.replace``;
 * :func:`atomic_directory`: build a whole folder beside its final place, then rename it
-  into place.
+  into place;
+* :func:`disk_cached`: derived data that is slow to build (a decimated built-in template,
+  the demo's subject), kept in the user's cache folder (:func:`cache_dir`) under a key of
+  the code and package versions that made it.
 
 Nothing half-written is left on an error or a ``KeyboardInterrupt``. Staging folders are
 made with ``mkdir`` (mode ``0o777`` less the umask), so what is written respects the
@@ -156,3 +159,92 @@ def to_jsonable(obj):
     if isinstance(obj, float) and not np.isfinite(obj):
         return str(obj)
     return obj
+
+
+# ------------------------------------------------------------------------------ disk cache
+#: Environment variable naming the cache folder (``off``: no disk cache).
+CACHE_ENV = "SKELMORPH_CACHE"
+
+
+def cache_dir() -> Path | None:
+    """The folder for derived data that is slow to build: ``$SKELMORPH_CACHE``, else
+    ``$XDG_CACHE_HOME/skelmorph``, else ``~/.cache/skelmorph``; ``None`` when
+    ``SKELMORPH_CACHE=off``."""
+    value = os.environ.get(CACHE_ENV, "").strip()
+    if value.lower() == "off":
+        return None
+    if value:
+        return Path(value).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME", "").strip()
+    return (Path(base).expanduser() if base else Path.home() / ".cache") / "skelmorph"
+
+
+_CODE_KEY: list[str] = []
+
+
+def code_key() -> str:
+    """16 hex digits of a hash of what cached data depends on: the versions of the
+    packages that build it and every source file of skelmorph (any code change gives a
+    new key, so nothing stale is ever read)."""
+    if not _CODE_KEY:
+        import hashlib
+        from importlib import metadata
+
+        h = hashlib.sha256()
+        for dist in ("myo-sim", "mujoco", "dm-control", "fast-simplification", "numpy",
+                     "scipy", "scikit-image"):
+            try:
+                h.update(f"{dist}={metadata.version(dist)};".encode())
+            except metadata.PackageNotFoundError:
+                h.update(f"{dist}=none;".encode())
+        root = Path(__file__).resolve().parent
+        for src in sorted(root.rglob("*.py")):
+            h.update(src.relative_to(root).as_posix().encode())
+            h.update(src.read_bytes())
+        _CODE_KEY.append(h.hexdigest()[:16])
+    return _CODE_KEY[0]
+
+
+def disk_cached(name: str, build, write, read, *, suffix: str = ""):
+    """``read(path)`` of the cache entry ``<cache_dir>/<name>-<code_key><suffix>`` when it
+    exists, else ``build()``, written there by ``write(value, path)`` (an atomic writer)
+    for the next time, and the entries of ``name`` under other keys removed. A damaged
+    entry is rebuilt; an unwritable cache costs only the time; with the cache off
+    (:func:`cache_dir`) this is ``build()``."""
+    root = cache_dir()
+    path = None if root is None else root / f"{name}-{code_key()}{suffix}"
+    if path is not None and path.exists():
+        try:
+            return read(path)
+        except Exception:  # noqa: BLE001 - any damage to a cache entry: build it again
+            pass
+    value = build()
+    if path is not None:
+        try:
+            write(value, path)
+            for old in path.parent.glob(f"{Path(name).name}-{'?' * 16}{suffix}"):
+                if old == path:
+                    continue
+                if old.is_dir():
+                    shutil.rmtree(old)
+                else:
+                    old.unlink()
+        except (OSError, TemplateError):
+            pass
+    return value
+
+
+def write_pickle(value, path: str | Path) -> None:
+    """Pickle ``value`` to ``path`` atomically (for :func:`disk_cached`; the cache is the
+    user's own, keyed on this code, so its pickles are never foreign)."""
+    import pickle
+
+    with atomic_file(path) as tmp:
+        tmp.write_bytes(pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def read_pickle(path: str | Path):
+    """What :func:`write_pickle` wrote."""
+    import pickle
+
+    return pickle.loads(Path(path).read_bytes())

@@ -97,7 +97,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        sys.stdout.flush()  # a closed pipe is reported here, not at exit
+        return code
     except TemplateError as exc:
         print(f"skelmorph: error: {cli_message(exc)}", file=sys.stderr)
         return 2
@@ -112,6 +114,13 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print("skelmorph: interrupted (nothing half-written is left)", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # the reader of stdout left (``skelmorph demo | head``)
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no error at exit
+        print("skelmorph: standard output was closed by its reader; stopped (nothing "
+              "half-written is left)", file=sys.stderr)
+        return 141
 
 
 if __name__ == "__main__":

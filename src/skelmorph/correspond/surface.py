@@ -420,12 +420,14 @@ class SurfaceCorrespondences:
         largest_bone = np.bincount(self.vertex_bone[self.template_faces[:, 0]],
                                    weights=face_area).max()
         claimed = np.bincount(hit_part, weights=area, minlength=n_parts)
+        candidate = ((claimed < self.target_part_areas / 3.0)
+                     & (self.target_part_areas >= 0.5 * largest_bone))
+        if not candidate.any():  # no big unclaimed part: the reciprocity test is moot
+            return
         recip = reciprocal_pairs(self.target_vertices, bwd, fwd.points, self.template_faces,
                                  self.options.reciprocal, self.target_edge)
         share = np.bincount(parts, weights=recip, minlength=n_parts) / np.bincount(parts)
-        lacking = ((claimed < self.target_part_areas / 3.0) & (share < 0.5)
-                   & (self.target_part_areas >= 0.5 * largest_bone))
-        bok &= ~lacking[parts]
+        bok &= ~(candidate & (share < 0.5))[parts]
 
     # -------------------------------------------------------------- blended
     def __call__(self, positions: np.ndarray, progress: float = 0.0) -> SurfaceMatches:

@@ -203,6 +203,10 @@ def _read_any(path: Path):
         simple = _read_obj_simple(path)
         if simple is not None:
             return *simple, {}, {}, {}
+    if ext == ".ply":
+        simple = _read_ply_simple(path)
+        if simple is not None:
+            return simple
     mesh = _read_trimesh(path)
     v = np.asarray(mesh.vertices, dtype=np.float64).reshape(-1, 3)
     f = np.asarray(mesh.faces, dtype=np.int64)
@@ -230,6 +234,72 @@ def _read_any(path: Path):
     if ext == ".stl":
         v, f = _merge_coincident(v, f)
     return v, f, point_data, cell_data, field_data
+
+
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2",
+              "int16": "i2", "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4",
+              "uint": "u4", "uint32": "u4", "float": "f4", "float32": "f4", "double": "f8",
+              "float64": "f8"}
+
+
+def _read_ply_simple(path: Path):
+    """Fast path for binary little-endian PLY of triangles (what :func:`_write_ply` writes:
+    scalar vertex properties with ``x y z``, a face list of 3 indices, scalar face
+    properties), without importing trimesh; ``None`` (use trimesh) for anything else.
+    Returns what :func:`_read_any` returns; ``tests/test_meshes.py`` checks it against
+    the trimesh path."""
+    try:
+        with open(path, "rb") as fh:
+            if fh.readline().strip() != b"ply":
+                return None
+            lines = []
+            for _ in range(400):
+                line = fh.readline()
+                if not line:
+                    return None
+                line = line.strip().decode("ascii")
+                if line == "end_header":
+                    break
+                lines.append(line.split())
+            else:
+                return None
+            body = fh.read()
+    except (OSError, UnicodeDecodeError):
+        return None
+    if ["format", "binary_little_endian", "1.0"] not in lines:
+        return None
+    elements: list[tuple[str, int, list]] = []
+    for words in lines:
+        if words[0] == "element" and len(words) == 3:
+            elements.append((words[1], int(words[2]), []))
+        elif words[0] == "property" and elements:
+            elements[-1][2].append(words[1:])
+    if [e[0] for e in elements] != ["vertex", "face"]:
+        return None
+    (_, nv, vprops), (_, nf, fprops) = elements
+    try:
+        vdt = [(name, "<" + _PLY_TYPES[kind]) for kind, name in vprops]
+        lst = fprops[0]
+        if lst[0] != "list" or lst[3] not in ("vertex_indices", "vertex_index"):
+            return None
+        fdt = [("n", "<" + _PLY_TYPES[lst[1]]), ("i", "<" + _PLY_TYPES[lst[2]], (3,))]
+        fdt += [(name, "<" + _PLY_TYPES[kind]) for kind, name in fprops[1:]]
+    except (KeyError, IndexError, ValueError):
+        return None
+    vdt, fdt = np.dtype(vdt), np.dtype(fdt)
+    if not {"x", "y", "z"} <= set(vdt.names):
+        return None
+    if len(body) < nv * vdt.itemsize + nf * fdt.itemsize:
+        return None
+    vrec = np.frombuffer(body, dtype=vdt, count=nv)
+    frec = np.frombuffer(body, dtype=fdt, count=nf, offset=nv * vdt.itemsize)
+    if nf and not np.all(frec["n"] == 3):
+        return None  # polygons: trimesh triangulates them
+    v = np.column_stack([vrec["x"], vrec["y"], vrec["z"]]).astype(np.float64)
+    f = frec["i"].astype(np.int64).reshape(-1, 3)
+    point_data = {n: vrec[n].copy() for n in vdt.names if n not in ("x", "y", "z")}
+    cell_data = {n: frec[n].copy() for n in fdt.names if n not in ("n", "i")}
+    return v, f, point_data, cell_data, _ply_comment_fields(path)
 
 
 def _ply_comment_fields(path: Path) -> dict:

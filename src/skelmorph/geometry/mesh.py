@@ -186,12 +186,24 @@ def _sorted_edges(faces: np.ndarray) -> np.ndarray:
     return np.sort(e, axis=1)
 
 
+def _unique_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unique sorted edges (e, 2), lexicographic order, and their face counts (e,).
+
+    Each edge ``(i, j)``, ``i <= j``, is the integer key ``i * n + j`` (``n`` = largest
+    index + 1): one 1-D ``np.unique`` of the keys, the same rows in the same order as
+    ``np.unique(edges, axis=0)`` (which sorts void-typed rows, ~6x slower)."""
+    e = _sorted_edges(faces)
+    n = np.int64(e.max()) + 1
+    keys, counts = np.unique(e[:, 0] * n + e[:, 1], return_counts=True)
+    return np.stack([keys // n, keys % n], axis=1), counts.astype(np.int64)
+
+
 def edges_unique(faces: np.ndarray) -> np.ndarray:
     """Unique undirected edges ``(i, j)`` with ``i < j`` (e, 2), sorted lexicographically."""
     _, f = _check(None, faces)
     if len(f) == 0:
         return np.zeros((0, 2), dtype=np.int64)
-    return np.unique(_sorted_edges(f), axis=0)
+    return _unique_edges(f)[0]
 
 
 def edge_face_counts(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -200,8 +212,7 @@ def edge_face_counts(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     _, f = _check(None, faces)
     if len(f) == 0:
         return np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.int64)
-    edges, counts = np.unique(_sorted_edges(f), axis=0, return_counts=True)
-    return edges, counts.astype(np.int64)
+    return _unique_edges(f)
 
 
 def boundary_vertices(faces: np.ndarray, n_vertices: int) -> np.ndarray:

@@ -185,7 +185,7 @@ def _draw_layers(ax, layers: Sequence[_Layer], basis: np.ndarray,
         edge = C[order].copy()
         coll = PolyCollection(P[order], facecolors=C[order], edgecolors=edge,
                               linewidths=0.15, antialiaseds=False)
-        ax.add_collection(coll)
+        ax.add_collection(coll, autolim=False)  # limits are set below
     if frames and frame_scale > 0:
         segs, cols = [], []
         for T in frames:
@@ -194,7 +194,8 @@ def _draw_layers(ax, layers: Sequence[_Layer], basis: np.ndarray,
                 e = basis @ (T[:3, 3] + frame_scale * T[:3, k])
                 segs.append([o[:2], e[:2]])
                 cols.append(col)
-        ax.add_collection(LineCollection(segs, colors=cols, linewidths=1.2, zorder=5))
+        ax.add_collection(LineCollection(segs, colors=cols, linewidths=1.2, zorder=5),
+                          autolim=False)
     if np.all(np.isfinite(lo)):
         pad = 0.04 * float(np.max(hi - lo))
         ax.set_xlim(lo[0] - pad, hi[0] + pad)
@@ -371,8 +372,9 @@ def render_registration(template_positions_before: np.ndarray, positions_after: 
     group = np.zeros(len(F), dtype=np.int64)
     Vb, Fb, _, _ = decimate_for_drawing(before, F, group, max_faces // 2)
     Va, Fa, _, src = decimate_for_drawing(after, F, group, max_faces // 2)
+    # the target is drawn translucent under the template: a quarter of the budget shows it
     Vt, Ft, _, _ = decimate_for_drawing(TV, TF, np.zeros(len(TF), dtype=np.int64),
-                                         max_faces // 2)
+                                         max_faces // 4)
     basis = view_basis(TV, view, up)
     tgt = np.tile(np.array(_TARGET_RGBA), (len(Ft), 1))
     fig = _figure(3, extra_width=0.8, aspect=_aspect(TV, [view], up))
@@ -505,5 +507,6 @@ def plot_convergence(history: Sequence[Mapping], path: str | Path, *,
     ax.set_title("step times per iteration", fontsize=9)
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.05, right=0.99, bottom=0.13, top=0.85 if title else 0.91,
+                        wspace=0.22)  # fixed: tight_layout measured every text (0.15 s)
     return _save(fig, path)

@@ -245,6 +245,22 @@ def _parity_occupancy(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarra
     return np.moveaxis(parity, (0, 1, 2), (u, w, axis))
 
 
+def fill_cavities(occupancy: np.ndarray) -> np.ndarray:
+    """``occupancy`` with every empty region that does not reach the grid's border filled.
+
+    The same as ``scipy.ndimage.binary_fill_holes`` (6-connected background), by one
+    labelling pass of the background instead of its iterated dilation from the border
+    (0.06 vs 0.65 s on the demo's grid; ``tests/test_simulate.py`` compares the two)."""
+    occ = np.asarray(occupancy, dtype=bool)
+    labels, _ = ndimage.label(~occ)
+    border = np.concatenate([labels[[0, -1]].ravel(), labels[:, [0, -1]].ravel(),
+                             labels[:, :, [0, -1]].ravel()])
+    outside = np.zeros(labels.max() + 1, dtype=bool)
+    outside[border] = True
+    outside[0] = False  # label 0: the occupied voxels
+    return ~outside[labels]
+
+
 def voxelize(meshes: Sequence[tuple[np.ndarray, np.ndarray]], voxel_mm: float, *,
              padding_voxels: int = 3, jitter: float = 0.123456789,
              min_piece_fraction: float = 0.005) -> tuple[np.ndarray, np.ndarray]:
@@ -613,7 +629,7 @@ def fuse_surfaces(meshes: Sequence[tuple[np.ndarray, np.ndarray]], voxel_mm: flo
     timings = {} if timings is None else timings
     occ, origin = voxelize(meshes, voxel_mm)
     if fill_holes:
-        occ = ndimage.binary_fill_holes(occ)
+        occ = fill_cavities(occ)
     timings["voxelize_s"] = time.perf_counter() - t
     t = time.perf_counter()
     vol = occ.astype(np.float32)
