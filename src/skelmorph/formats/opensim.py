@@ -101,7 +101,8 @@ from ..fsutil import atomic_file
 from ..model import Frame, Joint, JointLimits, Template, TemplateError
 from .meshes import MIN_BONE_EXTENT_MM, check_units, load_mesh, write_obj, write_vtp
 
-__all__ = ["body_poses", "euler_xyz", "joint_motion", "load_osim", "rotation_xyz", "save_osim"]
+__all__ = ["body_poses", "eval_function", "euler_xyz", "joint_motion", "load_osim",
+           "parse_function", "rotation_xyz", "save_osim"]
 
 MAX_BONE_EXTENT_MM = 3000.0
 _MESH_TAGS = ("Mesh",)
@@ -246,6 +247,11 @@ def _eval_function(fn: dict | None, x: float) -> float:
     if t == "Multiplier":
         return fn["scale"] * _eval_function(fn["function"], x)
     raise TemplateError(f"unknown function type {t!r}")
+
+
+#: public names of the function reader and evaluator (the muscles' moving path points)
+parse_function = _parse_function
+eval_function = _eval_function
 
 
 def _function_range(fn: dict | None, lo: float, hi: float) -> tuple[float, float]:

@@ -247,11 +247,23 @@ def carry_model(model: MusculoskeletalModel, bones: dict[str, tuple[np.ndarray, 
         G = rigid[name]
         new.com = G[:3, :3] @ bs.com + G[:3, 3]
         new.inertia = G[:3, :3] @ bs.inertia @ G[:3, :3].T
+    # sites: one batched local fit per body (the same per-point fits, fewer calls)
+    sites: dict[int, np.ndarray] = {}
+    for body in fits:
+        ks = [k for k, a in enumerate(model.attachments) if a.body == body and a.kind == "site"]
+        if ks:
+            P = carry_points(fits[body][0], fits[body][1],
+                             np.array([model.attachments[k].frame[:3, 3] for k in ks]))
+            sites.update(zip(ks, P, strict=True))
     for k, a in enumerate(model.attachments):
         new = out.attachments[k]
         if a.body in fits:
             X, Y, A, _, _, _ = fits[a.body]
-            if a.kind == "geom":
+            if a.kind == "site":
+                new.frame = a.frame.copy()
+                new.frame[:3, 3] = sites[k]
+                new.frame[:3, :3] = rotation[a.body] @ a.frame[:3, :3]
+            elif a.kind == "geom":
                 F, stretch = carry_frames(X, Y, a.frame[None])
                 new.frame = F[0]
                 new.size = scaled_size(a.geom_type, a.size, stretch[0])

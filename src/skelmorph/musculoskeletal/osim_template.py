@@ -1,0 +1,645 @@
+"""OpenSim models with muscles (``.osim``, 4.x) as musculoskeletal templates.
+
+:func:`read_osim_msk` reads an OpenSim model's bones (:func:`skelmorph.formats.opensim.load_osim`)
+and everything attached to them into a :class:`~.data.MusculoskeletalModel` (mm, ground at
+the default pose), remembering the XML element of each:
+
+* points: ``PathPoint``, ``ConditionalPathPoint`` (its coordinate and range are kept: it is
+  carried like a fixed point), ``Marker`` -- ``location`` in their ``socket_parent_frame``
+  (a body);
+* ``MovingPathPoint``: each of its ``x/y/z_location`` functions (SimmSpline,
+  NaturalCubicSpline, GCVSpline, PiecewiseLinearFunction, Constant, or a
+  MultiplierFunction of one) is sampled at its knots ``q_k``: the 3-D point
+  ``p(q_k)`` (the other components at ``q_k`` when they follow the same coordinate, else at
+  that coordinate's default) is carried, and the component's knot value is re-set to the
+  carried point's component in the subject body frame -- the spline through the carried
+  knots (a Constant is carried at the default pose);
+* wrap objects (``WrapSphere`` r, ``WrapCylinder`` r and length along z, ``WrapEllipsoid``
+  three radii, ``WrapTorus`` inner and outer radii in its xy plane) and ``ContactSphere``:
+  frame (``translation`` / ``xyz_body_rotation``, body-fixed XYZ) and radii; the path wraps
+  that name them are unchanged;
+* joints: each joint's child frame at the default pose, ``J_c = G_child C`` (a joint anchor);
+* bodies: frame ``G_b``, mass, centre of mass and inertia (about the centre of mass, in the
+  body frame, ``Ixx Iyy Izz Ixy Ixz Iyz``) in world mm and kg mm^2.
+
+:func:`carry_osim` carries them all with :func:`.carry.carry_model` and writes the result
+into a copy of the source XML (nothing else is touched): a point's new ``location`` is
+``G'_b^-1 p'``; a joint's new child offset ``C' = G'_c^-1 J'_c`` and parent offset
+``P' = G'_p^-1 J'_c X'(q0)^-1`` with ``X'`` the joint's motion whose translation functions
+(the knee's roll-back) are scaled by the parent's size ratio ``s = det(A)^(1/3)`` (``A``
+its bones' affine fit): the subject's default pose is the carried one. A joint to ground
+keeps its ground frame. Meshes: each bone's registered vertices in its body frame (file
+units = mm / (1000 scale factor)) in ``<stem>_Geometry/`` beside the written model; a mesh
+that was not registered is carried point by point with its body's bones (or rigidly).
+
+:func:`refit_osim_muscles` re-derives each muscle's optimal fibre length and tendon slack
+length (Modenese et al., J Biomech 2016, :func:`.params.fit_fibre_and_slack`) from the
+musculotendon lengths OpenSim computes on the template and the subject over poses sampled
+in the coordinates' ranges, with the template's pennation (constant thickness,
+``l_f sin(alpha) = l_opt sin(alpha_0)``, rigid tendon); path springs' and ligaments'
+``resting_length`` scale with their mean path length. :func:`check_osim` loads a model
+in OpenSim, ``initSystem()``s it and sweeps coordinates for lengths and moment arms.
+"""
+
+from __future__ import annotations
+
+import copy
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..model import Template, TemplateError
+from .data import Attachment, BodyState, MusculoskeletalModel
+
+__all__ = ["OsimMusculoskeletal", "carry_osim", "check_osim", "muscle_lengths",
+           "read_osim_msk", "refit_osim_muscles", "write_osim_msk"]
+
+#: elements with a ``location`` (m) in their ``socket_parent_frame``
+POINT_TAGS = ("PathPoint", "ConditionalPathPoint", "Marker")
+#: geometry tag -> (kind for :func:`.carry.scaled_size`, translation tag, rotation tag,
+#: socket tag, size tags)
+GEOM_TAGS = {
+    "WrapSphere": ("sphere", "translation", "xyz_body_rotation", None, ("radius",)),
+    "WrapCylinder": ("cylinder", "translation", "xyz_body_rotation", None, ("radius", "length")),
+    "WrapEllipsoid": ("ellipsoid", "translation", "xyz_body_rotation", None, ("dimensions",)),
+    "WrapTorus": ("torus", "translation", "xyz_body_rotation", None,
+                  ("inner_radius", "outer_radius")),
+    "ContactSphere": ("sphere", "location", "orientation", "socket_frame", ("radius",)),
+}
+_SPLINES = ("SimmSpline", "NaturalCubicSpline", "GCVSpline", "PiecewiseLinearFunction")
+_MUSCLE_PARAMS = ("max_isometric_force", "optimal_fiber_length", "tendon_slack_length",
+                  "pennation_angle_at_optimal")
+
+
+@dataclass
+class OsimMusculoskeletal:
+    """An OpenSim model with muscles: its XML (``root``, the ``<OpenSimDocument>``), its
+    bones as a template (mm), what is attached to them (``model``) and the XML elements
+    behind each attachment (``refs[k]`` for ``model.attachments[k]``: ``(kind, element)``),
+    the moving points' knots (``moving``: ``(element, component, function element,
+    attachment indices)``) and every mesh's world vertices (``meshes``: bone ->
+    ``(vertices (n, 3) mm, faces)``)."""
+
+    path: Path
+    root: ET.Element
+    template: Template
+    model: MusculoskeletalModel
+    refs: list[tuple[str, ET.Element]]
+    moving: list[tuple[ET.Element, int, ET.Element, list[int]]]
+    meshes: dict[str, tuple[np.ndarray, np.ndarray]]
+    scale: dict[str, float] = field(default_factory=dict)
+
+    def copy(self) -> OsimMusculoskeletal:
+        """A deep copy (a new XML tree, its references re-pointed into it)."""
+        root = copy.deepcopy(self.root)
+        where = {id(e): k for k, e in enumerate(self.root.iter())}
+        new = list(root.iter())
+
+        def f(e):
+            return None if e is None else new[where[id(e)]]
+
+        return OsimMusculoskeletal(
+            self.path, root, self.template.copy(), copy.deepcopy(self.model),
+            [(k, f(e)) for k, e in self.refs],
+            [(f(e), c, f(fe), list(idx)) for e, c, fe, idx in self.moving],
+            {b: (v.copy(), fc) for b, (v, fc) in self.meshes.items()}, dict(self.scale))
+
+
+# ----------------------------------------------------------------------------- XML
+def _parse(path: Path) -> ET.Element:
+    try:
+        return ET.parse(path, parser=ET.XMLParser(
+            target=ET.TreeBuilder(insert_comments=True))).getroot()
+    except ET.ParseError as exc:
+        raise TemplateError(f"{path.name}: not an OpenSim file (XML error: {exc})") from None
+
+
+def _floats(el: ET.Element, tag: str) -> np.ndarray:
+    node = el.find(tag)
+    if node is None or not (node.text or "").split():
+        raise TemplateError(f"<{el.tag} name={el.get('name')!r}> has no <{tag}>")
+    try:
+        return np.array([float(x) for x in node.text.split()])
+    except ValueError:
+        raise TemplateError(f"<{el.tag} name={el.get('name')!r}>: <{tag}> is not numbers"
+                            ) from None
+
+
+def _set(el: ET.Element, tag: str, values) -> None:
+    node = el.find(tag)
+    if node is None:
+        node = ET.SubElement(el, tag)
+    node.text = " ".join(repr(float(x)) for x in np.atleast_1d(np.asarray(values, float)))
+
+
+def _socket_body(ref: str, bodies: set[str], ground: str, what: str) -> str:
+    """The body (or ground) a socket path names: ``/bodyset/femur_r``, ``../femur_r``..."""
+    name = ref.strip().rstrip("/").rsplit("/", 1)[-1]
+    if name in bodies or name == ground:
+        return name
+    raise TemplateError(f"{what}: attached to {ref!r}, not a body (points on offset frames: "
+                        "not supported)")
+
+
+def _T(rot_xyz, translation_mm) -> np.ndarray:
+    from ..formats.opensim import rotation_xyz
+
+    T = np.eye(4)
+    T[:3, :3] = rotation_xyz(rot_xyz)
+    T[:3, 3] = translation_mm
+    return T
+
+
+def _function_element(parent: ET.Element) -> ET.Element | None:
+    """The function of a ``TransformAxis`` or ``x_location``: ``<X name="function">``,
+    ``<function><X/></function>`` or the one child."""
+    for k in parent:
+        if k.tag == "function" and len(k):
+            return k[0]
+        if k.get("name") == "function" or (k.tag in _SPLINES + ("Constant",
+                                                                "MultiplierFunction",
+                                                                "LinearFunction",
+                                                                "PolynomialFunction")):
+            return k
+    return None
+
+
+def _scale_function(fn: ET.Element, s: float) -> None:
+    """Multiply an OpenSim function element's values by ``s`` (in place)."""
+    if fn.tag in _SPLINES:
+        _set(fn, "y", s * _floats(fn, "y"))
+    elif fn.tag == "Constant":
+        _set(fn, "value", s * _floats(fn, "value"))
+    elif fn.tag in ("LinearFunction", "PolynomialFunction"):
+        _set(fn, "coefficients", s * _floats(fn, "coefficients"))
+    elif fn.tag == "MultiplierFunction":
+        _set(fn, "scale", s * _floats(fn, "scale"))
+    else:
+        raise TemplateError(f"cannot scale an OpenSim <{fn.tag}> function")
+
+
+# ----------------------------------------------------------------------------- reading
+def _bodies_in_order(om: dict) -> list[tuple[str, str]]:
+    """(body, parent) from ground down the joint tree (parents first)."""
+    ground = om["ground"]
+    joints = [om["joints"][n] for n in om["joint_order"]]
+    out, seen = [], {ground}
+    frontier = [ground]
+    while frontier:
+        nxt = []
+        for p in frontier:
+            for j in joints:
+                if j["parent_body"] == p and j["child_body"] not in seen:
+                    seen.add(j["child_body"])
+                    out.append((j["child_body"], p))
+                    nxt.append(j["child_body"])
+        frontier = nxt
+    return out
+
+
+def read_osim_msk(path, *, geometry_dir=None) -> OsimMusculoskeletal:
+    """Read an OpenSim 4 model with muscles (module docstring). ``geometry_dir``: where its
+    ``.vtp`` meshes are when not beside it (default: also ``<model folder>/Geometry`` and
+    ``../../Geometry``, the opensim-models layout)."""
+    import warnings
+
+    from ..formats.opensim import eval_function, load_osim, parse_function
+
+    path = Path(path)
+    if not path.is_file():
+        raise TemplateError(f"OpenSim model not found: {path}")
+    if geometry_dir is None and (path.parent.parent.parent / "Geometry").is_dir():
+        geometry_dir = path.parent.parent.parent / "Geometry"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # axis misalignment notes: not about the muscles
+        t = load_osim(path, geometry_dir=geometry_dir, missing_geometry="skip")
+    root = _parse(path)
+    if int(root.get("Version", "0")) < 30500:
+        raise TemplateError(f"{path.name}: an OpenSim 3.x model; open and save it in OpenSim 4 "
+                            "first (muscle paths are read from the 4.x format)")
+    xm = root.find("Model")
+    om = t.metadata["opensim"]
+    ground, to_mm = om["ground"], float(t.metadata["length_scale"])
+    t.metadata["bone_body"] = {b: om["geometry"][b]["body"] for b in t.bone_names}
+    pose = {b: np.asarray(v["pose"]) for b, v in om["bodies"].items()}
+    pose[ground] = np.eye(4)
+    names = set(om["bodies"])
+    body_el = {b.get("name"): b for b in xm.find("BodySet").iter("Body")}
+    bodies: dict[str, BodyState] = {}
+    for name, parent in _bodies_in_order(om):
+        el = body_el[name]
+        G = pose[name]
+        R = G[:3, :3]
+        m = float(_floats(el, "mass")[0]) if el.find("mass") is not None else 0.0
+        c = _floats(el, "mass_center") * to_mm if el.find("mass_center") is not None else \
+            np.zeros(3)
+        i6 = _floats(el, "inertia") if el.find("inertia") is not None else np.zeros(6)
+        I = np.array([[i6[0], i6[3], i6[4]], [i6[3], i6[1], i6[5]], [i6[4], i6[5], i6[2]]])
+        bodies[name] = BodyState(name, None if parent == ground else parent, G.copy(),
+                                 list(om["bodies"][name]["bones"]), m, G[:3, :3] @ c + G[:3, 3],
+                                 R @ I @ R.T * to_mm ** 2)
+    atts: list[Attachment] = []
+    refs: list[tuple[str, ET.Element]] = []
+    moving: list = []
+
+    def add(body, kind, name, F, size=None, geom_type=None, ref=None):
+        atts.append(Attachment(body, kind, len(atts), name or "", F,
+                               np.zeros(3) if size is None else size, geom_type))
+        refs.append(ref)
+
+    # joints first: carry_model takes each body's first joint anchor as its pivot
+    for jname in om["joint_order"]:
+        j = om["joints"][jname]
+        if j["child_body"] in bodies:
+            add(j["child_body"], "joint", jname,
+                pose[j["child_body"]] @ np.asarray(j["child_offset"]), ref=("joint", None))
+    defaults = {c: v["default"] for j in om["joints"].values() for c, v in
+                j["coordinates"].items()}
+    for el in xm.iter():
+        if el.tag in POINT_TAGS and el.find("location") is not None:
+            b = _socket_body(el.findtext("socket_parent_frame", ""), names, ground,
+                             f"{el.tag} {el.get('name')!r}")
+            if b == ground:
+                continue
+            add(b, "site", el.get("name"), pose[b] @ _T([0, 0, 0], _floats(el, "location") * to_mm),
+                ref=("point", el))
+        elif el.tag == "MovingPathPoint":
+            b = _socket_body(el.findtext("socket_parent_frame", ""), names, ground,
+                             f"MovingPathPoint {el.get('name')!r}")
+            if b == ground:
+                continue
+            comps = []
+            for axis in "xyz":
+                holder = el.find(f"{axis}_location")
+                fe = _function_element(holder) if holder is not None else None
+                if fe is None:
+                    raise TemplateError(f"MovingPathPoint {el.get('name')!r} has no "
+                                        f"{axis}_location function")
+                coord = el.findtext(f"socket_{axis}_coordinate", "").rsplit("/", 1)[-1]
+                comps.append((fe, parse_function(fe), coord))
+            for c, (fe, fn, coord) in enumerate(comps):
+                inner = fn["function"] if fn["type"] == "Multiplier" else fn
+                if inner["type"] in ("Spline", "PiecewiseLinear"):
+                    knots = np.asarray(inner["x"], dtype=float)
+                elif inner["type"] == "Constant":
+                    knots = np.array([defaults.get(coord, 0.0)])
+                else:
+                    raise TemplateError(f"MovingPathPoint {el.get('name')!r}: a <{fe.tag}> "
+                                        "location is not supported (splines, Constant)")
+                idx = []
+                for q in knots:
+                    p = [eval_function(f2, q if c2 == coord else defaults.get(c2, 0.0))
+                         for (_, f2, c2) in comps]
+                    idx.append(len(atts))
+                    add(b, "site", "", pose[b] @ _T([0, 0, 0], np.asarray(p) * to_mm),
+                        ref=("knot", el))
+                moving.append((el, c, fe, idx))
+        elif el.tag in GEOM_TAGS:
+            kind, ttag, rtag, stag, sizes = GEOM_TAGS[el.tag]
+            if stag is not None:
+                b = _socket_body(el.findtext(stag, ""), names, ground, f"{el.tag}")
+            else:  # a wrap object: in its body's (or ground's) WrapObjectSet
+                b = next((n for n, be in body_el.items() if any(x is el for x in be.iter())),
+                         ground)
+            if b == ground:
+                continue
+            size = np.concatenate([_floats(el, s) * to_mm for s in sizes])
+            F = pose[b] @ _T(_floats(el, rtag) if el.find(rtag) is not None else np.zeros(3),
+                             _floats(el, ttag) * to_mm if el.find(ttag) is not None
+                             else np.zeros(3))
+            add(b, "geom", el.get("name"), F, size, kind, ref=("geom", el))
+    model = MusculoskeletalModel(bodies, atts, [], [], [], np.zeros(0),
+                                 {"source": str(path), "format": "opensim"})
+    meshes = {b: t.bone_mesh(b) for b in t.bone_names}
+    return OsimMusculoskeletal(path, root, t, model, refs, moving, meshes)
+
+
+# ----------------------------------------------------------------------------- carrying
+def carry_osim(src: OsimMusculoskeletal, bones: dict[str, tuple[np.ndarray, np.ndarray,
+                                                                np.ndarray]]
+               ) -> OsimMusculoskeletal:
+    """``src`` carried with its bones' deformation ``bones``: bone -> ``(template vertices,
+    subject vertices, faces)`` (mm, the model's ground at the default pose); the other
+    bones follow their bodies (module docstring). Returns a new model (XML patched)."""
+    from ..formats.opensim import euler_xyz, joint_motion
+    from .carry import body_affine, carry_model, carry_points
+
+    out = src.copy()
+    t, om = src.template, src.template.metadata["opensim"]
+    to_mm, ground = float(t.metadata["length_scale"]), om["ground"]
+    sub = carry_model(src.model, bones)
+    out.model = sub
+    B0 = {b: s.frame for b, s in src.model.bodies.items()}
+    B1 = {b: s.frame for b, s in sub.bodies.items()}
+    inv = np.linalg.inv
+    # per body with registered bones: its whole-bone affine (size ratio, other meshes)
+    fit = {}
+    for name, bs in src.model.bodies.items():
+        own = [b for b in bs.bones if b in bones]
+        if own:
+            X = np.concatenate([bones[b][0] for b in own])
+            Y = np.concatenate([bones[b][1] for b in own])
+            fit[name] = (X, Y, float(np.cbrt(np.linalg.det(body_affine(X, Y)[0]))))
+    out.scale = {b: v[2] for b, v in fit.items()}
+    # meshes
+    for b, (v, f) in src.meshes.items():
+        body = t.metadata["bone_body"][b]
+        if b in bones:
+            out.meshes[b] = (np.asarray(bones[b][1], dtype=float), f)
+        elif body in fit:
+            out.meshes[b] = (carry_points(fit[body][0], fit[body][1], v), f)
+        else:  # rigid with its body
+            out.meshes[b] = (apply4(B1[body] @ inv(B0[body]), v), f)
+    # bodies: mass properties
+    xm = out.root.find("Model")
+    body_el = {e.get("name"): e for e in xm.find("BodySet").iter("Body")}
+    for name, bs in sub.bodies.items():
+        el = body_el[name]
+        R = bs.frame[:3, :3]
+        if el.find("mass") is not None:
+            _set(el, "mass", bs.mass)
+        if el.find("mass_center") is not None:
+            _set(el, "mass_center", (inv(bs.frame) @ np.r_[bs.com, 1.0])[:3] / to_mm)
+        if el.find("inertia") is not None:
+            I = R.T @ bs.inertia @ R / to_mm ** 2
+            _set(el, "inertia", [I[0, 0], I[1, 1], I[2, 2], I[0, 1], I[0, 2], I[1, 2]])
+    # attachments
+    for a, (kind, el) in zip(sub.attachments, out.refs, strict=True):
+        local = inv(B1[a.body]) @ a.frame
+        if kind == "point":
+            _set(el, "location", local[:3, 3] / to_mm)
+        elif kind == "geom":
+            gkind, ttag, rtag, _, sizes = GEOM_TAGS[el.tag]
+            _set(el, ttag, local[:3, 3] / to_mm)
+            _set(el, rtag, euler_xyz(local[:3, :3]))
+            size = a.size / to_mm
+            n = 0
+            for s in sizes:
+                m = len(_floats(el, s))
+                _set(el, s, size[n:n + m])
+                n += m
+        elif kind == "joint":
+            _carry_joint(xm, om, a, sub, B1, out.scale, to_mm, joint_motion, euler_xyz)
+    for el, c, fe, idx in out.moving:
+        b = _socket_body(el.findtext("socket_parent_frame", ""), set(sub.bodies), ground, "")
+        P = np.array([sub.attachments[i].frame[:3, 3] for i in idx])
+        local = (P - B1[b][:3, 3]) @ B1[b][:3, :3]
+        vals = local[:, c] / to_mm
+        if fe.tag == "MultiplierFunction":
+            sc = float(_floats(fe, "scale")[0])
+            inner = _function_element(fe)
+            _set(inner, "y", vals / sc) if inner.tag in _SPLINES else \
+                _set(inner, "value", vals / sc)
+        elif fe.tag == "Constant":
+            _set(fe, "value", vals)
+        else:
+            _set(fe, "y", vals)
+    return out
+
+
+def apply4(T: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Points (n, 3) through a 4x4 transform."""
+    return np.asarray(v, dtype=float) @ T[:3, :3].T + T[:3, 3]
+
+
+def _offset_frame(xj: ET.Element, socket: str, body: str, ground: str) -> ET.Element:
+    """The ``PhysicalOffsetFrame`` a joint's socket names (created on the body if the socket
+    names the body itself)."""
+    ref = xj.findtext(socket, "").strip()
+    frames = xj.find("frames")
+    name = ref.rstrip("/").rsplit("/", 1)[-1]
+    if frames is not None:
+        for fr in frames.findall("PhysicalOffsetFrame"):
+            if fr.get("name") == name:
+                parent = fr.findtext("socket_parent", "").rstrip("/").rsplit("/", 1)[-1]
+                if parent != body:
+                    raise TemplateError(f"joint {xj.get('name')!r}: offset frame {name!r} on "
+                                        f"{parent!r}, not on its body {body!r}: not supported")
+                return fr
+    if frames is None:
+        frames = ET.SubElement(xj, "frames")
+    fr = ET.SubElement(frames, "PhysicalOffsetFrame", name=f"{body}_offset_{socket[7:12]}")
+    ET.SubElement(fr, "socket_parent").text = "/ground" if body == ground else f"/bodyset/{body}"
+    xj.find(socket).text = fr.get("name")
+    return fr
+
+
+def _carry_joint(xm, om, a, sub, B1, scale, to_mm, joint_motion, euler_xyz) -> None:
+    """Write one joint's new offset frames (module docstring)."""
+    j = om["joints"][a.name]
+    xj = next(e for e in xm.find("JointSet").find("objects") if e.get("name") == a.name)
+    parent, child, ground = j["parent_body"], j["child_body"], om["ground"]
+    s = scale.get(parent, 1.0) if parent != ground else 1.0
+    defaults = {c: v["default"] for jj in om["joints"].values()
+                for c, v in jj["coordinates"].items()}
+    X = joint_motion(j["axes"], defaults, to_mm)
+    X[:3, 3] *= s
+    if parent == ground:  # the ground frame stays
+        Jp = np.asarray(j["parent_offset"])
+        Jc = Jp @ X
+    else:
+        Jc = a.frame
+        Jp = Jc @ np.linalg.inv(X)
+    Bp = np.eye(4) if parent == ground else B1[parent]
+    for socket, body, T in (("socket_parent_frame", parent, np.linalg.inv(Bp) @ Jp),
+                            ("socket_child_frame", child, np.linalg.inv(B1[child]) @ Jc)):
+        fr = _offset_frame(xj, socket, body, ground)
+        _set(fr, "translation", T[:3, 3] / to_mm)
+        _set(fr, "orientation", euler_xyz(T[:3, :3]))
+    if s != 1.0:
+        st = xj.find("SpatialTransform")
+        for ta in st.findall("TransformAxis") if st is not None else []:
+            fe = _function_element(ta)
+            if ta.get("name", "").startswith("translation") and fe is not None:
+                _scale_function(fe, s)
+
+
+# ----------------------------------------------------------------------------- writing
+def write_osim_msk(m: OsimMusculoskeletal, path) -> Path:
+    """Write the model (its XML, every mesh in ``<stem>_Geometry/`` as ASCII VTP in its body
+    frame, in the mesh's file units) to ``path`` (.osim). Returns the path."""
+    from ..formats.meshes import write_vtp
+    from ..fsutil import atomic_file
+
+    path = Path(path)
+    if path.suffix.lower() != ".osim":
+        raise TemplateError(f"{path}: an OpenSim model is written as .osim")
+    root = copy.deepcopy(m.root)
+    om = m.template.metadata["opensim"]
+    to_mm = float(m.template.metadata["length_scale"])
+    frames = {b: s.frame for b, s in m.model.bodies.items()}
+    geo_name = f"{path.stem}_Geometry"
+    mesh_els = {}
+    for b in root.find("Model").iter("Body"):
+        for e in b.iter("Mesh"):
+            mesh_els[(b.get("name"), e.get("name"))] = e
+    with atomic_file(path) as staged:
+        geo = Path(staged).parent / geo_name
+        geo.mkdir(parents=True, exist_ok=True)
+        for bone, (v, f) in m.meshes.items():
+            g = om["geometry"][bone]
+            T = np.linalg.inv(frames[g["body"]] @ np.asarray(g["in_body"]))
+            local = apply4(T, v) / (to_mm * np.asarray(g["scale"], dtype=float))
+            name = f"{Path(g['file']).stem}.vtp"
+            write_vtp(geo / name, local, f)
+            el = mesh_els.get((g["body"], g["mesh"]))
+            if el is not None:
+                el.find("mesh_file").text = f"{geo_name}/{name}"
+        tree = ET.ElementTree(root)
+        ET.indent(tree, "\t")
+        tree.write(staged, encoding="UTF-8", xml_declaration=True)
+    return path
+
+
+# ----------------------------------------------------------------------------- OpenSim
+def _osim():
+    from .opensim_model import require_opensim
+
+    require_opensim()
+    import opensim
+
+    return opensim
+
+
+def _load(path):
+    osim = _osim()
+    osim.Logger.setLevelString("error")  # missing display meshes of ground etc.
+    try:
+        model = osim.Model(str(path))
+        state = model.initSystem()
+    except RuntimeError as exc:
+        raise TemplateError(f"OpenSim cannot load {Path(path).name}: "
+                            f"{' '.join(str(exc).split())[:300]}") from None
+    finally:
+        osim.Logger.setLevelString("warn")
+    return osim, model, state
+
+
+def _sample_coordinates(model, state, n: int, seed: int) -> tuple[list[str], np.ndarray]:
+    """``n`` poses drawn uniformly in the ranges of the unlocked rotational coordinates of
+    joints between bodies (the ground joint's stay at their defaults)."""
+    rng = np.random.default_rng(seed)
+    names, lo, hi = [], [], []
+    cs = model.getCoordinateSet()
+    for i in range(cs.getSize()):
+        c = cs.get(i)
+        if c.getLocked(state) or c.getMotionType() != 1:  # 1: rotational
+            continue
+        if c.getJoint().getParentFrame().findBaseFrame().getName() == "ground":
+            continue
+        names.append(c.getName())
+        lo.append(max(c.getRangeMin(), -np.pi))
+        hi.append(min(c.getRangeMax(), np.pi))
+    return names, rng.uniform(lo, hi, (n, len(names)))
+
+
+def muscle_lengths(path, names: list[str], values: np.ndarray
+                   ) -> tuple[list[str], np.ndarray, dict[str, np.ndarray]]:
+    """OpenSim's path lengths (mm) of every muscle, path spring and ligament of the model at
+    ``path`` at coordinate ``values`` (S, len(names)) rad (the others at their defaults):
+    ``(force names, lengths (S, F), {muscle: (l_opt, l_ts, alpha_0, F_max)})`` (mm, rad, N)."""
+    osim, model, state = _load(path)
+    fs = model.getForceSet()
+    paths, params = [], {}
+    for i in range(fs.getSize()):
+        f = fs.get(i)
+        for cls in (osim.Muscle, osim.PathSpring, osim.Ligament):
+            g = cls.safeDownCast(f)
+            if g is not None:
+                paths.append((f.getName(), g))
+                if cls is osim.Muscle:
+                    params[f.getName()] = np.array([1000 * g.getOptimalFiberLength(),
+                                                    1000 * g.getTendonSlackLength(),
+                                                    g.getPennationAngleAtOptimalFiberLength(),
+                                                    g.getMaxIsometricForce()])
+                break
+    cs = model.getCoordinateSet()
+    coords = [cs.get(n) for n in names]
+    L = np.empty((len(values), len(paths)))
+    for k, row in enumerate(np.atleast_2d(values)):
+        for c, q in zip(coords, row, strict=True):
+            c.setValue(state, float(q), False)
+        model.assemble(state) if model.getConstraintSet().getSize() else None
+        model.realizePosition(state)
+        L[k] = [1000.0 * g.getLength(state) for _, g in paths]
+    return [n for n, _ in paths], L, params
+
+
+def refit_osim_muscles(template_path, subject: OsimMusculoskeletal, subject_path, *,
+                       poses: int = 300, seed: int = 0) -> dict[str, dict]:
+    """Re-derive the subject's muscle parameters (module docstring) and write them into
+    ``subject``'s XML (in place). ``subject_path``: the subject written with the template's
+    parameters. Per muscle: template and subject mean lengths, ``l_opt`` and ``l_ts`` (mm),
+    and ``scaled_instead`` (no fit: the template's fibre length does not change over the
+    poses, or the fit gave a length <= 0 -- both lengths then scale by the length ratio)."""
+    from .params import fit_fibre_and_slack
+
+    osim, model, state = _load(template_path)
+    names, Q = _sample_coordinates(model, state, poses, seed)
+    del model, state
+    fnames, LT, params = muscle_lengths(template_path, names, Q)
+    fnames1, LS, _ = muscle_lengths(subject_path, names, Q)
+    if fnames1 != fnames:
+        raise TemplateError("the subject model's forces differ from the template's")
+    out = {}
+    forces = {e.get("name"): e for e in subject.root.find("Model").find("ForceSet").iter()
+              if e.get("name") in set(fnames)}
+    for k, name in enumerate(fnames):
+        lt, ls = LT[:, k], LS[:, k]
+        ratio = float(ls.mean() / lt.mean())
+        el = forces.get(name)
+        row = {"length_template_mm": float(lt.mean()), "length_subject_mm": float(ls.mean())}
+        if name not in params:  # a path spring or ligament: resting length by the ratio
+            if el is not None and el.find("resting_length") is not None:
+                _set(el, "resting_length", ratio * _floats(el, "resting_length"))
+            out[name] = row
+            continue
+        l_opt, l_ts, a0, _ = params[name]
+        w = l_opt * np.sin(a0)
+        lf = np.sqrt(np.maximum(lt - l_ts, 1e-6) ** 2 + w ** 2)
+        n, cos = lf / l_opt, np.maximum(lt - l_ts, 1e-6) / lf
+        scaled = np.ptp(n) < 1e-6
+        if not scaled:
+            lo, ts = (float(x[0]) for x in fit_fibre_and_slack(ls[:, None], n[:, None],
+                                                                cos[:, None]))
+            scaled = lo <= 0 or ts <= 0
+        if scaled:
+            lo, ts = ratio * l_opt, ratio * l_ts
+        if el is not None:
+            _set(el, "optimal_fiber_length", lo / 1000.0)
+            _set(el, "tendon_slack_length", ts / 1000.0)
+        out[name] = {**row, "L0_template_mm": float(l_opt), "L0_subject_mm": lo,
+                     "LT_template_mm": float(l_ts), "LT_subject_mm": ts,
+                     "scaled_instead": bool(scaled)}
+    return out
+
+
+def check_osim(path, coordinates: list[str], steps: int = 61) -> dict:
+    """Load ``path`` in OpenSim, ``initSystem()``, and sweep each coordinate over its range
+    (``steps`` values, the others at their defaults): per coordinate the muscles' lengths
+    (steps, M) mm and moment arms (steps, M) mm, and ``max_jump_mm``: the largest
+    ``|l_k+1 - 2 l_k + l_k-1|`` (a discontinuity shows as a second difference far above the
+    curvature of a smooth path)."""
+    osim, model, state = _load(path)
+    ms = model.getMuscles()
+    cs = model.getCoordinateSet()
+    out = {"muscles": [ms.get(i).getName() for i in range(ms.getSize())], "sweeps": {}}
+    for name in coordinates:
+        c = cs.get(name)
+        qs = np.linspace(c.getRangeMin(), c.getRangeMax(), steps)
+        L = np.empty((steps, ms.getSize()))
+        R = np.empty_like(L)
+        for k, q in enumerate(qs):
+            c.setValue(state, float(q))
+            model.realizePosition(state)
+            for i in range(ms.getSize()):
+                L[k, i] = 1000.0 * ms.get(i).getLength(state)
+                R[k, i] = 1000.0 * ms.get(i).computeMomentArm(state, c)
+        c.setValue(state, c.getDefaultValue())
+        d2 = np.abs(np.diff(L, 2, axis=0))
+        out["sweeps"][name] = {"angles": qs, "lengths_mm": L, "moment_arms_mm": R,
+                               "max_jump_mm": float(d2.max()) if d2.size else 0.0,
+                               "finite": bool(np.all(np.isfinite(L)) and np.all(np.isfinite(R)))}
+    return out
