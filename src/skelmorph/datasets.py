@@ -13,6 +13,8 @@ Both are built once per process and cached; every call returns a fresh copy.
 * :func:`lowerlimb` -- one of the four people of the lower-limb data set (OpenSim models
   made by STAPLE from CT / MRI: ``automatic_<subject>.osim`` and the experts'
   ``manual_<subject>.osim``), read from its folder (e.g. ``../shared/data/lowerlimb``).
+* :func:`opensim_model` -- OpenSim's gait2392 / Rajagopal 2016 models with muscles, from a
+  local copy of ``opensim-org/opensim-models`` (never shipped: fetched by the user).
 """
 
 from __future__ import annotations
@@ -28,9 +30,9 @@ import numpy as np
 
 from .model import Surface, Template, TemplateError
 
-__all__ = ["LOWERLIMB_SUBJECTS", "MYOLEG_BONES", "dog", "dog_model_path", "lowerlimb",
-           "myohand", "myohand_keyframes", "myohand_model", "myoleg", "myoleg_spec",
-           "quiet_mujoco"]
+__all__ = ["LOWERLIMB_SUBJECTS", "MYOLEG_BONES", "OPENSIM_MODELS", "dog", "dog_model_path",
+           "lowerlimb", "myohand", "myohand_keyframes", "myohand_model", "myoleg", "myoleg_spec",
+           "opensim_model", "opensim_models_folder", "quiet_mujoco"]
 
 MYOHAND_HINT = (
     "MyoHand needs myo-sim: pip install 'skelmorph[models]' (myo-sim==0.2.4, mujoco>=3.4,<4)"
@@ -319,3 +321,41 @@ def lowerlimb(subject: str, folder: str | Path, bones: Sequence[str] | None = No
                             f"{', '.join(LOWERLIMB_SUBJECTS)}")
     t = load_osim(Path(folder) / f"{model}_{subject}.osim", missing_geometry="skip")
     return t if bones is None else t.select_bones(list(bones))
+
+
+# ------------------------------------------------------------------------------ OpenSim models
+#: OpenSim models with muscles, by name: their path in ``opensim-org/opensim-models``
+#: (gait2392: Delp et al. 1990 / Anderson & Pandy, CC BY 3.0 per its <credits>; Rajagopal
+#: et al. 2016). Their meshes are in the repository's ``Geometry/``.
+OPENSIM_MODELS = {
+    "gait2392": "Models/Gait2392_Simbody/gait2392_thelen2003muscle.osim",
+    "gait2392_millard": "Models/Gait2392_Simbody/gait2392_millard2012muscle.osim",
+    "rajagopal2016": "Models/Rajagopal/Rajagopal2016.osim",
+}
+#: environment variable naming a local copy of opensim-models (else the cache folder)
+OPENSIM_MODELS_ENV = "SKELMORPH_OPENSIM_MODELS"
+
+
+def opensim_models_folder() -> Path:
+    """Where the local copy of ``opensim-org/opensim-models`` is looked for:
+    ``$SKELMORPH_OPENSIM_MODELS``, else ``~/.cache/skelmorph/opensim-models``."""
+    import os
+
+    env = os.environ.get(OPENSIM_MODELS_ENV)
+    return Path(env) if env else Path.home() / ".cache" / "skelmorph" / "opensim-models"
+
+
+def opensim_model(name: str) -> Path:
+    """Path of an OpenSim model with muscles (:data:`OPENSIM_MODELS`) in the local copy of
+    opensim-models (:func:`opensim_models_folder`); a one-line error saying how to get it
+    when absent (the models are not redistributed with skelmorph)."""
+    if name not in OPENSIM_MODELS:
+        raise TemplateError(f"unknown OpenSim model {name!r}: one of {', '.join(OPENSIM_MODELS)}")
+    root = opensim_models_folder()
+    path = root / OPENSIM_MODELS[name]
+    if not path.is_file() or not (root / "Geometry").is_dir():
+        raise TemplateError(
+            f"OpenSim model {name!r} not found at {path}: get it with `git clone --depth 1 "
+            f"https://github.com/opensim-org/opensim-models {root}` (or set "
+            f"{OPENSIM_MODELS_ENV} to a copy; its Geometry/ folder is needed too)")
+    return path

@@ -27,10 +27,11 @@ into a copy of the source XML (nothing else is touched): a point's new ``locatio
 ``G'_b^-1 p'``; a joint's new child offset ``C' = G'_c^-1 J'_c`` and parent offset
 ``P' = G'_p^-1 J'_c X'(q0)^-1`` with ``X'`` the joint's motion whose translation functions
 (the knee's roll-back) are scaled by the parent's size ratio ``s = det(A)^(1/3)`` (``A``
-its bones' affine fit): the subject's default pose is the carried one. A joint to ground
-keeps its ground frame. Meshes: each bone's registered vertices in its body frame (file
-units = mm / (1000 scale factor)) in ``<stem>_Geometry/`` beside the written model; a mesh
-that was not registered is carried point by point with its body's bones (or rigidly).
+its bones' affine fit): the subject's default pose is the carried one (a joint to ground:
+its ground frame moves with the root's anchor). Meshes: each bone's registered vertices in
+its body frame (file units = mm / (1000 scale factor)) in ``<stem>_Geometry/`` beside the
+written model; a mesh that was not registered is carried point by point with its body's
+bones (or rigidly).
 
 :func:`refit_osim_muscles` re-derives each muscle's optimal fibre length and tendon slack
 length (Modenese et al., J Biomech 2016, :func:`.params.fit_fibre_and_slack`) from the
@@ -79,7 +80,7 @@ class OsimMusculoskeletal:
     bones as a template (mm), what is attached to them (``model``) and the XML elements
     behind each attachment (``refs[k]`` for ``model.attachments[k]``: ``(kind, element)``),
     the moving points' knots (``moving``: ``(element, component, function element,
-    attachment indices)``) and every mesh's world vertices (``meshes``: bone ->
+    attachment indices, knots)``) and every mesh's world vertices (``meshes``: bone ->
     ``(vertices (n, 3) mm, faces)``)."""
 
     path: Path
@@ -87,7 +88,7 @@ class OsimMusculoskeletal:
     template: Template
     model: MusculoskeletalModel
     refs: list[tuple[str, ET.Element]]
-    moving: list[tuple[ET.Element, int, ET.Element, list[int]]]
+    moving: list[tuple[ET.Element, int, ET.Element, list[int], np.ndarray]]
     meshes: dict[str, tuple[np.ndarray, np.ndarray]]
     scale: dict[str, float] = field(default_factory=dict)
 
@@ -103,7 +104,7 @@ class OsimMusculoskeletal:
         return OsimMusculoskeletal(
             self.path, root, self.template.copy(), copy.deepcopy(self.model),
             [(k, f(e)) for k, e in self.refs],
-            [(f(e), c, f(fe), list(idx)) for e, c, fe, idx in self.moving],
+            [(f(e), c, f(fe), list(idx), k.copy()) for e, c, fe, idx, k in self.moving],
             {b: (v.copy(), fc) for b, (v, fc) in self.meshes.items()}, dict(self.scale))
 
 
@@ -279,15 +280,19 @@ def read_osim_msk(path, *, geometry_dir=None) -> OsimMusculoskeletal:
                                         f"{axis}_location function")
                 coord = el.findtext(f"socket_{axis}_coordinate", "").rsplit("/", 1)[-1]
                 comps.append((fe, parse_function(fe), coord))
-            for c, (fe, fn, coord) in enumerate(comps):
+            # knots: per coordinate, the union of its spline components' knots (a 2-knot
+            # z beside 17-knot x and y gets all 17: the carried curve bends in z too)
+            union: dict[str, set[float]] = {}
+            for _, fn, coord in comps:
                 inner = fn["function"] if fn["type"] == "Multiplier" else fn
                 if inner["type"] in ("Spline", "PiecewiseLinear"):
-                    knots = np.asarray(inner["x"], dtype=float)
-                elif inner["type"] == "Constant":
-                    knots = np.array([defaults.get(coord, 0.0)])
-                else:
-                    raise TemplateError(f"MovingPathPoint {el.get('name')!r}: a <{fe.tag}> "
-                                        "location is not supported (splines, Constant)")
+                    union.setdefault(coord, set()).update(inner["x"])
+                elif inner["type"] != "Constant":
+                    raise TemplateError(f"MovingPathPoint {el.get('name')!r}: a location "
+                                        f"function of type {inner['type']} is not supported "
+                                        "(splines, piecewise linear, Constant)")
+            for c, (fe, _, coord) in enumerate(comps):
+                knots = np.array(sorted(union.get(coord, {defaults.get(coord, 0.0)})))
                 idx = []
                 for q in knots:
                     p = [eval_function(f2, q if c2 == coord else defaults.get(c2, 0.0))
@@ -295,7 +300,7 @@ def read_osim_msk(path, *, geometry_dir=None) -> OsimMusculoskeletal:
                     idx.append(len(atts))
                     add(b, "site", "", pose[b] @ _T([0, 0, 0], np.asarray(p) * to_mm),
                         ref=("knot", el))
-                moving.append((el, c, fe, idx))
+                moving.append((el, c, fe, idx, knots))
         elif el.tag in GEOM_TAGS:
             kind, ttag, rtag, stag, sizes = GEOM_TAGS[el.tag]
             if stag is not None:
@@ -382,21 +387,31 @@ def carry_osim(src: OsimMusculoskeletal, bones: dict[str, tuple[np.ndarray, np.n
                 n += m
         elif kind == "joint":
             _carry_joint(xm, om, a, sub, B1, out.scale, to_mm, joint_motion, euler_xyz)
-    for el, c, fe, idx in out.moving:
+    for el, c, fe, idx, knots in out.moving:
         b = _socket_body(el.findtext("socket_parent_frame", ""), set(sub.bodies), ground, "")
         P = np.array([sub.attachments[i].frame[:3, 3] for i in idx])
-        local = (P - B1[b][:3, 3]) @ B1[b][:3, :3]
-        vals = local[:, c] / to_mm
-        if fe.tag == "MultiplierFunction":
-            sc = float(_floats(fe, "scale")[0])
-            inner = _function_element(fe)
-            _set(inner, "y", vals / sc) if inner.tag in _SPLINES else \
-                _set(inner, "value", vals / sc)
-        elif fe.tag == "Constant":
-            _set(fe, "value", vals)
-        else:
-            _set(fe, "y", vals)
+        vals = ((P - B1[b][:3, 3]) @ B1[b][:3, :3])[:, c] / to_mm
+        _set_curve(fe, knots, vals)
     return out
+
+
+def _set_curve(fe: ET.Element, knots: np.ndarray, vals: np.ndarray) -> None:
+    """A location function re-set to pass through ``(knots, vals)``: a spline's knots and
+    values, a MultiplierFunction's inner ones (divided by its scale), a Constant's value
+    (one knot) or, on several knots, a SimmSpline in its place."""
+    if fe.tag == "MultiplierFunction":
+        vals = vals / float(_floats(fe, "scale")[0])
+        fe = _function_element(fe)
+    if fe.tag == "Constant" and len(knots) > 1:
+        attrib = dict(fe.attrib)
+        fe.clear()
+        fe.tag = "SimmSpline"
+        fe.attrib.update(attrib)
+    if fe.tag == "Constant":
+        _set(fe, "value", vals)
+    else:
+        _set(fe, "x", knots)
+        _set(fe, "y", vals)
 
 
 def apply4(T: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -436,12 +451,8 @@ def _carry_joint(xm, om, a, sub, B1, scale, to_mm, joint_motion, euler_xyz) -> N
                 for c, v in jj["coordinates"].items()}
     X = joint_motion(j["axes"], defaults, to_mm)
     X[:3, 3] *= s
-    if parent == ground:  # the ground frame stays
-        Jp = np.asarray(j["parent_offset"])
-        Jc = Jp @ X
-    else:
-        Jc = a.frame
-        Jp = Jc @ np.linalg.inv(X)
+    Jc = a.frame
+    Jp = Jc @ np.linalg.inv(X)  # a joint to ground: its ground frame follows the root
     Bp = np.eye(4) if parent == ground else B1[parent]
     for socket, body, T in (("socket_parent_frame", parent, np.linalg.inv(Bp) @ Jp),
                             ("socket_child_frame", child, np.linalg.inv(B1[child]) @ Jc)):
@@ -616,30 +627,35 @@ def refit_osim_muscles(template_path, subject: OsimMusculoskeletal, subject_path
     return out
 
 
-def check_osim(path, coordinates: list[str], steps: int = 61) -> dict:
+def check_osim(path, coordinates: list[str], steps: int = 61, arm_every: int = 5) -> dict:
     """Load ``path`` in OpenSim, ``initSystem()``, and sweep each coordinate over its range
     (``steps`` values, the others at their defaults): per coordinate the muscles' lengths
-    (steps, M) mm and moment arms (steps, M) mm, and ``max_jump_mm``: the largest
-    ``|l_k+1 - 2 l_k + l_k-1|`` (a discontinuity shows as a second difference far above the
-    curvature of a smooth path)."""
+    (steps, M) mm, OpenSim's moment arms (``computeMomentArm``, mm) at every
+    ``arm_every``-th angle, and ``max_jump_mm``: the largest ``|l_k+1 - 2 l_k + l_k-1|``
+    (a discontinuity shows as a second difference far above a smooth path's curvature)."""
     osim, model, state = _load(path)
     ms = model.getMuscles()
     cs = model.getCoordinateSet()
-    out = {"muscles": [ms.get(i).getName() for i in range(ms.getSize())], "sweeps": {}}
+    muscles = [ms.get(i) for i in range(ms.getSize())]
+    out = {"muscles": [m.getName() for m in muscles], "sweeps": {}}
     for name in coordinates:
         c = cs.get(name)
         qs = np.linspace(c.getRangeMin(), c.getRangeMax(), steps)
-        L = np.empty((steps, ms.getSize()))
-        R = np.empty_like(L)
+        L = np.empty((steps, len(muscles)))
+        arms = []
         for k, q in enumerate(qs):
             c.setValue(state, float(q))
             model.realizePosition(state)
-            for i in range(ms.getSize()):
-                L[k, i] = 1000.0 * ms.get(i).getLength(state)
-                R[k, i] = 1000.0 * ms.get(i).computeMomentArm(state, c)
+            L[k] = [1000.0 * m.getLength(state) for m in muscles]
+            if k % arm_every == 0:
+                arms.append([1000.0 * m.computeMomentArm(state, c) for m in muscles])
         c.setValue(state, c.getDefaultValue())
+        R = np.array(arms)
         d2 = np.abs(np.diff(L, 2, axis=0))
-        out["sweeps"][name] = {"angles": qs, "lengths_mm": L, "moment_arms_mm": R,
+        out["sweeps"][name] = {"angles": qs, "lengths_mm": L, "arm_angles": qs[::arm_every],
+                               "moment_arms_mm": R,
                                "max_jump_mm": float(d2.max()) if d2.size else 0.0,
+                               "jump_muscle": out["muscles"][int(np.argmax(d2.max(axis=0)))]
+                               if d2.size else "",
                                "finite": bool(np.all(np.isfinite(L)) and np.all(np.isfinite(R)))}
     return out

@@ -23,9 +23,11 @@ import numpy as np
 
 from ..model import Template, TemplateError
 from .data import MusculoskeletalModel
+from .osim_template import OsimMusculoskeletal
 
-__all__ = ["LABEL_MAP_SUFFIXES", "PersonaliseResult", "carry_registered", "load_bones",
-           "load_msk_template", "personalise"]
+__all__ = ["LABEL_MAP_SUFFIXES", "OsimPersonaliseResult", "PersonaliseResult",
+           "carry_registered", "carry_registered_osim", "load_bones", "load_msk_template",
+           "personalise", "swept_coordinates"]
 
 #: Files read as a label map (a segmented CT / MRI: one integer label per bone).
 LABEL_MAP_SUFFIXES = (".nii.gz", ".nii", ".nrrd", ".nhdr", ".mha", ".mhd")
@@ -81,17 +83,27 @@ class PersonaliseResult:
 
 
 def load_msk_template(source: str | Path) -> tuple[Template, Any]:
-    """The template's bones and its source ``MjSpec``: ``"myoleg"`` (the built-in,
+    """The template's bones and its source: ``"myoleg"`` (the built-in,
     :func:`skelmorph.datasets.myoleg`) or an MJCF ``.xml`` with muscles (every mesh geom a
-    bone, posed at :func:`.mjcf_model.reference_qpos`)."""
+    bone, posed at :func:`.mjcf_model.reference_qpos`) with its ``MjSpec``; an OpenSim
+    ``.osim`` with muscles, or the name of one in :data:`skelmorph.datasets.OPENSIM_MODELS`
+    (``"gait2392"``), with its :class:`.osim_template.OsimMusculoskeletal`."""
     from .. import datasets
 
     if str(source) == "myoleg":
         return datasets.myoleg(), datasets.myoleg_spec()
+    if str(source) in datasets.OPENSIM_MODELS:
+        source = datasets.opensim_model(str(source))
     path = Path(source)
+    if path.suffix.lower() == ".osim":
+        from .osim_template import read_osim_msk
+
+        src = read_osim_msk(path)
+        return src.template.validate(), src
     if path.suffix.lower() != ".xml":
-        raise TemplateError(f"{source}: a musculoskeletal template is 'myoleg' or a MuJoCo "
-                            "MJCF .xml with muscles (OpenSim .osim templates: not yet)")
+        raise TemplateError(f"{source}: a musculoskeletal template is 'myoleg', "
+                            f"{', '.join(map(repr, datasets.OPENSIM_MODELS))}, a MuJoCo MJCF "
+                            ".xml or an OpenSim .osim with muscles")
     if not path.is_file():
         raise TemplateError(f"{source} does not exist")
     import mujoco
@@ -185,12 +197,105 @@ def carry_registered(template: Template, spec, positions: np.ndarray, *,
                               "check_s": t4 - t3})
 
 
+@dataclass
+class OsimPersonaliseResult:
+    """What :func:`personalise` returns for an OpenSim template (lengths mm).
+
+    subject : the subject model (:class:`.osim_template.OsimMusculoskeletal`: XML, meshes).
+    template_model, subject_model : what is attached to the bones, before and after.
+    muscles : per muscle (and path spring, ligament), :func:`.osim_template.refit_osim_muscles`.
+    check : the subject in OpenSim: ``initSystem()`` and per swept coordinate the largest
+        second difference of the muscle lengths (mm), the template's beside it.
+    """
+
+    subject: Any
+    template_model: MusculoskeletalModel
+    subject_model: MusculoskeletalModel
+    registration: Any
+    muscles: dict
+    check: dict
+    alignment: np.ndarray
+    timings: dict = field(default_factory=dict)
+
+    changed_muscles = PersonaliseResult.changed_muscles
+
+    def save(self, path: str | Path) -> Path:
+        """Write the subject ``.osim`` (meshes in ``<stem>_Geometry/``)."""
+        from .osim_template import write_osim_msk
+
+        path = Path(path)
+        if path.suffix.lower() != ".osim":
+            raise TemplateError(f"{path}: an OpenSim template's subject is written as .osim")
+        return write_osim_msk(self.subject, path)
+
+
+def swept_coordinates(src, bones: list[str]) -> list[str]:
+    """The rotational coordinates of the joints into bodies with registered ``bones``
+    (not the ground joint): what the OpenSim check sweeps."""
+    om = src.template.metadata["opensim"]
+    body_of = src.template.metadata["bone_body"]
+    moved = {body_of[b] for b in bones}
+    out = []
+    for name in om["joint_order"]:
+        j = om["joints"][name]
+        if j["child_body"] in moved and j["parent_body"] != om["ground"]:
+            rot = {ax["coordinate"] for ax in j["axes"] if ax["kind"] == "rotation"}
+            out += [c for c, v in j["coordinates"].items()
+                    if c in rot and not v.get("locked", False) and c not in out]
+    return out
+
+
+def carry_registered_osim(template: Template, src, positions: np.ndarray, *,
+                          align: bool = True, poses: int = 300, seed: int = 0
+                          ) -> OsimPersonaliseResult:
+    """:func:`carry_registered` for an OpenSim template ``src``
+    (:class:`.osim_template.OsimMusculoskeletal`): the bones carried, the XML patched
+    (:func:`.osim_template.carry_osim`), the muscles re-derived in OpenSim
+    (:func:`.osim_template.refit_osim_muscles`) and the subject checked
+    (:func:`.osim_template.check_osim` over :func:`swept_coordinates`)."""
+    import tempfile
+
+    from ..geometry.rigid import apply, kabsch
+    from .osim_template import carry_osim, check_osim, refit_osim_muscles, write_osim_msk
+
+    t0 = time.perf_counter()
+    Y = np.asarray(positions, dtype=float).reshape(-1, 3)
+    if Y.shape != template.rest.shape or not np.all(np.isfinite(Y)):
+        raise TemplateError(f"positions must be {template.n_vertices} finite points (mm)")
+    T = np.eye(4)
+    if align:
+        root = template.bone_vertices(_root_bone(template, src.model))
+        T = kabsch(Y[root], template.rest[root])
+        Y = apply(T, Y)
+    bones = {b: (template.rest[template.bone_vertices(b)], Y[template.bone_vertices(b)],
+                 template.bone_mesh(b)[1]) for b in template.bone_names}
+    subject = carry_osim(src, bones)
+    t1 = time.perf_counter()
+    coords = swept_coordinates(src, template.bone_names)
+    with tempfile.TemporaryDirectory() as tmp:
+        first = write_osim_msk(subject, Path(tmp) / "subject.osim")
+        muscles = refit_osim_muscles(src.path, subject, first, poses=poses, seed=seed)
+        t2 = time.perf_counter()
+        final = write_osim_msk(subject, Path(tmp) / "final.osim")
+        chk = check_osim(final, coords)
+        ref = check_osim(src.path, coords)
+    t3 = time.perf_counter()
+    check = {"init_system": True, "coordinates": coords,
+             "finite": all(v["finite"] for v in chk["sweeps"].values()),
+             "max_jump_mm": {c: chk["sweeps"][c]["max_jump_mm"] for c in coords},
+             "template_max_jump_mm": {c: ref["sweeps"][c]["max_jump_mm"] for c in coords},
+             "sweeps": chk["sweeps"], "template_sweeps": ref["sweeps"]}
+    return OsimPersonaliseResult(subject, src.model, subject.model, None, muscles, check, T,
+                                 {"carry_s": t1 - t0, "muscles_s": t2 - t1, "check_s": t3 - t2})
+
+
 def personalise(template: str | Path, target, *, config=None, bones=None, progress=False,
                 poses: int = 300) -> PersonaliseResult:
     """Register a musculoskeletal template onto a subject's bone surfaces and carry its
     muscles, wrapping, joints and mass properties (module docstring).
 
-    template : ``"myoleg"`` or an MJCF ``.xml`` with muscles.
+    template : ``"myoleg"``, an MJCF ``.xml`` or an OpenSim ``.osim`` with muscles (or
+        ``"gait2392"``, ``"rajagopal2016"``: :func:`skelmorph.datasets.opensim_model`).
     target : the subject's bones ``(vertices (M, 3) mm, faces (K, 3))``, merged.
     config : registration schedule (``skelmorph config``); None: chosen from the template.
     bones : register only these template bones (the others are dropped: their bodies
@@ -205,7 +310,10 @@ def personalise(template: str | Path, target, *, config=None, bones=None, progre
     t0 = time.perf_counter()
     reg = register(tmpl, target, config, progress=progress)
     t1 = time.perf_counter()
-    out = carry_registered(tmpl, spec, reg.template.rest, poses=poses)
+    if isinstance(spec, OsimMusculoskeletal):
+        out = carry_registered_osim(tmpl, spec, reg.template.rest, poses=poses)
+    else:
+        out = carry_registered(tmpl, spec, reg.template.rest, poses=poses)
     out.registration = reg
     out.timings = {"registration_s": t1 - t0, **out.timings}
     return out
