@@ -7,13 +7,16 @@ the default pose), remembering the XML element of each:
 * points: ``PathPoint``, ``ConditionalPathPoint`` (its coordinate and range are kept: it is
   carried like a fixed point), ``Marker`` -- ``location`` in their ``socket_parent_frame``
   (a body);
-* ``MovingPathPoint``: each of its ``x/y/z_location`` functions (SimmSpline,
+* ``MovingPathPoint``: its ``x/y/z_location`` functions (SimmSpline,
   NaturalCubicSpline, GCVSpline, PiecewiseLinearFunction, Constant, or a
-  MultiplierFunction of one) is sampled at its knots ``q_k``: the 3-D point
-  ``p(q_k)`` (the other components at ``q_k`` when they follow the same coordinate, else at
-  that coordinate's default) is carried, and the component's knot value is re-set to the
-  carried point's component in the subject body frame -- the spline through the carried
-  knots (a Constant is carried at the default pose);
+  MultiplierFunction of one) are sampled at the union ``q_k`` of the knots of those that
+  follow one coordinate: the 3-D points ``p(q_k)`` (a component on another coordinate at
+  that one's default) are carried together by one local affine of the bone at their
+  centroid (:data:`.carry.AXIS_NEIGHBOURS` vertices: an affine keeps the curve smooth,
+  where point-by-point fits off the bone bent ICL_MRI's quadriceps insertion by 15 mm
+  between knots), and each component is re-set to the spline through the carried
+  points' components in the subject body frame (a Constant among splines becomes a
+  SimmSpline on their knots; alone, it is carried at the default pose);
 * wrap objects (``WrapSphere`` r, ``WrapCylinder`` r and length along z, ``WrapEllipsoid``
   three radii, ``WrapTorus`` inner and outer radii in its xy plane) and ``ContactSphere``:
   frame (``translation`` / ``xyz_body_rotation``, body-fixed XYZ) and radii; the path wraps
@@ -24,14 +27,19 @@ the default pose), remembering the XML element of each:
 
 :func:`carry_osim` carries them all with :func:`.carry.carry_model` and writes the result
 into a copy of the source XML (nothing else is touched): a point's new ``location`` is
-``G'_b^-1 p'``; a joint's new child offset ``C' = G'_c^-1 J'_c`` and parent offset
-``P' = G'_p^-1 J'_c X'(q0)^-1`` with ``X'`` the joint's motion whose translation functions
-(the knee's roll-back) are scaled by the parent's size ratio ``s = det(A)^(1/3)`` (``A``
-its bones' affine fit): the subject's default pose is the carried one (a joint to ground:
-its ground frame moves with the root's anchor). Meshes: each bone's registered vertices in
-its body frame (file units = mm / (1000 scale factor)) in ``<stem>_Geometry/`` beside the
-written model; a mesh that was not registered is carried point by point with its body's
-bones (or rigidly).
+``G'_b^-1 p'``, where the body frame ``G'_b`` has the carried origin and turns with the
+body's own bones (the polar rotation of their affine fit ``A``), so that a coordinate keeps
+its meaning and the subject is written in the template's default pose, not in the scan's
+(the registration poses the template as the subject lay). A joint's offset frames keep
+their rotations in their bodies (the joint's axes turn with the parent's bones as a whole:
+a local fit at the hip's spherical socket tilted ICL_MRI's hip frame 10 deg); the child
+offset's origin is the carried anchor ``a'`` (:func:`.carry.carry_model`) in ``G'_c``, the
+parent offset's ``G'_p^-1 (a' - R'_p s t(q0))``, where ``t(q0)`` is the joint's default
+translation and its translation functions (the knee's roll-back) are scaled by the
+parent's size ratio ``s = det(A_p)^(1/3)`` (a joint to ground: ``G'_p`` = ground).
+Meshes: each bone's registered vertices in its body frame (file units = mm / (1000 scale
+factor)) in ``<stem>_Geometry/`` beside the written model; a mesh that was not registered
+is carried point by point with its body's bones (or rigidly).
 
 :func:`refit_osim_muscles` re-derives each muscle's optimal fibre length and tendon slack
 length (Modenese et al., J Biomech 2016, :func:`.params.fit_fibre_and_slack`) from the
@@ -55,7 +63,8 @@ from ..model import Template, TemplateError
 from .data import Attachment, BodyState, MusculoskeletalModel
 
 __all__ = ["OsimMusculoskeletal", "carry_osim", "check_osim", "muscle_lengths",
-           "read_osim_msk", "refit_osim_muscles", "write_osim_msk"]
+           "read_osim_msk", "reconnect_conditional_points", "refit_osim_muscles",
+           "write_osim_msk"]
 
 #: elements with a ``location`` (m) in their ``socket_parent_frame``
 POINT_TAGS = ("PathPoint", "ConditionalPathPoint", "Marker")
@@ -329,6 +338,7 @@ def carry_osim(src: OsimMusculoskeletal, bones: dict[str, tuple[np.ndarray, np.n
     subject vertices, faces)`` (mm, the model's ground at the default pose); the other
     bones follow their bodies (module docstring). Returns a new model (XML patched)."""
     from ..formats.opensim import euler_xyz, joint_motion
+    from ..geometry.polar import polar_rotations
     from .carry import body_affine, carry_model, carry_points
 
     out = src.copy()
@@ -346,8 +356,21 @@ def carry_osim(src: OsimMusculoskeletal, bones: dict[str, tuple[np.ndarray, np.n
         if own:
             X = np.concatenate([bones[b][0] for b in own])
             Y = np.concatenate([bones[b][1] for b in own])
-            fit[name] = (X, Y, float(np.cbrt(np.linalg.det(body_affine(X, Y)[0]))))
+            A = body_affine(X, Y)[0]
+            fit[name] = (X, Y, float(np.cbrt(np.linalg.det(A))))
+            # the body frame turns with its own bones (whole-bone polar rotation): the
+            # coordinates keep their meaning, the subject stands in the template's pose
+            sub.bodies[name].frame[:3, :3] = polar_rotations(A[None])[0] @ B0[name][:3, :3]
     out.scale = {b: v[2] for b, v in fit.items()}
+    # ... and its origin sits where its joint's child offset, scaled by the body's size,
+    # puts it from the carried anchor (the tibia's origin at the knee's anchor): the local
+    # fit of its own bones at an origin off them (in the femoral condyles) put ICL_MRI's
+    # tibia origin 38 mm from the knee's anchor
+    for a in sub.attachments:
+        if a.kind == "joint" and a.body in fit and om["joints"][a.name]["child_body"] == a.body:
+            C = np.asarray(om["joints"][a.name]["child_offset"])
+            G = sub.bodies[a.body].frame
+            G[:3, 3] = a.frame[:3, 3] - G[:3, :3] @ (fit[a.body][2] * C[:3, 3])
     # meshes
     for b, (v, f) in src.meshes.items():
         body = t.metadata["bone_body"][b]
@@ -371,6 +394,7 @@ def carry_osim(src: OsimMusculoskeletal, bones: dict[str, tuple[np.ndarray, np.n
             I = R.T @ bs.inertia @ R / to_mm ** 2
             _set(el, "inertia", [I[0, 0], I[1, 1], I[2, 2], I[0, 1], I[0, 2], I[1, 2]])
     # attachments
+    offsets: dict[str, tuple[np.ndarray, np.ndarray, float]] = {}  # joint -> (P', C', s)
     for a, (kind, el) in zip(sub.attachments, out.refs, strict=True):
         local = inv(B1[a.body]) @ a.frame
         if kind == "point":
@@ -386,7 +410,9 @@ def carry_osim(src: OsimMusculoskeletal, bones: dict[str, tuple[np.ndarray, np.n
                 _set(el, s, size[n:n + m])
                 n += m
         elif kind == "joint":
-            _carry_joint(xm, om, a, sub, B1, out.scale, to_mm, joint_motion, euler_xyz)
+            offsets[a.name] = _carry_joint(xm, om, a, sub, B1, out.scale, to_mm, joint_motion,
+                                           euler_xyz)
+    _carry_curves(src, sub, out.moving, fit, offsets, B0, B1, to_mm, joint_motion)
     for el, c, fe, idx, knots in out.moving:
         b = _socket_body(el.findtext("socket_parent_frame", ""), set(sub.bodies), ground, "")
         P = np.array([sub.attachments[i].frame[:3, 3] for i in idx])
@@ -451,11 +477,14 @@ def _carry_joint(xm, om, a, sub, B1, scale, to_mm, joint_motion, euler_xyz) -> N
                 for c, v in jj["coordinates"].items()}
     X = joint_motion(j["axes"], defaults, to_mm)
     X[:3, 3] *= s
-    Jc = a.frame
-    Jp = Jc @ np.linalg.inv(X)  # a joint to ground: its ground frame follows the root
     Bp = np.eye(4) if parent == ground else B1[parent]
-    for socket, body, T in (("socket_parent_frame", parent, np.linalg.inv(Bp) @ Jp),
-                            ("socket_child_frame", child, np.linalg.inv(B1[child]) @ Jc)):
+    # both offsets turn with their bodies (their rotations stay); origins from the anchor
+    P = np.asarray(j["parent_offset"]).copy()
+    C = np.asarray(j["child_offset"]).copy()  # = s_c C: the child's origin was put so
+    C[:3, 3] = (a.frame[:3, 3] - B1[child][:3, 3]) @ B1[child][:3, :3]
+    Jp_rot = Bp[:3, :3] @ P[:3, :3]
+    P[:3, 3] = (a.frame[:3, 3] - Jp_rot @ X[:3, 3] - Bp[:3, 3]) @ Bp[:3, :3]
+    for socket, body, T in (("socket_parent_frame", parent, P), ("socket_child_frame", child, C)):
         fr = _offset_frame(xj, socket, body, ground)
         _set(fr, "translation", T[:3, 3] / to_mm)
         _set(fr, "orientation", euler_xyz(T[:3, :3]))
@@ -465,6 +494,63 @@ def _carry_joint(xm, om, a, sub, B1, scale, to_mm, joint_motion, euler_xyz) -> N
             fe = _function_element(ta)
             if ta.get("name", "").startswith("translation") and fe is not None:
                 _scale_function(fe, s)
+    return P, C, s
+
+
+def _carry_curves(src, sub, moving, fit, offsets, B0, B1, to_mm, joint_motion) -> None:
+    """The knots of each moving point's curve, carried together (in ``sub``, in place) by
+    one local affine (:data:`.carry.AXIS_NEIGHBOURS` vertices at their centroid) of the
+    bone they lie nearest over the joint's motion: its own body's, or -- posed at each
+    knot's angle -- its joint parent's (the quadriceps' insertion on the tibia rides over
+    the femoral condyles: carried by the femur, it stays on them). A knot carried by the
+    parent is brought into the subject's body frame at that angle, through the subject
+    joint's offsets ``(P', C')`` and scaled translation."""
+    from scipy.spatial import cKDTree
+
+    from .carry import AXIS_NEIGHBOURS, local_affines
+
+    om = src.template.metadata["opensim"]
+    defaults = {c: v["default"] for j in om["joints"].values() for c, v in
+                j["coordinates"].items()}
+    curves: dict[int, tuple[ET.Element, dict[int, float]]] = {}
+    for el, _, _, idx, knots in moving:
+        curves.setdefault(id(el), (el, {}))[1].update(zip(idx, knots, strict=True))
+    for el, knots in curves.values():
+        idx = list(knots)
+        body = src.model.attachments[idx[0]].body
+        coord = el.findtext("socket_x_coordinate", "").rsplit("/", 1)[-1]
+        joint = next((n for n in om["joint_order"] if om["joints"][n]["child_body"] == body
+                      and coord in om["joints"][n]["coordinates"]), None)
+        local = np.array([np.linalg.inv(B0[body]) @ src.model.attachments[i].frame[:, 3]
+                          for i in idx])
+        P0 = local[:, :3] @ B0[body][:3, :3].T + B0[body][:3, 3]  # default pose, world
+        carrier, posed = body, P0
+        if joint is not None and om["joints"][joint]["parent_body"] in fit:
+            j = om["joints"][joint]
+            parent = j["parent_body"]
+            Pt, Ct = np.asarray(j["parent_offset"]), np.asarray(j["child_offset"])
+            X = [joint_motion(j["axes"], {**defaults, coord: knots[i]}, to_mm) for i in idx]
+            W = np.array([(B0[parent] @ Pt @ x @ np.linalg.inv(Ct) @ p)[:3]
+                          for x, p in zip(X, local, strict=True)])
+            near = {b: float(np.median(cKDTree(fit[b][0]).query(pts)[0]))
+                    for b, pts in ((body, P0), (parent, W)) if b in fit}
+            if min(near, key=near.get) == parent:
+                carrier, posed = parent, W
+        if carrier not in fit:
+            continue
+        A, t = local_affines(fit[carrier][0], fit[carrier][1], posed.mean(axis=0)[None],
+                             AXIS_NEIGHBOURS)
+        moved = posed @ A[0].T + t[0]
+        if carrier != body:  # back into the subject body's frame at each knot's angle
+            P1, C1, s = offsets[joint]
+            for k, x in enumerate(X):
+                x = x.copy()
+                x[:3, 3] *= s
+                G = B1[carrier] @ P1 @ x @ np.linalg.inv(C1)  # the body at that angle
+                moved[k] = B1[body][:3, :3] @ (np.linalg.inv(G) @ np.r_[moved[k], 1.0])[:3] \
+                    + B1[body][:3, 3]
+        for i, p in zip(idx, moved, strict=True):
+            sub.attachments[i].frame[:3, 3] = p
 
 
 # ----------------------------------------------------------------------------- writing
@@ -624,6 +710,72 @@ def refit_osim_muscles(template_path, subject: OsimMusculoskeletal, subject_path
         out[name] = {**row, "L0_template_mm": float(l_opt), "L0_subject_mm": lo,
                      "LT_template_mm": float(l_ts), "LT_subject_mm": ts,
                      "scaled_instead": bool(scaled)}
+    return out
+
+
+def _path_excess(model, state, pts, cond, i, coord, q) -> float:
+    """``|a - p| + |p - b| - |a - b|`` (mm) of path point ``i`` between its neighbours
+    active at ``coord = q`` (conditional points on that coordinate by their range)."""
+    coord.setValue(state, float(q), False)
+    model.realizePosition(state)
+
+    def active(k):
+        c = cond[k]
+        return c is None or c.getCoordinate().getName() != coord.getName() or \
+            c.get_range(0) <= q <= c.get_range(1)
+
+    a = next((k for k in range(i - 1, -1, -1) if active(k)), None)
+    b = next((k for k in range(i + 1, len(pts)) if active(k)), None)
+    if a is None or b is None:
+        return np.inf
+    P = [1000.0 * np.array(pts[k].getLocationInGround(state).to_numpy()) for k in (a, i, b)]
+    return float(np.linalg.norm(P[0] - P[1]) + np.linalg.norm(P[1] - P[2])
+                 - np.linalg.norm(P[0] - P[2]))
+
+
+def reconnect_conditional_points(subject: OsimMusculoskeletal, path, *, window: float = 0.5,
+                                 steps: int = 101) -> dict[str, dict]:
+    """Move each ``ConditionalPathPoint``'s range ends that lie inside its coordinate's
+    range to where the path passes through the point (in place, in ``subject``'s XML).
+
+    A conditional point is placed so that, at the ends of its range, the straight path
+    between its neighbours runs through it: the path's length is continuous where the point
+    switches on. Each bone carries its points separately, so on the subject the path
+    misses it there (a jump of up to 7 mm in the quadriceps of ICL_MRI). For a range end
+    ``q_b``, over ``q`` in ``q_b +- window`` (rad; ``steps`` values, in the coordinate's
+    range) the excess ``e(q) = |a - p| + |p - b| - |a - b|`` (``a``, ``b`` the neighbouring
+    points active at ``q``, ``p`` the point; mm, from OpenSim at ``path``) is computed and
+    the end moved to its minimum when that is below ``e(q_b)``. Returns, per moved point,
+    the old and new ends (rad) and the excesses there (mm)."""
+    osim, model, state = _load(path)
+    ms = model.getMuscles()
+    els = {e.get("name"): e for e in subject.root.iter("ConditionalPathPoint")}
+    out = {}
+    for m in range(ms.getSize()):
+        pps = ms.get(m).getGeometryPath().getPathPointSet()
+        pts = [pps.get(i) for i in range(pps.getSize())]
+        cond = [osim.ConditionalPathPoint.safeDownCast(p) for p in pts]
+        for i, cp in enumerate(cond):
+            if cp is None or cp.getName() not in els:
+                continue
+            coord = cp.getCoordinate()
+            old = [cp.get_range(0), cp.get_range(1)]
+            cmin, cmax = coord.getRangeMin(), coord.getRangeMax()
+            ends = list(old)
+            for e, qb in enumerate(old):
+                if not cmin + 1e-6 < qb < cmax - 1e-6:
+                    continue
+                qs = np.linspace(max(qb - window, cmin), min(qb + window, cmax), steps)
+                ex = np.array([_path_excess(model, state, pts, cond, i, coord, q) for q in qs])
+                e0 = _path_excess(model, state, pts, cond, i, coord, qb)
+                k = int(np.argmin(ex))
+                if ex[k] < e0:
+                    ends[e] = float(qs[k])
+                    out[cp.getName()] = {"range": old, "new": list(ends), "excess_mm": e0,
+                                         "new_excess_mm": float(ex[k])}
+            if ends != old and ends[0] < ends[1]:
+                _set(els[cp.getName()], "range", ends)
+            coord.setValue(state, coord.getDefaultValue(), False)
     return out
 
 

@@ -256,7 +256,13 @@ def carry_registered_osim(template: Template, src, positions: np.ndarray, *,
     import tempfile
 
     from ..geometry.rigid import apply, kabsch
-    from .osim_template import carry_osim, check_osim, refit_osim_muscles, write_osim_msk
+    from .osim_template import (
+        carry_osim,
+        check_osim,
+        reconnect_conditional_points,
+        refit_osim_muscles,
+        write_osim_msk,
+    )
 
     t0 = time.perf_counter()
     Y = np.asarray(positions, dtype=float).reshape(-1, 3)
@@ -273,6 +279,8 @@ def carry_registered_osim(template: Template, src, positions: np.ndarray, *,
     t1 = time.perf_counter()
     coords = swept_coordinates(src, template.bone_names)
     with tempfile.TemporaryDirectory() as tmp:
+        conditional = reconnect_conditional_points(
+            subject, write_osim_msk(subject, Path(tmp) / "carried.osim"))
         first = write_osim_msk(subject, Path(tmp) / "subject.osim")
         muscles = refit_osim_muscles(src.path, subject, first, poses=poses, seed=seed)
         t2 = time.perf_counter()
@@ -284,7 +292,8 @@ def carry_registered_osim(template: Template, src, positions: np.ndarray, *,
              "finite": all(v["finite"] for v in chk["sweeps"].values()),
              "max_jump_mm": {c: chk["sweeps"][c]["max_jump_mm"] for c in coords},
              "template_max_jump_mm": {c: ref["sweeps"][c]["max_jump_mm"] for c in coords},
-             "sweeps": chk["sweeps"], "template_sweeps": ref["sweeps"]}
+             "sweeps": chk["sweeps"], "template_sweeps": ref["sweeps"],
+             "conditional_points_moved": conditional}
     return OsimPersonaliseResult(subject, src.model, subject.model, None, muscles, check, T,
                                  {"carry_s": t1 - t0, "muscles_s": t2 - t1, "check_s": t3 - t2})
 
