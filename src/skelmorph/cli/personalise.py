@@ -1,9 +1,12 @@
 """``skelmorph personalise TEMPLATE BONES -o subject.xml|.osim``: a subject-specific
 musculoskeletal model (:func:`skelmorph.musculoskeletal.personalise.personalise`).
 
-TEMPLATE: ``myoleg`` or a MuJoCo MJCF ``.xml`` with muscles. BONES: the subject's bone
-surfaces -- one mesh file, a folder of meshes, a model (e.g. an ``.osim``), or a label map
-from a segmented CT / MRI (``.nii.gz``, ``.nrrd``, ``.mha``: every label's surface), merged.
+TEMPLATE: ``myoleg``, a MuJoCo MJCF ``.xml`` or an OpenSim ``.osim`` with muscles
+(``gait2392`` / ``rajagopal2016``: :func:`skelmorph.datasets.opensim_model`; the subject is
+then written as ``.osim``, the template's XML patched, and checked in OpenSim).
+BONES: the subject's bone surfaces -- one mesh file, a folder of meshes, a model (e.g. an
+``.osim``), or a label map from a segmented CT / MRI (``.nii.gz``, ``.nrrd``, ``.mha``:
+every label's surface), merged.
 Prints the per-bone fit, the verdict, the MuJoCo check and the muscles whose paths changed
 most. Exit codes: 0 ok; 3 the registration's verdict is ``failed`` or the model did not
 simulate (the model is written all the same); 2 bad input (one line, nothing written).
@@ -19,6 +22,7 @@ from .common import UNITS_TO_MM, registration_progress
 
 def _cmd_personalise(args: argparse.Namespace) -> int:
     from ..model import TemplateError
+    from ..musculoskeletal.osim_template import OsimMusculoskeletal
     from ..musculoskeletal.personalise import load_bones, load_msk_template, personalise
     from ..registration import load_config
     from .register import verdict_exit_code
@@ -29,12 +33,16 @@ def _cmd_personalise(args: argparse.Namespace) -> int:
                             "OpenSim (.osim, the right leg)")
     if out.exists() and out.is_dir():
         raise TemplateError(f"{out} is a folder: give the .xml file to write")
-    if out.suffix.lower() == ".osim":  # refused before the registration runs
+    if out.suffix.lower() == ".osim":  # refused before the registration runs (the OpenSim
+        # template's check needs it too)
         from ..musculoskeletal.opensim_model import require_opensim
 
         require_opensim()
     load_config(args.config)
-    load_msk_template(args.template)  # refuse a bad template before reading the bones
+    _, source = load_msk_template(args.template)  # a bad template: refused before the bones
+    is_osim = isinstance(source, OsimMusculoskeletal)
+    if is_osim and out.suffix.lower() != ".osim":
+        raise TemplateError(f"{out}: an OpenSim template's subject is written as .osim")
     bones = [b for b in args.bones.split(",") if b] if args.bones else None
     target = load_bones(args.bones_input, length_scale=UNITS_TO_MM[args.units])
     progress = registration_progress(args.quiet)
@@ -53,6 +61,34 @@ def _cmd_personalise(args: argparse.Namespace) -> int:
     if reg.verdict is not None:
         print(f"verdict: {reg.verdict.status}")
     chk = result.check
+    if is_osim:
+        _print_osim_check(chk)
+    else:
+        _print_mujoco_check(result, out)
+    print("muscles whose paths changed most (mean length over the range of motion, L0):")
+    for name, dl, dl0 in result.changed_muscles(args.top):
+        print(f"  {name:<16} length {100 * dl:+6.1f} %   L0 {100 * dl0:+6.1f} %")
+    t = result.timings
+    print("time: " + ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in t.items()))
+    print(f"wrote {out}")
+    code = verdict_exit_code(reg.verdict)
+    return 3 if not chk["finite"] else code
+
+
+def _print_osim_check(chk: dict) -> None:
+    print(f"OpenSim: loads, initSystem; lengths over {len(chk['coordinates'])} coordinate "
+          f"sweeps {'finite' if chk['finite'] else 'NOT FINITE'}; largest second difference "
+          "of a muscle length (mm), subject / template:")
+    print("  " + ", ".join(f"{c} {chk['max_jump_mm'][c]:.2f} / "
+                           f"{chk['template_max_jump_mm'][c]:.2f}" for c in chk["coordinates"]))
+    moved = chk.get("conditional_points_moved", {})
+    if moved:
+        print(f"conditional path points whose range ends moved to reconnect the path: "
+              f"{len(moved)}")
+
+
+def _print_mujoco_check(result, out: Path) -> None:
+    chk = result.check
     print(f"MuJoCo: {chk['steps']} steps under gravity {chk['gravity']} with muscles at "
           f"{chk['activation']}: {'finite' if chk['finite'] else 'NOT FINITE'}; shortest "
           f"tendon {chk['tendon_min_mm']:.1f} mm")
@@ -67,21 +103,15 @@ def _cmd_personalise(args: argparse.Namespace) -> int:
                                                        "ankle_angle_r"])
         print("OpenSim moment arms vs MuJoCo's (largest difference): " + ", ".join(
             f"{j} {v['max_abs_mm']:.2f} mm" for j, v in arms.items()))
-    print("muscles whose paths changed most (mean length over the range of motion, L0):")
-    for name, dl, dl0 in result.changed_muscles(args.top):
-        print(f"  {name:<16} length {100 * dl:+6.1f} %   L0 {100 * dl0:+6.1f} %")
-    t = result.timings
-    print("time: " + ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in t.items()))
-    print(f"wrote {out}")
-    code = verdict_exit_code(reg.verdict)
-    return 3 if not chk["finite"] else code
 
 
 def add_commands(subparsers) -> None:
     """Add ``personalise``."""
     s = subparsers.add_parser("personalise",
                               help="a subject-specific musculoskeletal model (MuJoCo, OpenSim)")
-    s.add_argument("template", help="myoleg, or a MuJoCo MJCF .xml with muscles")
+    s.add_argument("template", help="myoleg, gait2392, rajagopal2016 (a local copy of "
+                                    "opensim-models), a MuJoCo MJCF .xml or an OpenSim .osim "
+                                    "with muscles")
     s.add_argument("bones_input", metavar="BONES",
                    help="the subject's bones: a mesh file, a folder of meshes, a model or "
                         "a label map (.nii.gz, .nrrd, .mha)")
