@@ -44,8 +44,9 @@ is carried point by point with its body's bones (or rigidly).
 :func:`refit_osim_muscles` re-derives each muscle's optimal fibre length and tendon slack
 length (Modenese et al., J Biomech 2016, :func:`.params.fit_fibre_and_slack`) from the
 musculotendon lengths OpenSim computes on the template and the subject over poses sampled
-in the coordinates' ranges, with the template's pennation (constant thickness,
-``l_f sin(alpha) = l_opt sin(alpha_0)``, rigid tendon); path springs' and ligaments'
+in the coordinates' ranges where the template's tendon is taut (``l_mt > l_ts``), with the
+template's pennation (constant thickness, ``l_f sin(alpha) = l_opt sin(alpha_0)``, rigid
+tendon); path springs' and ligaments'
 ``resting_length`` scale with their mean path length. :func:`check_osim` loads a model
 in OpenSim, ``initSystem()``s it and sweeps coordinates for lengths and moment arms.
 """
@@ -78,6 +79,8 @@ GEOM_TAGS = {
                   ("inner_radius", "outer_radius")),
     "ContactSphere": ("sphere", "location", "orientation", "socket_frame", ("radius",)),
 }
+#: fewest sampled poses with a taut tendon for a muscle's fit (else its lengths scale)
+MIN_FIT_POSES = 10
 _SPLINES = ("SimmSpline", "NaturalCubicSpline", "GCVSpline", "PiecewiseLinearFunction")
 _MUSCLE_PARAMS = ("max_isometric_force", "optimal_fiber_length", "tendon_slack_length",
                   "pennation_angle_at_optimal")
@@ -191,6 +194,34 @@ def _scale_function(fn: ET.Element, s: float) -> None:
 
 
 # ----------------------------------------------------------------------------- reading
+def _osim_function(fe: ET.Element):
+    """OpenSim's own SimmSpline / NaturalCubicSpline / PiecewiseLinearFunction of ``fe``
+    (their end conditions differ from scipy's), or None (other types, or no opensim)."""
+    try:
+        import opensim
+    except ImportError:
+        return None
+    cls = {"SimmSpline": "SimmSpline", "NaturalCubicSpline": "NaturalCubicSpline",
+           "PiecewiseLinearFunction": "PiecewiseLinearFunction"}.get(fe.tag)
+    if cls is None:
+        return None
+    f = getattr(opensim, cls)()
+    for x, y in zip(_floats(fe, "x"), _floats(fe, "y"), strict=True):
+        f.addPoint(float(x), float(y))
+    return f
+
+
+def _function_value(fn: dict, q: float) -> float:
+    """A location function's value at ``q``: OpenSim's evaluation where there is one."""
+    from ..formats.opensim import eval_function
+
+    if fn.get("osim") is not None:
+        import opensim
+
+        return float(fn["osim"].calcValue(opensim.Vector(1, float(q))))
+    return eval_function(fn, q)
+
+
 def _bodies_in_order(om: dict) -> list[tuple[str, str]]:
     """(body, parent) from ground down the joint tree (parents first)."""
     ground = om["ground"]
@@ -215,7 +246,7 @@ def read_osim_msk(path, *, geometry_dir=None) -> OsimMusculoskeletal:
     ``../../Geometry``, the opensim-models layout)."""
     import warnings
 
-    from ..formats.opensim import eval_function, load_osim, parse_function
+    from ..formats.opensim import load_osim, parse_function
 
     path = Path(path)
     if not path.is_file():
@@ -288,7 +319,8 @@ def read_osim_msk(path, *, geometry_dir=None) -> OsimMusculoskeletal:
                     raise TemplateError(f"MovingPathPoint {el.get('name')!r} has no "
                                         f"{axis}_location function")
                 coord = el.findtext(f"socket_{axis}_coordinate", "").rsplit("/", 1)[-1]
-                comps.append((fe, parse_function(fe), coord))
+                fn = parse_function(fe)
+                comps.append((fe, {**fn, "osim": _osim_function(fe)}, coord))
             # knots: per coordinate, the union of its spline components' knots (a 2-knot
             # z beside 17-knot x and y gets all 17: the carried curve bends in z too)
             union: dict[str, set[float]] = {}
@@ -304,7 +336,7 @@ def read_osim_msk(path, *, geometry_dir=None) -> OsimMusculoskeletal:
                 knots = np.array(sorted(union.get(coord, {defaults.get(coord, 0.0)})))
                 idx = []
                 for q in knots:
-                    p = [eval_function(f2, q if c2 == coord else defaults.get(c2, 0.0))
+                    p = [_function_value(f2, q if c2 == coord else defaults.get(c2, 0.0))
                          for (_, f2, c2) in comps]
                     idx.append(len(atts))
                     add(b, "site", "", pose[b] @ _T([0, 0, 0], np.asarray(p) * to_mm),
@@ -412,8 +444,10 @@ def carry_osim(src: OsimMusculoskeletal, bones: dict[str, tuple[np.ndarray, np.n
         elif kind == "joint":
             offsets[a.name] = _carry_joint(xm, om, a, sub, B1, out.scale, to_mm, joint_motion,
                                            euler_xyz)
-    _carry_curves(src, sub, out.moving, fit, offsets, B0, B1, to_mm, joint_motion)
+    carried = _carry_curves(src, sub, out.moving, fit, offsets, B0, B1, to_mm, joint_motion)
     for el, c, fe, idx, knots in out.moving:
+        if id(el) not in carried:  # rigid with its body: its functions stay as they are
+            continue
         b = _socket_body(el.findtext("socket_parent_frame", ""), set(sub.bodies), ground, "")
         P = np.array([sub.attachments[i].frame[:3, 3] for i in idx])
         vals = ((P - B1[b][:3, 3]) @ B1[b][:3, :3])[:, c] / to_mm
@@ -497,14 +531,15 @@ def _carry_joint(xm, om, a, sub, B1, scale, to_mm, joint_motion, euler_xyz) -> N
     return P, C, s
 
 
-def _carry_curves(src, sub, moving, fit, offsets, B0, B1, to_mm, joint_motion) -> None:
+def _carry_curves(src, sub, moving, fit, offsets, B0, B1, to_mm, joint_motion) -> set[int]:
     """The knots of each moving point's curve, carried together (in ``sub``, in place) by
     one local affine (:data:`.carry.AXIS_NEIGHBOURS` vertices at their centroid) of the
     bone they lie nearest over the joint's motion: its own body's, or -- posed at each
     knot's angle -- its joint parent's (the quadriceps' insertion on the tibia rides over
     the femoral condyles: carried by the femur, it stays on them). A knot carried by the
     parent is brought into the subject's body frame at that angle, through the subject
-    joint's offsets ``(P', C')`` and scaled translation."""
+    joint's offsets ``(P', C')`` and scaled translation. Returns the ``id`` of each carried
+    curve's element (the others, on bodies without bones, move rigidly with them)."""
     from scipy.spatial import cKDTree
 
     from .carry import AXIS_NEIGHBOURS, local_affines
@@ -513,6 +548,7 @@ def _carry_curves(src, sub, moving, fit, offsets, B0, B1, to_mm, joint_motion) -
     defaults = {c: v["default"] for j in om["joints"].values() for c, v in
                 j["coordinates"].items()}
     curves: dict[int, tuple[ET.Element, dict[int, float]]] = {}
+    done: set[int] = set()
     for el, _, _, idx, knots in moving:
         curves.setdefault(id(el), (el, {}))[1].update(zip(idx, knots, strict=True))
     for el, knots in curves.values():
@@ -538,6 +574,7 @@ def _carry_curves(src, sub, moving, fit, offsets, B0, B1, to_mm, joint_motion) -
                 carrier, posed = parent, W
         if carrier not in fit:
             continue
+        done.add(id(el))
         A, t = local_affines(fit[carrier][0], fit[carrier][1], posed.mean(axis=0)[None],
                              AXIS_NEIGHBOURS)
         moved = posed @ A[0].T + t[0]
@@ -551,6 +588,7 @@ def _carry_curves(src, sub, moving, fit, offsets, B0, B1, to_mm, joint_motion) -
                     + B1[body][:3, 3]
         for i, p in zip(idx, moved, strict=True):
             sub.attachments[i].frame[:3, 3] = p
+    return done
 
 
 # ----------------------------------------------------------------------------- writing
@@ -694,12 +732,13 @@ def refit_osim_muscles(template_path, subject: OsimMusculoskeletal, subject_path
             out[name] = row
             continue
         l_opt, l_ts, a0, _ = params[name]
+        taut = lt > l_ts  # poses where the template's fibres have a length (rigid tendon)
         w = l_opt * np.sin(a0)
-        lf = np.sqrt(np.maximum(lt - l_ts, 1e-6) ** 2 + w ** 2)
-        n, cos = lf / l_opt, np.maximum(lt - l_ts, 1e-6) / lf
-        scaled = np.ptp(n) < 1e-6
+        lf = np.sqrt((lt[taut] - l_ts) ** 2 + w ** 2)
+        n, cos = lf / l_opt, (lt[taut] - l_ts) / lf
+        scaled = taut.sum() < MIN_FIT_POSES or np.ptp(n) < 1e-6
         if not scaled:
-            lo, ts = (float(x[0]) for x in fit_fibre_and_slack(ls[:, None], n[:, None],
+            lo, ts = (float(x[0]) for x in fit_fibre_and_slack(ls[taut, None], n[:, None],
                                                                 cos[:, None]))
             scaled = lo <= 0 or ts <= 0
         if scaled:
@@ -733,8 +772,28 @@ def _path_excess(model, state, pts, cond, i, coord, q) -> float:
                  - np.linalg.norm(P[0] - P[2]))
 
 
-def reconnect_conditional_points(subject: OsimMusculoskeletal, path, *, window: float = 0.5,
-                                 steps: int = 101) -> dict[str, dict]:
+def _conditional_excess(path) -> dict[str, tuple[float, float]]:
+    """Per ConditionalPathPoint of a model: the path's excess (mm, :func:`_path_excess`) at
+    each end of its range."""
+    osim, model, state = _load(path)
+    ms = model.getMuscles()
+    out = {}
+    for m in range(ms.getSize()):
+        pps = ms.get(m).getGeometryPath().getPathPointSet()
+        pts = [pps.get(i) for i in range(pps.getSize())]
+        cond = [osim.ConditionalPathPoint.safeDownCast(p) for p in pts]
+        for i, cp in enumerate(cond):
+            if cp is not None:
+                coord = cp.getCoordinate()
+                out[cp.getName()] = tuple(_path_excess(model, state, pts, cond, i, coord,
+                                                       cp.get_range(e)) for e in (0, 1))
+                coord.setValue(state, coord.getDefaultValue(), False)
+    return out
+
+
+def reconnect_conditional_points(subject: OsimMusculoskeletal, path, template_path, *,
+                                 window: float = 0.5, steps: int = 101,
+                                 tolerance: float = 0.1) -> dict[str, dict]:
     """Move each ``ConditionalPathPoint``'s range ends that lie inside its coordinate's
     range to where the path passes through the point (in place, in ``subject``'s XML).
 
@@ -745,8 +804,11 @@ def reconnect_conditional_points(subject: OsimMusculoskeletal, path, *, window: 
     ``q_b``, over ``q`` in ``q_b +- window`` (rad; ``steps`` values, in the coordinate's
     range) the excess ``e(q) = |a - p| + |p - b| - |a - b|`` (``a``, ``b`` the neighbouring
     points active at ``q``, ``p`` the point; mm, from OpenSim at ``path``) is computed and
-    the end moved to its minimum when that is below ``e(q_b)``. Returns, per moved point,
-    the old and new ends (rad) and the excesses there (mm)."""
+    the end moved to its minimum when ``e(q_b)`` exceeds the template's there (at
+    ``template_path``) by more than ``tolerance`` mm (the template's own small misses and
+    jumps stay). Returns, per moved point, the old and new ends (rad) and the excesses
+    there (mm)."""
+    reference = _conditional_excess(template_path)
     osim, model, state = _load(path)
     ms = model.getMuscles()
     els = {e.get("name"): e for e in subject.root.iter("ConditionalPathPoint")}
@@ -765,9 +827,11 @@ def reconnect_conditional_points(subject: OsimMusculoskeletal, path, *, window: 
             for e, qb in enumerate(old):
                 if not cmin + 1e-6 < qb < cmax - 1e-6:
                     continue
+                e0 = _path_excess(model, state, pts, cond, i, coord, qb)
+                if not e0 > reference.get(cp.getName(), (0.0, 0.0))[e] + tolerance:
+                    continue
                 qs = np.linspace(max(qb - window, cmin), min(qb + window, cmax), steps)
                 ex = np.array([_path_excess(model, state, pts, cond, i, coord, q) for q in qs])
-                e0 = _path_excess(model, state, pts, cond, i, coord, qb)
                 k = int(np.argmin(ex))
                 if ex[k] < e0:
                     ends[e] = float(qs[k])

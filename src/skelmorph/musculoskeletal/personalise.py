@@ -280,7 +280,7 @@ def carry_registered_osim(template: Template, src, positions: np.ndarray, *,
     coords = swept_coordinates(src, template.bone_names)
     with tempfile.TemporaryDirectory() as tmp:
         conditional = reconnect_conditional_points(
-            subject, write_osim_msk(subject, Path(tmp) / "carried.osim"))
+            subject, write_osim_msk(subject, Path(tmp) / "carried.osim"), src.path)
         first = write_osim_msk(subject, Path(tmp) / "subject.osim")
         muscles = refit_osim_muscles(src.path, subject, first, poses=poses, seed=seed)
         t2 = time.perf_counter()

@@ -1,0 +1,300 @@
+"""OpenSim models with muscles as templates (skelmorph.musculoskeletal.osim_template): the
+real gait2392 and Rajagopal 2016 read, written back unchanged, carried by the identity and by
+a known deformation, re-derived and checked in OpenSim, and ``skelmorph personalise
+gait2392`` on a real subject.
+
+The models come from a local copy of ``opensim-org/opensim-models``
+(:func:`skelmorph.datasets.opensim_model`: ``$SKELMORPH_OPENSIM_MODELS`` or
+``~/.cache/skelmorph/opensim-models``), never from the repository. Where there is none (CI
+machines have no network) these tests **skip**; ``SKELMORPH_REQUIRE_OPENSIM_MODELS=1`` makes
+a missing copy a failure instead (not ``SKELMORPH_REQUIRE_SHARED``: ../shared does not hold
+them)."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from skelmorph.model import TemplateError
+
+pytest.importorskip("opensim")
+
+RIGHT_LEG = ["pelvis", "l_pelvis", "femur_r", "tibia_r", "fibula", "talus_r", "calcn_r"]
+
+
+def _model_path(name: str):
+    from skelmorph import datasets
+
+    try:
+        return datasets.opensim_model(name)
+    except TemplateError as exc:
+        if os.environ.get("SKELMORPH_REQUIRE_OPENSIM_MODELS") == "1":
+            pytest.fail(str(exc))
+        pytest.skip(str(exc))
+
+
+@pytest.fixture(scope="module")
+def gait2392():
+    from skelmorph.musculoskeletal.osim_template import read_osim_msk
+
+    return read_osim_msk(_model_path("gait2392"))
+
+
+@pytest.fixture(scope="module")
+def rajagopal():
+    from skelmorph.musculoskeletal.osim_template import read_osim_msk
+
+    return read_osim_msk(_model_path("rajagopal2016"))
+
+
+def _poses(n=12, seed=0):
+    names = ["hip_flexion_r", "hip_adduction_r", "knee_angle_r", "ankle_angle_r"]
+    rng = np.random.default_rng(seed)
+    return names, rng.uniform([-0.5, -0.3, -1.8, -0.4], [1.2, 0.2, 0.0, 0.3], (n, 4))
+
+
+def _identity_bones(src, bones):
+    t = src.template
+    return {b: (t.rest[t.bone_vertices(b)], t.rest[t.bone_vertices(b)], t.bone_mesh(b)[1])
+            for b in bones}
+
+
+def _parse(path):
+    import xml.etree.ElementTree as ET
+
+    return ET.parse(path).getroot()
+
+
+def _numbers(root, tags):
+    return {(e.tag, i): np.array([float(x) for x in e.text.split()])
+            for i, e in enumerate(root.iter()) if e.tag in tags and e.text and e.text.strip()}
+
+
+# ------------------------------------------------------------------ reading, round trip
+def test_gait2392_is_read_with_its_conditional_and_moving_points(gait2392):
+    from collections import Counter
+
+    kinds = Counter(kind for kind, _ in gait2392.refs)
+    assert kinds["point"] == 288 + 26  # PathPoint + ConditionalPathPoint
+    assert kinds["joint"] == 12
+    assert len({id(e) for e, *_ in gait2392.moving}) == 8  # MovingPathPoints
+    # rect_fem_r-P3: x and y splines on 17 knots, z on 2 (-2.0944 and 0.1745, beside x's
+    # 0.174533): all three re-fitted on the union's 18
+    knots = [k for e, _, _, _, k in gait2392.moving if e.get("name") == "rect_fem_r-P3"]
+    assert [len(k) for k in knots] == [18, 18, 18]
+    assert gait2392.model.bodies["femur_r"].mass == pytest.approx(9.3014)
+    # a knot on the default pose is where OpenSim puts the moving point
+    i = next(idx for e, c, _, idx, k in gait2392.moving
+             if e.get("name") == "rect_fem_r-P3" and c == 0)
+    k0 = list(knots[0]).index(0.0)
+    import opensim
+
+    m = opensim.Model(str(gait2392.path))
+    s = m.initSystem()
+    pp = m.getMuscles().get("rect_fem_r").getGeometryPath().getPathPointSet().get("rect_fem_r-P3")
+    assert np.allclose(1000 * np.array(pp.getLocationInGround(s).to_numpy()),
+                       gait2392.model.attachments[i[k0]].frame[:3, 3], atol=1e-6)
+
+
+def test_round_trip_writes_the_same_model(gait2392, tmp_path):
+    """Read -> write unchanged -> the same numbers, and OpenSim's muscle lengths equal."""
+    from skelmorph.musculoskeletal.osim_template import (
+        muscle_lengths,
+        read_osim_msk,
+        write_osim_msk,
+    )
+
+    out = write_osim_msk(gait2392, tmp_path / "same.osim")
+    tags = {"location", "translation", "orientation", "mass", "mass_center", "inertia",
+            "optimal_fiber_length", "tendon_slack_length", "x", "y", "range"}
+    a, b = _numbers(_parse(gait2392.path), tags), _numbers(_parse(out), tags)
+    assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+    names, Q = _poses()
+    f0, L0, p0 = muscle_lengths(gait2392.path, names, Q)
+    f1, L1, p1 = muscle_lengths(out, names, Q)
+    assert f0 == f1 and len(f0) == 92
+    assert np.abs(L1 - L0).max() < 1e-9
+    again = read_osim_msk(out)  # its meshes found in same_Geometry/
+    assert again.template.n_vertices == gait2392.template.n_vertices
+    assert np.abs(again.template.rest - gait2392.template.rest).max() < 1e-9
+
+
+def test_identity_registration_leaves_everything_unchanged(gait2392, tmp_path):
+    from skelmorph.musculoskeletal.personalise import carry_registered_osim
+
+    t = gait2392.template.select_bones(RIGHT_LEG)
+    res = carry_registered_osim(t, gait2392, t.rest.copy(), align=False, poses=80)
+    out = res.save(tmp_path / "ident.osim")
+    tags = {"location", "translation", "orientation", "mass", "mass_center", "inertia",
+            "optimal_fiber_length", "tendon_slack_length"}
+    a, b = _numbers(_parse(gait2392.path), tags), _numbers(_parse(out), tags)
+    assert a.keys() == b.keys()
+    worst = max((np.abs(a[k] - b[k]).max(), k) for k in a)
+    assert worst[0] < 1e-9, worst
+    for v in res.muscles.values():
+        if "L0_template_mm" in v:
+            assert abs(v["L0_subject_mm"] - v["L0_template_mm"]) < 1e-6
+            assert abs(v["LT_subject_mm"] - v["LT_template_mm"]) < 1e-6
+    assert res.check["conditional_points_moved"] == {}
+    for c in res.check["coordinates"]:  # the same lengths over every sweep
+        assert np.abs(res.check["sweeps"][c]["lengths_mm"]
+                      - res.check["template_sweeps"][c]["lengths_mm"]).max() < 1e-6
+
+
+def test_rajagopal_wrap_cylinders_and_markers_round_trip(rajagopal, tmp_path):
+    from collections import Counter
+
+    from skelmorph.musculoskeletal.osim_template import (
+        carry_osim,
+        muscle_lengths,
+        write_osim_msk,
+    )
+
+    geoms = Counter(a.geom_type for a in rajagopal.model.attachments if a.kind == "geom")
+    assert geoms == {"cylinder": 40}
+    assert sum(1 for k, e in rajagopal.refs if k == "point" and e.tag == "Marker") > 40
+    bones = ["pelvis", "femur_r", "tibia_r", "r_fibula", "patella_r", "talus_r", "calcn_r"]
+    ident = carry_osim(rajagopal, _identity_bones(rajagopal, bones))
+    out = write_osim_msk(ident, tmp_path / "raj.osim")
+    names, Q = _poses(6)
+    f0, L0, _ = muscle_lengths(rajagopal.path, names, Q)
+    f1, L1, _ = muscle_lengths(out, names, Q)
+    assert f0 == f1 and np.abs(L1 - L0).max() < 1e-6
+
+
+# ------------------------------------------------------------------ known deformation
+def test_known_deformation_is_carried_within_half_a_millimetre(gait2392, tmp_path):
+    """The right leg warped by a known smooth deformation and per-bone scaling: the written
+    model's path points near their bone (<= 10 mm, read back from the XML in their body
+    frames) and the leg's joint anchors <= 0.5 mm from the truth; the quadriceps' moving points, in the
+    femur's frame at every knee angle (OpenSim), within 0.5 mm of the truth carried by the
+    femur they ride on."""
+    import opensim
+
+    from skelmorph.musculoskeletal.osim_template import read_osim_msk
+    from skelmorph.musculoskeletal.personalise import carry_registered_osim
+    from skelmorph.musculoskeletal.synthetic import carry_errors, known_deformation
+
+    t = gait2392.template.select_bones(RIGHT_LEG)
+    Y, truth = known_deformation(t, gait2392.model, seed=0)
+    res = carry_registered_osim(t, gait2392, Y, align=False, poses=80)
+    err = carry_errors(t, gait2392.model, res.subject_model, truth)
+    path = res.save(tmp_path / "syn.osim")
+    again = read_osim_msk(path)
+    # every named point and joint anchor as written, in its body frame -> the truth's world
+    from scipy.spatial import cKDTree
+
+    near = []
+    for a0, a1, (kind, _) in zip(gait2392.model.attachments, again.model.attachments,
+                                 gait2392.refs, strict=True):
+        bones = [b for b in gait2392.model.bodies[a0.body].bones if b in t.bone_names]
+        if not bones or kind not in ("point", "joint"):
+            continue
+        local = np.linalg.inv(again.model.bodies[a1.body].frame) @ a1.frame[:, 3]
+        p = (res.subject_model.bodies[a1.body].frame @ local)[:3]
+        X = np.concatenate([t.rest[t.bone_vertices(b)] for b in bones])
+        if kind == "point" and cKDTree(X).query(a0.frame[:3, 3])[0] < 10.0:
+            near.append(np.linalg.norm(p - truth.points(a0.body, a0.frame[:3, 3])[0]))
+    assert len(near) > 100 and max(near) <= 0.5, max(near)
+    assert max(err["site_near"]) <= 0.5
+    # joint anchors (the first: the ground joint's, at the pelvis origin amid the pelvic
+    # ring, far from the halves' vertices: measured 3.4 mm; not a pivot of the leg)
+    assert len(err["joint_anchor"]) == 5 and max(err["joint_anchor"][1:]) <= 0.5
+    # the quadriceps' moving points, in the femur frame over the knee's range
+    B0, B1 = gait2392.model.bodies["femur_r"].frame, res.subject_model.bodies["femur_r"].frame
+    errs = []
+    for p_ in (gait2392.path, path):
+        m = opensim.Model(str(p_))
+        s = m.initSystem()
+        knee = m.getCoordinateSet().get("knee_angle_r")
+        femur = m.getBodySet().get("femur_r")
+        rows = []
+        for q in np.linspace(-2.0, 0.1, 22):
+            knee.setValue(s, q)
+            m.realizePosition(s)
+            G = np.array([[femur.getTransformInGround(s).R().get(i, j) for j in range(3)]
+                          for i in range(3)])
+            o = 1000 * np.array(femur.getTransformInGround(s).p().to_numpy())
+            for mus in ("rect_fem_r", "vas_int_r", "vas_lat_r", "vas_med_r"):
+                pps = m.getMuscles().get(mus).getGeometryPath().getPathPointSet()
+                pp = pps.get(pps.getSize() - 1)
+                rows.append(G.T @ (1000 * np.array(pp.getLocationInGround(s).to_numpy()) - o))
+        errs.append(np.array(rows))
+    true = truth.points("femur_r", errs[0] @ B0[:3, :3].T + B0[:3, 3])
+    got = errs[1] @ B1[:3, :3].T + B1[:3, 3]
+    d = np.linalg.norm(true - got, axis=1)
+    assert d.max() <= 0.5, d.max()
+
+
+def test_continuous_lengths_over_a_knee_sweep(gait2392, tmp_path):
+    """On a synthetic subject: OpenSim loads it, and no muscle length jumps over the knee's
+    range -- refining the step 4 times shrinks each muscle's largest change between
+    neighbouring angles at least 1.7 times (a smooth curve: 4 times; a jump: not at all)."""
+    from skelmorph.musculoskeletal.osim_template import check_osim
+    from skelmorph.musculoskeletal.personalise import carry_registered_osim
+    from skelmorph.musculoskeletal.synthetic import known_deformation
+
+    t = gait2392.template.select_bones(RIGHT_LEG)
+    Y, _ = known_deformation(t, gait2392.model, seed=1)
+    res = carry_registered_osim(t, gait2392, Y, align=False, poses=80)
+    path = res.save(tmp_path / "syn.osim")
+    for p in (gait2392.path, path):
+        coarse, fine = (check_osim(p, ["knee_angle_r"], steps=n, arm_every=10 ** 6)
+                        ["sweeps"]["knee_angle_r"]["lengths_mm"] for n in (61, 241))
+        assert np.all(np.isfinite(fine))
+        dc = np.abs(np.diff(coarse, axis=0)).max(axis=0)
+        df = np.abs(np.diff(fine, axis=0)).max(axis=0)
+        crossing = dc > 0.05
+        assert crossing.sum() >= 13
+        assert np.all(df[crossing] <= dc[crossing] / 1.7), (df / dc)[crossing].max()
+    # moment arms from OpenSim, finite, and the knee extensors' positive over the range
+    chk = check_osim(path, ["knee_angle_r"], steps=21, arm_every=2)
+    arms = chk["sweeps"]["knee_angle_r"]["moment_arms_mm"]
+    assert np.all(np.isfinite(arms))
+    vi = chk["muscles"].index("vas_int_r")
+    assert np.all(arms[:, vi] > 5.0)
+
+
+# ------------------------------------------------------------------ real subject, CLI
+def test_personalise_gait2392_cli_on_a_real_subject(gait2392, lowerlimb, tmp_path, capsys):
+    import opensim
+
+    from skelmorph import datasets
+    from skelmorph.cli import main
+    from skelmorph.formats import save_mesh
+
+    auto = datasets.lowerlimb("LHDL_CT", lowerlimb)
+    auto = auto.select_bones([b for b in auto.bone_names if b != "patella_r"])  # none in 2392
+    bones = tmp_path / "bones.stl"
+    save_mesh(bones, auto.rest, auto.faces)
+    cfg = tmp_path / "fast.toml"
+    cfg.write_text('[initial]\nmethod = "inertia"\n[schedule]\npose = false\n'
+                   'frame_locality = 0.1\nmax_iterations = 8\n'
+                   '[[levels]]\nkind = "skeleton"\n[[levels]]\nkind = "bones"\n'
+                   + "".join(f'[[levels]]\nkind = "clusters"\ncluster_size_relative = {c}\n'
+                             for c in (0.3, 0.1, 0.04)))
+    out = tmp_path / "subject.osim"
+    rc = main(["personalise", str(gait2392.path), str(bones), "-o", str(out), "--config",
+               str(cfg), "--bones", ",".join(RIGHT_LEG), "--poses", "100", "-q"])
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    assert "OpenSim: loads, initSystem" in text and "finite" in text
+    m = opensim.Model(str(out))
+    s = m.initSystem()
+    assert m.getMuscles().getSize() == 92
+    assert (out.parent / "subject_Geometry" / "femur_r.vtp").is_file()
+    for i in range(m.getMuscles().getSize()):
+        mu = m.getMuscles().get(i)
+        assert mu.getOptimalFiberLength() > 0 and mu.getTendonSlackLength() > 0
+        assert np.isfinite(mu.getLength(s))
+
+
+def test_an_osim_template_is_written_as_osim_only(tmp_path, capsys):
+    from skelmorph.cli import main
+
+    path = _model_path("gait2392")
+    assert main(["personalise", str(path), "nope.stl", "-o", str(tmp_path / "s.xml")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("skelmorph: error:") and ".osim" in err[0]
