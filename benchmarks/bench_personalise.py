@@ -1,7 +1,14 @@
-"""Issue 17: a subject-specific musculoskeletal model (MyoLeg) onto the lower-limb subjects.
+"""Issue 17: a subject-specific musculoskeletal model (MyoLeg, gait2392) onto the subjects.
 
     python benchmarks/bench_personalise.py [--subjects LHDL_CT,...] [--seeds 3] [--json F]
-        [--pictures DIR]
+        [--pictures DIR] [--template myoleg|gait2392]
+
+``--template gait2392`` (OpenSim's model with muscles, from a local copy of opensim-models:
+:func:`skelmorph.datasets.opensim_model`) gives the same rows for an OpenSim template
+(:func:`synthetic_osim`, :func:`real_osim`): the known truth includes the quadriceps'
+moving path points (OpenSim, in the femur frame over the knee's range), the moment arms
+are OpenSim's, and the personalised model's OpenSim check (``initSystem``, the largest
+second difference of a muscle length over each coordinate's sweep) is reported.
 
 (a) **Known truth** (``synthetic``): MyoLeg's bones warped by a known smooth deformation
     and per-bone anisotropic scaling (:mod:`skelmorph.musculoskeletal.synthetic`); what is
@@ -128,15 +135,43 @@ def _moment_scores(mT, mX, factors, names) -> dict:
     return out
 
 
+def centre_errors(res, subj, joints: dict, scaled_pos, scaled_model):
+    """Hip, knee and ankle centres (the model's joint anchors ``joints``) against the
+    experts' frames (mm): the personalised model's (mapped back to the scanner), and the
+    linearly scaled model's and the template's, each placed on the subject by the rigid fit
+    of the bone that carries it (as inverse kinematics would pose a scaled model onto the
+    subject's bones). Also returns the vertices of that bone per joint."""
+    from skelmorph.musculoskeletal.analysis import joint_centres
+    from skelmorph.musculoskeletal.synthetic import pivot_body_of
+
+    tmpl, reg = res.registration.source, res.registration.template.rest
+    back = invert(res.alignment)  # template world -> scanner
+    centres = joint_centres(res.subject_model, joints)
+    expert = {k: subj.expert[v].origin for k, v in EXPERT.items() if v in subj.expert}
+    err = {k: float(np.linalg.norm(apply(back, centres[k][None])[0] - expert[k]))
+           for k in expert}
+    sc = joint_centres(scaled_model, joints)
+    tc = joint_centres(res.template_model, joints)
+    err_scaled, err_template, vids = {}, {}, {}
+    for k in expert:
+        att = next(a for a in res.template_model.attachments
+                   if a.kind == "joint" and a.name == joints[k])
+        body = pivot_body_of(tmpl, res.template_model, att)
+        vids[k] = np.concatenate([tmpl.bone_vertices(b) for b in tmpl.bone_names
+                                  if tmpl.metadata["bone_body"][b] == body])
+        for pos, c, out in ((scaled_pos, sc, err_scaled), (tmpl.rest, tc, err_template)):
+            T = kabsch(pos[vids[k]], reg[vids[k]])
+            out[k] = float(np.linalg.norm(apply(T, c[k][None])[0] - expert[k]))
+    return err, err_scaled, err_template, vids
+
+
 def real(subjects, verbose: bool = True) -> dict:
     """(b) and (c) on the real subjects."""
     from skelmorph.musculoskeletal.analysis import (
         bone_scale_factors,
-        joint_centres,
         linearly_scaled_positions,
     )
     from skelmorph.musculoskeletal.personalise import carry_registered, personalise
-    from skelmorph.musculoskeletal.synthetic import pivot_body_of
 
     spec_T = datasets.myoleg_spec()
     from skelmorph.musculoskeletal.mjcf_model import compile_spec
@@ -160,31 +195,15 @@ def real(subjects, verbose: bool = True) -> dict:
         tmpl = res.registration.source
         reg = res.registration.template.rest
         back = invert(res.alignment)  # template world -> scanner
-        centres = joint_centres(res.subject_model, JOINTS)
-        expert = {k: subj.expert[v].origin for k, v in EXPERT.items() if v in subj.expert}
-        err = {k: float(np.linalg.norm(apply(back, centres[k][None])[0] - expert[k]))
-               for k in expert}
-        # the linearly scaled model and the template, each joint centre placed on the
-        # subject by the rigid fit of the bone that carries it (as inverse kinematics would
-        # pose a scaled model onto the subject's bones)
         factors = bone_scale_factors(tmpl, reg, res.template_model)
         scaled_pos = linearly_scaled_positions(tmpl, res.template_model, factors)
         scaled = carry_registered(tmpl, spec_T, scaled_pos, align=False, poses=100)
-        sc = joint_centres(scaled.subject_model, JOINTS)
-        tc = joint_centres(res.template_model, JOINTS)
-        err_scaled, err_template = {}, {}
+        err, err_scaled, err_template, vids = centre_errors(res, subj, JOINTS, scaled_pos,
+                                                            scaled.subject_model)
         axis_err = {"personalised": {}, "linearly scaled": {}, "template": {}}
         axes_p = _world_axes(res.model)
         axes_t = _world_axes(mT)
-        for k in expert:
-            att = next(a for a in res.template_model.attachments
-                       if a.kind == "joint" and a.name == JOINTS[k])
-            body = pivot_body_of(tmpl, res.template_model, att)
-            vid = np.concatenate([tmpl.bone_vertices(b) for b in tmpl.bone_names
-                                  if tmpl.metadata["bone_body"][b] == body])
-            for pos, c, out in ((scaled_pos, sc, err_scaled), (tmpl.rest, tc, err_template)):
-                T = kabsch(pos[vid], reg[vid])
-                out[k] = float(np.linalg.norm(apply(T, c[k][None])[0] - expert[k]))
+        for k, vid in vids.items():
             if k in AXIS_SCORED:  # hinge axis vs the expert frame's z (sign-insensitive)
                 ez = subj.expert[EXPERT[k]].matrix[:3, 2]
                 T = kabsch(tmpl.rest[vid], reg[vid])  # scaled: the same rotation
@@ -231,6 +250,188 @@ def real(subjects, verbose: bool = True) -> dict:
         if verbose:
             print_subject(name, rows[name])
     return {"rows": rows, "_results": results}
+
+
+# ------------------------------------------------------------------ gait2392 (OpenSim)
+#: gait2392's right leg as registered onto the subjects (no patella in gait2392; the
+#: subjects' tibia meshes hold the fibula)
+G2392_BONES = ["pelvis", "l_pelvis", "femur_r", "tibia_r", "fibula", "talus_r", "calcn_r"]
+G2392_JOINTS = {"hip": "hip_r", "knee": "knee_r", "ankle": "ankle_r"}
+#: joint label -> (coordinate, the bodies whose size factors normalise it)
+G2392_MOMENT = {"hip_flexion": ("hip_flexion_r", ("pelvis", "femur_r")),
+                "knee": ("knee_angle_r", ("femur_r", "tibia_r")),
+                "ankle": ("ankle_angle_r", ("tibia_r", "talus_r"))}
+G2392_GROUPS = {"hip_flexion": {"hip flexors": ("iliacus_r", "psoas_r", "rect_fem_r", "sar_r",
+                                                "tfl_r"),
+                                "hip extensors": ("glut_max1_r", "glut_max2_r", "glut_max3_r",
+                                                  "bifemlh_r", "semimem_r", "semiten_r")},
+                "knee": {"knee extensors": ("rect_fem_r", "vas_lat_r", "vas_med_r",
+                                            "vas_int_r"),
+                         "knee flexors": ("bifemlh_r", "bifemsh_r", "semimem_r", "semiten_r",
+                                          "lat_gas_r", "med_gas_r")},
+                "ankle": {"plantarflexors": ("soleus_r", "lat_gas_r", "med_gas_r"),
+                          "dorsiflexors": ("tib_ant_r", "ext_dig_r", "ext_hal_r")}}
+QUADRICEPS = ("rect_fem_r", "vas_int_r", "vas_lat_r", "vas_med_r")
+
+
+def synthetic_osim(seeds=(0, 1, 2)) -> dict:
+    """(a) for gait2392: the carried path points, joint anchors (not the ground joint's)
+    and -- from OpenSim, in the femur frame over the knee's range -- the quadriceps' moving
+    points against the known truth."""
+    import tempfile
+
+    from skelmorph.musculoskeletal.personalise import carry_registered_osim, load_msk_template
+    from skelmorph.musculoskeletal.synthetic import (
+        carry_errors,
+        known_deformation,
+        osim_path_point_errors,
+    )
+
+    t, src = load_msk_template("gait2392")
+    t = t.select_bones(G2392_BONES)
+    rows = []
+    for seed in seeds:
+        Y, truth = known_deformation(t, src.model, seed=seed)
+        out = carry_registered_osim(t, src, Y, align=False, poses=100)
+        err = carry_errors(t, src.model, out.subject_model, truth)
+        err["joint_anchor"] = err["joint_anchor"][1:]  # the ground joint's: no leg pivot
+        with tempfile.TemporaryDirectory() as tmp:
+            path = out.save(Path(tmp) / "syn.osim")
+            err["moving_point"] = osim_path_point_errors(
+                src.path, path, (src.model.bodies["femur_r"].frame,
+                                 out.subject_model.bodies["femur_r"].frame), truth,
+                "femur_r", {m: -1 for m in QUADRICEPS}, "knee_angle_r",
+                np.linspace(-2.0, 0.1, 22))
+        rows.append({"seed": seed, "finite": out.check["finite"],
+                     **{k: {"n": len(v), "mean": float(np.mean(v)),
+                            "p95": float(np.percentile(v, 95)), "max": float(np.max(v))}
+                        for k, v in err.items() if len(v)}})
+    return {"rows": rows}
+
+
+def _osim_moment_scores(sweeps_T: dict, sweeps_X: dict, muscles: list[str],
+                        factors: dict) -> dict:
+    """:func:`_moment_scores` from OpenSim's moment arms (``check_osim`` sweeps)."""
+    out = {}
+    for label, (coord, bodies) in G2392_MOMENT.items():
+        s = float(np.mean([factors.get(b, 1.0) for b in bodies]))
+        rT = sweeps_T[coord]["moment_arms_mm"]
+        rX = sweeps_X[coord]["moment_arms_mm"] / s
+        groups = {}
+        for group, names in G2392_GROUPS[label].items():
+            idx = [muscles.index(m) for m in names if m in muscles]
+            idx = [i for i in idx if np.abs(rT[:, i]).min() >= MIN_MOMENT_ARM_MM]
+            if not idx:
+                continue
+            d = rX[:, idx] - rT[:, idx]
+            groups[group] = {"muscles": [muscles[i] for i in idx],
+                             "rms_mm": float(np.sqrt(np.mean(d ** 2))),
+                             "rel": float(np.sqrt(np.mean(d ** 2)) / np.abs(rT[:, idx]).mean()),
+                             "angles_deg": np.degrees(sweeps_T[coord]["arm_angles"]).tolist(),
+                             "template": rT[:, idx].mean(axis=1).tolist(),
+                             "model": rX[:, idx].mean(axis=1).tolist()}
+        out[label] = {"size_factor": s, "groups": groups}
+    return out
+
+
+def real_osim(subjects, verbose: bool = True) -> dict:
+    """(b) and (c) for gait2392 (OpenSim): ``personalise("gait2392", ...)`` on each subject
+    (STAPLE meshes without the patella, which gait2392 lacks; TLEM2_CT without the pelvis),
+    joint centres against the experts' and the knee axis against the expert z, moment arms
+    (OpenSim's, over hip flexion, knee and ankle) against the template's after size
+    normalisation, and the linearly scaled model beside them."""
+    from skelmorph.musculoskeletal.analysis import bone_scale_factors, linearly_scaled_positions
+    from skelmorph.musculoskeletal.personalise import (
+        carry_registered_osim,
+        load_msk_template,
+        personalise,
+    )
+
+    _, source = load_msk_template("gait2392")
+    rows = {}
+    for name in subjects:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            subj = load_subject(name)
+            auto = datasets.lowerlimb(name, LOWERLIMB_DATA)
+        auto = auto.select_bones([b for b in auto.bone_names if b != "patella_r"])
+        bones = list(G2392_BONES)
+        if "pelvis" not in subj.bones:
+            bones = [b for b in bones if b not in ("pelvis", "l_pelvis")]
+        t0 = time.perf_counter()
+        res = personalise("gait2392", (auto.rest, auto.faces), bones=bones)
+        total = time.perf_counter() - t0
+        tmpl, reg = res.registration.source, res.registration.template.rest
+        factors = bone_scale_factors(tmpl, reg, res.template_model)
+        scaled_pos = linearly_scaled_positions(tmpl, res.template_model, factors)
+        scaled = carry_registered_osim(tmpl, source, scaled_pos, align=False, poses=100)
+        err, err_scaled, err_template, _ = centre_errors(res, subj, G2392_JOINTS, scaled_pos,
+                                                         scaled.subject_model)
+        # knee axis: z of the knee's parent frame, turned with the femur
+        axis = {}
+        if "knee_r_parent" in subj.expert:
+            j = tmpl.metadata["opensim"]["joints"]["knee_r"]
+            ez = subj.expert["knee_r_parent"].matrix[:3, 2]
+            for label, model in (("personalised", res.subject_model),
+                                 ("template", res.template_model)):
+                F = model.bodies["femur_r"].frame @ np.asarray(j["parent_offset"])
+                T = invert(res.alignment) if label == "personalised" else kabsch(
+                    tmpl.rest[tmpl.bone_vertices("femur_r")], reg[tmpl.bone_vertices("femur_r")])
+                ax = T[:3, :3] @ F[:3, 2]
+                axis[label] = float(np.degrees(np.arccos(min(1.0, abs(ax @ ez)))))
+        muscles = res.check["muscles"]
+        ms = _osim_moment_scores(res.check["template_sweeps"], res.check["sweeps"], muscles,
+                                 factors)
+        ms_scaled = _osim_moment_scores(res.check["template_sweeps"], scaled.check["sweeps"],
+                                        muscles, factors)
+        v = res.registration.verdict
+        rows[name] = {
+            "bones": bones, "verdict": v.status if v else None,
+            "bone_fit_mm": {b.bone: b.to_target_mean for b in v.bones} if v else {},
+            "joint_centre_error_mm": err, "joint_centre_error_scaled_mm": err_scaled,
+            "joint_centre_error_template_rigid_mm": err_template,
+            "knee_axis_error_deg": axis, "size_factors": factors,
+            "moment_arms": ms, "moment_arms_scaled": ms_scaled,
+            "opensim_check": {"finite": res.check["finite"],
+                              "max_jump_mm": res.check["max_jump_mm"],
+                              "template_max_jump_mm": res.check["template_max_jump_mm"],
+                              "conditional_points_moved": len(
+                                  res.check["conditional_points_moved"])},
+            "muscles_scaled_instead": [k for k, x in res.muscles.items()
+                                       if x.get("scaled_instead")],
+            "changed_most": res.changed_muscles(5), "time_s": total, "timings": res.timings,
+        }
+        if verbose:
+            print_subject_osim(name, rows[name])
+    return {"rows": rows}
+
+
+def print_subject_osim(name: str, r: dict) -> None:
+    print(f"\ngait2392 onto {name}: verdict {r['verdict']}, {r['time_s']:.1f} s end to end "
+          f"(registration {r['timings']['registration_s']:.1f} s)")
+    print("  bone fit (mm): " + ", ".join(f"{b} {d:.2f}" for b, d in r["bone_fit_mm"].items()))
+    for k in r["joint_centre_error_mm"]:
+        print(f"  {k:6s} centre vs expert: personalised {r['joint_centre_error_mm'][k]:6.1f} mm,"
+              f" linearly scaled {r['joint_centre_error_scaled_mm'][k]:6.1f} mm, template "
+              f"(rigid) {r['joint_centre_error_template_rigid_mm'][k]:6.1f} mm")
+    if r["knee_axis_error_deg"]:
+        a = r["knee_axis_error_deg"]
+        print(f"  knee axis vs expert z (deg): personalised {a['personalised']:.1f} / template "
+              f"{a['template']:.1f}")
+    for label, v in r["moment_arms"].items():
+        for g, x in v["groups"].items():
+            y = r["moment_arms_scaled"][label]["groups"].get(g)
+            print(f"  moment arms {label:11s} {g:15s}: personalised vs template "
+                  f"{x['rms_mm']:5.1f} mm RMS ({100 * x['rel']:4.0f} %), linearly scaled "
+                  f"{y['rms_mm'] if y else float('nan'):5.1f} mm")
+    c = r["opensim_check"]
+    print(f"  OpenSim: initSystem, finite {c['finite']}; largest second difference of a "
+          "length (mm), subject / template: " + ", ".join(
+              f"{k} {c['max_jump_mm'][k]:.2f}/{c['template_max_jump_mm'][k]:.2f}"
+              for k in c["max_jump_mm"])
+          + f"; conditional ends moved {c['conditional_points_moved']}")
+    print(f"  muscles scaled instead of fitted: {len(r['muscles_scaled_instead'])}; changed "
+          "most: " + ", ".join(f"{n} {100 * d:+.0f} %" for n, d, _ in r["changed_most"]))
 
 
 def print_subject(name: str, r: dict) -> None:
@@ -361,15 +562,35 @@ def run(subjects=("LHDL_CT", "ICL_MRI", "JIA_MRI", "TLEM2_CT"), seeds=(0, 1, 2),
     return out
 
 
+def run_osim(subjects=("LHDL_CT", "ICL_MRI", "JIA_MRI", "TLEM2_CT"), seeds=(0, 1, 2),
+             verbose: bool = True) -> dict:
+    """gait2392's rows (its copy of opensim-models is needed: skelmorph.datasets)."""
+    out = {"synthetic": synthetic_osim(seeds)}
+    if verbose:
+        for r in out["synthetic"]["rows"]:
+            print(f"gait2392 seed {r['seed']}: " + ", ".join(
+                f"{k} mean {v['mean']:.3f} max {v['max']:.3f}" for k, v in r.items()
+                if isinstance(v, dict)))
+    out["real"] = real_osim(subjects, verbose)["rows"]
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--subjects", default="LHDL_CT,ICL_MRI,JIA_MRI,TLEM2_CT")
     ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--template", choices=("myoleg", "gait2392"), default="myoleg",
+                    help="gait2392: OpenSim's model, from a local copy of opensim-models "
+                         "(skelmorph.datasets.opensim_model)")
     ap.add_argument("--json")
     ap.add_argument("--pictures", help="folder for the pictures")
     args = ap.parse_args(argv)
-    out = run(tuple(s for s in args.subjects.split(",") if s), tuple(range(args.seeds)),
-              Path(args.pictures) if args.pictures else None)
+    subjects = tuple(s for s in args.subjects.split(",") if s)
+    if args.template == "gait2392":
+        out = run_osim(subjects, tuple(range(args.seeds)))
+    else:
+        out = run(subjects, tuple(range(args.seeds)),
+                  Path(args.pictures) if args.pictures else None)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(out, indent=1, default=float))

@@ -168,14 +168,16 @@ def test_rajagopal_wrap_cylinders_and_markers_round_trip(rajagopal, tmp_path):
 def test_known_deformation_is_carried_within_half_a_millimetre(gait2392, tmp_path):
     """The right leg warped by a known smooth deformation and per-bone scaling: the written
     model's path points near their bone (<= 10 mm, read back from the XML in their body
-    frames) and the leg's joint anchors <= 0.5 mm from the truth; the quadriceps' moving points, in the
-    femur's frame at every knee angle (OpenSim), within 0.5 mm of the truth carried by the
-    femur they ride on."""
-    import opensim
-
+    frames) and the leg's joint anchors <= 0.5 mm from the truth; the quadriceps' moving
+    points, in the femur's frame at every knee angle (OpenSim), within 0.5 mm of the truth
+    carried by the femur they ride on."""
     from skelmorph.musculoskeletal.osim_template import read_osim_msk
     from skelmorph.musculoskeletal.personalise import carry_registered_osim
-    from skelmorph.musculoskeletal.synthetic import carry_errors, known_deformation
+    from skelmorph.musculoskeletal.synthetic import (
+        carry_errors,
+        known_deformation,
+        osim_path_point_errors,
+    )
 
     t = gait2392.template.select_bones(RIGHT_LEG)
     Y, truth = known_deformation(t, gait2392.model, seed=0)
@@ -203,28 +205,11 @@ def test_known_deformation_is_carried_within_half_a_millimetre(gait2392, tmp_pat
     # ring, far from the halves' vertices: measured 3.4 mm; not a pivot of the leg)
     assert len(err["joint_anchor"]) == 5 and max(err["joint_anchor"][1:]) <= 0.5
     # the quadriceps' moving points, in the femur frame over the knee's range
-    B0, B1 = gait2392.model.bodies["femur_r"].frame, res.subject_model.bodies["femur_r"].frame
-    errs = []
-    for p_ in (gait2392.path, path):
-        m = opensim.Model(str(p_))
-        s = m.initSystem()
-        knee = m.getCoordinateSet().get("knee_angle_r")
-        femur = m.getBodySet().get("femur_r")
-        rows = []
-        for q in np.linspace(-2.0, 0.1, 22):
-            knee.setValue(s, q)
-            m.realizePosition(s)
-            G = np.array([[femur.getTransformInGround(s).R().get(i, j) for j in range(3)]
-                          for i in range(3)])
-            o = 1000 * np.array(femur.getTransformInGround(s).p().to_numpy())
-            for mus in ("rect_fem_r", "vas_int_r", "vas_lat_r", "vas_med_r"):
-                pps = m.getMuscles().get(mus).getGeometryPath().getPathPointSet()
-                pp = pps.get(pps.getSize() - 1)
-                rows.append(G.T @ (1000 * np.array(pp.getLocationInGround(s).to_numpy()) - o))
-        errs.append(np.array(rows))
-    true = truth.points("femur_r", errs[0] @ B0[:3, :3].T + B0[:3, 3])
-    got = errs[1] @ B1[:3, :3].T + B1[:3, 3]
-    d = np.linalg.norm(true - got, axis=1)
+    d = osim_path_point_errors(
+        gait2392.path, path, (gait2392.model.bodies["femur_r"].frame,
+                              res.subject_model.bodies["femur_r"].frame), truth, "femur_r",
+        {m: -1 for m in ("rect_fem_r", "vas_int_r", "vas_lat_r", "vas_med_r")},
+        "knee_angle_r", np.linspace(-2.0, 0.1, 22))
     assert d.max() <= 0.5, d.max()
 
 

@@ -288,7 +288,7 @@ def carry_registered_osim(template: Template, src, positions: np.ndarray, *,
         chk = check_osim(final, coords)
         ref = check_osim(src.path, coords)
     t3 = time.perf_counter()
-    check = {"init_system": True, "coordinates": coords,
+    check = {"init_system": True, "coordinates": coords, "muscles": chk["muscles"],
              "finite": all(v["finite"] for v in chk["sweeps"].values()),
              "max_jump_mm": {c: chk["sweeps"][c]["max_jump_mm"] for c in coords},
              "template_max_jump_mm": {c: ref["sweeps"][c]["max_jump_mm"] for c in coords},

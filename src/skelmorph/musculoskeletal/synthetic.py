@@ -18,7 +18,8 @@ from ..geometry.polar import polar_rotations
 from ..model import Template
 from .data import MusculoskeletalModel
 
-__all__ = ["KnownDeformation", "carry_errors", "known_deformation", "pivot_body_of"]
+__all__ = ["KnownDeformation", "carry_errors", "known_deformation", "osim_path_point_errors",
+           "pivot_body_of"]
 
 
 @dataclass
@@ -137,3 +138,38 @@ def carry_errors(template: Template, model: MusculoskeletalModel,
             e = float(np.linalg.norm(truth.points(a0.body, p0)[0] - p1))
             err["site_near" if d < near_mm else "site_far"].append(e)
     return {k: np.asarray(v) for k, v in err.items()}
+
+
+def osim_path_point_errors(template_path, subject_path, frames: tuple[np.ndarray, np.ndarray],
+                           truth: KnownDeformation, body: str, points: dict[str, int],
+                           coordinate: str, angles: np.ndarray) -> np.ndarray:
+    """Distances (mm) between where OpenSim puts path points of the subject model and their
+    truth, over a coordinate's ``angles`` (rad): each point ``points[muscle]`` (index in the
+    muscle's PathPointSet; -1: the last) is read in ``body``'s frame in both models, the
+    template's carried by ``truth`` as attached to ``body`` (a moving point riding on the
+    femur at every knee angle), the subject's put in the truth's world by the subject
+    body's frame. ``frames``: ``body``'s frames (4x4 mm) in the template's and the truth's
+    world."""
+    import opensim
+
+    rows = []
+    for path in (template_path, subject_path):
+        m = opensim.Model(str(path))
+        s = m.initSystem()
+        c = m.getCoordinateSet().get(coordinate)
+        b = m.getBodySet().get(body)
+        out = []
+        for q in angles:
+            c.setValue(s, float(q))
+            m.realizePosition(s)
+            X = b.getTransformInGround(s)
+            R = np.array([[X.R().get(i, j) for j in range(3)] for i in range(3)])
+            o = 1000.0 * np.array(X.p().to_numpy())
+            for name, k in points.items():
+                pps = m.getMuscles().get(name).getGeometryPath().getPathPointSet()
+                p = pps.get(k % pps.getSize()).getLocationInGround(s)
+                out.append(R.T @ (1000.0 * np.array(p.to_numpy()) - o))
+        rows.append(np.array(out))
+    (F0, F1) = frames
+    true = truth.points(body, rows[0] @ F0[:3, :3].T + F0[:3, 3])
+    return np.linalg.norm(true - (rows[1] @ F1[:3, :3].T + F1[:3, 3]), axis=1)
