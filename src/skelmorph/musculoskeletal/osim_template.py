@@ -63,7 +63,7 @@ import numpy as np
 from ..model import Template, TemplateError
 from .data import Attachment, BodyState, MusculoskeletalModel
 
-__all__ = ["OsimMusculoskeletal", "carry_osim", "check_osim", "muscle_lengths",
+__all__ = ["OsimMusculoskeletal", "carry_osim", "check_osim", "load_opensim", "muscle_lengths",
            "read_osim_msk", "reconnect_conditional_points", "refit_osim_muscles",
            "write_osim_msk"]
 
@@ -636,6 +636,13 @@ def _osim():
     import opensim
 
     return opensim
+
+
+def load_opensim(path):
+    """``(opensim module, Model, initialised State)`` of the model at ``path`` (OpenSim's
+    warnings -- e.g. display meshes not found -- silenced; a one-line error when it cannot
+    load)."""
+    return _load(path)
 
 
 def _load(path):

@@ -150,12 +150,11 @@ def osim_path_point_errors(template_path, subject_path, frames: tuple[np.ndarray
     femur at every knee angle), the subject's put in the truth's world by the subject
     body's frame. ``frames``: ``body``'s frames (4x4 mm) in the template's and the truth's
     world."""
-    import opensim
+    from .osim_template import load_opensim
 
     rows = []
     for path in (template_path, subject_path):
-        m = opensim.Model(str(path))
-        s = m.initSystem()
+        _, m, s = load_opensim(path)
         c = m.getCoordinateSet().get(coordinate)
         b = m.getBodySet().get(body)
         out = []
