@@ -118,21 +118,44 @@ def _moment_scores(mT, mX, factors, names) -> dict:
         s = float(np.mean([factors.get(b, 1.0) for b in bodies]))
         rT = moment_arms(mT, [joint], angles)[:, 0]
         rX = moment_arms(mX, [joint], angles)[:, 0] / s
-        groups = {}
-        for group, muscles in GROUPS[label].items():
-            idx = [names.index(m) for m in muscles if m in names]
-            idx = [i for i in idx if np.abs(rT[:, i]).min() >= MIN_MOMENT_ARM_MM]
-            if not idx:
-                continue
-            d = rX[:, idx] - rT[:, idx]
-            groups[group] = {"muscles": [names[i] for i in idx],
-                             "rms_mm": float(np.sqrt(np.mean(d ** 2))),
-                             "rel": float(np.sqrt(np.mean(d ** 2)) / np.abs(rT[:, idx]).mean()),
-                             "angles_deg": np.degrees(angles).tolist(),
-                             "template": rT[:, idx].mean(axis=1).tolist(),
-                             "model": rX[:, idx].mean(axis=1).tolist()}
-        out[label] = {"size_factor": s, "groups": groups}
+        out[label] = {"size_factor": s,
+                      "groups": _group_scores(GROUPS[label], rT, rX, names, angles)}
     return out
+
+
+def _group_scores(groups_of: dict, rT, rX, names: list[str], angles) -> dict:
+    """Per muscle group: RMS over angles and its scored muscles (template moment arms >=
+    :data:`MIN_MOMENT_ARM_MM` at every angle) of ``rX - rT`` (A, M) mm, and its curves."""
+    groups = {}
+    for group, muscles in groups_of.items():
+        idx = [names.index(m) for m in muscles if m in names]
+        idx = [i for i in idx if np.abs(rT[:, i]).min() >= MIN_MOMENT_ARM_MM]
+        if not idx:
+            continue
+        d = rX[:, idx] - rT[:, idx]
+        groups[group] = {"muscles": [names[i] for i in idx],
+                         "rms_mm": float(np.sqrt(np.mean(d ** 2))),
+                         "rel": float(np.sqrt(np.mean(d ** 2)) / np.abs(rT[:, idx]).mean()),
+                         "angles_deg": np.degrees(angles).tolist(),
+                         "template": rT[:, idx].mean(axis=1).tolist(),
+                         "model": rX[:, idx].mean(axis=1).tolist()}
+    return groups
+
+
+def _row(res, bones: list[str], errors: tuple[dict, dict, dict]) -> dict:
+    """A subject row's registration and joint-centre entries."""
+    v = res.registration.verdict
+    return {"bones": bones, "verdict": v.status if v else None,
+            "bone_fit_mm": {b.bone: b.to_target_mean for b in v.bones} if v else {},
+            "joint_centre_error_mm": errors[0], "joint_centre_error_scaled_mm": errors[1],
+            "joint_centre_error_template_rigid_mm": errors[2]}
+
+
+def _subject(name: str):
+    """A lower-limb subject's expert frames (``load_subject``) and STAPLE model."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return load_subject(name), datasets.lowerlimb(name, LOWERLIMB_DATA)
 
 
 def centre_errors(res, subj, joints: dict, scaled_pos, scaled_model):
@@ -181,10 +204,7 @@ def real(subjects, verbose: bool = True) -> dict:
     rows = {}
     results = {}
     for name in subjects:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            subj = load_subject(name)
-            auto = datasets.lowerlimb(name, LOWERLIMB_DATA)
+        subj, auto = _subject(name)
         template = datasets.myoleg()
         bones = list(template.bone_names)
         if "pelvis" not in subj.bones:
@@ -228,12 +248,8 @@ def real(subjects, verbose: bool = True) -> dict:
                                                [j for j, _ in MOMENT_JOINTS.values()])
         ms = _moment_scores(mT, res.model, factors, names)
         ms_scaled = _moment_scores(mT, scaled.model, factors, names)
-        v = res.registration.verdict
         rows[name] = {
-            "bones": bones, "verdict": v.status if v else None,
-            "bone_fit_mm": {b.bone: b.to_target_mean for b in v.bones} if v else {},
-            "joint_centre_error_mm": err, "joint_centre_error_scaled_mm": err_scaled,
-            "joint_centre_error_template_rigid_mm": err_template,
+            **_row(res, bones, (err, err_scaled, err_template)),
             "joint_axis_error_deg": axis_err,
             "size_factors": factors, "moment_arms": ms, "moment_arms_scaled": ms_scaled,
             "mujoco_check": {k: v_ for k, v_ in res.check.items() if k != "tendon_length_mm"},
@@ -317,20 +333,9 @@ def _osim_moment_scores(sweeps_T: dict, sweeps_X: dict, muscles: list[str],
         s = float(np.mean([factors.get(b, 1.0) for b in bodies]))
         rT = sweeps_T[coord]["moment_arms_mm"]
         rX = sweeps_X[coord]["moment_arms_mm"] / s
-        groups = {}
-        for group, names in G2392_GROUPS[label].items():
-            idx = [muscles.index(m) for m in names if m in muscles]
-            idx = [i for i in idx if np.abs(rT[:, i]).min() >= MIN_MOMENT_ARM_MM]
-            if not idx:
-                continue
-            d = rX[:, idx] - rT[:, idx]
-            groups[group] = {"muscles": [muscles[i] for i in idx],
-                             "rms_mm": float(np.sqrt(np.mean(d ** 2))),
-                             "rel": float(np.sqrt(np.mean(d ** 2)) / np.abs(rT[:, idx]).mean()),
-                             "angles_deg": np.degrees(sweeps_T[coord]["arm_angles"]).tolist(),
-                             "template": rT[:, idx].mean(axis=1).tolist(),
-                             "model": rX[:, idx].mean(axis=1).tolist()}
-        out[label] = {"size_factor": s, "groups": groups}
+        out[label] = {"size_factor": s,
+                      "groups": _group_scores(G2392_GROUPS[label], rT, rX, muscles,
+                                              sweeps_T[coord]["arm_angles"])}
     return out
 
 
@@ -350,10 +355,7 @@ def real_osim(subjects, verbose: bool = True) -> dict:
     _, source = load_msk_template("gait2392")
     rows = {}
     for name in subjects:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            subj = load_subject(name)
-            auto = datasets.lowerlimb(name, LOWERLIMB_DATA)
+        subj, auto = _subject(name)
         auto = auto.select_bones([b for b in auto.bone_names if b != "patella_r"])
         bones = list(G2392_BONES)
         if "pelvis" not in subj.bones:
@@ -384,12 +386,8 @@ def real_osim(subjects, verbose: bool = True) -> dict:
                                  factors)
         ms_scaled = _osim_moment_scores(res.check["template_sweeps"], scaled.check["sweeps"],
                                         muscles, factors)
-        v = res.registration.verdict
         rows[name] = {
-            "bones": bones, "verdict": v.status if v else None,
-            "bone_fit_mm": {b.bone: b.to_target_mean for b in v.bones} if v else {},
-            "joint_centre_error_mm": err, "joint_centre_error_scaled_mm": err_scaled,
-            "joint_centre_error_template_rigid_mm": err_template,
+            **_row(res, bones, (err, err_scaled, err_template)),
             "knee_axis_error_deg": axis, "size_factors": factors,
             "moment_arms": ms, "moment_arms_scaled": ms_scaled,
             "opensim_check": {"finite": res.check["finite"],
@@ -406,24 +404,32 @@ def real_osim(subjects, verbose: bool = True) -> dict:
     return {"rows": rows}
 
 
-def print_subject_osim(name: str, r: dict) -> None:
-    print(f"\ngait2392 onto {name}: verdict {r['verdict']}, {r['time_s']:.1f} s end to end "
+def _print_head(title: str, r: dict) -> None:
+    print(f"\n{title}: verdict {r['verdict']}, {r['time_s']:.1f} s end to end "
           f"(registration {r['timings']['registration_s']:.1f} s)")
     print("  bone fit (mm): " + ", ".join(f"{b} {d:.2f}" for b, d in r["bone_fit_mm"].items()))
     for k in r["joint_centre_error_mm"]:
         print(f"  {k:6s} centre vs expert: personalised {r['joint_centre_error_mm'][k]:6.1f} mm,"
               f" linearly scaled {r['joint_centre_error_scaled_mm'][k]:6.1f} mm, template "
               f"(rigid) {r['joint_centre_error_template_rigid_mm'][k]:6.1f} mm")
-    if r["knee_axis_error_deg"]:
-        a = r["knee_axis_error_deg"]
-        print(f"  knee axis vs expert z (deg): personalised {a['personalised']:.1f} / template "
-              f"{a['template']:.1f}")
+
+
+def _print_arms(r: dict) -> None:
     for label, v in r["moment_arms"].items():
         for g, x in v["groups"].items():
             y = r["moment_arms_scaled"][label]["groups"].get(g)
             print(f"  moment arms {label:11s} {g:15s}: personalised vs template "
                   f"{x['rms_mm']:5.1f} mm RMS ({100 * x['rel']:4.0f} %), linearly scaled "
                   f"{y['rms_mm'] if y else float('nan'):5.1f} mm")
+
+
+def print_subject_osim(name: str, r: dict) -> None:
+    _print_head(f"gait2392 onto {name}", r)
+    if r["knee_axis_error_deg"]:
+        a = r["knee_axis_error_deg"]
+        print(f"  knee axis vs expert z (deg): personalised {a['personalised']:.1f} / template "
+              f"{a['template']:.1f}")
+    _print_arms(r)
     c = r["opensim_check"]
     print(f"  OpenSim: initSystem, finite {c['finite']}; largest second difference of a "
           "length (mm), subject / template: " + ", ".join(
@@ -435,23 +441,12 @@ def print_subject_osim(name: str, r: dict) -> None:
 
 
 def print_subject(name: str, r: dict) -> None:
-    print(f"\n{name}: verdict {r['verdict']}, {r['time_s']:.1f} s end to end "
-          f"(registration {r['timings']['registration_s']:.1f} s)")
-    print("  bone fit (mm): " + ", ".join(f"{b} {d:.2f}" for b, d in r["bone_fit_mm"].items()))
-    for k in r["joint_centre_error_mm"]:
-        print(f"  {k:6s} centre vs expert: personalised {r['joint_centre_error_mm'][k]:6.1f} mm,"
-              f" linearly scaled {r['joint_centre_error_scaled_mm'][k]:6.1f} mm, template "
-              f"(rigid) {r['joint_centre_error_template_rigid_mm'][k]:6.1f} mm")
+    _print_head(name, r)
     ax = r["joint_axis_error_deg"]
     print("  axis vs expert z (deg): " + ", ".join(
         f"{k} personalised {ax['personalised'][k]:.1f} / template {ax['template'][k]:.1f}"
         for k in ax["personalised"]))
-    for label, v in r["moment_arms"].items():
-        for g, x in v["groups"].items():
-            y = r["moment_arms_scaled"][label]["groups"].get(g)
-            print(f"  moment arms {label:11s} {g:15s}: personalised vs template "
-                  f"{x['rms_mm']:5.1f} mm RMS ({100 * x['rel']:4.0f} %), linearly scaled "
-                  f"{y['rms_mm'] if y else float('nan'):5.1f} mm")
+    _print_arms(r)
     print(f"  MuJoCo: finite {r['mujoco_check']['finite']}; muscles scaled instead of fitted: "
           f"{len(r['muscles_scaled_instead'])}")
     o = r["opensim_lengths"]
@@ -545,14 +540,18 @@ def moment_picture(row: dict, name: str, folder: Path) -> Path:
     return out
 
 
+def _print_synthetic(rows: list[dict], prefix: str) -> None:
+    for r in rows:
+        print(f"{prefix}seed {r['seed']}: " + ", ".join(
+            f"{k} mean {v['mean']:.3f} max {v['max']:.3f}" for k, v in r.items()
+            if isinstance(v, dict)))
+
+
 def run(subjects=("LHDL_CT", "ICL_MRI", "JIA_MRI", "TLEM2_CT"), seeds=(0, 1, 2),
         pictures_dir: Path | None = None, verbose: bool = True) -> dict:
     out = {"synthetic": synthetic(seeds)}
     if verbose:
-        for r in out["synthetic"]["rows"]:
-            print(f"seed {r['seed']}: " + ", ".join(
-                f"{k} mean {v['mean']:.3f} max {v['max']:.3f}" for k, v in r.items()
-                if isinstance(v, dict)))
+        _print_synthetic(out["synthetic"]["rows"], "")
     real_out = real(subjects, verbose)
     if pictures_dir is not None and real_out["_results"]:
         pictures(real_out["_results"], pictures_dir)
@@ -567,10 +566,7 @@ def run_osim(subjects=("LHDL_CT", "ICL_MRI", "JIA_MRI", "TLEM2_CT"), seeds=(0, 1
     """gait2392's rows (its copy of opensim-models is needed: skelmorph.datasets)."""
     out = {"synthetic": synthetic_osim(seeds)}
     if verbose:
-        for r in out["synthetic"]["rows"]:
-            print(f"gait2392 seed {r['seed']}: " + ", ".join(
-                f"{k} mean {v['mean']:.3f} max {v['max']:.3f}" for k, v in r.items()
-                if isinstance(v, dict)))
+        _print_synthetic(out["synthetic"]["rows"], "gait2392 ")
     out["real"] = real_osim(subjects, verbose)["rows"]
     return out
 

@@ -350,3 +350,15 @@ def masses_of(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     m = np.bincount(F.ravel(), weights=np.repeat(area / 3.0, 3), minlength=len(V))
     m[m <= 0] = m[m > 0].min() * 1e-3
     return m
+
+
+def fast_personalise_config(folder: Path) -> Path:
+    """The lowerlimb preset, shortened (8 iterations a level, three cluster levels), as a
+    TOML in ``folder``: the ``skelmorph personalise`` tests' schedule."""
+    cfg = Path(folder) / "fast.toml"
+    cfg.write_text('[initial]\nmethod = "inertia"\n[schedule]\npose = false\n'
+                   'frame_locality = 0.1\nmax_iterations = 8\n'
+                   '[[levels]]\nkind = "skeleton"\n[[levels]]\nkind = "bones"\n'
+                   + "".join(f'[[levels]]\nkind = "clusters"\ncluster_size_relative = {c}\n'
+                             for c in (0.3, 0.1, 0.04)))
+    return cfg

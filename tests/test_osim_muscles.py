@@ -245,6 +245,7 @@ def test_continuous_lengths_over_a_knee_sweep(gait2392, tmp_path):
 # ------------------------------------------------------------------ real subject, CLI
 def test_personalise_gait2392_cli_on_a_real_subject(gait2392, lowerlimb, tmp_path, capsys):
     import opensim
+    from helpers import fast_personalise_config
 
     from skelmorph import datasets
     from skelmorph.cli import main
@@ -254,12 +255,7 @@ def test_personalise_gait2392_cli_on_a_real_subject(gait2392, lowerlimb, tmp_pat
     auto = auto.select_bones([b for b in auto.bone_names if b != "patella_r"])  # none in 2392
     bones = tmp_path / "bones.stl"
     save_mesh(bones, auto.rest, auto.faces)
-    cfg = tmp_path / "fast.toml"
-    cfg.write_text('[initial]\nmethod = "inertia"\n[schedule]\npose = false\n'
-                   'frame_locality = 0.1\nmax_iterations = 8\n'
-                   '[[levels]]\nkind = "skeleton"\n[[levels]]\nkind = "bones"\n'
-                   + "".join(f'[[levels]]\nkind = "clusters"\ncluster_size_relative = {c}\n'
-                             for c in (0.3, 0.1, 0.04)))
+    cfg = fast_personalise_config(tmp_path)
     out = tmp_path / "subject.osim"
     rc = main(["personalise", str(gait2392.path), str(bones), "-o", str(out), "--config",
                str(cfg), "--bones", ",".join(RIGHT_LEG), "--poses", "100", "-q"])

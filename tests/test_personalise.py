@@ -245,16 +245,11 @@ def test_known_deformation_is_carried_within_half_a_millimetre(myoleg):
 # ------------------------------------------------------------------ real subject, CLI
 def test_personalise_cli_on_a_real_subject(lowerlimb, tmp_path, capsys):
     import mujoco
+    from helpers import fast_personalise_config
 
     from skelmorph.cli import main
 
-    # the lowerlimb preset, shortened (8 iterations a level, three cluster levels)
-    cfg = tmp_path / "fast.toml"
-    cfg.write_text('[initial]\nmethod = "inertia"\n[schedule]\npose = false\n'
-                   'frame_locality = 0.1\nmax_iterations = 8\n'
-                   '[[levels]]\nkind = "skeleton"\n[[levels]]\nkind = "bones"\n'
-                   + "".join(f'[[levels]]\nkind = "clusters"\ncluster_size_relative = {c}\n'
-                             for c in (0.3, 0.1, 0.04)))
+    cfg = fast_personalise_config(tmp_path)  # the lowerlimb preset, shortened
     out = tmp_path / "subject.xml"
     rc = main(["personalise", "myoleg", str(lowerlimb / "automatic_LHDL_CT.osim"), "-o",
                str(out), "--config", str(cfg), "--poses", "60", "-q"])

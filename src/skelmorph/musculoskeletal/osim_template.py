@@ -783,19 +783,26 @@ def _conditional_excess(path) -> dict[str, tuple[float, float]]:
     """Per ConditionalPathPoint of a model: the path's excess (mm, :func:`_path_excess`) at
     each end of its range."""
     osim, model, state = _load(path)
-    ms = model.getMuscles()
     out = {}
+    for pts, cond, i, cp in _conditional_points(osim, model):
+        coord = cp.getCoordinate()
+        out[cp.getName()] = tuple(_path_excess(model, state, pts, cond, i, coord,
+                                               cp.get_range(e)) for e in (0, 1))
+        coord.setValue(state, coord.getDefaultValue(), False)
+    return out
+
+
+def _conditional_points(osim, model):
+    """Each muscle's ConditionalPathPoints: ``(path points, their conditional casts (None
+    for the others), index, the point)``."""
+    ms = model.getMuscles()
     for m in range(ms.getSize()):
         pps = ms.get(m).getGeometryPath().getPathPointSet()
         pts = [pps.get(i) for i in range(pps.getSize())]
         cond = [osim.ConditionalPathPoint.safeDownCast(p) for p in pts]
         for i, cp in enumerate(cond):
             if cp is not None:
-                coord = cp.getCoordinate()
-                out[cp.getName()] = tuple(_path_excess(model, state, pts, cond, i, coord,
-                                                       cp.get_range(e)) for e in (0, 1))
-                coord.setValue(state, coord.getDefaultValue(), False)
-    return out
+                yield pts, cond, i, cp
 
 
 def reconnect_conditional_points(subject: OsimMusculoskeletal, path, template_path, *,
@@ -817,16 +824,10 @@ def reconnect_conditional_points(subject: OsimMusculoskeletal, path, template_pa
     there (mm)."""
     reference = _conditional_excess(template_path)
     osim, model, state = _load(path)
-    ms = model.getMuscles()
     els = {e.get("name"): e for e in subject.root.iter("ConditionalPathPoint")}
     out = {}
-    for m in range(ms.getSize()):
-        pps = ms.get(m).getGeometryPath().getPathPointSet()
-        pts = [pps.get(i) for i in range(pps.getSize())]
-        cond = [osim.ConditionalPathPoint.safeDownCast(p) for p in pts]
-        for i, cp in enumerate(cond):
-            if cp is None or cp.getName() not in els:
-                continue
+    for pts, cond, i, cp in _conditional_points(osim, model):
+        if cp.getName() in els:
             coord = cp.getCoordinate()
             old = [cp.get_range(0), cp.get_range(1)]
             cmin, cmax = coord.getRangeMin(), coord.getRangeMax()

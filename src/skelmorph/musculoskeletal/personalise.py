@@ -197,27 +197,18 @@ def carry_registered(template: Template, spec, positions: np.ndarray, *,
                               "check_s": t4 - t3})
 
 
-@dataclass
-class OsimPersonaliseResult:
-    """What :func:`personalise` returns for an OpenSim template (lengths mm).
-
-    subject : the subject model (:class:`.osim_template.OsimMusculoskeletal`: XML, meshes).
-    template_model, subject_model : what is attached to the bones, before and after.
-    muscles : per muscle (and path spring, ligament), :func:`.osim_template.refit_osim_muscles`.
-    check : the subject in OpenSim: ``initSystem()`` and per swept coordinate the largest
-        second difference of the muscle lengths (mm), the template's beside it.
+class OsimPersonaliseResult(PersonaliseResult):
+    """What :func:`personalise` returns for an OpenSim template: as :class:`PersonaliseResult`,
+    with ``spec`` = ``subject`` the subject model (:class:`.osim_template.OsimMusculoskeletal`:
+    XML, meshes), ``model`` None, ``muscles`` per muscle (and path spring, ligament)
+    :func:`.osim_template.refit_osim_muscles`, and ``check`` the subject in OpenSim:
+    ``initSystem()`` and per swept coordinate the largest second difference of the muscle
+    lengths (mm), the template's beside it.
     """
 
-    subject: Any
-    template_model: MusculoskeletalModel
-    subject_model: MusculoskeletalModel
-    registration: Any
-    muscles: dict
-    check: dict
-    alignment: np.ndarray
-    timings: dict = field(default_factory=dict)
-
-    changed_muscles = PersonaliseResult.changed_muscles
+    @property
+    def subject(self):
+        return self.spec
 
     def save(self, path: str | Path) -> Path:
         """Write the subject ``.osim`` (meshes in ``<stem>_Geometry/``)."""
@@ -294,7 +285,7 @@ def carry_registered_osim(template: Template, src, positions: np.ndarray, *,
              "template_max_jump_mm": {c: ref["sweeps"][c]["max_jump_mm"] for c in coords},
              "sweeps": chk["sweeps"], "template_sweeps": ref["sweeps"],
              "conditional_points_moved": conditional}
-    return OsimPersonaliseResult(subject, src.model, subject.model, None, muscles, check, T,
+    return OsimPersonaliseResult(subject, None, src.model, subject.model, None, muscles, check, T,
                                  {"carry_s": t1 - t0, "muscles_s": t2 - t1, "check_s": t3 - t2})
 
 
