@@ -1,14 +1,15 @@
-"""Issue 17: a subject-specific musculoskeletal model (MyoLeg, gait2392) onto the subjects.
+"""Issue 17: a subject-specific musculoskeletal model (MyoLeg, OpenSim's) onto the subjects.
 
     python benchmarks/bench_personalise.py [--subjects LHDL_CT,...] [--seeds 3] [--json F]
-        [--pictures DIR] [--template myoleg|gait2392]
+        [--pictures DIR] [--template myoleg|gait2392|rajagopal2016]
 
-``--template gait2392`` (OpenSim's model with muscles, from a local copy of opensim-models:
-:func:`skelmorph.datasets.opensim_model`) gives the same rows for an OpenSim template
-(:func:`synthetic_osim`, :func:`real_osim`): the known truth includes the quadriceps'
-moving path points (OpenSim, in the femur frame over the knee's range), the moment arms
-are OpenSim's, and the personalised model's OpenSim check (``initSystem``, the largest
-second difference of a muscle length over each coordinate's sweep) is reported.
+``--template gait2392`` / ``rajagopal2016`` (OpenSim's models with muscles, from a local
+copy of opensim-models: :func:`skelmorph.datasets.opensim_model`) gives the same rows for
+an OpenSim template (:func:`synthetic_osim`, :func:`real_osim`): the known truth includes
+Rajagopal's wrap cylinders and gait2392's quadriceps' moving path points (OpenSim, in the
+femur frame over the knee's range), the moment arms are OpenSim's, and the personalised
+model's OpenSim check (``initSystem``, the largest second difference of a muscle length
+over each coordinate's sweep) is reported.
 
 (a) **Known truth** (``synthetic``): MyoLeg's bones warped by a known smooth deformation
     and per-bone anisotropic scaling (:mod:`skelmorph.musculoskeletal.synthetic`); what is
@@ -43,6 +44,7 @@ import json
 import sys
 import time
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -268,32 +270,44 @@ def real(subjects, verbose: bool = True) -> dict:
     return {"rows": rows, "_results": results}
 
 
-# ------------------------------------------------------------------ gait2392 (OpenSim)
-#: gait2392's right leg as registered onto the subjects (no patella in gait2392; the
-#: subjects' tibia meshes hold the fibula)
-G2392_BONES = ["pelvis", "l_pelvis", "femur_r", "tibia_r", "fibula", "talus_r", "calcn_r"]
-G2392_JOINTS = {"hip": "hip_r", "knee": "knee_r", "ankle": "ankle_r"}
+# ------------------------------------------------------------------ OpenSim templates
 #: joint label -> (coordinate, the bodies whose size factors normalise it)
-G2392_MOMENT = {"hip_flexion": ("hip_flexion_r", ("pelvis", "femur_r")),
-                "knee": ("knee_angle_r", ("femur_r", "tibia_r")),
-                "ankle": ("ankle_angle_r", ("tibia_r", "talus_r"))}
-G2392_GROUPS = {"hip_flexion": {"hip flexors": ("iliacus_r", "psoas_r", "rect_fem_r", "sar_r",
-                                                "tfl_r"),
-                                "hip extensors": ("glut_max1_r", "glut_max2_r", "glut_max3_r",
-                                                  "bifemlh_r", "semimem_r", "semiten_r")},
-                "knee": {"knee extensors": ("rect_fem_r", "vas_lat_r", "vas_med_r",
-                                            "vas_int_r"),
-                         "knee flexors": ("bifemlh_r", "bifemsh_r", "semimem_r", "semiten_r",
-                                          "lat_gas_r", "med_gas_r")},
-                "ankle": {"plantarflexors": ("soleus_r", "lat_gas_r", "med_gas_r"),
-                          "dorsiflexors": ("tib_ant_r", "ext_dig_r", "ext_hal_r")}}
-QUADRICEPS = ("rect_fem_r", "vas_int_r", "vas_lat_r", "vas_med_r")
+OSIM_MOMENT = {"hip_flexion": ("hip_flexion_r", ("pelvis", "femur_r")),
+               "knee": ("knee_angle_r", ("femur_r", "tibia_r")),
+               "ankle": ("ankle_angle_r", ("tibia_r", "talus_r"))}
+#: per OpenSim template: its right leg as registered onto the subjects (the subjects'
+#: tibia meshes hold the fibula; gait2392 has no patella, so the subjects' is left out of
+#: the target), its hip / knee / ankle joints, its muscle groups (Rajagopal's muscles are
+#: named as MyoLeg's) and the muscles whose moving points ride on the femur
+OSIM_TEMPLATES = {
+    "gait2392": {
+        "bones": ["pelvis", "l_pelvis", "femur_r", "tibia_r", "fibula", "talus_r", "calcn_r"],
+        "joints": {"hip": "hip_r", "knee": "knee_r", "ankle": "ankle_r"},
+        "drop_target": ("patella_r",),
+        "groups": {"hip_flexion": {"hip flexors": ("iliacus_r", "psoas_r", "rect_fem_r",
+                                                   "sar_r", "tfl_r"),
+                                   "hip extensors": ("glut_max1_r", "glut_max2_r",
+                                                     "glut_max3_r", "bifemlh_r", "semimem_r",
+                                                     "semiten_r")},
+                   "knee": {"knee extensors": ("rect_fem_r", "vas_lat_r", "vas_med_r",
+                                               "vas_int_r"),
+                            "knee flexors": ("bifemlh_r", "bifemsh_r", "semimem_r",
+                                             "semiten_r", "lat_gas_r", "med_gas_r")},
+                   "ankle": {"plantarflexors": ("soleus_r", "lat_gas_r", "med_gas_r"),
+                             "dorsiflexors": ("tib_ant_r", "ext_dig_r", "ext_hal_r")}},
+        "moving": ("rect_fem_r", "vas_int_r", "vas_lat_r", "vas_med_r")},
+    "rajagopal2016": {
+        "bones": ["pelvis", "l_pelvis", "femur_r", "tibia_r", "r_fibula", "patella_r",
+                  "talus_r", "calcn_r"],
+        "joints": {"hip": "hip_r", "knee": "walker_knee_r", "ankle": "ankle_r"},
+        "drop_target": (), "groups": GROUPS, "moving": ()},
+}
 
 
-def synthetic_osim(seeds=(0, 1, 2)) -> dict:
-    """(a) for gait2392: the carried path points, joint anchors (not the ground joint's)
-    and -- from OpenSim, in the femur frame over the knee's range -- the quadriceps' moving
-    points against the known truth."""
+def synthetic_osim(seeds=(0, 1, 2), template: str = "gait2392") -> dict:
+    """(a) for an OpenSim template: the carried path points, wrap objects, joint anchors
+    (not the ground joint's) and -- from OpenSim, in the femur frame over the knee's range
+    -- gait2392's quadriceps' moving points against the known truth."""
     import tempfile
 
     from skelmorph.musculoskeletal.personalise import carry_registered_osim, load_msk_template
@@ -303,21 +317,26 @@ def synthetic_osim(seeds=(0, 1, 2)) -> dict:
         osim_path_point_errors,
     )
 
-    t, src = load_msk_template("gait2392")
-    t = t.select_bones(G2392_BONES)
+    spec = OSIM_TEMPLATES[template]
+    t, src = load_msk_template(template)
+    t = t.select_bones(spec["bones"])
     rows = []
     for seed in seeds:
         Y, truth = known_deformation(t, src.model, seed=seed)
         out = carry_registered_osim(t, src, Y, align=False, poses=100)
-        err = carry_errors(t, src.model, out.subject_model, truth)
+        # the moving points' knots (unnamed sites) are scored below, in the femur frame
+        keep = [k for k, (kind, _) in enumerate(src.refs) if kind != "knot"]
+        err = carry_errors(t, *(replace(m, attachments=[m.attachments[k] for k in keep])
+                                for m in (src.model, out.subject_model)), truth)
         err["joint_anchor"] = err["joint_anchor"][1:]  # the ground joint's: no leg pivot
         with tempfile.TemporaryDirectory() as tmp:
             path = out.save(Path(tmp) / "syn.osim")
-            err["moving_point"] = osim_path_point_errors(
-                src.path, path, (src.model.bodies["femur_r"].frame,
-                                 out.subject_model.bodies["femur_r"].frame), truth,
-                "femur_r", {m: -1 for m in QUADRICEPS}, "knee_angle_r",
-                np.linspace(-2.0, 0.1, 22))
+            if spec["moving"]:
+                err["moving_point"] = osim_path_point_errors(
+                    src.path, path, (src.model.bodies["femur_r"].frame,
+                                     out.subject_model.bodies["femur_r"].frame), truth,
+                    "femur_r", {m: -1 for m in spec["moving"]}, "knee_angle_r",
+                    np.linspace(-2.0, 0.1, 22))
         rows.append({"seed": seed, "finite": out.check["finite"],
                      **{k: {"n": len(v), "mean": float(np.mean(v)),
                             "p95": float(np.percentile(v, 95)), "max": float(np.max(v))}
@@ -326,22 +345,23 @@ def synthetic_osim(seeds=(0, 1, 2)) -> dict:
 
 
 def _osim_moment_scores(sweeps_T: dict, sweeps_X: dict, muscles: list[str],
-                        factors: dict) -> dict:
+                        factors: dict, groups: dict) -> dict:
     """:func:`_moment_scores` from OpenSim's moment arms (``check_osim`` sweeps)."""
     out = {}
-    for label, (coord, bodies) in G2392_MOMENT.items():
+    for label, (coord, bodies) in OSIM_MOMENT.items():
         s = float(np.mean([factors.get(b, 1.0) for b in bodies]))
         rT = sweeps_T[coord]["moment_arms_mm"]
         rX = sweeps_X[coord]["moment_arms_mm"] / s
         out[label] = {"size_factor": s,
-                      "groups": _group_scores(G2392_GROUPS[label], rT, rX, muscles,
+                      "groups": _group_scores(groups[label], rT, rX, muscles,
                                               sweeps_T[coord]["arm_angles"])}
     return out
 
 
-def real_osim(subjects, verbose: bool = True) -> dict:
-    """(b) and (c) for gait2392 (OpenSim): ``personalise("gait2392", ...)`` on each subject
-    (STAPLE meshes without the patella, which gait2392 lacks; TLEM2_CT without the pelvis),
+def real_osim(subjects, verbose: bool = True, template: str = "gait2392") -> dict:
+    """(b) and (c) for an OpenSim template: ``personalise(template, ...)`` on each subject
+    (STAPLE meshes; without the patella for gait2392, which lacks one; TLEM2_CT without the
+    pelvis),
     joint centres against the experts' and the knee axis against the expert z, moment arms
     (OpenSim's, over hip flexion, knee and ankle) against the template's after size
     normalisation, and the linearly scaled model beside them."""
@@ -352,27 +372,28 @@ def real_osim(subjects, verbose: bool = True) -> dict:
         personalise,
     )
 
-    _, source = load_msk_template("gait2392")
+    spec = OSIM_TEMPLATES[template]
+    _, source = load_msk_template(template)
     rows = {}
     for name in subjects:
         subj, auto = _subject(name)
-        auto = auto.select_bones([b for b in auto.bone_names if b != "patella_r"])
-        bones = list(G2392_BONES)
+        auto = auto.select_bones([b for b in auto.bone_names if b not in spec["drop_target"]])
+        bones = list(spec["bones"])
         if "pelvis" not in subj.bones:
             bones = [b for b in bones if b not in ("pelvis", "l_pelvis")]
         t0 = time.perf_counter()
-        res = personalise("gait2392", (auto.rest, auto.faces), bones=bones)
+        res = personalise(template, (auto.rest, auto.faces), bones=bones)
         total = time.perf_counter() - t0
         tmpl, reg = res.registration.source, res.registration.template.rest
         factors = bone_scale_factors(tmpl, reg, res.template_model)
         scaled_pos = linearly_scaled_positions(tmpl, res.template_model, factors)
         scaled = carry_registered_osim(tmpl, source, scaled_pos, align=False, poses=100)
-        err, err_scaled, err_template, _ = centre_errors(res, subj, G2392_JOINTS, scaled_pos,
-                                                         scaled.subject_model)
+        err, err_scaled, err_template, _ = centre_errors(res, subj, spec["joints"],
+                                                         scaled_pos, scaled.subject_model)
         # knee axis: z of the knee's parent frame, turned with the femur
         axis = {}
         if "knee_r_parent" in subj.expert:
-            j = tmpl.metadata["opensim"]["joints"]["knee_r"]
+            j = tmpl.metadata["opensim"]["joints"][spec["joints"]["knee"]]
             ez = subj.expert["knee_r_parent"].matrix[:3, 2]
             for label, model in (("personalised", res.subject_model),
                                  ("template", res.template_model)):
@@ -383,9 +404,9 @@ def real_osim(subjects, verbose: bool = True) -> dict:
                 axis[label] = float(np.degrees(np.arccos(min(1.0, abs(ax @ ez)))))
         muscles = res.check["muscles"]
         ms = _osim_moment_scores(res.check["template_sweeps"], res.check["sweeps"], muscles,
-                                 factors)
+                                 factors, spec["groups"])
         ms_scaled = _osim_moment_scores(res.check["template_sweeps"], scaled.check["sweeps"],
-                                        muscles, factors)
+                                        muscles, factors, spec["groups"])
         rows[name] = {
             **_row(res, bones, (err, err_scaled, err_template)),
             "knee_axis_error_deg": axis, "size_factors": factors,
@@ -400,7 +421,7 @@ def real_osim(subjects, verbose: bool = True) -> dict:
             "changed_most": res.changed_muscles(5), "time_s": total, "timings": res.timings,
         }
         if verbose:
-            print_subject_osim(name, rows[name])
+            print_subject_osim(f"{template} onto {name}", rows[name])
     return {"rows": rows}
 
 
@@ -423,8 +444,8 @@ def _print_arms(r: dict) -> None:
                   f"{y['rms_mm'] if y else float('nan'):5.1f} mm")
 
 
-def print_subject_osim(name: str, r: dict) -> None:
-    _print_head(f"gait2392 onto {name}", r)
+def print_subject_osim(title: str, r: dict) -> None:
+    _print_head(title, r)
     if r["knee_axis_error_deg"]:
         a = r["knee_axis_error_deg"]
         print(f"  knee axis vs expert z (deg): personalised {a['personalised']:.1f} / template "
@@ -562,12 +583,12 @@ def run(subjects=("LHDL_CT", "ICL_MRI", "JIA_MRI", "TLEM2_CT"), seeds=(0, 1, 2),
 
 
 def run_osim(subjects=("LHDL_CT", "ICL_MRI", "JIA_MRI", "TLEM2_CT"), seeds=(0, 1, 2),
-             verbose: bool = True) -> dict:
-    """gait2392's rows (its copy of opensim-models is needed: skelmorph.datasets)."""
-    out = {"synthetic": synthetic_osim(seeds)}
+             verbose: bool = True, template: str = "gait2392") -> dict:
+    """An OpenSim template's rows (a copy of opensim-models is needed: skelmorph.datasets)."""
+    out = {"synthetic": synthetic_osim(seeds, template)}
     if verbose:
-        _print_synthetic(out["synthetic"]["rows"], "gait2392 ")
-    out["real"] = real_osim(subjects, verbose)["rows"]
+        _print_synthetic(out["synthetic"]["rows"], f"{template} ")
+    out["real"] = real_osim(subjects, verbose, template)["rows"]
     return out
 
 
@@ -575,15 +596,15 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--subjects", default="LHDL_CT,ICL_MRI,JIA_MRI,TLEM2_CT")
     ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--template", choices=("myoleg", "gait2392"), default="myoleg",
-                    help="gait2392: OpenSim's model, from a local copy of opensim-models "
-                         "(skelmorph.datasets.opensim_model)")
+    ap.add_argument("--template", choices=("myoleg", *OSIM_TEMPLATES), default="myoleg",
+                    help="gait2392, rajagopal2016: OpenSim's models, from a local copy of "
+                         "opensim-models (skelmorph.datasets.opensim_model)")
     ap.add_argument("--json")
     ap.add_argument("--pictures", help="folder for the pictures")
     args = ap.parse_args(argv)
     subjects = tuple(s for s in args.subjects.split(",") if s)
-    if args.template == "gait2392":
-        out = run_osim(subjects, tuple(range(args.seeds)))
+    if args.template in OSIM_TEMPLATES:
+        out = run_osim(subjects, tuple(range(args.seeds)), template=args.template)
     else:
         out = run(subjects, tuple(range(args.seeds)),
                   Path(args.pictures) if args.pictures else None)
