@@ -365,6 +365,7 @@ def real_osim(subjects, verbose: bool = True, template: str = "gait2392") -> dic
     joint centres against the experts' and the knee axis against the expert z, moment arms
     (OpenSim's, over hip flexion, knee and ankle) against the template's after size
     normalisation, and the linearly scaled model beside them."""
+    from skelmorph.formats.opensim import eval_function
     from skelmorph.musculoskeletal.analysis import bone_scale_factors, linearly_scaled_positions
     from skelmorph.musculoskeletal.personalise import (
         carry_registered_osim,
@@ -390,17 +391,23 @@ def real_osim(subjects, verbose: bool = True, template: str = "gait2392") -> dic
         scaled = carry_registered_osim(tmpl, source, scaled_pos, align=False, poses=100)
         err, err_scaled, err_template, _ = centre_errors(res, subj, spec["joints"],
                                                          scaled_pos, scaled.subject_model)
-        # knee axis: z of the knee's parent frame, turned with the femur
+        # knee axis: the knee angle's rotation axis in the knee's parent frame, turned with
+        # the femur
         axis = {}
         if "knee_r_parent" in subj.expert:
             j = tmpl.metadata["opensim"]["joints"][spec["joints"]["knee"]]
+            lo, hi = j["coordinates"]["knee_angle_r"]["range"]
+            e = np.asarray(max((a for a in j["axes"] if a["kind"] == "rotation"
+                                and a["coordinate"] == "knee_angle_r"),  # the flexion axis
+                               key=lambda a: abs(eval_function(a["function"], hi)
+                                                 - eval_function(a["function"], lo)))["axis"])
             ez = subj.expert["knee_r_parent"].matrix[:3, 2]
             for label, model in (("personalised", res.subject_model),
                                  ("template", res.template_model)):
                 F = model.bodies["femur_r"].frame @ np.asarray(j["parent_offset"])
                 T = invert(res.alignment) if label == "personalised" else kabsch(
                     tmpl.rest[tmpl.bone_vertices("femur_r")], reg[tmpl.bone_vertices("femur_r")])
-                ax = T[:3, :3] @ F[:3, 2]
+                ax = T[:3, :3] @ F[:3, :3] @ e
                 axis[label] = float(np.degrees(np.arccos(min(1.0, abs(ax @ ez)))))
         muscles = res.check["muscles"]
         ms = _osim_moment_scores(res.check["template_sweeps"], res.check["sweeps"], muscles,
