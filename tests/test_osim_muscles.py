@@ -72,6 +72,13 @@ def _numbers(root, tags):
             for i, e in enumerate(root.iter()) if e.tag in tags and e.text and e.text.strip()}
 
 
+def test_a_torus_scales_its_radii_by_its_in_plane_stretch():
+    from skelmorph.musculoskeletal.carry import scaled_size
+
+    size = scaled_size("torus", np.array([10.0, 3.0, 0.0]), np.array([1.1, 1.3, 2.0]))
+    assert np.allclose(size, [12.0, 3.6, 0.0])  # the mean of x and y's stretch, 1.2
+
+
 # ------------------------------------------------------------------ reading, round trip
 def test_gait2392_is_read_with_its_conditional_and_moving_points(gait2392):
     from collections import Counter

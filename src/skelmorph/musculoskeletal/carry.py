@@ -123,7 +123,8 @@ def mesh_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
 
 
 def scaled_size(kind: str | None, size: np.ndarray, stretch: np.ndarray) -> np.ndarray:
-    """A geom's sizes (mm) scaled by its frame axes' stretches (see :func:`carry_frames`)."""
+    """A geom's sizes (mm) scaled by its frame axes' stretches (see :func:`carry_frames`);
+    also OpenSim's torus (inner, outer radius: by the mean stretch of its x and y axes)."""
     out = np.array(size, dtype=float, copy=True)
     if kind == "sphere":
         out[0] *= stretch.mean()
@@ -132,6 +133,8 @@ def scaled_size(kind: str | None, size: np.ndarray, stretch: np.ndarray) -> np.n
         out[1] *= stretch[2]
     elif kind in ("ellipsoid", "box"):
         out[:3] *= stretch
+    elif kind == "torus":  # OpenSim's inner and outer radii, in the torus's xy plane
+        out[:2] *= 0.5 * (stretch[0] + stretch[1])
     return out
 
 

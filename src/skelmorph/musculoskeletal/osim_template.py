@@ -411,7 +411,7 @@ def carry_osim(src: OsimMusculoskeletal, bones: dict[str, tuple[np.ndarray, np.n
         elif body in fit:
             out.meshes[b] = (carry_points(fit[body][0], fit[body][1], v), f)
         else:  # rigid with its body
-            out.meshes[b] = (apply4(B1[body] @ inv(B0[body]), v), f)
+            out.meshes[b] = (_apply4(B1[body] @ inv(B0[body]), v), f)
     # bodies: mass properties
     xm = out.root.find("Model")
     body_el = {e.get("name"): e for e in xm.find("BodySet").iter("Body")}
@@ -474,7 +474,7 @@ def _set_curve(fe: ET.Element, knots: np.ndarray, vals: np.ndarray) -> None:
         _set(fe, "y", vals)
 
 
-def apply4(T: np.ndarray, v: np.ndarray) -> np.ndarray:
+def _apply4(T: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Points (n, 3) through a 4x4 transform."""
     return np.asarray(v, dtype=float) @ T[:3, :3].T + T[:3, 3]
 
@@ -501,8 +501,9 @@ def _offset_frame(xj: ET.Element, socket: str, body: str, ground: str) -> ET.Ele
     return fr
 
 
-def _carry_joint(xm, om, a, sub, B1, scale, to_mm, joint_motion, euler_xyz) -> None:
-    """Write one joint's new offset frames (module docstring)."""
+def _carry_joint(xm, om, a, sub, B1, scale, to_mm, joint_motion, euler_xyz
+                 ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Write one joint's new offset frames (module docstring); returns ``(P', C', s)``."""
     j = om["joints"][a.name]
     xj = next(e for e in xm.find("JointSet").find("objects") if e.get("name") == a.name)
     parent, child, ground = j["parent_body"], j["child_body"], om["ground"]
@@ -616,7 +617,7 @@ def write_osim_msk(m: OsimMusculoskeletal, path) -> Path:
         for bone, (v, f) in m.meshes.items():
             g = om["geometry"][bone]
             T = np.linalg.inv(frames[g["body"]] @ np.asarray(g["in_body"]))
-            local = apply4(T, v) / (to_mm * np.asarray(g["scale"], dtype=float))
+            local = _apply4(T, v) / (to_mm * np.asarray(g["scale"], dtype=float))
             name = f"{Path(g['file']).stem}.vtp"
             write_vtp(geo / name, local, f)
             el = mesh_els.get((g["body"], g["mesh"]))
