@@ -1,7 +1,15 @@
-"""Issue 17: a subject-specific musculoskeletal model (MyoLeg) onto the lower-limb subjects.
+"""Issue 17: a subject-specific musculoskeletal model (MyoLeg, OpenSim's) onto the subjects.
 
     python benchmarks/bench_personalise.py [--subjects LHDL_CT,...] [--seeds 3] [--json F]
-        [--pictures DIR]
+        [--pictures DIR] [--template myoleg|gait2392|rajagopal2016]
+
+``--template gait2392`` / ``rajagopal2016`` (OpenSim's models with muscles, from a local
+copy of opensim-models: :func:`skelmorph.datasets.opensim_model`) gives the same rows for
+an OpenSim template (:func:`synthetic_osim`, :func:`real_osim`): the known truth includes
+Rajagopal's wrap cylinders and gait2392's quadriceps' moving path points (OpenSim, in the
+femur frame over the knee's range), the moment arms are OpenSim's, and the personalised
+model's OpenSim check (``initSystem``, the largest second difference of a muscle length
+over each coordinate's sweep) is reported.
 
 (a) **Known truth** (``synthetic``): MyoLeg's bones warped by a known smooth deformation
     and per-bone anisotropic scaling (:mod:`skelmorph.musculoskeletal.synthetic`); what is
@@ -36,6 +44,7 @@ import json
 import sys
 import time
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -111,32 +120,83 @@ def _moment_scores(mT, mX, factors, names) -> dict:
         s = float(np.mean([factors.get(b, 1.0) for b in bodies]))
         rT = moment_arms(mT, [joint], angles)[:, 0]
         rX = moment_arms(mX, [joint], angles)[:, 0] / s
-        groups = {}
-        for group, muscles in GROUPS[label].items():
-            idx = [names.index(m) for m in muscles if m in names]
-            idx = [i for i in idx if np.abs(rT[:, i]).min() >= MIN_MOMENT_ARM_MM]
-            if not idx:
-                continue
-            d = rX[:, idx] - rT[:, idx]
-            groups[group] = {"muscles": [names[i] for i in idx],
-                             "rms_mm": float(np.sqrt(np.mean(d ** 2))),
-                             "rel": float(np.sqrt(np.mean(d ** 2)) / np.abs(rT[:, idx]).mean()),
-                             "angles_deg": np.degrees(angles).tolist(),
-                             "template": rT[:, idx].mean(axis=1).tolist(),
-                             "model": rX[:, idx].mean(axis=1).tolist()}
-        out[label] = {"size_factor": s, "groups": groups}
+        out[label] = {"size_factor": s,
+                      "groups": _group_scores(GROUPS[label], rT, rX, names, angles)}
     return out
+
+
+def _group_scores(groups_of: dict, rT, rX, names: list[str], angles) -> dict:
+    """Per muscle group: RMS over angles and its scored muscles (template moment arms >=
+    :data:`MIN_MOMENT_ARM_MM` at every angle) of ``rX - rT`` (A, M) mm, and its curves."""
+    groups = {}
+    for group, muscles in groups_of.items():
+        idx = [names.index(m) for m in muscles if m in names]
+        idx = [i for i in idx if np.abs(rT[:, i]).min() >= MIN_MOMENT_ARM_MM]
+        if not idx:
+            continue
+        d = rX[:, idx] - rT[:, idx]
+        groups[group] = {"muscles": [names[i] for i in idx],
+                         "rms_mm": float(np.sqrt(np.mean(d ** 2))),
+                         "rel": float(np.sqrt(np.mean(d ** 2)) / np.abs(rT[:, idx]).mean()),
+                         "angles_deg": np.degrees(angles).tolist(),
+                         "template": rT[:, idx].mean(axis=1).tolist(),
+                         "model": rX[:, idx].mean(axis=1).tolist()}
+    return groups
+
+
+def _row(res, bones: list[str], errors: tuple[dict, dict, dict]) -> dict:
+    """A subject row's registration and joint-centre entries."""
+    v = res.registration.verdict
+    return {"bones": bones, "verdict": v.status if v else None,
+            "bone_fit_mm": {b.bone: b.to_target_mean for b in v.bones} if v else {},
+            "joint_centre_error_mm": errors[0], "joint_centre_error_scaled_mm": errors[1],
+            "joint_centre_error_template_rigid_mm": errors[2]}
+
+
+def _subject(name: str):
+    """A lower-limb subject's expert frames (``load_subject``) and STAPLE model."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return load_subject(name), datasets.lowerlimb(name, LOWERLIMB_DATA)
+
+
+def centre_errors(res, subj, joints: dict, scaled_pos, scaled_model):
+    """Hip, knee and ankle centres (the model's joint anchors ``joints``) against the
+    experts' frames (mm): the personalised model's (mapped back to the scanner), and the
+    linearly scaled model's and the template's, each placed on the subject by the rigid fit
+    of the bone that carries it (as inverse kinematics would pose a scaled model onto the
+    subject's bones). Also returns the vertices of that bone per joint."""
+    from skelmorph.musculoskeletal.analysis import joint_centres
+    from skelmorph.musculoskeletal.synthetic import pivot_body_of
+
+    tmpl, reg = res.registration.source, res.registration.template.rest
+    back = invert(res.alignment)  # template world -> scanner
+    centres = joint_centres(res.subject_model, joints)
+    expert = {k: subj.expert[v].origin for k, v in EXPERT.items() if v in subj.expert}
+    err = {k: float(np.linalg.norm(apply(back, centres[k][None])[0] - expert[k]))
+           for k in expert}
+    sc = joint_centres(scaled_model, joints)
+    tc = joint_centres(res.template_model, joints)
+    err_scaled, err_template, vids = {}, {}, {}
+    for k in expert:
+        att = next(a for a in res.template_model.attachments
+                   if a.kind == "joint" and a.name == joints[k])
+        body = pivot_body_of(tmpl, res.template_model, att)
+        vids[k] = np.concatenate([tmpl.bone_vertices(b) for b in tmpl.bone_names
+                                  if tmpl.metadata["bone_body"][b] == body])
+        for pos, c, out in ((scaled_pos, sc, err_scaled), (tmpl.rest, tc, err_template)):
+            T = kabsch(pos[vids[k]], reg[vids[k]])
+            out[k] = float(np.linalg.norm(apply(T, c[k][None])[0] - expert[k]))
+    return err, err_scaled, err_template, vids
 
 
 def real(subjects, verbose: bool = True) -> dict:
     """(b) and (c) on the real subjects."""
     from skelmorph.musculoskeletal.analysis import (
         bone_scale_factors,
-        joint_centres,
         linearly_scaled_positions,
     )
     from skelmorph.musculoskeletal.personalise import carry_registered, personalise
-    from skelmorph.musculoskeletal.synthetic import pivot_body_of
 
     spec_T = datasets.myoleg_spec()
     from skelmorph.musculoskeletal.mjcf_model import compile_spec
@@ -146,10 +206,7 @@ def real(subjects, verbose: bool = True) -> dict:
     rows = {}
     results = {}
     for name in subjects:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            subj = load_subject(name)
-            auto = datasets.lowerlimb(name, LOWERLIMB_DATA)
+        subj, auto = _subject(name)
         template = datasets.myoleg()
         bones = list(template.bone_names)
         if "pelvis" not in subj.bones:
@@ -160,31 +217,15 @@ def real(subjects, verbose: bool = True) -> dict:
         tmpl = res.registration.source
         reg = res.registration.template.rest
         back = invert(res.alignment)  # template world -> scanner
-        centres = joint_centres(res.subject_model, JOINTS)
-        expert = {k: subj.expert[v].origin for k, v in EXPERT.items() if v in subj.expert}
-        err = {k: float(np.linalg.norm(apply(back, centres[k][None])[0] - expert[k]))
-               for k in expert}
-        # the linearly scaled model and the template, each joint centre placed on the
-        # subject by the rigid fit of the bone that carries it (as inverse kinematics would
-        # pose a scaled model onto the subject's bones)
         factors = bone_scale_factors(tmpl, reg, res.template_model)
         scaled_pos = linearly_scaled_positions(tmpl, res.template_model, factors)
         scaled = carry_registered(tmpl, spec_T, scaled_pos, align=False, poses=100)
-        sc = joint_centres(scaled.subject_model, JOINTS)
-        tc = joint_centres(res.template_model, JOINTS)
-        err_scaled, err_template = {}, {}
+        err, err_scaled, err_template, vids = centre_errors(res, subj, JOINTS, scaled_pos,
+                                                            scaled.subject_model)
         axis_err = {"personalised": {}, "linearly scaled": {}, "template": {}}
         axes_p = _world_axes(res.model)
         axes_t = _world_axes(mT)
-        for k in expert:
-            att = next(a for a in res.template_model.attachments
-                       if a.kind == "joint" and a.name == JOINTS[k])
-            body = pivot_body_of(tmpl, res.template_model, att)
-            vid = np.concatenate([tmpl.bone_vertices(b) for b in tmpl.bone_names
-                                  if tmpl.metadata["bone_body"][b] == body])
-            for pos, c, out in ((scaled_pos, sc, err_scaled), (tmpl.rest, tc, err_template)):
-                T = kabsch(pos[vid], reg[vid])
-                out[k] = float(np.linalg.norm(apply(T, c[k][None])[0] - expert[k]))
+        for k, vid in vids.items():
             if k in AXIS_SCORED:  # hinge axis vs the expert frame's z (sign-insensitive)
                 ez = subj.expert[EXPERT[k]].matrix[:3, 2]
                 T = kabsch(tmpl.rest[vid], reg[vid])  # scaled: the same rotation
@@ -209,12 +250,8 @@ def real(subjects, verbose: bool = True) -> dict:
                                                [j for j, _ in MOMENT_JOINTS.values()])
         ms = _moment_scores(mT, res.model, factors, names)
         ms_scaled = _moment_scores(mT, scaled.model, factors, names)
-        v = res.registration.verdict
         rows[name] = {
-            "bones": bones, "verdict": v.status if v else None,
-            "bone_fit_mm": {b.bone: b.to_target_mean for b in v.bones} if v else {},
-            "joint_centre_error_mm": err, "joint_centre_error_scaled_mm": err_scaled,
-            "joint_centre_error_template_rigid_mm": err_template,
+            **_row(res, bones, (err, err_scaled, err_template)),
             "joint_axis_error_deg": axis_err,
             "size_factors": factors, "moment_arms": ms, "moment_arms_scaled": ms_scaled,
             "mujoco_check": {k: v_ for k, v_ in res.check.items() if k != "tendon_length_mm"},
@@ -233,24 +270,211 @@ def real(subjects, verbose: bool = True) -> dict:
     return {"rows": rows, "_results": results}
 
 
-def print_subject(name: str, r: dict) -> None:
-    print(f"\n{name}: verdict {r['verdict']}, {r['time_s']:.1f} s end to end "
+# ------------------------------------------------------------------ OpenSim templates
+#: joint label -> (coordinate, the bodies whose size factors normalise it)
+OSIM_MOMENT = {"hip_flexion": ("hip_flexion_r", ("pelvis", "femur_r")),
+               "knee": ("knee_angle_r", ("femur_r", "tibia_r")),
+               "ankle": ("ankle_angle_r", ("tibia_r", "talus_r"))}
+#: per OpenSim template: its right leg as registered onto the subjects (the subjects'
+#: tibia meshes hold the fibula; gait2392 has no patella, so the subjects' is left out of
+#: the target), its hip / knee / ankle joints, its muscle groups (Rajagopal's muscles are
+#: named as MyoLeg's) and the muscles whose moving points ride on the femur
+OSIM_TEMPLATES = {
+    "gait2392": {
+        "bones": ["pelvis", "l_pelvis", "femur_r", "tibia_r", "fibula", "talus_r", "calcn_r"],
+        "joints": {"hip": "hip_r", "knee": "knee_r", "ankle": "ankle_r"},
+        "drop_target": ("patella_r",),
+        "groups": {"hip_flexion": {"hip flexors": ("iliacus_r", "psoas_r", "rect_fem_r",
+                                                   "sar_r", "tfl_r"),
+                                   "hip extensors": ("glut_max1_r", "glut_max2_r",
+                                                     "glut_max3_r", "bifemlh_r", "semimem_r",
+                                                     "semiten_r")},
+                   "knee": {"knee extensors": ("rect_fem_r", "vas_lat_r", "vas_med_r",
+                                               "vas_int_r"),
+                            "knee flexors": ("bifemlh_r", "bifemsh_r", "semimem_r",
+                                             "semiten_r", "lat_gas_r", "med_gas_r")},
+                   "ankle": {"plantarflexors": ("soleus_r", "lat_gas_r", "med_gas_r"),
+                             "dorsiflexors": ("tib_ant_r", "ext_dig_r", "ext_hal_r")}},
+        "moving": ("rect_fem_r", "vas_int_r", "vas_lat_r", "vas_med_r")},
+    "rajagopal2016": {
+        "bones": ["pelvis", "l_pelvis", "femur_r", "tibia_r", "r_fibula", "patella_r",
+                  "talus_r", "calcn_r"],
+        "joints": {"hip": "hip_r", "knee": "walker_knee_r", "ankle": "ankle_r"},
+        "drop_target": (), "groups": GROUPS, "moving": ()},
+}
+
+
+def synthetic_osim(seeds=(0, 1, 2), template: str = "gait2392") -> dict:
+    """(a) for an OpenSim template: the carried path points, wrap objects, joint anchors
+    (not the ground joint's) and -- from OpenSim, in the femur frame over the knee's range
+    -- gait2392's quadriceps' moving points against the known truth."""
+    import tempfile
+
+    from skelmorph.musculoskeletal.personalise import carry_registered_osim, load_msk_template
+    from skelmorph.musculoskeletal.synthetic import (
+        carry_errors,
+        known_deformation,
+        osim_path_point_errors,
+    )
+
+    spec = OSIM_TEMPLATES[template]
+    t, src = load_msk_template(template)
+    t = t.select_bones(spec["bones"])
+    rows = []
+    for seed in seeds:
+        Y, truth = known_deformation(t, src.model, seed=seed)
+        out = carry_registered_osim(t, src, Y, align=False, poses=100)
+        # the moving points' knots (unnamed sites) are scored below, in the femur frame
+        keep = [k for k, (kind, _) in enumerate(src.refs) if kind != "knot"]
+        err = carry_errors(t, *(replace(m, attachments=[m.attachments[k] for k in keep])
+                                for m in (src.model, out.subject_model)), truth)
+        err["joint_anchor"] = err["joint_anchor"][1:]  # the ground joint's: no leg pivot
+        with tempfile.TemporaryDirectory() as tmp:
+            path = out.save(Path(tmp) / "syn.osim")
+            if spec["moving"]:
+                err["moving_point"] = osim_path_point_errors(
+                    src.path, path, (src.model.bodies["femur_r"].frame,
+                                     out.subject_model.bodies["femur_r"].frame), truth,
+                    "femur_r", {m: -1 for m in spec["moving"]}, "knee_angle_r",
+                    np.linspace(-2.0, 0.1, 22))
+        rows.append({"seed": seed, "finite": out.check["finite"],
+                     **{k: {"n": len(v), "mean": float(np.mean(v)),
+                            "p95": float(np.percentile(v, 95)), "max": float(np.max(v))}
+                        for k, v in err.items() if len(v)}})
+    return {"rows": rows}
+
+
+def _osim_moment_scores(sweeps_T: dict, sweeps_X: dict, muscles: list[str],
+                        factors: dict, groups: dict) -> dict:
+    """:func:`_moment_scores` from OpenSim's moment arms (``check_osim`` sweeps)."""
+    out = {}
+    for label, (coord, bodies) in OSIM_MOMENT.items():
+        s = float(np.mean([factors.get(b, 1.0) for b in bodies]))
+        rT = sweeps_T[coord]["moment_arms_mm"]
+        rX = sweeps_X[coord]["moment_arms_mm"] / s
+        out[label] = {"size_factor": s,
+                      "groups": _group_scores(groups[label], rT, rX, muscles,
+                                              sweeps_T[coord]["arm_angles"])}
+    return out
+
+
+def real_osim(subjects, verbose: bool = True, template: str = "gait2392") -> dict:
+    """(b) and (c) for an OpenSim template: ``personalise(template, ...)`` on each subject
+    (STAPLE meshes; without the patella for gait2392, which lacks one; TLEM2_CT without the
+    pelvis),
+    joint centres against the experts' and the knee axis against the expert z, moment arms
+    (OpenSim's, over hip flexion, knee and ankle) against the template's after size
+    normalisation, and the linearly scaled model beside them."""
+    from skelmorph.formats.opensim import eval_function
+    from skelmorph.musculoskeletal.analysis import bone_scale_factors, linearly_scaled_positions
+    from skelmorph.musculoskeletal.personalise import (
+        carry_registered_osim,
+        load_msk_template,
+        personalise,
+    )
+
+    spec = OSIM_TEMPLATES[template]
+    _, source = load_msk_template(template)
+    rows = {}
+    for name in subjects:
+        subj, auto = _subject(name)
+        auto = auto.select_bones([b for b in auto.bone_names if b not in spec["drop_target"]])
+        bones = list(spec["bones"])
+        if "pelvis" not in subj.bones:
+            bones = [b for b in bones if b not in ("pelvis", "l_pelvis")]
+        t0 = time.perf_counter()
+        res = personalise(template, (auto.rest, auto.faces), bones=bones)
+        total = time.perf_counter() - t0
+        tmpl, reg = res.registration.source, res.registration.template.rest
+        factors = bone_scale_factors(tmpl, reg, res.template_model)
+        scaled_pos = linearly_scaled_positions(tmpl, res.template_model, factors)
+        scaled = carry_registered_osim(tmpl, source, scaled_pos, align=False, poses=100)
+        err, err_scaled, err_template, _ = centre_errors(res, subj, spec["joints"],
+                                                         scaled_pos, scaled.subject_model)
+        # knee axis: the knee angle's rotation axis in the knee's parent frame, turned with
+        # the femur
+        axis = {}
+        if "knee_r_parent" in subj.expert:
+            j = tmpl.metadata["opensim"]["joints"][spec["joints"]["knee"]]
+            lo, hi = j["coordinates"]["knee_angle_r"]["range"]
+            e = np.asarray(max((a for a in j["axes"] if a["kind"] == "rotation"
+                                and a["coordinate"] == "knee_angle_r"),  # the flexion axis
+                               key=lambda a: abs(eval_function(a["function"], hi)
+                                                 - eval_function(a["function"], lo)))["axis"])
+            ez = subj.expert["knee_r_parent"].matrix[:3, 2]
+            for label, model in (("personalised", res.subject_model),
+                                 ("template", res.template_model)):
+                F = model.bodies["femur_r"].frame @ np.asarray(j["parent_offset"])
+                T = invert(res.alignment) if label == "personalised" else kabsch(
+                    tmpl.rest[tmpl.bone_vertices("femur_r")], reg[tmpl.bone_vertices("femur_r")])
+                ax = T[:3, :3] @ F[:3, :3] @ e
+                axis[label] = float(np.degrees(np.arccos(min(1.0, abs(ax @ ez)))))
+        muscles = res.check["muscles"]
+        ms = _osim_moment_scores(res.check["template_sweeps"], res.check["sweeps"], muscles,
+                                 factors, spec["groups"])
+        ms_scaled = _osim_moment_scores(res.check["template_sweeps"], scaled.check["sweeps"],
+                                        muscles, factors, spec["groups"])
+        rows[name] = {
+            **_row(res, bones, (err, err_scaled, err_template)),
+            "knee_axis_error_deg": axis, "size_factors": factors,
+            "moment_arms": ms, "moment_arms_scaled": ms_scaled,
+            "opensim_check": {"finite": res.check["finite"],
+                              "max_jump_mm": res.check["max_jump_mm"],
+                              "template_max_jump_mm": res.check["template_max_jump_mm"],
+                              "conditional_points_moved": len(
+                                  res.check["conditional_points_moved"])},
+            "muscles_scaled_instead": [k for k, x in res.muscles.items()
+                                       if x.get("scaled_instead")],
+            "changed_most": res.changed_muscles(5), "time_s": total, "timings": res.timings,
+        }
+        if verbose:
+            print_subject_osim(f"{template} onto {name}", rows[name])
+    return {"rows": rows}
+
+
+def _print_head(title: str, r: dict) -> None:
+    print(f"\n{title}: verdict {r['verdict']}, {r['time_s']:.1f} s end to end "
           f"(registration {r['timings']['registration_s']:.1f} s)")
     print("  bone fit (mm): " + ", ".join(f"{b} {d:.2f}" for b, d in r["bone_fit_mm"].items()))
     for k in r["joint_centre_error_mm"]:
         print(f"  {k:6s} centre vs expert: personalised {r['joint_centre_error_mm'][k]:6.1f} mm,"
               f" linearly scaled {r['joint_centre_error_scaled_mm'][k]:6.1f} mm, template "
               f"(rigid) {r['joint_centre_error_template_rigid_mm'][k]:6.1f} mm")
-    ax = r["joint_axis_error_deg"]
-    print("  axis vs expert z (deg): " + ", ".join(
-        f"{k} personalised {ax['personalised'][k]:.1f} / template {ax['template'][k]:.1f}"
-        for k in ax["personalised"]))
+
+
+def _print_arms(r: dict) -> None:
     for label, v in r["moment_arms"].items():
         for g, x in v["groups"].items():
             y = r["moment_arms_scaled"][label]["groups"].get(g)
             print(f"  moment arms {label:11s} {g:15s}: personalised vs template "
                   f"{x['rms_mm']:5.1f} mm RMS ({100 * x['rel']:4.0f} %), linearly scaled "
                   f"{y['rms_mm'] if y else float('nan'):5.1f} mm")
+
+
+def print_subject_osim(title: str, r: dict) -> None:
+    _print_head(title, r)
+    if r["knee_axis_error_deg"]:
+        a = r["knee_axis_error_deg"]
+        print(f"  knee axis vs expert z (deg): personalised {a['personalised']:.1f} / template "
+              f"{a['template']:.1f}")
+    _print_arms(r)
+    c = r["opensim_check"]
+    print(f"  OpenSim: initSystem, finite {c['finite']}; largest second difference of a "
+          "length (mm), subject / template: " + ", ".join(
+              f"{k} {c['max_jump_mm'][k]:.2f}/{c['template_max_jump_mm'][k]:.2f}"
+              for k in c["max_jump_mm"])
+          + f"; conditional ends moved {c['conditional_points_moved']}")
+    print(f"  muscles scaled instead of fitted: {len(r['muscles_scaled_instead'])}; changed "
+          "most: " + ", ".join(f"{n} {100 * d:+.0f} %" for n, d, _ in r["changed_most"]))
+
+
+def print_subject(name: str, r: dict) -> None:
+    _print_head(name, r)
+    ax = r["joint_axis_error_deg"]
+    print("  axis vs expert z (deg): " + ", ".join(
+        f"{k} personalised {ax['personalised'][k]:.1f} / template {ax['template'][k]:.1f}"
+        for k in ax["personalised"]))
+    _print_arms(r)
     print(f"  MuJoCo: finite {r['mujoco_check']['finite']}; muscles scaled instead of fitted: "
           f"{len(r['muscles_scaled_instead'])}")
     o = r["opensim_lengths"]
@@ -344,14 +568,18 @@ def moment_picture(row: dict, name: str, folder: Path) -> Path:
     return out
 
 
+def _print_synthetic(rows: list[dict], prefix: str) -> None:
+    for r in rows:
+        print(f"{prefix}seed {r['seed']}: " + ", ".join(
+            f"{k} mean {v['mean']:.3f} max {v['max']:.3f}" for k, v in r.items()
+            if isinstance(v, dict)))
+
+
 def run(subjects=("LHDL_CT", "ICL_MRI", "JIA_MRI", "TLEM2_CT"), seeds=(0, 1, 2),
         pictures_dir: Path | None = None, verbose: bool = True) -> dict:
     out = {"synthetic": synthetic(seeds)}
     if verbose:
-        for r in out["synthetic"]["rows"]:
-            print(f"seed {r['seed']}: " + ", ".join(
-                f"{k} mean {v['mean']:.3f} max {v['max']:.3f}" for k, v in r.items()
-                if isinstance(v, dict)))
+        _print_synthetic(out["synthetic"]["rows"], "")
     real_out = real(subjects, verbose)
     if pictures_dir is not None and real_out["_results"]:
         pictures(real_out["_results"], pictures_dir)
@@ -361,15 +589,32 @@ def run(subjects=("LHDL_CT", "ICL_MRI", "JIA_MRI", "TLEM2_CT"), seeds=(0, 1, 2),
     return out
 
 
+def run_osim(subjects=("LHDL_CT", "ICL_MRI", "JIA_MRI", "TLEM2_CT"), seeds=(0, 1, 2),
+             verbose: bool = True, template: str = "gait2392") -> dict:
+    """An OpenSim template's rows (a copy of opensim-models is needed: skelmorph.datasets)."""
+    out = {"synthetic": synthetic_osim(seeds, template)}
+    if verbose:
+        _print_synthetic(out["synthetic"]["rows"], f"{template} ")
+    out["real"] = real_osim(subjects, verbose, template)["rows"]
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--subjects", default="LHDL_CT,ICL_MRI,JIA_MRI,TLEM2_CT")
     ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--template", choices=("myoleg", *OSIM_TEMPLATES), default="myoleg",
+                    help="gait2392, rajagopal2016: OpenSim's models, from a local copy of "
+                         "opensim-models (skelmorph.datasets.opensim_model)")
     ap.add_argument("--json")
     ap.add_argument("--pictures", help="folder for the pictures")
     args = ap.parse_args(argv)
-    out = run(tuple(s for s in args.subjects.split(",") if s), tuple(range(args.seeds)),
-              Path(args.pictures) if args.pictures else None)
+    subjects = tuple(s for s in args.subjects.split(",") if s)
+    if args.template in OSIM_TEMPLATES:
+        out = run_osim(subjects, tuple(range(args.seeds)), template=args.template)
+    else:
+        out = run(subjects, tuple(range(args.seeds)),
+                  Path(args.pictures) if args.pictures else None)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(out, indent=1, default=float))

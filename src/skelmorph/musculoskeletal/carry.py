@@ -123,7 +123,8 @@ def mesh_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
 
 
 def scaled_size(kind: str | None, size: np.ndarray, stretch: np.ndarray) -> np.ndarray:
-    """A geom's sizes (mm) scaled by its frame axes' stretches (see :func:`carry_frames`)."""
+    """A geom's sizes (mm) scaled by its frame axes' stretches (see :func:`carry_frames`);
+    also OpenSim's torus (inner, outer radius: by the mean stretch of its x and y axes)."""
     out = np.array(size, dtype=float, copy=True)
     if kind == "sphere":
         out[0] *= stretch.mean()
@@ -132,6 +133,8 @@ def scaled_size(kind: str | None, size: np.ndarray, stretch: np.ndarray) -> np.n
         out[1] *= stretch[2]
     elif kind in ("ellipsoid", "box"):
         out[:3] *= stretch
+    elif kind == "torus":  # OpenSim's inner and outer radii, in the torus's xy plane
+        out[:2] *= 0.5 * (stretch[0] + stretch[1])
     return out
 
 
@@ -247,11 +250,23 @@ def carry_model(model: MusculoskeletalModel, bones: dict[str, tuple[np.ndarray, 
         G = rigid[name]
         new.com = G[:3, :3] @ bs.com + G[:3, 3]
         new.inertia = G[:3, :3] @ bs.inertia @ G[:3, :3].T
+    # sites: one batched local fit per body (the same per-point fits, fewer calls)
+    sites: dict[int, np.ndarray] = {}
+    for body in fits:
+        ks = [k for k, a in enumerate(model.attachments) if a.body == body and a.kind == "site"]
+        if ks:
+            P = carry_points(fits[body][0], fits[body][1],
+                             np.array([model.attachments[k].frame[:3, 3] for k in ks]))
+            sites.update(zip(ks, P, strict=True))
     for k, a in enumerate(model.attachments):
         new = out.attachments[k]
         if a.body in fits:
             X, Y, A, _, _, _ = fits[a.body]
-            if a.kind == "geom":
+            if a.kind == "site":
+                new.frame = a.frame.copy()
+                new.frame[:3, 3] = sites[k]
+                new.frame[:3, :3] = rotation[a.body] @ a.frame[:3, :3]
+            elif a.kind == "geom":
                 F, stretch = carry_frames(X, Y, a.frame[None])
                 new.frame = F[0]
                 new.size = scaled_size(a.geom_type, a.size, stretch[0])
