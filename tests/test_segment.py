@@ -215,6 +215,69 @@ def test_robust_statistics_resist_a_neighbouring_bone():
         image_config({"segment": {"kappa_levels": "some"}})
 
 
+def test_grouped_median_and_per_bone_gate_match_a_loop():
+    """Per-bone median / MAD gate (issue 15) against plain-Python loops."""
+    from skelmorph.segment import gate_limits, grouped_median
+
+    rng = np.random.default_rng(7)
+    vals, groups = rng.normal(size=301), rng.integers(0, 9, 301)
+    groups[groups == 4] = 5  # an empty group
+    med, count = grouped_median(vals, groups, 9)
+    for g in range(9):
+        xs = [float(v) for v, k in zip(vals, groups, strict=True) if k == g]
+        assert count[g] == len(xs)
+        assert (np.isnan(med[g]) if not xs else med[g] == pytest.approx(_median(xs)))
+    bone = np.repeat([0, 1, 2], [250, 140, 6])  # bone 2: too few matches of its own
+    length = np.abs(rng.normal(1.0, 0.3, len(bone)))
+    length[bone == 1] += 6.0  # a bone that must move 6 mm more than the others
+    limit = gate_limits(length, 2.5, 1.0, bone)
+    g_med = _median(list(length))
+    g_mad = 1.4826 * _median([abs(x - g_med) for x in length])
+    for i in range(len(bone)):
+        mine = [float(length[j]) for j in range(len(bone)) if bone[j] == bone[i]]
+        if len(mine) >= 10:
+            m = _median(mine)
+            want = m + max(2.5 * 1.4826 * _median([abs(x - m) for x in mine]), 1.0)
+        else:
+            want = g_med + max(2.5 * g_mad, 1.0)
+        assert limit[i] == pytest.approx(want)
+    far = bone == 1
+    assert (length[far] <= limit[far]).mean() > 0.95  # that bone is kept by its own gate
+    glob = gate_limits(length, 2.5, 1.0)
+    assert (length[far] <= glob[far]).mean() < 0.05  # ... and cut by one global gate
+    spike = length.copy()
+    spike[0] = 7.0  # unlike the rest of its bone: still cut
+    assert spike[0] > gate_limits(spike, 2.5, 1.0, bone)[0]
+    m = RobustCorrespondences(_Fixed(np.column_stack([spike, np.zeros((len(bone), 2))]),
+                                     np.ones(len(bone), bool)), kappa=2.5, floor_mm=1.0,
+                              groups=bone)(np.zeros((len(bone), 3)))
+    assert np.array_equal(m.valid, spike <= gate_limits(spike, 2.5, 1.0, bone) + 1e-9)
+    assert image_config(None)[1]["gate_per_bone"] is True
+
+
+def test_leash_grows_with_the_lever_arm():
+    """The leash: ``leash_mm + relative x`` distance to the bone's start centroid, per vertex
+    (against a loop), and a goal beyond it is dropped."""
+    from skelmorph.segment import leash_radii
+
+    rng = np.random.default_rng(8)
+    x = rng.normal(size=(60, 3)) * 30.0
+    vb = np.repeat([0, 1], 30)
+    r = leash_radii(x, vb, 2, 10.0, 0.1)
+    for i in range(60):
+        c = x[vb == vb[i]].mean(0)
+        assert r[i] == pytest.approx(10.0 + 0.1 * float(np.linalg.norm(x[i] - c)))
+    assert not leash_radii(x, vb, 2, 0.0, 0.1).any()
+    disp = np.zeros((60, 3))
+    disp[:, 0] = r - 0.5
+    disp[:5, 0] = r[:5] + 0.5
+    m = RobustCorrespondences(_Fixed(disp, np.ones(60, bool)), kappa=0.0, start=x,
+                              leash_mm=r)(x)
+    assert not m.valid[:5].any() and m.valid[5:].all()
+    with pytest.raises(TemplateError, match="leash_relative"):
+        image_config({"segment": {"leash_relative": -1.0}})
+
+
 def test_scale_guard_keeps_the_skeleton_scale():
     """Matches that would shrink the template to 45 %: the guard limits the fitted scale
     to 0.7 of the start and keeps the rotation and translation of the fit."""

@@ -26,8 +26,9 @@ A search that cannot jump bones: per level a half-range (:func:`level_ranges`:
 ``range_start_mm`` for the whole-skeleton and per-bone levels, ``range_cluster_factor``
 x the cluster size, at least ``range_min_voxels`` voxels, for the clusters levels),
 parabolic sub-sample refinement of the best offset, outlier rejection on by default
-(median + ``kappa`` MAD, :class:`RobustCorrespondences`), a leash (no goal farther than
-``leash_mm`` from the vertex's start), and a rigid whole-skeleton level (``[initial]
+(median + ``kappa`` MAD per bone, :class:`RobustCorrespondences`, :func:`gate_limits`),
+a leash (no goal farther than ``leash_mm`` + ``leash_relative`` x the lever arm from the
+vertex's start, :func:`leash_radii`), and a rigid whole-skeleton level (``[initial]
 scale = false`` by default: the start carries the scale) whose scale, if freed, is held
 in ``[scale_min, scale_max]`` of the start's. Each bone gets a label-free verdict
 (:func:`skelmorph.verdict.image_bone_checks`: ``ok`` / ``suspect`` / ``failed``, with
@@ -101,9 +102,13 @@ SEGMENT_DEFAULTS: dict[str, Any] = {
     "kappa": 2.5,                 # > 0: reject displacements longer than
                                   # median + kappa * 1.4826 MAD (at least + 1 voxel)
     "kappa_levels": "all",        # ... in every level, or "rigid" (skeleton, bones only)
+    "gate_per_bone": True,        # that median / MAD per bone (a bone must not be held
+                                  # by the others' smaller moves)
     "leash_mm": -1.0,             # reject goals farther than this from the vertex's start
                                   # position (< 0: range_start_mm; 0: no leash), so that
                                   # the search cannot walk onto a neighbouring bone
+    "leash_relative": 0.05,       # ... plus this x the vertex's distance from its bone's
+                                  # centroid at the start (a start's error grows with it)
     "scale_min": 0.7,             # whole-skeleton level: its scale is kept in
     "scale_max": 1.4,             # [scale_min, scale_max] of the start's
     "crop": True,                 # features only in a box around the template (+ margin)
@@ -158,8 +163,10 @@ def image_config(config: str | Path | Mapping | None = None, template: Template 
     if not 0 < seg["scale_min"] <= 1.0 <= seg["scale_max"]:
         raise TemplateError("segment.scale_min must be in (0, 1] and scale_max >= 1 "
                             f"(got {seg['scale_min']}, {seg['scale_max']})")
-    if seg["kappa"] < 0 or seg["band_mm"] <= 0 or seg["range_start_mm"] <= 0:
-        raise TemplateError("segment.kappa must be >= 0, band_mm and range_start_mm > 0")
+    if (seg["kappa"] < 0 or seg["leash_relative"] < 0 or seg["band_mm"] <= 0
+            or seg["range_start_mm"] <= 0):
+        raise TemplateError("segment.kappa and leash_relative must be >= 0, "
+                            "band_mm and range_start_mm > 0")
     # the whole-skeleton level is rigid unless [initial] scale is set: the start (a given
     # transform or the threshold start) carries the scale
     base = {"levels": copy.deepcopy(IMAGE_LEVELS), "schedule": {"max_iterations": 30},
@@ -386,6 +393,66 @@ def level_ranges(levels: list[dict], bone_scale_mm: float, voxel_mm: float,
     return out
 
 
+def grouped_median(values: np.ndarray, groups: np.ndarray, n_groups: int
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """(median (G,), count (G,)) of ``values`` (P,) per group id in ``[0, n_groups)``:
+    one lexsort, the mean of the two middle values for an even count; NaN for an empty
+    group."""
+    values = np.asarray(values, float)
+    groups = np.asarray(groups, np.int64)
+    count = np.bincount(groups, minlength=n_groups)
+    order = np.lexsort((values, groups))
+    sorted_v = values[order]
+    first = np.concatenate([[0], np.cumsum(count)[:-1]])
+    lo = first + np.maximum(count - 1, 0) // 2
+    hi = first + count // 2
+    med = np.full(n_groups, np.nan)
+    has = count > 0
+    med[has] = 0.5 * (sorted_v[lo[has]] + sorted_v[np.minimum(hi[has], len(values) - 1)])
+    return med, count
+
+
+def gate_limits(lengths: np.ndarray, kappa: float, floor_mm: float,
+                groups: np.ndarray | None = None, min_count: int = 10) -> np.ndarray:
+    """Longest accepted displacement (P,) mm of each match: ``median + max(kappa x 1.4826
+    MAD, floor_mm)`` of the lengths (P,); with ``groups`` (P,) (the bone of each match) the
+    median and MAD are those of the match's group where it holds at least ``min_count``
+    matches (else the global ones): a bone that must move farther than the others (a
+    foot 6 % shorter than the template's, beside a tibia that fits) is not cut by their
+    small moves, while a match unlike the rest of its bone still is."""
+    med = np.median(lengths)
+    mad = 1.4826 * np.median(np.abs(lengths - med))
+    limit = np.full(len(lengths), med + max(kappa * mad, floor_mm))
+    if groups is not None and len(lengths):
+        _, g = np.unique(np.asarray(groups, np.int64), return_inverse=True)
+        g = g.ravel()
+        n_g = int(g.max()) + 1
+        g_med, count = grouped_median(lengths, g, n_g)
+        g_mad = 1.4826 * grouped_median(np.abs(lengths - g_med[g]), g, n_g)[0]
+        own = count[g] >= int(min_count)
+        limit = np.where(own, g_med[g] + np.maximum(kappa * g_mad[g], floor_mm), limit)
+    return limit
+
+
+def leash_radii(start: np.ndarray, vertex_bone: np.ndarray, n_bones: int, leash_mm: float,
+                relative: float) -> np.ndarray:
+    """Per-vertex leash (N,) mm: ``leash_mm + relative x |x_i - c_b|``, ``x_i`` the vertex
+    at the start (N, 3) mm and ``c_b`` its bone's centroid there. A similarity start is
+    trusted to ``leash_mm`` in translation, but its errors of rotation and proportion grow
+    with the lever arm (3 degrees or 5 % of size: 0.05 x the distance; a foot 8 % shorter
+    than the template's, fitted about its centroid, leaves the heel ~11 mm off at 106 mm
+    from it), so the trust in the start grows with it too; 0 everywhere when ``leash_mm``
+    is 0 (no leash)."""
+    start = np.asarray(start, float)
+    vb = np.asarray(vertex_bone, np.int64)
+    if leash_mm <= 0:
+        return np.zeros(len(start))
+    count = np.maximum(np.bincount(vb, minlength=n_bones), 1)[:, None]
+    centre = np.stack([np.bincount(vb, start[:, a], minlength=n_bones) for a in range(3)],
+                      axis=1) / count
+    return float(leash_mm) + float(relative) * np.linalg.norm(start - centre[vb], axis=1)
+
+
 def level_of(progress: float, n_levels: int) -> int:
     """The level that ``progress`` falls in; the driver reports
     ``progress = (level + iteration / iterations) / n_levels``."""
@@ -460,12 +527,15 @@ class RobustCorrespondences:
 
     Rejection: accepted displacements longer than ``median + max(kappa * 1.4826 MAD,
     floor_mm)`` of the accepted lengths are dropped (one pass; robust statistics, so a
-    share of matches on a neighbouring bone cannot widen the gate); ``kappa = 0`` keeps
+    share of matches on a neighbouring bone cannot widen the gate); with ``groups`` (the
+    vertices' bones, ``[segment] gate_per_bone``) the median and MAD are each bone's
+    (:func:`gate_limits`); ``kappa = 0`` keeps
     all; so does ``reject(progress)`` false (``[segment] kappa_levels = "rigid"``: the
     clusters levels ungated; on the 1 mm CT phantom 0.53 -> 0.45 mm, the foot's parts
     that must move most are no longer cut, but on the held-out real CT vertebrae 1.24 ->
     1.48 mm and on the 3 mm MRI 1.47 -> 1.95 mm: the default gates every level). Leash (``leash_mm >
-    0``): a goal farther than ``leash_mm`` from the vertex's ``start`` position is dropped
+    0``, a scalar or one per vertex, :func:`leash_radii`): a goal farther than it from the
+    vertex's ``start`` position is dropped
     (the search trusts the start to that distance and cannot walk, iteration by
     iteration, onto a neighbouring bone). Scale guard: while ``guard(progress)`` is true
     (the whole-skeleton level), the matches' weighted similarity scale (``masses`` x
@@ -479,10 +549,12 @@ class RobustCorrespondences:
     def __init__(self, inner, kappa: float = 2.5, *, floor_mm: float = 0.0,
                  masses: np.ndarray | None = None, start: np.ndarray | None = None,
                  scale_bounds: tuple[float, float] | None = None, guard=None,
-                 leash_mm: float = 0.0, reject=None) -> None:
+                 leash_mm: float | np.ndarray = 0.0, reject=None,
+                 groups: np.ndarray | None = None) -> None:
         self.inner = inner
+        self.groups = None if groups is None else np.asarray(groups, np.int64)
         self.reject = reject
-        self.leash_mm = float(leash_mm)
+        self.leash_mm = np.asarray(leash_mm, float)
         self.kappa = float(kappa)
         self.floor_mm = float(floor_mm)
         self.masses = None if masses is None else np.asarray(masses, float)
@@ -498,11 +570,12 @@ class RobustCorrespondences:
         length = np.linalg.norm(disp, axis=1)
         ok = m.valid.copy()
         if self.kappa > 0 and ok.sum() > 2 and (self.reject is None or self.reject(progress)):
-            d = length[ok]
-            med = np.median(d)
-            mad = 1.4826 * np.median(np.abs(d - med))
-            ok &= length <= med + max(self.kappa * mad, self.floor_mm) + 1e-9
-        if self.leash_mm > 0 and self.start is not None:
+            limit = gate_limits(length[ok], self.kappa, self.floor_mm,
+                                None if self.groups is None else self.groups[ok])
+            keep = np.zeros(len(ok), bool)
+            keep[ok] = length[ok] <= limit + 1e-9
+            ok &= keep
+        if np.any(self.leash_mm > 0) and self.start is not None:
             goal = np.asarray(positions, float) + disp
             ok &= np.linalg.norm(goal - self.start, axis=1) <= self.leash_mm
         disp = np.where(ok[:, None], disp, 0.0)
@@ -704,7 +777,10 @@ def segment(template: Template, reference_image: Volume | str | Path,
         corr, float(opts["kappa"]), floor_mm=voxel, masses=template.vertex_masses(),
         start=start, scale_bounds=(float(opts["scale_min"]), float(opts["scale_max"])),
         guard=lambda p: level_of(p, n_lv) in skeleton_levels,
-        leash_mm=leash, reject=lambda p: level_of(p, n_lv) in gated)
+        leash_mm=leash_radii(start, template.vertex_bone, template.n_bones, leash,
+                             float(opts["leash_relative"])),
+        reject=lambda p: level_of(p, n_lv) in gated,
+        groups=template.vertex_bone if opts["gate_per_bone"] else None)
     t0 = time.perf_counter()
     reg = register(template, None, cfg, correspondences=corr, initial_transform=T0,
                    progress=progress)
