@@ -415,7 +415,7 @@ def grouped_median(values: np.ndarray, groups: np.ndarray, n_groups: int
 def gate_limits(lengths: np.ndarray, kappa: float, floor_mm: float,
                 groups: np.ndarray | None = None, min_count: int = 10) -> np.ndarray:
     """Longest accepted displacement (P,) mm of each match: ``median + max(kappa x 1.4826
-    MAD, floor_mm)`` of the lengths (P,); with ``groups`` (P,) (the bone of each match) the
+    MAD, floor_mm)`` of the lengths (P,); with ``groups`` (P,) (the bone id >= 0 of each match) the
     median and MAD are those of the match's group where it holds at least ``min_count``
     matches (else the global ones): a bone that must move farther than the others (a
     foot 6 % shorter than the template's, beside a tibia that fits) is not cut by their
@@ -424,8 +424,7 @@ def gate_limits(lengths: np.ndarray, kappa: float, floor_mm: float,
     mad = 1.4826 * np.median(np.abs(lengths - med))
     limit = np.full(len(lengths), med + max(kappa * mad, floor_mm))
     if groups is not None and len(lengths):
-        _, g = np.unique(np.asarray(groups, np.int64), return_inverse=True)
-        g = g.ravel()
+        g = np.asarray(groups, np.int64)  # bone ids >= 0
         n_g = int(g.max()) + 1
         g_med, count = grouped_median(lengths, g, n_g)
         g_mad = 1.4826 * grouped_median(np.abs(lengths - g_med[g]), g, n_g)[0]
