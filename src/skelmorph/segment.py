@@ -530,10 +530,11 @@ class RobustCorrespondences:
     vertices' bones, ``[segment] gate_per_bone``) the median and MAD are each bone's
     (:func:`gate_limits`); ``kappa = 0`` keeps
     all; so does ``reject(progress)`` false (``[segment] kappa_levels = "rigid"``: the
-    clusters levels ungated; on the 1 mm CT phantom 0.53 -> 0.45 mm, the foot's parts
-    that must move most are no longer cut, but on the held-out real CT vertebrae 1.24 ->
-    1.48 mm and on the 3 mm MRI 1.47 -> 1.95 mm: the default gates every level). Leash (``leash_mm >
-    0``, a scalar or one per vertex, :func:`leash_radii`): a goal farther than it from the
+    clusters levels ungated; measured before the per-bone gate, on the 1 mm CT phantom
+    0.53 -> 0.45 mm, the foot's parts that must move most are no longer cut, but on the
+    held-out real CT vertebrae 1.24 -> 1.48 mm and on the 3 mm MRI 1.47 -> 1.95 mm: the
+    default gates every level). Leash (``leash_mm > 0``, a scalar or one per vertex,
+    :func:`leash_radii`): a goal farther than it from the
     vertex's ``start`` position is dropped
     (the search trusts the start to that distance and cannot walk, iteration by
     iteration, onto a neighbouring bone). Scale guard: while ``guard(progress)`` is true
