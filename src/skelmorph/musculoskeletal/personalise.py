@@ -139,10 +139,19 @@ def _root_bone(template: Template, model: MusculoskeletalModel) -> str:
 
 
 def carry_registered(template: Template, spec, positions: np.ndarray, *,
-                     align: bool = True, poses: int = 300, seed: int = 0) -> PersonaliseResult:
+                     align: bool = True, poses: int = 300, seed: int = 0,
+                     joint_centres: str = "geometry", target=None) -> PersonaliseResult:
     """The subject model from the template's bones moved to ``positions`` (N, 3) mm (the
     registered template's vertices, same order): steps 2 and 3 of the module docstring.
-    ``align=False`` takes ``positions`` as already in the template's world."""
+    ``align=False`` takes ``positions`` as already in the template's world.
+    ``joint_centres``: ``"geometry"`` (default) re-derives the knee and ankle pivots and
+    hinge axes from the subject's articular surfaces (:mod:`.joint_geometry`: cylinders on
+    the femoral condyles and the talar trochlea; ``target``, the subject's bone surfaces
+    ``(vertices, faces)`` in the frame of ``positions``, or else the registered template);
+    ``"carried"`` keeps the template's pivots carried with the bones."""
+    if joint_centres not in ("geometry", "carried"):
+        raise TemplateError(f"joint_centres must be 'geometry' or 'carried', not "
+                            f"{joint_centres!r}")
     from ..geometry.rigid import apply, kabsch
     from .carry import carry_model
     from .mjcf_model import check_mjcf, compile_spec, patch_mjcf, read_mjcf_model, refit_muscles
@@ -174,6 +183,8 @@ def carry_registered(template: Template, spec, positions: np.ndarray, *,
     subject = carry_model(msk, bones)
     t1 = time.perf_counter()
     out = patch_mjcf(spec, msk, subject, meshes)
+    if joint_centres == "geometry":  # issue 17: knee / ankle from the articular surfaces
+        subject = _geometric_joints(template, spec, out, msk, subject, Y, target, T)
     t2 = time.perf_counter()
     muscles = refit_muscles(out, compile_spec(spec), poses=poses, seed=seed)
     model = compile_spec(out)
@@ -185,8 +196,24 @@ def carry_registered(template: Template, spec, positions: np.ndarray, *,
                               "check_s": t4 - t3})
 
 
+def _geometric_joints(template: Template, spec, out, msk: MusculoskeletalModel,
+                      subject: MusculoskeletalModel, Y: np.ndarray, target, T: np.ndarray
+                      ) -> MusculoskeletalModel:
+    """:func:`.joint_geometry.geometric_placement` with ``target`` moved by ``T`` into the
+    template's world (where ``Y`` is)."""
+    from ..geometry.rigid import apply
+    from .joint_geometry import geometric_placement
+    from .mjcf_model import compile_spec
+
+    if isinstance(target, tuple) and len(target) == 2:  # (vertices, faces) mm
+        target = (apply(T, np.asarray(target[0], dtype=float)), np.asarray(target[1]))
+    else:  # no surfaces given: the registered template's own
+        target = None
+    return geometric_placement(template, compile_spec(spec), out, msk, subject, Y, target)[0]
+
+
 def personalise(template: str | Path, target, *, config=None, bones=None, progress=False,
-                poses: int = 300) -> PersonaliseResult:
+                poses: int = 300, joint_centres: str = "geometry") -> PersonaliseResult:
     """Register a musculoskeletal template onto a subject's bone surfaces and carry its
     muscles, wrapping, joints and mass properties (module docstring).
 
@@ -196,6 +223,8 @@ def personalise(template: str | Path, target, *, config=None, bones=None, progre
     bones : register only these template bones (the others are dropped: their bodies
         move rigidly with their parents).
     poses : poses sampled over the range of motion for the muscle parameters.
+    joint_centres : ``"geometry"`` (knee and ankle from the subject's articular surfaces)
+        or ``"carried"`` (the template's pivots): :func:`carry_registered`.
     """
     from ..registration import register
 
@@ -205,7 +234,8 @@ def personalise(template: str | Path, target, *, config=None, bones=None, progre
     t0 = time.perf_counter()
     reg = register(tmpl, target, config, progress=progress)
     t1 = time.perf_counter()
-    out = carry_registered(tmpl, spec, reg.template.rest, poses=poses)
+    out = carry_registered(tmpl, spec, reg.template.rest, poses=poses,
+                           joint_centres=joint_centres, target=target)
     out.registration = reg
     out.timings = {"registration_s": t1 - t0, **out.timings}
     return out

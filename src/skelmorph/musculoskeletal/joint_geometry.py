@@ -1,0 +1,410 @@
+"""Knee and ankle joint centres and axes from the subject's articular surfaces.
+
+MyoLeg's (gait2392's) pivots carried with the registration keep the template's own joint
+definitions (the ankle pivot inside the talus, the knee pivot in the femoral condyles).
+The geometric definitions of the literature (GIBOC / STAPLE: Renault et al. 2018,
+Modenese & Renault 2021, J Biomech) fit analytical shapes to the articular surfaces:
+
+* **knee** (femur side): a cylinder fitted to the femoral condyles' tibial articular
+  surface (distal and posterior condyles); the centre is the point of its axis nearest the
+  centroid of that surface (midway between the condyles), the hinge axis its axis;
+* **ankle** (talus side): a cylinder fitted to the talar trochlea (the dome under the
+  tibial plafond); centre the point of its axis nearest the trochlea's centroid.
+
+The articular regions are selected **once, on the template** (:func:`articular_regions`),
+from its anatomy and its own joints -- no vertex ids by hand -- and, because the registered
+template keeps vertex correspondence, the same vertices on the subject are the subject's
+articular surfaces (:func:`geometric_joints`). Fits (mm):
+
+* sphere: algebraic ``|x|^2 = 2 c.x + k`` least squares, then the geometric residuals
+  ``|x - c| - r`` by Gauss-Newton (``scipy.optimize.least_squares``);
+* cylinder: residuals ``|(x - p) x a| - r`` over axis ``a`` (two angles about the initial
+  axis), a point ``p`` on it (two coordinates in the plane normal to the initial axis) and
+  ``r``; the initial axis is the direction least seen by the surface normals (the smallest
+  eigenvector of ``sum n n^T``: a cylinder's normals are all perpendicular to its axis), the
+  initial ``p, r`` a circle fit of the points projected along it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from ..geometry.mesh import vertex_normals
+from ..model import Template, TemplateError
+from .data import MusculoskeletalModel
+
+__all__ = ["CONTACT_MM", "GAP_FACTOR", "JOINTS", "Cylinder", "GeometricJoint", "TemplateJoints",
+           "fit_circle", "fit_cylinder", "fit_sphere", "geometric_joints", "geometric_placement",
+           "orthonormal", "place_joints", "swept_distance", "template_joints",
+           "trimmed_cylinder"]
+
+@dataclass
+class Cylinder:
+    """A fitted cylinder: ``point`` (3,) mm on its axis, unit ``axis`` (3,), ``radius`` mm,
+    ``rms`` mm of the residuals ``|(x - p) x a| - r``."""
+
+    point: np.ndarray
+    axis: np.ndarray
+    radius: float
+    rms: float
+
+    def nearest_on_axis(self, x: np.ndarray) -> np.ndarray:
+        """The point of the axis nearest ``x`` (3,): ``p + ((x - p).a) a``."""
+        return self.point + float((np.asarray(x) - self.point) @ self.axis) * self.axis
+
+
+def orthonormal(axis: np.ndarray) -> np.ndarray:
+    """Two unit vectors (2, 3) completing ``axis`` to an orthonormal basis."""
+    a = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
+    e = np.eye(3)[int(np.argmin(np.abs(a)))]
+    u = np.cross(a, e)
+    u /= np.linalg.norm(u)
+    return np.stack([u, np.cross(a, u)])
+
+
+def fit_sphere(points: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Least-squares sphere ``(centre (3,) mm, radius mm, rms mm)`` of points (n >= 4, 3)."""
+    X = np.asarray(points, dtype=float).reshape(-1, 3)
+    if len(X) < 4:
+        raise TemplateError("a sphere fit needs at least 4 points")
+    m = X.mean(axis=0)
+    Z = X - m
+    A = np.c_[2.0 * Z, np.ones(len(Z))]
+    sol = np.linalg.lstsq(A, (Z ** 2).sum(axis=1), rcond=None)[0]
+    c0 = sol[:3]
+    r0 = np.sqrt(max(sol[3] + c0 @ c0, 1e-12))
+
+    def res(p):
+        return np.linalg.norm(Z - p[:3], axis=1) - p[3]
+
+    p = least_squares(res, np.r_[c0, r0], method="lm").x
+    return p[:3] + m, float(abs(p[3])), float(np.sqrt(np.mean(res(p) ** 2)))
+
+
+def fit_circle(points2d: np.ndarray) -> tuple[np.ndarray, float]:
+    """Algebraic (Kasa) circle ``(centre (2,), radius)`` of points (n >= 3, 2)."""
+    P = np.asarray(points2d, dtype=float).reshape(-1, 2)
+    m = P.mean(axis=0)
+    Z = P - m
+    sol = np.linalg.lstsq(np.c_[2.0 * Z, np.ones(len(Z))], (Z ** 2).sum(axis=1), rcond=None)[0]
+    return sol[:2] + m, float(np.sqrt(max(sol[2] + sol[:2] @ sol[:2], 1e-12)))
+
+
+def _axis_from_normals(normals: np.ndarray) -> np.ndarray:
+    """The direction least seen by the normals: smallest eigenvector of ``N^T N``."""
+    N = np.asarray(normals, dtype=float).reshape(-1, 3)
+    return np.linalg.eigh(N.T @ N)[1][:, 0]
+
+
+def fit_cylinder(points: np.ndarray, axis0: np.ndarray | None = None,
+                 normals: np.ndarray | None = None) -> Cylinder:
+    """Least-squares cylinder of points (n >= 5, 3) mm (module docstring). ``axis0``: the
+    initial axis, else from ``normals`` (n, 3), else the points' least spread direction's
+    complement is ambiguous, so one of the two is required. The returned axis keeps the
+    sign of ``axis0`` (or of the normals' eigenvector)."""
+    X = np.asarray(points, dtype=float).reshape(-1, 3)
+    if len(X) < 5:
+        raise TemplateError("a cylinder fit needs at least 5 points")
+    if axis0 is None:
+        if normals is None:
+            raise TemplateError("a cylinder fit needs an initial axis or the normals")
+        axis0 = _axis_from_normals(normals)
+    a0 = np.asarray(axis0, dtype=float) / np.linalg.norm(axis0)
+    m = X.mean(axis=0)
+    Z = X - m
+    B = orthonormal(a0)  # (2, 3): the plane normal to a0
+    c2, r0 = fit_circle(Z @ B.T)
+
+    def unpack(p):
+        a = a0 + p[0] * B[0] + p[1] * B[1]
+        a = a / np.linalg.norm(a)
+        return a, p[2] * B[0] + p[3] * B[1], p[4]
+
+    def res(p):
+        a, q, r = unpack(p)
+        return np.linalg.norm(np.cross(Z - q, a), axis=1) - r
+
+    p = least_squares(res, np.r_[0.0, 0.0, c2, r0], method="lm").x
+    a, q, r = unpack(p)
+    if a @ a0 < 0:
+        a = -a
+    return Cylinder(q + m, a, float(abs(r)), float(np.sqrt(np.mean(res(p) ** 2))))
+
+
+#: Snap a subject (target) vertex to the registered template's surface within this (mm),
+#: with normals agreeing (cosine >= :data:`FACING_COS`), to know its bone.
+SNAP_MM = 3.0
+#: Normals "agree" / "face" within 60 deg (STAPLE's talus: trochlea normals within 60 deg
+#: of the tibia's axis).
+FACING_COS = 0.5
+#: Knee, template side: a femur vertex is on the condyles' tibial articular surface when it
+#: comes within this distance (mm) of the tibia as the template's knee flexes over its range
+#: (MyoLeg's bones carry no cartilage; their closest gap at the ankle is 2.8 mm). Chosen on
+#: LHDL_CT and ICL_MRI; JIA_MRI and TLEM2_CT held out.
+CONTACT_MM = 3.0
+#: Ankle, subject side: a talus vertex facing the tibia is on the trochlea when its gap to
+#: the tibia is at most this times the median gap of the facing vertices (the subject's own
+#: joint space: ~3 mm on CT, ~5 mm on MRI). Chosen on LHDL_CT and ICL_MRI.
+GAP_FACTOR = 1.5
+#: Robust refit: points beyond TRIM_K x the RMS residual dropped, TRIM_PASSES times.
+TRIM_K = 2.5
+TRIM_PASSES = 3
+#: joint label -> (body whose surface is fitted, the neighbouring body, the joint moved)
+JOINTS = {"knee": ("femur_r", "tibia_r", "knee_angle_r"),
+          "ankle": ("talus_r", "tibia_r", "ankle_angle_r")}
+
+
+@dataclass
+class GeometricJoint:
+    """A joint re-derived from its articular surface: centre (3,) mm, unit axis (3,), the
+    cylinder fit and the surface's points (k, 3) mm."""
+
+    centre: np.ndarray
+    axis: np.ndarray
+    fit: Cylinder
+    points: np.ndarray
+
+
+@dataclass
+class TemplateJoints:
+    """What the template tells once (mm, world, reference pose): per label of
+    :data:`JOINTS` the bones of the fitted and the neighbouring body, the joint's anchor and
+    hinge axis; the femur vertices (global ids) of the condyles' articular surface
+    (:func:`swept_distance` <= :data:`CONTACT_MM`)."""
+
+    bones: dict[str, tuple[list[str], list[str]]]
+    anchors: dict[str, np.ndarray]
+    axes: dict[str, np.ndarray]
+    condyles: np.ndarray
+
+
+def _bones_on(template: Template, body: str) -> list[str]:
+    return [b for b in template.bone_names if template.metadata["bone_body"].get(b) == body]
+
+
+def template_joints(template: Template, m, model: MusculoskeletalModel,
+                    angles: int = 13) -> TemplateJoints | None:
+    """:class:`TemplateJoints` of a template and its compiled MuJoCo model ``m`` (the
+    knee's flexion sampled at ``angles`` values over its range); None when the template
+    lacks a knee or ankle of :data:`JOINTS` (or their bones)."""
+    import mujoco
+
+    from .mjcf_model import reference_qpos
+
+    anchors = {a.name: a.frame[:3, 3] for a in model.attachments if a.kind == "joint"}
+    bones, out_anchor, axes = {}, {}, {}
+    d = mujoco.MjData(m)
+    d.qpos[:] = reference_qpos(m)
+    mujoco.mj_kinematics(m, d)
+    for label, (body, other, joint) in JOINTS.items():
+        own, nb = _bones_on(template, body), _bones_on(template, other)
+        if not own or not nb or joint not in anchors or mujoco.mj_name2id(
+                m, mujoco.mjtObj.mjOBJ_JOINT, joint) < 0:
+            return None
+        bones[label] = (own, nb)
+        out_anchor[label] = anchors[joint].copy()
+        axes[label] = np.array(d.xaxis[m.joint(joint).id])
+    fem, tib = bones["knee"][0][0], bones["knee"][1][0]
+    lo, hi = m.jnt_range[m.joint(JOINTS["knee"][2]).id]
+    dist = swept_distance(m, template, fem, tib, JOINTS["knee"][2], np.linspace(lo, hi, angles))
+    return TemplateJoints(bones, out_anchor, axes,
+                          template.bone_vertices(fem)[dist <= CONTACT_MM])
+
+
+def _rotation(template: Template, positions: np.ndarray, bones: list[str]) -> np.ndarray:
+    """Rotation (3, 3) of the rigid fit of ``bones`` from the template to ``positions``."""
+    from ..geometry.rigid import kabsch
+
+    vid = np.concatenate([template.bone_vertices(b) for b in bones])
+    return kabsch(template.rest[vid], positions[vid])[:3, :3]
+
+
+def trimmed_cylinder(points: np.ndarray, axis0: np.ndarray, passes: int = TRIM_PASSES,
+                     k: float = TRIM_K) -> tuple[Cylinder, np.ndarray]:
+    """:func:`fit_cylinder` refitted ``passes`` times without the points whose residual
+    exceeds ``k`` x the previous fit's RMS (the rim of a surface that is not part of the
+    cylinder); returns the fit and the kept points' mask."""
+    P = np.asarray(points, dtype=float).reshape(-1, 3)
+    keep = np.ones(len(P), dtype=bool)
+    cyl = fit_cylinder(P, axis0)
+    for _ in range(passes):
+        r = np.abs(np.linalg.norm(np.cross(P - cyl.point, cyl.axis), axis=1) - cyl.radius)
+        new = r <= k * cyl.rms
+        if new.sum() < 10 or np.array_equal(new, keep):
+            break
+        keep = new
+        cyl = fit_cylinder(P[keep], cyl.axis)
+    return cyl, keep
+
+
+def _centred(points: np.ndarray, axis0: np.ndarray) -> GeometricJoint:
+    """The trimmed cylinder of a surface, centred on its axis midway along the kept points'
+    extent: ``p + a (min h + max h) / 2`` with ``h = (x - p).a`` (midway between the
+    condyles, the middle of the trochlea)."""
+    cyl, keep = trimmed_cylinder(points, axis0)
+    h = (points[keep] - cyl.point) @ cyl.axis
+    return GeometricJoint(cyl.point + 0.5 * (h.min() + h.max()) * cyl.axis, cyl.axis, cyl,
+                          points[keep])
+
+
+def geometric_joints(template: Template, tj: TemplateJoints, positions: np.ndarray,
+                     target: tuple[np.ndarray, np.ndarray] | None = None
+                     ) -> dict[str, GeometricJoint]:
+    """The subject's knee and ankle from its articular surfaces (module docstring), mm.
+
+    positions : the registered template's vertices (N, 3), in the frame of ``target``.
+    target : the subject's bone surfaces ``(vertices, faces)`` (dense, merged); None: the
+        registered template itself.
+
+    Every target vertex is given the bone of the registered template's face nearest it
+    (within :data:`SNAP_MM`, normals agreeing). Knee: the femur's target vertices whose
+    nearest face lies mostly on the template's condyle surface (barycentric weight >= 1/2).
+    Ankle: the talus's target vertices facing the tibia (normal within 60 deg of the
+    direction to the tibia's nearest point and of the tibia's long axis), gap at most
+    :data:`GAP_FACTOR` x the median. Each surface gets a cylinder started from the template's
+    hinge axis turned with the bone (signed like it)."""
+    from ..geometry.closest import TriangleBVH
+    from ..geometry.mesh import face_normals
+
+    X = np.asarray(positions, dtype=float).reshape(-1, 3)
+    V, F = (X, template.faces) if target is None else (np.asarray(target[0], dtype=float),
+                                                       np.asarray(target[1]))
+    faces = template.faces
+    cp = TriangleBVH(X, faces).query(V, max_distance=SNAP_MM)
+    nv = vertex_normals(V, F)
+    ok = cp.face >= 0
+    ok[ok] = np.einsum("ij,ij->i", nv[ok], face_normals(X, faces)[cp.face[ok]]) >= FACING_COS
+    bone = np.full(len(V), -1)
+    bone[ok] = template.vertex_bone[faces[cp.face[ok], 0]]
+    index = {b: i for i, b in enumerate(template.bone_names)}
+
+    def on(bones: list[str]) -> np.ndarray:
+        return np.isin(bone, [index[b] for b in bones])
+
+    out = {}
+    # knee: the condyles
+    own, _ = tj.bones["knee"]
+    inside = np.zeros(len(X))
+    inside[tj.condyles] = 1.0
+    sel = on(own)
+    sel[sel] = np.einsum("ij,ij->i", cp.barycentric[sel], inside[faces[cp.face[sel]]]) >= 0.5
+    a0 = _rotation(template, X, own) @ tj.axes["knee"]
+    if sel.sum() >= 10:
+        out["knee"] = _centred(V[sel], a0)
+    # ankle: the trochlea, where the talus faces the tibial plafond
+    own, nb = tj.bones["ankle"]
+    tal = np.flatnonzero(on(own))
+    tf = F[on(nb)[F].all(axis=1)]
+    if len(tal) and len(tf):
+        R = _rotation(template, X, nb)
+        up = R @ (tj.anchors["knee"] - tj.anchors["ankle"])
+        up /= np.linalg.norm(up)
+        c = TriangleBVH(V, tf).query(V[tal])
+        to = (c.points - V[tal]) / np.maximum(c.distance, 1e-9)[:, None]
+        facing = ((np.einsum("ij,ij->i", nv[tal], to) >= FACING_COS)
+                  & (nv[tal] @ up >= FACING_COS))
+        if facing.sum() >= 10:
+            gap = c.distance[facing]
+            P = V[tal[facing][gap <= GAP_FACTOR * np.median(gap)]]
+            a0 = _rotation(template, X, own) @ tj.axes["ankle"]
+            if len(P) >= 10:
+                out["ankle"] = _centred(P, a0)
+    return out
+def place_joints(spec, model: MusculoskeletalModel,
+                 joints: dict[str, GeometricJoint]) -> MusculoskeletalModel:
+    """Move each fitted joint (:data:`JOINTS`) of the subject ``spec`` (an ``MjSpec``
+    already patched from ``model``, :func:`.mjcf_model.patch_mjcf`) to its geometric centre,
+    with the hinges of its body that share its anchor (the knee's coupled rotations), and
+    turn its hinge axis to the fitted one, signed like the carried axis (flexion keeps its
+    sign). MJCF joint ``pos`` and ``axis`` are in the child body's frame (``model``'s body
+    frames, mm). Muscles are untouched (carried by the bones). Returns a copy of ``model``
+    with the new anchors."""
+    import copy
+
+    import mujoco
+
+    from .mjcf_model import MM
+
+    out = copy.deepcopy(model)
+    for label, g in joints.items():
+        name = JOINTS[label][2]
+        primary = next(a for a in out.attachments if a.kind == "joint" and a.name == name)
+        body = primary.body  # the child body (the tibia for the knee)
+        F = out.bodies[body].frame
+        anchor = primary.frame[:3, 3].copy()
+        sb = spec.body(body)
+        for a in out.attachments:
+            elem = sb.joints[a.index] if a.kind == "joint" and a.body == body else None
+            if (elem is None or elem.type != mujoco.mjtJoint.mjJNT_HINGE
+                    or np.linalg.norm(a.frame[:3, 3] - anchor) > 1e-6):
+                continue
+            elem.pos = np.linalg.solve(F, np.r_[g.centre, 1.0])[:3] / MM
+            a.frame[:3, 3] = g.centre
+            if a is primary:
+                carried = F[:3, :3] @ np.asarray(elem.axis, dtype=float)
+                axis = g.axis if g.axis @ carried >= 0 else -g.axis
+                elem.axis = F[:3, :3].T @ axis
+    return out
+
+
+def geometric_placement(template: Template, m, spec, model: MusculoskeletalModel,
+                        subject: MusculoskeletalModel, positions: np.ndarray,
+                        target: tuple[np.ndarray, np.ndarray] | None
+                        ) -> tuple[MusculoskeletalModel, dict[str, GeometricJoint]]:
+    """The subject's knee and ankle from its articular surfaces, written into ``spec``:
+    :func:`template_joints` of the template (``m``: its compiled MuJoCo model, ``model``
+    read from it), :func:`geometric_joints` on ``positions`` (registered template, mm, the
+    template's world) and ``target`` (the subject's surfaces, same frame), then
+    :func:`place_joints` on ``subject``. A joint whose surface cannot be found keeps its
+    carried pivot (a warning says so)."""
+    import warnings
+
+    tj = template_joints(template, m, model)
+    if tj is None:
+        return subject, {}
+    joints = geometric_joints(template, tj, positions, target)
+    missing = sorted(set(JOINTS) - set(joints))
+    if missing:
+        warnings.warn(f"no articular surface found for the {', '.join(missing)}: its pivot "
+                      "is carried", stacklevel=2)
+    return place_joints(spec, subject, joints), joints
+
+
+def swept_distance(m, template: Template, bone: str, other: str, joint: str,
+                   angles: np.ndarray) -> np.ndarray:
+    """Per vertex of ``bone`` (its template order), the smallest distance (mm) to the
+    surface of ``other`` as the MuJoCo model ``m`` (the template's, reference pose = the
+    template's rest) moves ``joint`` over ``angles`` (rad; coupled joints follow): the
+    bone's vertices are taken into ``other``'s reference frame,
+    ``x' = W_o(0) W_o(q)^-1 W_b(q) W_b(0)^-1 x`` (``W``: the bodies' world transforms)."""
+    import mujoco
+
+    from ..geometry.closest import TriangleBVH
+    from .mjcf_model import apply_couplings, reference_qpos
+
+    body = template.metadata["bone_body"]
+    bb, ob = m.body(body[bone]).id, m.body(body[other]).id
+    scale = float(template.metadata.get("length_scale", 1000.0))
+    q0 = reference_qpos(m)
+    qs = np.repeat(q0[None], len(angles), axis=0)
+    qs[:, m.jnt_qposadr[m.joint(joint).id]] = angles
+    qs = apply_couplings(m, np.vstack([q0[None], qs]))
+    d = mujoco.MjData(m)
+    W = np.zeros((len(qs), 2, 4, 4))
+    W[:, :, 3, 3] = 1.0
+    for i, q in enumerate(qs):
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        for k, b in enumerate((bb, ob)):
+            W[i, k, :3, :3] = d.xmat[b].reshape(3, 3)
+            W[i, k, :3, 3] = d.xpos[b] * scale
+    x = template.bone_mesh(bone)[0]
+    vo, fo = template.bone_mesh(other)
+    tree = TriangleBVH(vo, fo)
+    M = W[0, 1] @ np.linalg.inv(W[1:, 1]) @ W[1:, 0] @ np.linalg.inv(W[0, 0])  # (S, 4, 4)
+    moved = np.einsum("sij,nj->sni", M[:, :3, :3], x) + M[:, None, :3, 3]
+    dist = tree.query(moved.reshape(-1, 3)).distance.reshape(len(angles), len(x))
+    return dist.min(axis=0)
