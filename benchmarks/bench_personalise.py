@@ -10,7 +10,10 @@
     joint's two bones apart, so a pivot's truth is taken as the bone's that carries it (the
     one around it, else the nearer: the rule the carry follows).
 (b) **Real subjects** (``real``): ``personalise("myoleg", subject bones)`` for each of the
-    four subjects (STAPLE meshes of ``automatic_<subject>.osim``, merged; TLEM2_CT has no
+    four subjects (knee and ankle pivots and axes from the subject's articular surfaces,
+    :mod:`skelmorph.musculoskeletal.joint_geometry`; beside them, ``carried``: MyoLeg's
+    own pivots carried with the same registration, ``joint_centres="carried"``)
+    (STAPLE meshes of ``automatic_<subject>.osim``, merged; TLEM2_CT has no
     pelvis, so the pelvis halves are left out of its template): the per-bone fit; hip,
     knee and ankle centres (MyoLeg's ``hip_flexion_r``, ``knee_angle_r``,
     ``ankle_angle_r`` anchors, mapped back to the scanner frame) against the experts'
@@ -79,7 +82,7 @@ def synthetic(seeds=(0, 1, 2)) -> dict:
     rows = []
     for seed in seeds:
         Y, truth = known_deformation(t, msk, seed=seed)
-        out = carry_registered(t, spec, Y, align=False, poses=100)
+        out = carry_registered(t, spec, Y, align=False, poses=100, joint_centres="carried")
         err = carry_errors(t, msk, out.subject_model, truth)
         rows.append({"seed": seed, "finite": out.check["finite"],
                      **{k: {"n": len(v), "mean": float(np.mean(v)),
@@ -169,12 +172,20 @@ def real(subjects, verbose: bool = True) -> dict:
         # pose a scaled model onto the subject's bones)
         factors = bone_scale_factors(tmpl, reg, res.template_model)
         scaled_pos = linearly_scaled_positions(tmpl, res.template_model, factors)
-        scaled = carry_registered(tmpl, spec_T, scaled_pos, align=False, poses=100)
+        scaled = carry_registered(tmpl, spec_T, scaled_pos, align=False, poses=100,
+                                  joint_centres="carried")  # Scale-tool style: its pivots
+        # MyoLeg's own pivots carried with the same registration (joint_centres="carried")
+        carried = carry_registered(tmpl, spec_T, reg, poses=100, joint_centres="carried")
+        cc = joint_centres(carried.subject_model, JOINTS)
+        back_c = invert(carried.alignment)
+        err_carried = {k: float(np.linalg.norm(apply(back_c, cc[k][None])[0] - expert[k]))
+                       for k in expert}
         sc = joint_centres(scaled.subject_model, JOINTS)
         tc = joint_centres(res.template_model, JOINTS)
         err_scaled, err_template = {}, {}
-        axis_err = {"personalised": {}, "linearly scaled": {}, "template": {}}
+        axis_err = {"personalised": {}, "carried": {}, "linearly scaled": {}, "template": {}}
         axes_p = _world_axes(res.model)
+        axes_c = _world_axes(carried.model)
         axes_t = _world_axes(mT)
         for k in expert:
             att = next(a for a in res.template_model.attachments
@@ -189,6 +200,7 @@ def real(subjects, verbose: bool = True) -> dict:
                 ez = subj.expert[EXPERT[k]].matrix[:3, 2]
                 T = kabsch(tmpl.rest[vid], reg[vid])  # scaled: the same rotation
                 for label, ax in (("personalised", back[:3, :3] @ axes_p[JOINTS[k]]),
+                                  ("carried", back_c[:3, :3] @ axes_c[JOINTS[k]]),
                                   ("template", T[:3, :3] @ axes_t[JOINTS[k]])):
                     axis_err[label][k] = float(np.degrees(np.arccos(min(1.0, abs(ax @ ez)))))
                 axis_err["linearly scaled"][k] = axis_err["template"][k]
@@ -209,14 +221,17 @@ def real(subjects, verbose: bool = True) -> dict:
                                                [j for j, _ in MOMENT_JOINTS.values()])
         ms = _moment_scores(mT, res.model, factors, names)
         ms_scaled = _moment_scores(mT, scaled.model, factors, names)
+        ms_carried = _moment_scores(mT, carried.model, factors, names)
         v = res.registration.verdict
         rows[name] = {
             "bones": bones, "verdict": v.status if v else None,
             "bone_fit_mm": {b.bone: b.to_target_mean for b in v.bones} if v else {},
-            "joint_centre_error_mm": err, "joint_centre_error_scaled_mm": err_scaled,
+            "joint_centre_error_mm": err, "joint_centre_error_carried_mm": err_carried,
+            "joint_centre_error_scaled_mm": err_scaled,
             "joint_centre_error_template_rigid_mm": err_template,
             "joint_axis_error_deg": axis_err,
             "size_factors": factors, "moment_arms": ms, "moment_arms_scaled": ms_scaled,
+            "moment_arms_carried": ms_carried,
             "mujoco_check": {k: v_ for k, v_ in res.check.items() if k != "tendon_length_mm"},
             "muscles_scaled_instead": [k for k, x in res.muscles.items() if x["scaled_instead"]],
             "changed_most": res.changed_muscles(5),
@@ -238,18 +253,23 @@ def print_subject(name: str, r: dict) -> None:
           f"(registration {r['timings']['registration_s']:.1f} s)")
     print("  bone fit (mm): " + ", ".join(f"{b} {d:.2f}" for b, d in r["bone_fit_mm"].items()))
     for k in r["joint_centre_error_mm"]:
-        print(f"  {k:6s} centre vs expert: personalised {r['joint_centre_error_mm'][k]:6.1f} mm,"
-              f" linearly scaled {r['joint_centre_error_scaled_mm'][k]:6.1f} mm, template "
+        print(f"  {k:6s} centre vs expert: personalised (geometric) "
+              f"{r['joint_centre_error_mm'][k]:6.1f} mm, carried "
+              f"{r['joint_centre_error_carried_mm'][k]:6.1f} mm, linearly scaled "
+              f"{r['joint_centre_error_scaled_mm'][k]:6.1f} mm, template "
               f"(rigid) {r['joint_centre_error_template_rigid_mm'][k]:6.1f} mm")
     ax = r["joint_axis_error_deg"]
     print("  axis vs expert z (deg): " + ", ".join(
-        f"{k} personalised {ax['personalised'][k]:.1f} / template {ax['template'][k]:.1f}"
+        f"{k} personalised {ax['personalised'][k]:.1f} / carried {ax['carried'][k]:.1f} / "
+        f"template {ax['template'][k]:.1f}"
         for k in ax["personalised"]))
     for label, v in r["moment_arms"].items():
         for g, x in v["groups"].items():
             y = r["moment_arms_scaled"][label]["groups"].get(g)
+            c = r["moment_arms_carried"][label]["groups"].get(g)
             print(f"  moment arms {label:11s} {g:15s}: personalised vs template "
-                  f"{x['rms_mm']:5.1f} mm RMS ({100 * x['rel']:4.0f} %), linearly scaled "
+                  f"{x['rms_mm']:5.1f} mm RMS ({100 * x['rel']:4.0f} %), carried pivots "
+                  f"{c['rms_mm'] if c else float('nan'):5.1f} mm, linearly scaled "
                   f"{y['rms_mm'] if y else float('nan'):5.1f} mm")
     print(f"  MuJoCo: finite {r['mujoco_check']['finite']}; muscles scaled instead of fitted: "
           f"{len(r['muscles_scaled_instead'])}")

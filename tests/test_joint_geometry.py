@@ -87,3 +87,109 @@ def test_the_initial_axis_from_normals_is_the_axis_of_revolution():
     X, radial = _cylinder_points(rng, np.zeros(3), axis, 15.0, arc=(0.0, 1.5))
     fit = jg.fit_cylinder(X, normals=radial + rng.normal(0.0, 0.05, radial.shape))
     assert np.degrees(np.arccos(abs(fit.axis @ axis))) < 1e-6
+
+
+# ------------------------------------------------------------------ the real MyoLeg
+@pytest.fixture(scope="module")
+def myoleg():
+    from skelmorph import datasets
+    from skelmorph.musculoskeletal.mjcf_model import compile_spec, read_mjcf_model
+
+    t = datasets.myoleg()
+    spec = datasets.myoleg_spec()
+    msk = read_mjcf_model(spec, {b: t.metadata["bone_body"][b] for b in t.bone_names})
+    return t, spec, msk, compile_spec(spec)
+
+
+def test_swept_distance_equals_a_slow_reference(myoleg):
+    """Femur vertices' distance to the tibia over knee flexion: the vectorised sweep against
+    posing the model angle by angle and the brute-force closest points."""
+    import mujoco
+
+    from skelmorph.geometry.closest import closest_points_reference
+    from skelmorph.musculoskeletal.mjcf_model import apply_couplings, reference_qpos
+
+    t, _, _, m = myoleg
+    angles = np.radians([0.0, 45.0, 110.0])
+    fast = jg.swept_distance(m, t, "r_femur", "r_tibia", "knee_angle_r", angles)
+    fem = t.bone_mesh("r_femur")[0]
+    tib, tf = t.bone_mesh("r_tibia")
+    sub = np.arange(0, len(fem), 7)
+    d = mujoco.MjData(m)
+
+    def world(q, body):
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        W = np.eye(4)
+        W[:3, :3] = d.xmat[m.body(body).id].reshape(3, 3)
+        W[:3, 3] = d.xpos[m.body(body).id] * 1000.0
+        return W
+
+    q0 = reference_qpos(m)
+    slow = np.full(len(sub), np.inf)
+    for a in angles:
+        q = q0.copy()
+        q[m.jnt_qposadr[m.joint("knee_angle_r").id]] = a
+        q = apply_couplings(m, q[None])[0]
+        # the tibia moved by the knee, seen from the femur (fixed at its reference pose)
+        M = world(q0, "femur_r") @ np.linalg.inv(world(q, "femur_r")) @ world(
+            q, "tibia_r") @ np.linalg.inv(world(q0, "tibia_r"))
+        moved = tib @ M[:3, :3].T + M[:3, 3]
+        for i, j in enumerate(sub):
+            slow[i] = min(slow[i], closest_points_reference(fem[j][None], moved, tf).distance[0])
+    assert np.allclose(fast[sub], slow, atol=1e-6)
+    assert (fast <= jg.CONTACT_MM).sum() >= 20  # both condyles, distal and posterior
+
+
+def test_identity_gives_the_template_geometry_and_keeps_flexion_signs(myoleg):
+    """The template onto itself: the geometric knee is the template's own condyle cylinder,
+    a few mm from MyoLeg's pivot (measured 2026-12-16: 3.7 mm, axis 0.8 deg off MyoLeg's),
+    the ankle the trochlea's cylinder (MyoLeg's coarse talus: 15 facing vertices); the hip
+    is untouched; the hinge axes keep the carried sign; the model simulates."""
+    from skelmorph.musculoskeletal.analysis import joint_centres
+    from skelmorph.musculoskeletal.personalise import carry_registered
+
+    t, spec, msk, m = myoleg
+    out = carry_registered(t, spec, t.rest.copy(), poses=40)
+    tj = jg.template_joints(t, m, msk)
+    own = jg.geometric_joints(t, tj, t.rest)
+    names = {"hip": "hip_flexion_r", "knee": "knee_angle_r", "ankle": "ankle_angle_r"}
+    got = joint_centres(out.subject_model, names)
+    carried = joint_centres(msk, names)
+    assert np.linalg.norm(got["hip"] - carried["hip"]) < 1e-9
+    for k in ("knee", "ankle"):
+        assert np.linalg.norm(got[k] - own[k].centre) < 1e-6, k
+        # the centre is on the axis of a cylinder that fits the surface
+        r = np.linalg.norm(np.cross(own[k].points - own[k].centre, own[k].axis), axis=1)
+        assert abs(r.mean() - own[k].fit.radius) < 2.0 and own[k].fit.rms < 3.0
+    assert np.linalg.norm(got["knee"] - carried["knee"]) < 5.0
+    for k, j in (("knee", "knee_angle_r"), ("ankle", "ankle_angle_r")):
+        a_new = out.model.jnt_axis[out.model.joint(j).id]
+        a_old = m.jnt_axis[m.joint(j).id]
+        assert a_new @ a_old > 0.9, k  # same sign, within 26 deg (MyoLeg's ankle is oblique)
+    assert np.degrees(np.arccos(min(1.0, abs(own["knee"].axis @ tj.axes["knee"])))) < 3.0
+    # "carried" keeps MyoLeg's pivots exactly
+    kept = carry_registered(t, spec, t.rest.copy(), poses=20, joint_centres="carried")
+    for k, v in joint_centres(kept.subject_model, names).items():
+        assert np.linalg.norm(v - carried[k]) < 1e-6
+    assert out.check["finite"]
+    with pytest.raises(TemplateError):
+        carry_registered(t, spec, t.rest.copy(), joint_centres="nope")
+
+
+def test_geometric_joints_follow_a_similarity_exactly(myoleg):
+    """Rotated, shifted and scaled 1.1x: the same vertices, the centres moved the same way
+    (every threshold on the subject side is relative: gaps, residuals)."""
+    from scipy.spatial.transform import Rotation
+
+    t, _, msk, m = myoleg
+    tj = jg.template_joints(t, m, msk)
+    R = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
+    s = np.array([40.0, -25.0, 10.0])
+    a = jg.geometric_joints(t, tj, t.rest)
+    b = jg.geometric_joints(t, tj, 1.1 * t.rest @ R.T + s)
+    assert set(a) == set(b) == {"knee", "ankle"}
+    for k in a:
+        assert len(a[k].points) == len(b[k].points)
+        assert np.linalg.norm(b[k].centre - (1.1 * R @ a[k].centre + s)) < 1e-5
+        assert abs(b[k].axis @ (R @ a[k].axis)) > 1 - 1e-9

@@ -166,7 +166,7 @@ def test_identity_registration_leaves_everything_unchanged(myoleg):
     from skelmorph.musculoskeletal.personalise import carry_registered
 
     t, spec, msk = myoleg
-    out = carry_registered(t, spec, t.rest.copy(), poses=60)
+    out = carry_registered(t, spec, t.rest.copy(), poses=60, joint_centres="carried")
     _same(msk, out.subject_model, {"frame": 1e-6, "com": 1e-6, "inertia": 1e-7, "mass": 1e-9})
     _same(msk, read_mjcf_model(out.spec, {b: t.metadata["bone_body"][b] for b in t.bone_names}),
           {"frame": 1e-6, "com": 1e-6, "inertia": 1e-7, "mass": 1e-9})
@@ -178,7 +178,8 @@ def test_uniform_scaling_scales_every_length_and_the_mass_by_its_volume(myoleg):
     from skelmorph.musculoskeletal.personalise import carry_registered
 
     t, spec, msk = myoleg
-    out = carry_registered(t, spec, 1.1 * t.rest, align=False, poses=60)
+    out = carry_registered(t, spec, 1.1 * t.rest, align=False, poses=60,
+                           joint_centres="carried")
     kept = [n for n, b in msk.bodies.items() if b.bones]
     for n in kept:
         assert out.subject_model.bodies[n].mass == pytest.approx(1.331 * msk.bodies[n].mass)
@@ -232,7 +233,7 @@ def test_known_deformation_is_carried_within_half_a_millimetre(myoleg):
 
     t, spec, msk = myoleg
     Y, truth = known_deformation(t, msk, seed=0)
-    out = carry_registered(t, spec, Y, align=False, poses=60)
+    out = carry_registered(t, spec, Y, align=False, poses=60, joint_centres="carried")
     err = carry_errors(t, msk, out.subject_model, truth)
     near, far, wraps = err["site_near"], err["site_far"], err["geom_centre"]
     # measured 2026-12-16 (seed 0): near max 0.19 mm, wraps max 0.14 mm, far max 2.1 mm

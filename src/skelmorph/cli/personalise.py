@@ -40,7 +40,8 @@ def _cmd_personalise(args: argparse.Namespace) -> int:
     progress = registration_progress(args.quiet)
     try:
         result = personalise(args.template, target, config=args.config, bones=bones,
-                             progress=progress, poses=args.poses)
+                             progress=progress, poses=args.poses,
+                             joint_centres=args.joint_centres)
     finally:
         if hasattr(progress, "close"):
             progress.close()
@@ -93,6 +94,9 @@ def add_commands(subparsers) -> None:
                    help="length unit of a bone mesh file (default mm)")
     s.add_argument("--poses", type=int, default=300,
                    help="poses sampled over the range of motion for the muscles (300)")
+    s.add_argument("--joint-centres", choices=("geometry", "carried"), default="geometry",
+                   help="knee and ankle pivots and axes from the subject's articular "
+                        "surfaces (geometry, default) or the template's carried (carried)")
     s.add_argument("--top", type=int, default=5, help="muscles listed (5)")
     s.add_argument("-q", "--quiet", action="store_true")
     s.set_defaults(func=_cmd_personalise)

@@ -205,6 +205,8 @@ def _geometric_joints(template: Template, spec, out, msk: MusculoskeletalModel,
     from .joint_geometry import geometric_placement
     from .mjcf_model import compile_spec
 
+    if hasattr(target, "vertices") and hasattr(target, "faces"):  # a trimesh, a subject
+        target = (target.vertices, target.faces)
     if isinstance(target, tuple) and len(target) == 2:  # (vertices, faces) mm
         target = (apply(T, np.asarray(target[0], dtype=float)), np.asarray(target[1]))
     else:  # no surfaces given: the registered template's own
