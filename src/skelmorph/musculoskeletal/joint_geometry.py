@@ -260,8 +260,9 @@ def geometric_joints(template: Template, tj: TemplateJoints, positions: np.ndarr
         registered template itself.
 
     Every target vertex is given the bone of the registered template's face nearest it
-    (within :data:`SNAP_MM`, normals agreeing). Knee: the femur's target vertices whose
-    nearest face lies mostly on the template's condyle surface (barycentric weight >= 1/2).
+    (within :data:`SNAP_MM`, normals agreeing; without a target, each vertex its own).
+    Knee: the femur's target vertices whose nearest face lies mostly on the template's
+    condyle surface (barycentric weight >= 1/2).
     Ankle: the talus's target vertices facing the tibia (normal within 60 deg of the
     direction to the tibia's nearest point and of the tibia's long axis), gap at most
     :data:`GAP_FACTOR` x the median. Each surface gets a cylinder started from the template's
@@ -273,12 +274,20 @@ def geometric_joints(template: Template, tj: TemplateJoints, positions: np.ndarr
     V, F = (X, template.faces) if target is None else (np.asarray(target[0], dtype=float),
                                                        np.asarray(target[1]))
     faces = template.faces
-    cp = TriangleBVH(X, faces).query(V, max_distance=SNAP_MM)
+    inside = np.zeros(len(X))
+    inside[tj.condyles] = 1.0
     nv = vertex_normals(V, F)
-    ok = cp.face >= 0
-    ok[ok] = np.einsum("ij,ij->i", nv[ok], face_normals(X, faces)[cp.face[ok]]) >= FACING_COS
-    bone = np.full(len(V), -1)
-    bone[ok] = template.vertex_bone[faces[cp.face[ok], 0]]
+    if target is None:  # the registered template itself: each vertex is its own
+        bone, weight = template.vertex_bone.copy(), inside
+    else:
+        cp = TriangleBVH(X, faces).query(V, max_distance=SNAP_MM)
+        ok = cp.face >= 0
+        ok[ok] = (np.einsum("ij,ij->i", nv[ok], face_normals(X, faces)[cp.face[ok]])
+                  >= FACING_COS)
+        bone = np.full(len(V), -1)
+        bone[ok] = template.vertex_bone[faces[cp.face[ok], 0]]
+        weight = np.zeros(len(V))  # barycentric weight of the condyle vertices
+        weight[ok] = np.einsum("ij,ij->i", cp.barycentric[ok], inside[faces[cp.face[ok]]])
     index = {b: i for i, b in enumerate(template.bone_names)}
 
     def on(bones: list[str]) -> np.ndarray:
@@ -287,10 +296,7 @@ def geometric_joints(template: Template, tj: TemplateJoints, positions: np.ndarr
     out = {}
     # knee: the condyles
     own, _ = tj.bones["knee"]
-    inside = np.zeros(len(X))
-    inside[tj.condyles] = 1.0
-    sel = on(own)
-    sel[sel] = np.einsum("ij,ij->i", cp.barycentric[sel], inside[faces[cp.face[sel]]]) >= 0.5
+    sel = on(own) & (weight >= 0.5)
     a0 = _rotation(template, X, own) @ tj.axes["knee"]
     if sel.sum() >= 10:
         out["knee"] = _centred(V[sel], a0)
