@@ -194,3 +194,58 @@ def test_geometric_joints_follow_a_similarity_exactly(myoleg):
         assert len(a[k].points) == len(b[k].points)
         assert np.linalg.norm(b[k].centre - (1.1 * R @ a[k].centre + s)) < 1e-5
         assert abs(b[k].axis @ (R @ a[k].axis)) > 1 - 1e-9
+
+
+def test_on_a_real_subject_the_geometric_knee_and_ankle_are_near_the_experts(lowerlimb):
+    """MyoLeg registered onto LHDL_CT by a short schedule (the CLI test's): the knee and
+    ankle pivots from the articular surfaces against the experts' frames (measured
+    2026-12-16: knee 1.5 mm, ankle 2.4 mm; the full schedule: 1.6 / 2.6 mm), and against
+    MyoLeg's pivots carried by the same registration (about 5 and 10 mm)."""
+    import warnings
+
+    from helpers import load_subject
+
+    from skelmorph import datasets
+    from skelmorph.geometry.rigid import apply, invert
+    from skelmorph.musculoskeletal.analysis import joint_centres
+    from skelmorph.musculoskeletal.personalise import carry_registered, personalise
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        subject = load_subject("LHDL_CT")
+        auto = datasets.lowerlimb("LHDL_CT", lowerlimb)
+    cfg = {"initial": {"method": "inertia"},
+           "schedule": {"pose": False, "frame_locality": 0.1, "max_iterations": 8},
+           "levels": [{"kind": "skeleton"}, {"kind": "bones"}]
+           + [{"kind": "clusters", "cluster_size_relative": c} for c in (0.3, 0.1, 0.04)]}
+    res = personalise("myoleg", (auto.rest, auto.faces), config=cfg, poses=40)
+    carried = carry_registered(res.registration.source, datasets.myoleg_spec(),
+                               res.registration.template.rest, poses=20,
+                               joint_centres="carried")
+    names = {"knee": "knee_angle_r", "ankle": "ankle_angle_r"}
+    expert = {"knee": subject.expert["knee_r_parent"], "ankle": subject.expert["ankle_r_child"]}
+    err = {}
+    for label, out in (("geometry", res), ("carried", carried)):
+        c = joint_centres(out.subject_model, names)
+        back = invert(out.alignment)
+        err[label] = {k: float(np.linalg.norm(apply(back, c[k][None])[0] - expert[k].origin))
+                      for k in names}
+    assert err["geometry"]["knee"] <= 2.5 and err["geometry"]["ankle"] <= 3.5, err
+    for k in names:
+        assert err["geometry"][k] < err["carried"][k] - 2.0, err
+    # the hinge axes: the experts' z within 4 deg (measured 1.3 and 2.0 deg, full schedule)
+    for k, j in names.items():
+        ax = invert(res.alignment)[:3, :3] @ _world_axis(res.model, j)
+        assert np.degrees(np.arccos(min(1.0, abs(ax @ expert[k].matrix[:3, 2])))) < 4.0, k
+    assert res.check["finite"]
+
+
+def _world_axis(m, joint: str) -> np.ndarray:
+    import mujoco
+
+    from skelmorph.musculoskeletal.mjcf_model import reference_qpos
+
+    d = mujoco.MjData(m)
+    d.qpos[:] = reference_qpos(m)
+    mujoco.mj_kinematics(m, d)
+    return np.array(d.xaxis[m.joint(joint).id])

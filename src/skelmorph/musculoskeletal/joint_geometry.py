@@ -149,6 +149,8 @@ CONTACT_MM = 3.0
 #: the tibia is at most this times the median gap of the facing vertices (the subject's own
 #: joint space: ~3 mm on CT, ~5 mm on MRI). Chosen on LHDL_CT and ICL_MRI.
 GAP_FACTOR = 1.5
+#: A target component is all one bone when this share of its snapped vertices is.
+COMPONENT_SHARE = 0.9
 #: Robust refit: points beyond TRIM_K x the RMS residual dropped, TRIM_PASSES times.
 TRIM_K = 2.5
 TRIM_PASSES = 3
@@ -250,6 +252,25 @@ def _centred(points: np.ndarray, axis0: np.ndarray) -> GeometricJoint:
                           points[keep])
 
 
+def _whole_components(bone: np.ndarray, faces: np.ndarray, n_bones: int) -> np.ndarray:
+    """Per-vertex bone labels (-1: none) spread over each connected component of the
+    target whose labelled vertices are at least :data:`COMPONENT_SHARE` one bone's (the
+    target's bones are separate meshes; a locally loose fit leaves gaps in the snapping)."""
+    from ..geometry.mesh import connected_components
+
+    comp = connected_components(faces, len(bone))
+    lab = bone >= 0
+    counts = np.zeros((comp.max() + 1, n_bones))
+    np.add.at(counts, (comp[lab], bone[lab]), 1.0)
+    total = counts.sum(axis=1)
+    best = counts.argmax(axis=1)
+    whole = (total > 0) & (counts.max(axis=1) >= COMPONENT_SHARE * np.maximum(total, 1))
+    out = bone.copy()
+    spread = whole[comp]
+    out[spread] = best[comp[spread]]
+    return out
+
+
 def geometric_joints(template: Template, tj: TemplateJoints, positions: np.ndarray,
                      target: tuple[np.ndarray, np.ndarray] | None = None
                      ) -> dict[str, GeometricJoint]:
@@ -260,7 +281,8 @@ def geometric_joints(template: Template, tj: TemplateJoints, positions: np.ndarr
         registered template itself.
 
     Every target vertex is given the bone of the registered template's face nearest it
-    (within :data:`SNAP_MM`, normals agreeing; without a target, each vertex its own).
+    (within :data:`SNAP_MM`, normals agreeing; without a target, each vertex its own), and
+    a connected component of the target that is mostly one bone is all that bone.
     Knee: the femur's target vertices whose nearest face lies mostly on the template's
     condyle surface (barycentric weight >= 1/2).
     Ankle: the talus's target vertices facing the tibia (normal within 60 deg of the
@@ -286,6 +308,7 @@ def geometric_joints(template: Template, tj: TemplateJoints, positions: np.ndarr
                   >= FACING_COS)
         bone = np.full(len(V), -1)
         bone[ok] = template.vertex_bone[faces[cp.face[ok], 0]]
+        bone = _whole_components(bone, F, len(template.bone_names))
         weight = np.zeros(len(V))  # barycentric weight of the condyle vertices
         weight[ok] = np.einsum("ij,ij->i", cp.barycentric[ok], inside[faces[cp.face[ok]]])
     index = {b: i for i, b in enumerate(template.bone_names)}
