@@ -6,23 +6,31 @@ The geometric definitions of the literature (GIBOC / STAPLE: Renault et al. 2018
 Modenese & Renault 2021, J Biomech) fit analytical shapes to the articular surfaces:
 
 * **knee** (femur side): a cylinder fitted to the femoral condyles' tibial articular
-  surface (distal and posterior condyles); the centre is the point of its axis nearest the
-  centroid of that surface (midway between the condyles), the hinge axis its axis;
+  surface; centre on its axis midway between the condyles, hinge axis its axis;
 * **ankle** (talus side): a cylinder fitted to the talar trochlea (the dome under the
-  tibial plafond); centre the point of its axis nearest the trochlea's centroid.
+  tibial plafond); centre on its axis at the middle of the trochlea.
 
-The articular regions are selected **once, on the template** (:func:`articular_regions`),
-from its anatomy and its own joints -- no vertex ids by hand -- and, because the registered
-template keeps vertex correspondence, the same vertices on the subject are the subject's
-articular surfaces (:func:`geometric_joints`). Fits (mm):
+The surfaces are the **subject's own** (the dense target mesh; the registered template
+when none is given), found through the registration's vertex correspondence
+(:func:`geometric_joints`): each target vertex takes the bone of the registered
+template's nearest face. The condyles are selected **once, on the template**
+(:func:`template_joints`): the femur vertices that come within :data:`CONTACT_MM` of the
+tibia as the template's knee flexes over its range (:func:`swept_distance`), carried to
+the subject by correspondence. The trochlea is where the subject's talus faces its tibia
+(normals towards the tibia and along its long axis, gap within :data:`GAP_FACTOR` x the
+median: the plafond's cover; MyoLeg's 99-vertex talus is too coarse to carry it). No
+vertex ids by hand; nothing is fitted to the expert frames. Fits (mm):
 
 * sphere: algebraic ``|x|^2 = 2 c.x + k`` least squares, then the geometric residuals
-  ``|x - c| - r`` by Gauss-Newton (``scipy.optimize.least_squares``);
-* cylinder: residuals ``|(x - p) x a| - r`` over axis ``a`` (two angles about the initial
-  axis), a point ``p`` on it (two coordinates in the plane normal to the initial axis) and
-  ``r``; the initial axis is the direction least seen by the surface normals (the smallest
-  eigenvector of ``sum n n^T``: a cylinder's normals are all perpendicular to its axis), the
-  initial ``p, r`` a circle fit of the points projected along it.
+  ``|x - c| - r`` by Levenberg-Marquardt (``scipy.optimize.least_squares``);
+* cylinder: residuals ``|(x - p) x a| - r`` over axis ``a`` (two components about the
+  initial axis), a point ``p`` on it (two coordinates in the plane normal to the initial
+  axis) and ``r``; initial ``p, r`` a circle fit of the points projected along the initial
+  axis (the template's hinge axis turned with the bone); refitted without the points
+  beyond :data:`TRIM_K` x RMS (:func:`trimmed_cylinder`).
+
+:func:`place_joints` writes the centres and axes into the subject's MJCF (joint ``pos`` and
+``axis`` in the child body's frame); muscles are untouched (carried by the bones).
 """
 
 from __future__ import annotations
@@ -101,10 +109,10 @@ def _axis_from_normals(normals: np.ndarray) -> np.ndarray:
 
 def fit_cylinder(points: np.ndarray, axis0: np.ndarray | None = None,
                  normals: np.ndarray | None = None) -> Cylinder:
-    """Least-squares cylinder of points (n >= 5, 3) mm (module docstring). ``axis0``: the
-    initial axis, else from ``normals`` (n, 3), else the points' least spread direction's
-    complement is ambiguous, so one of the two is required. The returned axis keeps the
-    sign of ``axis0`` (or of the normals' eigenvector)."""
+    """Least-squares cylinder of points (n >= 5, 3) mm (module docstring), started from
+    ``axis0`` or, without it, from the direction least seen by the points' ``normals``
+    (n, 3): the smallest eigenvector of ``sum n n^T`` (a cylinder's normals are all
+    perpendicular to its axis). The returned axis keeps the starting axis's sign."""
     X = np.asarray(points, dtype=float).reshape(-1, 3)
     if len(X) < 5:
         raise TemplateError("a cylinder fit needs at least 5 points")
