@@ -1,0 +1,251 @@
+"""Knee and ankle joints from the articular surfaces (skelmorph.musculoskeletal.joint_geometry):
+the sphere and cylinder fits against exact shapes with noise and a slow reference, the
+template's articular regions, and the identity case."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from skelmorph.model import TemplateError
+from skelmorph.musculoskeletal import joint_geometry as jg
+
+
+def _cylinder_points(rng, centre, axis, radius, n=400, half_length=20.0, arc=(0.0, 2.0)):
+    """Points on a cylinder patch: angles in ``arc`` (rad), heights in +-half_length."""
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    B = jg.orthonormal(axis)
+    t = rng.uniform(*arc, n)
+    h = rng.uniform(-half_length, half_length, n)
+    radial = np.cos(t)[:, None] * B[0] + np.sin(t)[:, None] * B[1]
+    return centre + h[:, None] * axis + radius * radial, radial
+
+
+def test_sphere_fit_recovers_an_exact_sphere_with_noise():
+    rng = np.random.default_rng(0)
+    c, r = np.array([10.0, -40.0, 900.0]), 24.0
+    d = rng.normal(size=(300, 3))
+    d = d[d[:, 2] > 0]  # a hemisphere (a femoral head is not a whole sphere)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    X = c + r * d
+    c0, r0, rms0 = jg.fit_sphere(X)
+    assert np.abs(c0 - c).max() < 1e-8 and abs(r0 - r) < 1e-8 and rms0 < 1e-8
+    c1, r1, rms1 = jg.fit_sphere(X + rng.normal(0.0, 0.2, X.shape))
+    assert np.linalg.norm(c1 - c) < 0.15 and abs(r1 - r) < 0.1
+    assert 0.1 < rms1 < 0.3
+    with pytest.raises(TemplateError):
+        jg.fit_sphere(X[:3])
+
+
+def _slow_cylinder(X, axis0, step_deg=0.25, span_deg=6.0):
+    """Slow obvious reference: every axis on a grid of directions within span_deg of
+    axis0; for each, the algebraic circle of the projected points refined by minimising the
+    radial residual's spread; the best axis by the residual's RMS."""
+    best = None
+    B = jg.orthonormal(axis0)
+    for u in np.arange(-span_deg, span_deg + 1e-9, step_deg):
+        for v in np.arange(-span_deg, span_deg + 1e-9, step_deg):
+            a = axis0 + np.tan(np.radians(u)) * B[0] + np.tan(np.radians(v)) * B[1]
+            a /= np.linalg.norm(a)
+            P = jg.orthonormal(a)
+            c2, _ = jg.fit_circle(X @ P.T)
+            rho = np.linalg.norm(X @ P.T - c2, axis=1)
+            rms = np.sqrt(np.mean((rho - rho.mean()) ** 2))
+            if best is None or rms < best[0]:
+                best = (rms, a, c2 @ P, rho.mean())
+    return best
+
+
+def test_cylinder_fit_recovers_an_exact_cylinder_from_a_patch_with_noise():
+    rng = np.random.default_rng(1)
+    c = np.array([-80.0, 55.0, 517.0])
+    axis = np.array([0.98, -0.1, 0.17])
+    axis /= np.linalg.norm(axis)
+    X, radial = _cylinder_points(rng, c, axis, 22.0, arc=(-0.5, 2.2))  # a condyle-like arc
+    exact = jg.fit_cylinder(X, normals=radial)
+    assert np.degrees(np.arccos(abs(exact.axis @ axis))) < 1e-6
+    assert np.linalg.norm(exact.nearest_on_axis(c) - c) < 1e-6
+    assert abs(exact.radius - 22.0) < 1e-6 and exact.rms < 1e-6
+    noisy = X + rng.normal(0.0, 0.3, X.shape)
+    fit = jg.fit_cylinder(noisy, [1.0, 0.0, 0.0])  # started 11 deg off
+    assert np.degrees(np.arccos(abs(fit.axis @ axis))) < 1.0
+    assert np.linalg.norm(fit.nearest_on_axis(c) - c) < 0.5
+    assert abs(fit.radius - 22.0) < 0.3 and fit.axis @ [1.0, 0, 0] > 0  # keeps the sign
+    # the slow reference (grid of axes) finds the same axis to its grid step
+    rms, a, _, r = _slow_cylinder(noisy, fit.axis)
+    assert np.degrees(np.arccos(abs(a @ fit.axis))) <= 0.4
+    assert rms >= fit.rms - 1e-9 and abs(r - fit.radius) < 0.3
+    with pytest.raises(TemplateError):
+        jg.fit_cylinder(X[:4], axis)
+    with pytest.raises(TemplateError):
+        jg.fit_cylinder(X)
+
+
+def test_the_initial_axis_from_normals_is_the_axis_of_revolution():
+    rng = np.random.default_rng(2)
+    axis = np.array([0.2, 0.1, 1.0]) / np.linalg.norm([0.2, 0.1, 1.0])
+    X, radial = _cylinder_points(rng, np.zeros(3), axis, 15.0, arc=(0.0, 1.5))
+    fit = jg.fit_cylinder(X, normals=radial + rng.normal(0.0, 0.05, radial.shape))
+    assert np.degrees(np.arccos(abs(fit.axis @ axis))) < 1e-6
+
+
+# ------------------------------------------------------------------ the real MyoLeg
+@pytest.fixture(scope="module")
+def myoleg():
+    from skelmorph import datasets
+    from skelmorph.musculoskeletal.mjcf_model import compile_spec, read_mjcf_model
+
+    t = datasets.myoleg()
+    spec = datasets.myoleg_spec()
+    msk = read_mjcf_model(spec, {b: t.metadata["bone_body"][b] for b in t.bone_names})
+    return t, spec, msk, compile_spec(spec)
+
+
+def test_swept_distance_equals_a_slow_reference(myoleg):
+    """Femur vertices' distance to the tibia over knee flexion: the vectorised sweep against
+    posing the model angle by angle and the brute-force closest points."""
+    import mujoco
+
+    from skelmorph.geometry.closest import closest_points_reference
+    from skelmorph.musculoskeletal.mjcf_model import apply_couplings, reference_qpos
+
+    t, _, _, m = myoleg
+    angles = np.radians([0.0, 45.0, 110.0])
+    fast = jg.swept_distance(m, t, "r_femur", "r_tibia", "knee_angle_r", angles)
+    fem = t.bone_mesh("r_femur")[0]
+    tib, tf = t.bone_mesh("r_tibia")
+    sub = np.arange(0, len(fem), 7)
+    d = mujoco.MjData(m)
+
+    def world(q, body):
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        W = np.eye(4)
+        W[:3, :3] = d.xmat[m.body(body).id].reshape(3, 3)
+        W[:3, 3] = d.xpos[m.body(body).id] * 1000.0
+        return W
+
+    q0 = reference_qpos(m)
+    slow = np.full(len(sub), np.inf)
+    for a in angles:
+        q = q0.copy()
+        q[m.jnt_qposadr[m.joint("knee_angle_r").id]] = a
+        q = apply_couplings(m, q[None])[0]
+        # the tibia moved by the knee, seen from the femur (fixed at its reference pose)
+        M = world(q0, "femur_r") @ np.linalg.inv(world(q, "femur_r")) @ world(
+            q, "tibia_r") @ np.linalg.inv(world(q0, "tibia_r"))
+        moved = tib @ M[:3, :3].T + M[:3, 3]
+        for i, j in enumerate(sub):
+            slow[i] = min(slow[i], closest_points_reference(fem[j][None], moved, tf).distance[0])
+    assert np.allclose(fast[sub], slow, atol=1e-6)
+    assert (fast <= jg.CONTACT_MM).sum() >= 20  # both condyles, distal and posterior
+
+
+def test_identity_gives_the_template_geometry_and_keeps_flexion_signs(myoleg):
+    """The template onto itself: the geometric knee is the template's own condyle cylinder,
+    a few mm from MyoLeg's pivot (measured 2026-12-16: 3.7 mm, axis 0.8 deg off MyoLeg's),
+    the ankle the trochlea's cylinder (MyoLeg's coarse talus: 15 facing vertices); the hip
+    is untouched; the hinge axes keep the carried sign; the model simulates."""
+    from skelmorph.musculoskeletal.analysis import joint_centres
+    from skelmorph.musculoskeletal.personalise import carry_registered
+
+    t, spec, msk, m = myoleg
+    out = carry_registered(t, spec, t.rest.copy(), poses=40)
+    tj = jg.template_joints(t, m, msk)
+    own = jg.geometric_joints(t, tj, t.rest)
+    names = {"hip": "hip_flexion_r", "knee": "knee_angle_r", "ankle": "ankle_angle_r"}
+    got = joint_centres(out.subject_model, names)
+    carried = joint_centres(msk, names)
+    assert np.linalg.norm(got["hip"] - carried["hip"]) < 1e-9
+    for k in ("knee", "ankle"):
+        # to the least-squares solver's tolerance (the root bone's alignment is ~identity)
+        assert np.linalg.norm(got[k] - own[k].centre) < 1e-4, k
+        # the centre is on the axis of a cylinder that fits the surface
+        r = np.linalg.norm(np.cross(own[k].points - own[k].centre, own[k].axis), axis=1)
+        assert abs(r.mean() - own[k].fit.radius) < 2.0 and own[k].fit.rms < 3.0
+    assert np.linalg.norm(got["knee"] - carried["knee"]) < 5.0
+    for k, j in (("knee", "knee_angle_r"), ("ankle", "ankle_angle_r")):
+        a_new = out.model.jnt_axis[out.model.joint(j).id]
+        a_old = m.jnt_axis[m.joint(j).id]
+        assert a_new @ a_old > 0.9, k  # same sign, within 26 deg (MyoLeg's ankle is oblique)
+    assert np.degrees(np.arccos(min(1.0, abs(own["knee"].axis @ tj.axes["knee"])))) < 3.0
+    # "carried" keeps MyoLeg's pivots exactly
+    kept = carry_registered(t, spec, t.rest.copy(), poses=20, joint_centres="carried")
+    for k, v in joint_centres(kept.subject_model, names).items():
+        assert np.linalg.norm(v - carried[k]) < 1e-6
+    assert out.check["finite"]
+    with pytest.raises(TemplateError):
+        carry_registered(t, spec, t.rest.copy(), joint_centres="nope")
+
+
+def test_geometric_joints_follow_a_similarity_exactly(myoleg):
+    """Rotated, shifted and scaled 1.1x: the same vertices, the centres moved the same way
+    (every threshold on the subject side is relative: gaps, residuals)."""
+    from scipy.spatial.transform import Rotation
+
+    t, _, msk, m = myoleg
+    tj = jg.template_joints(t, m, msk)
+    R = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
+    s = np.array([40.0, -25.0, 10.0])
+    a = jg.geometric_joints(t, tj, t.rest)
+    b = jg.geometric_joints(t, tj, 1.1 * t.rest @ R.T + s)
+    assert set(a) == set(b) == {"knee", "ankle"}
+    for k in a:
+        assert len(a[k].points) == len(b[k].points)
+        assert np.linalg.norm(b[k].centre - (1.1 * R @ a[k].centre + s)) < 1e-5
+        assert abs(b[k].axis @ (R @ a[k].axis)) > 1 - 1e-9
+
+
+def test_on_a_real_subject_the_geometric_knee_and_ankle_are_near_the_experts(lowerlimb):
+    """MyoLeg registered onto LHDL_CT by a short schedule (the CLI test's): the knee and
+    ankle pivots from the articular surfaces against the experts' frames (measured
+    2026-12-16: knee 1.5 mm, ankle 2.4 mm; the full schedule: 1.6 / 2.6 mm), and against
+    MyoLeg's pivots carried by the same registration (about 5 and 10 mm)."""
+    import warnings
+
+    from helpers import load_subject
+
+    from skelmorph import datasets
+    from skelmorph.geometry.rigid import apply, invert
+    from skelmorph.musculoskeletal.analysis import joint_centres
+    from skelmorph.musculoskeletal.personalise import carry_registered, personalise
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        subject = load_subject("LHDL_CT")
+        auto = datasets.lowerlimb("LHDL_CT", lowerlimb)
+    cfg = {"initial": {"method": "inertia"},
+           "schedule": {"pose": False, "frame_locality": 0.1, "max_iterations": 8},
+           "levels": [{"kind": "skeleton"}, {"kind": "bones"}]
+           + [{"kind": "clusters", "cluster_size_relative": c} for c in (0.3, 0.1, 0.04)]}
+    res = personalise("myoleg", (auto.rest, auto.faces), config=cfg, poses=40)
+    carried = carry_registered(res.registration.source, datasets.myoleg_spec(),
+                               res.registration.template.rest, poses=20,
+                               joint_centres="carried")
+    names = {"knee": "knee_angle_r", "ankle": "ankle_angle_r"}
+    expert = {"knee": subject.expert["knee_r_parent"], "ankle": subject.expert["ankle_r_child"]}
+    err = {}
+    for label, out in (("geometry", res), ("carried", carried)):
+        c = joint_centres(out.subject_model, names)
+        back = invert(out.alignment)
+        err[label] = {k: float(np.linalg.norm(apply(back, c[k][None])[0] - expert[k].origin))
+                      for k in names}
+    assert err["geometry"]["knee"] <= 2.5 and err["geometry"]["ankle"] <= 3.5, err
+    for k in names:
+        assert err["geometry"][k] < err["carried"][k] - 2.0, err
+    # the hinge axes: the experts' z within 4 deg (measured 1.3 and 2.0 deg, full schedule)
+    for k, j in names.items():
+        ax = invert(res.alignment)[:3, :3] @ _world_axis(res.model, j)
+        assert np.degrees(np.arccos(min(1.0, abs(ax @ expert[k].matrix[:3, 2])))) < 4.0, k
+    assert res.check["finite"]
+
+
+def _world_axis(m, joint: str) -> np.ndarray:
+    import mujoco
+
+    from skelmorph.musculoskeletal.mjcf_model import reference_qpos
+
+    d = mujoco.MjData(m)
+    d.qpos[:] = reference_qpos(m)
+    mujoco.mj_kinematics(m, d)
+    return np.array(d.xaxis[m.joint(joint).id])
