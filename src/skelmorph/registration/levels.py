@@ -88,13 +88,36 @@ class SearchLevel(Level):
 
     def fit(self, state: RegistrationState, goals: np.ndarray, valid: np.ndarray) -> np.ndarray:
         t = state.template
-        T_now = per_label_kabsch(t.rest, state.x, state.masses, t.vertex_bone, t.n_bones)
+        T_now = bone_similarities(t.rest, state.x, state.masses, t.vertex_bone, t.n_bones)
         found = state.searcher().research(T_now)
         self.scores = found.scores
-        return apply_per_label(found.bone_transforms @ invert(T_now), t.vertex_bone, state.x)
+        return apply_per_label(found.bone_transforms @ np.linalg.inv(T_now), t.vertex_bone,
+                               state.x)
 
     def row(self) -> dict:
         return {"search_scores": self.scores}
+
+
+def bone_similarities(rest: np.ndarray, x: np.ndarray, masses: np.ndarray,
+                      labels: np.ndarray, n_labels: int) -> np.ndarray:
+    """(L, 4, 4) per-bone similarities ``rest -> x`` sharing one scale ``s``:
+    ``T_b = K_b diag(s, s, s, 1)``, ``K_b`` the rigid fit of ``s rest`` onto ``x`` per bone,
+    ``s^2 = sum_b sum_i w_i |x_i - xbar_b|^2 / sum_b sum_i w_i |r_i - rbar_b|^2`` (spreads
+    about each bone's centroid: the pose does not bias it). The joint search compares
+    poses of the rest bones; a rigid fit of bones the levels scaled by ~0.85-1.15 would
+    score the current pose as if every bone were the template's size."""
+    w = np.asarray(masses, dtype=float)
+    M = np.maximum(np.bincount(labels, weights=w, minlength=n_labels), 1e-300)
+
+    def spread(p: np.ndarray) -> float:
+        c = np.stack([np.bincount(labels, weights=w * p[:, k], minlength=n_labels)
+                      for k in range(3)], axis=1) / M[:, None]
+        return float(np.sum(w * np.sum((p - c[labels]) ** 2, axis=1)))
+
+    s = float(np.sqrt(spread(x) / spread(rest)))
+    T = per_label_kabsch(s * rest, x, w, labels, n_labels)
+    T[:, :3, :3] *= s
+    return T
 
 
 class BonesLevel(Level):
