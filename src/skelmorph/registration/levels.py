@@ -27,7 +27,7 @@ import numpy as np
 
 from .. import deform
 from ..frames import transformed
-from ..geometry.rigid import affine_fit, apply, apply_per_label, invert, kabsch, per_label_kabsch
+from ..geometry.rigid import affine_fit, apply, apply_per_label, kabsch, per_label_kabsch
 from ..model import TemplateError
 from .articulation import ArticulatedLevel
 from .level import Level, RegistrationState
@@ -72,8 +72,10 @@ class SkeletonLevel(Level):
 
 class SearchLevel(Level):
     """``kind = "search"``: the sampled joint search (:mod:`.pose_search`) again from the
-    bones' current rigid transforms; one iteration. Skipped without a target surface
-    (image correspondences)."""
+    bones' current transforms, read as similarities at the skeleton's current scale
+    (:func:`bone_similarities`: the descent starts from the root bone at the subject's
+    size, not the template's); one iteration. Skipped without a target surface (image
+    correspondences)."""
 
     kind = "search"
     shape_model = False
