@@ -28,6 +28,9 @@ Cases (``--seeds N`` random draws each; the first lower-limb cases of each kind)
   the limits, fused at 1 mm, default schedule;
 * ``dog-posed``: the dm_control dog (12k vertices) at a random pose within its limits.
 
+``--first-seed K`` starts the draws at K (draw ``i`` is seed ``100 + i`` of the synthetic
+subjects, ``1000 + i`` of the lower-limb perturbations).
+
 Lower-limb cases use the shipped preset ``lowerlimb`` (``--default`` for the default
 schedule). Run ``python benchmarks/robustness.py [--seeds N] [--only KIND] [--json F]``.
 """
@@ -106,7 +109,7 @@ def _crop(v: np.ndarray, f: np.ndarray, towards: np.ndarray, keep: float):
     return v[used], remap[f[inside]]
 
 
-def lowerlimb_cases(kind: str, seeds: int):
+def lowerlimb_cases(kind: str, seeds: int, first_seed: int = 0):
     """(name, template, target (v, f), truth bones, bones scored b_to_a only)."""
     pairs = [(a, b) for a in SUBJECTS for b in SUBJECTS if a != b]
     if kind != "lowerlimb-perturbed":
@@ -116,7 +119,7 @@ def lowerlimb_cases(kind: str, seeds: int):
         template = make_template(a, bones)
         truth = _bones_of(b, bones)
         size = float(np.ptp(_merged(truth)[0], axis=0).max())
-        for seed in range(seeds):
+        for seed in range(first_seed, first_seed + seeds):
             rng = np.random.default_rng(1000 + seed)
             name = f"{kind} {a}->{b} seed {seed}"
             partial: tuple[str, ...] = ()
@@ -144,14 +147,14 @@ def lowerlimb_cases(kind: str, seeds: int):
             yield name, tpl, target, tru, partial
 
 
-def synthetic_cases(kind: str, seeds: int):
+def synthetic_cases(kind: str, seeds: int, first_seed: int = 0):
     if kind == "hand-posed":
         template = datasets.decimate(datasets.myohand(), 2500)
         voxel, n_target = 1.0, 8000
     else:
         template = datasets.decimate(datasets.dog(), 12000)
         voxel, n_target = 1.5, 30000
-    for seed in range(seeds):
+    for seed in range(first_seed, first_seed + seeds):
         s = synthetic_subject(template, seed=100 + seed, pose="within", voxel_mm=voxel,
                               target_vertices=n_target)
         yield (f"{kind} seed {seed}", template, (s.target_vertices, s.target_faces),
@@ -218,11 +221,11 @@ def peer_rows(name: str, kind: str, template, target, truth, partial) -> list[di
 
 
 def run(kinds=KINDS, seeds: int = 1, default: bool = False, verbose: bool = True,
-        peers: bool = False) -> dict:
+        peers: bool = False, first_seed: int = 0) -> dict:
     rows, peer_results = [], []
     for kind in kinds:
-        cases = (lowerlimb_cases(kind, seeds) if kind.startswith("lowerlimb")
-                 else synthetic_cases(kind, seeds))
+        cases = (lowerlimb_cases(kind, seeds, first_seed) if kind.startswith("lowerlimb")
+                 else synthetic_cases(kind, seeds, first_seed))
         config = None if (default or not kind.startswith("lowerlimb")) else "lowerlimb"
         if kind == "dog-posed":
             config = {"schedule": {"max_iterations": 8}}
@@ -305,6 +308,8 @@ def _counts(d: dict) -> str:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, default=1, help="random draws per case")
+    p.add_argument("--first-seed", type=int, default=0,
+                   help="the first draw (held-out draws: past those a change was built on)")
     p.add_argument("--only", help="comma-separated kinds: " + ",".join(KINDS))
     p.add_argument("--default", action="store_true", help="the default schedule everywhere")
     p.add_argument("--peers", action="store_true",
@@ -312,7 +317,7 @@ def main(argv=None) -> int:
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
     kinds = args.only.split(",") if args.only else KINDS
-    result = run(kinds, args.seeds, args.default, peers=args.peers)
+    result = run(kinds, args.seeds, args.default, peers=args.peers, first_seed=args.first_seed)
     print_tables(result)
     if args.json:
         args.json.write_text(json.dumps(result, indent=1, default=float))
