@@ -110,3 +110,20 @@ def test_posed_hand_registers_every_bone_with_an_honest_verdict(small_hand, pose
         assert r["mean"] < 1.0 and r["mislabelled"] <= 0.05, r
     assert all(b.status != "failed" for b in res.verdict.bones)
     assert res.verdict.status != "failed"
+
+
+def test_research_keeps_the_best_of_several_roots(small_hand, posed_hand):
+    """A current pose 15 mm off: the search again from two root placements (that pose's
+    root, and the true one) keeps the better descent, which beats both the current pose
+    and the descent from the wrong root alone."""
+    t, s = small_hand, posed_hand
+    ps = PoseSearch(t, s.target_vertices, s.target_faces, bone_scale(t))
+    root = ps.groups[0].bones[0]
+    T_true = bone_similarities(t.rest, s.truth_positions, t.vertex_masses(), t.vertex_bone,
+                               t.n_bones)
+    off = T_true.copy()
+    off[:, :3, 3] += np.array([0.0, 15.0, 0.0])
+    one = ps.research(off)
+    both = ps.research(off, roots=[off[root], T_true[root]])
+    np.testing.assert_array_equal(both.start, T_true[root])
+    assert both.score < min(one.score, both.scores[1])

@@ -73,9 +73,10 @@ class SkeletonLevel(Level):
 class SearchLevel(Level):
     """``kind = "search"``: the sampled joint search (:mod:`.pose_search`) again from the
     bones' current transforms, read as similarities at the skeleton's current scale
-    (:func:`bone_similarities`: the descent starts from the root bone at the subject's
-    size, not the template's); one iteration. Skipped without a target surface (image
-    correspondences)."""
+    (:func:`bone_similarities`); two descents, from the root bone at that scale and at
+    the template's (the levels' scale is a guess: a fist's first levels may misjudge it),
+    the best kept when it beats the current pose; one iteration. Skipped without a target
+    surface (image correspondences)."""
 
     kind = "search"
     shape_model = False
@@ -91,7 +92,11 @@ class SearchLevel(Level):
     def fit(self, state: RegistrationState, goals: np.ndarray, valid: np.ndarray) -> np.ndarray:
         t = state.template
         T_now = bone_similarities(t.rest, state.x, state.masses, t.vertex_bone, t.n_bones)
-        found = state.searcher().research(T_now)
+        search = state.searcher()
+        root = search.groups[0].bones[0]
+        # the root also at the template's size (rigid fit): the bones' scale is a guess
+        rigid = per_label_kabsch(t.rest, state.x, state.masses, t.vertex_bone, t.n_bones)
+        found = search.research(T_now, roots=[T_now[root], rigid[root]])
         self.scores = found.scores
         return apply_per_label(found.bone_transforms @ np.linalg.inv(T_now), t.vertex_bone,
                                state.x)

@@ -281,16 +281,25 @@ class PoseSearch:
             self._claim(apply(T[g.bones[0]], g.points), gi, claimed_by)
         return self._score(T, total / max(count, 1))
 
-    def research(self, bone_transforms: np.ndarray) -> PoseSearchResult:
-        """Search again from a registration's current pose (B, 4, 4 rigid transforms,
-        template rest -> now): a descent from the current root bone; the result when it
-        scores better than the current pose, else the current pose."""
+    def research(self, bone_transforms: np.ndarray,
+                 roots: list[np.ndarray] | None = None) -> PoseSearchResult:
+        """Search again from a registration's current pose (B, 4, 4 transforms, template
+        rest -> now): a descent from each of ``roots`` (4x4 placements of the root bone;
+        default: its current transform); the best result when it scores better than the
+        current pose, else the current pose. ``scores``: [best descent, current]."""
         T_now = np.asarray(bone_transforms, dtype=float)
         root = self.groups[0].bones[0]
-        T, rot, fwd = self._descend(T_now[root])
-        score, now = self._score(T, fwd), self.evaluate(T_now)
+        best = None
+        for R in (roots if roots is not None else [T_now[root]]):
+            T, rot, fwd = self._descend(np.asarray(R, dtype=float))
+            score = self._score(T, fwd)
+            if best is None or score < best[0]:
+                best = (score, T, rot, R)
+        assert best is not None
+        score, T, rot, R = best
+        now = self.evaluate(T_now)
         if score < now:
-            return PoseSearchResult(T, T_now[root], score, [score, now], rot)
+            return PoseSearchResult(T, np.asarray(R, dtype=float), score, [score, now], rot)
         return PoseSearchResult(T_now.copy(), T_now[root], now, [score, now], None)
 
     def _moved(self, T_fixed: np.ndarray, g: _Group, rotvecs: np.ndarray) -> np.ndarray:
