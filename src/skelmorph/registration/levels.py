@@ -110,9 +110,9 @@ def bone_similarities(rest: np.ndarray, x: np.ndarray, masses: np.ndarray,
     """(L, 4, 4) per-bone similarities ``rest -> x`` sharing one scale ``s``:
     ``T_b = K_b diag(s, s, s, 1)``, ``K_b`` the rigid fit of ``s rest`` onto ``x`` per bone,
     ``s^2 = sum_b sum_i w_i |x_i - xbar_b|^2 / sum_b sum_i w_i |r_i - rbar_b|^2`` (spreads
-    about each bone's centroid: the pose does not bias it). The joint search compares
-    poses of the rest bones; a rigid fit of bones the levels scaled by ~0.85-1.15 would
-    score the current pose as if every bone were the template's size."""
+    about each bone's centroid: the pose does not bias it). The joint search descends
+    from the root bone's transform: read rigidly, bones the levels had scaled by
+    ~0.85-1.15 sent it down a skeleton at the template's size."""
     w = np.asarray(masses, dtype=float)
     M = np.maximum(np.bincount(labels, weights=w, minlength=n_labels), 1e-300)
 
