@@ -27,7 +27,7 @@ import numpy as np
 
 from .. import deform
 from ..frames import transformed
-from ..geometry.rigid import affine_fit, apply, apply_per_label, invert, kabsch, per_label_kabsch
+from ..geometry.rigid import affine_fit, apply, apply_per_label, kabsch, per_label_kabsch
 from ..model import TemplateError
 from .articulation import ArticulatedLevel
 from .level import Level, RegistrationState
@@ -72,8 +72,11 @@ class SkeletonLevel(Level):
 
 class SearchLevel(Level):
     """``kind = "search"``: the sampled joint search (:mod:`.pose_search`) again from the
-    bones' current rigid transforms; one iteration. Skipped without a target surface
-    (image correspondences)."""
+    bones' current transforms, read as similarities at the skeleton's current scale
+    (:func:`bone_similarities`); two descents, from the root bone at that scale and at
+    the template's (the levels' scale is a guess: a fist's first levels may misjudge it),
+    the best kept when it beats the current pose; one iteration. Skipped without a target
+    surface (image correspondences)."""
 
     kind = "search"
     shape_model = False
@@ -88,13 +91,40 @@ class SearchLevel(Level):
 
     def fit(self, state: RegistrationState, goals: np.ndarray, valid: np.ndarray) -> np.ndarray:
         t = state.template
-        T_now = per_label_kabsch(t.rest, state.x, state.masses, t.vertex_bone, t.n_bones)
-        found = state.searcher().research(T_now)
+        T_now = bone_similarities(t.rest, state.x, state.masses, t.vertex_bone, t.n_bones)
+        search = state.searcher()
+        root = search.groups[0].bones[0]
+        # the root also at the template's size (rigid fit): the bones' scale is a guess
+        rigid = per_label_kabsch(t.rest, state.x, state.masses, t.vertex_bone, t.n_bones)
+        found = search.research(T_now, roots=[T_now[root], rigid[root]])
         self.scores = found.scores
-        return apply_per_label(found.bone_transforms @ invert(T_now), t.vertex_bone, state.x)
+        return apply_per_label(found.bone_transforms @ np.linalg.inv(T_now), t.vertex_bone,
+                               state.x)
 
     def row(self) -> dict:
         return {"search_scores": self.scores}
+
+
+def bone_similarities(rest: np.ndarray, x: np.ndarray, masses: np.ndarray,
+                      labels: np.ndarray, n_labels: int) -> np.ndarray:
+    """(L, 4, 4) per-bone similarities ``rest -> x`` sharing one scale ``s``:
+    ``T_b = K_b diag(s, s, s, 1)``, ``K_b`` the rigid fit of ``s rest`` onto ``x`` per bone,
+    ``s^2 = sum_b sum_i w_i |x_i - xbar_b|^2 / sum_b sum_i w_i |r_i - rbar_b|^2`` (spreads
+    about each bone's centroid: the pose does not bias it). The joint search descends
+    from the root bone's transform: read rigidly, bones the levels had scaled by
+    ~0.85-1.15 sent it down a skeleton at the template's size."""
+    w = np.asarray(masses, dtype=float)
+    M = np.maximum(np.bincount(labels, weights=w, minlength=n_labels), 1e-300)
+
+    def spread(p: np.ndarray) -> float:
+        c = np.stack([np.bincount(labels, weights=w * p[:, k], minlength=n_labels)
+                      for k in range(3)], axis=1) / M[:, None]
+        return float(np.sum(w * np.sum((p - c[labels]) ** 2, axis=1)))
+
+    s = float(np.sqrt(spread(x) / spread(rest)))
+    T = per_label_kabsch(s * rest, x, w, labels, n_labels)
+    T[:, :3, :3] *= s
+    return T
 
 
 class BonesLevel(Level):
