@@ -26,7 +26,19 @@ and would otherwise pull that bone over it; its backward pairs are dropped. With
 part every pair stays (a bone end the template does not reach yet is not reciprocal but
 must pull). A target fused into one part keeps all its pairs, and so does a small part (a
 finger's bone that a wrong pose left uncovered must still pull its template bone back).
-All exact point-to-triangle distances, float64, mm.
+
+**Exclusive target points** (``bone_aware`` and ``exclusive``, unlabelled target): each
+target vertex ``k`` is claimed by one template bone, ``l_k``, the bone of the template
+triangle its backward closest point ``z_k`` lies on. A template vertex ``i`` of bone ``b``
+whose forward closest point lies on a target point claimed by another bone (``l != b``:
+where two bones touch in a fused target, a talus vertex beyond its true surface, over or
+inside the calcaneus) does not keep that pair: it takes instead the closest target vertex
+claimed by ``b``, ``y_i = argmin_{k: l_k = b} |t_k - x_i|`` (one k-d tree over
+``(t_k, L l_k)`` with ``L`` above the scene's extent; its normal test uses the target
+vertex normal; no statistical test, as its distance measures how far the vertex is out of
+its bone's territory, not an outlier). Without ``exclusive`` such a pair is only rejected,
+and a part of a bone that the template has and the target's bone lacks has no pull back.
+All exact point-to-triangle distances (the exclusive pairs: to target vertices), float64, mm.
 
 Speed: the two tree queries (each hinted by the last iteration's faces) plus fused numba
 kernels for the rest: template face and vertex normals in one pass, the rejection tests
@@ -40,6 +52,8 @@ from dataclasses import dataclass
 
 import numba as nb
 import numpy as np
+
+from scipy.spatial import cKDTree
 
 from ..geometry.closest import ClosestPoints, TriangleBVH
 from ..geometry.mesh import (
@@ -85,6 +99,8 @@ class CorrespondenceOptions:
     #                          whose nearest template bone is another bone
     max_distance: float = np.inf  # absolute cap (mm)
     reciprocal: float = 0.5  # keep backward pairs with |y_k - y(z_k)| <= this |y_k - z_k| + s
+    exclusive: bool = True  # with bone_aware: a vertex whose closest target point another
+    #                        bone claims takes the closest target vertex its own bone claims
 
 
 def _on_border(hit: ClosestPoints, faces: np.ndarray, border: np.ndarray) -> np.ndarray:
@@ -396,12 +412,76 @@ class SurfaceCorrespondences:
         with the largest barycentric weight. A vertex of bone ``b`` hitting a target point
         labelled ``l != b`` would slide toward the place another bone already occupies.
         """
+        return ~self._owners(fwd, bwd)[1]
+
+    def _owners(self, fwd: ClosestPoints, bwd: ClosestPoints) -> tuple[np.ndarray, np.ndarray]:
+        """``(l, foreign)``: the bone ``l_k`` claiming each target vertex (the bone of its
+        backward closest point's largest-weight corner), and per template vertex whether
+        its forward hit (largest-weight corner) is claimed by another bone."""
         bf = np.where(bwd.face >= 0, bwd.face, 0)
-        corner = self.template_faces[bf, np.argmax(bwd.barycentric, axis=1)]
-        label = self.vertex_bone[corner]
+        owner = self.vertex_bone[self.template_faces[bf, np.argmax(bwd.barycentric, axis=1)]]
         ff = np.where(fwd.face >= 0, fwd.face, 0)
         hit_vertex = self.target_faces[ff, np.argmax(fwd.barycentric, axis=1)]
-        return label[hit_vertex] == self.vertex_bone
+        return owner, owner[hit_vertex] != self.vertex_bone
+
+    def _own_closest(self, positions: np.ndarray, which: np.ndarray, owner: np.ndarray
+                     ) -> np.ndarray:
+        """(len(which),) index of the closest target vertex claimed by each listed template
+        vertex's bone (-1: its bone claims none). One k-d tree over ``(t_k, L l_k)``: with
+        ``L`` above the extent of target and template, the nearest 4-d point of query
+        ``(x_i, L b_i)`` is the nearest 3-d point of bone ``b_i`` when there is one."""
+        bones = self.vertex_bone[which]
+        keep = np.flatnonzero(np.isin(owner, np.unique(bones)))
+        out = np.full(len(which), -1, dtype=np.int64)
+        if len(keep) == 0:
+            return out
+        lo = np.minimum(self.target_vertices.min(axis=0), positions.min(axis=0))
+        hi = np.maximum(self.target_vertices.max(axis=0), positions.max(axis=0))
+        big = 4.0 * float(np.linalg.norm(hi - lo)) + 1.0
+        pts = np.column_stack([self.target_vertices[keep], big * owner[keep]])
+        q = np.column_stack([positions[which], big * bones])
+        _, j = cKDTree(pts).query(q, distance_upper_bound=0.5 * big)
+        found = j < len(keep)
+        out[found] = keep[j[found]]
+        return out
+
+    def _own_closest_reference(self, positions: np.ndarray, which: np.ndarray,
+                               owner: np.ndarray) -> np.ndarray:
+        """Slow reference of :meth:`_own_closest` (brute force per bone, numpy)."""
+        out = np.full(len(which), -1, dtype=np.int64)
+        for b in np.unique(self.vertex_bone[which]):
+            mine = np.flatnonzero(owner == b)
+            rows = np.flatnonzero(self.vertex_bone[which] == b)
+            if len(mine) == 0:
+                continue
+            for r in rows:
+                d = np.linalg.norm(self.target_vertices[mine] - positions[which[r]], axis=1)
+                out[r] = mine[np.argmin(d)]
+        return out
+
+    def _exclusive(self, positions: np.ndarray, normals: np.ndarray, fwd: ClosestPoints,
+                   bwd: ClosestPoints, fok: np.ndarray, reference: bool = False) -> np.ndarray:
+        """Exclusive target points (module docstring): forward points (N, 3) with each
+        vertex whose hit another bone claims sent to its own bone's closest claimed target
+        vertex; ``fok`` updated in place (that pair's normal test and distance cap)."""
+        owner, foreign = self._owners(fwd, bwd)
+        which = np.flatnonzero(foreign)
+        points = fwd.points.copy()
+        fok[which] = False
+        if len(which) == 0:
+            return points
+        find = self._own_closest_reference if reference else self._own_closest
+        j = find(positions, which, owner)
+        got = j >= 0
+        which, j = which[got], j[got]
+        points[which] = self.target_vertices[j]
+        o = self.options
+        ok = np.linalg.norm(points[which] - positions[which], axis=1) <= o.max_distance
+        if np.isfinite(o.normal_min):
+            dot = np.einsum("ij,ij->i", normals[which], self.target_vertex_normals[j])
+            ok &= dot >= o.normal_min
+        fok[which] = ok
+        return points
 
     def _reciprocal(self, positions: np.ndarray, fwd: ClosestPoints, bwd: ClosestPoints,
                     bok: np.ndarray) -> None:
@@ -437,13 +517,17 @@ class SurfaceCorrespondences:
         fwd, fok = self.forward(positions, vnormals)
         bwd, bok = self.backward(positions, template_face_normals=fnormals)
         self._reciprocal(positions, fwd, bwd, bok)
+        fwd_points = fwd.points
         if self.options.bone_aware and self.target_labels is None:
-            _claimed_tests(
-                fok, fwd.face, fwd.barycentric, bwd.face, bwd.barycentric, self.target_faces,
-                self.template_faces, self.vertex_bone,
-            )  # fmt: skip
+            if self.options.exclusive:
+                fwd_points = self._exclusive(positions, vnormals, fwd, bwd, fok)
+            else:
+                _claimed_tests(
+                    fok, fwd.face, fwd.barycentric, bwd.face, bwd.barycentric,
+                    self.target_faces, self.template_faces, self.vertex_bone,
+                )  # fmt: skip
         disp, valid = _blend(
-            positions, fwd.points, fok, self.target_vertices, bwd.points, bwd.face,
+            positions, fwd_points, fok, self.target_vertices, bwd.points, bwd.face,
             bwd.barycentric, bok, self.template_faces, float(self.options.blend),
         )  # fmt: skip
         return SurfaceMatches(
@@ -497,8 +581,12 @@ class SurfaceCorrespondences:
         fwd, fok = self.forward_reference(positions, normals)
         bwd, bok = self.backward_reference(positions)
         self._reciprocal(positions, fwd, bwd, bok)
+        fwd_points = fwd.points
         if self.options.bone_aware and self.target_labels is None:
-            fok &= self._claimed_by_own_bone(fwd, bwd)
+            if self.options.exclusive:
+                fwd_points = self._exclusive(positions, normals, fwd, bwd, fok, reference=True)
+            else:
+                fok &= self._claimed_by_own_bone(fwd, bwd)
 
         # Backward vectors y_k - z_k spread to the hit triangle's corners with weights w.
         vec = self.target_vertices[bok] - bwd.points[bok]
@@ -514,7 +602,7 @@ class SurfaceCorrespondences:
         back = np.zeros((n, 3))
         back[has_b] = acc[has_b] / wsum[has_b, None]
 
-        f = fwd.points - positions
+        f = fwd_points - positions
         beta = self.options.blend
         disp = np.zeros((n, 3))
         both = fok & has_b
