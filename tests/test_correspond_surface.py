@@ -201,3 +201,55 @@ def test_bad_method_raises():
     f = np.array([[0, 1, 2]])
     with pytest.raises(TemplateError, match="method"):
         SurfaceCorrespondences(v, f, f, np.zeros(3, dtype=int), method="fortran")
+
+
+def test_own_closest_matches_brute_force(case):
+    """The k-d tree over (t_k, L l_k) finds, per listed vertex, the closest target vertex
+    claimed by its own bone, as a brute-force search per bone does; -1 where its bone
+    claims none."""
+    t, tv, tf = case
+    corr = SurfaceCorrespondences(tv, tf, t.faces, t.vertex_bone)
+    rng = np.random.default_rng(3)
+    owner = rng.integers(0, t.n_bones, len(tv))
+    owner[owner == 5] = 4  # bone 5 claims no target vertex
+    x = t.rest + rng.normal(0, 2.0, t.rest.shape)
+    which = rng.choice(len(x), 400, replace=False)
+    which = np.union1d(which, np.flatnonzero(t.vertex_bone == 5)[:3])
+    fast = corr._own_closest(x, which, owner)
+    ref = corr._own_closest_reference(x, which, owner)
+    np.testing.assert_array_equal(fast, ref)
+    none = t.vertex_bone[which] == 5
+    assert none.any() and (fast[none] == -1).all() and (fast[~none] >= 0).all()
+    assert (owner[fast[~none]] == t.vertex_bone[which[~none]]).all()
+
+
+def test_exclusive_pair_goes_to_own_territory():
+    """Two touching boxes in one fused target: a vertex of bone 0 pushed inside bone 1's
+    target is matched (exclusive) to bone 0's own target vertex, not rejected or pulled
+    deeper into bone 1 (bone_aware only)."""
+    import trimesh
+
+    a = trimesh.creation.box((10.0, 10.0, 10.0)).subdivide().subdivide()
+    b = a.copy()
+    b.apply_translation((0.0, 0.0, -11.0))  # 1 mm gap below a
+    tv = np.concatenate([a.vertices, b.vertices])
+    tf = np.concatenate([a.faces, b.faces + len(a.vertices)])
+    x = tv.copy()
+    vb = np.repeat([0, 1], len(a.vertices))
+    bottom = np.flatnonzero((vb == 0) & (np.abs(x[:, 2] + 5.0) < 1e-9)
+                            & (np.abs(x[:, 0]) < 3) & (np.abs(x[:, 1]) < 3))
+    x[bottom, 2] -= 2.5  # 1.5 mm into b: nearest target is b's top face
+    res = {}
+    for exclusive in (False, True):
+        opts = CorrespondenceOptions(bone_aware=True, exclusive=exclusive)
+        corr = SurfaceCorrespondences(tv, tf, np.concatenate([a.faces, b.faces + len(a.vertices)]),
+                                      vb, options=opts)
+        res[exclusive] = corr(x), SurfaceCorrespondences(
+            tv, tf, corr.template_faces, vb, options=opts, method="numpy")(x)
+    for m in res[False]:
+        assert not m.forward_valid[bottom].any()
+    for m in res[True]:
+        assert m.forward_valid[bottom].all()
+        goal = x[bottom] + m.displacement[bottom]
+        # pulled up, toward a's bottom face (z = -5), never down into b (top z = -6)
+        assert (goal[:, 2] > x[bottom, 2] + 0.5).all()

@@ -52,7 +52,6 @@ from dataclasses import dataclass
 
 import numba as nb
 import numpy as np
-
 from scipy.spatial import cKDTree
 
 from ..geometry.closest import ClosestPoints, TriangleBVH
