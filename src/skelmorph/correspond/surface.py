@@ -35,9 +35,11 @@ where two bones touch in a fused target, a talus vertex beyond its true surface,
 inside the calcaneus) does not keep that pair: it takes instead the closest target vertex
 claimed by ``b``, ``y_i = argmin_{k: l_k = b} |t_k - x_i|`` (one k-d tree over
 ``(t_k, L l_k)`` with ``L`` above the scene's extent; its normal test uses the target
-vertex normal; no statistical test, as its distance measures how far the vertex is out of
-its bone's territory, not an outlier). Without ``exclusive`` such a pair is only rejected,
-and a part of a bone that the template has and the target's bone lacks has no pull back.
+vertex normal; its distance is at most ``exclusive_reach`` x the bone's diagonal: a part of
+a bone out of its territory, not a bone the target shows only in part, pulled toward the
+cut, nor one captured by its neighbour, which the re-seeding handles). Without ``exclusive`` such a
+pair is only rejected, and a part of a bone that the template has and the target's bone
+lacks has no pull back.
 All exact point-to-triangle distances (the exclusive pairs: to target vertices), float64, mm.
 
 Speed: the two tree queries (each hinted by the last iteration's faces) plus fused numba
@@ -100,6 +102,7 @@ class CorrespondenceOptions:
     reciprocal: float = 0.5  # keep backward pairs with |y_k - y(z_k)| <= this |y_k - z_k| + s
     exclusive: bool = True  # with bone_aware: a vertex whose closest target point another
     #                        bone claims takes the closest target vertex its own bone claims
+    exclusive_reach: float = 0.2  # ... when within this x its bone's diagonal
 
 
 def _on_border(hit: ClosestPoints, faces: np.ndarray, border: np.ndarray) -> np.ndarray:
@@ -333,6 +336,9 @@ class SurfaceCorrespondences:
             weights=face_areas(self.target_vertices, self.target_faces))
         n = len(self.vertex_bone)
         self.template_border = boundary_vertices(self.template_faces, n)
+        order = np.argsort(self.vertex_bone, kind="stable")
+        starts = np.flatnonzero(np.diff(self.vertex_bone[order], prepend=-1))
+        self._bone_runs = (order, starts, self.vertex_bone[order][starts])
         self._template_bvh: TriangleBVH | None = None
         self._forward_hint: np.ndarray | None = None
         self._backward_hint: np.ndarray | None = None
@@ -444,6 +450,16 @@ class SurfaceCorrespondences:
         out[found] = keep[j[found]]
         return out
 
+    def _bone_diagonals(self, positions: np.ndarray) -> np.ndarray:
+        """(n_bones,) diagonal of each bone's bounding box at ``positions`` (mm; 0 for a
+        bone without vertices)."""
+        order, starts, bones = self._bone_runs
+        p = positions[order]
+        out = np.zeros(int(self.vertex_bone.max()) + 1)
+        out[bones] = np.linalg.norm(np.maximum.reduceat(p, starts, axis=0)
+                                    - np.minimum.reduceat(p, starts, axis=0), axis=1)
+        return out
+
     def _own_closest_reference(self, positions: np.ndarray, which: np.ndarray,
                                owner: np.ndarray) -> np.ndarray:
         """Slow reference of :meth:`_own_closest` (brute force per bone, numpy)."""
@@ -462,7 +478,7 @@ class SurfaceCorrespondences:
                    bwd: ClosestPoints, fok: np.ndarray, reference: bool = False) -> np.ndarray:
         """Exclusive target points (module docstring): forward points (N, 3) with each
         vertex whose hit another bone claims sent to its own bone's closest claimed target
-        vertex; ``fok`` updated in place (that pair's normal test and distance cap)."""
+        vertex; ``fok`` updated in place (that pair's normal test, its reach)."""
         owner, foreign = self._owners(fwd, bwd)
         which = np.flatnonzero(foreign)
         points = fwd.points.copy()
@@ -475,7 +491,9 @@ class SurfaceCorrespondences:
         which, j = which[got], j[got]
         points[which] = self.target_vertices[j]
         o = self.options
-        ok = np.linalg.norm(points[which] - positions[which], axis=1) <= o.max_distance
+        reach = o.exclusive_reach * self._bone_diagonals(positions)[self.vertex_bone[which]]
+        ok = np.linalg.norm(points[which] - positions[which], axis=1) <= np.minimum(
+            reach, o.max_distance)
         if np.isfinite(o.normal_min):
             dot = np.einsum("ij,ij->i", normals[which], self.target_vertex_normals[j])
             ok &= dot >= o.normal_min
