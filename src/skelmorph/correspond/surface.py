@@ -29,17 +29,19 @@ finger's bone that a wrong pose left uncovered must still pull its template bone
 
 **Exclusive target points** (``bone_aware`` and ``exclusive``, unlabelled target): each
 target vertex ``k`` is claimed by one template bone, ``l_k``, the bone of the template
-triangle its backward closest point ``z_k`` lies on. A template vertex ``i`` of bone ``b``
-whose forward closest point lies on a target point claimed by another bone (``l != b``:
-where two bones touch in a fused target, a talus vertex beyond its true surface, over or
-inside the calcaneus) does not keep that pair: it takes instead the closest target vertex
-claimed by ``b``, ``y_i = argmin_{k: l_k = b} |t_k - x_i|`` (one k-d tree over
-``(t_k, L l_k)`` with ``L`` above the scene's extent; its normal test uses the target
-vertex normal; its distance is at most ``exclusive_reach`` x the bone's diagonal: a part of
-a bone out of its territory, not a bone the target shows only in part, pulled toward the
-cut, nor one captured by its neighbour, which the re-seeding handles). Without ``exclusive`` such a
-pair is only rejected, and a part of a bone that the template has and the target's bone
-lacks has no pull back.
+triangle its backward closest point ``z_k`` lies on, when their normals agree
+(``dot >= normal_min``); otherwise by none (contact-aware: the calcaneus facet just under a
+talus is the other side of a contact, or a gap). A template vertex ``i`` of bone ``b``
+whose forward closest point lies on a target point not claimed by ``b`` (where two bones
+touch in a fused target: a talus vertex beyond its true surface, over or inside the
+calcaneus) does not keep that pair: it takes instead the closest target vertex claimed by
+``b``, ``y_i = argmin_{k: l_k = b} |t_k - x_i|`` (one k-d tree over ``(t_k, L l_k)`` with
+``L`` above the scene's extent), with the normal test on the target vertex normal, and at
+most ``exclusive_reach`` x the bone's diagonal away (a part of a bone out of its territory;
+not a bone the target shows only in part, pulled toward the cut, nor a bone captured by its
+neighbour, which the re-seeding handles). Without ``exclusive`` such a pair is only
+rejected, and a part of a bone that the template has and the target's bone lacks has no
+pull back.
 All exact point-to-triangle distances (the exclusive pairs: to target vertices), float64, mm.
 
 Speed: the two tree queries (each hinted by the last iteration's faces) plus fused numba
@@ -419,12 +421,20 @@ class SurfaceCorrespondences:
         """
         return ~self._owners(fwd, bwd)[1]
 
-    def _owners(self, fwd: ClosestPoints, bwd: ClosestPoints) -> tuple[np.ndarray, np.ndarray]:
+    def _owners(self, fwd: ClosestPoints, bwd: ClosestPoints,
+                template_face_normals: np.ndarray | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
         """``(l, foreign)``: the bone ``l_k`` claiming each target vertex (the bone of its
         backward closest point's largest-weight corner), and per template vertex whether
-        its forward hit (largest-weight corner) is claimed by another bone."""
+        its forward hit (largest-weight corner) is claimed by another bone. With
+        ``template_face_normals`` (F, 3), a target vertex whose normal disagrees with the
+        template triangle it hits (``dot < normal_min``: the other side of a contact, a
+        calcaneus facet under a talus) is claimed by none (``l_k = -1``)."""
         bf = np.where(bwd.face >= 0, bwd.face, 0)
         owner = self.vertex_bone[self.template_faces[bf, np.argmax(bwd.barycentric, axis=1)]]
+        if template_face_normals is not None and np.isfinite(self.options.normal_min):
+            dot = np.einsum("ij,ij->i", self.target_vertex_normals, template_face_normals[bf])
+            owner = np.where(dot >= self.options.normal_min, owner, -1)
         ff = np.where(fwd.face >= 0, fwd.face, 0)
         hit_vertex = self.target_faces[ff, np.argmax(fwd.barycentric, axis=1)]
         return owner, owner[hit_vertex] != self.vertex_bone
@@ -474,12 +484,13 @@ class SurfaceCorrespondences:
                 out[r] = mine[np.argmin(d)]
         return out
 
-    def _exclusive(self, positions: np.ndarray, normals: np.ndarray, fwd: ClosestPoints,
-                   bwd: ClosestPoints, fok: np.ndarray, reference: bool = False) -> np.ndarray:
+    def _exclusive(self, positions: np.ndarray, normals: np.ndarray,
+                   template_face_normals: np.ndarray, fwd: ClosestPoints, bwd: ClosestPoints,
+                   fok: np.ndarray, reference: bool = False) -> np.ndarray:
         """Exclusive target points (module docstring): forward points (N, 3) with each
         vertex whose hit another bone claims sent to its own bone's closest claimed target
         vertex; ``fok`` updated in place (that pair's normal test, its reach)."""
-        owner, foreign = self._owners(fwd, bwd)
+        owner, foreign = self._owners(fwd, bwd, template_face_normals)
         which = np.flatnonzero(foreign)
         points = fwd.points.copy()
         fok[which] = False
@@ -537,7 +548,7 @@ class SurfaceCorrespondences:
         fwd_points = fwd.points
         if self.options.bone_aware and self.target_labels is None:
             if self.options.exclusive:
-                fwd_points = self._exclusive(positions, vnormals, fwd, bwd, fok)
+                fwd_points = self._exclusive(positions, vnormals, fnormals, fwd, bwd, fok)
             else:
                 _claimed_tests(
                     fok, fwd.face, fwd.barycentric, bwd.face, bwd.barycentric,
@@ -601,7 +612,9 @@ class SurfaceCorrespondences:
         fwd_points = fwd.points
         if self.options.bone_aware and self.target_labels is None:
             if self.options.exclusive:
-                fwd_points = self._exclusive(positions, normals, fwd, bwd, fok, reference=True)
+                fwd_points = self._exclusive(
+                    positions, normals, face_normals(positions, self.template_faces), fwd, bwd,
+                    fok, reference=True)
             else:
                 fok &= self._claimed_by_own_bone(fwd, bwd)
 
