@@ -253,3 +253,24 @@ def test_exclusive_pair_goes_to_own_territory():
         goal = x[bottom] + m.displacement[bottom]
         # pulled up, toward a's bottom face (z = -5), never down into b (top z = -6)
         assert (goal[:, 2] > x[bottom, 2] + 0.5).all()
+
+
+def test_closest_on_ring_matches_brute_force(case):
+    """The closest point on the triangles around a target vertex, against a search of
+    every triangle that has that vertex as a corner."""
+    from skelmorph.geometry.closest import point_triangle_closest
+
+    t, tv, tf = case
+    corr = SurfaceCorrespondences(tv, tf, t.faces, t.vertex_bone)
+    rng = np.random.default_rng(4)
+    j = rng.choice(len(tv), 60, replace=False)
+    p = tv[j] + rng.normal(0, 1.5, (60, 3))
+    points, faces = corr._closest_on_ring(p, j)
+    for q, k, got, f in zip(p, j, points, faces, strict=True):
+        ring = np.flatnonzero((tf == k).any(axis=1))
+        tri = tv[tf[ring]]
+        d, bary = point_triangle_closest(np.repeat(q[None], len(ring), 0), tri)
+        best = np.argmin(d)
+        assert k in tf[f]
+        np.testing.assert_allclose(np.linalg.norm(got - q), d[best], atol=1e-9)
+        np.testing.assert_allclose(got, bary[best] @ tri[best], atol=1e-9)

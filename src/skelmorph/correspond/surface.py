@@ -35,14 +35,15 @@ talus is the other side of a contact, or a gap). A template vertex ``i`` of bone
 whose forward closest point lies on a target point not claimed by ``b`` (where two bones
 touch in a fused target: a talus vertex beyond its true surface, over or inside the
 calcaneus) does not keep that pair: it takes instead the closest target vertex claimed by
-``b``, ``y_i = argmin_{k: l_k = b} |t_k - x_i|`` (one k-d tree over ``(t_k, L l_k)`` with
-``L`` above the scene's extent), with the normal test on the target vertex normal, and at
-most ``exclusive_reach`` x the bone's diagonal away (a part of a bone out of its territory;
-not a bone the target shows only in part, pulled toward the cut, nor a bone captured by its
-neighbour, which the re-seeding handles). Without ``exclusive`` such a pair is only
+``b``, ``t_j``, ``j = argmin_{k: l_k = b} |t_k - x_i|`` (one k-d tree over ``(t_k, L l_k)``
+with ``L`` above the scene's extent), refined to the closest point on the triangles around
+``t_j``, with the normal test on that triangle's normal, and at most ``exclusive_reach`` x
+the bone's diagonal away (a part of a bone out of its territory; not a bone the target
+shows only in part, pulled toward the cut, nor a bone captured by its neighbour, which the
+re-seeding handles). Without ``exclusive`` such a pair is only
 rejected, and a part of a bone that the template has and the target's bone lacks has no
 pull back.
-All exact point-to-triangle distances (the exclusive pairs: to target vertices), float64, mm.
+All exact point-to-triangle distances, float64, mm.
 
 Speed: the two tree queries (each hinted by the last iteration's faces) plus fused numba
 kernels for the rest: template face and vertex normals in one pass, the rejection tests
@@ -58,7 +59,7 @@ import numba as nb
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..geometry.closest import ClosestPoints, TriangleBVH
+from ..geometry.closest import ClosestPoints, TriangleBVH, point_triangle_closest
 from ..geometry.mesh import (
     boundary_vertices,
     connected_components,
@@ -333,6 +334,10 @@ class SurfaceCorrespondences:
         self.target_border = boundary_vertices(self.target_faces, len(self.target_vertices))
         self.target_edge = median_edge_length(self.target_vertices, self.target_faces)
         self.target_parts = connected_components(self.target_faces, len(self.target_vertices))
+        corners = self.target_faces.ravel()
+        self._ring_faces = np.argsort(corners, kind="stable") // 3  # faces of each vertex,
+        self._ring_start = np.concatenate(  # vertex k's: _ring_faces[start[k]:start[k+1]]
+            [[0], np.cumsum(np.bincount(corners, minlength=len(self.target_vertices)))])
         self.target_part_areas = np.bincount(
             self.target_parts[self.target_faces[:, 0]],
             weights=face_areas(self.target_vertices, self.target_faces))
@@ -460,6 +465,19 @@ class SurfaceCorrespondences:
         out[found] = keep[j[found]]
         return out
 
+    def _closest_on_ring(self, points: np.ndarray, j: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """Closest points (P, 3) to ``points`` on the triangles around target vertex
+        ``j[p]`` each (exact point-to-triangle), and the triangle of each."""
+        start, count = self._ring_start[j], np.diff(self._ring_start)[j]
+        row = np.repeat(np.arange(len(j)), count)
+        first = np.cumsum(count) - count
+        faces = self._ring_faces[start[row] + np.arange(len(row)) - first[row]]
+        tri = self.target_vertices[self.target_faces[faces]]
+        d, bary = point_triangle_closest(points[row], tri)
+        pick = np.lexsort((d, row))[first]  # the nearest triangle of each row
+        return np.einsum("pj,pjd->pd", bary[pick], tri[pick]), faces[pick]
+
     def _bone_diagonals(self, positions: np.ndarray) -> np.ndarray:
         """(n_bones,) diagonal of each bone's bounding box at ``positions`` (mm; 0 for a
         bone without vertices)."""
@@ -500,13 +518,13 @@ class SurfaceCorrespondences:
         j = find(positions, which, owner)
         got = j >= 0
         which, j = which[got], j[got]
-        points[which] = self.target_vertices[j]
+        points[which], face = self._closest_on_ring(positions[which], j)
         o = self.options
         reach = o.exclusive_reach * self._bone_diagonals(positions)[self.vertex_bone[which]]
         ok = np.linalg.norm(points[which] - positions[which], axis=1) <= np.minimum(
             reach, o.max_distance)
         if np.isfinite(o.normal_min):
-            dot = np.einsum("ij,ij->i", normals[which], self.target_vertex_normals[j])
+            dot = np.einsum("ij,ij->i", normals[which], self.target_face_normals[face])
             ok &= dot >= o.normal_min
         fok[which] = ok
         return points
