@@ -147,7 +147,7 @@ def _assert_same(corr, positions, fm, rm):
 
 
 @pytest.mark.parametrize("kind", ["plain", "labelled", "holes"])
-@pytest.mark.parametrize("bone_aware", [False, True])
+@pytest.mark.parametrize("bone_aware", [False, True, "exclusive"])
 def test_fast_path_matches_numpy_reference(subject_case, kind, bone_aware):
     """Fast kernels vs the numpy reference over a registration-like path of positions:
     an unlabelled target, a labelled one (with unknowns), and both surfaces with holes
@@ -158,7 +158,8 @@ def test_fast_path_matches_numpy_reference(subject_case, kind, bone_aware):
     if kind == "holes":
         tf = tf[np.arange(len(tf)) % 9 != 0]
         faces = faces[np.arange(len(faces)) % 11 != 0]
-    opts = CorrespondenceOptions(bone_aware=bone_aware)
+    opts = CorrespondenceOptions(bone_aware=bool(bone_aware),
+                                 exclusive=bone_aware == "exclusive")
     make = lambda method: SurfaceCorrespondences(  # noqa: E731
         sub.target_vertices, tf, faces, t.vertex_bone,
         target_labels=labels, options=opts, method=method)

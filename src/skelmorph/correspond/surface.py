@@ -103,7 +103,7 @@ class CorrespondenceOptions:
     #                          whose nearest template bone is another bone
     max_distance: float = np.inf  # absolute cap (mm)
     reciprocal: float = 0.5  # keep backward pairs with |y_k - y(z_k)| <= this |y_k - z_k| + s
-    exclusive: bool = True  # with bone_aware: a vertex whose closest target point another
+    exclusive: bool = False  # with bone_aware: a vertex whose closest target point another
     #                        bone claims takes the closest target vertex its own bone claims
     exclusive_reach: float = 0.2  # ... when within this x its bone's diagonal
 
