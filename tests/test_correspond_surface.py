@@ -266,7 +266,7 @@ def test_closest_on_ring_matches_brute_force(case):
     rng = np.random.default_rng(4)
     j = rng.choice(len(tv), 60, replace=False)
     p = tv[j] + rng.normal(0, 1.5, (60, 3))
-    points, faces = corr._closest_on_ring(p, j)
+    points, faces, _ = corr._closest_on_ring(p, j)
     for q, k, got, f in zip(p, j, points, faces, strict=True):
         ring = np.flatnonzero((tf == k).any(axis=1))
         tri = tv[tf[ring]]

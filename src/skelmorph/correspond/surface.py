@@ -37,12 +37,12 @@ touch in a fused target: a talus vertex beyond its true surface, over or inside 
 calcaneus) does not keep that pair: it takes instead the closest target vertex claimed by
 ``b``, ``t_j``, ``j = argmin_{k: l_k = b} |t_k - x_i|`` (one k-d tree over ``(t_k, L l_k)``
 with ``L`` above the scene's extent), refined to the closest point on the triangles around
-``t_j``, with the normal test on that triangle's normal, and at most ``exclusive_reach`` x
-the bone's diagonal away (a part of a bone out of its territory; not a bone the target
-shows only in part, pulled toward the cut, nor a bone captured by its neighbour, which the
-re-seeding handles). Without ``exclusive`` such a pair is only
-rejected, and a part of a bone that the template has and the target's bone lacks has no
-pull back.
+``t_j``, with the normal test on that triangle's normal and the border test (not on an
+open border: a bone cut by the field of view is not pulled toward the cut), and at most
+``exclusive_reach`` x the bone's diagonal away (a part of a bone out of its territory, not
+a bone captured by its neighbour, which the re-seeding handles). Without ``exclusive``
+such a pair is only rejected, and a part of a bone that the template has and the target's
+bone lacks has no pull back.
 All exact point-to-triangle distances, float64, mm.
 
 Speed: the two tree queries (each hinted by the last iteration's faces) plus fused numba
@@ -468,7 +468,8 @@ class SurfaceCorrespondences:
     def _closest_on_ring(self, points: np.ndarray, j: np.ndarray
                          ) -> tuple[np.ndarray, np.ndarray]:
         """Closest points (P, 3) to ``points`` on the triangles around target vertex
-        ``j[p]`` each (exact point-to-triangle), and the triangle of each."""
+        ``j[p]`` each (exact point-to-triangle), the triangle of each and its barycentric
+        weights (P, 3)."""
         start, count = self._ring_start[j], np.diff(self._ring_start)[j]
         row = np.repeat(np.arange(len(j)), count)
         first = np.cumsum(count) - count
@@ -476,7 +477,7 @@ class SurfaceCorrespondences:
         tri = self.target_vertices[self.target_faces[faces]]
         d, bary = point_triangle_closest(points[row], tri)
         pick = np.lexsort((d, row))[first]  # the nearest triangle of each row
-        return np.einsum("pj,pjd->pd", bary[pick], tri[pick]), faces[pick]
+        return np.einsum("pj,pjd->pd", bary[pick], tri[pick]), faces[pick], bary[pick]
 
     def _bone_diagonals(self, positions: np.ndarray) -> np.ndarray:
         """(n_bones,) diagonal of each bone's bounding box at ``positions`` (mm; 0 for a
@@ -518,7 +519,7 @@ class SurfaceCorrespondences:
         j = find(positions, which, owner)
         got = j >= 0
         which, j = which[got], j[got]
-        points[which], face = self._closest_on_ring(positions[which], j)
+        points[which], face, bary = self._closest_on_ring(positions[which], j)
         o = self.options
         reach = o.exclusive_reach * self._bone_diagonals(positions)[self.vertex_bone[which]]
         ok = np.linalg.norm(points[which] - positions[which], axis=1) <= np.minimum(
@@ -526,6 +527,8 @@ class SurfaceCorrespondences:
         if np.isfinite(o.normal_min):
             dot = np.einsum("ij,ij->i", normals[which], self.target_face_normals[face])
             ok &= dot >= o.normal_min
+        if o.reject_borders and self.target_border.any():  # not toward a cut (open border)
+            ok &= ~np.all(self.target_border[self.target_faces[face]] | (bary <= 1e-9), axis=1)
         fok[which] = ok
         return points
 
