@@ -39,8 +39,11 @@ calcaneus) does not keep that pair: it takes instead the closest target vertex c
 with ``L`` above the scene's extent), refined to the closest point on the triangles around
 ``t_j``, with the normal test on that triangle's normal and the border test (not on an
 open border: a bone cut by the field of view is not pulled toward the cut), and at most
-``exclusive_reach`` x the bone's diagonal away (a part of a bone out of its territory, not
-a bone captured by its neighbour, which the re-seeding handles). Without ``exclusive``
+``exclusive_reach`` x the bone's thickness (the smallest side of its bounding box) and
+``exclusive_ratio`` x the vertex's distance
+to the target (+ ``s``) away (a part of a bone out of its territory; not a bone captured by
+its neighbour, which the re-seeding handles, nor the end of a bone cut by the field of
+view, near another bone and far from its own cut part). Without ``exclusive``
 such a pair is only rejected, and a part of a bone that the template has and the target's
 bone lacks has no pull back.
 All exact point-to-triangle distances, float64, mm.
@@ -105,7 +108,8 @@ class CorrespondenceOptions:
     reciprocal: float = 0.5  # keep backward pairs with |y_k - y(z_k)| <= this |y_k - z_k| + s
     exclusive: bool = False  # with bone_aware: a vertex whose closest target point another
     #                        bone claims takes the closest target vertex its own bone claims
-    exclusive_reach: float = 0.2  # ... when within this x its bone's diagonal
+    exclusive_reach: float = 0.25  # ... when within this x its bone's thickness
+    exclusive_ratio: float = 3.0  # ... and within this x its closest target distance + s
 
 
 def _on_border(hit: ClosestPoints, faces: np.ndarray, border: np.ndarray) -> np.ndarray:
@@ -479,14 +483,14 @@ class SurfaceCorrespondences:
         pick = np.lexsort((d, row))[first]  # the nearest triangle of each row
         return np.einsum("pj,pjd->pd", bary[pick], tri[pick]), faces[pick], bary[pick]
 
-    def _bone_diagonals(self, positions: np.ndarray) -> np.ndarray:
-        """(n_bones,) diagonal of each bone's bounding box at ``positions`` (mm; 0 for a
-        bone without vertices)."""
+    def _bone_thickness(self, positions: np.ndarray) -> np.ndarray:
+        """(n_bones,) smallest side of each bone's bounding box at ``positions`` (mm; 0 for
+        a bone without vertices): the size of a long bone's ends, not its length."""
         order, starts, bones = self._bone_runs
         p = positions[order]
         out = np.zeros(int(self.vertex_bone.max()) + 1)
-        out[bones] = np.linalg.norm(np.maximum.reduceat(p, starts, axis=0)
-                                    - np.minimum.reduceat(p, starts, axis=0), axis=1)
+        out[bones] = (np.maximum.reduceat(p, starts, axis=0)
+                      - np.minimum.reduceat(p, starts, axis=0)).min(axis=1)
         return out
 
     def _own_closest_reference(self, positions: np.ndarray, which: np.ndarray,
@@ -521,9 +525,10 @@ class SurfaceCorrespondences:
         which, j = which[got], j[got]
         points[which], face, bary = self._closest_on_ring(positions[which], j)
         o = self.options
-        reach = o.exclusive_reach * self._bone_diagonals(positions)[self.vertex_bone[which]]
-        ok = np.linalg.norm(points[which] - positions[which], axis=1) <= np.minimum(
-            reach, o.max_distance)
+        reach = o.exclusive_reach * self._bone_thickness(positions)[self.vertex_bone[which]]
+        d = np.linalg.norm(points[which] - positions[which], axis=1)
+        ok = (d <= np.minimum(reach, o.max_distance)) & (
+            d <= o.exclusive_ratio * fwd.distance[which] + self.target_edge)
         if np.isfinite(o.normal_min):
             dot = np.einsum("ij,ij->i", normals[which], self.target_face_normals[face])
             ok &= dot >= o.normal_min
