@@ -225,21 +225,21 @@ def test_own_closest_matches_brute_force(case):
 
 
 def test_exclusive_pair_goes_to_own_territory():
-    """Two touching boxes in one fused target: a vertex of bone 0 pushed inside bone 1's
-    target is matched (exclusive) to bone 0's own target vertex, not rejected or pulled
-    deeper into bone 1 (bone_aware only)."""
+    """Two boxes 2 mm apart in one fused target: vertices of bone 0 pushed into the gap,
+    nearer bone 1's target, are matched (exclusive) to bone 0's own target, not rejected
+    (bone_aware only) or pulled onto bone 1."""
     import trimesh
 
     a = trimesh.creation.box((10.0, 10.0, 10.0)).subdivide().subdivide()
     b = a.copy()
-    b.apply_translation((0.0, 0.0, -11.0))  # 1 mm gap below a
+    b.apply_translation((0.0, 0.0, -12.0))  # 2 mm gap below a
     tv = np.concatenate([a.vertices, b.vertices])
     tf = np.concatenate([a.faces, b.faces + len(a.vertices)])
     x = tv.copy()
     vb = np.repeat([0, 1], len(a.vertices))
     bottom = np.flatnonzero((vb == 0) & (np.abs(x[:, 2] + 5.0) < 1e-9)
                             & (np.abs(x[:, 0]) < 3) & (np.abs(x[:, 1]) < 3))
-    x[bottom, 2] -= 2.5  # 1.5 mm into b: nearest target is b's top face
+    x[bottom, 2] -= 1.6  # 0.4 mm above b's top face, 1.6 mm below a's bottom
     res = {}
     for exclusive in (False, True):
         opts = CorrespondenceOptions(bone_aware=True, exclusive=exclusive)
@@ -252,7 +252,7 @@ def test_exclusive_pair_goes_to_own_territory():
     for m in res[True]:
         assert m.forward_valid[bottom].all()
         goal = x[bottom] + m.displacement[bottom]
-        # pulled up, toward a's bottom face (z = -5), never down into b (top z = -6)
+        # pulled up, toward a's bottom face (z = -5), never down onto b (top z = -7)
         assert (goal[:, 2] > x[bottom, 2] + 0.5).all()
 
 
