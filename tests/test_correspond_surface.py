@@ -147,7 +147,7 @@ def _assert_same(corr, positions, fm, rm):
 
 
 @pytest.mark.parametrize("kind", ["plain", "labelled", "holes"])
-@pytest.mark.parametrize("bone_aware", [False, True])
+@pytest.mark.parametrize("bone_aware", [False, True, "exclusive"])
 def test_fast_path_matches_numpy_reference(subject_case, kind, bone_aware):
     """Fast kernels vs the numpy reference over a registration-like path of positions:
     an unlabelled target, a labelled one (with unknowns), and both surfaces with holes
@@ -158,7 +158,8 @@ def test_fast_path_matches_numpy_reference(subject_case, kind, bone_aware):
     if kind == "holes":
         tf = tf[np.arange(len(tf)) % 9 != 0]
         faces = faces[np.arange(len(faces)) % 11 != 0]
-    opts = CorrespondenceOptions(bone_aware=bone_aware)
+    opts = CorrespondenceOptions(bone_aware=bool(bone_aware),
+                                 exclusive=bone_aware == "exclusive")
     make = lambda method: SurfaceCorrespondences(  # noqa: E731
         sub.target_vertices, tf, faces, t.vertex_bone,
         target_labels=labels, options=opts, method=method)
@@ -201,3 +202,76 @@ def test_bad_method_raises():
     f = np.array([[0, 1, 2]])
     with pytest.raises(TemplateError, match="method"):
         SurfaceCorrespondences(v, f, f, np.zeros(3, dtype=int), method="fortran")
+
+
+def test_own_closest_matches_brute_force(case):
+    """The k-d tree over (t_k, L l_k) finds, per listed vertex, the closest target vertex
+    claimed by its own bone, as a brute-force search per bone does; -1 where its bone
+    claims none."""
+    t, tv, tf = case
+    corr = SurfaceCorrespondences(tv, tf, t.faces, t.vertex_bone)
+    rng = np.random.default_rng(3)
+    owner = rng.integers(0, t.n_bones, len(tv))
+    owner[owner == 5] = 4  # bone 5 claims no target vertex
+    x = t.rest + rng.normal(0, 2.0, t.rest.shape)
+    which = rng.choice(len(x), 400, replace=False)
+    which = np.union1d(which, np.flatnonzero(t.vertex_bone == 5)[:3])
+    fast = corr._own_closest(x, which, owner)
+    ref = corr._own_closest_reference(x, which, owner)
+    np.testing.assert_array_equal(fast, ref)
+    none = t.vertex_bone[which] == 5
+    assert none.any() and (fast[none] == -1).all() and (fast[~none] >= 0).all()
+    assert (owner[fast[~none]] == t.vertex_bone[which[~none]]).all()
+
+
+def test_exclusive_pair_goes_to_own_territory():
+    """Two boxes 2 mm apart in one fused target: vertices of bone 0 pushed into the gap,
+    nearer bone 1's target, are matched (exclusive) to bone 0's own target, not rejected
+    (bone_aware only) or pulled onto bone 1."""
+    import trimesh
+
+    a = trimesh.creation.box((10.0, 10.0, 10.0)).subdivide().subdivide()
+    b = a.copy()
+    b.apply_translation((0.0, 0.0, -12.0))  # 2 mm gap below a
+    tv = np.concatenate([a.vertices, b.vertices])
+    tf = np.concatenate([a.faces, b.faces + len(a.vertices)])
+    x = tv.copy()
+    vb = np.repeat([0, 1], len(a.vertices))
+    bottom = np.flatnonzero((vb == 0) & (np.abs(x[:, 2] + 5.0) < 1e-9)
+                            & (np.abs(x[:, 0]) < 3) & (np.abs(x[:, 1]) < 3))
+    x[bottom, 2] -= 1.6  # 0.4 mm above b's top face, 1.6 mm below a's bottom
+    res = {}
+    for exclusive in (False, True):
+        opts = CorrespondenceOptions(bone_aware=True, exclusive=exclusive)
+        corr = SurfaceCorrespondences(tv, tf, np.concatenate([a.faces, b.faces + len(a.vertices)]),
+                                      vb, options=opts)
+        res[exclusive] = corr(x), SurfaceCorrespondences(
+            tv, tf, corr.template_faces, vb, options=opts, method="numpy")(x)
+    for m in res[False]:
+        assert not m.forward_valid[bottom].any()
+    for m in res[True]:
+        assert m.forward_valid[bottom].all()
+        goal = x[bottom] + m.displacement[bottom]
+        # pulled up, toward a's bottom face (z = -5), never down onto b (top z = -7)
+        assert (goal[:, 2] > x[bottom, 2] + 0.5).all()
+
+
+def test_closest_on_ring_matches_brute_force(case):
+    """The closest point on the triangles around a target vertex, against a search of
+    every triangle that has that vertex as a corner."""
+    from skelmorph.geometry.closest import point_triangle_closest
+
+    t, tv, tf = case
+    corr = SurfaceCorrespondences(tv, tf, t.faces, t.vertex_bone)
+    rng = np.random.default_rng(4)
+    j = rng.choice(len(tv), 60, replace=False)
+    p = tv[j] + rng.normal(0, 1.5, (60, 3))
+    points, faces, _ = corr._closest_on_ring(p, j)
+    for q, k, got, f in zip(p, j, points, faces, strict=True):
+        ring = np.flatnonzero((tf == k).any(axis=1))
+        tri = tv[tf[ring]]
+        d, bary = point_triangle_closest(np.repeat(q[None], len(ring), 0), tri)
+        best = np.argmin(d)
+        assert k in tf[f]
+        np.testing.assert_allclose(np.linalg.norm(got - q), d[best], atol=1e-9)
+        np.testing.assert_allclose(got, bary[best] @ tri[best], atol=1e-9)

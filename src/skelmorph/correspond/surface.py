@@ -26,6 +26,26 @@ and would otherwise pull that bone over it; its backward pairs are dropped. With
 part every pair stays (a bone end the template does not reach yet is not reciprocal but
 must pull). A target fused into one part keeps all its pairs, and so does a small part (a
 finger's bone that a wrong pose left uncovered must still pull its template bone back).
+
+**Exclusive target points** (``bone_aware`` and ``exclusive``, unlabelled target): each
+target vertex ``k`` is claimed by one template bone, ``l_k``, the bone of the template
+triangle its backward closest point ``z_k`` lies on, when their normals agree
+(``dot >= normal_min``); otherwise by none (contact-aware: the calcaneus facet just under a
+talus is the other side of a contact, or a gap). A template vertex ``i`` of bone ``b``
+whose forward closest point lies on a target point not claimed by ``b`` (where two bones
+touch in a fused target: a talus vertex beyond its true surface, over or inside the
+calcaneus) does not keep that pair: it takes instead the closest target vertex claimed by
+``b``, ``t_j``, ``j = argmin_{k: l_k = b} |t_k - x_i|`` (one k-d tree over ``(t_k, L l_k)``
+with ``L`` above the scene's extent), refined to the closest point on the triangles around
+``t_j``, with the normal test on that triangle's normal and the border test (not on an
+open border: a bone cut by the field of view is not pulled toward the cut), and at most
+``exclusive_reach`` x the bone's thickness (the smallest side of its bounding box) and
+``exclusive_ratio`` x the vertex's distance
+to the target (+ ``s``) away (a part of a bone out of its territory; not a bone captured by
+its neighbour, which the re-seeding handles, nor the end of a bone cut by the field of
+view, near another bone and far from its own cut part). Without ``exclusive``
+such a pair is only rejected, and a part of a bone that the template has and the target's
+bone lacks has no pull back.
 All exact point-to-triangle distances, float64, mm.
 
 Speed: the two tree queries (each hinted by the last iteration's faces) plus fused numba
@@ -40,8 +60,9 @@ from dataclasses import dataclass
 
 import numba as nb
 import numpy as np
+from scipy.spatial import cKDTree
 
-from ..geometry.closest import ClosestPoints, TriangleBVH
+from ..geometry.closest import ClosestPoints, TriangleBVH, point_triangle_closest
 from ..geometry.mesh import (
     boundary_vertices,
     connected_components,
@@ -85,6 +106,10 @@ class CorrespondenceOptions:
     #                          whose nearest template bone is another bone
     max_distance: float = np.inf  # absolute cap (mm)
     reciprocal: float = 0.5  # keep backward pairs with |y_k - y(z_k)| <= this |y_k - z_k| + s
+    exclusive: bool = False  # with bone_aware: a vertex whose closest target point another
+    #                        bone claims takes the closest target vertex its own bone claims
+    exclusive_reach: float = 0.25  # ... when within this x its bone's thickness
+    exclusive_ratio: float = 3.0  # ... and within this x its closest target distance + s
 
 
 def _on_border(hit: ClosestPoints, faces: np.ndarray, border: np.ndarray) -> np.ndarray:
@@ -313,11 +338,18 @@ class SurfaceCorrespondences:
         self.target_border = boundary_vertices(self.target_faces, len(self.target_vertices))
         self.target_edge = median_edge_length(self.target_vertices, self.target_faces)
         self.target_parts = connected_components(self.target_faces, len(self.target_vertices))
+        corners = self.target_faces.ravel()
+        self._ring_faces = np.argsort(corners, kind="stable") // 3  # faces of each vertex,
+        self._ring_start = np.concatenate(  # vertex k's: _ring_faces[start[k]:start[k+1]]
+            [[0], np.cumsum(np.bincount(corners, minlength=len(self.target_vertices)))])
         self.target_part_areas = np.bincount(
             self.target_parts[self.target_faces[:, 0]],
             weights=face_areas(self.target_vertices, self.target_faces))
         n = len(self.vertex_bone)
         self.template_border = boundary_vertices(self.template_faces, n)
+        order = np.argsort(self.vertex_bone, kind="stable")
+        starts = np.flatnonzero(np.diff(self.vertex_bone[order], prepend=-1))
+        self._bone_runs = (order, starts, self.vertex_bone[order][starts])
         self._template_bvh: TriangleBVH | None = None
         self._forward_hint: np.ndarray | None = None
         self._backward_hint: np.ndarray | None = None
@@ -396,12 +428,114 @@ class SurfaceCorrespondences:
         with the largest barycentric weight. A vertex of bone ``b`` hitting a target point
         labelled ``l != b`` would slide toward the place another bone already occupies.
         """
+        return ~self._owners(fwd, bwd)[1]
+
+    def _owners(self, fwd: ClosestPoints, bwd: ClosestPoints,
+                template_face_normals: np.ndarray | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """``(l, foreign)``: the bone ``l_k`` claiming each target vertex (the bone of its
+        backward closest point's largest-weight corner), and per template vertex whether
+        its forward hit (largest-weight corner) is claimed by another bone. With
+        ``template_face_normals`` (F, 3), a target vertex whose normal disagrees with the
+        template triangle it hits (``dot < normal_min``: the other side of a contact, a
+        calcaneus facet under a talus) is claimed by none (``l_k = -1``)."""
         bf = np.where(bwd.face >= 0, bwd.face, 0)
-        corner = self.template_faces[bf, np.argmax(bwd.barycentric, axis=1)]
-        label = self.vertex_bone[corner]
+        owner = self.vertex_bone[self.template_faces[bf, np.argmax(bwd.barycentric, axis=1)]]
+        if template_face_normals is not None and np.isfinite(self.options.normal_min):
+            dot = np.einsum("ij,ij->i", self.target_vertex_normals, template_face_normals[bf])
+            owner = np.where(dot >= self.options.normal_min, owner, -1)
         ff = np.where(fwd.face >= 0, fwd.face, 0)
         hit_vertex = self.target_faces[ff, np.argmax(fwd.barycentric, axis=1)]
-        return label[hit_vertex] == self.vertex_bone
+        return owner, owner[hit_vertex] != self.vertex_bone
+
+    def _own_closest(self, positions: np.ndarray, which: np.ndarray, owner: np.ndarray
+                     ) -> np.ndarray:
+        """(len(which),) index of the closest target vertex claimed by each listed template
+        vertex's bone (-1: its bone claims none). One k-d tree over ``(t_k, L l_k)``: with
+        ``L`` above the extent of target and template, the nearest 4-d point of query
+        ``(x_i, L b_i)`` is the nearest 3-d point of bone ``b_i`` when there is one."""
+        bones = self.vertex_bone[which]
+        keep = np.flatnonzero(np.isin(owner, np.unique(bones)))
+        out = np.full(len(which), -1, dtype=np.int64)
+        if len(keep) == 0:
+            return out
+        lo = np.minimum(self.target_vertices.min(axis=0), positions.min(axis=0))
+        hi = np.maximum(self.target_vertices.max(axis=0), positions.max(axis=0))
+        big = 4.0 * float(np.linalg.norm(hi - lo)) + 1.0
+        pts = np.column_stack([self.target_vertices[keep], big * owner[keep]])
+        q = np.column_stack([positions[which], big * bones])
+        _, j = cKDTree(pts).query(q, distance_upper_bound=0.5 * big)
+        found = j < len(keep)
+        out[found] = keep[j[found]]
+        return out
+
+    def _closest_on_ring(self, points: np.ndarray, j: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """Closest points (P, 3) to ``points`` on the triangles around target vertex
+        ``j[p]`` each (exact point-to-triangle), the triangle of each and its barycentric
+        weights (P, 3)."""
+        start, count = self._ring_start[j], np.diff(self._ring_start)[j]
+        row = np.repeat(np.arange(len(j)), count)
+        first = np.cumsum(count) - count
+        faces = self._ring_faces[start[row] + np.arange(len(row)) - first[row]]
+        tri = self.target_vertices[self.target_faces[faces]]
+        d, bary = point_triangle_closest(points[row], tri)
+        pick = np.lexsort((d, row))[first]  # the nearest triangle of each row
+        return np.einsum("pj,pjd->pd", bary[pick], tri[pick]), faces[pick], bary[pick]
+
+    def _bone_thickness(self, positions: np.ndarray) -> np.ndarray:
+        """(n_bones,) smallest side of each bone's bounding box at ``positions`` (mm; 0 for
+        a bone without vertices): the size of a long bone's ends, not its length."""
+        order, starts, bones = self._bone_runs
+        p = positions[order]
+        out = np.zeros(int(self.vertex_bone.max()) + 1)
+        out[bones] = (np.maximum.reduceat(p, starts, axis=0)
+                      - np.minimum.reduceat(p, starts, axis=0)).min(axis=1)
+        return out
+
+    def _own_closest_reference(self, positions: np.ndarray, which: np.ndarray,
+                               owner: np.ndarray) -> np.ndarray:
+        """Slow reference of :meth:`_own_closest` (brute force per bone, numpy)."""
+        out = np.full(len(which), -1, dtype=np.int64)
+        for b in np.unique(self.vertex_bone[which]):
+            mine = np.flatnonzero(owner == b)
+            rows = np.flatnonzero(self.vertex_bone[which] == b)
+            if len(mine) == 0:
+                continue
+            for r in rows:
+                d = np.linalg.norm(self.target_vertices[mine] - positions[which[r]], axis=1)
+                out[r] = mine[np.argmin(d)]
+        return out
+
+    def _exclusive(self, positions: np.ndarray, normals: np.ndarray,
+                   template_face_normals: np.ndarray, fwd: ClosestPoints, bwd: ClosestPoints,
+                   fok: np.ndarray, reference: bool = False) -> np.ndarray:
+        """Exclusive target points (module docstring): forward points (N, 3) with each
+        vertex whose hit another bone claims sent to its own bone's closest claimed target
+        vertex; ``fok`` updated in place (that pair's normal test, its reach)."""
+        owner, foreign = self._owners(fwd, bwd, template_face_normals)
+        which = np.flatnonzero(foreign)
+        points = fwd.points.copy()
+        fok[which] = False
+        if len(which) == 0:
+            return points
+        find = self._own_closest_reference if reference else self._own_closest
+        j = find(positions, which, owner)
+        got = j >= 0
+        which, j = which[got], j[got]
+        points[which], face, bary = self._closest_on_ring(positions[which], j)
+        o = self.options
+        reach = o.exclusive_reach * self._bone_thickness(positions)[self.vertex_bone[which]]
+        d = np.linalg.norm(points[which] - positions[which], axis=1)
+        ok = (d <= np.minimum(reach, o.max_distance)) & (
+            d <= o.exclusive_ratio * fwd.distance[which] + self.target_edge)
+        if np.isfinite(o.normal_min):
+            dot = np.einsum("ij,ij->i", normals[which], self.target_face_normals[face])
+            ok &= dot >= o.normal_min
+        if o.reject_borders and self.target_border.any():  # not toward a cut (open border)
+            ok &= ~np.all(self.target_border[self.target_faces[face]] | (bary <= 1e-9), axis=1)
+        fok[which] = ok
+        return points
 
     def _reciprocal(self, positions: np.ndarray, fwd: ClosestPoints, bwd: ClosestPoints,
                     bok: np.ndarray) -> None:
@@ -439,13 +573,17 @@ class SurfaceCorrespondences:
         fwd, fok = self.forward(positions, vnormals)
         bwd, bok = self.backward(positions, template_face_normals=fnormals)
         self._reciprocal(positions, fwd, bwd, bok)
+        fwd_points = fwd.points
         if self.options.bone_aware and self.target_labels is None:
-            _claimed_tests(
-                fok, fwd.face, fwd.barycentric, bwd.face, bwd.barycentric, self.target_faces,
-                self.template_faces, self.vertex_bone,
-            )  # fmt: skip
+            if self.options.exclusive:
+                fwd_points = self._exclusive(positions, vnormals, fnormals, fwd, bwd, fok)
+            else:
+                _claimed_tests(
+                    fok, fwd.face, fwd.barycentric, bwd.face, bwd.barycentric,
+                    self.target_faces, self.template_faces, self.vertex_bone,
+                )  # fmt: skip
         disp, valid = _blend(
-            positions, fwd.points, fok, self.target_vertices, bwd.points, bwd.face,
+            positions, fwd_points, fok, self.target_vertices, bwd.points, bwd.face,
             bwd.barycentric, bok, self.template_faces, float(self.options.blend),
         )  # fmt: skip
         return SurfaceMatches(
@@ -499,8 +637,14 @@ class SurfaceCorrespondences:
         fwd, fok = self.forward_reference(positions, normals)
         bwd, bok = self.backward_reference(positions)
         self._reciprocal(positions, fwd, bwd, bok)
+        fwd_points = fwd.points
         if self.options.bone_aware and self.target_labels is None:
-            fok &= self._claimed_by_own_bone(fwd, bwd)
+            if self.options.exclusive:
+                fwd_points = self._exclusive(
+                    positions, normals, face_normals(positions, self.template_faces), fwd, bwd,
+                    fok, reference=True)
+            else:
+                fok &= self._claimed_by_own_bone(fwd, bwd)
 
         # Backward vectors y_k - z_k spread to the hit triangle's corners with weights w.
         vec = self.target_vertices[bok] - bwd.points[bok]
@@ -516,7 +660,7 @@ class SurfaceCorrespondences:
         back = np.zeros((n, 3))
         back[has_b] = acc[has_b] / wsum[has_b, None]
 
-        f = fwd.points - positions
+        f = fwd_points - positions
         beta = self.options.blend
         disp = np.zeros((n, 3))
         both = fok & has_b
