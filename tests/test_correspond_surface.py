@@ -205,9 +205,9 @@ def test_bad_method_raises():
 
 
 def test_own_closest_matches_brute_force(case):
-    """The k-d tree over (t_k, L l_k) finds, per listed vertex, the closest target vertex
-    claimed by its own bone, as a brute-force search per bone does; -1 where its bone
-    claims none."""
+    """Per listed vertex, the closest target vertex claimed by its own bone (the numba scan
+    of its bone's vertices, or their k-d tree), as a brute-force search per bone finds it;
+    -1 where its bone claims none."""
     t, tv, tf = case
     corr = SurfaceCorrespondences(tv, tf, t.faces, t.vertex_bone)
     rng = np.random.default_rng(3)
@@ -219,6 +219,11 @@ def test_own_closest_matches_brute_force(case):
     fast = corr._own_closest(x, which, owner)
     ref = corr._own_closest_reference(x, which, owner)
     np.testing.assert_array_equal(fast, ref)
+    import skelmorph.correspond.surface as surface
+
+    with pytest.MonkeyPatch.context() as mp:  # every bone through its k-d tree instead
+        mp.setattr(surface, "OWN_SCAN_MAX", 0)
+        np.testing.assert_array_equal(corr._own_closest(x, which, owner), ref)
     none = t.vertex_bone[which] == 5
     assert none.any() and (fast[none] == -1).all() and (fast[~none] >= 0).all()
     assert (owner[fast[~none]] == t.vertex_bone[which[~none]]).all()

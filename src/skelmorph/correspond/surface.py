@@ -112,6 +112,32 @@ class CorrespondenceOptions:
     exclusive_ratio: float = 3.0  # ... and within this x its closest target distance + s
 
 
+#: Above this many distances for one bone, :meth:`SurfaceCorrespondences._own_closest`
+#: uses a k-d tree of the bone's claimed target vertices instead of a scan.
+OWN_SCAN_MAX = 4_000_000
+
+
+@nb.njit(cache=True, parallel=True)
+def _nearest_in_ranges(points, bones, vertices, order, start):
+    """Per point ``p``: the index ``order[j]``, ``start[b] <= j < start[b + 1]`` (``b`` =
+    ``bones[p]``), of the vertex nearest to it; -1 for an empty range (ties: the first)."""
+    n = points.shape[0]
+    out = np.full(n, -1, dtype=np.int64)
+    for p in nb.prange(n):
+        b = bones[p]
+        best = np.inf
+        for j in range(start[b], start[b + 1]):
+            v = order[j]
+            dx = vertices[v, 0] - points[p, 0]
+            dy = vertices[v, 1] - points[p, 1]
+            dz = vertices[v, 2] - points[p, 2]
+            d = dx * dx + dy * dy + dz * dz
+            if d < best:
+                best = d
+                out[p] = v
+    return out
+
+
 def _on_border(hit: ClosestPoints, faces: np.ndarray, border: np.ndarray) -> np.ndarray:
     """True where a closest point lies on an open border of the surface it hit.
 
@@ -451,22 +477,32 @@ class SurfaceCorrespondences:
     def _own_closest(self, positions: np.ndarray, which: np.ndarray, owner: np.ndarray
                      ) -> np.ndarray:
         """(len(which),) index of the closest target vertex claimed by each listed template
-        vertex's bone (-1: its bone claims none). One k-d tree over ``(t_k, L l_k)``: with
-        ``L`` above the extent of target and template, the nearest 4-d point of query
-        ``(x_i, L b_i)`` is the nearest 3-d point of bone ``b_i`` when there is one."""
+        vertex's bone (-1: its bone claims none).
+
+        The target vertices sorted by the bone claiming them; each listed vertex scans its
+        own bone's (one numba pass, ``sum_b listed_b x claimed_b`` distances: ~0.6 M on the
+        demo's hand); a bone whose product exceeds :data:`OWN_SCAN_MAX` uses a k-d tree of
+        the vertices it claims instead."""
         bones = self.vertex_bone[which]
-        keep = np.flatnonzero(np.isin(owner, np.unique(bones)))
         out = np.full(len(which), -1, dtype=np.int64)
-        if len(keep) == 0:
+        if len(which) == 0:
             return out
-        lo = np.minimum(self.target_vertices.min(axis=0), positions.min(axis=0))
-        hi = np.maximum(self.target_vertices.max(axis=0), positions.max(axis=0))
-        big = 4.0 * float(np.linalg.norm(hi - lo)) + 1.0
-        pts = np.column_stack([self.target_vertices[keep], big * owner[keep]])
-        q = np.column_stack([positions[which], big * bones])
-        _, j = cKDTree(pts).query(q, distance_upper_bound=0.5 * big)
-        found = j < len(keep)
-        out[found] = keep[j[found]]
+        n_bones = int(self.vertex_bone.max()) + 1
+        valid = (owner >= 0) & (owner < n_bones)
+        order = np.flatnonzero(valid)[np.argsort(owner[valid], kind="stable")]
+        start = np.concatenate([[0], np.cumsum(np.bincount(owner[valid], minlength=n_bones))])
+        claimed = np.diff(start)
+        listed = np.bincount(bones, minlength=n_bones)
+        big = listed * claimed > OWN_SCAN_MAX
+        scan = ~big[bones]
+        if scan.any():
+            out[scan] = _nearest_in_ranges(
+                np.ascontiguousarray(positions[which[scan]]), bones[scan], self.target_vertices,
+                order, start)
+        for b in np.flatnonzero(big):
+            rows = np.flatnonzero(bones == b)
+            mine = order[start[b]:start[b + 1]]
+            out[rows] = mine[cKDTree(self.target_vertices[mine]).query(positions[which[rows]])[1]]
         return out
 
     def _closest_on_ring(self, points: np.ndarray, j: np.ndarray
