@@ -49,8 +49,9 @@ def demo_inputs(seed: int = 0):
     subject for ``seed``, and whether the subject came from the disk cache.
 
     Both are deterministic functions of the seed and the code, so both are kept in the
-    user's cache (:func:`skelmorph.fsutil.disk_cached`, keyed on the code; ~1.7 s of
-    the ~2 s it takes to build them once); the registration itself is never cached.
+    user's cache (:func:`skelmorph.fsutil.disk_cached`, keyed on the code): building them
+    takes ~3.5 s on a 2-core machine (MyoHand 1.9 s, the subject 1.6 s), reading them
+    0.1 s. The registration itself is never cached.
     """
     import numpy as np
 

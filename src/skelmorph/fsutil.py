@@ -15,6 +15,7 @@ umask like any ordinary file or folder.
 
 from __future__ import annotations
 
+import functools
 import os
 import secrets
 import shutil
@@ -179,30 +180,26 @@ def cache_dir() -> Path | None:
     return (Path(base).expanduser() if base else Path.home() / ".cache") / "skelmorph"
 
 
-_CODE_KEY: list[str] = []
-
-
+@functools.cache
 def code_key() -> str:
     """16 hex digits of a hash of what cached data depends on: the versions of the
     packages that build it and every source file of skelmorph (any code change gives a
     new key, so nothing stale is ever read)."""
-    if not _CODE_KEY:
-        import hashlib
-        from importlib import metadata
+    import hashlib
+    from importlib import metadata
 
-        h = hashlib.sha256()
-        for dist in ("myo-sim", "mujoco", "dm-control", "fast-simplification", "numpy",
-                     "scipy", "scikit-image"):
-            try:
-                h.update(f"{dist}={metadata.version(dist)};".encode())
-            except metadata.PackageNotFoundError:
-                h.update(f"{dist}=none;".encode())
-        root = Path(__file__).resolve().parent
-        for src in sorted(root.rglob("*.py")):
-            h.update(src.relative_to(root).as_posix().encode())
-            h.update(src.read_bytes())
-        _CODE_KEY.append(h.hexdigest()[:16])
-    return _CODE_KEY[0]
+    h = hashlib.sha256()
+    for dist in ("myo-sim", "mujoco", "dm-control", "fast-simplification", "numpy",
+                 "scipy", "scikit-image"):
+        try:
+            h.update(f"{dist}={metadata.version(dist)};".encode())
+        except metadata.PackageNotFoundError:
+            h.update(f"{dist}=none;".encode())
+    root = Path(__file__).resolve().parent
+    for src in sorted(root.rglob("*.py")):
+        h.update(src.relative_to(root).as_posix().encode())
+        h.update(src.read_bytes())
+    return h.hexdigest()[:16]
 
 
 def disk_cached(name: str, build, write, read, *, suffix: str = ""):
