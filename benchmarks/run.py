@@ -27,7 +27,9 @@ Sections (each also runs alone: ``python benchmarks/<name>.py``):
 * ``lowerlimb`` — leave-one-out on the four real lower-limb subjects against peers;
 * ``personalise`` — issue 17: MyoLeg's muscles, wraps and inertia carried onto the four
   lower-limb subjects (``bench_personalise.py``): known-truth errors, joint centres vs the
-  experts, moment arms vs the template and a linearly scaled model, time end to end.
+  experts, moment arms vs the template and a linearly scaled model, time end to end; and
+  the same for OpenSim's gait2392 and Rajagopal 2016 when a copy of opensim-models is found
+  (:func:`skelmorph.datasets.opensim_model`; skipped with its one-line reason otherwise).
 
 Numbers are medians of this run on this machine; the README quotes them with the machine.
 """
@@ -207,9 +209,21 @@ def _section(name: str, quick: bool):
     if name == "personalise":
         import bench_personalise
 
-        return bench_personalise.run(subjects=("LHDL_CT",) if quick else
-                                     ("LHDL_CT", "ICL_MRI", "JIA_MRI", "TLEM2_CT"),
-                                     seeds=(0,) if quick else (0, 1, 2), verbose=True)
+        from skelmorph import datasets
+        from skelmorph.model import TemplateError
+
+        subjects = ("LHDL_CT",) if quick else ("LHDL_CT", "ICL_MRI", "JIA_MRI", "TLEM2_CT")
+        seeds = (0,) if quick else (0, 1, 2)
+        out = {"myoleg": bench_personalise.run(subjects=subjects, seeds=seeds, verbose=True)}
+        for template in ("gait2392", "rajagopal2016"):  # the README's OpenSim-template rows
+            try:
+                datasets.opensim_model(template)
+            except TemplateError as exc:
+                print(f"\npersonalise {template}: skipped ({exc})")
+                continue
+            out[template] = bench_personalise.run_osim(subjects, seeds, verbose=True,
+                                                       template=template)
+        return out
     if name == "cohort":
         import bench_cohort
 
