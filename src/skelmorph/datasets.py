@@ -54,7 +54,7 @@ def cached_template(name: str, build) -> Template:
     from .formats.native import load_native, save_native
 
     t = disk_cached(f"templates/{name}", lambda: build().validate(),
-                    lambda tpl, path: save_native(tpl, path), load_native)
+                    save_native, load_native)
     return t.copy()
 
 

@@ -80,10 +80,7 @@ def fit_sphere(points: np.ndarray) -> tuple[np.ndarray, float, float]:
         raise TemplateError("a sphere fit needs at least 4 points")
     m = X.mean(axis=0)
     Z = X - m
-    A = np.c_[2.0 * Z, np.ones(len(Z))]
-    sol = np.linalg.lstsq(A, (Z ** 2).sum(axis=1), rcond=None)[0]
-    c0 = sol[:3]
-    r0 = np.sqrt(max(sol[3] + c0 @ c0, 1e-12))
+    c0, r0 = _algebraic_sphere(Z)
 
     def res(p):
         return np.linalg.norm(Z - p[:3], axis=1) - p[3]
@@ -92,13 +89,20 @@ def fit_sphere(points: np.ndarray) -> tuple[np.ndarray, float, float]:
     return p[:3] + m, float(abs(p[3])), float(np.sqrt(np.mean(res(p) ** 2)))
 
 
+def _algebraic_sphere(Z: np.ndarray) -> tuple[np.ndarray, float]:
+    """Algebraic (Kasa) sphere of points ``Z`` (n, d) in any dimension d: ``|z|^2 =
+    2 c.z + (r^2 - |c|^2)`` solved by linear least squares; ``(centre (d,), radius)``."""
+    sol = np.linalg.lstsq(np.c_[2.0 * Z, np.ones(len(Z))], (Z ** 2).sum(axis=1), rcond=None)[0]
+    c = sol[:-1]
+    return c, float(np.sqrt(max(sol[-1] + c @ c, 1e-12)))
+
+
 def fit_circle(points2d: np.ndarray) -> tuple[np.ndarray, float]:
     """Algebraic (Kasa) circle ``(centre (2,), radius)`` of points (n >= 3, 2)."""
     P = np.asarray(points2d, dtype=float).reshape(-1, 2)
     m = P.mean(axis=0)
-    Z = P - m
-    sol = np.linalg.lstsq(np.c_[2.0 * Z, np.ones(len(Z))], (Z ** 2).sum(axis=1), rcond=None)[0]
-    return sol[:2] + m, float(np.sqrt(max(sol[2] + sol[:2] @ sol[:2], 1e-12)))
+    c, r = _algebraic_sphere(P - m)
+    return c + m, r
 
 
 def _axis_from_normals(normals: np.ndarray) -> np.ndarray:
