@@ -63,8 +63,10 @@ import numpy as np
 from ..model import Template, TemplateError
 from .data import Attachment, BodyState, MusculoskeletalModel
 
-__all__ = ["OsimMusculoskeletal", "carry_osim", "check_osim", "load_opensim", "muscle_lengths",
-           "read_osim_msk", "reconnect_conditional_points", "refit_osim_muscles",
+__all__ = ["CLEARANCE_KEPT", "OsimMusculoskeletal", "carry_osim", "check_osim",
+           "coordinate_couplers", "fit_wraps", "load_opensim", "muscle_lengths",
+           "points_entering_wraps", "read_osim_msk", "reconnect_conditional_points",
+           "refit_osim_muscles", "set_pose", "template_poses", "wrap_clearance", "wrap_points",
            "write_osim_msk"]
 
 #: elements with a ``location`` (m) in their ``socket_parent_frame``
@@ -79,6 +81,14 @@ GEOM_TAGS = {
                   ("inner_radius", "outer_radius")),
     "ContactSphere": ("sphere", "location", "orientation", "socket_frame", ("radius",)),
 }
+#: a wrapping muscle's path point keeps at least this fraction of its template clearance
+#: to the wrap object (scaled by the wrap's size) over the sampled poses (:func:`fit_wraps`)
+CLEARANCE_KEPT = 0.5
+#: ... of a clearance counted as at most this many radii: a distant point (the adductor
+#: magnus's ischial origin, 84-186 mm off the axis of its wrap on the femoral condyles)
+#: need not keep half of that (1 radius: the same checks on ICL_MRI and LHDL_CT, but 12-15
+#: wraps re-fitted, up to 8.6 mm and radii x0.68; 0.25: 9-13, 8.4 mm, x0.78)
+CLEARANCE_CAP = 0.25
 #: fewest sampled poses with a taut tendon for a muscle's fit (else its lengths scale)
 MIN_FIT_POSES = 10
 _SPLINES = ("SimmSpline", "NaturalCubicSpline", "GCVSpline", "PiecewiseLinearFunction")
@@ -432,15 +442,7 @@ def carry_osim(src: OsimMusculoskeletal, bones: dict[str, tuple[np.ndarray, np.n
         if kind == "point":
             _set(el, "location", local[:3, 3] / to_mm)
         elif kind == "geom":
-            gkind, ttag, rtag, _, sizes = GEOM_TAGS[el.tag]
-            _set(el, ttag, local[:3, 3] / to_mm)
-            _set(el, rtag, euler_xyz(local[:3, :3]))
-            size = a.size / to_mm
-            n = 0
-            for s in sizes:
-                m = len(_floats(el, s))
-                _set(el, s, size[n:n + m])
-                n += m
+            _write_geom(el, local, a.size, to_mm)
         elif kind == "joint":
             offsets[a.name] = _carry_joint(xm, om, a, sub, B1, out.scale, to_mm, joint_motion,
                                            euler_xyz)
@@ -453,6 +455,21 @@ def carry_osim(src: OsimMusculoskeletal, bones: dict[str, tuple[np.ndarray, np.n
         vals = ((P - B1[b][:3, 3]) @ B1[b][:3, :3])[:, c] / to_mm
         _set_curve(fe, knots, vals)
     return out
+
+
+def _write_geom(el: ET.Element, local: np.ndarray, size: np.ndarray, to_mm: float) -> None:
+    """A wrap object's or contact's element set to the frame ``local`` (4x4, mm, in its
+    body) and sizes ``size`` (mm, in the order of :data:`GEOM_TAGS`)."""
+    from ..formats.opensim import euler_xyz
+
+    _, ttag, rtag, _, sizes = GEOM_TAGS[el.tag]
+    _set(el, ttag, local[:3, 3] / to_mm)
+    _set(el, rtag, euler_xyz(local[:3, :3]))
+    n = 0
+    for tag in sizes:
+        m = len(_floats(el, tag))
+        _set(el, tag, np.asarray(size[n:n + m]) / to_mm)
+        n += m
 
 
 def _set_curve(fe: ET.Element, knots: np.ndarray, vals: np.ndarray) -> None:
@@ -678,6 +695,55 @@ def _sample_coordinates(model, state, n: int, seed: int) -> tuple[list[str], np.
     return names, rng.uniform(lo, hi, (n, len(names)))
 
 
+def coordinate_couplers(osim, model) -> list | None:
+    """The model's enforced constraints as coordinate couplers ``[(dependent coordinate,
+    [independent coordinates], function, scale)]`` (``q_dep = scale f(q_ind)``: Rajagopal's
+    patella angle follows the knee's), or ``None`` when one is of another kind (then
+    :func:`set_pose` assembles)."""
+    cs, coords = model.getConstraintSet(), model.getCoordinateSet()
+    out = []
+    for i in range(cs.getSize()):
+        c = cs.get(i)
+        if not c.get_isEnforced():
+            continue
+        cc = osim.CoordinateCouplerConstraint.safeDownCast(c)
+        if cc is None:
+            return None
+        ind = cc.getIndependentCoordinateNames()
+        out.append((coords.get(cc.getDependentCoordinateName()),
+                    [coords.get(ind.get(k)) for k in range(ind.getSize())],
+                    cc.getFunction(), osim.PropertyHelper.getValueDouble(
+                        cc.getPropertyByName("scale_factor"))))
+    return out
+
+
+def set_pose(model, state, coords: list, values, couplers: list | None) -> None:
+    """Set ``coords`` to ``values`` (rad, m) and realise the positions. The constraints are
+    met by evaluating the ``couplers`` (:func:`coordinate_couplers`; each dependent set
+    from its independents, in the order that resolves chains) instead of OpenSim's
+    assembly, which cost 95 % of a Rajagopal pose (2.0 of 2.1 s CPU per 100 poses, lengths
+    within 3e-5 mm of the assembled ones); ``couplers=None``: ``model.assemble``."""
+    import opensim
+
+    for c, q in zip(coords, np.atleast_1d(values), strict=True):
+        c.setValue(state, float(q), False)
+    if couplers is None:
+        model.assemble(state)
+    else:
+        for _ in range(len(couplers)):  # a dependent may drive another coupler
+            for dep, ind, fn, scale in couplers:
+                x = opensim.Vector([float(c.getValue(state)) for c in ind])
+                dep.setValue(state, scale * float(fn.calcValue(x)), False)
+    model.realizePosition(state)
+
+
+def template_poses(path, poses: int, seed: int) -> tuple[list[str], np.ndarray]:
+    """:func:`_sample_coordinates` of the model at ``path``: the poses the muscle fit
+    (:func:`refit_osim_muscles`) and the wrap fit (:func:`fit_wraps`) share."""
+    _, model, state = _load(path)
+    return _sample_coordinates(model, state, poses, seed)
+
+
 def muscle_lengths(path, names: list[str], values: np.ndarray
                    ) -> tuple[list[str], np.ndarray, dict[str, np.ndarray]]:
     """OpenSim's path lengths (mm) of every muscle, path spring and ligament of the model at
@@ -700,12 +766,10 @@ def muscle_lengths(path, names: list[str], values: np.ndarray
                 break
     cs = model.getCoordinateSet()
     coords = [cs.get(n) for n in names]
+    couplers = coordinate_couplers(osim, model)
     L = np.empty((len(values), len(paths)))
     for k, row in enumerate(np.atleast_2d(values)):
-        for c, q in zip(coords, row, strict=True):
-            c.setValue(state, float(q), False)
-        model.assemble(state) if model.getConstraintSet().getSize() else None
-        model.realizePosition(state)
+        set_pose(model, state, coords, row, couplers)
         L[k] = [1000.0 * g.getLength(state) for _, g in paths]
     return [n for n, _ in paths], L, params
 
@@ -719,9 +783,7 @@ def refit_osim_muscles(template_path, subject: OsimMusculoskeletal, subject_path
     poses, or the fit gave a length <= 0 -- both lengths then scale by the length ratio)."""
     from .params import fit_fibre_and_slack
 
-    osim, model, state = _load(template_path)
-    names, Q = _sample_coordinates(model, state, poses, seed)
-    del model, state
+    names, Q = template_poses(template_path, poses, seed)
     fnames, LT, params = muscle_lengths(template_path, names, Q)
     fnames1, LS, _ = muscle_lengths(subject_path, names, Q)
     if fnames1 != fnames:
@@ -760,11 +822,11 @@ def refit_osim_muscles(template_path, subject: OsimMusculoskeletal, subject_path
     return out
 
 
-def _path_excess(model, state, pts, cond, i, coord, q) -> float:
+def _path_excess(model, state, pts, cond, i, coord, q, couplers) -> float:
     """``|a - p| + |p - b| - |a - b|`` (mm) of path point ``i`` between its neighbours
-    active at ``coord = q`` (conditional points on that coordinate by their range)."""
-    coord.setValue(state, float(q), False)
-    model.realizePosition(state)
+    active at ``coord = q`` (conditional points on that coordinate by their range; the
+    constraints met by :func:`set_pose`'s ``couplers``)."""
+    set_pose(model, state, [coord], [q], couplers)
 
     def active(k):
         c = cond[k]
@@ -784,11 +846,12 @@ def _conditional_excess(path) -> dict[str, tuple[float, float]]:
     """Per ConditionalPathPoint of a model: the path's excess (mm, :func:`_path_excess`) at
     each end of its range."""
     osim, model, state = _load(path)
+    couplers = coordinate_couplers(osim, model)
     out = {}
     for pts, cond, i, cp in _conditional_points(osim, model):
         coord = cp.getCoordinate()
         out[cp.getName()] = tuple(_path_excess(model, state, pts, cond, i, coord,
-                                               cp.get_range(e)) for e in (0, 1))
+                                               cp.get_range(e), couplers) for e in (0, 1))
         coord.setValue(state, coord.getDefaultValue(), False)
     return out
 
@@ -825,6 +888,7 @@ def reconnect_conditional_points(subject: OsimMusculoskeletal, path, template_pa
     there (mm)."""
     reference = _conditional_excess(template_path)
     osim, model, state = _load(path)
+    couplers = coordinate_couplers(osim, model)
     els = {e.get("name"): e for e in subject.root.iter("ConditionalPathPoint")}
     out = {}
     for pts, cond, i, cp in _conditional_points(osim, model):
@@ -836,11 +900,12 @@ def reconnect_conditional_points(subject: OsimMusculoskeletal, path, template_pa
             for e, qb in enumerate(old):
                 if not cmin + 1e-6 < qb < cmax - 1e-6:
                     continue
-                e0 = _path_excess(model, state, pts, cond, i, coord, qb)
+                e0 = _path_excess(model, state, pts, cond, i, coord, qb, couplers)
                 if not e0 > reference.get(cp.getName(), (0.0, 0.0))[e] + tolerance:
                     continue
                 qs = np.linspace(max(qb - window, cmin), min(qb + window, cmax), steps)
-                ex = np.array([_path_excess(model, state, pts, cond, i, coord, q) for q in qs])
+                ex = np.array([_path_excess(model, state, pts, cond, i, coord, q, couplers)
+                               for q in qs])
                 k = int(np.argmin(ex))
                 if ex[k] < e0:
                     ends[e] = float(qs[k])
@@ -852,35 +917,212 @@ def reconnect_conditional_points(subject: OsimMusculoskeletal, path, template_pa
     return out
 
 
+def wrap_clearance(kind: str, size: np.ndarray, local: np.ndarray) -> np.ndarray:
+    """How far points ``local`` (..., 3) mm, in a wrap object's frame, lie outside its
+    surface (mm; < 0 inside): a cylinder (radius first) ``|(x, y)| - r`` (OpenSim finds a
+    path end inside the radius of the infinite cylinder and then does not wrap); a sphere
+    ``|p| - r``; an ellipsoid (radii ``d``) ``(|p / d| - 1) min(d)``; NaN for a torus."""
+    p = np.asarray(local, dtype=float)
+    if kind == "cylinder":
+        return np.hypot(p[..., 0], p[..., 1]) - size[0]
+    if kind == "sphere":
+        return np.linalg.norm(p, axis=-1) - size[0]
+    if kind == "ellipsoid":
+        return (np.linalg.norm(p / size[:3], axis=-1) - 1.0) * float(np.min(size[:3]))
+    return np.full(p.shape[:-1], np.nan)
+
+
+_WRAP_KINDS = {"WrapCylinder": "cylinder", "WrapSphere": "sphere", "WrapEllipsoid": "ellipsoid"}
+
+
+def _wrap_pairs(osim, model) -> list[tuple]:
+    """Each (wrap object, path point) of the muscles whose paths wrap over it:
+    ``(wrap name, its frame, muscle, point, kind, size (mm), wrap-in-frame 4x4 (mm))``."""
+    from ..formats.opensim import rotation_xyz
+
+    out = []
+    ms = model.getMuscles()
+    for m in range(ms.getSize()):
+        gp = ms.get(m).getGeometryPath()
+        pps, ws = gp.getPathPointSet(), gp.getWrapSet()
+        for j in range(ws.getSize()):
+            wo = ws.get(j).getWrapObject()
+            kind = _WRAP_KINDS.get(wo.getConcreteClassName())
+            if kind is None:
+                continue
+            w = getattr(osim, wo.getConcreteClassName()).safeDownCast(wo)
+            size = {"cylinder": lambda: [w.get_radius(), w.get_length()],
+                    "sphere": lambda: [w.get_radius()],
+                    "ellipsoid": lambda: list(w.get_dimensions().to_numpy())}[kind]()
+            T = np.eye(4)
+            T[:3, :3] = rotation_xyz(wo.get_xyz_body_rotation().to_numpy())
+            T[:3, 3] = 1000.0 * np.asarray(wo.get_translation().to_numpy())
+            for i in range(pps.getSize()):
+                out.append((wo.getName(), wo.getFrame(), ms.get(m).getName(), pps.get(i), kind,
+                            1000.0 * np.asarray(size, dtype=float), T))
+    return out
+
+
+def _wrap_local(state, pairs: list[tuple]) -> np.ndarray:
+    """The pairs' points (K, 3) mm in their wrap objects' frames at ``state`` (realised
+    positions; NaN where a conditional point is off)."""
+    out = np.full((len(pairs), 3), np.nan)
+    for k, (_, frame, _, pp, _, _, T) in enumerate(pairs):
+        if pp.isActive(state):
+            x = pp.getParentFrame().findStationLocationInAnotherFrame(
+                state, pp.getLocation(state), frame)
+            out[k] = (1000.0 * np.asarray(x.to_numpy()) - T[:3, 3]) @ T[:3, :3]
+    return out
+
+
+def wrap_points(path, names: list[str], values: np.ndarray) -> tuple[list[tuple], np.ndarray]:
+    """Each wrap object's muscles' path points in its frame at coordinate ``values``
+    (S, len(names)) (the model at ``path``; others at their defaults): ``(keys (wrap,
+    frame, muscle, point, kind, size mm), points (S, K, 3) mm)``."""
+    osim, model, state = _load(path)
+    pairs = _wrap_pairs(osim, model)
+    cs = model.getCoordinateSet()
+    coords = [cs.get(n) for n in names]
+    couplers = coordinate_couplers(osim, model)
+    P = np.empty((len(values), len(pairs), 3))
+    for k, row in enumerate(np.atleast_2d(values)):
+        set_pose(model, state, coords, row, couplers)
+        P[k] = _wrap_local(state, pairs)
+    keys = [(w, f.getName(), m, pp.getName(), kind, size) for w, f, m, pp, kind, size, _ in pairs]
+    return keys, P
+
+
+def fit_wraps(subject: OsimMusculoskeletal, template_path, subject_path, *,
+              poses: int = 300, seed: int = 0) -> dict[str, dict]:
+    """Re-fit each wrap object that the carried path points of its muscles enter (in place,
+    in ``subject``'s model and XML; ``subject_path``: ``subject`` as written).
+
+    A wrap object is carried by the local fit of its own bone, its muscles' points on the
+    other bodies by theirs: over the range of motion a femoral point can end inside a
+    cylinder carried with the pelvis (ICL_MRI's iliacus at 30 deg of hip adduction, 6 mm
+    inside, 6.5 mm outside on the template), where OpenSim's path jumps. Over the poses of
+    :func:`template_poses`, every point ``i`` at pose ``j`` outside the template's wrap
+    (clearance ``c_ij > 0``, :func:`wrap_clearance`) must keep at least
+    :data:`CLEARANCE_KEPT` of it, scaled by the wrap's size ratio ``s`` and counted as at
+    most :data:`CLEARANCE_CAP` radii ``r``:
+    ``c'_ij(d, k) >= CLEARANCE_KEPT min(s c_ij, CLEARANCE_CAP r)``, where the wrap is moved by ``d`` (mm, in its
+    frame; a cylinder's across its axis) and its radii scaled by ``k``. Where the carried
+    wrap (``d = 0, k = 1``) breaks this, the smallest change
+    ``min |d|^2 / r^2 + (k - 1)^2`` (``0.5 <= k <= 1``, SLSQP) that meets it is taken.
+    Returns per re-fitted wrap: ``shift_mm`` ``|d|``, ``radius_scale`` ``k``, the worst
+    margin ``min(c' - CLEARANCE_KEPT s c)`` before and after (mm) and the samples (point,
+    pose) it was taken over."""
+    from scipy.optimize import minimize
+
+    names, Q = template_poses(template_path, poses, seed)
+    keysT, PT = wrap_points(template_path, names, Q)
+    keysS, PS = wrap_points(subject_path, names, Q)
+    if [k[:4] for k in keysT] != [k[:4] for k in keysS]:
+        raise TemplateError("the subject model's wrapping muscles differ from the template's")
+    to_mm = float(subject.template.metadata["length_scale"])
+    where = {(a.name, a.body): k for k, a in enumerate(subject.model.attachments)
+             if a.kind == "geom"}
+    groups: dict[tuple[str, str], list[int]] = {}
+    for i, key in enumerate(keysS):
+        groups.setdefault(key[:2], []).append(i)
+    out = {}
+    for (wrap, body), idx in groups.items():
+        kind, sizeT, sizeS = keysS[idx[0]][4], keysT[idx[0]][5], keysS[idx[0]][5]
+        k_att = where.get((wrap, body))
+        if k_att is None:  # on ground, or not carried
+            continue
+        cT = wrap_clearance(kind, sizeT, PT[:, idx])
+        P = PS[:, idx]
+        ok = np.isfinite(cT) & (cT > 0) & np.all(np.isfinite(P), axis=-1)
+        need = CLEARANCE_KEPT * np.minimum(float(sizeS[0] / sizeT[0]) * cT[ok],
+                                           CLEARANCE_CAP * float(sizeS[0]))
+        P = P[ok]
+        scaled = np.arange(3 if kind == "ellipsoid" else 1)  # the radii k scales
+
+        def margin(x, P=P, need=need, kind=kind, sizeS=sizeS, scaled=scaled):
+            size = sizeS.copy()
+            size[scaled] *= x[3]
+            return wrap_clearance(kind, size, P - x[:3]) - need
+
+        x0 = np.array([0.0, 0.0, 0.0, 1.0])
+        before = float(margin(x0).min()) if len(P) else np.inf
+        if before >= 0:
+            continue
+        r = float(sizeS[0])
+        bounds = [(-r, r), (-r, r), (0.0, 0.0) if kind == "cylinder" else (-r, r), (0.5, 1.0)]
+        fit = minimize(lambda x, r=r: (x[:3] @ x[:3]) / r ** 2 + (x[3] - 1.0) ** 2, x0,
+                       method="SLSQP", bounds=bounds,
+                       constraints=[{"type": "ineq", "fun": margin}],
+                       options={"maxiter": 200, "ftol": 1e-10})
+        x = fit.x
+        a = subject.model.attachments[k_att]
+        a.frame = a.frame.copy()
+        a.frame[:3, 3] = a.frame[:3, :3] @ x[:3] + a.frame[:3, 3]
+        a.size = a.size.copy()
+        a.size[scaled] *= x[3]
+        local = np.linalg.inv(subject.model.bodies[body].frame) @ a.frame
+        _write_geom(subject.refs[k_att][1], local, a.size, to_mm)
+        out[wrap] = {"body": body, "shift_mm": float(np.linalg.norm(x[:3])),
+                     "radius_scale": float(x[3]), "margin_before_mm": before,
+                     "margin_after_mm": float(margin(x).min()), "samples": int(len(P))}
+    return out
+
+
 def check_osim(path, coordinates: list[str], steps: int = 61, arm_every: int = 5) -> dict:
     """Load ``path`` in OpenSim, ``initSystem()``, and sweep each coordinate over its range
-    (``steps`` values, the others at their defaults): per coordinate the muscles' lengths
-    (steps, M) mm, OpenSim's moment arms (``computeMomentArm``, mm) at every
-    ``arm_every``-th angle, and ``max_jump_mm``: the largest ``|l_k+1 - 2 l_k + l_k-1|``
-    (a discontinuity shows as a second difference far above a smooth path's curvature)."""
+    (``steps`` values, the others at their defaults; constraints by :func:`set_pose`): per
+    coordinate the muscles' lengths (steps, M) mm, OpenSim's moment arms
+    (``computeMomentArm``, mm) at every ``arm_every``-th angle, ``max_jump_mm``: the
+    largest ``|l_k+1 - 2 l_k + l_k-1|`` (a discontinuity shows as a second difference far
+    above a smooth path's curvature), and ``wrap_clearance_mm`` (steps, K): how far each
+    wrapping muscle's path points lie outside the wrap objects it uses
+    (:func:`wrap_clearance`; ``wrap_pairs``: (wrap, muscle, point) of each column)."""
     osim, model, state = _load(path)
     ms = model.getMuscles()
     cs = model.getCoordinateSet()
     muscles = [ms.get(i) for i in range(ms.getSize())]
-    out = {"muscles": [m.getName() for m in muscles], "sweeps": {}}
+    couplers = coordinate_couplers(osim, model)
+    pairs = _wrap_pairs(osim, model)
+    out = {"muscles": [m.getName() for m in muscles], "sweeps": {},
+           "wrap_pairs": [(w, m, pp.getName()) for w, _, m, pp, *_ in pairs]}
     for name in coordinates:
         c = cs.get(name)
         qs = np.linspace(c.getRangeMin(), c.getRangeMax(), steps)
         L = np.empty((steps, len(muscles)))
+        W = np.empty((steps, len(pairs)))
         arms = []
         for k, q in enumerate(qs):
-            c.setValue(state, float(q))
-            model.realizePosition(state)
+            set_pose(model, state, [c], [q], couplers)
             L[k] = [1000.0 * m.getLength(state) for m in muscles]
+            local = _wrap_local(state, pairs)
+            W[k] = [wrap_clearance(p[4], p[5], x) for p, x in zip(pairs, local, strict=True)]
             if k % arm_every == 0:
                 arms.append([1000.0 * m.computeMomentArm(state, c) for m in muscles])
-        c.setValue(state, c.getDefaultValue())
+        set_pose(model, state, [c], [c.getDefaultValue()], couplers)
         R = np.array(arms)
         d2 = np.abs(np.diff(L, 2, axis=0))
         out["sweeps"][name] = {"angles": qs, "lengths_mm": L, "arm_angles": qs[::arm_every],
-                               "moment_arms_mm": R,
+                               "moment_arms_mm": R, "wrap_clearance_mm": W,
                                "max_jump_mm": float(d2.max()) if d2.size else 0.0,
                                "jump_muscle": out["muscles"][int(np.argmax(d2.max(axis=0)))]
                                if d2.size else "",
                                "finite": bool(np.all(np.isfinite(L)) and np.all(np.isfinite(R)))}
     return out
+
+
+def points_entering_wraps(check: dict, template_check: dict) -> list[dict]:
+    """The path points that the subject's sweeps (:func:`check_osim`) put inside a wrap
+    object they lie outside of in the template's at the same angle: per (coordinate, wrap,
+    muscle, point), the deepest such sample -- angle (rad), the subject's and the
+    template's clearance there (mm) -- deepest first."""
+    out = []
+    pairs = check["wrap_pairs"]
+    for c, sw in check["sweeps"].items():
+        W, WT = sw["wrap_clearance_mm"], template_check["sweeps"][c]["wrap_clearance_mm"]
+        entered = (W <= 0) & (WT > 0)
+        for k in np.flatnonzero(entered.any(axis=0)):
+            i = int(np.nanargmin(np.where(entered[:, k], W[:, k], np.inf)))
+            out.append({"coordinate": c, "wrap": pairs[k][0], "muscle": pairs[k][1],
+                        "point": pairs[k][2], "angle": float(sw["angles"][i]),
+                        "clearance_mm": float(W[i, k]), "template_clearance_mm": float(WT[i, k])})
+    return sorted(out, key=lambda r: r["clearance_mm"])

@@ -251,18 +251,21 @@ class OsimPersonaliseResult(PersonaliseResult):
 
 def swept_coordinates(src, bones: list[str]) -> list[str]:
     """The rotational coordinates of the joints into bodies with registered ``bones``
-    (not the ground joint): what the OpenSim check sweeps."""
+    (not the ground joint, nor a coordinate a ``CoordinateCouplerConstraint`` drives:
+    Rajagopal's patella angle follows the knee's): what the OpenSim check sweeps."""
     om = src.template.metadata["opensim"]
     body_of = src.template.metadata["bone_body"]
     moved = {body_of[b] for b in bones}
-    out = []
+    out = [e.findtext("dependent_coordinate_name", "").strip()
+           for e in src.root.iter("CoordinateCouplerConstraint")]  # dropped below
+    dependent = set(out)
     for name in om["joint_order"]:
         j = om["joints"][name]
         if j["child_body"] in moved and j["parent_body"] != om["ground"]:
             rot = {ax["coordinate"] for ax in j["axes"] if ax["kind"] == "rotation"}
             out += [c for c, v in j["coordinates"].items()
                     if c in rot and not v.get("locked", False) and c not in out]
-    return out
+    return [c for c in out if c not in dependent]
 
 
 def carry_registered_osim(template: Template, src, positions: np.ndarray, *,
@@ -279,6 +282,8 @@ def carry_registered_osim(template: Template, src, positions: np.ndarray, *,
     from .osim_template import (
         carry_osim,
         check_osim,
+        fit_wraps,
+        points_entering_wraps,
         reconnect_conditional_points,
         refit_osim_muscles,
         write_osim_msk,
@@ -301,6 +306,8 @@ def carry_registered_osim(template: Template, src, positions: np.ndarray, *,
     with tempfile.TemporaryDirectory() as tmp:
         conditional = reconnect_conditional_points(
             subject, write_osim_msk(subject, Path(tmp) / "carried.osim"), src.path)
+        wraps = fit_wraps(subject, src.path, write_osim_msk(subject, Path(tmp) / "wraps.osim"),
+                          poses=poses, seed=seed)
         first = write_osim_msk(subject, Path(tmp) / "subject.osim")
         muscles = refit_osim_muscles(src.path, subject, first, poses=poses, seed=seed)
         t2 = time.perf_counter()
@@ -313,6 +320,7 @@ def carry_registered_osim(template: Template, src, positions: np.ndarray, *,
              "max_jump_mm": {c: chk["sweeps"][c]["max_jump_mm"] for c in coords},
              "template_max_jump_mm": {c: ref["sweeps"][c]["max_jump_mm"] for c in coords},
              "sweeps": chk["sweeps"], "template_sweeps": ref["sweeps"],
+             "points_entering_wraps": points_entering_wraps(chk, ref), "wraps_refit": wraps,
              "conditional_points_moved": conditional}
     return OsimPersonaliseResult(subject, None, src.model, subject.model, None, muscles, check, T,
                                  {"carry_s": t1 - t0, "muscles_s": t2 - t1, "check_s": t3 - t2})
