@@ -256,9 +256,9 @@ def swept_coordinates(src, bones: list[str]) -> list[str]:
     om = src.template.metadata["opensim"]
     body_of = src.template.metadata["bone_body"]
     moved = {body_of[b] for b in bones}
-    out = [e.findtext("dependent_coordinate_name", "").strip()
-           for e in src.root.iter("CoordinateCouplerConstraint")]  # dropped below
-    dependent = set(out)
+    dependent = {e.findtext("dependent_coordinate_name", "").strip()
+                 for e in src.root.iter("CoordinateCouplerConstraint")}
+    out = []
     for name in om["joint_order"]:
         j = om["joints"][name]
         if j["child_body"] in moved and j["parent_body"] != om["ground"]:
