@@ -286,3 +286,96 @@ def test_an_osim_template_is_written_as_osim_only(tmp_path, capsys):
     assert main(["personalise", str(path), "nope.stl", "-o", str(tmp_path / "s.xml")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("skelmorph: error:") and ".osim" in err[0]
+
+
+# ------------------------------------------------------------------ constraints, wraps
+RAJAGOPAL_LEG = ["pelvis", "femur_r", "tibia_r", "r_fibula", "patella_r", "talus_r", "calcn_r"]
+
+
+def test_coupled_poses_equal_opensims_assembled_ones(rajagopal):
+    """Rajagopal's patella angle set from its coupler (the fast path) gives the lengths
+    OpenSim's assembly gives (the slow, obviously right one) at random poses."""
+    from skelmorph.musculoskeletal.osim_template import (
+        coordinate_couplers,
+        load_opensim,
+        set_pose,
+        template_poses,
+    )
+
+    osim, model, state = load_opensim(rajagopal.path)
+    couplers = coordinate_couplers(osim, model)
+    assert sorted(d.getName() for d, *_ in couplers) == ["knee_angle_l_beta",
+                                                          "knee_angle_r_beta"]
+    names, Q = template_poses(rajagopal.path, 15, seed=4)  # in the coordinates' ranges
+    cs, ms = model.getCoordinateSet(), model.getMuscles()
+    coords = [cs.get(n) for n in names]
+    muscles = [ms.get(i) for i in range(ms.getSize())]
+    beta, knee = cs.get("knee_angle_r_beta"), cs.get("knee_angle_r")
+    L = {}
+    for mode in ("assembled", "coupled"):
+        rows = []
+        for row in Q:
+            set_pose(model, state, coords, row, None if mode == "assembled" else couplers)
+            assert beta.getValue(state) == pytest.approx(knee.getValue(state), abs=1e-6)
+            rows.append([1000.0 * m.getLength(state) for m in muscles])
+        L[mode] = np.array(rows)
+    assert np.ptp(L["coupled"][:, [m.getName() for m in muscles].index("recfem_r")]) > 10
+    assert np.abs(L["coupled"] - L["assembled"]).max() < 1e-3
+
+
+def test_a_wrap_its_points_enter_is_refit_to_keep_them_outside(rajagopal, tmp_path):
+    """The identity carry with the iliacus's pelvic wrap grown 25 %: the check finds the
+    iliacus's femoral points inside it at hip angles where the template keeps them outside,
+    :func:`fit_wraps` re-fits that wrap alone (the others keep their clearance) and then no
+    sweep puts a point inside it."""
+    from skelmorph.musculoskeletal.osim_template import (
+        CLEARANCE_KEPT,
+        carry_osim,
+        check_osim,
+        fit_wraps,
+        points_entering_wraps,
+        wrap_clearance,
+        wrap_points,
+        write_osim_msk,
+    )
+
+    sub = carry_osim(rajagopal, _identity_bones(rajagopal, RAJAGOPAL_LEG))
+    k = next(i for i, a in enumerate(sub.model.attachments)
+             if a.kind == "geom" and a.name == "IL_at_brim_r")
+    sub.model.attachments[k].size[0] *= 1.25
+    el = sub.refs[k][1]
+    el.find("radius").text = repr(float(el.find("radius").text) * 1.25)
+    coords = ["hip_flexion_r", "hip_adduction_r", "hip_rotation_r"]
+    ref = check_osim(rajagopal.path, coords, steps=31, arm_every=10 ** 6)
+    grown = write_osim_msk(sub, tmp_path / "grown.osim")
+    before = points_entering_wraps(check_osim(grown, coords, steps=31, arm_every=10 ** 6), ref)
+    assert {r["wrap"] for r in before} == {"IL_at_brim_r"}
+    fit = fit_wraps(sub, rajagopal.path, grown, poses=100, seed=1)
+    assert set(fit) == {"IL_at_brim_r"} and fit["IL_at_brim_r"]["margin_before_mm"] < -1.0
+    assert fit["IL_at_brim_r"]["margin_after_mm"] > -1e-6
+    refit = write_osim_msk(sub, tmp_path / "refit.osim")
+    assert points_entering_wraps(check_osim(refit, coords, steps=31, arm_every=10 ** 6),
+                                 ref) == []
+    # the constraint as stated, recomputed from OpenSim's points at the fit's poses
+    from skelmorph.musculoskeletal.osim_template import template_poses
+
+    names, Q = template_poses(rajagopal.path, 100, 1)
+    (kT, PT), (kS, PS) = (wrap_points(p, names, Q) for p in (rajagopal.path, refit))
+    idx = [i for i, key in enumerate(kS) if key[0] == "IL_at_brim_r"]
+    cT = wrap_clearance("cylinder", kT[idx[0]][5], PT[:, idx])
+    cS = wrap_clearance("cylinder", kS[idx[0]][5], PS[:, idx])
+    s = kS[idx[0]][5][0] / kT[idx[0]][5][0]
+    ok = cT > 0
+    assert np.all(cS[ok] >= CLEARANCE_KEPT * np.minimum(s * cT[ok], 0.25 * kS[idx[0]][5][0])
+                  - 1e-3)
+
+
+def test_wrap_clearance_of_a_cylinder_sphere_and_ellipsoid():
+    from skelmorph.musculoskeletal.osim_template import wrap_clearance
+
+    p = np.array([[3.0, 4.0, 100.0], [0.0, 1.0, 0.0]])
+    assert np.allclose(wrap_clearance("cylinder", np.array([2.0, 10.0]), p), [3.0, -1.0])
+    assert np.allclose(wrap_clearance("sphere", np.array([2.0]), p[1:]), [-1.0])
+    assert np.allclose(wrap_clearance("ellipsoid", np.array([1.0, 2.0, 4.0]),
+                                      np.array([[0.0, 4.0, 0.0]])), [1.0])
+    assert np.isnan(wrap_clearance("torus", np.array([1.0, 2.0]), p)).all()
