@@ -951,9 +951,9 @@ def _wrap_pairs(osim, model) -> list[tuple]:
             if kind is None:
                 continue
             w = getattr(osim, wo.getConcreteClassName()).safeDownCast(wo)
-            size = {"cylinder": lambda: [w.get_radius(), w.get_length()],
-                    "sphere": lambda: [w.get_radius()],
-                    "ellipsoid": lambda: list(w.get_dimensions().to_numpy())}[kind]()
+            size = ([w.get_radius(), w.get_length()] if kind == "cylinder" else
+                    [w.get_radius()] if kind == "sphere" else
+                    list(w.get_dimensions().to_numpy()))
             T = np.eye(4)
             T[:3, :3] = rotation_xyz(wo.get_xyz_body_rotation().to_numpy())
             T[:3, 3] = 1000.0 * np.asarray(wo.get_translation().to_numpy())
@@ -1005,9 +1005,9 @@ def fit_wraps(subject: OsimMusculoskeletal, template_path, subject_path, *,
     (clearance ``c_ij > 0``, :func:`wrap_clearance`) must keep at least
     :data:`CLEARANCE_KEPT` of it, scaled by the wrap's size ratio ``s`` and counted as at
     most :data:`CLEARANCE_CAP` radii ``r``:
-    ``c'_ij(d, k) >= CLEARANCE_KEPT min(s c_ij, CLEARANCE_CAP r)``, where the wrap is moved by ``d`` (mm, in its
-    frame; a cylinder's across its axis) and its radii scaled by ``k``. Where the carried
-    wrap (``d = 0, k = 1``) breaks this, the smallest change
+    ``c'_ij(d, k) >= CLEARANCE_KEPT min(s c_ij, CLEARANCE_CAP r)``, where the wrap is
+    moved by ``d`` (mm, in its frame; a cylinder's across its axis) and its radii scaled by
+    ``k``. Where the carried wrap (``d = 0, k = 1``) breaks this, the smallest change
     ``min |d|^2 / r^2 + (k - 1)^2`` (``0.5 <= k <= 1``, SLSQP) that meets it is taken.
     Returns per re-fitted wrap: ``shift_mm`` ``|d|``, ``radius_scale`` ``k``, the worst
     margin ``min(c' - CLEARANCE_KEPT s c)`` before and after (mm) and the samples (point,
