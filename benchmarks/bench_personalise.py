@@ -339,7 +339,9 @@ def synthetic_osim(seeds=(0, 1, 2), template: str = "gait2392") -> dict:
     rows = []
     for seed in seeds:
         Y, truth = known_deformation(t, src.model, seed=seed)
-        out = carry_registered_osim(t, src, Y, align=False, poses=100)
+        # the carry against the truth: the wrap fit off (the per-bone scaling pulls a joint's
+        # bones apart, and the truth's own points enter its wraps: counted below)
+        out = carry_registered_osim(t, src, Y, align=False, poses=100, refit_wraps=False)
         # the moving points' knots (unnamed sites) are scored below, in the femur frame
         keep = [k for k, (kind, _) in enumerate(src.refs) if kind != "knot"]
         err = carry_errors(t, *(replace(m, attachments=[m.attachments[k] for k in keep])
@@ -354,6 +356,7 @@ def synthetic_osim(seeds=(0, 1, 2), template: str = "gait2392") -> dict:
                     "femur_r", {m: -1 for m in spec["moving"]}, "knee_angle_r",
                     np.linspace(-2.0, 0.1, 22))
         rows.append({"seed": seed, "finite": out.check["finite"],
+                     "points_entering_wraps": len(out.check["points_entering_wraps"]),
                      **{k: {"n": len(v), "mean": float(np.mean(v)),
                             "p95": float(np.percentile(v, 95)), "max": float(np.max(v))}
                         for k, v in err.items() if len(v)}})

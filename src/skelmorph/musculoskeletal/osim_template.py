@@ -82,12 +82,15 @@ GEOM_TAGS = {
     "ContactSphere": ("sphere", "location", "orientation", "socket_frame", ("radius",)),
 }
 #: a wrapping muscle's path point keeps at least this fraction of its template clearance
-#: to the wrap object (scaled by the wrap's size) over the sampled poses (:func:`fit_wraps`)
-CLEARANCE_KEPT = 0.5
+#: to the wrap object (scaled by the wrap's size) over the sampled poses (:func:`fit_wraps`;
+#: 0.5 gave the same checks on ICL_MRI and LHDL_CT with larger changes: up to 8.4 mm,
+#: radii x0.78, against 8.1 mm, x0.79 and 8-11 wraps re-fitted, not 9-13)
+CLEARANCE_KEPT = 0.25
 #: ... of a clearance counted as at most this many radii: a distant point (the adductor
 #: magnus's ischial origin, 84-186 mm off the axis of its wrap on the femoral condyles)
-#: need not keep half of that (1 radius: the same checks on ICL_MRI and LHDL_CT, but 12-15
-#: wraps re-fitted, up to 8.6 mm and radii x0.68; 0.25: 9-13, 8.4 mm, x0.78)
+#: need not keep a fraction of that (with CLEARANCE_KEPT 0.5, 1 radius gave the same
+#: checks on ICL_MRI and LHDL_CT, but 12-15 wraps re-fitted, up to 8.6 mm and radii x0.68;
+#: 0.25 radius: 9-13, 8.4 mm, x0.78)
 CLEARANCE_CAP = 0.25
 #: fewest sampled poses with a taut tendon for a muscle's fit (else its lengths scale)
 MIN_FIT_POSES = 10

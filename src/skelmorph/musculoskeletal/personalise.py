@@ -269,13 +269,17 @@ def swept_coordinates(src, bones: list[str]) -> list[str]:
 
 
 def carry_registered_osim(template: Template, src, positions: np.ndarray, *,
-                          align: bool = True, poses: int = 300, seed: int = 0
-                          ) -> OsimPersonaliseResult:
+                          align: bool = True, poses: int = 300, seed: int = 0,
+                          refit_wraps: bool = True) -> OsimPersonaliseResult:
     """:func:`carry_registered` for an OpenSim template ``src``
     (:class:`.osim_template.OsimMusculoskeletal`): the bones carried, the XML patched
     (:func:`.osim_template.carry_osim`), the muscles re-derived in OpenSim
     (:func:`.osim_template.refit_osim_muscles`) and the subject checked
-    (:func:`.osim_template.check_osim` over :func:`swept_coordinates`)."""
+    (:func:`.osim_template.check_osim` over :func:`swept_coordinates`; the points it finds
+    inside a wrap object they lie outside of on the template:
+    :func:`.osim_template.points_entering_wraps`). ``refit_wraps``: first re-fit the wraps
+    whose muscles' carried points enter them (:func:`.osim_template.fit_wraps`); False
+    keeps every wrap as carried with its bone."""
     import tempfile
 
     from ..geometry.rigid import apply, kabsch
@@ -307,7 +311,7 @@ def carry_registered_osim(template: Template, src, positions: np.ndarray, *,
         conditional = reconnect_conditional_points(
             subject, write_osim_msk(subject, Path(tmp) / "carried.osim"), src.path)
         wraps = fit_wraps(subject, src.path, write_osim_msk(subject, Path(tmp) / "wraps.osim"),
-                          poses=poses, seed=seed)
+                          poses=poses, seed=seed) if refit_wraps else {}
         first = write_osim_msk(subject, Path(tmp) / "subject.osim")
         muscles = refit_osim_muscles(src.path, subject, first, poses=poses, seed=seed)
         t2 = time.perf_counter()
