@@ -441,7 +441,9 @@ def real_osim(subjects, verbose: bool = True, template: str = "gait2392") -> dic
                               "max_jump_mm": res.check["max_jump_mm"],
                               "template_max_jump_mm": res.check["template_max_jump_mm"],
                               "conditional_points_moved": len(
-                                  res.check["conditional_points_moved"])},
+                                  res.check["conditional_points_moved"]),
+                              "points_entering_wraps": res.check["points_entering_wraps"],
+                              "wraps_refit": res.check["wraps_refit"]},
             "muscles_scaled_instead": [k for k, x in res.muscles.items()
                                        if x.get("scaled_instead")],
             "changed_most": res.changed_muscles(5), "time_s": total, "timings": res.timings,
@@ -488,6 +490,11 @@ def print_subject_osim(title: str, r: dict) -> None:
               f"{k} {c['max_jump_mm'][k]:.2f}/{c['template_max_jump_mm'][k]:.2f}"
               for k in c["max_jump_mm"])
           + f"; conditional ends moved {c['conditional_points_moved']}")
+    w = c["wraps_refit"]
+    print(f"  wraps re-fitted {len(w)}" + (
+        f" (largest shift {max(v['shift_mm'] for v in w.values()):.1f} mm, smallest radius "
+        f"scale {min(v['radius_scale'] for v in w.values()):.2f})" if w else "")
+        + f"; points entering a wrap in the sweeps: {len(c['points_entering_wraps'])}")
     print(f"  muscles scaled instead of fitted: {len(r['muscles_scaled_instead'])}; changed "
           "most: " + ", ".join(f"{n} {100 * d:+.0f} %" for n, d, _ in r["changed_most"]))
 

@@ -329,6 +329,7 @@ def test_a_wrap_its_points_enter_is_refit_to_keep_them_outside(rajagopal, tmp_pa
     :func:`fit_wraps` re-fits that wrap alone (the others keep their clearance) and then no
     sweep puts a point inside it."""
     from skelmorph.musculoskeletal.osim_template import (
+        CLEARANCE_CAP,
         CLEARANCE_KEPT,
         carry_osim,
         check_osim,
@@ -364,10 +365,10 @@ def test_a_wrap_its_points_enter_is_refit_to_keep_them_outside(rajagopal, tmp_pa
     idx = [i for i, key in enumerate(kS) if key[0] == "IL_at_brim_r"]
     cT = wrap_clearance("cylinder", kT[idx[0]][5], PT[:, idx])
     cS = wrap_clearance("cylinder", kS[idx[0]][5], PS[:, idx])
-    s = kS[idx[0]][5][0] / kT[idx[0]][5][0]
+    r = 1.25 * kT[idx[0]][5][0]  # the carried (grown) radius the fit starts from
+    assert kS[idx[0]][5][0] < r
     ok = cT > 0
-    assert np.all(cS[ok] >= CLEARANCE_KEPT * np.minimum(s * cT[ok], 0.25 * kS[idx[0]][5][0])
-                  - 1e-3)
+    assert np.all(cS[ok] >= CLEARANCE_KEPT * np.minimum(1.25 * cT[ok], CLEARANCE_CAP * r) - 1e-3)
 
 
 def test_wrap_clearance_of_a_cylinder_sphere_and_ellipsoid():

@@ -83,9 +83,10 @@ GEOM_TAGS = {
 }
 #: a wrapping muscle's path point keeps at least this fraction of its template clearance
 #: to the wrap object (scaled by the wrap's size) over the sampled poses (:func:`fit_wraps`;
-#: 0.5 gave the same checks on ICL_MRI and LHDL_CT with larger changes: up to 8.4 mm,
-#: radii x0.78, against 8.1 mm, x0.79 and 8-11 wraps re-fitted, not 9-13)
-CLEARANCE_KEPT = 0.25
+#: 0.25 gave the same checks on ICL_MRI and LHDL_CT with smaller changes -- 8-11 wraps
+#: re-fitted, up to 8.1 mm, radii x0.79, against 9-13, 8.4 mm, x0.78 -- but left JIA_MRI's
+#: psoas wrapping the long way at one hip-flexion angle: a 219 mm second difference)
+CLEARANCE_KEPT = 0.5
 #: ... of a clearance counted as at most this many radii: a distant point (the adductor
 #: magnus's ischial origin, 84-186 mm off the axis of its wrap on the femoral condyles)
 #: need not keep a fraction of that (with CLEARANCE_KEPT 0.5, 1 radius gave the same
