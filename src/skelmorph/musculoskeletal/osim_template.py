@@ -48,7 +48,10 @@ in the coordinates' ranges where the template's tendon is taut (``l_mt > l_ts``)
 template's pennation (constant thickness, ``l_f sin(alpha) = l_opt sin(alpha_0)``, rigid
 tendon); path springs' and ligaments'
 ``resting_length`` scale with their mean path length. :func:`check_osim` loads a model
-in OpenSim, ``initSystem()``s it and sweeps coordinates for lengths and moment arms.
+in OpenSim, ``initSystem()``s it and sweeps coordinates for lengths, moment arms and the
+wrapping muscles' points' clearance to their wraps (:func:`points_entering_wraps`);
+:func:`fit_wraps` re-fits the wraps whose muscles' carried points enter them. Poses are set
+by :func:`set_pose` (coordinate couplers evaluated, not assembled).
 """
 
 from __future__ import annotations
