@@ -380,3 +380,28 @@ def test_wrap_clearance_of_a_cylinder_sphere_and_ellipsoid():
     assert np.allclose(wrap_clearance("ellipsoid", np.array([1.0, 2.0, 4.0]),
                                       np.array([[0.0, 4.0, 0.0]])), [1.0])
     assert np.isnan(wrap_clearance("torus", np.array([1.0, 2.0]), p)).all()
+
+
+def test_rajagopal_on_a_real_subject_keeps_its_muscles_outside_their_wraps(rajagopal,
+                                                                          lowerlimb, tmp_path):
+    """Rajagopal 2016 personalised onto LHDL_CT (the shortened schedule): the carried
+    wraps let some of their muscles' points in over the sampled poses (the fit's margin
+    before < 0), the re-fitted ones keep them out over every sweep, and the lengths do not
+    jump over hip adduction (with the wraps as carried, the full schedule: 8.75 mm; the
+    template's 0.05 mm)."""
+    from helpers import fast_personalise_config
+
+    from skelmorph import datasets
+    from skelmorph.musculoskeletal.personalise import personalise
+
+    auto = datasets.lowerlimb("LHDL_CT", lowerlimb)
+    bones = ["pelvis", "l_pelvis", "femur_r", "tibia_r", "r_fibula", "patella_r", "talus_r",
+             "calcn_r"]
+    res = personalise("rajagopal2016", (auto.rest, auto.faces), bones=bones, poses=100,
+                      config=fast_personalise_config(tmp_path))
+    fitted = res.check["wraps_refit"]
+    assert fitted and min(v["margin_before_mm"] for v in fitted.values()) < -1.0
+    assert all(v["margin_after_mm"] > -1e-3 for v in fitted.values())
+    assert res.check["points_entering_wraps"] == []
+    assert res.check["finite"]
+    assert res.check["max_jump_mm"]["hip_adduction_r"] < 1.0
