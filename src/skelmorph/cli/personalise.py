@@ -86,6 +86,14 @@ def _print_osim_check(chk: dict) -> None:
     if moved:
         print(f"conditional path points whose range ends moved to reconnect the path: "
               f"{len(moved)}")
+    wraps = chk.get("wraps_refit", {})
+    if wraps:
+        print(f"wrap objects re-fitted to keep their muscles' points outside: {len(wraps)} "
+              f"(largest shift {max(v['shift_mm'] for v in wraps.values()):.1f} mm)")
+    for r in chk.get("points_entering_wraps", [])[:5]:
+        print(f"  WARNING: {r['point']} inside {r['wrap']} at {r['coordinate']} "
+              f"{r['angle']:.2f} rad ({r['clearance_mm']:.1f} mm; template "
+              f"{r['template_clearance_mm']:.1f} mm outside)")
 
 
 def _print_mujoco_check(result, out: Path) -> None:
