@@ -339,7 +339,9 @@ def synthetic_osim(seeds=(0, 1, 2), template: str = "gait2392") -> dict:
     rows = []
     for seed in seeds:
         Y, truth = known_deformation(t, src.model, seed=seed)
-        out = carry_registered_osim(t, src, Y, align=False, poses=100)
+        # the carry against the truth: the wrap fit off (the per-bone scaling pulls a joint's
+        # bones apart, and the truth's own points enter its wraps: counted below)
+        out = carry_registered_osim(t, src, Y, align=False, poses=100, refit_wraps=False)
         # the moving points' knots (unnamed sites) are scored below, in the femur frame
         keep = [k for k, (kind, _) in enumerate(src.refs) if kind != "knot"]
         err = carry_errors(t, *(replace(m, attachments=[m.attachments[k] for k in keep])
@@ -354,6 +356,7 @@ def synthetic_osim(seeds=(0, 1, 2), template: str = "gait2392") -> dict:
                     "femur_r", {m: -1 for m in spec["moving"]}, "knee_angle_r",
                     np.linspace(-2.0, 0.1, 22))
         rows.append({"seed": seed, "finite": out.check["finite"],
+                     "points_entering_wraps": len(out.check["points_entering_wraps"]),
                      **{k: {"n": len(v), "mean": float(np.mean(v)),
                             "p95": float(np.percentile(v, 95)), "max": float(np.max(v))}
                         for k, v in err.items() if len(v)}})
@@ -438,7 +441,9 @@ def real_osim(subjects, verbose: bool = True, template: str = "gait2392") -> dic
                               "max_jump_mm": res.check["max_jump_mm"],
                               "template_max_jump_mm": res.check["template_max_jump_mm"],
                               "conditional_points_moved": len(
-                                  res.check["conditional_points_moved"])},
+                                  res.check["conditional_points_moved"]),
+                              "points_entering_wraps": res.check["points_entering_wraps"],
+                              "wraps_refit": res.check["wraps_refit"]},
             "muscles_scaled_instead": [k for k, x in res.muscles.items()
                                        if x.get("scaled_instead")],
             "changed_most": res.changed_muscles(5), "time_s": total, "timings": res.timings,
@@ -485,6 +490,11 @@ def print_subject_osim(title: str, r: dict) -> None:
               f"{k} {c['max_jump_mm'][k]:.2f}/{c['template_max_jump_mm'][k]:.2f}"
               for k in c["max_jump_mm"])
           + f"; conditional ends moved {c['conditional_points_moved']}")
+    w = c["wraps_refit"]
+    print(f"  wraps re-fitted {len(w)}" + (
+        f" (largest shift {max(v['shift_mm'] for v in w.values()):.1f} mm, smallest radius "
+        f"scale {min(v['radius_scale'] for v in w.values()):.2f})" if w else "")
+        + f"; points entering a wrap in the sweeps: {len(c['points_entering_wraps'])}")
     print(f"  muscles scaled instead of fitted: {len(r['muscles_scaled_instead'])}; changed "
           "most: " + ", ".join(f"{n} {100 * d:+.0f} %" for n, d, _ in r["changed_most"]))
 
