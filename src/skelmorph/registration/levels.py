@@ -28,7 +28,7 @@ import numpy as np
 from .. import deform
 from ..frames import transformed
 from ..geometry.rigid import affine_fit, apply, apply_per_label, kabsch, per_label_kabsch
-from ..model import TemplateError
+from ..model import Template, TemplateError
 from .articulation import ArticulatedLevel
 from .level import Level, RegistrationState
 from .proportions import ProportionsLevel
@@ -160,10 +160,60 @@ class ClustersLevel(Level):
                                          metric=sched["cluster_metric"], faces=state.work.faces)
         self.matcher = deform.ShapeMatcher(state.xr, state.masses, clusters,
                                            method=sched["shape_matching"])
+        reach = float(sched["contact_relative"]) * state.bone_scale_mm
+        self.contact = (contact_vertices(state.template, state.x, reach) if reach > 0
+                        else np.zeros(len(state.x), dtype=bool))
         return True
 
     def fit(self, state: RegistrationState, goals: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        if self.contact.any():
+            goals = contact_goals(state.template, goals, valid & ~self.contact, self.contact,
+                                  state.masses)
         return self.matcher.match(goals)
+
+
+def contact_vertices(template: Template, x: np.ndarray, reach_mm: float) -> np.ndarray:
+    """(N,) True where a vertex lies within ``reach_mm`` of (or inside) the surface of a
+    bone it is joined to by a moving joint (active axes), at positions ``x`` (mm): where
+    a joint's two bones meet, a fused target shows no boundary between them
+    (:func:`skelmorph.verdict.other_bone_contact`). Bones welded into one rigid group, and
+    bones side by side without a joint (two fingers), are not counted."""
+    from ..limits import active_axes
+    from ..verdict import other_bone_contact
+
+    B = template.n_bones
+    partner = np.zeros((B + 1, B + 1), dtype=bool)  # last row/column: "no bone" (-1)
+    for joint, moving in zip(template.joints, active_axes(template), strict=True):
+        if moving.any():
+            p, c = template.bone_index(joint.parent), template.bone_index(joint.child)
+            partner[p, c] = partner[c, p] = True
+    dist, depth, other = other_bone_contact(template, x, reach_mm)
+    near = (dist < reach_mm) | (depth > 0)
+    return near & partner[template.vertex_bone, other]
+
+
+def contact_goals(template: Template, goals: np.ndarray, seen: np.ndarray,
+                  contact: np.ndarray, masses: np.ndarray, min_seen: float = 0.25
+                  ) -> np.ndarray:
+    """Goals (N, 3) with each ``contact`` vertex's replaced by its bone's template shape:
+    ``g_i = S_b r_i``, ``S_b`` the weighted similarity (Umeyama) of the template's rest
+    ``r`` onto the goals of the bone's ``seen`` vertices (matched, not in contact), for
+    each bone with at least ``min_seen`` of its vertices seen (mm). Where the target
+    closes a joint, the boundary between the two bones is the template's (its articular
+    ends, scaled and posed by the rest of the bone), not the closest points' guess."""
+    out = np.array(goals, dtype=float, copy=True)
+    vb = template.vertex_bone
+    count = np.bincount(vb, minlength=template.n_bones)
+    n_seen = np.bincount(vb, weights=seen, minlength=template.n_bones)
+    for b in np.flatnonzero(np.bincount(vb, weights=contact, minlength=template.n_bones)):
+        if n_seen[b] < max(min_seen * count[b], 4):
+            continue
+        sel = vb == b
+        fit = sel & seen
+        S = kabsch(template.rest[fit], goals[fit], masses[fit], scale=True)
+        fill = sel & contact
+        out[fill] = apply(S, template.rest[fill])
+    return out
 
 
 #: kind -> level class, in the order of the table above.
