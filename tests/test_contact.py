@@ -18,26 +18,24 @@ from skelmorph.limits import active_axes
 from skelmorph.registration.levels import contact_goals, contact_vertices
 
 
-def _contact_reference(template, x, reach):
-    """Per vertex, brute force: within ``reach`` (or inside, by the closest face's normal)
-    of a bone joined to its own by a joint with an active axis."""
+def _contact_reference(template, x, reach, zone):
+    """Per vertex, by one exact query per bone: its nearest other bone within ``reach``,
+    kept when a joint with an active axis joins the two and the vertex lies within
+    ``zone`` of that joint's centre (its parent frame's origin)."""
     vb = template.vertex_bone
-    partners = {b: set() for b in range(template.n_bones)}
-    for joint, moving in zip(template.joints, active_axes(template), strict=True):
-        if moving.any():
-            p, c = template.bone_index(joint.parent), template.bone_index(joint.child)
-            partners[p].add(c)
-            partners[c].add(p)
     face_bone = vb[template.faces[:, 0]]
+    d = np.stack([TriangleBVH(x, template.faces[face_bone == c]).query(x).distance
+                  for c in range(template.n_bones)], axis=1)
+    d[np.arange(len(x)), vb] = np.inf
+    nearest = d.argmin(axis=1)
     out = np.zeros(len(x), dtype=bool)
-    for b in range(template.n_bones):
-        for c in partners[b]:
-            fc = template.faces[face_bone == c]
-            hit = TriangleBVH(x, fc).query(x[vb == b])
-            tri = x[fc[hit.face]]
-            n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-            inside = np.einsum("ij,ij->i", x[vb == b] - hit.points, n) < 0
-            out[vb == b] |= (hit.distance < reach) | (inside & (hit.distance < 2 * reach))
+    for joint, moving in zip(template.joints, active_axes(template), strict=True):
+        if not moving.any():
+            continue
+        p, c = template.bone_index(joint.parent), template.bone_index(joint.child)
+        centre = template.frames[joint.parent_frame].origin
+        pair = ((vb == p) & (nearest == c)) | ((vb == c) & (nearest == p))
+        out |= pair & (d.min(axis=1) < reach) & (np.linalg.norm(x - centre, axis=1) < zone)
     return out
 
 
@@ -50,13 +48,15 @@ def test_contact_vertices_match_reference(small_hand):
         x[t.vertex_bone == b]).distance.min()
     d = x[t.vertex_bone == a].mean(axis=0) - x[t.vertex_bone == b].mean(axis=0)
     x[t.vertex_bone == b] += (gap - 0.2) * d / np.linalg.norm(d)
-    reach = 1.0
-    got = contact_vertices(t, x, reach)
-    ref = _contact_reference(t, x, reach)
-    # a vertex inside a joined bone deeper than 2 x reach is flagged by contact_vertices
-    # only if that bone is its nearest within reach: none here
+    reach, zone = 1.0, 6.0
+    got = contact_vertices(t, x, reach, zone)
+    ref = _contact_reference(t, x, reach, zone)
     assert got.sum() > 20
     assert np.array_equal(got, ref)
+    # a forearm's two shafts touch along their length; only the part by the joint's
+    # centre is a joint's contact
+    wide = contact_vertices(t, x, reach, 1e4)
+    assert wide.sum() > got.sum()
     # the distal phalanges touch their middle phalanges at rest; side-by-side fingers are
     # no joint: the pushed phalanx is flagged only where it meets its own chain
     dist = t.vertex_bone == t.bone_index("3distph_r")
@@ -89,22 +89,29 @@ def test_contact_goals_take_the_template_shape(small_hand):
 
 
 @pytest.mark.slow
-def test_posed_hand_distal_phalanx_keeps_its_joint(small_hand, fast_schedule):
-    """Draw 4 of the hand-posed benchmark (seed 104), fast schedule: without the rule the
-    middle finger's distal phalanx ends on its middle phalanx (its base vertices nearer the
-    true middle phalanx: 8 % mislabelled in the benchmark's default schedule)."""
-    from skelmorph.metrics import mislabelled_share
+def test_posed_hand_distal_phalanx_keeps_its_joint(small_hand):
+    """Draw 4 of the hand-posed benchmark (seed 104), default schedule at 8 iterations per
+    level (issue 4's posed setting): without the rule the middle finger's distal phalanx
+    ends with its base on its middle phalanx (8 % of it nearer the true middle phalanx, 0.05
+    mm from its own truth) and the verdict says ok, an unflagged failure; with it the run
+    succeeds (every bone <= 1 mm, <= 5 % mislabelled) and its verdict is ok."""
+    from skelmorph.metrics import per_bone_surface_metrics
     from skelmorph.registration import register
     from skelmorph.simulate import synthetic_subject
 
     s = synthetic_subject(small_hand, seed=104, pose="within", voxel_mm=1.0,
                           target_vertices=8000)
-    target = (s.target_vertices, s.target_faces)
-    on = register(small_hand, target, fast_schedule)
-    off = register(small_hand, target, {**fast_schedule,
-                                        "schedule": {**fast_schedule["schedule"],
-                                                     "contact_relative": 0.0}})
-    share_on = mislabelled_share(on.positions, small_hand, s.truth_bones())
-    share_off = mislabelled_share(off.positions, small_hand, s.truth_bones())
-    assert share_on["3distph_r"] <= 0.05
-    assert share_off["3distph_r"] > share_on["3distph_r"]
+    target, truth = (s.target_vertices, s.target_faces), s.truth_bones()
+    rows = {}
+    for contact in (0.04, 0.0):
+        res = register(small_hand, target, {"schedule": {"max_iterations": 8,
+                                                         "contact_relative": contact}})
+        rows[contact] = {r["bone"]: r for r in per_bone_surface_metrics(
+            res.positions, small_hand, truth, n_samples=500)}, res.verdict
+    on, verdict = rows[0.04]
+    off, _ = rows[0.0]
+    assert off["3distph_r"]["mislabelled"] > 0.05  # the failure the rule fixes
+    assert on["3distph_r"]["mislabelled"] <= 0.05
+    assert max(r["mislabelled"] for r in on.values()) <= 0.05
+    assert max(r["mean"] for r in on.values()) <= 1.0
+    assert verdict.status == "ok"

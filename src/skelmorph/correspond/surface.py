@@ -110,9 +110,6 @@ class CorrespondenceOptions:
     #                        bone claims takes the closest target vertex its own bone claims
     exclusive_reach: float = 0.25  # ... when within this x its bone's thickness
     exclusive_ratio: float = 3.0  # ... and within this x its closest target distance + s
-    kappa_floor_relative: float = 0.0  # a forward pair within this x its bone's diagonal is
-    #                                  never a statistical outlier (a bone's shape differs
-    #                                  between subjects in proportion to its size)
 
 
 #: Above this many distances for one bone, :meth:`SurfaceCorrespondences._own_closest`
@@ -167,13 +164,11 @@ def reciprocal_pairs(target_vertices: np.ndarray, bwd: ClosestPoints,
     return (gap <= ratio * bwd.distance + slack) & (bwd.face >= 0)
 
 
-def _statistical_inliers(d: np.ndarray, kappa: float, cap: float,
-                         floor: np.ndarray | float = 0.0) -> np.ndarray:
-    """``d <= cap`` and ``d <= max(mean + kappa std, floor)`` (mm; ``floor`` per pair)."""
+def _statistical_inliers(d: np.ndarray, kappa: float, cap: float) -> np.ndarray:
     ok = np.isfinite(d) & (d <= cap)
     if ok.sum() > 2 and np.isfinite(kappa):
         mu, sd = d[ok].mean(), d[ok].std()
-        ok &= d <= np.maximum(mu + kappa * sd, floor)
+        ok &= d <= mu + kappa * sd
     return ok
 
 
@@ -412,8 +407,7 @@ class SurfaceCorrespondences:
         o = self.options
         positions = np.ascontiguousarray(positions, dtype=float)
         hit = self._query_forward(positions)
-        ok = _statistical_inliers(hit.distance, o.kappa, o.max_distance,
-                                  self._outlier_floor(positions))
+        ok = _statistical_inliers(hit.distance, o.kappa, o.max_distance)
         _forward_tests(
             ok, hit.face, hit.barycentric, np.ascontiguousarray(normals, dtype=float),
             self.target_face_normals, self.target_faces, self.target_border, self._labels64,
@@ -525,30 +519,15 @@ class SurfaceCorrespondences:
         pick = np.lexsort((d, row))[first]  # the nearest triangle of each row
         return np.einsum("pj,pjd->pd", bary[pick], tri[pick]), faces[pick], bary[pick]
 
-    def _bone_sides(self, positions: np.ndarray) -> np.ndarray:
-        """(n_bones, 3) sides of each bone's axis-aligned bounding box at ``positions``
-        (mm; 0 for a bone without vertices)."""
+    def _bone_thickness(self, positions: np.ndarray) -> np.ndarray:
+        """(n_bones,) smallest side of each bone's bounding box at ``positions`` (mm; 0 for
+        a bone without vertices): the size of a long bone's ends, not its length."""
         order, starts, bones = self._bone_runs
         p = positions[order]
-        out = np.zeros((int(self.vertex_bone.max()) + 1, 3))
-        out[bones] = np.maximum.reduceat(p, starts, axis=0) - np.minimum.reduceat(p, starts,
-                                                                                  axis=0)
+        out = np.zeros(int(self.vertex_bone.max()) + 1)
+        out[bones] = (np.maximum.reduceat(p, starts, axis=0)
+                      - np.minimum.reduceat(p, starts, axis=0)).min(axis=1)
         return out
-
-    def _bone_thickness(self, positions: np.ndarray) -> np.ndarray:
-        """(n_bones,) smallest side of each bone's bounding box at ``positions`` (mm): the
-        size of a long bone's ends, not its length."""
-        return self._bone_sides(positions).min(axis=1)
-
-    def _outlier_floor(self, positions: np.ndarray) -> np.ndarray | float:
-        """(N,) ``kappa_floor_relative`` x the diagonal of each vertex's bone (mm; 0.0 when
-        off): below it a forward pair is no statistical outlier. A long bone among small
-        ones (a forearm beside the fingers) ends several mm off while the fingers fit to
-        tenths: the global test cut its ends' pairs, and nothing pulled them back."""
-        rel = float(self.options.kappa_floor_relative)
-        if rel <= 0:
-            return 0.0
-        return rel * np.linalg.norm(self._bone_sides(positions), axis=1)[self.vertex_bone]
 
     def _own_closest_reference(self, positions: np.ndarray, which: np.ndarray,
                                owner: np.ndarray) -> np.ndarray:
@@ -657,8 +636,7 @@ class SurfaceCorrespondences:
         """Slow reference of :meth:`forward` (numpy)."""
         o = self.options
         hit = self._query_forward(np.ascontiguousarray(positions, dtype=float))
-        ok = _statistical_inliers(hit.distance, o.kappa, o.max_distance,
-                                  self._outlier_floor(positions))
+        ok = _statistical_inliers(hit.distance, o.kappa, o.max_distance)
         f = np.where(hit.face >= 0, hit.face, 0)
         if np.isfinite(o.normal_min):
             ok &= np.einsum("ij,ij->i", normals, self.target_face_normals[f]) >= o.normal_min

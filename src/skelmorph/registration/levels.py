@@ -143,7 +143,12 @@ class BonesLevel(Level):
 class ClustersLevel(Level):
     """``kind = "clusters"``: shape matching (:class:`skelmorph.deform.ShapeMatcher`, fast
     summation) on clusters of ``cluster_size_relative`` x the bone scale, built on the
-    current rest positions (``schedule.cluster_metric``, ``schedule.shape_matching``)."""
+    current rest positions (``schedule.cluster_metric``, ``schedule.shape_matching``).
+    The vertices where a moving joint's two bones meet (:func:`contact_vertices`,
+    ``schedule.contact_relative``, ``contact_zone_relative``; found once per level) take
+    their bone's template shape as goals (:func:`contact_goals`): a fused target shows
+    no boundary there, and its closest points slid a distal phalanx's base onto its
+    middle phalanx (issue 14)."""
 
     kind = "clusters"
     options = {"cluster_size_relative": None}
@@ -161,7 +166,8 @@ class ClustersLevel(Level):
         self.matcher = deform.ShapeMatcher(state.xr, state.masses, clusters,
                                            method=sched["shape_matching"])
         reach = float(sched["contact_relative"]) * state.bone_scale_mm
-        self.contact = (contact_vertices(state.template, state.x, reach) if reach > 0
+        zone = float(sched["contact_zone_relative"]) * state.bone_scale_mm
+        self.contact = (contact_vertices(state.work, state.x, reach, zone) if reach > 0
                         else np.zeros(len(state.x), dtype=bool))
         return True
 
@@ -172,24 +178,31 @@ class ClustersLevel(Level):
         return self.matcher.match(goals)
 
 
-def contact_vertices(template: Template, x: np.ndarray, reach_mm: float) -> np.ndarray:
+def contact_vertices(template: Template, x: np.ndarray, reach_mm: float, zone_mm: float
+                     ) -> np.ndarray:
     """(N,) True where a vertex lies within ``reach_mm`` of (or inside) the surface of a
-    bone it is joined to by a moving joint (active axes), at positions ``x`` (mm): where
-    a joint's two bones meet, a fused target shows no boundary between them
-    (:func:`skelmorph.verdict.other_bone_contact`). Bones welded into one rigid group, and
-    bones side by side without a joint (two fingers), are not counted."""
+    bone it is joined to by a moving joint (active axes) and within ``zone_mm`` of that
+    joint's centre (the parent frame's origin of ``template``, whose frames are at ``x``),
+    mm: where a joint's two bones meet, a fused target shows no boundary between them
+    (:func:`skelmorph.verdict.other_bone_contact`). Bones welded into one rigid group,
+    bones side by side without a joint (two fingers) and a joint's bones away from its
+    centre (a forearm's two shafts) are not counted."""
     from ..limits import active_axes
     from ..verdict import other_bone_contact
 
     B = template.n_bones
-    partner = np.zeros((B + 1, B + 1), dtype=bool)  # last row/column: "no bone" (-1)
-    for joint, moving in zip(template.joints, active_axes(template), strict=True):
+    joint_of = np.full((B + 1, B + 1), -1)  # last row/column: "no bone" (-1)
+    centres = np.zeros((len(template.joints) + 1, 3))
+    for j, (joint, moving) in enumerate(zip(template.joints, active_axes(template),
+                                            strict=True)):
         if moving.any():
             p, c = template.bone_index(joint.parent), template.bone_index(joint.child)
-            partner[p, c] = partner[c, p] = True
+            joint_of[p, c] = joint_of[c, p] = j
+            centres[j] = template.frames[joint.parent_frame].origin
     dist, depth, other = other_bone_contact(template, x, reach_mm)
-    near = (dist < reach_mm) | (depth > 0)
-    return near & partner[template.vertex_bone, other]
+    j = joint_of[template.vertex_bone, other]
+    near = ((dist < reach_mm) | (depth > 0)) & (j >= 0)
+    return near & (np.linalg.norm(x - centres[j], axis=1) < zone_mm)
 
 
 def contact_goals(template: Template, goals: np.ndarray, seen: np.ndarray,
