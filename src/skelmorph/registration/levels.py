@@ -216,15 +216,15 @@ def contact_goals(template: Template, goals: np.ndarray, seen: np.ndarray,
     ends, scaled and posed by the rest of the bone), not the closest points' guess."""
     out = np.array(goals, dtype=float, copy=True)
     vb = template.vertex_bone
-    count = np.bincount(vb, minlength=template.n_bones)
+    order = np.argsort(vb, kind="stable")  # each bone's vertices: one slice of order
+    start = np.concatenate([[0], np.cumsum(np.bincount(vb, minlength=template.n_bones))])
     n_seen = np.bincount(vb, weights=seen, minlength=template.n_bones)
     for b in np.flatnonzero(np.bincount(vb, weights=contact, minlength=template.n_bones)):
-        if n_seen[b] < max(min_seen * count[b], 4):
+        own = order[start[b]:start[b + 1]]
+        if n_seen[b] < max(min_seen * len(own), 4):
             continue
-        sel = vb == b
-        fit = sel & seen
+        fit, fill = own[seen[own]], own[contact[own]]
         S = kabsch(template.rest[fit], goals[fit], masses[fit], scale=True)
-        fill = sel & contact
         out[fill] = apply(S, template.rest[fill])
     return out
 
