@@ -1,10 +1,11 @@
 """Where a fused target closes a joint (issue 14): the clusters levels' contact rule.
 
 ``contact_vertices`` marks the vertices within reach of a bone they are joined to by a
-moving joint, checked against a brute-force reference; ``contact_goals`` gives them their
-bone's template shape, fitted to the bone's other goals; a fast registration of a posed
-hand (the held-in draw 4 of ``benchmarks/robustness.py --only hand-posed``) checks that the
-distal phalanx that ended on its middle phalanx without the rule does not with it."""
+moving joint and near that joint's centre, checked against a brute-force reference;
+``contact_goals`` gives them their bone's template shape, fitted to the bone's other
+goals; a short registration of a posed hand (draw 4 of ``benchmarks/robustness.py --only
+hand-posed``, a development draw) checks that the distal phalanx that ended on its middle
+phalanx without the rule does not with it, and that the verdict calls the result ok."""
 
 from __future__ import annotations
 
