@@ -28,7 +28,7 @@ import numpy as np
 from .. import deform
 from ..frames import transformed
 from ..geometry.rigid import affine_fit, apply, apply_per_label, kabsch, per_label_kabsch
-from ..model import TemplateError
+from ..model import Template, TemplateError
 from .articulation import ArticulatedLevel
 from .level import Level, RegistrationState
 from .proportions import ProportionsLevel
@@ -143,7 +143,12 @@ class BonesLevel(Level):
 class ClustersLevel(Level):
     """``kind = "clusters"``: shape matching (:class:`skelmorph.deform.ShapeMatcher`, fast
     summation) on clusters of ``cluster_size_relative`` x the bone scale, built on the
-    current rest positions (``schedule.cluster_metric``, ``schedule.shape_matching``)."""
+    current rest positions (``schedule.cluster_metric``, ``schedule.shape_matching``).
+    The vertices where a moving joint's two bones meet (:func:`contact_vertices`,
+    ``schedule.contact_relative``, ``contact_zone_relative``; found once per level) take
+    their bone's template shape as goals (:func:`contact_goals`): a fused target shows
+    no boundary there, and its closest points slid a distal phalanx's base onto its
+    middle phalanx (issue 14)."""
 
     kind = "clusters"
     options = {"cluster_size_relative": None}
@@ -160,10 +165,68 @@ class ClustersLevel(Level):
                                          metric=sched["cluster_metric"], faces=state.work.faces)
         self.matcher = deform.ShapeMatcher(state.xr, state.masses, clusters,
                                            method=sched["shape_matching"])
+        reach = float(sched["contact_relative"]) * state.bone_scale_mm
+        zone = float(sched["contact_zone_relative"]) * state.bone_scale_mm
+        self.contact = (contact_vertices(state.work, state.x, reach, zone) if reach > 0
+                        else np.zeros(len(state.x), dtype=bool))
         return True
 
     def fit(self, state: RegistrationState, goals: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        if self.contact.any():
+            goals = contact_goals(state.template, goals, valid & ~self.contact, self.contact,
+                                  state.masses)
         return self.matcher.match(goals)
+
+
+def contact_vertices(template: Template, x: np.ndarray, reach_mm: float, zone_mm: float
+                     ) -> np.ndarray:
+    """(N,) True where a vertex lies within ``reach_mm`` of (or inside) the surface of a
+    bone it is joined to by a moving joint (active axes) and within ``zone_mm`` of that
+    joint's centre (the parent frame's origin of ``template``, whose frames are at ``x``),
+    mm: where a joint's two bones meet, a fused target shows no boundary between them
+    (:func:`skelmorph.verdict.other_bone_contact`). Bones welded into one rigid group,
+    bones side by side without a joint (two fingers) and a joint's bones away from its
+    centre (a forearm's two shafts) are not counted."""
+    from ..limits import active_axes
+    from ..verdict import other_bone_contact
+
+    B = template.n_bones
+    joint_of = np.full((B + 1, B + 1), -1)  # last row/column: "no bone" (-1)
+    centres = np.zeros((len(template.joints) + 1, 3))
+    for j, (joint, moving) in enumerate(zip(template.joints, active_axes(template),
+                                            strict=True)):
+        if moving.any():
+            p, c = template.bone_index(joint.parent), template.bone_index(joint.child)
+            joint_of[p, c] = joint_of[c, p] = j
+            centres[j] = template.frames[joint.parent_frame].origin
+    dist, depth, other = other_bone_contact(template, x, reach_mm)
+    j = joint_of[template.vertex_bone, other]
+    near = ((dist < reach_mm) | (depth > 0)) & (j >= 0)
+    return near & (np.linalg.norm(x - centres[j], axis=1) < zone_mm)
+
+
+def contact_goals(template: Template, goals: np.ndarray, seen: np.ndarray,
+                  contact: np.ndarray, masses: np.ndarray, min_seen: float = 0.25
+                  ) -> np.ndarray:
+    """Goals (N, 3) with each ``contact`` vertex's replaced by its bone's template shape:
+    ``g_i = S_b r_i``, ``S_b`` the weighted similarity (Umeyama) of the template's rest
+    ``r`` onto the goals of the bone's ``seen`` vertices (matched, not in contact), for
+    each bone with at least ``min_seen`` of its vertices seen (mm). Where the target
+    closes a joint, the boundary between the two bones is the template's (its articular
+    ends, scaled and posed by the rest of the bone), not the closest points' guess."""
+    out = np.array(goals, dtype=float, copy=True)
+    vb = template.vertex_bone
+    order = np.argsort(vb, kind="stable")  # each bone's vertices: one slice of order
+    start = np.concatenate([[0], np.cumsum(np.bincount(vb, minlength=template.n_bones))])
+    n_seen = np.bincount(vb, weights=seen, minlength=template.n_bones)
+    for b in np.flatnonzero(np.bincount(vb, weights=contact, minlength=template.n_bones)):
+        own = order[start[b]:start[b + 1]]
+        if n_seen[b] < max(min_seen * len(own), 4):
+            continue
+        fit, fill = own[seen[own]], own[contact[own]]
+        S = kabsch(template.rest[fit], goals[fit], masses[fit], scale=True)
+        out[fill] = apply(S, template.rest[fill])
+    return out
 
 
 #: kind -> level class, in the order of the table above.
