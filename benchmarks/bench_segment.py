@@ -239,25 +239,30 @@ def baselines(template, target_image, level: float, T0: np.ndarray, truth_meshes
     return out
 
 
-def _cross_case(image, labels, ref_id: int, tgt_id: int, level: float, sigma0: float,
-                feature: str, config: dict | None) -> dict:
+def _cross_case(image, labels, ref_id: int, tgt_id: int, level: float, sigma0: float | None,
+                feature: str, config: dict | None, target=None) -> dict:
+    """Template = label ``ref_id``'s surface in (``image``, ``labels``); target = label
+    ``tgt_id`` in ``target`` = (image, labels) (default: the same scan). ``sigma0`` None:
+    the default (raised to the coarsest voxel of the two images)."""
     from skelmorph.formats.images import labels_to_meshes
+    from skelmorph.geometry.rigid import apply
     from skelmorph.metrics import per_bone_surface_metrics
     from skelmorph.segment import segment
 
+    tgt_image, tgt_labels = (image, labels) if target is None else target
     template = _label_template(labels, ref_id)
-    truth = labels_to_meshes(labels, {int(tgt_id): "vertebra"})
+    truth = labels_to_meshes(tgt_labels, {int(tgt_id): "vertebra"})
     T0 = np.eye(4)
     T0[:3, 3] = (truth["vertebra"][0].mean(0) - template.rest.mean(0)) + START_ERROR_MM
-    cfg = {"segment": {"sigma0_mm": sigma0}}
+    cfg = {} if sigma0 is None else {"segment": {"sigma0_mm": sigma0}}
     for k, v in (config or {}).items():
         cfg.setdefault(k, {}).update(v)
-    from skelmorph.geometry.rigid import apply
 
     start_rows = per_bone_surface_metrics(apply(T0, template.rest), template, truth)
     t0 = time.perf_counter()
-    res = segment(template, image, image, feature=feature, config=cfg, ground_truth=labels,
-                  truth_ids={int(tgt_id): "vertebra"}, initial_transform=T0)
+    res = segment(template, image, tgt_image, feature=feature, config=cfg,
+                  ground_truth=tgt_labels, truth_ids={int(tgt_id): "vertebra"},
+                  initial_transform=T0)
     out = {"start_mm": round(float(start_rows[0]["mean"]), 3),
            "result_mm": round(float(res.metrics["mean_distance"]), 3),
            "dice": round(float(res.metrics["mean_dice"]), 3),
@@ -266,8 +271,10 @@ def _cross_case(image, labels, ref_id: int, tgt_id: int, level: float, sigma0: f
            "result_extent_mm": round(float(np.ptp(res.template.rest, axis=0).max()), 1),
            "correspondences_ms_median": round(res.metrics["correspondences_ms_median"], 1),
            "features_s": round(res.timings.get("features_s", float("nan")), 2),
-           "segment_s": round(time.perf_counter() - t0, 1)}
-    out.update(baselines(template, image, level, T0, truth))
+           "segment_s": round(time.perf_counter() - t0, 1),
+           "voxel_mm": [round(float(image.spacing.max()), 2),
+                        round(float(tgt_image.spacing.max()), 2)]}
+    out.update(baselines(template, tgt_image, level, T0, truth))
     return out
 
 
@@ -320,6 +327,102 @@ def cross_vertebra_mri(feature: str = "moments", config=None) -> dict:
     rows = {f"{a}->{b}": _cross_case(image, labels, a, b, 110.0, 3.0, feature, config)
             for a, b in ((1, 2), (2, 1))}
     return _cross_summary(f"cross_vertebra_mri_{feature}", rows)
+
+
+# Real CT at 1.5 mm voxels with vertebra labels, from two public repositories' test files
+# (read from their git snapshots, copied into the benchmark cache, never committed):
+# * TPTBox (Apache-2.0): a 73 x 47 x 73 crop of a spine CT, vertebra mask (VerSe ids:
+#   21 = L2, 22 = L3, 23 = L4; only L3 lies wholly inside the crop);
+# * TotalSegmentator (Apache-2.0): the aorta report's 120 x 126 x 164 crop of another
+#   CT and its T12 mask (TotalSegmentator's output; the crop cuts 53 of its voxels).
+FINE_CT_FILES = {
+    "tptbox_ct.nii.gz": ("Hendrik-code/TPTBox",
+                         "TPTBox/tests/sample_ct/sub-ct_label-22_ct.nii.gz"),
+    "tptbox_vert.nii.gz": ("Hendrik-code/TPTBox",
+                           "TPTBox/tests/sample_ct/sub-ct_seg-vert_label-22_msk.nii.gz"),
+    "aorta_ct.nii.gz": ("wasserth/TotalSegmentator",
+                        "tests/reference_files/aorta_report/test_result/models/ct_cropped.nii.gz"),
+    "aorta_T12.nii.gz": ("wasserth/TotalSegmentator",
+                         "tests/reference_files/aorta_report/test_result/models/vertebrae_T12.nii.gz"),
+}
+MIRROR = Path(os.environ.get("SKELMORPH_MIRROR", ROOT.parent / ".mirror"))
+FINE_CT_HOWTO = ("fine CT data absent: fetch the git snapshots github:Hendrik-code/TPTBox and "
+                 "github:wasserth/TotalSegmentator into $SKELMORPH_MIRROR/<owner>+<name>/repo "
+                 f"(now {MIRROR}), or copy {', '.join(FINE_CT_FILES)} (paths in "
+                 "bench_segment.FINE_CT_FILES) into $SKELMORPH_CACHE/real_ct_fine; skipped")
+
+
+def fine_ct_data(cache: Path | None = None) -> dict[str, Path] | None:
+    """{cache name: path} of :data:`FINE_CT_FILES` in ``cache`` (default
+    ``fsutil.cache_dir() / "real_ct_fine"``), copied there from the repositories' git
+    snapshots under :data:`MIRROR` when missing; None (and one line on stderr saying how to
+    get them) when a file can be found in neither."""
+    import subprocess
+    import tempfile
+
+    from skelmorph.fsutil import cache_dir
+
+    base = cache_dir() if cache is None else cache
+    folder = (Path(tempfile.gettempdir()) / "skelmorph-real_ct_fine" if base is None
+              else Path(base) / "real_ct_fine")
+    out = {}
+    for name, (repo, path) in FINE_CT_FILES.items():
+        dst = folder / name
+        if not dst.is_file():
+            git_dir = MIRROR / repo.replace("/", "+") / "repo"
+            got = subprocess.run(["git", "--git-dir", str(git_dir), "show", f"HEAD:{path}"],
+                                 capture_output=True, check=False) if git_dir.is_dir() else None
+            if got is None or got.returncode != 0 or not got.stdout:
+                print(FINE_CT_HOWTO, file=sys.stderr)
+                return None
+            folder.mkdir(parents=True, exist_ok=True)
+            tmp = dst.with_suffix(".part")
+            tmp.write_bytes(got.stdout)
+            tmp.replace(dst)
+        out[name] = dst
+    return out
+
+
+def _scan(data: dict, image: str, labels: str):
+    from skelmorph.formats.images import load_image
+
+    return load_image(data[image]), load_image(data[labels])
+
+
+# (template scan, its label id, target scan, its label id): scans "ts3" = TotalSegmentator's
+# 3 mm example CT (S1..T11 = 26..33), "tpt" = TPTBox's 1.5 mm crop, "aor" = the aorta report's
+# 1.5 mm crop. All held out: nothing was chosen on them.
+FINE_PAIRS = [("ts3", 29, "tpt", 22),   # L3 -> L3 (another person, 3 mm -> 1.5 mm)
+              ("ts3", 30, "tpt", 22),   # L2 -> L3
+              ("ts3", 28, "tpt", 22),   # L4 -> L3
+              ("ts3", 32, "aor", 1),    # T12 -> T12
+              ("ts3", 31, "aor", 1),    # L1 -> T12
+              ("tpt", 22, "aor", 1),    # L3 -> T12 (1.5 mm -> 1.5 mm)
+              ("aor", 1, "tpt", 22)]    # T12 -> L3 (1.5 mm -> 1.5 mm)
+FINE_NAMES = {("ts3", 26): "S1", ("ts3", 27): "L5", ("ts3", 28): "L4", ("ts3", 29): "L3",
+              ("ts3", 30): "L2", ("ts3", 31): "L1", ("ts3", 32): "T12", ("ts3", 33): "T11",
+              ("tpt", 22): "L3", ("aor", 1): "T12"}
+
+
+def cross_scan_ct(feature: str = "moments", pairs=FINE_PAIRS, config=None) -> dict:
+    """Template = one scan's vertebra label surface (image features learnt in that scan),
+    target = a vertebra in *another* person's CT at 1.5 mm voxels; default settings, started
+    by the given placement of :func:`_cross_case`; every pair held out."""
+    from skelmorph.formats.images import load_image
+
+    data = fine_ct_data()
+    if data is None:
+        return {"case": f"cross_scan_ct_{feature}", "skipped": FINE_CT_HOWTO}
+    scans = {"ts3": (load_image(SHARED / "ct" / "example_ct.nii.gz"),
+                     load_image(SHARED / "ct" / "example_ct_totalseg.nii.gz")),
+             "tpt": _scan(data, "tptbox_ct.nii.gz", "tptbox_vert.nii.gz"),
+             "aor": _scan(data, "aorta_ct.nii.gz", "aorta_T12.nii.gz")}
+    rows = {}
+    for a, ia, b, ib in pairs:
+        key = f"{a}:{FINE_NAMES[a, ia]}->{b}:{FINE_NAMES[b, ib]}"
+        rows[key] = _cross_case(*scans[a], ia, ib, 200.0, None, feature, config,
+                                target=scans[b])
+    return _cross_summary(f"cross_scan_ct_{feature}", rows)
 
 
 PAPER_MS = 350  # the paper's image correspondences per iteration (hand size, 2010 C code)
@@ -405,7 +508,8 @@ def _kernel_times(template, target, res, repeats: int = 7) -> dict:
 
 CASES = {"ct_lowerlimb": ct_lowerlimb, "mri_lowerlimb": mri_lowerlimb,
          "real_ct_vertebrae": real_ct_vertebrae, "cross_vertebra_ct": cross_vertebra_ct,
-         "cross_vertebra_mri": cross_vertebra_mri, "speed": speed}
+         "cross_vertebra_mri": cross_vertebra_mri, "cross_scan_ct": cross_scan_ct,
+         "speed": speed}
 
 
 def run(cases=tuple(CASES)) -> dict:

@@ -420,3 +420,21 @@ def test_image_checks_truth_overrides_the_label_free_measures():
                                final_truth_mm=np.array([1.0, 2.5, np.nan]))
     assert [c[0] for c in checks] == ["ok", "failed", "failed"]
     assert "1.70 -> 2.50 mm" in checks[1][1] and "similarity fell" in checks[2][1]
+
+
+def test_intensity_mode_finds_ct_in_a_crop_without_air(shared_data: Path):
+    """A real CT cropped around one vertebra holds fat but no air: still CT (the rule before,
+    0.1st percentile < -500 HU, called it MRI); the real MRI stays MRI, whole and cropped."""
+    from skelmorph.segment import crop_volume, intensity_mode
+
+    ct = load_image(shared_data / "ct" / "example_ct.nii.gz")
+    labels = load_image(shared_data / "ct" / "example_ct_totalseg.nii.gz")
+    idx = np.argwhere(np.asarray(labels.data) == 29).astype(float)  # L3
+    crop = crop_volume(ct, labels.index_to_world(idx), 10.0)
+    assert np.percentile(np.asarray(crop.data), 0.1) > -500  # no air in the crop
+    assert intensity_mode(ct, "auto") == "ct" and intensity_mode(crop, "auto") == "ct"
+    mr = load_image(shared_data / "ct" / "example_mr_sm.nii.gz")
+    centre = mr.index_to_world((np.array(mr.shape, float) - 1) / 2)
+    assert intensity_mode(mr, "auto") == "mri"
+    assert intensity_mode(crop_volume(mr, centre[None], 30.0), "auto") == "mri"
+    assert intensity_mode(crop, "mri") == "mri"  # an explicit mode is kept

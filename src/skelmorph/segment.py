@@ -85,7 +85,7 @@ SEGMENT_DEFAULTS: dict[str, Any] = {
                                   # search reads; "fft" (whole volume) or "gaussian"
     "directional": True,          # moments: + inside / outside means along the normal
     "intensity": "auto",          # "ct" (HU as is), "mri" (per scan, band around the
-                                  # template), "none", or "auto" (ct when air < -500 is seen)
+                                  # template), "none", or "auto" (ct when < -100 HU is seen)
     "band_mm": 8.0,               # half-width of that band and of the feature-range band
     "profile_samples": 11,        # profiles: samples along the normal
     "profile_length_mm": 10.0,    # profiles: length along the normal
@@ -343,14 +343,19 @@ def band_samples(image: Volume, positions: np.ndarray, faces: np.ndarray,
     return vals[np.isfinite(vals)]
 
 
+CT_BELOW = -100.0  # a 0.1st percentile below this (HU: fat -100, air -1000) means CT
+
+
 def intensity_mode(image: Volume, mode: str) -> str:
     """``mode``, or for ``"auto"``: ``"ct"`` when the image's 0.1st percentile is below
-    -500 (air in Hounsfield units), else ``"mri"``."""
+    :data:`CT_BELOW` = -100 (Hounsfield units of fat and air; a crop around a vertebra has
+    no air but has fat), else ``"mri"`` (magnitudes >= 0 up to noise: the real MRI here
+    reaches -13 at its 0.1st percentile)."""
     if mode != "auto":
         return mode
     data = np.asarray(image.data).ravel()
     sub = data[:: max(1, data.size // 200_000)]
-    return "ct" if np.percentile(sub, 0.1) < -500 else "mri"
+    return "ct" if np.percentile(sub, 0.1) < CT_BELOW else "mri"
 
 
 def normalise_intensity(image: Volume, mode: str, positions: np.ndarray, faces: np.ndarray,
