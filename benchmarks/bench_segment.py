@@ -30,8 +30,14 @@ Cases (real bone geometry from ``../shared/data``; the phantoms' truth is exact)
   reported but left out of the held-out means) and on the CT phantom; the other pairs
   are held out. (The CT vertebra label surfaces, L1-L5 with 123-141 mm bounding-box
   diagonals, fall under the long-bone schedule rule of
-  :func:`skelmorph.segment.image_config`.) No public scan at <= 1.5 mm with bone labels
-  was cached here, so the 1 mm target of issue 15 is not measured on real images.
+  :func:`skelmorph.segment.image_config`.)
+* **cross_scan_ct** (issue 15's 1.5 mm case): template = one scan's vertebra label surface
+  (TotalSegmentator's 3 mm example CT, or one of the two 1.5 mm crops below), target = a
+  vertebra in *another* person's real CT at 1.5 mm voxels: TPTBox's test crop (L3) and
+  TotalSegmentator's aorta-report test crop (T12), read from the repositories' git
+  snapshots into the benchmark cache (:func:`fine_ct_data`; absent: one line says how to get
+  them, and the case is skipped). Default settings, the given placement above, both
+  baselines; every pair is held out (nothing was chosen on them).
 
 Run ``python benchmarks/bench_segment.py [--json OUT] [--cases a,b]``; ``run() -> dict``.
 """
