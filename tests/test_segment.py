@@ -18,6 +18,7 @@ from skelmorph.model import Template, TemplateError
 from skelmorph.registration import load_config
 from skelmorph.segment import (
     IMAGE_LEVELS,
+    IMAGE_TOLERANCE_MM,
     RobustCorrespondences,
     image_config,
     segment,
@@ -133,8 +134,12 @@ def test_image_config_defaults():
     cfg, opts = image_config({"segment": {"feature": "profiles"},
                               "schedule": {"max_iterations": 3}})
     assert opts["feature"] == "profiles" and cfg["schedule"]["max_iterations"] == 3
-    # the other defaults stay
-    assert cfg["schedule"]["tolerance"] == load_config()["schedule"]["tolerance"]
+    # the image levels stop at their own, finer tolerance; the user's wins; the rest stays
+    assert cfg["schedule"]["tolerance"] == IMAGE_TOLERANCE_MM
+    assert IMAGE_TOLERANCE_MM < load_config()["schedule"]["tolerance"]
+    cfg, _ = image_config({"schedule": {"tolerance": 0.05}})
+    assert cfg["schedule"]["tolerance"] == 0.05
+    assert cfg["schedule"]["frame_locality"] == load_config()["schedule"]["frame_locality"]
 
 
 def test_image_schedule_follows_the_bone_size(phantoms):

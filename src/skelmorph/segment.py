@@ -119,6 +119,12 @@ SEGMENT_DEFAULTS: dict[str, Any] = {
 }
 
 #: Registration levels used for images (see the module docstring).
+# A level stops when the mean vertex displacement falls below this (the surface default,
+# 0.03 mm, stopped the MRI phantom's two finest levels after 7 and 3 iterations while its
+# toes still moved 0.3 mm per iteration: a fifth of the foot, averaged out; foot 0.65 mm;
+# 0.01: 0.61 mm; this: 0.58 mm, each level then runs its 30 iterations there).
+IMAGE_TOLERANCE_MM = 0.003
+
 IMAGE_LEVELS: list[dict] = [
     {"kind": "skeleton"},
     {"kind": "bones"},
@@ -136,7 +142,8 @@ def image_config(config: str | Path | Mapping | None = None, template: Template 
                  ) -> tuple[dict, dict]:
     """(registration configuration, segment options) from a TOML path, a dict or None.
 
-    The image defaults (levels :data:`IMAGE_LEVELS`, ``max_iterations = 30``) are laid over
+    The image defaults (levels :data:`IMAGE_LEVELS`, ``max_iterations = 30``, ``tolerance =
+    IMAGE_TOLERANCE_MM``) are laid over
     the registration's, then the user's sections; ``[segment]`` goes to the segment options.
     With a ``template`` whose bones are long (the surface registration's rule,
     :func:`skelmorph.registration.config.automatic_schedule`: lower limbs), the levels and
@@ -169,7 +176,8 @@ def image_config(config: str | Path | Mapping | None = None, template: Template 
                             "band_mm and range_start_mm > 0")
     # the whole-skeleton level is rigid unless [initial] scale is set: the start (a given
     # transform or the threshold start) carries the scale
-    base = {"levels": copy.deepcopy(IMAGE_LEVELS), "schedule": {"max_iterations": 30},
+    base = {"levels": copy.deepcopy(IMAGE_LEVELS),
+            "schedule": {"max_iterations": 30, "tolerance": IMAGE_TOLERANCE_MM},
             "initial": {"scale": False}}
     schedule = "image default"
     if template is not None:
