@@ -273,6 +273,7 @@ def _cross_case(image, labels, ref_id: int, tgt_id: int, level: float, sigma0: f
            "result_mm": round(float(res.metrics["mean_distance"]), 3),
            "dice": round(float(res.metrics["mean_dice"]), 3),
            "verdict": res.metrics.get("verdict", "-"),
+           "schedule": res.metrics["image_schedule"],
            "template_extent_mm": round(float(np.ptp(template.rest, axis=0).max()), 1),
            "result_extent_mm": round(float(np.ptp(res.template.rest, axis=0).max()), 1),
            "correspondences_ms_median": round(res.metrics["correspondences_ms_median"], 1),

@@ -134,12 +134,8 @@ def test_image_config_defaults():
     cfg, opts = image_config({"segment": {"feature": "profiles"},
                               "schedule": {"max_iterations": 3}})
     assert opts["feature"] == "profiles" and cfg["schedule"]["max_iterations"] == 3
-    # the image levels stop at their own, finer tolerance; the user's wins; the rest stays
-    assert cfg["schedule"]["tolerance"] == IMAGE_TOLERANCE_MM
-    assert IMAGE_TOLERANCE_MM < load_config()["schedule"]["tolerance"]
-    cfg, _ = image_config({"schedule": {"tolerance": 0.05}})
-    assert cfg["schedule"]["tolerance"] == 0.05
-    assert cfg["schedule"]["frame_locality"] == load_config()["schedule"]["frame_locality"]
+    # the other defaults stay
+    assert cfg["schedule"]["tolerance"] == load_config()["schedule"]["tolerance"]
 
 
 def test_image_schedule_follows_the_bone_size(phantoms):
@@ -151,9 +147,15 @@ def test_image_schedule_follows_the_bone_size(phantoms):
     assert [lv["cluster_size_relative"] for lv in cfg["levels"][2:]] == [
         0.3, 0.15, 0.08, 0.04, 0.02]
     assert cfg["schedule"]["pose"] is False and opts["image_schedule"].startswith("image long")
+    # ... and stop at a finer tolerance (the toes), unless the user sets one
+    assert cfg["schedule"]["tolerance"] == IMAGE_TOLERANCE_MM
+    assert IMAGE_TOLERANCE_MM < load_config()["schedule"]["tolerance"]
+    cfg_user, _ = image_config({"schedule": {"tolerance": 0.05}}, template)
+    assert cfg_user["schedule"]["tolerance"] == 0.05
     small = with_positions(template, 0.3 * template.rest)
     cfg, opts = image_config(None, small)
     assert len(cfg["levels"]) == len(IMAGE_LEVELS) and cfg["schedule"]["pose"] is True
+    assert cfg["schedule"]["tolerance"] == load_config()["schedule"]["tolerance"]
     assert opts["image_schedule"] == "image default"
     cfg, opts = image_config({"levels": [{"kind": "bones"}]}, template)
     assert [lv["kind"] for lv in cfg["levels"]] == ["bones"]

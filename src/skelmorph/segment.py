@@ -119,10 +119,11 @@ SEGMENT_DEFAULTS: dict[str, Any] = {
 }
 
 #: Registration levels used for images (see the module docstring).
-# A level stops when the mean vertex displacement falls below this (the surface default,
-# 0.03 mm, stopped the MRI phantom's two finest levels after 7 and 3 iterations while its
-# toes still moved 0.3 mm per iteration: a fifth of the foot, averaged out; foot 0.65 mm;
-# 0.01: 0.61 mm; this: 0.58 mm, each level then runs its 30 iterations there).
+# Long bones' image levels stop when the mean vertex displacement falls below this (the
+# surface default, 0.03 mm, stopped the MRI phantom's two finest levels after 7 and 3
+# iterations while its toes still moved 0.3 mm per iteration: a fifth of the foot, averaged
+# out; foot 0.65 mm; 0.01: 0.61 mm; this: 0.58 mm, each level then runs its 30 iterations).
+# Not for the other templates: the 3 mm MRI vertebra pairs drifted on (2.54 -> 2.64 mm).
 IMAGE_TOLERANCE_MM = 0.003
 
 IMAGE_LEVELS: list[dict] = [
@@ -142,14 +143,14 @@ def image_config(config: str | Path | Mapping | None = None, template: Template 
                  ) -> tuple[dict, dict]:
     """(registration configuration, segment options) from a TOML path, a dict or None.
 
-    The image defaults (levels :data:`IMAGE_LEVELS`, ``max_iterations = 30``, ``tolerance =
-    IMAGE_TOLERANCE_MM``) are laid over
+    The image defaults (levels :data:`IMAGE_LEVELS`, ``max_iterations = 30``) are laid over
     the registration's, then the user's sections; ``[segment]`` goes to the segment options.
     With a ``template`` whose bones are long (the surface registration's rule,
     :func:`skelmorph.registration.config.automatic_schedule`: lower limbs), the levels and
     the pose switch are the surface preset's (``lowerlimb``: finer clusters, the
     constrained pose off), for its reasons (OpenSim joints of these models encode the
-    template subject's scanned pose); the choice is named in ``options["image_schedule"]``.
+    template subject's scanned pose) and the levels stop at :data:`IMAGE_TOLERANCE_MM`; the
+    choice is named in ``options["image_schedule"]``.
     Every key and type is checked by the registration's one validator
     (:mod:`skelmorph.registration.config`) before any work starts.
     """
@@ -176,8 +177,7 @@ def image_config(config: str | Path | Mapping | None = None, template: Template 
                             "band_mm and range_start_mm > 0")
     # the whole-skeleton level is rigid unless [initial] scale is set: the start (a given
     # transform or the threshold start) carries the scale
-    base = {"levels": copy.deepcopy(IMAGE_LEVELS),
-            "schedule": {"max_iterations": 30, "tolerance": IMAGE_TOLERANCE_MM},
+    base = {"levels": copy.deepcopy(IMAGE_LEVELS), "schedule": {"max_iterations": 30},
             "initial": {"scale": False}}
     schedule = "image default"
     if template is not None:
@@ -190,6 +190,7 @@ def image_config(config: str | Path | Mapping | None = None, template: Template 
             preset = read_config(name)
             base["levels"] = preset["levels"]
             base["schedule"]["pose"] = preset.get("schedule", {}).get("pose", True)
+            base["schedule"]["tolerance"] = IMAGE_TOLERANCE_MM  # the feet's toes
             schedule = f"image long bones ({why})"
     if "levels" in user:
         schedule = "given levels"
