@@ -18,6 +18,7 @@ from skelmorph.model import Template, TemplateError
 from skelmorph.registration import load_config
 from skelmorph.segment import (
     IMAGE_LEVELS,
+    IMAGE_TOLERANCE_MM,
     RobustCorrespondences,
     image_config,
     segment,
@@ -146,9 +147,15 @@ def test_image_schedule_follows_the_bone_size(phantoms):
     assert [lv["cluster_size_relative"] for lv in cfg["levels"][2:]] == [
         0.3, 0.15, 0.08, 0.04, 0.02]
     assert cfg["schedule"]["pose"] is False and opts["image_schedule"].startswith("image long")
+    # ... and stop at a finer tolerance (the toes), unless the user sets one
+    assert cfg["schedule"]["tolerance"] == IMAGE_TOLERANCE_MM
+    assert IMAGE_TOLERANCE_MM < load_config()["schedule"]["tolerance"]
+    cfg_user, _ = image_config({"schedule": {"tolerance": 0.05}}, template)
+    assert cfg_user["schedule"]["tolerance"] == 0.05
     small = with_positions(template, 0.3 * template.rest)
     cfg, opts = image_config(None, small)
     assert len(cfg["levels"]) == len(IMAGE_LEVELS) and cfg["schedule"]["pose"] is True
+    assert cfg["schedule"]["tolerance"] == load_config()["schedule"]["tolerance"]
     assert opts["image_schedule"] == "image default"
     cfg, opts = image_config({"levels": [{"kind": "bones"}]}, template)
     assert [lv["kind"] for lv in cfg["levels"]] == ["bones"]
@@ -420,3 +427,21 @@ def test_image_checks_truth_overrides_the_label_free_measures():
                                final_truth_mm=np.array([1.0, 2.5, np.nan]))
     assert [c[0] for c in checks] == ["ok", "failed", "failed"]
     assert "1.70 -> 2.50 mm" in checks[1][1] and "similarity fell" in checks[2][1]
+
+
+def test_intensity_mode_finds_ct_in_a_crop_without_air(shared_data: Path):
+    """A real CT cropped around one vertebra holds fat but no air: still CT (the rule before,
+    0.1st percentile < -500 HU, called it MRI); the real MRI stays MRI, whole and cropped."""
+    from skelmorph.segment import crop_volume, intensity_mode
+
+    ct = load_image(shared_data / "ct" / "example_ct.nii.gz")
+    labels = load_image(shared_data / "ct" / "example_ct_totalseg.nii.gz")
+    idx = np.argwhere(np.asarray(labels.data) == 29).astype(float)  # L3
+    crop = crop_volume(ct, labels.index_to_world(idx), 10.0)
+    assert np.percentile(np.asarray(crop.data), 0.1) > -500  # no air in the crop
+    assert intensity_mode(ct, "auto") == "ct" and intensity_mode(crop, "auto") == "ct"
+    mr = load_image(shared_data / "ct" / "example_mr_sm.nii.gz")
+    centre = mr.index_to_world((np.array(mr.shape, float) - 1) / 2)
+    assert intensity_mode(mr, "auto") == "mri"
+    assert intensity_mode(crop_volume(mr, centre[None], 30.0), "auto") == "mri"
+    assert intensity_mode(crop, "mri") == "mri"  # an explicit mode is kept

@@ -85,7 +85,7 @@ SEGMENT_DEFAULTS: dict[str, Any] = {
                                   # search reads; "fft" (whole volume) or "gaussian"
     "directional": True,          # moments: + inside / outside means along the normal
     "intensity": "auto",          # "ct" (HU as is), "mri" (per scan, band around the
-                                  # template), "none", or "auto" (ct when air < -500 is seen)
+                                  # template), "none", or "auto" (ct when < -100 HU is seen)
     "band_mm": 8.0,               # half-width of that band and of the feature-range band
     "profile_samples": 11,        # profiles: samples along the normal
     "profile_length_mm": 10.0,    # profiles: length along the normal
@@ -119,6 +119,13 @@ SEGMENT_DEFAULTS: dict[str, Any] = {
 }
 
 #: Registration levels used for images (see the module docstring).
+# Long bones' image levels stop when the mean vertex displacement falls below this (the
+# surface default, 0.03 mm, stopped the MRI phantom's two finest levels after 7 and 3
+# iterations while its toes still moved 0.3 mm per iteration: a fifth of the foot, averaged
+# out; foot 0.65 mm; 0.01: 0.61 mm; this: 0.58 mm, each level then runs its 30 iterations).
+# Not for the other templates: the 3 mm MRI vertebra pairs drifted on (2.54 -> 2.64 mm).
+IMAGE_TOLERANCE_MM = 0.003
+
 IMAGE_LEVELS: list[dict] = [
     {"kind": "skeleton"},
     {"kind": "bones"},
@@ -142,7 +149,8 @@ def image_config(config: str | Path | Mapping | None = None, template: Template 
     :func:`skelmorph.registration.config.automatic_schedule`: lower limbs), the levels and
     the pose switch are the surface preset's (``lowerlimb``: finer clusters, the
     constrained pose off), for its reasons (OpenSim joints of these models encode the
-    template subject's scanned pose); the choice is named in ``options["image_schedule"]``.
+    template subject's scanned pose) and the levels stop at :data:`IMAGE_TOLERANCE_MM`; the
+    choice is named in ``options["image_schedule"]``.
     Every key and type is checked by the registration's one validator
     (:mod:`skelmorph.registration.config`) before any work starts.
     """
@@ -182,6 +190,7 @@ def image_config(config: str | Path | Mapping | None = None, template: Template 
             preset = read_config(name)
             base["levels"] = preset["levels"]
             base["schedule"]["pose"] = preset.get("schedule", {}).get("pose", True)
+            base["schedule"]["tolerance"] = IMAGE_TOLERANCE_MM  # the feet's toes
             schedule = f"image long bones ({why})"
     if "levels" in user:
         schedule = "given levels"
@@ -343,14 +352,19 @@ def band_samples(image: Volume, positions: np.ndarray, faces: np.ndarray,
     return vals[np.isfinite(vals)]
 
 
+CT_BELOW = -100.0  # a 0.1st percentile below this (HU: fat -100, air -1000) means CT
+
+
 def intensity_mode(image: Volume, mode: str) -> str:
     """``mode``, or for ``"auto"``: ``"ct"`` when the image's 0.1st percentile is below
-    -500 (air in Hounsfield units), else ``"mri"``."""
+    :data:`CT_BELOW` = -100 (Hounsfield units of fat and air; a crop around a vertebra has
+    no air but has fat), else ``"mri"`` (magnitudes >= 0 up to noise: the real MRI here
+    reaches -13 at its 0.1st percentile)."""
     if mode != "auto":
         return mode
     data = np.asarray(image.data).ravel()
     sub = data[:: max(1, data.size // 200_000)]
-    return "ct" if np.percentile(sub, 0.1) < -500 else "mri"
+    return "ct" if np.percentile(sub, 0.1) < CT_BELOW else "mri"
 
 
 def normalise_intensity(image: Volume, mode: str, positions: np.ndarray, faces: np.ndarray,
