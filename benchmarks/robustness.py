@@ -24,6 +24,13 @@ Cases (``--seeds N`` random draws each; the first lower-limb cases of each kind)
   knee (a field of view); their score is the truth crop -> result distance only, and
   a flag on them is neither a detection nor a false alarm;
 * ``lowerlimb-mirrored``: the target mirrored (a left limb for a right template);
+* ``lowerlimb-posture``: a worse start, closer to unseen subjects (issue 14: starts 6-10 mm
+  off there, 3 mm on these pairs): the target scaled anisotropically by 10-15 % (each
+  axis of a random frame grown or shrunk) and put in another posture — every moving
+  joint of the target's own model (hip, knee, ankle, subtalar) turned about each of its
+  degrees of freedom, at the joint's frame, by 3-8 deg either way, the bones below it
+  following — then turned and moved as ``lowerlimb-perturbed``; 12 ordered pairs. Held
+  out: added after the exclusive-point changes were built, never tuned on;
 * ``hand-posed``: MyoHand (2.5k vertices) onto synthetic subjects at random poses within
   the limits, fused at 1 mm, default schedule;
 * ``dog-posed``: the dm_control dog (12k vertices) at a random pose within its limits.
@@ -59,7 +66,9 @@ from helpers import LOWERLIMB_DATA, make_template, pair_bones  # noqa: E402
 SUBJECTS = datasets.LOWERLIMB_SUBJECTS
 MEAN_MM, MISLABELLED = 1.0, 0.05
 KINDS = ("lowerlimb-perturbed", "lowerlimb-missing", "lowerlimb-extra", "lowerlimb-cropped",
-         "lowerlimb-mirrored", "hand-posed", "dog-posed")
+         "lowerlimb-mirrored", "lowerlimb-posture", "hand-posed", "dog-posed")
+#: lowerlimb-posture: anisotropic scale 1 +- [10, 15] % per axis; joint turns [3, 8] deg
+POSTURE_SCALE, POSTURE_DEG = (0.10, 0.15), (3.0, 8.0)
 
 
 def _bones_of(subject: str, bones) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -94,6 +103,49 @@ def _random_rigid(rng: np.random.Generator, size_mm: float) -> np.ndarray:
     return T
 
 
+def _rotation_about(R: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """4x4 of the rotation ``R`` about the point ``centre`` (mm)."""
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = centre - R @ centre
+    return T
+
+
+def _posture(subject: str, bones: dict, rng: np.random.Generator) -> dict:
+    """``bones`` (the subject's, scanner frame) scaled anisotropically and re-posed at its
+    own model's moving joints (``lowerlimb-posture`` in the module docstring)."""
+    model = datasets.lowerlimb(subject, LOWERLIMB_DATA, tuple(bones))
+    centre = _merged(bones)[0].mean(axis=0)
+    Q = Rotation.random(random_state=rng.integers(2**31)).as_matrix()
+    grow = rng.uniform(*POSTURE_SCALE, size=3) * rng.choice([-1.0, 1.0], size=3)
+    S = np.eye(4)
+    S[:3, :3] = Q @ np.diag(1.0 + grow) @ Q.T
+    S[:3, 3] = centre - S[:3, :3] @ centre
+    place = {n: S.copy() for n in bones}  # each bone's transform, scanner frame -> target
+    below: dict[str, list[str]] = {}
+    for j in model.joints:
+        below.setdefault(j.parent, []).append(j.child)
+
+    def subtree(n: str) -> list[str]:
+        return [n] + [m for c in below.get(n, []) for m in subtree(c)]
+
+    for j in model.joints:  # parents before children (the model's order)
+        axes = [k for k, dof in enumerate(j.dofs) if dof is not None]
+        if not axes or j.child not in bones:
+            continue
+        frame = place[j.child] @ model.frames[j.child_frame].matrix  # the moved joint frame
+        R = np.eye(3)
+        for k in axes:  # each degree of freedom, about the frame's own axis
+            angle = np.radians(rng.uniform(*POSTURE_DEG)) * rng.choice([-1.0, 1.0])
+            axis = frame[:3, k] / np.linalg.norm(frame[:3, k])
+            R = Rotation.from_rotvec(angle * axis).as_matrix() @ R
+        turn = _rotation_about(R, frame[:3, 3])
+        for n in subtree(j.child):
+            if n in place:
+                place[n] = turn @ place[n]
+    return {n: _moved({n: m}, place[n])[n] for n, m in bones.items()}
+
+
 def _crop(v: np.ndarray, f: np.ndarray, towards: np.ndarray, keep: float):
     """The part of a long bone within ``keep`` x its length of its end nearest ``towards``."""
     c = v.mean(axis=0)
@@ -112,7 +164,7 @@ def _crop(v: np.ndarray, f: np.ndarray, towards: np.ndarray, keep: float):
 def lowerlimb_cases(kind: str, seeds: int, first_seed: int = 0):
     """(name, template, target (v, f), truth bones, bones scored b_to_a only)."""
     pairs = [(a, b) for a in SUBJECTS for b in SUBJECTS if a != b]
-    if kind != "lowerlimb-perturbed":
+    if kind not in ("lowerlimb-perturbed", "lowerlimb-posture"):
         pairs = pairs[::3]  # 4 of the 12 pairs
     for a, b in pairs:
         bones = tuple(pair_bones(a, b))
@@ -139,7 +191,10 @@ def lowerlimb_cases(kind: str, seeds: int, first_seed: int = 0):
                 M = np.diag([-1.0, 1.0, 1.0, 1.0])
                 M[0, 3] = 2 * _merged(truth)[0][:, 0].mean()
                 tru = _moved(tru, M)
-            T = _random_rigid(rng, size) if kind == "lowerlimb-perturbed" else np.eye(4)
+            elif kind == "lowerlimb-posture":
+                tru = _posture(b, tru, rng)
+            turned = kind in ("lowerlimb-perturbed", "lowerlimb-posture")
+            T = _random_rigid(rng, size) if turned else np.eye(4)
             tru = _moved(tru, T)
             target = _merged(tru)
             if kind == "lowerlimb-extra":
