@@ -46,6 +46,17 @@ its neighbour, which the re-seeding handles, nor the end of a bone cut by the fi
 view, near another bone and far from its own cut part). Without ``exclusive``
 such a pair is only rejected, and a part of a bone that the template has and the target's
 bone lacks has no pull back.
+
+**Contact refinement** (:meth:`SurfaceCorrespondences.contact_refined`, after the levels,
+``[schedule] contact_refine``): the same exclusive pairs, applied in full. Where two
+target bones nearly touch (a talar dome 0.03-0.2 mm under the tibial plafond) a template
+vertex within the surface error (0.1-0.3 mm) of its bone can lie nearer the neighbour; the
+cluster fit, which averages ~3 mm clusters, cannot bring it back across so thin a gap.
+Each vertex at a contact (within the verdict's match tolerance ``tol`` of another
+template bone) whose closest target point its bone does not claim is therefore put on
+the exact closest point of its bone's territory (the target triangles its bone claims)
+when that moves it at most ``tol`` and passes the ratio, normal and border tests above;
+no other vertex moves (one tree per bone over its territory, once per registration).
 All exact point-to-triangle distances, float64, mm.
 
 Speed: the two tree queries (each hinted by the last iteration's faces) plus fused numba
@@ -572,6 +583,45 @@ class SurfaceCorrespondences:
             ok &= ~np.all(self.target_border[self.target_faces[face]] | (bary <= 1e-9), axis=1)
         fok[which] = ok
         return points
+
+    def contact_refined(self, positions: np.ndarray, at_contact: np.ndarray,
+                        max_move: float) -> tuple[np.ndarray, np.ndarray]:
+        """Contact refinement (module docstring): ``(positions', moved)``, the positions
+        (N, 3) mm with each vertex ``i`` of ``at_contact`` (N,) whose closest target point
+        its bone ``b`` does not claim moved to the exact closest point of ``b``'s territory
+        (the target triangles with at least two corners claimed by ``b``), when that is at
+        most ``max_move`` mm away, within ``exclusive_ratio`` x its distance to the target +
+        ``s``, its normal agrees and it is not on an open border; and the (N,) mask of the
+        vertices moved. Unlabelled targets only (a labelled one: nothing moves)."""
+        x = np.ascontiguousarray(positions, dtype=float)
+        out, moved = x.copy(), np.zeros(len(x), dtype=bool)
+        if self.target_labels is not None or not np.any(at_contact):
+            return out, moved
+        fnormals, vnormals = face_and_vertex_normals(x, self.template_faces, check=False)
+        fwd = self._query_forward(x)
+        owner, foreign = self._owners(fwd, self._query_backward(x), fnormals)
+        cand = np.flatnonzero(foreign & np.asarray(at_contact, dtype=bool))
+        claims = owner[self.target_faces]
+        o = self.options
+        for b in np.unique(self.vertex_bone[cand]):
+            faces = np.flatnonzero((claims == b).sum(axis=1) >= 2)
+            rows = cand[self.vertex_bone[cand] == b]
+            if len(faces) == 0:
+                continue
+            hit = TriangleBVH(self.target_vertices, self.target_faces[faces]).query(
+                x[rows], max_distance=max_move)
+            f = faces[np.where(hit.face >= 0, hit.face, 0)]
+            ok = np.isfinite(hit.distance) & (
+                hit.distance <= o.exclusive_ratio * fwd.distance[rows] + self.target_edge)
+            if np.isfinite(o.normal_min):
+                ok &= np.einsum("ij,ij->i", vnormals[rows],
+                                self.target_face_normals[f]) >= o.normal_min
+            if o.reject_borders and self.target_border.any():
+                ok &= ~np.all(self.target_border[self.target_faces[f]]
+                              | (hit.barycentric <= 1e-9), axis=1)
+            out[rows[ok]] = hit.points[ok]
+            moved[rows[ok]] = True
+        return out, moved
 
     def _reciprocal(self, positions: np.ndarray, fwd: ClosestPoints, bwd: ClosestPoints,
                     bok: np.ndarray) -> None:

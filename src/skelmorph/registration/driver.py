@@ -16,6 +16,9 @@
    (joint states are pose, not shape: :func:`skelmorph.frames.with_positions`
    ``posed=True``), each joint's child frame then put within the limits
    (:func:`skelmorph.pose.place_frames_within_limits`); the vertices keep the fit;
+   With ``schedule.contact_refine``, the vertices at contacts whose closest target point
+   another bone claims are then put on their own bone's territory
+   (:meth:`skelmorph.correspond.surface.SurfaceCorrespondences.contact_refined`);
 4. its verdict, without ground truth (:mod:`skelmorph.verdict`): per bone ok / suspect /
    failed with the reasons, failed when the result is farther from the target than the
    start.
@@ -39,7 +42,7 @@ from ..mirror import lateral_axis, mirrored, reflection
 from ..model import Template, TemplateError
 from ..pose import constrain_positions, place_frames_within_limits
 from ..statistics import regularised_goals
-from ..verdict import assess
+from ..verdict import assess, match_tolerance, other_bone_contact
 from .config import automatic_schedule, load_config
 from .level import Level, RegistrationState
 from .levels import LEVELS
@@ -127,6 +130,9 @@ def register(
         run(LEVELS[spec["kind"]](spec), li)
     verdict = _reseed(state, target, start_positions, run, history) \
         if target.has_surface else None
+    if target.has_surface and state.schedule["contact_refine"] and _contact_refine(
+            state, target, history):
+        verdict = None  # made anew on the refined positions
     report(None)
 
     result = _result(state, start, start_positions, target, history, t_start, t_init,
@@ -187,6 +193,20 @@ def _reseed(state: RegistrationState, target: Target, start_positions: np.ndarra
     for row in history[n_rows:]:
         row["reseeded"] = moved
     return None
+
+
+def _contact_refine(state: RegistrationState, target: Target, history: list[dict]) -> bool:
+    """``schedule.contact_refine``: the vertices within the match tolerance ``tol``
+    (:func:`skelmorph.verdict.match_tolerance`) of another bone whose closest target point
+    their bone does not claim put on their own bone's territory, each moved at most
+    ``tol`` (:meth:`~skelmorph.correspond.surface.SurfaceCorrespondences.contact_refined`);
+    True when any moved (counted in the last history row, ``contact_refined``)."""
+    tol = match_tolerance(target.vertices, target.faces)
+    near = other_bone_contact(state.template, state.x, tol)[0] <= tol
+    state.x, moved = target.correspondences.contact_refined(state.x, near, tol)
+    if history:
+        history[-1]["contact_refined"] = int(moved.sum())
+    return bool(moved.any())
 
 
 def _result(state: RegistrationState, start: Any, start_positions: np.ndarray, target: Target,
