@@ -90,7 +90,7 @@ def test_a_cross_subject_talus_ends_on_its_own_bone(lowerlimb):
     ``lowerlimb``. Without the contact refinement the talus ends more than 1 % on the tibia
     (the 12-pair benchmark: 2.9 %); with it, at most 1 %, and no bone more than 0.02 mm
     farther off (measured: talus 0.385 -> 0.397 mm, the chords of a 3k-vertex mesh whose
-    contact vertices now lie on the target surface; tibia and calcaneus within 0.01)."""
+    contact vertices now lie on the target surface; the tibia within 0.01)."""
     template = make_template("TLEM2_CT", ANKLE, n_vertices=3000)
     s = load_subject("LHDL_CT")
     truth = {n: s.bones[n] for n in ANKLE}
