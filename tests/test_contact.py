@@ -48,7 +48,7 @@ def _refined(template, target, x):
 def test_a_talus_pushed_toward_its_tibia_goes_back_onto_its_own_surface(ankle):
     template, x, target, truth, pushed = ankle
     before = mislabelled_share(x, template, truth)["talus_r"]
-    assert before > 0.03, before  # the case: measured 5.7 % of the talus on the tibia
+    assert before > 0.03, before  # the case: measured 8.9 % of the talus on the tibia
     y, moved, near = _refined(template, target, x)
     after = mislabelled_share(y, template, truth)
     assert after["talus_r"] <= 0.01, after  # measured 0.0 %
