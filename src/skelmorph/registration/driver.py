@@ -12,13 +12,13 @@
    until the mean displacement ``mean |x_new - x|`` falls below ``schedule.tolerance``
    (mm); then plasticity ``xr <- xr + p (x - xr)`` (frames follow ``xr``) and, after the
    levels that declare it, the constrained pose (:func:`skelmorph.pose.constrain_positions`);
+   after them (and the re-seeding), with ``schedule.contact_refine``, the vertices at a
+   contact whose closest target point their bone does not claim are put on their own
+   bone's territory (:meth:`skelmorph.correspond.surface.SurfaceCorrespondences.contact_refined`);
 3. the result: the template at ``x``, its frames carried with the bones un-posed first
    (joint states are pose, not shape: :func:`skelmorph.frames.with_positions`
    ``posed=True``), each joint's child frame then put within the limits
    (:func:`skelmorph.pose.place_frames_within_limits`); the vertices keep the fit;
-   With ``schedule.contact_refine``, the vertices at contacts whose closest target point
-   another bone claims are then put on their own bone's territory
-   (:meth:`skelmorph.correspond.surface.SurfaceCorrespondences.contact_refined`);
 4. its verdict, without ground truth (:mod:`skelmorph.verdict`): per bone ok / suspect /
    failed with the reasons, failed when the result is farther from the target than the
    start.
