@@ -30,7 +30,7 @@ Cases (``--seeds N`` random draws each; the first lower-limb cases of each kind)
   joint of the target's own model (hip, knee, ankle, subtalar) turned about each of its
   degrees of freedom, at the joint's frame, by 3-8 deg either way, the bones below it
   following — then turned and moved as ``lowerlimb-perturbed``; 12 ordered pairs. Held
-  out: added after the exclusive-point changes were built, never tuned on;
+  out: added after the contact refinement was built, never tuned on;
 * ``hand-posed``: MyoHand (2.5k vertices) onto synthetic subjects at random poses within
   the limits, fused at 1 mm, default schedule;
 * ``dog-posed``: the dm_control dog (12k vertices) at a random pose within its limits.
