@@ -140,6 +140,11 @@ class BonesLevel(Level):
         return apply_per_label(per_label_kabsch(state.x, goals, w, vb, B), vb, state.x)
 
 
+#: The largest reach of the joint-contact rule (mm): the verdict's largest match tolerance
+#: (:func:`skelmorph.verdict.match_tolerance`), the widest gap a fused target closes.
+CONTACT_REACH_MM = 1.5
+
+
 class ClustersLevel(Level):
     """``kind = "clusters"``: shape matching (:class:`skelmorph.deform.ShapeMatcher`, fast
     summation) on clusters of ``cluster_size_relative`` x the bone scale, built on the
@@ -165,7 +170,9 @@ class ClustersLevel(Level):
                                          metric=sched["cluster_metric"], faces=state.work.faces)
         self.matcher = deform.ShapeMatcher(state.xr, state.masses, clusters,
                                            method=sched["shape_matching"])
-        reach = float(sched["contact_relative"]) * state.bone_scale_mm
+        # a gap the target can show (the verdict's largest match tolerance) is no contact:
+        # relative to the bone scale alone, a MyoLeg talus (scale 288 mm) was all "contact"
+        reach = min(float(sched["contact_relative"]) * state.bone_scale_mm, CONTACT_REACH_MM)
         zone = float(sched["contact_zone_relative"]) * state.bone_scale_mm
         self.contact = (contact_vertices(state.work, state.x, reach, zone) if reach > 0
                         else np.zeros(len(state.x), dtype=bool))
