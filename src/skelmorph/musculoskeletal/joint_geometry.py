@@ -45,9 +45,9 @@ from ..model import Template, TemplateError
 from .data import MusculoskeletalModel
 
 __all__ = ["CONTACT_MM", "GAP_FACTOR", "JOINTS", "Cylinder", "GeometricJoint", "TemplateJoints",
-           "fit_circle", "fit_cylinder", "fit_sphere", "geometric_joints", "geometric_placement",
-           "orthonormal", "place_joints", "swept_distance", "template_joints",
-           "trimmed_cylinder"]
+           "bones_on", "fit_circle", "fit_cylinder", "fit_sphere", "geometric_joints",
+           "geometric_placement", "orthonormal", "place_joints", "swept_distance",
+           "swept_distance_frames", "template_joints", "trimmed_cylinder"]
 
 @dataclass
 class Cylinder:
@@ -195,7 +195,8 @@ class TemplateJoints:
     condyles: np.ndarray
 
 
-def _bones_on(template: Template, body: str) -> list[str]:
+def bones_on(template: Template, body: str) -> list[str]:
+    """The template's bones on ``body``, in its bone order."""
     return [b for b in template.bone_names if template.metadata["bone_body"].get(b) == body]
 
 
@@ -214,7 +215,7 @@ def template_joints(template: Template, m, model: MusculoskeletalModel,
     d.qpos[:] = reference_qpos(m)
     mujoco.mj_kinematics(m, d)
     for label, (body, other, joint) in JOINTS.items():
-        own, nb = _bones_on(template, body), _bones_on(template, other)
+        own, nb = bones_on(template, body), bones_on(template, other)
         if not own or not nb or joint not in anchors or mujoco.mj_name2id(
                 m, mujoco.mjtObj.mjOBJ_JOINT, joint) < 0:
             return None
@@ -423,7 +424,6 @@ def swept_distance(m, template: Template, bone: str, other: str, joint: str,
     ``x' = W_o(0) W_o(q)^-1 W_b(q) W_b(0)^-1 x`` (``W``: the bodies' world transforms)."""
     import mujoco
 
-    from ..geometry.closest import TriangleBVH
     from .mjcf_model import apply_couplings, reference_qpos
 
     body = template.metadata["bone_body"]
@@ -442,10 +442,24 @@ def swept_distance(m, template: Template, bone: str, other: str, joint: str,
         for k, b in enumerate((bb, ob)):
             W[i, k, :3, :3] = d.xmat[b].reshape(3, 3)
             W[i, k, :3, 3] = d.xpos[b] * scale
+    return swept_distance_frames(template, bone, other, W)
+
+
+def swept_distance_frames(template: Template, bone: str, other: str,
+                          W: np.ndarray) -> np.ndarray:
+    """Per vertex of ``bone``, the smallest distance (mm) to the surface of ``other`` over
+    the poses ``W`` (S + 1, 2, 4, 4): the world transforms (mm) of ``bone``'s and
+    ``other``'s bodies, ``W[0]`` at the template's reference pose (its rest), ``W[1:]`` the
+    swept poses; ``x' = W_o(0) W_o(q)^-1 W_b(q) W_b(0)^-1 x`` takes the bone's vertices
+    into ``other``'s reference frame (:func:`swept_distance`: MuJoCo's; OpenSim templates:
+    :func:`.osim_template.osim_template_joints`)."""
+    from ..geometry.closest import TriangleBVH
+
+    W = np.asarray(W, dtype=float)
     x = template.bone_mesh(bone)[0]
     vo, fo = template.bone_mesh(other)
     tree = TriangleBVH(vo, fo)
     M = W[0, 1] @ np.linalg.inv(W[1:, 1]) @ W[1:, 0] @ np.linalg.inv(W[0, 0])  # (S, 4, 4)
     moved = np.einsum("sij,nj->sni", M[:, :3, :3], x) + M[:, None, :3, 3]
-    dist = tree.query(moved.reshape(-1, 3)).distance.reshape(len(angles), len(x))
+    dist = tree.query(moved.reshape(-1, 3)).distance.reshape(len(M), len(x))
     return dist.min(axis=0)

@@ -63,9 +63,10 @@ import numpy as np
 from ..model import Template, TemplateError
 from .data import Attachment, BodyState, MusculoskeletalModel
 
-__all__ = ["OsimMusculoskeletal", "carry_osim", "check_osim", "load_opensim", "muscle_lengths",
-           "read_osim_msk", "reconnect_conditional_points", "refit_osim_muscles",
-           "write_osim_msk"]
+__all__ = ["OsimMusculoskeletal", "carry_osim", "check_osim", "flexion_axis",
+           "flexion_axis_world", "load_opensim", "muscle_lengths", "osim_joint_of",
+           "osim_template_joints", "placed_offsets", "read_osim_msk",
+           "reconnect_conditional_points", "refit_osim_muscles", "write_osim_msk"]
 
 #: elements with a ``location`` (m) in their ``socket_parent_frame``
 POINT_TAGS = ("PathPoint", "ConditionalPathPoint", "Marker")
@@ -364,14 +365,21 @@ def read_osim_msk(path, *, geometry_dir=None) -> OsimMusculoskeletal:
 
 # ----------------------------------------------------------------------------- carrying
 def carry_osim(src: OsimMusculoskeletal, bones: dict[str, tuple[np.ndarray, np.ndarray,
-                                                                np.ndarray]]
+                                                                np.ndarray]],
+               joints: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
                ) -> OsimMusculoskeletal:
     """``src`` carried with its bones' deformation ``bones``: bone -> ``(template vertices,
     subject vertices, faces)`` (mm, the model's ground at the default pose); the other
-    bones follow their bodies (module docstring). Returns a new model (XML patched)."""
+    bones follow their bodies (module docstring). ``joints``: label of
+    :data:`.joint_geometry.JOINTS` -> ``(centre (3,) mm, axis (3,))`` in that frame (the
+    subject's articular surfaces, :func:`.joint_geometry.geometric_joints`): that joint's
+    offset frames are moved there (:func:`placed_offsets`) instead of carried, before the
+    moving points' curves are brought into their bodies through them. Returns a new model
+    (XML patched)."""
     from ..formats.opensim import euler_xyz, joint_motion
     from ..geometry.polar import polar_rotations
     from .carry import body_affine, carry_model, carry_points
+    from .joint_geometry import JOINTS
 
     out = src.copy()
     t, om = src.template, src.template.metadata["opensim"]
@@ -394,6 +402,11 @@ def carry_osim(src: OsimMusculoskeletal, bones: dict[str, tuple[np.ndarray, np.n
             # coordinates keep their meaning, the subject stands in the template's pose
             sub.bodies[name].frame[:3, :3] = polar_rotations(A[None])[0] @ B0[name][:3, :3]
     out.scale = {b: v[2] for b, v in fit.items()}
+    place = {}  # joint name -> (coordinate, centre, axis)
+    for label, (c, axis) in (joints or {}).items():
+        name = osim_joint_of(om, JOINTS[label][2])
+        if name is not None:
+            place[name] = (JOINTS[label][2], np.asarray(c, float), np.asarray(axis, float))
     # ... and its origin sits where its joint's child offset, scaled by the body's size,
     # puts it from the carried anchor (the tibia's origin at the knee's anchor): the local
     # fit of its own bones at an origin off them (in the femoral condyles) put ICL_MRI's
@@ -443,7 +456,7 @@ def carry_osim(src: OsimMusculoskeletal, bones: dict[str, tuple[np.ndarray, np.n
                 n += m
         elif kind == "joint":
             offsets[a.name] = _carry_joint(xm, om, a, sub, B1, out.scale, to_mm, joint_motion,
-                                           euler_xyz)
+                                           euler_xyz, place.get(a.name))
     carried = _carry_curves(src, sub, out.moving, fit, offsets, B0, B1, to_mm, joint_motion)
     for el, c, fe, idx, knots in out.moving:
         if id(el) not in carried:  # rigid with its body: its functions stay as they are
@@ -479,9 +492,10 @@ def _apply4(T: np.ndarray, v: np.ndarray) -> np.ndarray:
     return np.asarray(v, dtype=float) @ T[:3, :3].T + T[:3, 3]
 
 
-def _offset_frame(xj: ET.Element, socket: str, body: str, ground: str) -> ET.Element:
+def _offset_frame(xj: ET.Element, socket: str, body: str, ground: str,
+                  create: bool = True) -> ET.Element | None:
     """The ``PhysicalOffsetFrame`` a joint's socket names (created on the body if the socket
-    names the body itself)."""
+    names the body itself; with ``create=False`` None then)."""
     ref = xj.findtext(socket, "").strip()
     frames = xj.find("frames")
     name = ref.rstrip("/").rsplit("/", 1)[-1]
@@ -493,6 +507,8 @@ def _offset_frame(xj: ET.Element, socket: str, body: str, ground: str) -> ET.Ele
                     raise TemplateError(f"joint {xj.get('name')!r}: offset frame {name!r} on "
                                         f"{parent!r}, not on its body {body!r}: not supported")
                 return fr
+    if not create:
+        return None
     if frames is None:
         frames = ET.SubElement(xj, "frames")
     fr = ET.SubElement(frames, "PhysicalOffsetFrame", name=f"{body}_offset_{socket[7:12]}")
@@ -501,9 +517,11 @@ def _offset_frame(xj: ET.Element, socket: str, body: str, ground: str) -> ET.Ele
     return fr
 
 
-def _carry_joint(xm, om, a, sub, B1, scale, to_mm, joint_motion, euler_xyz
+def _carry_joint(xm, om, a, sub, B1, scale, to_mm, joint_motion, euler_xyz, place=None
                  ) -> tuple[np.ndarray, np.ndarray, float]:
-    """Write one joint's new offset frames (module docstring); returns ``(P', C', s)``."""
+    """Write one joint's new offset frames (module docstring); returns ``(P', C', s)``.
+    ``place``: ``(coordinate, centre (3,) mm, axis (3,))``, the joint moved there
+    (:func:`placed_offsets`; ``a.frame`` updated)."""
     j = om["joints"][a.name]
     xj = next(e for e in xm.find("JointSet").find("objects") if e.get("name") == a.name)
     parent, child, ground = j["parent_body"], j["child_body"], om["ground"]
@@ -519,6 +537,8 @@ def _carry_joint(xm, om, a, sub, B1, scale, to_mm, joint_motion, euler_xyz
     C[:3, 3] = (a.frame[:3, 3] - B1[child][:3, 3]) @ B1[child][:3, :3]
     Jp_rot = Bp[:3, :3] @ P[:3, :3]
     P[:3, 3] = (a.frame[:3, 3] - Jp_rot @ X[:3, 3] - Bp[:3, 3]) @ Bp[:3, :3]
+    if place is not None:
+        P, C, a.frame[:] = placed_offsets(j, place[0], Bp, B1[child], P, X, *place[1:])
     for socket, body, T in (("socket_parent_frame", parent, P), ("socket_child_frame", child, C)):
         fr = _offset_frame(xj, socket, body, ground)
         _set(fr, "translation", T[:3, 3] / to_mm)
@@ -530,6 +550,127 @@ def _carry_joint(xm, om, a, sub, B1, scale, to_mm, joint_motion, euler_xyz
             if ta.get("name", "").startswith("translation") and fe is not None:
                 _scale_function(fe, s)
     return P, C, s
+
+
+def flexion_axis(j: dict, coordinate: str) -> np.ndarray:
+    """A joint's axis of rotation for ``coordinate`` (unit, (3,)) in its parent offset frame
+    at the default coordinates: of the joint's rotation axes on ``coordinate`` (``j``: a
+    joint of :func:`skelmorph.formats.opensim.load_osim`'s metadata), the one whose
+    function changes most over the coordinate's range (a walker knee's flexion, not its
+    coupled adduction), turned by the rotations before it (body-fixed sequence)."""
+    from ..formats.opensim import eval_function, joint_motion
+
+    lo, hi = j["coordinates"][coordinate]["range"]
+    rot = [k for k, ax in enumerate(j["axes"])
+           if ax["kind"] == "rotation" and ax["coordinate"] == coordinate]
+    if not rot:
+        raise TemplateError(f"joint {coordinate!r}: no rotation on that coordinate")
+    k = max(rot, key=lambda i: abs(eval_function(j["axes"][i]["function"], hi)
+                                    - eval_function(j["axes"][i]["function"], lo)))
+    defaults = {c: v["default"] for c, v in j["coordinates"].items()}
+    before = [ax for ax in j["axes"][:k] if ax["kind"] == "rotation"]
+    e = joint_motion(before, defaults, 1.0)[:3, :3] @ np.asarray(j["axes"][k]["axis"], float)
+    return e / np.linalg.norm(e)
+
+
+def osim_joint_of(om: dict, coordinate: str) -> str | None:
+    """The name of the joint that owns ``coordinate`` (None: no such joint)."""
+    return next((n for n in om["joint_order"] if coordinate in om["joints"][n]["coordinates"]),
+                None)
+
+
+def flexion_axis_world(m: OsimMusculoskeletal, joint: str, coordinate: str) -> np.ndarray:
+    """The world axis (unit, (3,)) of ``coordinate``'s rotation (:func:`flexion_axis`) at the
+    default pose, as ``m``'s XML writes the joint: parent body frame x parent offset frame's
+    orientation x the axis."""
+    from ..formats.opensim import rotation_xyz
+
+    om = m.template.metadata["opensim"]
+    j = om["joints"][joint]
+    xj = next(e for e in m.root.find("Model").find("JointSet").find("objects")
+              if e.get("name") == joint)
+    parent = j["parent_body"]
+    fr = _offset_frame(xj, "socket_parent_frame", parent, om["ground"], create=False)
+    R = rotation_xyz(_floats(fr, "orientation")) if fr is not None and \
+        fr.find("orientation") is not None else np.eye(3)
+    Bp = np.eye(3) if parent == om["ground"] else m.model.bodies[parent].frame[:3, :3]
+    return Bp @ R @ flexion_axis(j, coordinate)
+
+
+def placed_offsets(j: dict, coordinate: str, Bp: np.ndarray, Bc: np.ndarray, P: np.ndarray,
+                   X: np.ndarray, centre: np.ndarray, axis: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A joint's offset frames moved so that its centre at the default pose is ``centre``
+    (mm, world) and its ``coordinate``'s axis (:func:`flexion_axis`) is ``axis``:
+    ``(P'', C'', J_c)`` (4x4 mm: parent offset in the parent body frame ``Bp``, child offset
+    in the child's ``Bc``, the child offset in the world).
+
+    The joint's parent frame ``J_p = Bp P`` turns by the smallest rotation ``R_f`` taking
+    its world axis ``e_w`` to ``axis`` (signed like ``e_w``: the coordinate keeps its sign,
+    and every other axis of the joint -- the translations of the knee's roll-back, a walker
+    knee's coupled rotations -- turns with it); its origin is put so that the child's joint
+    frame at the default pose, ``J_c = J_p'' X(q0)``, has its origin at ``centre`` (``X``:
+    the joint's motion at its defaults, translations already scaled); the child offset is
+    ``C'' = Bc^-1 J_c``, so the child body stays where it is at the default pose
+    (``J_p'' X(q0) C''^-1 = Bc``) and whatever is attached to it with it."""
+    from ..geometry.rotations import rotvec_to_matrix
+
+    Jp = Bp @ P
+    e = Jp[:3, :3] @ flexion_axis(j, coordinate)
+    a = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
+    a = a if a @ e >= 0 else -a
+    c = np.cross(e, a)
+    n = np.linalg.norm(c)
+    Rf = rotvec_to_matrix(np.arctan2(n, e @ a) * c / n) if n > 1e-12 else np.eye(3)
+    Jn = np.eye(4)
+    Jn[:3, :3] = Rf @ Jp[:3, :3]
+    Jn[:3, 3] = np.asarray(centre, dtype=float) - Jn[:3, :3] @ X[:3, 3]
+    Jc = Jn @ X
+    inv = np.linalg.inv
+    return inv(Bp) @ Jn, inv(Bc) @ Jc, Jc
+
+
+def osim_template_joints(src: OsimMusculoskeletal, template: Template, angles: int = 13):
+    """:class:`.joint_geometry.TemplateJoints` of an OpenSim template ``src`` (``template``:
+    its bones as registered, e.g. a :meth:`~skelmorph.model.Template.select_bones` subset):
+    per label of :data:`.joint_geometry.JOINTS` the bones, the joint's anchor and its world
+    axis (:func:`flexion_axis_world`); the femur vertices within
+    :data:`.joint_geometry.CONTACT_MM` of the tibia as the knee flexes over its range
+    (``angles`` values; the parent held, the child at ``Bp P X(q) C^-1``, the model's own
+    translation functions). None when the template lacks a knee or ankle (or their bones)."""
+    from ..formats.opensim import joint_motion
+    from .joint_geometry import CONTACT_MM, JOINTS, TemplateJoints, bones_on, swept_distance_frames
+
+    om = src.template.metadata["opensim"]
+    to_mm = float(src.template.metadata["length_scale"])
+    anchors = {a.name: a.frame[:3, 3] for a in src.model.attachments if a.kind == "joint"}
+    bones, out_anchor, axes, names = {}, {}, {}, {}
+    for label, (body, other, coord) in JOINTS.items():
+        own, nb = bones_on(template, body), bones_on(template, other)
+        name = osim_joint_of(om, coord)
+        if not own or not nb or name is None or name not in anchors:
+            return None
+        bones[label], names[label] = (own, nb), name
+        out_anchor[label] = anchors[name].copy()
+        axes[label] = flexion_axis_world(src, name, coord)
+    j = om["joints"][names["knee"]]
+    coord = JOINTS["knee"][2]
+    if {j["parent_body"], j["child_body"]} != {JOINTS["knee"][0], JOINTS["knee"][1]}:
+        return None
+    defaults = {c: v["default"] for jj in om["joints"].values() for c, v in
+                jj["coordinates"].items()}
+    Bp = src.model.bodies[j["parent_body"]].frame
+    P, C = np.asarray(j["parent_offset"]), np.asarray(j["child_offset"])
+    qs = np.r_[defaults[coord], np.linspace(*j["coordinates"][coord]["range"], angles)]
+    child = np.array([Bp @ P @ joint_motion(j["axes"], {**defaults, coord: q}, to_mm)
+                      @ np.linalg.inv(C) for q in qs])
+    parent = np.repeat(Bp[None], len(qs), axis=0)
+    femur_is_parent = j["parent_body"] == JOINTS["knee"][0]
+    W = np.stack([parent, child] if femur_is_parent else [child, parent], axis=1)
+    fem, tib = bones["knee"][0][0], bones["knee"][1][0]
+    dist = swept_distance_frames(template, fem, tib, W)
+    return TemplateJoints(bones, out_anchor, axes,
+                          template.bone_vertices(fem)[dist <= CONTACT_MM])
 
 
 def _carry_curves(src, sub, moving, fit, offsets, B0, B1, to_mm, joint_motion) -> set[int]:

@@ -208,22 +208,28 @@ def carry_registered(template: Template, spec, positions: np.ndarray, *,
                               "check_s": t4 - t3})
 
 
+def _target_in_world(target, T: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The subject's surfaces ``(vertices, faces)`` (or a trimesh-like object) moved by ``T``
+    into the template's world; None when none is given (the registered template's own)."""
+    from ..geometry.rigid import apply
+
+    if hasattr(target, "vertices") and hasattr(target, "faces"):  # a trimesh, a subject
+        target = (target.vertices, target.faces)
+    if isinstance(target, tuple) and len(target) == 2:  # (vertices, faces) mm
+        return apply(T, np.asarray(target[0], dtype=float)), np.asarray(target[1])
+    return None
+
+
 def _geometric_joints(template: Template, spec, out, msk: MusculoskeletalModel,
                       subject: MusculoskeletalModel, Y: np.ndarray, target, T: np.ndarray
                       ) -> MusculoskeletalModel:
     """:func:`.joint_geometry.geometric_placement` with ``target`` moved by ``T`` into the
     template's world (where ``Y`` is)."""
-    from ..geometry.rigid import apply
     from .joint_geometry import geometric_placement
     from .mjcf_model import compile_spec
 
-    if hasattr(target, "vertices") and hasattr(target, "faces"):  # a trimesh, a subject
-        target = (target.vertices, target.faces)
-    if isinstance(target, tuple) and len(target) == 2:  # (vertices, faces) mm
-        target = (apply(T, np.asarray(target[0], dtype=float)), np.asarray(target[1]))
-    else:  # no surfaces given: the registered template's own
-        target = None
-    return geometric_placement(template, compile_spec(spec), out, msk, subject, Y, target)[0]
+    return geometric_placement(template, compile_spec(spec), out, msk, subject, Y,
+                               _target_in_world(target, T))[0]
 
 
 class OsimPersonaliseResult(PersonaliseResult):
@@ -266,24 +272,36 @@ def swept_coordinates(src, bones: list[str]) -> list[str]:
 
 
 def carry_registered_osim(template: Template, src, positions: np.ndarray, *,
-                          align: bool = True, poses: int = 300, seed: int = 0
+                          align: bool = True, poses: int = 300, seed: int = 0,
+                          joint_centres: str = "geometry", target=None
                           ) -> OsimPersonaliseResult:
     """:func:`carry_registered` for an OpenSim template ``src``
     (:class:`.osim_template.OsimMusculoskeletal`): the bones carried, the XML patched
     (:func:`.osim_template.carry_osim`), the muscles re-derived in OpenSim
     (:func:`.osim_template.refit_osim_muscles`) and the subject checked
-    (:func:`.osim_template.check_osim` over :func:`swept_coordinates`)."""
+    (:func:`.osim_template.check_osim` over :func:`swept_coordinates`).
+    ``joint_centres="geometry"`` (default): the knee's and ankle's offset frames are moved to
+    the centres and axes of the subject's articular surfaces (``target``, as for
+    :func:`carry_registered`; :func:`.osim_template.osim_template_joints`,
+    :func:`.joint_geometry.geometric_joints`, :func:`.osim_template.placed_offsets`; the
+    fits are in ``check["geometric_joints"]``); ``"carried"``: the template's carried."""
     import tempfile
+    import warnings
 
     from ..geometry.rigid import apply, kabsch
+    from .joint_geometry import JOINTS, geometric_joints
     from .osim_template import (
         carry_osim,
         check_osim,
+        osim_template_joints,
         reconnect_conditional_points,
         refit_osim_muscles,
         write_osim_msk,
     )
 
+    if joint_centres not in ("geometry", "carried"):
+        raise TemplateError(f"joint_centres must be 'geometry' or 'carried', not "
+                            f"{joint_centres!r}")
     t0 = time.perf_counter()
     Y = np.asarray(positions, dtype=float).reshape(-1, 3)
     if Y.shape != template.rest.shape or not np.all(np.isfinite(Y)):
@@ -295,7 +313,16 @@ def carry_registered_osim(template: Template, src, positions: np.ndarray, *,
         Y = apply(T, Y)
     bones = {b: (template.rest[template.bone_vertices(b)], Y[template.bone_vertices(b)],
                  template.bone_mesh(b)[1]) for b in template.bone_names}
-    subject = carry_osim(src, bones)
+    joints = {}
+    if joint_centres == "geometry":  # issue 17: knee / ankle from the articular surfaces
+        tj = osim_template_joints(src, template)
+        if tj is not None:
+            joints = geometric_joints(template, tj, Y, _target_in_world(target, T))
+            missing = sorted(set(JOINTS) - set(joints))
+            if missing:
+                warnings.warn(f"no articular surface found for the {', '.join(missing)}: its "
+                              "offset frames are carried", stacklevel=2)
+    subject = carry_osim(src, bones, {k: (g.centre, g.axis) for k, g in joints.items()})
     t1 = time.perf_counter()
     coords = swept_coordinates(src, template.bone_names)
     with tempfile.TemporaryDirectory() as tmp:
@@ -313,7 +340,7 @@ def carry_registered_osim(template: Template, src, positions: np.ndarray, *,
              "max_jump_mm": {c: chk["sweeps"][c]["max_jump_mm"] for c in coords},
              "template_max_jump_mm": {c: ref["sweeps"][c]["max_jump_mm"] for c in coords},
              "sweeps": chk["sweeps"], "template_sweeps": ref["sweeps"],
-             "conditional_points_moved": conditional}
+             "conditional_points_moved": conditional, "geometric_joints": joints}
     return OsimPersonaliseResult(subject, None, src.model, subject.model, None, muscles, check, T,
                                  {"carry_s": t1 - t0, "muscles_s": t2 - t1, "check_s": t3 - t2})
 
@@ -331,8 +358,8 @@ def personalise(template: str | Path, target, *, config=None, bones=None, progre
         move rigidly with their parents).
     poses : poses sampled over the range of motion for the muscle parameters.
     joint_centres : ``"geometry"`` (knee and ankle from the subject's articular surfaces)
-        or ``"carried"`` (the template's pivots): :func:`carry_registered` (MJCF templates;
-        an OpenSim template's joints are carried).
+        or ``"carried"`` (the template's pivots): :func:`carry_registered`,
+        :func:`carry_registered_osim`.
     """
     from ..registration import register
 
@@ -343,7 +370,8 @@ def personalise(template: str | Path, target, *, config=None, bones=None, progre
     reg = register(tmpl, target, config, progress=progress)
     t1 = time.perf_counter()
     if isinstance(spec, OsimMusculoskeletal):
-        out = carry_registered_osim(tmpl, spec, reg.template.rest, poses=poses)
+        out = carry_registered_osim(tmpl, spec, reg.template.rest, poses=poses,
+                                    joint_centres=joint_centres, target=target)
     else:
         out = carry_registered(tmpl, spec, reg.template.rest, poses=poses,
                                joint_centres=joint_centres, target=target)
