@@ -339,7 +339,7 @@ def synthetic_osim(seeds=(0, 1, 2), template: str = "gait2392") -> dict:
     rows = []
     for seed in seeds:
         Y, truth = known_deformation(t, src.model, seed=seed)
-        out = carry_registered_osim(t, src, Y, align=False, poses=100)
+        out = carry_registered_osim(t, src, Y, align=False, poses=100, joint_centres="carried")
         # the moving points' knots (unnamed sites) are scored below, in the femur frame
         keep = [k for k, (kind, _) in enumerate(src.refs) if kind != "knot"]
         err = carry_errors(t, *(replace(m, attachments=[m.attachments[k] for k in keep])
@@ -374,15 +374,47 @@ def _osim_moment_scores(sweeps_T: dict, sweeps_X: dict, muscles: list[str],
     return out
 
 
+def osim_axis_errors(res, carried, source, subj, joints: dict, tmpl, reg) -> dict:
+    """Knee and ankle flexion axes (:func:`~skelmorph.musculoskeletal.osim_template.
+    flexion_axis_world`, as each model's XML writes its joint) against the experts' z
+    (sign-insensitive, deg): the personalised (geometric) and carried models mapped back to
+    the scanner, the template turned by the rigid fit of the joint's parent bones (the
+    linearly scaled model: the same rotation)."""
+    from skelmorph.musculoskeletal.osim_template import flexion_axis_world
+
+    om = tmpl.metadata["opensim"]
+    out = {"personalised": {}, "carried": {}, "linearly scaled": {}, "template": {}}
+    for k in AXIS_SCORED:
+        if EXPERT[k] not in subj.expert:
+            continue
+        ez = subj.expert[EXPERT[k]].matrix[:3, 2]
+        jn, coord = joints[k], JOINTS[k]
+        parent = om["joints"][jn]["parent_body"]
+        vid = np.concatenate([tmpl.bone_vertices(b) for b in tmpl.bone_names
+                              if tmpl.metadata["bone_body"][b] == parent])
+        T = kabsch(tmpl.rest[vid], reg[vid])
+        for label, R, m in (("personalised", invert(res.alignment)[:3, :3], res.subject),
+                            ("carried", invert(carried.alignment)[:3, :3], carried.subject),
+                            ("template", T[:3, :3], source)):
+            ax = R @ flexion_axis_world(m, jn, coord)
+            out[label][k] = float(np.degrees(np.arccos(min(1.0, abs(ax @ ez)))))
+        out["linearly scaled"][k] = out["template"][k]
+    return out
+
+
 def real_osim(subjects, verbose: bool = True, template: str = "gait2392") -> dict:
     """(b) and (c) for an OpenSim template: ``personalise(template, ...)`` on each subject
     (STAPLE meshes; without the patella for gait2392, which lacks one; TLEM2_CT without the
-    pelvis),
-    joint centres against the experts' and the knee axis against the expert z, moment arms
-    (OpenSim's, over hip flexion, knee and ankle) against the template's after size
-    normalisation, and the linearly scaled model beside them."""
-    from skelmorph.formats.opensim import eval_function
-    from skelmorph.musculoskeletal.analysis import bone_scale_factors, linearly_scaled_positions
+    pelvis; knee and ankle from the subject's articular surfaces, the default), beside it
+    the template's joints carried by the same registration (``joint_centres="carried"``):
+    joint centres against the experts' and the knee and ankle axes against the experts' z,
+    moment arms (OpenSim's, over hip flexion, knee and ankle) against the template's after
+    size normalisation, and the linearly scaled model beside them."""
+    from skelmorph.musculoskeletal.analysis import (
+        bone_scale_factors,
+        joint_centres,
+        linearly_scaled_positions,
+    )
     from skelmorph.musculoskeletal.personalise import (
         carry_registered_osim,
         load_msk_template,
@@ -404,39 +436,38 @@ def real_osim(subjects, verbose: bool = True, template: str = "gait2392") -> dic
         tmpl, reg = res.registration.source, res.registration.template.rest
         factors = bone_scale_factors(tmpl, reg, res.template_model)
         scaled_pos = linearly_scaled_positions(tmpl, res.template_model, factors)
-        scaled = carry_registered_osim(tmpl, source, scaled_pos, align=False, poses=100)
+        scaled = carry_registered_osim(tmpl, source, scaled_pos, align=False, poses=100,
+                                       joint_centres="carried")  # Scale-tool style
         err, err_scaled, err_template, _ = centre_errors(res, subj, spec["joints"],
                                                          scaled_pos, scaled.subject_model)
-        # knee axis: the knee angle's rotation axis in the knee's parent frame, turned with
-        # the femur
-        axis = {}
-        if "knee_r_parent" in subj.expert:
-            j = tmpl.metadata["opensim"]["joints"][spec["joints"]["knee"]]
-            lo, hi = j["coordinates"]["knee_angle_r"]["range"]
-            e = np.asarray(max((a for a in j["axes"] if a["kind"] == "rotation"
-                                and a["coordinate"] == "knee_angle_r"),  # the flexion axis
-                               key=lambda a: abs(eval_function(a["function"], hi)
-                                                 - eval_function(a["function"], lo)))["axis"])
-            ez = subj.expert["knee_r_parent"].matrix[:3, 2]
-            for label, model in (("personalised", res.subject_model),
-                                 ("template", res.template_model)):
-                F = model.bodies["femur_r"].frame @ np.asarray(j["parent_offset"])
-                T = invert(res.alignment) if label == "personalised" else kabsch(
-                    tmpl.rest[tmpl.bone_vertices("femur_r")], reg[tmpl.bone_vertices("femur_r")])
-                ax = T[:3, :3] @ F[:3, :3] @ e
-                axis[label] = float(np.degrees(np.arccos(min(1.0, abs(ax @ ez)))))
+        # the template's own joints carried by the same registration
+        carried = carry_registered_osim(tmpl, source, reg, poses=100, joint_centres="carried")
+        cc = joint_centres(carried.subject_model, spec["joints"])
+        back_c = invert(carried.alignment)
+        err_carried = {k: float(np.linalg.norm(apply(back_c, cc[k][None])[0]
+                                               - subj.expert[EXPERT[k]].origin)) for k in err}
+        axis = osim_axis_errors(res, carried, source, subj, spec["joints"], tmpl, reg)
+        geo = res.check.get("geometric_joints", {})
         muscles = res.check["muscles"]
         ms = _osim_moment_scores(res.check["template_sweeps"], res.check["sweeps"], muscles,
                                  factors, spec["groups"])
         ms_scaled = _osim_moment_scores(res.check["template_sweeps"], scaled.check["sweeps"],
                                         muscles, factors, spec["groups"])
+        ms_carried = _osim_moment_scores(res.check["template_sweeps"],
+                                         carried.check["sweeps"], muscles, factors,
+                                         spec["groups"])
         rows[name] = {
             **_row(res, bones, (err, err_scaled, err_template)),
-            "knee_axis_error_deg": axis, "size_factors": factors,
+            "joint_centre_error_carried_mm": err_carried,
+            "joint_axis_error_deg": axis, "size_factors": factors,
+            "geometric_fit": {k: {"radius_mm": g.fit.radius, "rms_mm": g.fit.rms,
+                                  "points": len(g.points)} for k, g in geo.items()},
             "moment_arms": ms, "moment_arms_scaled": ms_scaled,
+            "moment_arms_carried": ms_carried,
             "opensim_check": {"finite": res.check["finite"],
                               "max_jump_mm": res.check["max_jump_mm"],
                               "template_max_jump_mm": res.check["template_max_jump_mm"],
+                              "carried_max_jump_mm": carried.check["max_jump_mm"],
                               "conditional_points_moved": len(
                                   res.check["conditional_points_moved"])},
             "muscles_scaled_instead": [k for k, x in res.muscles.items()
@@ -472,18 +503,28 @@ def _print_arms(r: dict) -> None:
                   + f"linearly scaled {y['rms_mm'] if y else float('nan'):5.1f} mm")
 
 
+def _print_axes(r: dict) -> None:
+    ax = r["joint_axis_error_deg"]
+    print("  axis vs expert z (deg): " + ", ".join(
+        f"{k} personalised {ax['personalised'][k]:.1f} / carried {ax['carried'][k]:.1f} / "
+        f"template {ax['template'][k]:.1f}"
+        for k in ax["personalised"]))
+
+
 def print_subject_osim(title: str, r: dict) -> None:
     _print_head(title, r)
-    if r["knee_axis_error_deg"]:
-        a = r["knee_axis_error_deg"]
-        print(f"  knee axis vs expert z (deg): personalised {a['personalised']:.1f} / template "
-              f"{a['template']:.1f}")
+    _print_axes(r)
+    for k, g in r["geometric_fit"].items():
+        print(f"  {k} cylinder: radius {g['radius_mm']:.1f} mm, RMS {g['rms_mm']:.2f} mm, "
+              f"{g['points']} points")
     _print_arms(r)
     c = r["opensim_check"]
     print(f"  OpenSim: initSystem, finite {c['finite']}; largest second difference of a "
           "length (mm), subject / template: " + ", ".join(
               f"{k} {c['max_jump_mm'][k]:.2f}/{c['template_max_jump_mm'][k]:.2f}"
               for k in c["max_jump_mm"])
+          + "; carried joints: " + ", ".join(f"{k} {v:.2f}"
+                                              for k, v in c["carried_max_jump_mm"].items())
           + f"; conditional ends moved {c['conditional_points_moved']}")
     print(f"  muscles scaled instead of fitted: {len(r['muscles_scaled_instead'])}; changed "
           "most: " + ", ".join(f"{n} {100 * d:+.0f} %" for n, d, _ in r["changed_most"]))
@@ -491,11 +532,7 @@ def print_subject_osim(title: str, r: dict) -> None:
 
 def print_subject(name: str, r: dict) -> None:
     _print_head(name, r)
-    ax = r["joint_axis_error_deg"]
-    print("  axis vs expert z (deg): " + ", ".join(
-        f"{k} personalised {ax['personalised'][k]:.1f} / carried {ax['carried'][k]:.1f} / "
-        f"template {ax['template'][k]:.1f}"
-        for k in ax["personalised"]))
+    _print_axes(r)
     _print_arms(r)
     print(f"  MuJoCo: finite {r['mujoco_check']['finite']}; muscles scaled instead of fitted: "
           f"{len(r['muscles_scaled_instead'])}")
@@ -563,7 +600,10 @@ def pictures(results: dict, folder: Path) -> list[Path]:
     return [a]
 
 
-def moment_picture(row: dict, name: str, folder: Path) -> Path:
+def moment_picture(row: dict, name: str, folder: Path, template: str = "MyoLeg",
+                   filename: str = "personalise_moment_arms.png") -> Path:
+    """Per muscle group, the mean moment arm over the joint's angle: the template's, the
+    personalised model's and the linearly scaled model's (both divided by the size factor)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -582,9 +622,10 @@ def moment_picture(row: dict, name: str, folder: Path) -> Path:
         ax.set_xlabel("angle (deg)")
         ax.set_ylabel("mean moment arm (mm)")
     axes.ravel()[0].legend(fontsize=8)
-    fig.suptitle(f"MyoLeg onto {name}: moment arms divided by the joint's size factor s")
+    fig.suptitle(f"{template} onto {name}: moment arms divided by the joint's size factor s")
     fig.tight_layout()
-    out = folder / "personalise_moment_arms.png"
+    folder.mkdir(parents=True, exist_ok=True)
+    out = folder / filename
     fig.savefig(out, dpi=100)
     plt.close(fig)
     return out
@@ -612,12 +653,19 @@ def run(subjects=("LHDL_CT", "ICL_MRI", "JIA_MRI", "TLEM2_CT"), seeds=(0, 1, 2),
 
 
 def run_osim(subjects=("LHDL_CT", "ICL_MRI", "JIA_MRI", "TLEM2_CT"), seeds=(0, 1, 2),
-             verbose: bool = True, template: str = "gait2392") -> dict:
-    """An OpenSim template's rows (a copy of opensim-models is needed: skelmorph.datasets)."""
-    out = {"synthetic": synthetic_osim(seeds, template)}
+             verbose: bool = True, template: str = "gait2392",
+             pictures_dir: Path | None = None) -> dict:
+    """An OpenSim template's rows (a copy of opensim-models is needed: skelmorph.datasets);
+    with ``pictures_dir``, the first subject's moment arms in
+    ``personalise_moment_arms_<template>.png`` there. ``seeds=()``: no known-truth rows."""
+    out = {"synthetic": synthetic_osim(seeds, template) if seeds else {"rows": []}}
     if verbose:
         _print_synthetic(out["synthetic"]["rows"], f"{template} ")
     out["real"] = real_osim(subjects, verbose, template)["rows"]
+    if pictures_dir is not None and out["real"]:
+        first = next(iter(out["real"]))
+        moment_picture(out["real"][first], first, pictures_dir, template,
+                       f"personalise_moment_arms_{template}.png")
     return out
 
 
@@ -633,7 +681,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     subjects = tuple(s for s in args.subjects.split(",") if s)
     if args.template in OSIM_TEMPLATES:
-        out = run_osim(subjects, tuple(range(args.seeds)), template=args.template)
+        out = run_osim(subjects, tuple(range(args.seeds)), template=args.template,
+                       pictures_dir=Path(args.pictures) if args.pictures else None)
     else:
         out = run(subjects, tuple(range(args.seeds)),
                   Path(args.pictures) if args.pictures else None)

@@ -129,10 +129,12 @@ def test_round_trip_writes_the_same_model(gait2392, tmp_path):
 
 
 def test_identity_registration_leaves_everything_unchanged(gait2392, tmp_path):
+    """With the template's joints carried (``joint_centres="carried"``)."""
     from skelmorph.musculoskeletal.personalise import carry_registered_osim
 
     t = gait2392.template.select_bones(RIGHT_LEG)
-    res = carry_registered_osim(t, gait2392, t.rest.copy(), align=False, poses=80)
+    res = carry_registered_osim(t, gait2392, t.rest.copy(), align=False, poses=80,
+                                joint_centres="carried")
     out = res.save(tmp_path / "ident.osim")
     tags = {"location", "translation", "orientation", "mass", "mass_center", "inertia",
             "optimal_fiber_length", "tendon_slack_length"}
@@ -148,6 +150,112 @@ def test_identity_registration_leaves_everything_unchanged(gait2392, tmp_path):
     for c in res.check["coordinates"]:  # the same lengths over every sweep
         assert np.abs(res.check["sweeps"][c]["lengths_mm"]
                       - res.check["template_sweeps"][c]["lengths_mm"]).max() < 1e-6
+
+
+def _inside(root, joints: set[str]) -> set[int]:
+    """Indices (in ``root.iter()`` order) of the elements inside the named joints."""
+    inner = {id(e) for j in root.iter() if j.get("name") in joints and j.tag.endswith("Joint")
+             for e in j.iter()}
+    return {i for i, e in enumerate(root.iter()) if id(e) in inner}
+
+
+def _moving(root) -> set[int]:
+    inner = {id(e) for m in root.iter("MovingPathPoint") for e in m.iter()}
+    return {i for i, e in enumerate(root.iter()) if id(e) in inner}
+
+
+def _opensim_joint_frames(path, joint: str, coordinate: str, q: float = 0.3):
+    """OpenSim at ``path``: the joint's child frame origin in ground (mm) at the default
+    pose, and the rotation vector of the child body's rotation from the default to
+    ``coordinate = q`` (ground frame)."""
+    import opensim
+
+    from skelmorph.geometry.rotations import matrix_to_rotvec
+
+    m = opensim.Model(str(path))
+    s = m.initSystem()
+    jt = m.getJointSet().get(joint)
+    p = 1000.0 * np.array(jt.getChildFrame().getPositionInGround(s).to_numpy())
+    child = jt.getChildFrame().findBaseFrame()
+
+    def rot():
+        R = child.getTransformInGround(s).R()
+        return np.array([[R.get(i, k) for k in range(3)] for i in range(3)])
+
+    R0 = rot()
+    m.getCoordinateSet().get(coordinate).setValue(s, q)
+    return p, matrix_to_rotvec(rot() @ R0.T)
+
+
+def test_identity_with_geometric_joints_changes_only_what_the_definition_implies(
+        gait2392, tmp_path):
+    """gait2392 onto itself with ``joint_centres="geometry"`` (the default): the knee and
+    ankle are moved to the cylinders of gait2392's own condyles and talar trochlea
+    (measured 2026-12-22: knee centre 10.4 mm, axis 4.3 deg from gait2392's; ankle 18.2 mm,
+    12.4 deg: its 19 trochlea points on a coarse talus). Asserted: in OpenSim the knee's and
+    ankle's child frames sit at the fitted centres (1e-6 mm) and the child body turns about
+    the fitted axis as its coordinate moves (1e-6), the same way round as the template's;
+    every other number of the XML is unchanged (1e-9: locations, masses, inertias, the
+    other joints' frames, the knee's translation splines), except the moving points'
+    splines (their knots re-expressed in the tibia through the moved knee); the muscle
+    lengths at the default pose are the template's (1e-6 mm: the bodies did not move); the
+    muscles whose lengths depend on neither knee nor ankle keep their fibre and tendon
+    lengths (1e-6 mm)."""
+    from skelmorph.musculoskeletal.osim_template import (
+        flexion_axis_world,
+        muscle_lengths,
+        read_osim_msk,
+    )
+    from skelmorph.musculoskeletal.personalise import carry_registered_osim
+
+    t = gait2392.template.select_bones(RIGHT_LEG)
+    res = carry_registered_osim(t, gait2392, t.rest.copy(), align=False, poses=80)
+    geo = res.check["geometric_joints"]
+    assert set(geo) == {"knee", "ankle"}
+    out = res.save(tmp_path / "geo.osim")
+    again = read_osim_msk(out)
+    anchors = {a.name: a.frame[:3, 3] for a in gait2392.model.attachments if a.kind == "joint"}
+    moved = {}
+    for label, joint, coord in (("knee", "knee_r", "knee_angle_r"),
+                                ("ankle", "ankle_r", "ankle_angle_r")):
+        g = geo[label]
+        p, rv = _opensim_joint_frames(out, joint, coord)
+        _, rv0 = _opensim_joint_frames(gait2392.path, joint, coord)
+        assert np.linalg.norm(p - g.centre) < 1e-6, label
+        assert np.linalg.norm(np.cross(rv / np.linalg.norm(rv), g.axis)) < 1e-6, label
+        assert rv @ rv0 > 0, label  # flexion keeps its sign
+        assert abs(np.linalg.norm(rv) - 0.3) < 1e-9
+        ax = flexion_axis_world(again, joint, coord)
+        assert abs(abs(ax @ g.axis) - 1.0) < 1e-9
+        moved[label] = (np.linalg.norm(g.centre - anchors[joint]),
+                        np.degrees(np.arccos(min(1.0, abs(g.axis @ flexion_axis_world(
+                            gait2392, joint, coord))))))
+    assert moved["knee"][0] < 15.0 and moved["knee"][1] < 6.0, moved
+    r0, r1 = _parse(gait2392.path), _parse(out)
+    tags = {"location", "translation", "orientation", "mass", "mass_center", "inertia", "x",
+            "y", "range", "max_isometric_force", "pennation_angle_at_optimal"}
+    a, b = _numbers(r0, tags), _numbers(r1, tags)
+    assert a.keys() == b.keys()
+    free = _inside(r0, {"knee_r", "ankle_r"}) | _moving(r0)
+    changed = {k for k in a if np.abs(a[k] - b[k]).max() > 1e-9}
+    assert changed and changed <= {k for k in a if k[1] in free}, changed - {
+        k for k in a if k[1] in free}
+    assert {k[0] for k in changed if k[1] in _inside(r0, {"knee_r", "ankle_r"})} == {
+        "translation", "orientation"}
+    f0, L0, _ = muscle_lengths(gait2392.path, [], np.zeros((1, 0)))
+    f1, L1, _ = muscle_lengths(out, [], np.zeros((1, 0)))
+    assert f0 == f1 and np.abs(L1 - L0).max() < 1e-6
+    sw = res.check["template_sweeps"]
+    names = res.check["muscles"]
+    still = [n for k, n in enumerate(names)
+             if np.ptp(sw["knee_angle_r"]["lengths_mm"][:, k]) < 1e-9
+             and np.ptp(sw["ankle_angle_r"]["lengths_mm"][:, k]) < 1e-9]
+    assert len(still) >= 60  # the hip's, the left leg's, the back's
+    for n in still:
+        v = res.muscles[n]
+        assert abs(v["L0_subject_mm"] - v["L0_template_mm"]) < 1e-6, n
+        assert abs(v["LT_subject_mm"] - v["LT_template_mm"]) < 1e-6, n
+    assert res.check["finite"]
 
 
 def test_rajagopal_wrap_cylinders_and_markers_round_trip(rajagopal, tmp_path):
@@ -188,7 +296,7 @@ def test_known_deformation_is_carried_within_half_a_millimetre(gait2392, tmp_pat
 
     t = gait2392.template.select_bones(RIGHT_LEG)
     Y, truth = known_deformation(t, gait2392.model, seed=0)
-    res = carry_registered_osim(t, gait2392, Y, align=False, poses=80)
+    res = carry_registered_osim(t, gait2392, Y, align=False, poses=80, joint_centres="carried")
     err = carry_errors(t, gait2392.model, res.subject_model, truth)
     path = res.save(tmp_path / "syn.osim")
     again = read_osim_msk(path)
@@ -230,7 +338,7 @@ def test_continuous_lengths_over_a_knee_sweep(gait2392, tmp_path):
 
     t = gait2392.template.select_bones(RIGHT_LEG)
     Y, _ = known_deformation(t, gait2392.model, seed=1)
-    res = carry_registered_osim(t, gait2392, Y, align=False, poses=80)
+    res = carry_registered_osim(t, gait2392, Y, align=False, poses=80, joint_centres="carried")
     path = res.save(tmp_path / "syn.osim")
     for p in (gait2392.path, path):
         coarse, fine = (check_osim(p, ["knee_angle_r"], steps=n, arm_every=10 ** 6)

@@ -17,8 +17,9 @@ template's nearest face. The condyles are selected **once, on the template**
 (:func:`template_joints`): the femur vertices that come within :data:`CONTACT_MM` of the
 tibia as the template's knee flexes over its range (:func:`swept_distance`), carried to
 the subject by correspondence. The trochlea is where the subject's talus faces its tibia
-(normals towards the tibia and along its long axis, gap within :data:`GAP_FACTOR` x the
-median: the plafond's cover; MyoLeg's 99-vertex talus is too coarse to carry it). No
+(normals towards the tibia and along its long axis, on the target's component nearest the
+tibia, gap within :data:`GAP_FACTOR` x the median: the plafond's cover; MyoLeg's 99-vertex
+talus is too coarse to carry it). No
 vertex ids by hand; nothing is fitted to the expert frames. Fits (mm):
 
 * sphere: algebraic ``|x|^2 = 2 c.x + k`` least squares, then the geometric residuals
@@ -45,9 +46,9 @@ from ..model import Template, TemplateError
 from .data import MusculoskeletalModel
 
 __all__ = ["CONTACT_MM", "GAP_FACTOR", "JOINTS", "Cylinder", "GeometricJoint", "TemplateJoints",
-           "bones_on", "fit_circle", "fit_cylinder", "fit_sphere", "geometric_joints",
-           "geometric_placement", "orthonormal", "place_joints", "swept_distance",
-           "swept_distance_frames", "template_joints", "trimmed_cylinder"]
+           "bones_on", "condyle_vertices", "fit_circle", "fit_cylinder", "fit_sphere",
+           "geometric_joints", "geometric_placement", "orthonormal", "place_joints",
+           "swept_distance", "swept_gaps", "template_joints", "trimmed_cylinder"]
 
 @dataclass
 class Cylinder:
@@ -152,10 +153,11 @@ SNAP_MM = 3.0
 #: Normals "agree" / "face" within 60 deg (STAPLE's talus: trochlea normals within 60 deg
 #: of the tibia's axis).
 FACING_COS = 0.5
-#: Knee, template side: a femur vertex is on the condyles' tibial articular surface when it
-#: comes within this distance (mm) of the tibia as the template's knee flexes over its range
-#: (MyoLeg's bones carry no cartilage; their closest gap at the ankle is 2.8 mm). Chosen on
-#: LHDL_CT and ICL_MRI; JIA_MRI and TLEM2_CT held out.
+#: Knee, template side: a femur vertex is on the condyles' tibial articular surface when,
+#: at some angle of the template's knee flexion over its range, it comes within this
+#: distance (mm) of the tibia beyond the joint's closest gap at that angle
+#: (:func:`condyle_vertices`; MyoLeg's bones carry no cartilage; their closest gap at the
+#: ankle is 2.8 mm). Chosen on LHDL_CT and ICL_MRI; JIA_MRI and TLEM2_CT held out.
 CONTACT_MM = 3.0
 #: Ankle, subject side: a talus vertex facing the tibia is on the trochlea when its gap to
 #: the tibia is at most this times the median gap of the facing vertices (the subject's own
@@ -224,9 +226,22 @@ def template_joints(template: Template, m, model: MusculoskeletalModel,
         axes[label] = np.array(d.xaxis[m.joint(joint).id])
     fem, tib = bones["knee"][0][0], bones["knee"][1][0]
     lo, hi = m.jnt_range[m.joint(JOINTS["knee"][2]).id]
-    dist = swept_distance(m, template, fem, tib, JOINTS["knee"][2], np.linspace(lo, hi, angles))
+    W = _mujoco_frames(m, template, fem, tib, JOINTS["knee"][2], np.linspace(lo, hi, angles))
     return TemplateJoints(bones, out_anchor, axes,
-                          template.bone_vertices(fem)[dist <= CONTACT_MM])
+                          condyle_vertices(template, fem, swept_gaps(template, fem, tib, W)))
+
+
+def condyle_vertices(template: Template, femur: str, gaps: np.ndarray) -> np.ndarray:
+    """Global ids of the ``femur`` bone's vertices on the condyles' tibial surface: those
+    within :data:`CONTACT_MM` of the tibia beyond the closest gap at the same angle,
+    ``d_i(q) <= min_j d_j(q) + CONTACT_MM`` at some ``q`` (``gaps`` (S, n) mm:
+    :func:`swept_gaps`). A template whose kinematics keep the bones apart (gait2392's: its
+    coarse tibia 0.3-5 mm from the femur, 9 vertices within 3 mm over the whole flexion)
+    still gets each angle's contact patch, the distal condyles at extension and the
+    posterior ones in flexion; MyoLeg's (closest gap 0.01-0.2 mm) hardly changes."""
+    g = np.asarray(gaps, dtype=float)
+    near = (g <= g.min(axis=1, keepdims=True) + CONTACT_MM).any(axis=0)
+    return template.bone_vertices(femur)[near]
 
 
 def _rotation(template: Template, positions: np.ndarray, bones: list[str]) -> np.ndarray:
@@ -298,9 +313,10 @@ def geometric_joints(template: Template, tj: TemplateJoints, positions: np.ndarr
     a connected component of the target that is mostly one bone is all that bone.
     Knee: the femur's target vertices whose nearest face lies mostly on the template's
     condyle surface (barycentric weight >= 1/2).
-    Ankle: the talus's target vertices facing the tibia (normal within 60 deg of the
-    direction to the tibia's nearest point and of the tibia's long axis), gap at most
-    :data:`GAP_FACTOR` x the median. Each surface gets a cylinder started from the template's
+    Ankle: the target vertices off the tibia facing it (normal within 60 deg of the
+    direction to the tibia's nearest point and of the tibia's long axis) on the connected
+    component that comes nearest the tibia (the talus), gap at most :data:`GAP_FACTOR` x
+    their median. Each surface gets a cylinder started from the template's
     hinge axis turned with the bone (signed like it)."""
     from ..geometry.closest import TriangleBVH
     from ..geometry.mesh import face_normals
@@ -336,25 +352,34 @@ def geometric_joints(template: Template, tj: TemplateJoints, positions: np.ndarr
     a0 = _rotation(template, X, own) @ tj.axes["knee"]
     if sel.sum() >= 10:
         out["knee"] = _centred(V[sel], a0)
-    # ankle: the trochlea, where the talus faces the tibial plafond
+    # ankle: the trochlea, where the talus faces the tibial plafond: on the component of
+    # the target, off the tibia, that comes nearest it (not by the talus's label: gait2392's
+    # 99-vertex talus registered partly onto LHDL_CT's calcaneus)
     own, nb = tj.bones["ankle"]
-    tal = np.flatnonzero(on(own))
     tf = F[on(nb)[F].all(axis=1)]
-    if len(tal) and len(tf):
+    if len(tf):
+        from ..geometry.mesh import connected_components
+
         R = _rotation(template, X, nb)
         up = R @ (tj.anchors["knee"] - tj.anchors["ankle"])
         up /= np.linalg.norm(up)
-        c = TriangleBVH(V, tf).query(V[tal])
-        to = (c.points - V[tal]) / np.maximum(c.distance, 1e-9)[:, None]
-        facing = ((np.einsum("ij,ij->i", nv[tal], to) >= FACING_COS)
-                  & (nv[tal] @ up >= FACING_COS))
+        cand = np.flatnonzero(~on(nb))
+        cand = cand[nv[cand] @ up >= FACING_COS]  # normals up, along the tibia's long axis
+        c = TriangleBVH(V, tf).query(V[cand])
+        to = (c.points - V[cand]) / np.maximum(c.distance, 1e-9)[:, None]
+        facing = np.einsum("ij,ij->i", nv[cand], to) >= FACING_COS
         if facing.sum() >= 10:
-            gap = c.distance[facing]
-            P = V[tal[facing][gap <= GAP_FACTOR * np.median(gap)]]
+            tal, gap = cand[facing], c.distance[facing]
+            comp = connected_components(F, len(V))[tal]
+            keep = comp == comp[np.argmin(gap)]
+            tal, gap = tal[keep], gap[keep]
+            P = V[tal[gap <= GAP_FACTOR * np.median(gap)]]
             a0 = _rotation(template, X, own) @ tj.axes["ankle"]
             if len(P) >= 10:
                 out["ankle"] = _centred(P, a0)
     return out
+
+
 def place_joints(spec, model: MusculoskeletalModel,
                  joints: dict[str, GeometricJoint]) -> MusculoskeletalModel:
     """Move each fitted joint (:data:`JOINTS`) of the subject ``spec`` (an ``MjSpec``
@@ -415,13 +440,11 @@ def geometric_placement(template: Template, m, spec, model: MusculoskeletalModel
     return place_joints(spec, subject, joints), joints
 
 
-def swept_distance(m, template: Template, bone: str, other: str, joint: str,
+def _mujoco_frames(m, template: Template, bone: str, other: str, joint: str,
                    angles: np.ndarray) -> np.ndarray:
-    """Per vertex of ``bone`` (its template order), the smallest distance (mm) to the
-    surface of ``other`` as the MuJoCo model ``m`` (the template's, reference pose = the
-    template's rest) moves ``joint`` over ``angles`` (rad; coupled joints follow): the
-    bone's vertices are taken into ``other``'s reference frame,
-    ``x' = W_o(0) W_o(q)^-1 W_b(q) W_b(0)^-1 x`` (``W``: the bodies' world transforms)."""
+    """World transforms (S + 1, 2, 4, 4) mm of ``bone``'s and ``other``'s bodies in the MuJoCo
+    model ``m`` at its reference pose, then with ``joint`` at each of ``angles`` (coupled
+    joints follow)."""
     import mujoco
 
     from .mjcf_model import apply_couplings, reference_qpos
@@ -442,16 +465,25 @@ def swept_distance(m, template: Template, bone: str, other: str, joint: str,
         for k, b in enumerate((bb, ob)):
             W[i, k, :3, :3] = d.xmat[b].reshape(3, 3)
             W[i, k, :3, 3] = d.xpos[b] * scale
-    return swept_distance_frames(template, bone, other, W)
+    return W
 
 
-def swept_distance_frames(template: Template, bone: str, other: str,
-                          W: np.ndarray) -> np.ndarray:
-    """Per vertex of ``bone``, the smallest distance (mm) to the surface of ``other`` over
-    the poses ``W`` (S + 1, 2, 4, 4): the world transforms (mm) of ``bone``'s and
+def swept_distance(m, template: Template, bone: str, other: str, joint: str,
+                   angles: np.ndarray) -> np.ndarray:
+    """Per vertex of ``bone`` (its template order), the smallest distance (mm) to the
+    surface of ``other`` as the MuJoCo model ``m`` (the template's, reference pose = the
+    template's rest) moves ``joint`` over ``angles`` (rad; coupled joints follow): the
+    minimum over the angles of :func:`swept_gaps`."""
+    return swept_gaps(template, bone, other,
+                      _mujoco_frames(m, template, bone, other, joint, angles)).min(axis=0)
+
+
+def swept_gaps(template: Template, bone: str, other: str, W: np.ndarray) -> np.ndarray:
+    """Distances (S, n) mm from each vertex of ``bone`` to the surface of ``other`` at each
+    of the poses ``W`` (S + 1, 2, 4, 4): the world transforms (mm) of ``bone``'s and
     ``other``'s bodies, ``W[0]`` at the template's reference pose (its rest), ``W[1:]`` the
     swept poses; ``x' = W_o(0) W_o(q)^-1 W_b(q) W_b(0)^-1 x`` takes the bone's vertices
-    into ``other``'s reference frame (:func:`swept_distance`: MuJoCo's; OpenSim templates:
+    into ``other``'s reference frame (MuJoCo: :func:`swept_distance`; OpenSim templates:
     :func:`.osim_template.osim_template_joints`)."""
     from ..geometry.closest import TriangleBVH
 
@@ -461,5 +493,4 @@ def swept_distance_frames(template: Template, bone: str, other: str,
     tree = TriangleBVH(vo, fo)
     M = W[0, 1] @ np.linalg.inv(W[1:, 1]) @ W[1:, 0] @ np.linalg.inv(W[0, 0])  # (S, 4, 4)
     moved = np.einsum("sij,nj->sni", M[:, :3, :3], x) + M[:, None, :3, 3]
-    dist = tree.query(moved.reshape(-1, 3)).distance.reshape(len(M), len(x))
-    return dist.min(axis=0)
+    return tree.query(moved.reshape(-1, 3)).distance.reshape(len(M), len(x))

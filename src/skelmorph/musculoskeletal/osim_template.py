@@ -634,12 +634,18 @@ def osim_template_joints(src: OsimMusculoskeletal, template: Template, angles: i
     """:class:`.joint_geometry.TemplateJoints` of an OpenSim template ``src`` (``template``:
     its bones as registered, e.g. a :meth:`~skelmorph.model.Template.select_bones` subset):
     per label of :data:`.joint_geometry.JOINTS` the bones, the joint's anchor and its world
-    axis (:func:`flexion_axis_world`); the femur vertices within
-    :data:`.joint_geometry.CONTACT_MM` of the tibia as the knee flexes over its range
+    axis (:func:`flexion_axis_world`); the femur vertices near the tibia
+    (:func:`.joint_geometry.condyle_vertices`) as the knee flexes over its range
     (``angles`` values; the parent held, the child at ``Bp P X(q) C^-1``, the model's own
     translation functions). None when the template lacks a knee or ankle (or their bones)."""
     from ..formats.opensim import joint_motion
-    from .joint_geometry import CONTACT_MM, JOINTS, TemplateJoints, bones_on, swept_distance_frames
+    from .joint_geometry import (
+        JOINTS,
+        TemplateJoints,
+        bones_on,
+        condyle_vertices,
+        swept_gaps,
+    )
 
     om = src.template.metadata["opensim"]
     to_mm = float(src.template.metadata["length_scale"])
@@ -668,9 +674,8 @@ def osim_template_joints(src: OsimMusculoskeletal, template: Template, angles: i
     femur_is_parent = j["parent_body"] == JOINTS["knee"][0]
     W = np.stack([parent, child] if femur_is_parent else [child, parent], axis=1)
     fem, tib = bones["knee"][0][0], bones["knee"][1][0]
-    dist = swept_distance_frames(template, fem, tib, W)
     return TemplateJoints(bones, out_anchor, axes,
-                          template.bone_vertices(fem)[dist <= CONTACT_MM])
+                          condyle_vertices(template, fem, swept_gaps(template, fem, tib, W)))
 
 
 def _carry_curves(src, sub, moving, fit, offsets, B0, B1, to_mm, joint_motion) -> set[int]:
