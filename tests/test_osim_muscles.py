@@ -190,15 +190,16 @@ def _opensim_joint_frames(path, joint: str, coordinate: str, q: float = 0.3):
 def test_identity_with_geometric_joints_changes_only_what_the_definition_implies(
         gait2392, tmp_path):
     """gait2392 onto itself with ``joint_centres="geometry"`` (the default): the knee and
-    ankle are moved to the cylinders of gait2392's own condyles and talar trochlea
-    (measured 2026-12-22: knee centre 10.4 mm, axis 4.3 deg from gait2392's; ankle 18.2 mm,
-    12.4 deg: its 19 trochlea points on a coarse talus). Asserted: in OpenSim the knee's and
-    ankle's child frames sit at the fitted centres (1e-6 mm) and the child body turns about
+    ankle are moved to the cylinders of gait2392's own condyles and talar trochlea. Asserted:
+    in OpenSim the knee's and ankle's child frames sit at the fitted centres (0.01 mm: the
+    knee's spline evaluated by OpenSim, 2 um) and the child body turns about
     the fitted axis as its coordinate moves (1e-6), the same way round as the template's;
     every other number of the XML is unchanged (1e-9: locations, masses, inertias, the
     other joints' frames, the knee's translation splines), except the moving points'
     splines (their knots re-expressed in the tibia through the moved knee); the muscle
-    lengths at the default pose are the template's (1e-6 mm: the bodies did not move); the
+    lengths at the default pose are the template's (1e-6 mm: the bodies did not move; those
+    across the knee 1e-3 mm, measured 4e-5: the 2 um spline difference turned with the
+    knee's frame); the
     muscles whose lengths depend on neither knee nor ankle keep their fibre and tendon
     lengths (1e-6 mm)."""
     from skelmorph.musculoskeletal.osim_template import (
@@ -221,7 +222,9 @@ def test_identity_with_geometric_joints_changes_only_what_the_definition_implies
         g = geo[label]
         p, rv = _opensim_joint_frames(out, joint, coord)
         _, rv0 = _opensim_joint_frames(gait2392.path, joint, coord)
-        assert np.linalg.norm(p - g.centre) < 1e-6, label
+        # OpenSim's SimmSpline and skelmorph's spline give the knee's translation at 0 rad
+        # 2 um apart: the tibia, and the talus below it, sit that far from skelmorph's
+        assert np.linalg.norm(p - g.centre) < 0.01, label
         assert np.linalg.norm(np.cross(rv / np.linalg.norm(rv), g.axis)) < 1e-6, label
         assert rv @ rv0 > 0, label  # flexion keeps its sign
         assert abs(np.linalg.norm(rv) - 0.3) < 1e-9
@@ -237,16 +240,20 @@ def test_identity_with_geometric_joints_changes_only_what_the_definition_implies
     a, b = _numbers(r0, tags), _numbers(r1, tags)
     assert a.keys() == b.keys()
     free = _inside(r0, {"knee_r", "ankle_r"}) | _moving(r0)
-    changed = {k for k in a if np.abs(a[k] - b[k]).max() > 1e-9}
+    changed = {k for k in a if a[k].shape != b[k].shape or np.abs(a[k] - b[k]).max() > 1e-9}
     assert changed and changed <= {k for k in a if k[1] in free}, changed - {
         k for k in a if k[1] in free}
     assert {k[0] for k in changed if k[1] in _inside(r0, {"knee_r", "ankle_r"})} == {
         "translation", "orientation"}
     f0, L0, _ = muscle_lengths(gait2392.path, [], np.zeros((1, 0)))
     f1, L1, _ = muscle_lengths(out, [], np.zeros((1, 0)))
-    assert f0 == f1 and np.abs(L1 - L0).max() < 1e-6
     sw = res.check["template_sweeps"]
     names = res.check["muscles"]
+    assert f0 == names
+    knee = np.ptp(sw["knee_angle_r"]["lengths_mm"], axis=0) > 1e-9  # across the knee
+    assert 10 <= knee.sum() <= 20
+    assert f0 == f1 and np.abs(L1 - L0)[:, ~knee].max() < 1e-6
+    assert np.abs(L1 - L0)[:, knee].max() < 1e-3  # measured 4e-5 mm
     still = [n for k, n in enumerate(names)
              if np.ptp(sw["knee_angle_r"]["lengths_mm"][:, k]) < 1e-9
              and np.ptp(sw["ankle_angle_r"]["lengths_mm"][:, k]) < 1e-9]
@@ -276,7 +283,10 @@ def test_rajagopal_wrap_cylinders_and_markers_round_trip(rajagopal, tmp_path):
     names, Q = _poses(6)
     f0, L0, _ = muscle_lengths(rajagopal.path, names, Q)
     f1, L1, _ = muscle_lengths(out, names, Q)
-    assert f0 == f1 and np.abs(L1 - L0).max() < 1e-6
+    moving = {e.get("name").rsplit("-", 1)[0] for e, *_ in gait2392.moving}
+    spline = np.isin(f0, sorted(moving))  # their curves re-fitted through moved knots
+    assert f0 == f1 and np.abs(L1 - L0)[:, ~spline].max() < 1e-6
+    assert np.abs(L1 - L0)[:, spline].max() < 1e-3  # measured 4e-5 mm
 
 
 # ------------------------------------------------------------------ known deformation
