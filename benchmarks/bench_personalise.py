@@ -448,6 +448,14 @@ def real_osim(subjects, verbose: bool = True, template: str = "gait2392") -> dic
                                                - subj.expert[EXPERT[k]].origin)) for k in err}
         axis = osim_axis_errors(res, carried, source, subj, spec["joints"], tmpl, reg)
         geo = res.check.get("geometric_joints", {})
+        # the geometric centre's offset from the experts' along their z (the hinge axis: where
+        # "midway between the condyles" / "the middle of the trochlea" put it) and across it
+        along = {}
+        for k, g in geo.items():
+            E = subj.expert[EXPERT[k]]
+            d = apply(invert(res.alignment), g.centre[None])[0] - E.origin
+            z = float(d @ E.matrix[:3, 2])
+            along[k] = {"along_mm": z, "across_mm": float(np.sqrt(max(d @ d - z * z, 0.0)))}
         muscles = res.check["muscles"]
         ms = _osim_moment_scores(res.check["template_sweeps"], res.check["sweeps"], muscles,
                                  factors, spec["groups"])
@@ -461,7 +469,8 @@ def real_osim(subjects, verbose: bool = True, template: str = "gait2392") -> dic
             "joint_centre_error_carried_mm": err_carried,
             "joint_axis_error_deg": axis, "size_factors": factors,
             "geometric_fit": {k: {"radius_mm": g.fit.radius, "rms_mm": g.fit.rms,
-                                  "points": len(g.points)} for k, g in geo.items()},
+                                  "points": len(g.points), **along[k]}
+                              for k, g in geo.items()},
             "moment_arms": ms, "moment_arms_scaled": ms_scaled,
             "moment_arms_carried": ms_carried,
             "opensim_check": {"finite": res.check["finite"],
@@ -516,7 +525,8 @@ def print_subject_osim(title: str, r: dict) -> None:
     _print_axes(r)
     for k, g in r["geometric_fit"].items():
         print(f"  {k} cylinder: radius {g['radius_mm']:.1f} mm, RMS {g['rms_mm']:.2f} mm, "
-              f"{g['points']} points")
+              f"{g['points']} points; centre vs expert {g['along_mm']:+.1f} mm along its z, "
+              f"{g['across_mm']:.1f} mm across")
     _print_arms(r)
     c = r["opensim_check"]
     print(f"  OpenSim: initSystem, finite {c['finite']}; largest second difference of a "

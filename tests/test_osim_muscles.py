@@ -165,9 +165,9 @@ def _moving(root) -> set[int]:
 
 
 def _opensim_joint_frames(path, joint: str, coordinate: str, q: float = 0.3):
-    """OpenSim at ``path``: the joint's child frame origin in ground (mm) at the default
-    pose, and the rotation vector of the child body's rotation from the default to
-    ``coordinate = q`` (ground frame)."""
+    """OpenSim at ``path``: the joint's child frame origin (mm) at the default pose in the
+    joint's parent *body* frame, and the rotation vector, in that frame, of the child body's
+    rotation from the default to ``coordinate = q``."""
     import opensim
 
     from skelmorph.geometry.rotations import matrix_to_rotvec
@@ -175,25 +175,39 @@ def _opensim_joint_frames(path, joint: str, coordinate: str, q: float = 0.3):
     m = opensim.Model(str(path))
     s = m.initSystem()
     jt = m.getJointSet().get(joint)
-    p = 1000.0 * np.array(jt.getChildFrame().getPositionInGround(s).to_numpy())
-    child = jt.getChildFrame().findBaseFrame()
+    parent, child = jt.getParentFrame().findBaseFrame(), jt.getChildFrame().findBaseFrame()
 
-    def rot():
-        R = child.getTransformInGround(s).R()
-        return np.array([[R.get(i, k) for k in range(3)] for i in range(3)])
+    def pose(frame):
+        T = frame.getTransformInGround(s)
+        R, p = T.R(), T.p()
+        M = np.eye(4)
+        M[:3, :3] = [[R.get(i, k) for k in range(3)] for i in range(3)]
+        M[:3, 3] = [1000.0 * p.get(i) for i in range(3)]
+        return M
 
-    R0 = rot()
+    Tp, Tc0 = pose(parent), pose(child)
+    p = np.linalg.inv(Tp) @ np.r_[1000.0 * np.array(
+        jt.getChildFrame().getPositionInGround(s).to_numpy()), 1.0]
     m.getCoordinateSet().get(coordinate).setValue(s, q)
-    return p, matrix_to_rotvec(rot() @ R0.T)
+    Tc1 = pose(child)
+    return p[:3], matrix_to_rotvec(Tp[:3, :3].T @ Tc1[:3, :3] @ Tc0[:3, :3].T @ Tp[:3, :3])
+
+
+def _in_parent(model, joint: str, g):
+    """A geometric joint's centre and axis in its joint parent body's frame (mm)."""
+    parent = {"knee_r": "femur_r", "ankle_r": "tibia_r"}[joint]
+    F = model.bodies[parent].frame
+    return (np.linalg.inv(F) @ np.r_[g.centre, 1.0])[:3], F[:3, :3].T @ g.axis
 
 
 def test_identity_with_geometric_joints_changes_only_what_the_definition_implies(
         gait2392, tmp_path):
     """gait2392 onto itself with ``joint_centres="geometry"`` (the default): the knee and
     ankle are moved to the cylinders of gait2392's own condyles and talar trochlea. Asserted:
-    in OpenSim the knee's and ankle's child frames sit at the fitted centres (0.01 mm: the
-    knee's spline evaluated by OpenSim, 2 um) and the child body turns about
-    the fitted axis as its coordinate moves (1e-6), the same way round as the template's;
+    in OpenSim the knee's and ankle's child frames sit at the fitted centres in the parent
+    body's frame (0.01 mm: the knee's spline evaluated by OpenSim, 2 um) and the child body
+    turns about the fitted axis as its coordinate moves (1e-6), the same way round as the
+    template's;
     every other number of the XML is unchanged (1e-9: locations, masses, inertias, the
     other joints' frames, the knee's translation splines), except the moving points'
     splines (their knots re-expressed in the tibia through the moved knee); the muscle
@@ -220,12 +234,13 @@ def test_identity_with_geometric_joints_changes_only_what_the_definition_implies
     for label, joint, coord in (("knee", "knee_r", "knee_angle_r"),
                                 ("ankle", "ankle_r", "ankle_angle_r")):
         g = geo[label]
+        c, axis = _in_parent(res.subject_model, joint, g)
         p, rv = _opensim_joint_frames(out, joint, coord)
         _, rv0 = _opensim_joint_frames(gait2392.path, joint, coord)
         # OpenSim's SimmSpline and skelmorph's spline give the knee's translation at 0 rad
         # 2 um apart: the tibia, and the talus below it, sit that far from skelmorph's
-        assert np.linalg.norm(p - g.centre) < 0.01, label
-        assert np.linalg.norm(np.cross(rv / np.linalg.norm(rv), g.axis)) < 1e-6, label
+        assert np.linalg.norm(p - c) < 0.01, label
+        assert np.linalg.norm(np.cross(rv / np.linalg.norm(rv), axis)) < 1e-6, label
         assert rv @ rv0 > 0, label  # flexion keeps its sign
         assert abs(np.linalg.norm(rv) - 0.3) < 1e-9
         ax = flexion_axis_world(again, joint, coord)
@@ -395,6 +410,51 @@ def test_personalise_gait2392_cli_on_a_real_subject(gait2392, lowerlimb, tmp_pat
         mu = m.getMuscles().get(i)
         assert mu.getOptimalFiberLength() > 0 and mu.getTendonSlackLength() > 0
         assert np.isfinite(mu.getLength(s))
+
+
+def test_geometric_knee_and_ankle_on_a_real_subject(gait2392, lowerlimb, tmp_path):
+    """gait2392 registered onto LHDL_CT by the CLI test's short schedule, the knee and ankle
+    from the subject's articular surfaces (the default): in OpenSim the written model
+    initSystems, the knee's and ankle's child frames sit at the fitted cylinders' centres
+    in their parent bodies (0.01 mm; OpenSim poses the bodies at the template's default
+    pose, not as scanned) and the child turns about the fitted axis; the knee centre is nearer
+    the experts' (``manual_LHDL_CT.osim``, measured 2026-12-22 with this schedule: X mm;
+    the full schedule 5.7 mm) than gait2392's own knee carried by the same registration
+    (12.3 mm, full schedule)."""
+    import warnings
+
+    from helpers import fast_personalise_config, load_subject
+
+    from skelmorph import datasets
+    from skelmorph.geometry.rigid import apply, invert
+    from skelmorph.musculoskeletal.osim_template import carry_osim
+    from skelmorph.musculoskeletal.personalise import personalise
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        subject = load_subject("LHDL_CT")
+    auto = datasets.lowerlimb("LHDL_CT", lowerlimb)
+    auto = auto.select_bones([b for b in auto.bone_names if b != "patella_r"])
+    res = personalise(gait2392.path, (auto.rest, auto.faces), bones=RIGHT_LEG, poses=40,
+                      config=str(fast_personalise_config(tmp_path)))
+    geo = res.check["geometric_joints"]
+    assert set(geo) == {"knee", "ankle"} and res.check["finite"]
+    out = res.save(tmp_path / "subject.osim")
+    for label, joint, coord in (("knee", "knee_r", "knee_angle_r"),
+                                ("ankle", "ankle_r", "ankle_angle_r")):
+        c, axis = _in_parent(res.subject_model, joint, geo[label])
+        p, rv = _opensim_joint_frames(out, joint, coord)
+        assert np.linalg.norm(p - c) < 0.01, label
+        assert np.linalg.norm(np.cross(rv / np.linalg.norm(rv), axis)) < 1e-6, label
+    back = invert(res.alignment)
+    expert = subject.expert["knee_r_parent"].origin
+    t, Y = res.registration.source, apply(res.alignment, res.registration.template.rest)
+    carried = carry_osim(gait2392, {b: (t.rest[t.bone_vertices(b)], Y[t.bone_vertices(b)],
+                                        t.bone_mesh(b)[1]) for b in t.bone_names})
+    anchor = {a.name: a.frame[:3, 3] for a in carried.model.attachments if a.kind == "joint"}
+    err = np.linalg.norm(apply(back, geo["knee"].centre[None])[0] - expert)
+    err_carried = np.linalg.norm(apply(back, anchor["knee_r"][None])[0] - expert)
+    assert err <= 8.0 and err < err_carried - 3.0, (err, err_carried)
 
 
 def test_an_osim_template_is_written_as_osim_only(tmp_path, capsys):

@@ -538,7 +538,7 @@ def _carry_joint(xm, om, a, sub, B1, scale, to_mm, joint_motion, euler_xyz, plac
     Jp_rot = Bp[:3, :3] @ P[:3, :3]
     P[:3, 3] = (a.frame[:3, 3] - Jp_rot @ X[:3, 3] - Bp[:3, 3]) @ Bp[:3, :3]
     if place is not None:
-        P, C, a.frame[:] = placed_offsets(j, place[0], Bp, B1[child], P, X, *place[1:])
+        P, C, a.frame[:] = placed_offsets(j, place[0], Bp, B1[child], P, C, X, *place[1:])
     for socket, body, T in (("socket_parent_frame", parent, P), ("socket_child_frame", child, C)):
         fr = _offset_frame(xj, socket, body, ground)
         _set(fr, "translation", T[:3, 3] / to_mm)
@@ -598,36 +598,38 @@ def flexion_axis_world(m: OsimMusculoskeletal, joint: str, coordinate: str) -> n
 
 
 def placed_offsets(j: dict, coordinate: str, Bp: np.ndarray, Bc: np.ndarray, P: np.ndarray,
-                   X: np.ndarray, centre: np.ndarray, axis: np.ndarray
+                   C: np.ndarray, X: np.ndarray, centre: np.ndarray, axis: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A joint's offset frames moved so that its centre at the default pose is ``centre``
-    (mm, world) and its ``coordinate``'s axis (:func:`flexion_axis`) is ``axis``:
-    ``(P'', C'', J_c)`` (4x4 mm: parent offset in the parent body frame ``Bp``, child offset
-    in the child's ``Bc``, the child offset in the world).
+    """A joint's carried offset frames ``P`` (in the parent body frame ``Bp``) and ``C`` (in
+    the child's ``Bc``; 4x4 mm, the bodies as registered) moved so that the joint's centre
+    is ``centre`` (mm, world) and its ``coordinate``'s axis (:func:`flexion_axis`) is
+    ``axis``: ``(P'', C'', Bc C'')``.
 
-    The joint's parent frame ``J_p = Bp P`` turns by the smallest rotation ``R_f`` taking
-    its world axis ``e_w`` to ``axis`` (signed like ``e_w``: the coordinate keeps its sign,
-    and every other axis of the joint -- the translations of the knee's roll-back, a walker
-    knee's coupled rotations -- turns with it); its origin is put so that the child's joint
-    frame at the default pose, ``J_c = J_p'' X(q0)``, has its origin at ``centre`` (``X``:
-    the joint's motion at its defaults, translations already scaled); the child offset is
-    ``C'' = Bc^-1 J_c``, so the child body stays where it is at the default pose
-    (``J_p'' X(q0) C''^-1 = Bc``) and whatever is attached to it with it."""
+    Both offset frames turn by the smallest world rotation ``R_f`` taking the parent frame's
+    axis ``e_w = (Bp P)_R e`` to ``axis`` (signed like ``e_w``: the coordinate keeps its
+    sign; the joint's other axes -- the knee's roll-back translations, a walker knee's
+    coupled rotations -- turn with it; the two frames keep the relative rotation they had,
+    so the default pose keeps its meaning). Origins: the child's at ``centre`` on the child
+    body, ``C''_t = Bc^-1 centre``; the parent's where the joint's default translation
+    ``t(q0)`` (``X``: the motion at the defaults, translations already scaled) puts the
+    child frame at ``centre``, ``P''_t = Bp^-1 (centre - R_f (Bp P)_R t(q0))``. At the
+    default pose the child then hangs from the centre on the parent's surface."""
     from ..geometry.rotations import rotvec_to_matrix
 
     Jp = Bp @ P
     e = Jp[:3, :3] @ flexion_axis(j, coordinate)
     a = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
     a = a if a @ e >= 0 else -a
-    c = np.cross(e, a)
-    n = np.linalg.norm(c)
-    Rf = rotvec_to_matrix(np.arctan2(n, e @ a) * c / n) if n > 1e-12 else np.eye(3)
-    Jn = np.eye(4)
-    Jn[:3, :3] = Rf @ Jp[:3, :3]
-    Jn[:3, 3] = np.asarray(centre, dtype=float) - Jn[:3, :3] @ X[:3, 3]
-    Jc = Jn @ X
-    inv = np.linalg.inv
-    return inv(Bp) @ Jn, inv(Bc) @ Jc, Jc
+    n = np.cross(e, a)
+    k = np.linalg.norm(n)
+    Rf = rotvec_to_matrix(np.arctan2(k, e @ a) * n / k) if k > 1e-12 else np.eye(3)
+    c = np.asarray(centre, dtype=float)
+    P2, C2 = np.eye(4), np.eye(4)
+    P2[:3, :3] = Bp[:3, :3].T @ Rf @ Jp[:3, :3]
+    P2[:3, 3] = Bp[:3, :3].T @ (c - Rf @ Jp[:3, :3] @ X[:3, 3] - Bp[:3, 3])
+    C2[:3, :3] = Bc[:3, :3].T @ Rf @ Bc[:3, :3] @ C[:3, :3]
+    C2[:3, 3] = Bc[:3, :3].T @ (c - Bc[:3, 3])
+    return P2, C2, Bc @ C2
 
 
 def osim_template_joints(src: OsimMusculoskeletal, template: Template, angles: int = 13):
