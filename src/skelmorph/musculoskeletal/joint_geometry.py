@@ -45,10 +45,11 @@ from ..geometry.mesh import vertex_normals
 from ..model import Template, TemplateError
 from .data import MusculoskeletalModel
 
-__all__ = ["CONTACT_MM", "GAP_FACTOR", "JOINTS", "Cylinder", "GeometricJoint", "TemplateJoints",
-           "bones_on", "condyle_vertices", "fit_circle", "fit_cylinder", "fit_sphere",
-           "geometric_joints", "geometric_placement", "orthonormal", "place_joints",
-           "swept_distance", "swept_gaps", "template_joints", "trimmed_cylinder"]
+__all__ = ["CONTACT_MM", "GAP_FACTOR", "JOINTS", "TROCHLEA_REACH_MM", "Cylinder",
+           "GeometricJoint", "TemplateJoints", "bones_on", "condyle_vertices", "fit_circle",
+           "fit_cylinder", "fit_sphere", "geometric_joints", "geometric_placement",
+           "orthonormal", "place_joints", "swept_distance", "swept_gaps", "template_joints",
+           "trimmed_cylinder"]
 
 @dataclass
 class Cylinder:
@@ -163,6 +164,10 @@ CONTACT_MM = 3.0
 #: the tibia is at most this times the median gap of the facing vertices (the subject's own
 #: joint space: ~3 mm on CT, ~5 mm on MRI). Chosen on LHDL_CT and ICL_MRI.
 GAP_FACTOR = 1.5
+#: Ankle, subject side: the trochlea is looked for within this distance (mm) of the
+#: template's ankle pivot carried rigidly with the tibia (the tibia registers reliably, a
+#: small talus not always). Chosen on LHDL_CT and ICL_MRI.
+TROCHLEA_REACH_MM = 40.0
 #: A target component is all one bone when this share of its snapped vertices is.
 COMPONENT_SHARE = 0.9
 #: Robust refit: points beyond TRIM_K x the RMS residual dropped, TRIM_PASSES times.
@@ -244,12 +249,17 @@ def condyle_vertices(template: Template, femur: str, gaps: np.ndarray) -> np.nda
     return template.bone_vertices(femur)[near]
 
 
-def _rotation(template: Template, positions: np.ndarray, bones: list[str]) -> np.ndarray:
-    """Rotation (3, 3) of the rigid fit of ``bones`` from the template to ``positions``."""
+def _rigid(template: Template, positions: np.ndarray, bones: list[str]) -> np.ndarray:
+    """The rigid fit (4, 4) of ``bones`` from the template to ``positions``."""
     from ..geometry.rigid import kabsch
 
     vid = np.concatenate([template.bone_vertices(b) for b in bones])
-    return kabsch(template.rest[vid], positions[vid])[:3, :3]
+    return kabsch(template.rest[vid], positions[vid])
+
+
+def _rotation(template: Template, positions: np.ndarray, bones: list[str]) -> np.ndarray:
+    """Rotation (3, 3) of the rigid fit of ``bones`` from the template to ``positions``."""
+    return _rigid(template, positions, bones)[:3, :3]
 
 
 def trimmed_cylinder(points: np.ndarray, axis0: np.ndarray, passes: int = TRIM_PASSES,
@@ -313,10 +323,11 @@ def geometric_joints(template: Template, tj: TemplateJoints, positions: np.ndarr
     a connected component of the target that is mostly one bone is all that bone.
     Knee: the femur's target vertices whose nearest face lies mostly on the template's
     condyle surface (barycentric weight >= 1/2).
-    Ankle: the target vertices off the tibia facing it (normal within 60 deg of the
-    direction to the tibia's nearest point and of the tibia's long axis) on the connected
-    component that comes nearest the tibia (the talus), gap at most :data:`GAP_FACTOR` x
-    their median. Each surface gets a cylinder started from the template's
+    Ankle: the target vertices off the tibia, within :data:`TROCHLEA_REACH_MM` of the
+    template's ankle pivot carried rigidly with the tibia, facing it (normal within 60 deg
+    of the direction to the tibia's nearest point and of the tibia's long axis) on the
+    connected component that comes nearest the tibia (the talus), gap at most
+    :data:`GAP_FACTOR` x their median. Each surface gets a cylinder started from the template's
     hinge axis turned with the bone (signed like it)."""
     from ..geometry.closest import TriangleBVH
     from ..geometry.mesh import face_normals
@@ -353,17 +364,19 @@ def geometric_joints(template: Template, tj: TemplateJoints, positions: np.ndarr
     if sel.sum() >= 10:
         out["knee"] = _centred(V[sel], a0)
     # ankle: the trochlea, where the talus faces the tibial plafond: on the component of
-    # the target, off the tibia, that comes nearest it (not by the talus's label: gait2392's
-    # 99-vertex talus registered partly onto LHDL_CT's calcaneus)
+    # the target, off the tibia and within TROCHLEA_REACH_MM of the ankle pivot carried
+    # rigidly with the tibia, that comes nearest the tibia (not by the talus's label:
+    # gait2392's 99-vertex talus registered partly onto LHDL_CT's calcaneus)
     own, nb = tj.bones["ankle"]
     tf = F[on(nb)[F].all(axis=1)]
     if len(tf):
         from ..geometry.mesh import connected_components
 
-        R = _rotation(template, X, nb)
-        up = R @ (tj.anchors["knee"] - tj.anchors["ankle"])
+        T = _rigid(template, X, nb)
+        up = T[:3, :3] @ (tj.anchors["knee"] - tj.anchors["ankle"])
         up /= np.linalg.norm(up)
-        cand = np.flatnonzero(~on(nb))
+        pivot = T[:3, :3] @ tj.anchors["ankle"] + T[:3, 3]
+        cand = np.flatnonzero(~on(nb) & (np.linalg.norm(V - pivot, axis=1) <= TROCHLEA_REACH_MM))
         cand = cand[nv[cand] @ up >= FACING_COS]  # normals up, along the tibia's long axis
         c = TriangleBVH(V, tf).query(V[cand])
         to = (c.points - V[cand]) / np.maximum(c.distance, 1e-9)[:, None]
