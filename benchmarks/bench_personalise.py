@@ -7,9 +7,12 @@
 copy of opensim-models: :func:`skelmorph.datasets.opensim_model`) gives the same rows for
 an OpenSim template (:func:`synthetic_osim`, :func:`real_osim`): the known truth includes
 Rajagopal's wrap cylinders and gait2392's quadriceps' moving path points (OpenSim, in the
-femur frame over the knee's range), the moment arms are OpenSim's, and the personalised
+femur frame over the knee's range; the joints carried), the knee and ankle are the
+geometric ones (the default) beside the template's carried, their axes as each model's XML
+writes them (:func:`osim_axis_errors`), the moment arms are OpenSim's, and the personalised
 model's OpenSim check (``initSystem``, the largest second difference of a muscle length
-over each coordinate's sweep) is reported.
+over each coordinate's sweep) is reported. ``--pictures DIR``: the first subject's moment
+arms in ``DIR/personalise_moment_arms_<template>.png``; ``--seeds 0``: no known truth.
 
 (a) **Known truth** (``synthetic``): MyoLeg's bones warped by a known smooth deformation
     and per-bone anisotropic scaling (:mod:`skelmorph.musculoskeletal.synthetic`); what is

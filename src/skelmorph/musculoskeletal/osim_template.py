@@ -37,6 +37,13 @@ offset's origin is the carried anchor ``a'`` (:func:`.carry.carry_model`) in ``G
 parent offset's ``G'_p^-1 (a' - R'_p s t(q0))``, where ``t(q0)`` is the joint's default
 translation and its translation functions (the knee's roll-back) are scaled by the
 parent's size ratio ``s = det(A_p)^(1/3)`` (a joint to ground: ``G'_p`` = ground).
+With ``joints`` (``personalise``'s default, ``joint_centres="geometry"``) the knee's and
+ankle's offset frames are instead moved to the subject's articular surfaces
+(:mod:`.joint_geometry`: the template's condyle vertices from its own knee kinematics,
+:func:`osim_template_joints`) by :func:`placed_offsets`: both frames turn by the smallest
+rotation taking the coordinate's axis to the fitted one (same sign), the child frame's
+origin is the fitted centre on the child body and the parent's is put so that the joint's
+default translation reaches it (the knee's roll-back splines kept, turned with the frame).
 Meshes: each bone's registered vertices in its body frame (file units = mm / (1000 scale
 factor)) in ``<stem>_Geometry/`` beside the written model; a mesh that was not registered
 is carried point by point with its body's bones (or rigidly).
