@@ -418,9 +418,9 @@ def test_geometric_knee_and_ankle_on_a_real_subject(gait2392, lowerlimb, tmp_pat
     initSystems, the knee's and ankle's child frames sit at the fitted cylinders' centres
     in their parent bodies (0.01 mm; OpenSim poses the bodies at the template's default
     pose, not as scanned) and the child turns about the fitted axis; the knee centre is nearer
-    the experts' (``manual_LHDL_CT.osim``, measured 2026-12-22 with this schedule: X mm;
-    the full schedule 5.7 mm) than gait2392's own knee carried by the same registration
-    (12.3 mm, full schedule)."""
+    the experts' (``manual_LHDL_CT.osim``; measured 2026-12-22 with this schedule: 5.1 mm,
+    the full schedule's 5.7 mm) than gait2392's own knee carried by the same registration
+    (12.3 mm)."""
     import warnings
 
     from helpers import fast_personalise_config, load_subject
