@@ -298,10 +298,7 @@ def test_rajagopal_wrap_cylinders_and_markers_round_trip(rajagopal, tmp_path):
     names, Q = _poses(6)
     f0, L0, _ = muscle_lengths(rajagopal.path, names, Q)
     f1, L1, _ = muscle_lengths(out, names, Q)
-    moving = {e.get("name").rsplit("-", 1)[0] for e, *_ in gait2392.moving}
-    spline = np.isin(f0, sorted(moving))  # their curves re-fitted through moved knots
-    assert f0 == f1 and np.abs(L1 - L0)[:, ~spline].max() < 1e-6
-    assert np.abs(L1 - L0)[:, spline].max() < 1e-3  # measured 4e-5 mm
+    assert f0 == f1 and np.abs(L1 - L0).max() < 1e-6
 
 
 # ------------------------------------------------------------------ known deformation
