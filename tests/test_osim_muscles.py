@@ -129,10 +129,12 @@ def test_round_trip_writes_the_same_model(gait2392, tmp_path):
 
 
 def test_identity_registration_leaves_everything_unchanged(gait2392, tmp_path):
+    """With the template's joints carried (``joint_centres="carried"``)."""
     from skelmorph.musculoskeletal.personalise import carry_registered_osim
 
     t = gait2392.template.select_bones(RIGHT_LEG)
-    res = carry_registered_osim(t, gait2392, t.rest.copy(), align=False, poses=80)
+    res = carry_registered_osim(t, gait2392, t.rest.copy(), align=False, poses=80,
+                                joint_centres="carried")
     out = res.save(tmp_path / "ident.osim")
     tags = {"location", "translation", "orientation", "mass", "mass_center", "inertia",
             "optimal_fiber_length", "tendon_slack_length"}
@@ -148,6 +150,134 @@ def test_identity_registration_leaves_everything_unchanged(gait2392, tmp_path):
     for c in res.check["coordinates"]:  # the same lengths over every sweep
         assert np.abs(res.check["sweeps"][c]["lengths_mm"]
                       - res.check["template_sweeps"][c]["lengths_mm"]).max() < 1e-6
+
+
+def _inside(root, joints: set[str]) -> set[int]:
+    """Indices (in ``root.iter()`` order) of the elements inside the named joints."""
+    inner = {id(e) for j in root.iter() if j.get("name") in joints and j.tag.endswith("Joint")
+             for e in j.iter()}
+    return {i for i, e in enumerate(root.iter()) if id(e) in inner}
+
+
+def _moving(root) -> set[int]:
+    inner = {id(e) for m in root.iter("MovingPathPoint") for e in m.iter()}
+    return {i for i, e in enumerate(root.iter()) if id(e) in inner}
+
+
+def _opensim_joint_frames(path, joint: str, coordinate: str, q: float = 0.3):
+    """OpenSim at ``path``: the joint's child frame origin (mm) at the default pose in the
+    joint's parent *body* frame, and the rotation vector, in that frame, of the child body's
+    rotation from the default to ``coordinate = q``."""
+    import opensim
+
+    from skelmorph.geometry.rotations import matrix_to_rotvec
+
+    m = opensim.Model(str(path))
+    s = m.initSystem()
+    jt = m.getJointSet().get(joint)
+    parent, child = jt.getParentFrame().findBaseFrame(), jt.getChildFrame().findBaseFrame()
+
+    def pose(frame):
+        T = frame.getTransformInGround(s)
+        R, p = T.R(), T.p()
+        M = np.eye(4)
+        M[:3, :3] = [[R.get(i, k) for k in range(3)] for i in range(3)]
+        M[:3, 3] = [1000.0 * p.get(i) for i in range(3)]
+        return M
+
+    Tp, Tc0 = pose(parent), pose(child)
+    p = np.linalg.inv(Tp) @ np.r_[1000.0 * np.array(
+        jt.getChildFrame().getPositionInGround(s).to_numpy()), 1.0]
+    m.getCoordinateSet().get(coordinate).setValue(s, q)
+    Tc1 = pose(child)
+    return p[:3], matrix_to_rotvec(Tp[:3, :3].T @ Tc1[:3, :3] @ Tc0[:3, :3].T @ Tp[:3, :3])
+
+
+def _in_parent(model, joint: str, g):
+    """A geometric joint's centre and axis in its joint parent body's frame (mm)."""
+    parent = {"knee_r": "femur_r", "ankle_r": "tibia_r"}[joint]
+    F = model.bodies[parent].frame
+    return (np.linalg.inv(F) @ np.r_[g.centre, 1.0])[:3], F[:3, :3].T @ g.axis
+
+
+def test_identity_with_geometric_joints_changes_only_what_the_definition_implies(
+        gait2392, tmp_path):
+    """gait2392 onto itself with ``joint_centres="geometry"`` (the default): the knee and
+    ankle are moved to the cylinders of gait2392's own condyles and talar trochlea. Asserted:
+    in OpenSim the knee's and ankle's child frames sit at the fitted centres in the parent
+    body's frame (0.01 mm: the knee's spline evaluated by OpenSim, 2 um) and the child body
+    turns about the fitted axis as its coordinate moves (1e-6), the same way round as the
+    template's;
+    every other number of the XML is unchanged (1e-9: locations, masses, inertias, the
+    other joints' frames, the knee's translation splines), except the moving points'
+    splines (their knots re-expressed in the tibia through the moved knee); the muscle
+    lengths at the default pose are the template's (1e-6 mm: the bodies did not move; those
+    across the knee 1e-3 mm, measured 4e-5: the 2 um spline difference turned with the
+    knee's frame); the
+    muscles whose lengths depend on neither knee nor ankle keep their fibre and tendon
+    lengths (1e-6 mm)."""
+    from skelmorph.musculoskeletal.osim_template import (
+        flexion_axis_world,
+        muscle_lengths,
+        read_osim_msk,
+    )
+    from skelmorph.musculoskeletal.personalise import carry_registered_osim
+
+    t = gait2392.template.select_bones(RIGHT_LEG)
+    res = carry_registered_osim(t, gait2392, t.rest.copy(), align=False, poses=80)
+    geo = res.check["geometric_joints"]
+    assert set(geo) == {"knee", "ankle"}
+    out = res.save(tmp_path / "geo.osim")
+    again = read_osim_msk(out)
+    anchors = {a.name: a.frame[:3, 3] for a in gait2392.model.attachments if a.kind == "joint"}
+    moved = {}
+    for label, joint, coord in (("knee", "knee_r", "knee_angle_r"),
+                                ("ankle", "ankle_r", "ankle_angle_r")):
+        g = geo[label]
+        c, axis = _in_parent(res.subject_model, joint, g)
+        p, rv = _opensim_joint_frames(out, joint, coord)
+        _, rv0 = _opensim_joint_frames(gait2392.path, joint, coord)
+        # OpenSim's SimmSpline and skelmorph's spline give the knee's translation at 0 rad
+        # 2 um apart: the tibia, and the talus below it, sit that far from skelmorph's
+        assert np.linalg.norm(p - c) < 0.01, label
+        assert np.linalg.norm(np.cross(rv / np.linalg.norm(rv), axis)) < 1e-6, label
+        assert rv @ rv0 > 0, label  # flexion keeps its sign
+        assert abs(np.linalg.norm(rv) - 0.3) < 1e-9
+        ax = flexion_axis_world(again, joint, coord)
+        assert abs(abs(ax @ g.axis) - 1.0) < 1e-9
+        moved[label] = (np.linalg.norm(g.centre - anchors[joint]),
+                        np.degrees(np.arccos(min(1.0, abs(g.axis @ flexion_axis_world(
+                            gait2392, joint, coord))))))
+    assert moved["knee"][0] < 15.0 and moved["knee"][1] < 6.0, moved
+    r0, r1 = _parse(gait2392.path), _parse(out)
+    tags = {"location", "translation", "orientation", "mass", "mass_center", "inertia", "x",
+            "y", "range", "max_isometric_force", "pennation_angle_at_optimal"}
+    a, b = _numbers(r0, tags), _numbers(r1, tags)
+    assert a.keys() == b.keys()
+    free = _inside(r0, {"knee_r", "ankle_r"}) | _moving(r0)
+    changed = {k for k in a if a[k].shape != b[k].shape or np.abs(a[k] - b[k]).max() > 1e-9}
+    assert changed and changed <= {k for k in a if k[1] in free}, changed - {
+        k for k in a if k[1] in free}
+    assert {k[0] for k in changed if k[1] in _inside(r0, {"knee_r", "ankle_r"})} == {
+        "translation", "orientation"}
+    f0, L0, _ = muscle_lengths(gait2392.path, [], np.zeros((1, 0)))
+    f1, L1, _ = muscle_lengths(out, [], np.zeros((1, 0)))
+    sw = res.check["template_sweeps"]
+    names = res.check["muscles"]
+    assert f0 == names
+    knee = np.ptp(sw["knee_angle_r"]["lengths_mm"], axis=0) > 1e-9  # across the knee
+    assert 10 <= knee.sum() <= 20
+    assert f0 == f1 and np.abs(L1 - L0)[:, ~knee].max() < 1e-6
+    assert np.abs(L1 - L0)[:, knee].max() < 1e-3  # measured 4e-5 mm
+    still = [n for k, n in enumerate(names)
+             if np.ptp(sw["knee_angle_r"]["lengths_mm"][:, k]) < 1e-9
+             and np.ptp(sw["ankle_angle_r"]["lengths_mm"][:, k]) < 1e-9]
+    assert len(still) >= 60  # the hip's, the left leg's, the back's
+    for n in still:
+        v = res.muscles[n]
+        assert abs(v["L0_subject_mm"] - v["L0_template_mm"]) < 1e-6, n
+        assert abs(v["LT_subject_mm"] - v["LT_template_mm"]) < 1e-6, n
+    assert res.check["finite"]
 
 
 def test_rajagopal_wrap_cylinders_and_markers_round_trip(rajagopal, tmp_path):
@@ -188,7 +318,7 @@ def test_known_deformation_is_carried_within_half_a_millimetre(gait2392, tmp_pat
 
     t = gait2392.template.select_bones(RIGHT_LEG)
     Y, truth = known_deformation(t, gait2392.model, seed=0)
-    res = carry_registered_osim(t, gait2392, Y, align=False, poses=80)
+    res = carry_registered_osim(t, gait2392, Y, align=False, poses=80, joint_centres="carried")
     err = carry_errors(t, gait2392.model, res.subject_model, truth)
     path = res.save(tmp_path / "syn.osim")
     again = read_osim_msk(path)
@@ -230,7 +360,7 @@ def test_continuous_lengths_over_a_knee_sweep(gait2392, tmp_path):
 
     t = gait2392.template.select_bones(RIGHT_LEG)
     Y, _ = known_deformation(t, gait2392.model, seed=1)
-    res = carry_registered_osim(t, gait2392, Y, align=False, poses=80)
+    res = carry_registered_osim(t, gait2392, Y, align=False, poses=80, joint_centres="carried")
     path = res.save(tmp_path / "syn.osim")
     for p in (gait2392.path, path):
         coarse, fine = (check_osim(p, ["knee_angle_r"], steps=n, arm_every=10 ** 6)
@@ -277,6 +407,51 @@ def test_personalise_gait2392_cli_on_a_real_subject(gait2392, lowerlimb, tmp_pat
         mu = m.getMuscles().get(i)
         assert mu.getOptimalFiberLength() > 0 and mu.getTendonSlackLength() > 0
         assert np.isfinite(mu.getLength(s))
+
+
+def test_geometric_knee_and_ankle_on_a_real_subject(gait2392, lowerlimb, tmp_path):
+    """gait2392 registered onto LHDL_CT by the CLI test's short schedule, the knee and ankle
+    from the subject's articular surfaces (the default): in OpenSim the written model
+    initSystems, the knee's and ankle's child frames sit at the fitted cylinders' centres
+    in their parent bodies (0.01 mm; OpenSim poses the bodies at the template's default
+    pose, not as scanned) and the child turns about the fitted axis; the knee centre is nearer
+    the experts' (``manual_LHDL_CT.osim``; measured 2026-12-22 with this schedule: 5.1 mm,
+    the full schedule's 5.7 mm) than gait2392's own knee carried by the same registration
+    (12.3 mm)."""
+    import warnings
+
+    from helpers import fast_personalise_config, load_subject
+
+    from skelmorph import datasets
+    from skelmorph.geometry.rigid import apply, invert
+    from skelmorph.musculoskeletal.osim_template import carry_osim
+    from skelmorph.musculoskeletal.personalise import personalise
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        subject = load_subject("LHDL_CT")
+    auto = datasets.lowerlimb("LHDL_CT", lowerlimb)
+    auto = auto.select_bones([b for b in auto.bone_names if b != "patella_r"])
+    res = personalise(gait2392.path, (auto.rest, auto.faces), bones=RIGHT_LEG, poses=40,
+                      config=str(fast_personalise_config(tmp_path)))
+    geo = res.check["geometric_joints"]
+    assert set(geo) == {"knee", "ankle"} and res.check["finite"]
+    out = res.save(tmp_path / "subject.osim")
+    for label, joint, coord in (("knee", "knee_r", "knee_angle_r"),
+                                ("ankle", "ankle_r", "ankle_angle_r")):
+        c, axis = _in_parent(res.subject_model, joint, geo[label])
+        p, rv = _opensim_joint_frames(out, joint, coord)
+        assert np.linalg.norm(p - c) < 0.01, label
+        assert np.linalg.norm(np.cross(rv / np.linalg.norm(rv), axis)) < 1e-6, label
+    back = invert(res.alignment)
+    expert = subject.expert["knee_r_parent"].origin
+    t, Y = res.registration.source, apply(res.alignment, res.registration.template.rest)
+    carried = carry_osim(gait2392, {b: (t.rest[t.bone_vertices(b)], Y[t.bone_vertices(b)],
+                                        t.bone_mesh(b)[1]) for b in t.bone_names})
+    anchor = {a.name: a.frame[:3, 3] for a in carried.model.attachments if a.kind == "joint"}
+    err = np.linalg.norm(apply(back, geo["knee"].centre[None])[0] - expert)
+    err_carried = np.linalg.norm(apply(back, anchor["knee_r"][None])[0] - expert)
+    assert err <= 8.0 and err < err_carried - 3.0, (err, err_carried)
 
 
 def test_an_osim_template_is_written_as_osim_only(tmp_path, capsys):
