@@ -118,14 +118,14 @@ SEGMENT_DEFAULTS: dict[str, Any] = {
     "min_inside": 0.5,            # refuse a template with less than this share in the image
 }
 
-#: Registration levels used for images (see the module docstring).
-# Long bones' image levels stop when the mean vertex displacement falls below this (the
-# surface default, 0.03 mm, stopped the MRI phantom's two finest levels after 7 and 3
-# iterations while its toes still moved 0.3 mm per iteration: a fifth of the foot, averaged
-# out; foot 0.65 mm; 0.01: 0.61 mm; this: 0.58 mm, each level then runs its 30 iterations).
-# Not for the other templates: the 3 mm MRI vertebra pairs drifted on (2.54 -> 2.64 mm).
+#: Long bones' image levels stop when the mean vertex displacement falls below this (mm;
+#: the surface default, 0.03 mm, stopped the MRI phantom's two finest levels after 7 and 3
+#: iterations while its toes still moved 0.3 mm per iteration: a fifth of the foot, averaged
+#: out; foot 0.65 mm; 0.01: 0.61 mm; this: 0.58 mm, each level then runs its 30 iterations).
+#: Not for the other templates: the 3 mm MRI vertebra pairs drifted on (2.54 -> 2.64 mm).
 IMAGE_TOLERANCE_MM = 0.003
 
+#: Registration levels used for images (see the module docstring).
 IMAGE_LEVELS: list[dict] = [
     {"kind": "skeleton"},
     {"kind": "bones"},

@@ -116,9 +116,14 @@ class Verdict:
                 + [f"note: {n}" for n in self.notes])
 
 
+#: The widest match tolerance (mm): a chord strays ``e^2 / 8R`` from its surface, so a
+#: coarser target's edge does not widen it further (module docstring).
+MAX_MATCH_TOLERANCE_MM = 1.5
+
+
 def match_tolerance(target_vertices: np.ndarray, target_faces: np.ndarray, *,
                     tol_factor: float = 2.0, min_tol_mm: float = 0.5,
-                    max_tol_mm: float = 1.5) -> float:
+                    max_tol_mm: float = MAX_MATCH_TOLERANCE_MM) -> float:
     """``tol_factor`` x the target's median edge length (mm), within ``[min_tol_mm,
     max_tol_mm]``."""
     edge = median_edge_length(target_vertices, target_faces)

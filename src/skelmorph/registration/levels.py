@@ -28,7 +28,9 @@ import numpy as np
 from .. import deform
 from ..frames import transformed
 from ..geometry.rigid import affine_fit, apply, apply_per_label, kabsch, per_label_kabsch
+from ..limits import active_axes
 from ..model import Template, TemplateError
+from ..verdict import MAX_MATCH_TOLERANCE_MM, other_bone_contact
 from .articulation import ArticulatedLevel
 from .level import Level, RegistrationState
 from .proportions import ProportionsLevel
@@ -140,11 +142,6 @@ class BonesLevel(Level):
         return apply_per_label(per_label_kabsch(state.x, goals, w, vb, B), vb, state.x)
 
 
-#: The largest reach of the joint-contact rule (mm): the verdict's largest match tolerance
-#: (:func:`skelmorph.verdict.match_tolerance`), the widest gap a fused target closes.
-CONTACT_REACH_MM = 1.5
-
-
 class ClustersLevel(Level):
     """``kind = "clusters"``: shape matching (:class:`skelmorph.deform.ShapeMatcher`, fast
     summation) on clusters of ``cluster_size_relative`` x the bone scale, built on the
@@ -170,9 +167,10 @@ class ClustersLevel(Level):
                                          metric=sched["cluster_metric"], faces=state.work.faces)
         self.matcher = deform.ShapeMatcher(state.xr, state.masses, clusters,
                                            method=sched["shape_matching"])
-        # a gap the target can show (the verdict's largest match tolerance) is no contact:
-        # relative to the bone scale alone, a MyoLeg talus (scale 288 mm) was all "contact"
-        reach = min(float(sched["contact_relative"]) * state.bone_scale_mm, CONTACT_REACH_MM)
+        # a gap the target can show (wider than the verdict's widest match tolerance) is no
+        # contact: relative to the bone scale alone, a MyoLeg talus (288 mm) was all contact
+        reach = min(float(sched["contact_relative"]) * state.bone_scale_mm,
+                    MAX_MATCH_TOLERANCE_MM)
         zone = float(sched["contact_zone_relative"]) * state.bone_scale_mm
         self.contact = (contact_vertices(state.work, state.x, reach, zone) if reach > 0
                         else np.zeros(len(state.x), dtype=bool))
@@ -194,9 +192,6 @@ def contact_vertices(template: Template, x: np.ndarray, reach_mm: float, zone_mm
     (:func:`skelmorph.verdict.other_bone_contact`). Bones welded into one rigid group,
     bones side by side without a joint (two fingers) and a joint's bones away from its
     centre (a forearm's two shafts) are not counted."""
-    from ..limits import active_axes
-    from ..verdict import other_bone_contact
-
     B = template.n_bones
     joint_of = np.full((B + 1, B + 1), -1)  # last row/column: "no bone" (-1)
     centres = np.zeros((len(template.joints) + 1, 3))
