@@ -411,7 +411,7 @@ FINE_NAMES = {("ts3", 26): "S1", ("ts3", 27): "L5", ("ts3", 28): "L4", ("ts3", 2
               ("tpt", 22): "L3", ("aor", 1): "T12"}
 
 
-def cross_scan_ct(feature: str = "moments", pairs=FINE_PAIRS, config=None) -> dict:
+def cross_scan_ct(feature: str | None = None, pairs=FINE_PAIRS, config=None) -> dict:
     """Template = one scan's vertebra label surface (image features learnt in that scan),
     target = a vertebra in *another* person's CT at 1.5 mm voxels; default settings, started
     by the given placement of :func:`_cross_case`; every pair held out."""
@@ -460,9 +460,10 @@ def speed(n_vertices: int = 7200, shape=(512, 512, 300)) -> dict:
     A[:3, 3] = small.index_to_world(-off.astype(float))
     target = Volume(big, A)
     cfg = {"schedule": {"max_iterations": 5}}
-    segment(template, small, target, config={"schedule": {"max_iterations": 1}})  # compile
+    segment(template, small, target, feature="moments",  # compile; the learnt features
+            config={"schedule": {"max_iterations": 1}})  # (auto: edges, nothing to prepare)
     t0 = time.perf_counter()
-    res = segment(template, small, target, config=cfg)
+    res = segment(template, small, target, feature="moments", config=cfg)
     corr = [h["correspondences_ms"] for h in res.registration.history]
     kernel = _kernel_times(template, target, res)
     return {"case": "speed", "target_shape": list(shape), "n_vertices": template.n_vertices,

@@ -76,9 +76,16 @@ from .formats.images import (
 from .model import Template, TemplateError
 from .verdict import image_bone_checks
 
+#: The ``[segment] feature`` choices (:func:`choose_feature` resolves ``"auto"``).
+FEATURES = ("auto", "moments", "profiles", "edges")
+
 #: Options of the ``[segment]`` configuration section.
 SEGMENT_DEFAULTS: dict[str, Any] = {
-    "feature": "moments",         # "moments" (paper) or "profiles" (SOFA's NCC profiles)
+    "feature": "auto",            # "moments" (paper), "profiles" (SOFA's NCC profiles),
+                                  # "edges" (CT: the level_hu crossing, nothing learnt), or
+                                  # "auto": edges for a CT template from another scan
+                                  # (reference image not the target), else moments
+    "edge_level_hu": 200.0,       # edges: the bone edge's Hounsfield level
     "sigma0_mm": 1.0,             # histogram moments: ball radii (1, 2.5, 4.5) * sigma0,
                                   # sigma0 raised to the coarsest voxel size (>= 2 voxels wide)
     "moments_method": "band",     # exact balls computed lazily in the narrow band the
@@ -158,8 +165,9 @@ def image_config(config: str | Path | Mapping | None = None, template: Template 
 
     user = read_config(config)
     seg = check_section(SEGMENT_DEFAULTS, user.pop("segment", {}), "segment")
-    if seg["feature"] not in ("moments", "profiles"):
-        raise TemplateError(f"unknown feature {seg['feature']!r}; use 'moments' or 'profiles'")
+    if seg["feature"] not in FEATURES:
+        raise TemplateError(f"unknown feature {seg['feature']!r}; use one of "
+                            f"{', '.join(map(repr, FEATURES))}")
     if seg["start"] not in ("identity", "threshold"):
         raise TemplateError(f"unknown start {seg['start']!r}; use 'identity' or 'threshold'")
     for key, choices in (("intensity", ("auto", "ct", "mri", "none")),
@@ -311,9 +319,31 @@ def threshold_start(template: Template, image: Volume, level: float, *, scale: b
         "template of the same side"]
 
 
+def choose_feature(feature: str, mode: str, same_scan: bool) -> str:
+    """The feature for ``[segment] feature = feature`` (``"auto"`` resolved): ``"edges"``
+    for CT (``mode``) when the template's features would come from another scan
+    (``same_scan`` false: the learnt per-vertex features do not carry to another person's
+    CT, the Hounsfield edge does; issue 15 trace), else ``"moments"``. ``"edges"`` needs
+    CT."""
+    if feature == "auto":
+        return "edges" if mode == "ct" and not same_scan else "moments"
+    if feature == "edges" and mode != "ct":
+        raise ImageError(f"feature 'edges' reads Hounsfield units: the target looks like "
+                         f"{mode.upper()}; use 'moments' or 'profiles' (or [segment] "
+                         "intensity = 'ct' if it is a CT)")
+    return feature
+
+
 def make_features(image: Volume, options: Mapping, ranges: np.ndarray | None = None):
     """The feature object of ``options['feature']`` on ``image`` (see :data:`SEGMENT_DEFAULTS`)."""
-    from .correspond.image import HistogramMomentFeatures, IntensityProfileFeatures
+    from .correspond.image import (
+        HistogramMomentFeatures,
+        HounsfieldEdgeFeatures,
+        IntensityProfileFeatures,
+    )
+
+    if options["feature"] == "edges":
+        return HounsfieldEdgeFeatures(image, float(options["edge_level_hu"]))
 
     if options["feature"] == "moments":
         return HistogramMomentFeatures(image, float(options["sigma0_mm"]),
@@ -504,6 +534,12 @@ def _same_grid(a: Volume, b: Volume) -> bool:
     return a.shape == b.shape and np.allclose(a.affine, b.affine, atol=1e-4)
 
 
+def same_scan(a: Volume, b: Volume) -> bool:
+    """Whether two volumes are one scan: the same grid and the same voxel values."""
+    return a is b or (_same_grid(a, b) and np.array_equal(np.asarray(a.data),
+                                                          np.asarray(b.data)))
+
+
 def evaluate(template: Template, positions: np.ndarray, labels: Volume, truth: Volume,
              truth_ids: Mapping[int, str], *, n_samples: int = 5000) -> tuple[dict, dict, Volume]:
     """(metrics, truth meshes, truth labels as ``b + 1``) of a segmentation vs a truth.
@@ -659,7 +695,7 @@ def segment(template: Template, reference_image: Volume | str | Path,
     template : the model (mm); its rest positions sit in ``reference_image`` unless
         ``reference_positions`` (N, 3) LPS mm are given.
     reference_image, target_image : :class:`Volume` or image paths (LPS mm).
-    feature : ``"moments"`` or ``"profiles"`` (overrides ``[segment] feature``).
+    feature : one of :data:`FEATURES` (overrides ``[segment] feature``).
     config : TOML path or dict: registration sections plus ``[segment]``.
     ground_truth : optional label volume on the target grid; ``truth_ids`` maps its label
         ids to bone names (default ``b + 1 -> bone b``, the phantoms' convention).
@@ -679,8 +715,9 @@ def segment(template: Template, reference_image: Volume | str | Path,
     template.validate()
     cfg, opts = image_config(config, template)
     if feature is not None:
-        if feature not in ("moments", "profiles"):
-            raise TemplateError(f"unknown feature {feature!r}; use 'moments' or 'profiles'")
+        if feature not in FEATURES:
+            raise TemplateError(f"unknown feature {feature!r}; use one of "
+                                f"{', '.join(map(repr, FEATURES))}")
         opts["feature"] = feature
     ref_img = _volume(reference_image, "reference image")
     tgt_img = _volume(target_image, "target image")
@@ -740,7 +777,15 @@ def segment(template: Template, reference_image: Volume | str | Path,
     # features: kernels at least two voxels wide, only in a box around the template,
     # intensities CT-absolute or MRI-normalised around the bone edge, ranges from the band
     t0, c0 = time.perf_counter(), time.process_time()
-    voxel = float(max(ref_img.spacing.max(), tgt_img.spacing.max()))
+    mode_ref = intensity_mode(ref_img, opts["intensity"])
+    mode_tgt = intensity_mode(tgt_img, opts["intensity"])
+    if mode_ref != mode_tgt:
+        raise ImageError(f"the reference image looks like {mode_ref.upper()} and the target "
+                         f"like {mode_tgt.upper()}; set [segment] intensity to compare them")
+    opts["feature"] = choose_feature(opts["feature"], mode_tgt, same_scan(ref_img, tgt_img))
+    edges = opts["feature"] == "edges"  # read in the target alone: its voxel sets the scale
+    voxel = float(tgt_img.spacing.max() if edges
+                  else max(ref_img.spacing.max(), tgt_img.spacing.max()))
     opts["sigma0_mm"] = max(float(opts["sigma0_mm"]), voxel)
     band = float(opts["band_mm"])
     same = tgt_img is ref_img and np.allclose(T0, np.eye(4))  # one image, one feature box
@@ -749,21 +794,16 @@ def segment(template: Template, reference_image: Volume | str | Path,
     box_pts = np.concatenate([ref_pos, start]) if same else ref_pos
     ref_c = crop_volume(ref_img, box_pts, margin) if opts["crop"] else ref_img
     tgt_c = (ref_c if same else crop_volume(tgt_img, start, margin)) if opts["crop"] else tgt_img
-    mode_ref = intensity_mode(ref_img, opts["intensity"])
-    mode_tgt = intensity_mode(tgt_img, opts["intensity"])
-    if mode_ref != mode_tgt:
-        raise ImageError(f"the reference image looks like {mode_ref.upper()} and the target "
-                         f"like {mode_tgt.upper()}; set [segment] intensity to compare them")
     ref_n, how_ref = normalise_intensity(ref_c, mode_ref, ref_pos, template.faces, band)
     tgt_n, how_tgt = (ref_n, how_ref) if same else normalise_intensity(
         tgt_c, mode_tgt, start, template.faces, band)
-    ref_feat = make_features(ref_n, opts)
+    ref_feat = make_features(tgt_n if edges else ref_n, opts)
     normals = vertex_normals(ref_pos, template.faces)
     if hasattr(ref_feat, "learn_ranges"):
         ref_feat.learn_ranges(ref_pos, normals, band)
     reference_features = ref_feat.reference(ref_pos, normals)
     ranges = getattr(ref_feat, "ranges", None)
-    tgt_feat = ref_feat if same else make_features(tgt_n, opts, ranges)
+    tgt_feat = ref_feat if same or edges else make_features(tgt_n, opts, ranges)
     levels = cfg["levels"]
     if opts["range_mode"] == "levels":
         range_fn = LevelRange(level_ranges(levels, bone_scale(template), voxel, opts))

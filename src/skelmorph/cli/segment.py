@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from ..model import TemplateError
+from ..segment import FEATURES
 
 
 def _cmd_segment(args: argparse.Namespace) -> int:
@@ -101,8 +102,9 @@ def add_commands(subparsers) -> None:
     p.add_argument("-o", "--output", required=True, metavar="OUT", help="output folder")
     p.add_argument("--reference-positions", metavar="MODEL",
                    help="the same model placed in the reference image (default: TEMPLATE)")
-    p.add_argument("--feature", choices=("moments", "profiles"), default=None,
-                   help="image feature (default: [segment] feature, 'moments')")
+    p.add_argument("--feature", choices=FEATURES, default=None,
+                   help="image feature (default: [segment] feature, 'auto': 'edges' for a "
+                        "CT template from another scan, else 'moments')")
     p.add_argument("--initial-transform", metavar="FILE",
                    help="placement of TEMPLATE in TARGET_IMAGE: a 4x4 text matrix "
                         "(x_target = M x_template, LPS mm; see --transform-frame) or an ITK "

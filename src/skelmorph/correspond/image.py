@@ -841,6 +841,103 @@ class IntensityProfileFeatures(_NormalSearch):
                                             self._profiles(positions, normals, offsets))
 
 
+EDGE_STEP_VOXELS = 0.5  # the edge search samples the line every half voxel (or finer)
+
+
+class HounsfieldEdgeFeatures:
+    """CT bone edges from an intensity model (nothing learnt from a reference image).
+
+    Hounsfield units are absolute across scans, so the bone surface of a CT is where the
+    intensity, going outward along the normal, falls through ``level_hu`` (default 200 HU,
+    between cortex, 300-1500, and soft tissue, 0-100). :meth:`search` samples the line
+    ``x_i + u n_i`` (trilinear, every ``EDGE_STEP_VOXELS`` x the finest voxel or finer) over
+    ``u`` in ``[-r - w, r + w]`` (``w`` = one coarsest voxel) and takes the outward crossing
+    ``I(u_k) >= level > I(u_k+1)`` nearest to ``u = 0`` with ``|t| <= r``, located linearly
+    between the two samples: ``t = u_k + (I(u_k) - level) / (I(u_k) - I(u_k+1)) du``. The
+    similarity of a match is 1 (a crossing), of a vertex without one 0; at ``r = 0`` it
+    says whether the vertex lies within ``w`` of an edge. Why not the learnt features for
+    another person's CT: at a template laid onto the truth (0.1-0.3 mm), the learnt
+    moments' goals fell 1.4-2.3 mm from the truth surface, this model's 0.4-0.7 mm (issue 15
+    trace, ``benchmarks/trace_cross_scan.py``).
+    """
+
+    def __init__(self, volume: Volume, level_hu: float = 200.0) -> None:
+        if not isinstance(volume, Volume):
+            raise ImageError(f"HounsfieldEdgeFeatures needs a Volume, got {type(volume)}")
+        if not np.isfinite(level_hu):
+            raise ImageError(f"edge level must be finite (HU), got {level_hu}")
+        self.volume = volume
+        self.level_hu = float(level_hu)
+        self.stack = np.ascontiguousarray(np.asarray(volume.data, np.float32)[..., None])
+        self._inv = np.linalg.inv(volume.affine)
+        self.step_mm = EDGE_STEP_VOXELS * float(volume.spacing.min())
+        self.width_mm = float(volume.spacing.max())
+
+    def reference(self, points: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
+        """No reference features (an intensity model): a (N, 0) placeholder."""
+        return np.zeros((len(_as_points(points, "points")), 0))
+
+    def _line(self, range_mm: float, n_samples: int) -> np.ndarray:
+        reach = float(range_mm) + self.width_mm
+        step = min(self.step_mm, 2.0 * float(range_mm) / max(int(n_samples) - 1, 1)
+                   if range_mm > 0 else self.step_mm)
+        m = int(np.ceil(2.0 * reach / step)) + 1
+        return np.linspace(-reach, reach, m)
+
+    def search(self, positions: np.ndarray, normals: np.ndarray,
+               reference_features: np.ndarray | None = None, *, range_mm: float,
+               n_samples: int = 20, threshold: float = 0.2, refine: bool = True
+               ) -> ImageMatches:
+        """The outward ``level_hu`` crossing nearest each vertex within ``+-range_mm``
+        (class docstring); ``n_samples`` only caps the sample step at the candidates'
+        spacing, ``threshold`` and ``refine`` are kept for the shared interface (the
+        crossing is always located sub-sample). Vectorised over all vertices x samples."""
+        positions = _as_points(positions, "positions")
+        normals = _as_points(normals, "normals")
+        if normals.shape != positions.shape:
+            raise ImageError(f"search: positions {positions.shape} and normals "
+                             f"{normals.shape} must have the same N")
+        if not (np.isfinite(range_mm) and range_mm >= 0):
+            raise ImageError(f"search needs range_mm >= 0, got {range_mm}")
+        length = np.linalg.norm(normals, axis=1)
+        ok = length > 1e-12
+        unit = normals / np.where(ok, length, 1.0)[:, None]
+        u = self._line(range_mm, n_samples)
+        vals = sample_lines(self.stack, self._inv, positions, unit, u)[:, :, 0]
+        inside, outside = vals[:, :-1], vals[:, 1:]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            frac = (inside - self.level_hu) / (inside - outside)
+            t = u[:-1] + frac * (u[1] - u[0])
+        cross = (inside >= self.level_hu) & (outside < self.level_hu) & (np.abs(t) <= range_mm
+                                                                        + 1e-12)
+        dist = np.where(cross, np.abs(t), np.inf)
+        best = np.argmin(dist, axis=1)
+        rows = np.arange(len(positions))
+        valid = np.isfinite(dist[rows, best]) & ok
+        t_best = np.where(valid, t[rows, best], 0.0)
+        displacement = t_best[:, None] * unit
+        similarity = valid.astype(float)
+        return ImageMatches(displacement, valid & (similarity > threshold), similarity)
+
+    def search_reference(self, positions: np.ndarray, normals: np.ndarray, *,
+                         range_mm: float, n_samples: int = 20) -> tuple[np.ndarray, np.ndarray]:
+        """Slow reference of :meth:`search`: (offset (N,) NaN where none, found (N,)), one
+        vertex and one sample pair at a time."""
+        u = self._line(range_mm, n_samples)
+        offsets = np.full(len(positions), np.nan)
+        for i, (p, n) in enumerate(zip(positions, normals, strict=True)):
+            n = n / np.linalg.norm(n)
+            vals = [trilinear(self.stack, self.volume.world_to_index(p + x * n)[None])[0, 0]
+                    for x in u]
+            for k in range(len(u) - 1):
+                a, b = vals[k], vals[k + 1]
+                if a >= self.level_hu > b:
+                    t = u[k] + (a - self.level_hu) / (a - b) * (u[k + 1] - u[k])
+                    if abs(t) <= range_mm + 1e-12 and not abs(t) >= abs(offsets[i]):
+                        offsets[i] = t
+        return offsets, np.isfinite(offsets)
+
+
 class ImageCorrespondences:
     """The registration's ``correspondences`` callable for an image target.
 
