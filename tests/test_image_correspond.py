@@ -12,6 +12,7 @@ from scipy import ndimage
 from skelmorph.correspond.image import (
     N_FEATURES,
     HistogramMomentFeatures,
+    HounsfieldEdgeFeatures,
     ImageCorrespondences,
     ImageFeatures,
     IntensityProfileFeatures,
@@ -406,3 +407,73 @@ def test_band_search_extends_lazily_and_matches_the_whole_volume(phantoms):
     m_slow = whole.search(surface, normals, ref, range_mm=4.0)
     assert np.array_equal(m_fast.valid, m_slow.valid)
     assert np.abs(m_fast.displacement - m_slow.displacement).max() < 1e-3
+
+
+# --------------------------------------------------------------------------------------
+# Hounsfield edges (an intensity model for CT)
+# --------------------------------------------------------------------------------------
+
+
+def _vertebra(shared_data: Path, label: int = 29):
+    from skelmorph.formats.images import labels_to_meshes
+    from skelmorph.geometry.mesh import vertex_normals
+
+    ct = load_image(shared_data / "ct" / "example_ct.nii.gz")
+    labels = load_image(shared_data / "ct" / "example_ct_totalseg.nii.gz")
+    v, f = labels_to_meshes(labels, {label: "v"})["v"]
+    return ct, v, f, vertex_normals(v, f)
+
+
+def test_edge_search_matches_a_loop(shared_data: Path):
+    """Real 3 mm CT, L3's label surface moved off by random offsets along its normals: the
+    vectorised crossing search equals the one-vertex-at-a-time loop, at three ranges."""
+    ct, v, _, n = _vertebra(shared_data)
+    rng = np.random.default_rng(4)
+    pick = rng.choice(len(v), 150, replace=False)
+    pts = v[pick] + rng.uniform(-4.0, 4.0, (150, 1)) * n[pick]
+    edges = HounsfieldEdgeFeatures(ct)
+    for range_mm in (0.0, 3.0, 8.0):
+        m = edges.search(pts, n[pick] * 2.5, None, range_mm=range_mm)  # any normal length
+        slow, found = edges.search_reference(pts, n[pick], range_mm=range_mm)
+        assert np.array_equal(m.valid, found)
+        assert found.sum() > (20 if range_mm == 0 else 60)
+        t = np.einsum("ij,ij->i", m.displacement, n[pick])
+        assert np.allclose(t[found], slow[found], atol=1e-9)
+        assert np.all(np.abs(slow[found]) <= max(range_mm, 1.5) + 1e-9)  # r = 0: half a voxel
+        assert np.array_equal(m.similarity, found.astype(float))
+
+
+def test_edge_search_locates_a_ramp_crossing_exactly():
+    """A linear ramp (I = 1000 - 100 x HU): the 200 HU crossing lies at x = 8 mm, found
+    sub-voxel from any start within range (trilinear is exact on a ramp); a rising edge
+    (inside darker than outside) is no bone edge; a flat image has none."""
+    shape = (24, 6, 6)
+    x = np.arange(shape[0], dtype=float) * 0.7
+    data = np.broadcast_to((1000.0 - 100.0 * x)[:, None, None], shape).copy()
+    vol = Volume(data.astype(np.float32), np.diag([0.7, 0.7, 0.7, 1.0]))
+    starts = np.array([[6.1, 1.4, 1.4], [9.9, 1.4, 1.4], [8.0, 2.1, 1.4]])
+    out = np.tile([1.0, 0.0, 0.0], (3, 1))
+    m = HounsfieldEdgeFeatures(vol).search(starts, out, None, range_mm=3.0)
+    assert m.valid.all()
+    assert np.allclose(starts[:, 0] + m.displacement[:, 0], 8.0, atol=1e-4)
+    assert not HounsfieldEdgeFeatures(vol).search(starts, -out, None, range_mm=3.0).valid.any()
+    far = HounsfieldEdgeFeatures(vol).search(starts[:1] - [3.0, 0, 0], out[:1], None,
+                                             range_mm=3.0)
+    assert not far.valid.any()  # the crossing is 4.9 mm away, beyond the range
+    flat = Volume(np.full(shape, 50.0, np.float32), vol.affine)
+    assert not HounsfieldEdgeFeatures(flat).search(starts, out, None, range_mm=3.0).valid.any()
+
+
+def test_edges_bring_a_real_vertebra_back_to_its_label_surface(shared_data: Path):
+    """Real 3 mm CT: L3's label surface pushed 2 mm out along its normals; the 200 HU
+    edge's goals lie near the label surface again (the label surface of this scan sits at
+    its bone edge: a median of about 180 HU)."""
+    from skelmorph.geometry.closest import TriangleBVH
+
+    ct, v, f, n = _vertebra(shared_data)
+    moved = v + 2.0 * n
+    m = HounsfieldEdgeFeatures(ct).search(moved, n, None, range_mm=4.0)
+    assert m.valid.mean() > 0.6  # measured 0.74 (a 3 mm scan: thin parts stay < 200 HU)
+    goal = TriangleBVH(v, f).query(moved[m.valid] + m.displacement[m.valid]).distance
+    assert np.median(goal) < 0.75, np.median(goal)  # from 2 mm
+    assert goal.mean() < 1.0, goal.mean()

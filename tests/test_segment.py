@@ -100,7 +100,7 @@ def test_bad_inputs_are_one_line_errors(phantoms, tmp_path: Path):
     with pytest.raises(TemplateError, match="start_threshold"):
         segment(template, ref_img, tgt_img, config={"segment": {"start": "threshold"}})
     with pytest.raises(TemplateError, match="unknown feature"):
-        segment(template, ref_img, tgt_img, feature="edges")
+        segment(template, ref_img, tgt_img, feature="edge")
     with pytest.raises(TemplateError, match="unknown key 'bogus' in \\[segment\\]"):
         image_config({"segment": {"bogus": 1}})
     # an image file with no orientation: load_image's one-line error, named by role
@@ -130,7 +130,7 @@ def test_bad_inputs_are_one_line_errors(phantoms, tmp_path: Path):
 def test_image_config_defaults():
     cfg, opts = image_config(None)
     assert [lv["kind"] for lv in cfg["levels"]] == [lv["kind"] for lv in IMAGE_LEVELS]
-    assert opts["feature"] == "moments" and opts["start"] == "identity"
+    assert opts["feature"] == "auto" and opts["start"] == "identity"
     cfg, opts = image_config({"segment": {"feature": "profiles"},
                               "schedule": {"max_iterations": 3}})
     assert opts["feature"] == "profiles" and cfg["schedule"]["max_iterations"] == 3

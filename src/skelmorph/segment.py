@@ -14,8 +14,13 @@ bone meshes in the image's physical frame (LPS, or RAS on request), and, given a
 ground-truth label volume (any grid: resampled onto the target's in physical space),
 Dice per bone and surface distances.
 
-Features that carry across scans (issue 15): CT intensities are Hounsfield units, used as
-they are; MRI is mapped per scan to the 2nd-98th percentiles of the intensities in a band
+Features that carry across scans (issue 15): for a CT template from another scan the
+default (``feature = "auto"``) is an intensity model, not a learnt feature: the outward
+``edge_level_hu`` crossing nearest each vertex
+(:class:`skelmorph.correspond.image.HounsfieldEdgeFeatures`; traced on real 1.5 mm CT of
+other people, the learnt moments' goals lay 1.4-2.3 mm from the truth even with the
+template on it, the edge's 0.4-0.7 mm). Otherwise CT intensities are Hounsfield units,
+used as they are; MRI is mapped per scan to the 2nd-98th percentiles of the intensities in a band
 of ``band_mm`` around the placed template (its bone edge); the feature ranges come from
 that band in the reference image (not whole-volume percentiles); the ball radii are at
 least one voxel (``sigma0_mm`` raised to the coarsest voxel size); features are computed
@@ -29,8 +34,9 @@ parabolic sub-sample refinement of the best offset, outlier rejection on by defa
 (median + ``kappa`` MAD per bone, :class:`RobustCorrespondences`, :func:`gate_limits`),
 a leash (no goal farther than ``leash_mm`` + ``leash_relative`` x the lever arm from the
 vertex's start, :func:`leash_radii`), and a rigid whole-skeleton level (``[initial]
-scale = false`` by default: the start carries the scale) whose scale, if freed, is held
-in ``[scale_min, scale_max]`` of the start's. Each bone gets a label-free verdict
+scale = false`` by default: the start carries the scale; free by default with the edges
+feature) whose scale, if freed, is held in ``[scale_min, scale_max]`` of the start's.
+Each bone gets a label-free verdict
 (:func:`skelmorph.verdict.image_bone_checks`: ``ok`` / ``suspect`` / ``failed``, with
 a ground truth also ``failed`` when worse than the start) in
 ``metrics["verdicts"]``.
@@ -184,7 +190,10 @@ def image_config(config: str | Path | Mapping | None = None, template: Template 
         raise TemplateError("segment.kappa and leash_relative must be >= 0, "
                             "band_mm and range_start_mm > 0")
     # the whole-skeleton level is rigid unless [initial] scale is set: the start (a given
-    # transform or the threshold start) carries the scale
+    # transform or the threshold start) carries the scale; with the edges feature (goals
+    # on the target's own edges, nothing learnt elsewhere) :func:`segment` lets it scale,
+    # within [scale_min, scale_max] (issue 15's 1.5 mm CT pairs, vertebrae of two people
+    # and levels: 1.52 -> 1.13 mm; learnt moments drifted in size: the 3 mm MRI 42 -> 19 mm)
     base = {"levels": copy.deepcopy(IMAGE_LEVELS), "schedule": {"max_iterations": 30},
             "initial": {"scale": False}}
     schedule = "image default"
@@ -706,6 +715,7 @@ def segment(template: Template, reference_image: Volume | str | Path,
     from .geometry.mesh import vertex_normals
     from .geometry.rigid import apply
     from .registration import register
+    from .registration.config import read_config
     from .registration.target import bone_scale
 
     times: dict[str, float] = {}
@@ -784,6 +794,8 @@ def segment(template: Template, reference_image: Volume | str | Path,
                          f"like {mode_tgt.upper()}; set [segment] intensity to compare them")
     opts["feature"] = choose_feature(opts["feature"], mode_tgt, same_scan(ref_img, tgt_img))
     edges = opts["feature"] == "edges"  # read in the target alone: its voxel sets the scale
+    if edges and "scale" not in read_config(config).get("initial", {}):
+        cfg["initial"]["scale"] = True  # goals on the target's own edges: scale is safe
     voxel = float(tgt_img.spacing.max() if edges
                   else max(ref_img.spacing.max(), tgt_img.spacing.max()))
     opts["sigma0_mm"] = max(float(opts["sigma0_mm"]), voxel)

@@ -851,11 +851,12 @@ class HounsfieldEdgeFeatures:
     intensity, going outward along the normal, falls through ``level_hu`` (default 200 HU,
     between cortex, 300-1500, and soft tissue, 0-100). :meth:`search` samples the line
     ``x_i + u n_i`` (trilinear, every ``EDGE_STEP_VOXELS`` x the finest voxel or finer) over
-    ``u`` in ``[-r - w, r + w]`` (``w`` = one coarsest voxel) and takes the outward crossing
-    ``I(u_k) >= level > I(u_k+1)`` nearest to ``u = 0`` with ``|t| <= r``, located linearly
-    between the two samples: ``t = u_k + (I(u_k) - level) / (I(u_k) - I(u_k+1)) du``. The
-    similarity of a match is 1 (a crossing), of a vertex without one 0; at ``r = 0`` it
-    says whether the vertex lies within ``w`` of an edge. Why not the learnt features for
+    ``u`` in ``[-R - w, R + w]`` (``w`` = one coarsest voxel, ``R = max(r, w / 2)``) and
+    takes the outward crossing ``I(u_k) >= level > I(u_k+1)`` nearest to ``u = 0`` with
+    ``|t| <= R``, located linearly between the two samples:
+    ``t = u_k + (I(u_k) - level) / (I(u_k) - I(u_k+1)) du``. The similarity of a match is 1
+    (a crossing), of a vertex without one 0; at ``r = 0`` (the verdict's score) it says
+    whether the vertex lies within half a voxel of an edge. Why not the learnt features for
     another person's CT: at a template laid onto the truth (0.1-0.3 mm), the learnt
     moments' goals fell 1.4-2.3 mm from the truth surface, this model's 0.4-0.7 mm (issue 15
     trace, ``benchmarks/trace_cross_scan.py``).
@@ -877,8 +878,11 @@ class HounsfieldEdgeFeatures:
         """No reference features (an intensity model): a (N, 0) placeholder."""
         return np.zeros((len(_as_points(points, "points")), 0))
 
+    def _window(self, range_mm: float) -> float:
+        return max(float(range_mm), 0.5 * self.width_mm)
+
     def _line(self, range_mm: float, n_samples: int) -> np.ndarray:
-        reach = float(range_mm) + self.width_mm
+        reach = self._window(range_mm) + self.width_mm
         step = min(self.step_mm, 2.0 * float(range_mm) / max(int(n_samples) - 1, 1)
                    if range_mm > 0 else self.step_mm)
         m = int(np.ceil(2.0 * reach / step)) + 1
@@ -908,8 +912,8 @@ class HounsfieldEdgeFeatures:
         with np.errstate(invalid="ignore", divide="ignore"):
             frac = (inside - self.level_hu) / (inside - outside)
             t = u[:-1] + frac * (u[1] - u[0])
-        cross = (inside >= self.level_hu) & (outside < self.level_hu) & (np.abs(t) <= range_mm
-                                                                        + 1e-12)
+        cross = ((inside >= self.level_hu) & (outside < self.level_hu)
+                 & (np.abs(t) <= self._window(range_mm) + 1e-12))
         dist = np.where(cross, np.abs(t), np.inf)
         best = np.argmin(dist, axis=1)
         rows = np.arange(len(positions))
@@ -933,7 +937,8 @@ class HounsfieldEdgeFeatures:
                 a, b = vals[k], vals[k + 1]
                 if a >= self.level_hu > b:
                     t = u[k] + (a - self.level_hu) / (a - b) * (u[k + 1] - u[k])
-                    if abs(t) <= range_mm + 1e-12 and not abs(t) >= abs(offsets[i]):
+                    if (abs(t) <= self._window(range_mm) + 1e-12
+                            and not abs(t) >= abs(offsets[i])):
                         offsets[i] = t
         return offsets, np.isfinite(offsets)
 
