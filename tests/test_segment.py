@@ -10,7 +10,13 @@ import numpy as np
 import pytest
 
 from skelmorph.cli import main as cli_main
-from skelmorph.formats.images import ImageError, Volume, labels_to_meshes, load_image
+from skelmorph.formats.images import (
+    ImageError,
+    Volume,
+    labels_to_meshes,
+    load_image,
+    resample_labels,
+)
 from skelmorph.formats.native import save_native
 from skelmorph.frames import with_positions
 from skelmorph.metrics import per_bone_surface_metrics
@@ -445,3 +451,47 @@ def test_intensity_mode_finds_ct_in_a_crop_without_air(shared_data: Path):
     assert intensity_mode(mr, "auto") == "mri"
     assert intensity_mode(crop_volume(mr, centre[None], 30.0), "auto") == "mri"
     assert intensity_mode(crop, "mri") == "mri"  # an explicit mode is kept
+
+
+def test_auto_feature_reads_edges_across_ct_scans(shared_data: Path):
+    """``feature = "auto"``: a CT template from a scan of another voxel size gets the
+    Hounsfield edges (and a scaled skeleton level), the same scan or the same voxel size
+    the learnt moments, an MRI never the edges. Real 3 mm CT: L3's label surface
+    (reference = the scan) onto L2 in the scan resampled to 1.5 mm (trilinear, another
+    voxel size), started 3 mm off: it ends nearer L2."""
+    from skelmorph.segment import (
+        choose_feature,
+        crop_volume,
+        learnt_features_carry,
+        same_scan,
+    )
+
+    ct = load_image(shared_data / "ct" / "example_ct.nii.gz")
+    labels = load_image(shared_data / "ct" / "example_ct_totalseg.nii.gz")
+    meshes = labels_to_meshes(labels, {29: "vertebra", 30: "L2"})
+    template = Template.from_bones([("vertebra", *meshes["vertebra"])])
+    box = crop_volume(ct, meshes["L2"][0], 30.0)
+    A = box.affine.copy()
+    A[:3, :3] *= 0.5  # a 1.5 mm grid over the same box
+    fine = Volume(np.zeros(2 * np.array(box.shape) - 1, np.int16), A)
+    pts = fine.index_to_world(np.argwhere(np.ones(fine.shape, bool)).astype(float))
+    target = fine.like(np.rint(ct.sample(pts)).astype(np.int16).reshape(fine.shape))
+    truth = resample_labels(labels, fine)
+    assert same_scan(ct, ct.like(np.asarray(ct.data).copy())) and not same_scan(ct, box)
+    assert learnt_features_carry(ct, box) and not learnt_features_carry(ct, target)
+    assert choose_feature("auto", "ct", False) == "edges"
+    assert choose_feature("auto", "ct", True) == "moments"
+    assert choose_feature("auto", "mri", False) == "moments"
+    assert choose_feature("profiles", "ct", False) == "profiles"
+    with pytest.raises(ImageError, match="reads Hounsfield units"):
+        choose_feature("edges", "mri", False)
+    T0 = np.eye(4)
+    T0[:3, 3] = meshes["L2"][0].mean(0) - template.rest.mean(0) + [2.0, -2.0, 1.0]
+    cfg = {"schedule": {"max_iterations": 8}}
+    res = segment(template, ct, target, initial_transform=T0, config=cfg,
+                  ground_truth=truth, truth_ids={30: "vertebra"})
+    assert res.metrics["feature"] == "edges"
+    start = res.metrics["bones"][0]["start_mean"]
+    # measured 2.40 -> 0.84 mm (the moments, feature = "moments": 0.89)
+    assert res.metrics["mean_distance"] < 0.5 * start, (start, res.metrics["mean_distance"])
+    assert res.metrics["verdict"] != "failed"

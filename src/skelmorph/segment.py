@@ -14,8 +14,9 @@ bone meshes in the image's physical frame (LPS, or RAS on request), and, given a
 ground-truth label volume (any grid: resampled onto the target's in physical space),
 Dice per bone and surface distances.
 
-Features that carry across scans (issue 15): for a CT template from another scan the
-default (``feature = "auto"``) is an intensity model, not a learnt feature: the outward
+Features that carry across scans (issue 15): for a CT template from a scan of another
+voxel size the default (``feature = "auto"``, :func:`learnt_features_carry`) is an
+intensity model, not a learnt feature: the outward
 ``edge_level_hu`` crossing nearest each vertex
 (:class:`skelmorph.correspond.image.HounsfieldEdgeFeatures`; traced on real 1.5 mm CT of
 other people, the learnt moments' goals lay 1.4-2.3 mm from the truth even with the
@@ -89,8 +90,8 @@ FEATURES = ("auto", "moments", "profiles", "edges")
 SEGMENT_DEFAULTS: dict[str, Any] = {
     "feature": "auto",            # "moments" (paper), "profiles" (SOFA's NCC profiles),
                                   # "edges" (CT: the level_hu crossing, nothing learnt), or
-                                  # "auto": edges for a CT template from another scan
-                                  # (reference image not the target), else moments
+                                  # "auto": edges for a CT template from a scan of another
+                                  # voxel size (learnt_features_carry), else moments
     "edge_level_hu": 200.0,       # edges: the bone edge's Hounsfield level
     "sigma0_mm": 1.0,             # histogram moments: ball radii (1, 2.5, 4.5) * sigma0,
                                   # sigma0 raised to the coarsest voxel size (>= 2 voxels wide)
@@ -328,14 +329,13 @@ def threshold_start(template: Template, image: Volume, level: float, *, scale: b
         "template of the same side"]
 
 
-def choose_feature(feature: str, mode: str, same_scan: bool) -> str:
+def choose_feature(feature: str, mode: str, learnt_carries: bool) -> str:
     """The feature for ``[segment] feature = feature`` (``"auto"`` resolved): ``"edges"``
-    for CT (``mode``) when the template's features would come from another scan
-    (``same_scan`` false: the learnt per-vertex features do not carry to another person's
-    CT, the Hounsfield edge does; issue 15 trace), else ``"moments"``. ``"edges"`` needs
-    CT."""
+    for CT (``mode``) when features learnt in the reference image would not carry to the
+    target (``learnt_carries`` false, :func:`learnt_features_carry`), else ``"moments"``.
+    ``"edges"`` needs CT."""
     if feature == "auto":
-        return "edges" if mode == "ct" and not same_scan else "moments"
+        return "edges" if mode == "ct" and not learnt_carries else "moments"
     if feature == "edges" and mode != "ct":
         raise ImageError(f"feature 'edges' reads Hounsfield units: the target looks like "
                          f"{mode.upper()}; use 'moments' or 'profiles' (or [segment] "
@@ -547,6 +547,18 @@ def same_scan(a: Volume, b: Volume) -> bool:
     """Whether two volumes are one scan: the same grid and the same voxel values."""
     return a is b or (_same_grid(a, b) and np.array_equal(np.asarray(a.data),
                                                           np.asarray(b.data)))
+
+
+def learnt_features_carry(reference: Volume, target: Volume) -> bool:
+    """Whether per-vertex features learnt in ``reference`` can be compared in ``target``:
+    one scan, or two scans of the same voxel size (within 0.05 mm per axis, in any axis
+    order). Across voxel sizes they cannot: the features are ball statistics at the
+    coarser voxel and the partial-volume blur differs (issue 15, real CT at 3 -> 1.5 mm:
+    with the template laid onto the truth, the learnt moments' goals fell 1.4-2.3 mm from
+    it; the 1 mm CT phantoms of two subjects, one voxel size, keep the moments: 0.43 mm,
+    the edges 0.45-0.64)."""
+    return same_scan(reference, target) or bool(np.allclose(
+        np.sort(reference.spacing), np.sort(target.spacing), atol=0.05))
 
 
 def evaluate(template: Template, positions: np.ndarray, labels: Volume, truth: Volume,
@@ -792,7 +804,8 @@ def segment(template: Template, reference_image: Volume | str | Path,
     if mode_ref != mode_tgt:
         raise ImageError(f"the reference image looks like {mode_ref.upper()} and the target "
                          f"like {mode_tgt.upper()}; set [segment] intensity to compare them")
-    opts["feature"] = choose_feature(opts["feature"], mode_tgt, same_scan(ref_img, tgt_img))
+    opts["feature"] = choose_feature(opts["feature"], mode_tgt,
+                                     learnt_features_carry(ref_img, tgt_img))
     edges = opts["feature"] == "edges"  # read in the target alone: its voxel sets the scale
     if edges and "scale" not in read_config(config).get("initial", {}):
         cfg["initial"]["scale"] = True  # goals on the target's own edges: scale is safe

@@ -104,7 +104,7 @@ def add_commands(subparsers) -> None:
                    help="the same model placed in the reference image (default: TEMPLATE)")
     p.add_argument("--feature", choices=FEATURES, default=None,
                    help="image feature (default: [segment] feature, 'auto': 'edges' for a "
-                        "CT template from another scan, else 'moments')")
+                        "CT template from a scan of another voxel size, else 'moments')")
     p.add_argument("--initial-transform", metavar="FILE",
                    help="placement of TEMPLATE in TARGET_IMAGE: a 4x4 text matrix "
                         "(x_target = M x_template, LPS mm; see --transform-frame) or an ITK "
