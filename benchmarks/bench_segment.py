@@ -406,20 +406,29 @@ FINE_PAIRS = [("ts3", 29, "tpt", 22),   # L3 -> L3 (another person, 3 mm -> 1.5 
               ("ts3", 31, "aor", 1),    # L1 -> T12
               ("tpt", 22, "aor", 1),    # L3 -> T12 (1.5 mm -> 1.5 mm)
               ("aor", 1, "tpt", 22)]    # T12 -> L3 (1.5 mm -> 1.5 mm)
+# Held out from issue 15's trace and fix (FINE_PAIRS were its development pairs): template
+# vertebrae of ts3 not used above onto the same two targets, scored once after the code was
+# final. (ts3's T11 is cut to 76 voxels by its scan, its T12 touches the scan's top.)
+FINE_HELD_OUT = [("ts3", 27, "tpt", 22),   # L5 -> L3
+                 ("ts3", 31, "tpt", 22),   # L1 -> L3
+                 ("ts3", 30, "aor", 1),    # L2 -> T12
+                 ("ts3", 29, "aor", 1)]    # L3 -> T12
 FINE_NAMES = {("ts3", 26): "S1", ("ts3", 27): "L5", ("ts3", 28): "L4", ("ts3", 29): "L3",
               ("ts3", 30): "L2", ("ts3", 31): "L1", ("ts3", 32): "T12", ("ts3", 33): "T11",
               ("tpt", 22): "L3", ("aor", 1): "T12"}
 
 
-def cross_scan_ct(feature: str | None = None, pairs=FINE_PAIRS, config=None) -> dict:
-    """Template = one scan's vertebra label surface (image features learnt in that scan),
-    target = a vertebra in *another* person's CT at 1.5 mm voxels; default settings, started
-    by the given placement of :func:`_cross_case`; every pair held out."""
+def cross_scan_ct(feature: str | None = None, pairs=FINE_PAIRS, config=None,
+                  name: str = "cross_scan_ct") -> dict:
+    """Template = one scan's vertebra label surface, target = a vertebra in *another*
+    person's CT at 1.5 mm voxels; default settings (``feature`` None: ``"auto"``), started
+    by the given placement of :func:`_cross_case`. :data:`FINE_PAIRS` were issue 15's
+    development pairs; :func:`cross_scan_ct_held_out` scores :data:`FINE_HELD_OUT`."""
     from skelmorph.formats.images import load_image
 
     data = fine_ct_data()
     if data is None:
-        return {"case": f"cross_scan_ct_{feature}", "skipped": FINE_CT_HOWTO}
+        return {"case": f"{name}_{feature}", "skipped": FINE_CT_HOWTO}
     scans = {"ts3": (load_image(SHARED / "ct" / "example_ct.nii.gz"),
                      load_image(SHARED / "ct" / "example_ct_totalseg.nii.gz")),
              "tpt": _scan(data, "tptbox_ct.nii.gz", "tptbox_vert.nii.gz"),
@@ -429,7 +438,12 @@ def cross_scan_ct(feature: str | None = None, pairs=FINE_PAIRS, config=None) -> 
         key = f"{a}:{FINE_NAMES[a, ia]}->{b}:{FINE_NAMES[b, ib]}"
         rows[key] = _cross_case(*scans[a], ia, ib, 200.0, None, feature, config,
                                 target=scans[b])
-    return _cross_summary(f"cross_scan_ct_{feature}", rows)
+    return _cross_summary(f"{name}_{feature}", rows)
+
+
+def cross_scan_ct_held_out(feature: str | None = None) -> dict:
+    """:func:`cross_scan_ct` on the held-out pairs :data:`FINE_HELD_OUT`."""
+    return cross_scan_ct(feature, FINE_HELD_OUT, name="cross_scan_ct_held_out")
 
 
 PAPER_MS = 350  # the paper's image correspondences per iteration (hand size, 2010 C code)
@@ -517,6 +531,7 @@ def _kernel_times(template, target, res, repeats: int = 7) -> dict:
 CASES = {"ct_lowerlimb": ct_lowerlimb, "mri_lowerlimb": mri_lowerlimb,
          "real_ct_vertebrae": real_ct_vertebrae, "cross_vertebra_ct": cross_vertebra_ct,
          "cross_vertebra_mri": cross_vertebra_mri, "cross_scan_ct": cross_scan_ct,
+         "cross_scan_ct_held_out": cross_scan_ct_held_out,
          "speed": speed}
 
 

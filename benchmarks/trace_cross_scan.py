@@ -4,9 +4,8 @@ scoring contribute, what a perfect registration could reach, what the image pipe
 Per pair of ``bench_segment.FINE_PAIRS`` (or ``--pairs i,j``), all distances are symmetric
 mean surface distances (mm, evaluation.md):
 
-* ``truth_regrid``: the target's label surface against the same labels resampled onto a
-  grid shifted by half a voxel (the label surface's own discretisation floor);
-* ``template_regrid``: the same for the template's label surface in its own scan;
+* ``hu_template`` / ``hu_truth``: the median intensity (HU) at each label surface in its
+  own scan (a 3 mm scan's partial volume lowers it);
 * ``edge_offset_*``: where each scan's label surface sits against its own image's bone
   edge: median over vertices of the offset (mm, + outward) of the steepest intensity
   descent along the outward normal within +-4 mm (two scans with different label
@@ -34,17 +33,6 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_segment as bs  # noqa: E402
-
-
-def _regrid(labels, label_id: int):
-    """``labels`` == ``label_id`` resampled onto its grid shifted by half a voxel."""
-    from skelmorph.formats.images import Volume, resample_labels
-
-    A = labels.affine.copy()
-    A[:3, 3] = labels.index_to_world(np.full((1, 3), 0.5))[0]
-    grid = Volume(np.zeros(labels.shape, np.uint8), A)
-    return resample_labels(labels.like((np.asarray(labels.data) == label_id).astype(np.uint8)),
-                           grid)
 
 
 def edge_offset(image, verts: np.ndarray, faces: np.ndarray, reach_mm: float = 4.0,
@@ -99,10 +87,8 @@ def trace_pair(scans: dict, a: str, ia: int, b: str, ib: int, image: bool = True
         return round(symmetric_surface_distance(v, f, v2, f2)["mean"], 3)
 
     out: dict = {"voxels_mm": [float(img_a.spacing.max()), float(img_b.spacing.max())]}
-    rv, rf = labels_to_meshes(_regrid(lab_b, ib), {1: "v"})["v"]
-    out["truth_regrid"] = ssd(rv, rf)
-    gv, gf = labels_to_meshes(_regrid(lab_a, ia), {1: "v"})["v"]
-    out["template_regrid"] = ssd(gv, gf, av, af)
+    out["hu_template"] = round(float(np.median(img_a.sample(av))), 0)
+    out["hu_truth"] = round(float(np.median(img_b.sample(tv))), 0)
     out["edge_offset_template_mm"] = round(edge_offset(img_a, av, af), 2)
     out["edge_offset_truth_mm"] = round(edge_offset(img_b, tv, tf), 2)
     share, _ = cut_face_share(lab_b, ib, tv)

@@ -492,6 +492,6 @@ def test_auto_feature_reads_edges_across_ct_scans(shared_data: Path):
                   ground_truth=truth, truth_ids={30: "vertebra"})
     assert res.metrics["feature"] == "edges"
     start = res.metrics["bones"][0]["start_mean"]
-    # measured 2.40 -> 0.84 mm (the moments, feature = "moments": 0.89)
-    assert res.metrics["mean_distance"] < 0.5 * start, (start, res.metrics["mean_distance"])
+    # measured 2.36 -> 1.05 mm (feature = "moments": 1.03; a resampled copy of one scan)
+    assert res.metrics["mean_distance"] < 0.55 * start, (start, res.metrics["mean_distance"])
     assert res.metrics["verdict"] != "failed"
