@@ -474,10 +474,9 @@ def speed(n_vertices: int = 7200, shape=(512, 512, 300)) -> dict:
     A[:3, 3] = small.index_to_world(-off.astype(float))
     target = Volume(big, A)
     cfg = {"schedule": {"max_iterations": 5}}
-    segment(template, small, target, feature="moments",  # compile; the learnt features
-            config={"schedule": {"max_iterations": 1}})  # (auto: edges, nothing to prepare)
+    segment(template, small, target, config={"schedule": {"max_iterations": 1}})  # compile
     t0 = time.perf_counter()
-    res = segment(template, small, target, feature="moments", config=cfg)
+    res = segment(template, small, target, config=cfg)
     corr = [h["correspondences_ms"] for h in res.registration.history]
     kernel = _kernel_times(template, target, res)
     return {"case": "speed", "target_shape": list(shape), "n_vertices": template.n_vertices,
