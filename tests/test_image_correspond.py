@@ -475,5 +475,5 @@ def test_edges_bring_a_real_vertebra_back_to_its_label_surface(shared_data: Path
     m = HounsfieldEdgeFeatures(ct).search(moved, n, None, range_mm=4.0)
     assert m.valid.mean() > 0.6  # measured 0.74 (a 3 mm scan: thin parts stay < 200 HU)
     goal = TriangleBVH(v, f).query(moved[m.valid] + m.displacement[m.valid]).distance
-    assert np.median(goal) < 0.75, np.median(goal)  # from 2 mm
-    assert goal.mean() < 1.0, goal.mean()
+    assert np.median(goal) < 0.75, np.median(goal)  # from 2 mm; measured 0.58
+    assert goal.mean() < 0.9, goal.mean()  # measured 0.71
