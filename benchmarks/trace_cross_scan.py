@@ -15,8 +15,10 @@ mean surface distances (mm, evaluation.md):
 * ``oracle_similarity``: the template's surface similarity-ICP'd onto the truth surface from
   the benchmark's start; ``oracle_register``: skelmorph's surface ``register`` onto the truth
   surface from that start (the best the non-rigid model reaches with perfect target points);
-* ``image``: ``segment`` with default settings (the benchmark's row), scored whole and
-  within the target's field of view.
+* ``image``: ``segment`` with default settings (the benchmark's row; ``--feature`` to
+  force one) and ``calls``: at every image-correspondence call the goals' mean distance
+  to the truth surface, from the current positions and from the oracle's
+  (``oracle_goal``: what the features say where the answer is known).
 
 Run ``python benchmarks/trace_cross_scan.py [--json OUT] [--pairs 0,3] [--no-image]``.
 """
@@ -69,7 +71,8 @@ def cut_face_share(labels, label_id: int, verts: np.ndarray) -> tuple[float, np.
     return float(near.mean()), near
 
 
-def trace_pair(scans: dict, a: str, ia: int, b: str, ib: int, image: bool = True) -> dict:
+def trace_pair(scans: dict, a: str, ia: int, b: str, ib: int, image: bool = True,
+               feature: str | None = None) -> dict:
     from skelmorph.formats.images import labels_to_meshes
     from skelmorph.geometry.closest import TriangleBVH
     from skelmorph.geometry.rigid import apply
@@ -131,15 +134,14 @@ def trace_pair(scans: dict, a: str, ia: int, b: str, ib: int, image: bool = True
 
         ImageCorrespondences.__call__ = recorded
         try:
-            res = segment(template, img_a, img_b, initial_transform=T0,
+            res = segment(template, img_a, img_b, initial_transform=T0, feature=feature,
                           ground_truth=lab_b, truth_ids={ib: "vertebra"})
         finally:
             ImageCorrespondences.__call__ = plain
         out["calls"] = calls
         out["image"] = round(float(res.metrics["mean_distance"]), 3)
         out["image_verdict"] = res.metrics["verdict"]
-        out["image_vs_oracle_register"] = ssd(res.template.rest, template.faces,
-                                              reg.template.rest, template.faces)
+        out["image_feature"] = res.metrics["feature"]
     return out
 
 
@@ -148,6 +150,7 @@ def main() -> None:
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--pairs", default="")
     parser.add_argument("--no-image", action="store_true")
+    parser.add_argument("--feature", default=None, help="segment's feature (default: auto)")
     args = parser.parse_args()
     from skelmorph.formats.images import load_image
 
@@ -163,7 +166,8 @@ def main() -> None:
     for i in pick:
         a, ia, b, ib = bs.FINE_PAIRS[i]
         key = f"{a}:{bs.FINE_NAMES[a, ia]}->{b}:{bs.FINE_NAMES[b, ib]}"
-        rows[key] = trace_pair(scans, a, ia, b, ib, image=not args.no_image)
+        rows[key] = trace_pair(scans, a, ia, b, ib, image=not args.no_image,
+                               feature=args.feature)
         print(key, json.dumps(rows[key]), flush=True)
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
