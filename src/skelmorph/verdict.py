@@ -12,7 +12,10 @@ keep a small residual over its last 5 % of pairs. The verdict therefore looks at
   - ``overlap``: the share of its vertices on another bone's surface (closer than
     ``overlap_mm``) or inside another bone (deeper than ``overlap_mm``, by the side of the
     closest face) — a bone captured by its neighbour sits on it; bones that meet at a
-    joint keep a gap;
+    joint keep a gap. An overlap with a neighbour that is itself largely off the target
+    (cut by the field of view) while this bone is on its place is the neighbour's: its
+    hidden part, which nothing on the target places, lies on this bone (it is counted
+    there, as a reason of a bone already flagged);
   - ``deformation``: the RMS distance of its vertices from the best similarity of the
     template's bone (x -> s R x + t, per bone) over its diagonal — how much its shape, not
     its pose or size, changed; a bone stretched onto anatomy the template lacks changes
@@ -203,6 +206,9 @@ def assess(template: Template, positions: np.ndarray, target_vertices: np.ndarra
     count = np.maximum(np.bincount(vb, minlength=B), 1)
     mean_b = np.bincount(vb, weights=d_fwd, minlength=B) / count
     matched_b = np.bincount(vb, weights=on_target, minlength=B) / count
+    coverage_b = np.divide(claimed, bone_area, out=np.zeros(B), where=bone_area > 0)
+    overlapping, hosted = _overlap_of_unplaced_partners(overlapping, other, vb, matched_b,
+                                                         coverage_b)
     overlap_b = np.bincount(vb, weights=overlapping, minlength=B) / count
     bones = []
     for b, name in enumerate(template.bone_names):
@@ -216,12 +222,16 @@ def assess(template: Template, positions: np.ndarray, target_vertices: np.ndarra
             bone=name, to_target_mean=float(mean_b[b]),
             to_target_p95=float(np.percentile(d_fwd[sel], 95)) if sel.any() else 0.0,
             matched=float(matched_b[b]), overlap=float(overlap_b[b]),
-            coverage=float(claimed[b] / bone_area[b]) if bone_area[b] > 0 else 0.0,
+            coverage=float(coverage_b[b]),
             deformation=float(np.sqrt((residual ** 2).mean()) / max(diagonal, 1e-9)),
             overlaps=(template.bone_names[int(np.bincount(partner).argmax())]
                       if len(partner) else None)))
     for bv in bones:
         _rate(bv, tol)
+    for b, a, share in hosted:
+        bones[b].reasons.append(
+            f"{100 * share:.0f} % of bone {template.bone_names[a]}'s vertices lie on or inside "
+            "it where it is off the target (its hidden part, not that bone, is misplaced)")
 
     symmetric = 0.5 * (float(d_fwd.mean()) + float(d_back.mean()))
     verdict = Verdict(
@@ -239,6 +249,34 @@ def assess(template: Template, positions: np.ndarray, target_vertices: np.ndarra
     worst = max((STATUSES.index(b.status) for b in bones), default=0)
     verdict.status = "failed" if verdict.reasons else STATUSES[worst]
     return verdict
+
+
+def _overlap_of_unplaced_partners(overlapping: np.ndarray, other: np.ndarray,
+                                  vertex_bone: np.ndarray, matched: np.ndarray,
+                                  coverage: np.ndarray
+                                  ) -> tuple[np.ndarray, list[tuple[int, int, float]]]:
+    """The overlapping vertices (N,) that count against their own bone, and the overlaps
+    given to the partner instead: ``(partner, bone, share of bone's vertices)``.
+
+    Where bone ``a`` lies on or inside bone ``c`` and ``c`` is itself largely off the target
+    (matched below the ``suspect`` threshold: a bone cut by the field of view, whose hidden
+    part the registration can only extrapolate) while ``a`` is on its place (matched and
+    coverage at least ``suspect``), the overlap is ``c``'s hidden part on ``a``, not ``a``
+    captured by ``c`` (a cropped tibia's extrapolated plafond sinking into a right talus).
+    ``c`` is already flagged for being off the target, so the run's status cannot drop."""
+    t = THRESHOLDS
+    unplaced = matched < t["matched"]["suspect"]
+    placed = (matched >= t["matched"]["suspect"]) & (coverage >= t["coverage"]["suspect"])
+    partner = np.maximum(other, 0)
+    given = overlapping & (other >= 0) & unplaced[partner] & placed[vertex_bone]
+    if not given.any():
+        return overlapping, []
+    B = len(matched)
+    count = np.maximum(np.bincount(vertex_bone, minlength=B), 1)
+    pair = np.bincount(vertex_bone[given] * B + partner[given], minlength=B * B).reshape(B, B)
+    hosted = [(int(c), int(a), float(pair[a, c] / count[a]))
+              for a, c in zip(*np.nonzero(pair >= 0.05 * count[:, None]), strict=True)]
+    return overlapping & ~given, hosted
 
 
 def _rate(bv: BoneVerdict, tol: float) -> None:
