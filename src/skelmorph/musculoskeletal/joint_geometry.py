@@ -257,6 +257,20 @@ def _rigid(template: Template, positions: np.ndarray, bones: list[str]) -> np.nd
     return kabsch(template.rest[vid], positions[vid])
 
 
+def _rigid_near(template: Template, positions: np.ndarray, bones: list[str],
+                centre: np.ndarray, radius: float) -> np.ndarray:
+    """The rigid fit (4, 4) from the template to ``positions`` of the vertices of ``bones``
+    within ``radius`` (mm) of ``centre`` (template rest, mm); all of them when fewer than
+    10 are. Local: a long bone's fit as a whole misplaces its ends by half the difference
+    in length (gait2392's ankle pivot, carried with the whole tibia: 20-24 mm off)."""
+    from ..geometry.rigid import kabsch
+
+    vid = np.concatenate([template.bone_vertices(b) for b in bones])
+    near = vid[np.linalg.norm(template.rest[vid] - centre, axis=1) <= radius]
+    vid = near if len(near) >= 10 else vid
+    return kabsch(template.rest[vid], positions[vid])
+
+
 def _rotation(template: Template, positions: np.ndarray, bones: list[str]) -> np.ndarray:
     """Rotation (3, 3) of the rigid fit of ``bones`` from the template to ``positions``."""
     return _rigid(template, positions, bones)[:3, :3]
@@ -363,34 +377,61 @@ def geometric_joints(template: Template, tj: TemplateJoints, positions: np.ndarr
     a0 = _rotation(template, X, own) @ tj.axes["knee"]
     if sel.sum() >= 10:
         out["knee"] = _centred(V[sel], a0)
-    # ankle: the trochlea, where the talus faces the tibial plafond: on the component of
-    # the target, off the tibia and within TROCHLEA_REACH_MM of the ankle pivot carried
-    # rigidly with the tibia, that comes nearest the tibia (not by the talus's label:
-    # gait2392's 99-vertex talus registered partly onto LHDL_CT's calcaneus)
+    # ankle: the trochlea, where the talus faces the tibial plafond: off the tibia, within
+    # TROCHLEA_REACH_MM of the ankle pivot carried rigidly with the distal tibia, on the
+    # target component the plafond faces (not by the talus's label: gait2392's 99-vertex
+    # talus registered partly onto LHDL_CT's calcaneus; not the component nearest the
+    # tibia: a fibula the template's tibia lacks, MyoLeg's on JIA_MRI)
     own, nb = tj.bones["ankle"]
-    tf = F[on(nb)[F].all(axis=1)]
+    tibia = on(nb[:1])  # the body's first bone: gait2392's tibia_r body also has the fibula
+    tf = F[tibia[F].all(axis=1)]
     if len(tf):
         from ..geometry.mesh import connected_components
 
-        T = _rigid(template, X, nb)
-        up = T[:3, :3] @ (tj.anchors["knee"] - tj.anchors["ankle"])
+        up = _rotation(template, X, nb) @ (tj.anchors["knee"] - tj.anchors["ankle"])
         up /= np.linalg.norm(up)
+        T = _rigid_near(template, X, nb, tj.anchors["ankle"], TROCHLEA_REACH_MM)
         pivot = T[:3, :3] @ tj.anchors["ankle"] + T[:3, 3]
         cand = np.flatnonzero(~on(nb) & (np.linalg.norm(V - pivot, axis=1) <= TROCHLEA_REACH_MM))
         cand = cand[nv[cand] @ up >= FACING_COS]  # normals up, along the tibia's long axis
         c = TriangleBVH(V, tf).query(V[cand])
         to = (c.points - V[cand]) / np.maximum(c.distance, 1e-9)[:, None]
         facing = np.einsum("ij,ij->i", nv[cand], to) >= FACING_COS
-        if facing.sum() >= 10:
-            tal, gap = cand[facing], c.distance[facing]
-            comp = connected_components(F, len(V))[tal]
-            keep = comp == comp[np.argmin(gap)]
-            tal, gap = tal[keep], gap[keep]
-            P = V[tal[gap <= GAP_FACTOR * np.median(gap)]]
+        comp = connected_components(F, len(V))
+        below = _plafond_component(V, F, tibia, ~on(nb), nv, comp, up, pivot)
+        if below is not None:
+            keep = facing & (comp[cand] == below)
+            tal, gap = cand[keep], c.distance[keep]
+            P = V[tal[gap <= GAP_FACTOR * np.median(gap)]] if len(tal) else V[tal]
             a0 = _rotation(template, X, own) @ tj.axes["ankle"]
             if len(P) >= 10:
                 out["ankle"] = _centred(P, a0)
     return out
+
+
+def _plafond_component(V: np.ndarray, F: np.ndarray, tibia: np.ndarray, off: np.ndarray,
+                       normals: np.ndarray, comp: np.ndarray, up: np.ndarray,
+                       pivot: np.ndarray) -> int | None:
+    """The connected component of the target ``(V, F)`` (mm; ``comp`` per vertex) that the
+    tibial plafond faces: the tibia's vertices (mask ``tibia``) within
+    :data:`TROCHLEA_REACH_MM` of ``pivot`` whose normals point down the tibia's long axis
+    (``n.up <= -FACING_COS``) each vote for the component of the nearest surface off the
+    leg's bones (mask ``off``) when it lies below them (``(y - x).up <= -FACING_COS |y - x|``); the most voted,
+    None without a vote. A fibula beside the tibia (sideways) gets no vote; the talus under
+    the plafond gets them all; the calcaneus below the talus is farther."""
+    from ..geometry.closest import TriangleBVH
+
+    near = np.linalg.norm(V - pivot, axis=1) <= TROCHLEA_REACH_MM
+    plafond = np.flatnonzero(tibia & near & (normals @ up <= -FACING_COS))
+    faces = F[(off & near)[F].all(axis=1)]
+    if not len(plafond) or not len(faces):
+        return None
+    c = TriangleBVH(V, faces).query(V[plafond])
+    d = c.points - V[plafond]
+    below = d @ up <= -FACING_COS * np.linalg.norm(d, axis=1)
+    if not below.any():
+        return None
+    return int(np.bincount(comp[faces[c.face[below], 0]]).argmax())
 
 
 def place_joints(spec, model: MusculoskeletalModel,
