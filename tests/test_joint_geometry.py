@@ -249,3 +249,105 @@ def _world_axis(m, joint: str) -> np.ndarray:
     d.qpos[:] = reference_qpos(m)
     mujoco.mj_kinematics(m, d)
     return np.array(d.xaxis[m.joint(joint).id])
+
+
+def _plafond_reference(V, F, tibia, off, normals, comp, up, pivot):
+    """:func:`jg._plafond_component` the slow way: every plafond vertex against every
+    off-leg triangle (brute-force closest points), votes counted one by one."""
+    from collections import Counter
+
+    from skelmorph.geometry.closest import closest_points_reference
+
+    near = np.linalg.norm(V - pivot, axis=1) <= jg.TROCHLEA_REACH_MM
+    faces = np.array([f for f in F if all(off[f] & near[f])])
+    votes = Counter()
+    for i in range(len(V)):
+        if not (tibia[i] and near[i] and normals[i] @ up <= -jg.FACING_COS):
+            continue
+        c = closest_points_reference(V[i][None], V, faces)
+        d = c.points[0] - V[i]
+        if d @ up <= -jg.FACING_COS * np.linalg.norm(d):
+            votes[int(comp[faces[c.face[0], 0]])] += 1
+    return votes.most_common(1)[0][0] if votes else None
+
+
+@pytest.mark.parametrize("name", ["LHDL_CT", "ICL_MRI", "JIA_MRI", "TLEM2_CT"])
+def test_the_tibial_plafond_faces_the_talus(lowerlimb, name):
+    """The four subjects' own bones (STAPLE's meshes and labels, no registration): the
+    component the tibial plafond faces (:func:`jg._plafond_component`) is the talus's --
+    not the fibula beside the tibia (a separate component of JIA_MRI's tibia mesh, which
+    MyoLeg, lacking a fibula, leaves unlabelled: the component nearest the tibia was the
+    fibula there), nor the calcaneus below -- and equals the brute-force reference. Pivot:
+    the talus's centroid; up: from it to the tibia's."""
+    import warnings
+
+    from skelmorph import datasets
+    from skelmorph.geometry.mesh import connected_components, vertex_normals
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        auto = datasets.lowerlimb(name, lowerlimb)
+    V, F = auto.rest, auto.faces
+    bone = auto.vertex_bone
+    tib, tal = auto.bone_names.index("tibia_r"), auto.bone_names.index("talus_r")
+    tibia = bone == tib
+    off = ~tibia & np.isin(bone, [i for i, b in enumerate(auto.bone_names)
+                                  if b not in ("femur_r", "patella_r", "fibula_r")])
+    pivot = V[bone == tal].mean(axis=0)
+    up = V[tibia].mean(axis=0) - pivot
+    up /= np.linalg.norm(up)
+    nv = vertex_normals(V, F)
+    comp = connected_components(F, len(V))
+    got = jg._plafond_component(V, F, tibia, off, nv, comp, up, pivot)
+    talus = np.bincount(comp[bone == tal]).argmax()
+    assert got == talus
+    assert got == _plafond_reference(V, F, tibia, off, nv, comp, up, pivot)
+
+
+def test_the_distal_tibia_carries_the_ankle_pivot_where_the_whole_bone_does_not():
+    """gait2392's tibia stretched 1.1x along its length from the knee (an affine: the truth
+    of where its ankle pivot goes is known): the rigid fit of the vertices within
+    :data:`jg.TROCHLEA_REACH_MM` of the pivot (:func:`jg._rigid_near`) puts it within the
+    stretch of the patch (2.0 mm), the whole bone's rigid fit about half the 43 mm
+    lengthening off (what put the
+    trochlea search 20-24 mm off on JIA_MRI and TLEM2_CT); both against Kabsch of the same
+    vertices done here by SVD."""
+    import os
+
+    from skelmorph import datasets
+    from skelmorph.musculoskeletal.osim_template import read_osim_msk
+
+    try:
+        path = datasets.opensim_model("gait2392")
+    except TemplateError as exc:
+        if os.environ.get("SKELMORPH_REQUIRE_OPENSIM_MODELS") == "1":
+            pytest.fail(str(exc))
+        pytest.skip(str(exc))
+    src = read_osim_msk(path)
+    t = src.template
+    knee = next(a for a in src.model.attachments if a.kind == "joint" and a.name == "knee_r")
+    ankle = next(a for a in src.model.attachments if a.kind == "joint" and a.name == "ankle_r")
+    k, p = knee.frame[:3, 3], ankle.frame[:3, 3]
+    u = (p - k) / np.linalg.norm(p - k)
+    A = np.eye(3) + 0.1 * np.outer(u, u)
+    X = t.rest.copy()
+    vid = np.concatenate([t.bone_vertices(b) for b in ("tibia_r", "fibula")])
+    X[vid] = (t.rest[vid] - k) @ A.T + k
+    truth = A @ (p - k) + k
+
+    def svd_kabsch(a, b):
+        ca, cb = a.mean(axis=0), b.mean(axis=0)
+        U, _, Wt = np.linalg.svd((a - ca).T @ (b - cb))
+        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Wt.T @ U.T))])
+        R = Wt.T @ D @ U.T
+        return R, cb - R @ ca
+
+    near = vid[np.linalg.norm(t.rest[vid] - p, axis=1) <= jg.TROCHLEA_REACH_MM]
+    T = jg._rigid_near(t, X, ["tibia_r", "fibula"], p, jg.TROCHLEA_REACH_MM)
+    R, s = svd_kabsch(t.rest[near], X[near])
+    assert np.allclose(T[:3, :3], R, atol=1e-9) and np.allclose(T[:3, 3], s, atol=1e-6)
+    # the local fit errs by the stretch between the patch's centroid and the pivot
+    local = np.linalg.norm(T[:3, :3] @ p + T[:3, 3] - truth)
+    assert local <= 0.1 * np.linalg.norm(t.rest[near].mean(axis=0) - p) + 0.5 and local < 3.0
+    W = jg._rigid(t, X, ["tibia_r", "fibula"])
+    assert np.linalg.norm(W[:3, :3] @ p + W[:3, 3] - truth) > 15.0
