@@ -417,8 +417,9 @@ def _plafond_component(V: np.ndarray, F: np.ndarray, tibia: np.ndarray, off: np.
     :data:`TROCHLEA_REACH_MM` of ``pivot`` whose normals point down the tibia's long axis
     (``n.up <= -FACING_COS``) each vote for the component of the nearest surface off the
     leg's bones (mask ``off``) when it lies below them (``(y - x).up <= -FACING_COS
-    |y - x|``); the most voted, None without a vote. A fibula beside the tibia (sideways) gets no vote; the talus under
-    the plafond gets them all; the calcaneus below the talus is farther."""
+    |y - x|``); the most voted, None without a vote. A fibula beside the tibia (sideways)
+    gets no vote; the talus under the plafond gets them all; the calcaneus below the talus
+    is farther."""
     from ..geometry.closest import TriangleBVH
 
     near = np.linalg.norm(V - pivot, axis=1) <= TROCHLEA_REACH_MM
