@@ -17,9 +17,10 @@ template's nearest face. The condyles are selected **once, on the template**
 (:func:`template_joints`): the femur vertices that come within :data:`CONTACT_MM` of the
 tibia as the template's knee flexes over its range (:func:`swept_distance`), carried to
 the subject by correspondence. The trochlea is where the subject's talus faces its tibia
-(normals towards the tibia and along its long axis, on the target's component nearest the
-tibia, gap within :data:`GAP_FACTOR` x the median: the plafond's cover; MyoLeg's 99-vertex
-talus is too coarse to carry it). No
+(normals towards the tibia -- the tibia bone alone, not a fibula on the same body -- and
+along its long axis, on the target component the tibial plafond faces, gap within
+:data:`GAP_FACTOR` x the median: the plafond's cover; MyoLeg's 99-vertex talus is too
+coarse to carry it). No
 vertex ids by hand; nothing is fitted to the expert frames. Fits (mm):
 
 * sphere: algebraic ``|x|^2 = 2 c.x + k`` least squares, then the geometric residuals
@@ -165,8 +166,10 @@ CONTACT_MM = 3.0
 #: joint space: ~3 mm on CT, ~5 mm on MRI). Chosen on LHDL_CT and ICL_MRI.
 GAP_FACTOR = 1.5
 #: Ankle, subject side: the trochlea is looked for within this distance (mm) of the
-#: template's ankle pivot carried rigidly with the tibia (the tibia registers reliably, a
-#: small talus not always). Chosen on LHDL_CT and ICL_MRI.
+#: template's ankle pivot carried rigidly with the tibia's vertices within this distance
+#: of it (the distal tibia registers reliably, a small talus not always; the whole tibia's
+#: rigid fit put the pivot 20-24 mm off on JIA_MRI and TLEM2_CT). Chosen on LHDL_CT and
+#: ICL_MRI.
 TROCHLEA_REACH_MM = 40.0
 #: A target component is all one bone when this share of its snapped vertices is.
 COMPONENT_SHARE = 0.9
@@ -337,11 +340,12 @@ def geometric_joints(template: Template, tj: TemplateJoints, positions: np.ndarr
     a connected component of the target that is mostly one bone is all that bone.
     Knee: the femur's target vertices whose nearest face lies mostly on the template's
     condyle surface (barycentric weight >= 1/2).
-    Ankle: the target vertices off the tibia, within :data:`TROCHLEA_REACH_MM` of the
-    template's ankle pivot carried rigidly with the tibia, facing it (normal within 60 deg
-    of the direction to the tibia's nearest point and of the tibia's long axis) on the
-    connected component that comes nearest the tibia (the talus), gap at most
-    :data:`GAP_FACTOR` x their median. Each surface gets a cylinder started from the template's
+    Ankle: the target vertices off the tibia's body, within :data:`TROCHLEA_REACH_MM` of
+    the template's ankle pivot carried rigidly with the distal tibia (:func:`_rigid_near`),
+    facing the tibia bone (normal within 60 deg of the direction to its nearest point and
+    of the tibia's long axis) on the connected component the plafond faces
+    (:func:`_plafond_component`: the talus), gap at most :data:`GAP_FACTOR` x their
+    median. Each surface gets a cylinder started from the template's
     hinge axis turned with the bone (signed like it)."""
     from ..geometry.closest import TriangleBVH
     from ..geometry.mesh import face_normals
