@@ -403,10 +403,10 @@ def geometric_joints(template: Template, tj: TemplateJoints, positions: np.ndarr
         facing = np.einsum("ij,ij->i", nv[cand], to) >= FACING_COS
         comp = connected_components(F, len(V))
         below = _plafond_component(V, F, tibia, ~on(nb), nv, comp, up, pivot)
-        if below is not None:
-            keep = facing & (comp[cand] == below)
-            tal, gap = cand[keep], c.distance[keep]
-            P = V[tal[gap <= GAP_FACTOR * np.median(gap)]] if len(tal) else V[tal]
+        keep = facing & (comp[cand] == (-1 if below is None else below))
+        if keep.sum() >= 10:
+            gap = c.distance[keep]
+            P = V[cand[keep][gap <= GAP_FACTOR * np.median(gap)]]
             a0 = _rotation(template, X, own) @ tj.axes["ankle"]
             if len(P) >= 10:
                 out["ankle"] = _centred(P, a0)
@@ -422,8 +422,8 @@ def _plafond_component(V: np.ndarray, F: np.ndarray, tibia: np.ndarray, off: np.
     (``n.up <= -FACING_COS``) each vote for the component of the nearest surface off the
     leg's bones (mask ``off``) when it lies below them (``(y - x).up <= -FACING_COS
     |y - x|``); the most voted, None without a vote. A fibula beside the tibia (sideways)
-    gets no vote; the talus under the plafond gets them all; the calcaneus below the talus
-    is farther."""
+    gets no vote; the talus under the plafond gets most; the calcaneus below the talus is
+    farther."""
     from ..geometry.closest import TriangleBVH
 
     near = np.linalg.norm(V - pivot, axis=1) <= TROCHLEA_REACH_MM
