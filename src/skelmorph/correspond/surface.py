@@ -391,6 +391,18 @@ class SurfaceCorrespondences:
         self._forward_hint: np.ndarray | None = None
         self._backward_hint: np.ndarray | None = None
 
+    def bone_target_parts(self, positions: np.ndarray) -> np.ndarray:
+        """(B,) per template bone, the connected part of the target (``target_parts``: a
+        separate bone of a segmentation, or the bones a fused target joins) that holds
+        most of the closest target points of its vertices at ``positions`` (N, 3) mm (ties:
+        the lower part). Two bones on one part: the target shows no boundary between
+        them; on two: it does."""
+        face = self.target_bvh.query(np.ascontiguousarray(positions, dtype=float)).face
+        part = self.target_parts[self.target_faces[face, 0]]
+        n_parts, n_bones = int(self.target_parts.max()) + 1, int(self.vertex_bone.max()) + 1
+        counts = np.bincount(self.vertex_bone * n_parts + part, minlength=n_bones * n_parts)
+        return counts.reshape(n_bones, n_parts).argmax(axis=1)
+
     # -------------------------------------------------------------- the two queries
     def _query_forward(self, positions: np.ndarray) -> ClosestPoints:
         hit = self.target_bvh.query(positions, hint_faces=self._forward_hint)

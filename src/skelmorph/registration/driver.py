@@ -118,6 +118,8 @@ def register(
                 "initial.mirror = 'refuse' fails instead)"))
     t_init = time.perf_counter() - t0
     state = starting_state(template, start, cfg, scale_mm, searcher)
+    if target.has_surface:
+        state.bone_target_parts = target.correspondences.bone_target_parts
     start_positions = state.x.copy()
 
     t_levels = time.perf_counter()
@@ -202,7 +204,10 @@ def _contact_refine(state: RegistrationState, target: Target, history: list[dict
     ``tol`` (:meth:`~skelmorph.correspond.surface.SurfaceCorrespondences.contact_refined`);
     True when any moved (counted in the last history row, ``contact_refined``)."""
     tol = match_tolerance(target.vertices, target.faces)
-    near = other_bone_contact(state.template, state.x, tol)[0] <= tol
+    dist, _, other = other_bone_contact(state.template, state.x, tol)
+    part = target.correspondences.bone_target_parts(state.x)
+    # where the target joins the two bones into one part, no territory of theirs is seen
+    near = (dist <= tol) & (part[state.template.vertex_bone] != part[other])
     state.x, moved = target.correspondences.contact_refined(state.x, near, tol)
     if history:
         history[-1]["contact_refined"] = int(moved.sum())

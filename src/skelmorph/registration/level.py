@@ -46,6 +46,10 @@ class RegistrationState:
     bone_scale_mm : the template's bone scale (``*_relative`` lengths are fractions of it).
     config : the configuration (:func:`skelmorph.registration.load_config`).
     searcher : builds (once) the joint search on the target surface; None without one.
+    bone_target_parts : positions (N, 3) -> (B,) the connected part of the target surface
+        holding most of each bone's closest target points
+        (:meth:`~skelmorph.correspond.surface.SurfaceCorrespondences.bone_target_parts`);
+        None without a target surface.
     pose_result : the last constrained pose (:class:`skelmorph.pose.PoseResult`).
     """
 
@@ -59,6 +63,7 @@ class RegistrationState:
     config: dict
     searcher: Callable[[], Any] | None = None
     pose_result: Any = None
+    bone_target_parts: Callable[[np.ndarray], np.ndarray] | None = None
 
     @property
     def schedule(self) -> dict:

@@ -172,7 +172,8 @@ class ClustersLevel(Level):
         reach = min(float(sched["contact_relative"]) * state.bone_scale_mm,
                     MAX_MATCH_TOLERANCE_MM)
         zone = float(sched["contact_zone_relative"]) * state.bone_scale_mm
-        self.contact = (contact_vertices(state.work, state.x, reach, zone) if reach > 0
+        parts = None if state.bone_target_parts is None else state.bone_target_parts(state.x)
+        self.contact = (contact_vertices(state.work, state.x, reach, zone, parts) if reach > 0
                         else np.zeros(len(state.x), dtype=bool))
         return True
 
@@ -183,22 +184,27 @@ class ClustersLevel(Level):
         return self.matcher.match(goals)
 
 
-def contact_vertices(template: Template, x: np.ndarray, reach_mm: float, zone_mm: float
-                     ) -> np.ndarray:
+def contact_vertices(template: Template, x: np.ndarray, reach_mm: float, zone_mm: float,
+                     bone_part: np.ndarray | None = None) -> np.ndarray:
     """(N,) True where a vertex lies within ``reach_mm`` of (or inside) the surface of a
     bone it is joined to by a moving joint (active axes) and within ``zone_mm`` of that
     joint's centre (the parent frame's origin of ``template``, whose frames are at ``x``),
     mm: where a joint's two bones meet, a fused target shows no boundary between them
     (:func:`skelmorph.verdict.other_bone_contact`). Bones welded into one rigid group,
     bones side by side without a joint (two fingers) and a joint's bones away from its
-    centre (a forearm's two shafts) are not counted."""
+    centre (a forearm's two shafts) are not counted. ``bone_part`` (B,): the target part
+    each bone lies on (``SurfaceCorrespondences.bone_target_parts``); a joint counts only
+    when its two bones lie on one part: where the target shows them apart (a
+    segmentation's separate bones), its closest points see the boundary."""
     B = template.n_bones
     joint_of = np.full((B + 1, B + 1), -1)  # last row/column: "no bone" (-1)
     centres = np.zeros((len(template.joints) + 1, 3))
     for j, (joint, moving) in enumerate(zip(template.joints, active_axes(template),
                                             strict=True)):
-        if moving.any():
-            p, c = template.bone_index(joint.parent), template.bone_index(joint.child)
+        if not moving.any():
+            continue
+        p, c = template.bone_index(joint.parent), template.bone_index(joint.child)
+        if bone_part is None or bone_part[p] == bone_part[c]:
             joint_of[p, c] = joint_of[c, p] = j
             centres[j] = template.frames[joint.parent_frame].origin
     dist, depth, other = other_bone_contact(template, x, reach_mm)
