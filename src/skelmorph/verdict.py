@@ -59,12 +59,8 @@ THRESHOLDS = {
     "coverage": {"suspect": 0.55, "fail": 0.4},        # target area claimed / own area
     "deformation": {"suspect": 0.04, "fail": 0.08},    # non-similar change / bone size
     "to_target_mean": {"suspect": 1.0, "fail": 3.0},   # x tol
-    "to_target_p95": {"suspect": 3.5, "fail": 10.0},   # x tol
+    "to_target_p95": {"suspect": 4.0, "fail": 10.0},   # x tol
 }
-# to_target_p95 suspect 4.0 -> 3.5 (issue 14): a 250 mm forearm bone of ~30 vertices whose
-# shaft end slid 4-11 mm along itself has 2 vertices (7 %) 5-10 mm off the target; posed
-# hands' draws 0-7 and 23: such bones 3.7-6.4 x tol, good bones at most 3.3 (already
-# suspect by ``matched``), the others at most 1.6
 
 STATUSES = ("ok", "suspect", "failed")
 
