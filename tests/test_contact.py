@@ -37,11 +37,14 @@ def ankle(lowerlimb):
 
 def _refined(template, target, x):
     """``contact_refined`` as ``register`` calls it: vertices within the match tolerance
-    of another bone, moved at most that far; also returns that contact mask."""
+    of another bone that the target shows on another part, moved at most that far; also
+    returns that contact mask."""
     corr = surface_target(template, target, load_config("lowerlimb")["correspondences"]
                           ).correspondences
     tol = match_tolerance(corr.target_vertices, corr.target_faces)
-    near = other_bone_contact(template, x, tol)[0] <= tol
+    dist, _, other = other_bone_contact(template, x, tol)
+    part = corr.bone_target_parts(x)
+    near = (dist <= tol) & (part[template.vertex_bone] != part[other])
     return (*corr.contact_refined(x, near, tol), near)
 
 

@@ -113,3 +113,34 @@ def test_one_default_for_both_contact_mechanisms():
     for key in ("contact_relative", "contact_zone_relative", "contact_refine"):
         assert preset[key] == default[key], key
     assert default["contact_relative"] > 0 and default["contact_refine"] is True
+
+
+@pytest.mark.slow
+def test_on_a_fused_hand_the_refinement_leaves_fused_contacts_alone(small_hand):
+    """Draw 5 of the hand-posed benchmark (seed 105, a development draw), default schedule
+    without the refinement: refined at every contact, as the preset ``lowerlimb`` did on
+    main, a bone ends far more mislabelled (measured 6 -> 20 %: on a fused target the
+    territories are the result's own guess); refined only where the target shows the two
+    bones apart (``register``'s test), no bone gets more than one point worse."""
+    from skelmorph.metrics import mislabelled_share
+    from skelmorph.registration import register
+    from skelmorph.simulate import synthetic_subject
+    from skelmorph.verdict import match_tolerance
+
+    s = synthetic_subject(small_hand, seed=105, pose="within", voxel_mm=1.0,
+                          target_vertices=8000)
+    target, truth = (s.target_vertices, s.target_faces), s.truth_bones()
+    x = register(small_hand, target, {"schedule": {"contact_refine": False}}).positions
+    corr = surface_target(small_hand, target, load_config()["correspondences"]
+                          ).correspondences
+    tol = match_tolerance(corr.target_vertices, corr.target_faces)
+    dist, _, other = other_bone_contact(small_hand, x, tol)
+    part = corr.bone_target_parts(x)
+    every = dist <= tol
+    apart = every & (part[small_hand.vertex_bone] != part[other])
+    before = mislabelled_share(x, small_hand, truth)
+    everywhere = mislabelled_share(corr.contact_refined(x, every, tol)[0], small_hand, truth)
+    gated = mislabelled_share(corr.contact_refined(x, apart, tol)[0], small_hand, truth)
+    assert max(everywhere.values()) > max(before.values()) + 0.05, (before, everywhere)
+    for bone, share in gated.items():
+        assert share <= before[bone] + 0.01, (bone, before[bone], share)
