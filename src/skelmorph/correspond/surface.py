@@ -57,7 +57,9 @@ template bone) whose closest target point its bone does not claim is therefore p
 the exact closest point of its bone's territory (the target triangles its bone claims)
 when that moves it at most ``tol`` and passes the ratio, normal and border tests above;
 no other vertex moves (one tree per bone over its territory, once per registration).
-All exact point-to-triangle distances, float64, mm.
+``register`` refines only contacts of bones on two connected target parts
+(:meth:`SurfaceCorrespondences.bone_target_parts`): on a fused target the territories at
+a closed joint are the result's own guess. All exact point-to-triangle distances, float64, mm.
 
 Speed: the two tree queries (each hinted by the last iteration's faces) plus fused numba
 kernels for the rest: template face and vertex normals in one pass, the rejection tests

@@ -13,8 +13,9 @@
    (mm); then plasticity ``xr <- xr + p (x - xr)`` (frames follow ``xr``) and, after the
    levels that declare it, the constrained pose (:func:`skelmorph.pose.constrain_positions`);
    after them (and the re-seeding), with ``schedule.contact_refine``, the vertices at a
-   contact whose closest target point their bone does not claim are put on their own
-   bone's territory (:meth:`skelmorph.correspond.surface.SurfaceCorrespondences.contact_refined`);
+   contact of two bones the target shows as two parts whose closest target point their
+   bone does not claim are put on their own bone's territory
+   (:meth:`skelmorph.correspond.surface.SurfaceCorrespondences.contact_refined`);
 3. the result: the template at ``x``, its frames carried with the bones un-posed first
    (joint states are pose, not shape: :func:`skelmorph.frames.with_positions`
    ``posed=True``), each joint's child frame then put within the limits
@@ -199,9 +200,11 @@ def _reseed(state: RegistrationState, target: Target, start_positions: np.ndarra
 
 def _contact_refine(state: RegistrationState, target: Target, history: list[dict]) -> bool:
     """``schedule.contact_refine``: the vertices within the match tolerance ``tol``
-    (:func:`skelmorph.verdict.match_tolerance`) of another bone whose closest target point
-    their bone does not claim put on their own bone's territory, each moved at most
-    ``tol`` (:meth:`~skelmorph.correspond.surface.SurfaceCorrespondences.contact_refined`);
+    (:func:`skelmorph.verdict.match_tolerance`) of another bone that lies on another
+    target part than theirs (``bone_target_parts``: on one fused part no territory is
+    seen) whose closest target point their bone does not claim put on their own bone's
+    territory, each moved at most ``tol``
+    (:meth:`~skelmorph.correspond.surface.SurfaceCorrespondences.contact_refined`);
     True when any moved (counted in the last history row, ``contact_refined``)."""
     tol = match_tolerance(target.vertices, target.faces)
     dist, _, other = other_bone_contact(state.template, state.x, tol)

@@ -147,10 +147,10 @@ class ClustersLevel(Level):
     summation) on clusters of ``cluster_size_relative`` x the bone scale, built on the
     current rest positions (``schedule.cluster_metric``, ``schedule.shape_matching``).
     The vertices where a moving joint's two bones meet (:func:`contact_vertices`,
-    ``schedule.contact_relative``, ``contact_zone_relative``; found once per level) take
-    their bone's template shape as goals (:func:`contact_goals`): a fused target shows
-    no boundary there, and its closest points slid a distal phalanx's base onto its
-    middle phalanx (issue 14)."""
+    ``schedule.contact_relative``, ``contact_zone_relative``; found once per level, at
+    joints whose two bones lie on one target part) take their bone's template shape as
+    goals (:func:`contact_goals`): a fused target shows no boundary there, and its
+    closest points slid a distal phalanx's base onto its middle phalanx (issue 14)."""
 
     kind = "clusters"
     options = {"cluster_size_relative": None}
