@@ -57,7 +57,9 @@ template bone) whose closest target point its bone does not claim is therefore p
 the exact closest point of its bone's territory (the target triangles its bone claims)
 when that moves it at most ``tol`` and passes the ratio, normal and border tests above;
 no other vertex moves (one tree per bone over its territory, once per registration).
-All exact point-to-triangle distances, float64, mm.
+``register`` refines only contacts of bones on two connected target parts
+(:meth:`SurfaceCorrespondences.bone_target_parts`): on a fused target the territories at
+a closed joint are the result's own guess. All exact point-to-triangle distances, float64, mm.
 
 Speed: the two tree queries (each hinted by the last iteration's faces) plus fused numba
 kernels for the rest: template face and vertex normals in one pass, the rejection tests
@@ -390,6 +392,18 @@ class SurfaceCorrespondences:
         self._template_bvh: TriangleBVH | None = None
         self._forward_hint: np.ndarray | None = None
         self._backward_hint: np.ndarray | None = None
+
+    def bone_target_parts(self, positions: np.ndarray) -> np.ndarray:
+        """(B,) per template bone, the connected part of the target (``target_parts``: a
+        separate bone of a segmentation, or the bones a fused target joins) that holds
+        most of the closest target points of its vertices at ``positions`` (N, 3) mm (ties:
+        the lower part). Two bones on one part: the target shows no boundary between
+        them; on two: it does."""
+        face = self.target_bvh.query(np.ascontiguousarray(positions, dtype=float)).face
+        part = self.target_parts[self.target_faces[face, 0]]
+        n_parts, n_bones = int(self.target_parts.max()) + 1, int(self.vertex_bone.max()) + 1
+        counts = np.bincount(self.vertex_bone * n_parts + part, minlength=n_bones * n_parts)
+        return counts.reshape(n_bones, n_parts).argmax(axis=1)
 
     # -------------------------------------------------------------- the two queries
     def _query_forward(self, positions: np.ndarray) -> ClosestPoints:
