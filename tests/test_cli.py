@@ -144,6 +144,14 @@ def test_the_parser_imports_no_heavy_module():
     assert out.strip() == "[]"
 
 
+def test_the_feature_choices_are_the_segment_features():
+    """The parser's copy of the feature names (kept light) is the library's."""
+    from skelmorph.cli.segment import FEATURE_CHOICES
+    from skelmorph.segment import FEATURES
+
+    assert FEATURE_CHOICES == FEATURES
+
+
 def test_config_prints_the_defaults_and_presets(capsys):
     """``skelmorph config`` prints the defaults, ``config lowerlimb`` (or ``--config``) the
     preset; an unknown preset is one line."""

@@ -15,7 +15,10 @@ from pathlib import Path
 from typing import Any
 
 from ..model import TemplateError
-from ..segment import FEATURES
+
+#: ``--feature``'s choices: :data:`skelmorph.segment.FEATURES` (not imported here, so that
+#: building the parser loads no handler's library; ``tests/test_cli.py`` checks they agree).
+FEATURE_CHOICES = ("auto", "moments", "profiles", "edges")
 
 
 def _cmd_segment(args: argparse.Namespace) -> int:
@@ -102,7 +105,7 @@ def add_commands(subparsers) -> None:
     p.add_argument("-o", "--output", required=True, metavar="OUT", help="output folder")
     p.add_argument("--reference-positions", metavar="MODEL",
                    help="the same model placed in the reference image (default: TEMPLATE)")
-    p.add_argument("--feature", choices=FEATURES, default=None,
+    p.add_argument("--feature", choices=FEATURE_CHOICES, default=None,
                    help="image feature (default: [segment] feature, 'auto': 'edges' for a "
                         "CT template from a scan of another voxel size, else 'moments')")
     p.add_argument("--initial-transform", metavar="FILE",
