@@ -1,22 +1,28 @@
-"""Re-seeding captured bones (skelmorph.registration.reseed) on a fused MyoHand subject
-made from the real meshes."""
+"""Re-seeding bones off their place (skelmorph.registration.reseed): on a fused MyoHand
+subject made from the real meshes, and on a real lower limb (LHDL_CT's six bones, its
+proportions changed by 15 % along two axes, each bone turned 6 deg) whose talus was left
+turned on its tibia by a poor start."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import make_template
+from scipy.spatial.transform import Rotation
 
-from skelmorph.registration.reseed import reseed_captured
+from skelmorph.registration.reseed import chain_of, improved, reseed_captured
 from skelmorph.verdict import assess
+
+LIMB = ("pelvis", "femur_r", "tibia_r", "patella_r", "talus_r", "calcn_r")
 
 
 @pytest.mark.parametrize("bone, onto", [("3distph_r", "3midph_r"),
                                         ("thumbdist_r", "thumbprox_r"),
                                         ("pisiform_r", "triquetrum_r")])
 def test_a_captured_bone_goes_back_to_its_place(small_hand, fused_subject, bone, onto):
-    """A bone moved onto its neighbour: re-seeded onto the uncovered target near it, it
-    ends within 6 mm of its true place (measured 2.9-5.0 mm; the last level does the
-    rest in a registration) and its verdict is ok again; no other bone moves."""
+    """A bone moved onto its neighbour: re-seeded onto the target no other bone claims,
+    it ends within 6 mm of its true place (the last level does the rest in a
+    registration) and its verdict is ok again; no other bone moves."""
     vb = small_hand.vertex_bone
     b, c = small_hand.bone_names.index(bone), small_hand.bone_names.index(onto)
     x = fused_subject.truth_positions.copy()
@@ -24,16 +30,86 @@ def test_a_captured_bone_goes_back_to_its_place(small_hand, fused_subject, bone,
     tv, tf = fused_subject.target_vertices, fused_subject.target_faces
     before = assess(small_hand, x, tv, tf)
     assert before.bones[b].status == "failed"
-    y, moved = reseed_captured(small_hand, x, tv, tf, before)
+    y, after, moved = reseed_captured(small_hand, x, tv, tf, before)
     assert moved == [bone]
     err = np.linalg.norm(y[vb == b] - fused_subject.truth_positions[vb == b], axis=1).mean()
     assert err < 6.0, err
+    assert after.bones[b].status == "ok"
     assert assess(small_hand, y, tv, tf).bones[b].status == "ok"
     assert np.array_equal(y[vb != b], x[vb != b])
 
 
 def test_nothing_moves_on_the_true_bones(small_hand, fused_subject):
     tv, tf = fused_subject.target_vertices, fused_subject.target_faces
-    y, moved = reseed_captured(small_hand, fused_subject.truth_positions, tv, tf,
-                               assess(small_hand, fused_subject.truth_positions, tv, tf))
+    y, _, moved = reseed_captured(small_hand, fused_subject.truth_positions, tv, tf,
+                                  assess(small_hand, fused_subject.truth_positions, tv, tf))
     assert moved == [] and np.array_equal(y, fused_subject.truth_positions)
+
+
+@pytest.fixture(scope="module")
+def limb(lowerlimb):
+    """LHDL_CT's bones (3k vertices) and the same bones in other proportions and posture:
+    ``rest`` stretched by ``Q diag(1.15, 0.85, 1.15) Q^T``, then each bone turned 6 deg
+    about its centroid (the truth positions; the target is their surface)."""
+    template = make_template("LHDL_CT", LIMB, n_vertices=3000)
+    Q = Rotation.random(random_state=6).as_matrix()
+    x = template.rest @ (Q @ np.diag([1.15, 0.85, 1.15]) @ Q.T).T
+    rng = np.random.default_rng(3)
+    for b in range(template.n_bones):
+        sel = template.vertex_bone == b
+        c = x[sel].mean(axis=0)
+        axis = rng.normal(size=3)
+        R = Rotation.from_rotvec(np.radians(6.0) * axis / np.linalg.norm(axis)).as_matrix()
+        x[sel] = (x[sel] - c) @ R.T + c
+    return template, x
+
+
+def test_a_talus_captured_after_a_poor_start_goes_back(limb):
+    """The talus turned 50 deg and put 25 mm up its tibia, half inside it (a poor start
+    captured by the neighbour): the verdict fails it; the multi-start re-seeding (its
+    template shape, rotations about its centroid, translations onto the target no other
+    bone claims) puts it back within 1 mm of its place, ok, and no other bone moves."""
+    template, truth = limb
+    vb = template.vertex_bone
+    t, tib = template.bone_index("talus_r"), template.bone_index("tibia_r")
+    x = truth.copy()
+    sel = vb == t
+    c = x[sel].mean(axis=0)
+    up = x[vb == tib].mean(axis=0) - c
+    up /= np.linalg.norm(up)
+    R = Rotation.from_rotvec(np.radians(50.0) * np.array([0.6, 0.0, 0.8])).as_matrix()
+    x[sel] = (x[sel] - c) @ R.T + c + 25.0 * up
+    before = assess(template, x, truth, template.faces)
+    assert before.bones[t].status == "failed", before.lines()
+    y, after, moved = reseed_captured(template, x, truth, template.faces, before)
+    assert "talus_r" in moved
+    err = np.linalg.norm(y[sel] - truth[sel], axis=1).mean()
+    assert err < 1.0, err
+    assert after.bones[t].status == "ok", after.lines()
+    assert np.array_equal(y[vb != t], x[vb != t])
+
+
+def test_the_talus_chain_is_its_calcaneus(limb):
+    """A talus re-seeds with its calcaneus (a neighbour at most 3x its size), not with
+    its tibia; a patella alone (its only neighbour, the tibia, is 7x it)."""
+    template, _ = limb
+    names = template.bone_names
+    assert [names[b] for b in chain_of(template, names.index("talus_r"))] == \
+        ["talus_r", "calcn_r"]
+    assert [names[b] for b in chain_of(template, names.index("patella_r"))] == ["patella_r"]
+
+
+def test_a_reseed_is_kept_only_when_the_verdict_improves(limb):
+    """:func:`improved`: the talus moved from its tibia's centre back to its place
+    improves; the reverse does not, and nor does it for a group without the talus (a
+    bone outside the group rated worse)."""
+    template, truth = limb
+    vb = template.vertex_bone
+    t, tib = template.bone_index("talus_r"), template.bone_index("tibia_r")
+    x = truth.copy()
+    x[vb == t] += x[vb == tib].mean(axis=0) - x[vb == t].mean(axis=0)
+    good = assess(template, truth, truth, template.faces)
+    bad = assess(template, x, truth, template.faces)
+    assert improved(bad, good, [t])
+    assert not improved(good, bad, [t])
+    assert not improved(good, bad, [tib])

@@ -99,3 +99,67 @@ def test_a_bone_stretched_beyond_a_similarity_is_flagged(small_hand, fused_subje
     bv = assess(small_hand, x, fused_subject.target_vertices, fused_subject.target_faces).bones[b]
     assert bv.deformation > THRESHOLDS["deformation"]["suspect"], bv.deformation
     assert bv.status != "ok" and any("shape changed" in r for r in bv.reasons), bv.reasons
+
+
+LIMB = ("pelvis", "femur_r", "tibia_r", "patella_r", "talus_r", "calcn_r")
+
+
+@pytest.fixture(scope="module")
+def limb(lowerlimb):
+    """LHDL_CT's bones (3k vertices) in other proportions and posture: ``rest`` stretched
+    by ``Q diag(1.15, 0.85, 1.15) Q^T`` (a subject 15 % longer along two axes, shorter
+    along the third), then each bone turned 6 deg about its centroid."""
+    from helpers import make_template
+    from scipy.spatial.transform import Rotation
+
+    template = make_template("LHDL_CT", LIMB, n_vertices=3000)
+    Q = Rotation.random(random_state=6).as_matrix()
+    x = template.rest @ (Q @ np.diag([1.15, 0.85, 1.15]) @ Q.T).T
+    rng = np.random.default_rng(3)
+    for b in range(template.n_bones):
+        sel = template.vertex_bone == b
+        c = x[sel].mean(axis=0)
+        axis = rng.normal(size=3)
+        R = Rotation.from_rotvec(np.radians(6.0) * axis / np.linalg.norm(axis)).as_matrix()
+        x[sel] = (x[sel] - c) @ R.T + c
+    return template, x
+
+
+def _beyond_similarity(template, x, b) -> float:
+    """The RMS distance of bone ``b`` from its best plain similarity (no stretch) / diagonal."""
+    from skelmorph.geometry.rigid import apply, kabsch
+
+    sel = template.vertex_bone == b
+    S = kabsch(template.rest[sel], x[sel], scale=True)
+    r = np.linalg.norm(apply(S, template.rest[sel]) - x[sel], axis=1)
+    return float(np.sqrt((r ** 2).mean()) / np.linalg.norm(np.ptp(x[sel], axis=0)))
+
+
+def test_a_subject_in_other_proportions_is_no_stretched_bone(limb):
+    """A whole limb stretched 15 % along two axes: beyond a plain similarity the patella
+    changed by 4.2 % (past the suspect threshold: the false alarm of the posture runs);
+    beyond a similarity of the skeleton's stretch, by nothing, and every bone is ok."""
+    template, x = limb
+    plain = max(_beyond_similarity(template, x, b) for b in range(template.n_bones))
+    assert plain > THRESHOLDS["deformation"]["suspect"], plain
+    v = assess(template, x, x, template.faces)
+    assert v.status == "ok", v.lines()
+    assert max(b.deformation for b in v.bones) < 1e-6
+
+
+def test_a_bone_stretched_onto_its_neighbour_is_still_flagged(limb):
+    """In the same proportions, the talus's half nearest the tibia stretched 1.6x toward
+    it: the skeleton's stretch does not explain it; its shape change is reported."""
+    template, x = limb
+    x = x.copy()
+    vb = template.vertex_bone
+    t = template.bone_index("talus_r")
+    sel = vb == t
+    c = x[sel].mean(axis=0)
+    up = x[vb == template.bone_index("tibia_r")].mean(axis=0) - c
+    up /= np.linalg.norm(up)
+    along = (x[sel] - c) @ up
+    x[sel] += 0.6 * np.maximum(along, 0.0)[:, None] * up
+    bv = assess(template, x, x, template.faces).bones[t]
+    assert bv.deformation > THRESHOLDS["deformation"]["suspect"], bv.deformation
+    assert bv.status != "ok" and any("shape changed" in r for r in bv.reasons), bv.reasons

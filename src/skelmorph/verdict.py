@@ -13,10 +13,14 @@ keep a small residual over its last 5 % of pairs. The verdict therefore looks at
     ``overlap_mm``) or inside another bone (deeper than ``overlap_mm``, by the side of the
     closest face) — a bone captured by its neighbour sits on it; bones that meet at a
     joint keep a gap;
-  - ``deformation``: the RMS distance of its vertices from the best similarity of the
-    template's bone (x -> s R x + t, per bone) over its diagonal — how much its shape, not
-    its pose or size, changed; a bone stretched onto anatomy the template lacks changes
-    far more than subjects differ (true subjects: <= 0.026);
+  - ``deformation``: the RMS distance of its vertices from the best similarity, per bone,
+    of the template's bone *stretched by the skeleton's stretch* (x -> s R P x + t, ``P``
+    the bones' mean stretch, :func:`global_stretch`) over its diagonal — how much its shape changed
+    beyond its pose, its size and the whole subject's proportions; a subject 10-15 %
+    longer along one axis than the template is not a stretched bone (a plain similarity
+    read it so: 4.3-4.5 % on a pelvis, talus, calcaneus), a bone stretched onto anatomy
+    the template lacks, or onto a neighbour, changes far more than subjects differ (true
+    subjects: <= 0.026);
   - ``coverage``: the target area claimed by the bone (its surface the nearest, within
     ``tol``) over its own area — a bone on its neighbour's place claims little (a fused
     target hides the faces at the joints: true bones claim 0.6-1.0 of their area);
@@ -135,6 +139,35 @@ def _vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.bincount(faces.ravel(), weights=np.repeat(a, 3), minlength=len(vertices))
 
 
+def global_stretch(rest: np.ndarray, positions: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """The skeleton's stretch ``P`` (3x3, symmetric, det 1), rest -> positions: per bone
+    ``b`` the best affine ``x -> A_b x + t`` (least squares, mm) polar-decomposed,
+    ``A_b = U_b P_b`` (``P_b = V S V^T`` from ``A_b = W S V^T``) with its rotation ``U_b``
+    dropped and its size divided out (``P_b / det(P_b)^(1/3)``), averaged over the bones
+    weighted by their vertex counts.
+
+    A bone of a subject with other proportions, turned by its joints, is ``s R_b P`` of
+    the template's (the joint turns act after the stretch): dropping each bone's own
+    rotation makes ``P`` the proportions whatever the pose (the best affine of the whole
+    skeleton would read a bent knee as a shortened limb); one bone stretched onto a
+    neighbour weighs only its share."""
+    r = np.asarray(rest, dtype=float)
+    y = np.asarray(positions, dtype=float)
+    total, weight = np.zeros((3, 3)), 0
+    for b in np.unique(labels):
+        sel = labels == b
+        if sel.sum() < 4:
+            continue
+        a, c = r[sel] - r[sel].mean(axis=0), y[sel] - y[sel].mean(axis=0)
+        A = np.linalg.lstsq(a, c, rcond=None)[0].T  # c ~ a A^T
+        _, S, Vt = np.linalg.svd(A)
+        if S.min() <= 0:
+            continue
+        total += sel.sum() * ((Vt.T * (S / np.prod(S) ** (1 / 3))) @ Vt)
+        weight += sel.sum()
+    return total / weight if weight else np.eye(3)
+
+
 def other_bone_contact(template: Template, positions: np.ndarray, reach_mm: float
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per vertex, against the surfaces of the *other* bones (mm): the distance to the
@@ -204,11 +237,12 @@ def assess(template: Template, positions: np.ndarray, target_vertices: np.ndarra
     mean_b = np.bincount(vb, weights=d_fwd, minlength=B) / count
     matched_b = np.bincount(vb, weights=on_target, minlength=B) / count
     overlap_b = np.bincount(vb, weights=overlapping, minlength=B) / count
+    stretched = template.rest @ global_stretch(template.rest, x, vb).T
     bones = []
     for b, name in enumerate(template.bone_names):
         sel = vb == b
-        S = kabsch(template.rest[sel], x[sel], scale=True)
-        residual = np.linalg.norm(apply(S, template.rest[sel]) - x[sel], axis=1)
+        S = kabsch(stretched[sel], x[sel], scale=True)
+        residual = np.linalg.norm(apply(S, stretched[sel]) - x[sel], axis=1)
         diagonal = float(np.linalg.norm(np.ptp(x[sel], axis=0))) if sel.any() else 1.0
         partner = other[sel & overlapping]
         partner = partner[partner >= 0]
@@ -255,7 +289,7 @@ def _rate(bv: BoneVerdict, tol: float) -> None:
          "target (its place taken by another bone, or outside the target)"),
         ("deformation", bv.deformation, True,
          f"its shape changed by {100 * bv.deformation:.1f} % of its size beyond a similarity "
-         "(stretched onto anatomy the template lacks?)"),
+         "of the skeleton's stretch (stretched onto anatomy the template lacks?)"),
         ("to_target_mean", bv.to_target_mean / tol, True,
          f"mean distance to the target {bv.to_target_mean:.2f} mm"),
         ("to_target_p95", bv.to_target_p95 / tol, True,

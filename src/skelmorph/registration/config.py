@@ -203,6 +203,7 @@ def _check_ranges(cfg: dict) -> None:
     rules = [
         (s["max_iterations"] >= 1, "schedule.max_iterations must be >= 1"),
         (s["tolerance"] >= 0, "schedule.tolerance must be >= 0 (mm)"),
+        (s["reseed_levels"] >= 1, "schedule.reseed_levels must be >= 1"),
         (0.0 <= s["plasticity"] <= 1.0, "schedule.plasticity must lie in [0, 1]"),
         (s["frame_locality"] > 0, "schedule.frame_locality must be > 0 (a fraction of the "
                                   "bone diagonal; inf: one rigid fit of the whole bone)"),

@@ -173,26 +173,47 @@ def _run_level(level: Level, li: int, *, state: RegistrationState, target: Targe
 
 def _reseed(state: RegistrationState, target: Target, start_positions: np.ndarray,
             run: Callable, history: list[dict]):
-    """The verdict of the levels' result; with ``schedule.reseed``, the captured bones
-    moved onto their uncovered place (:mod:`.reseed`) and the last level run again from
-    there (its rows marked ``reseeded``). Returns the verdict when nothing moved, else
-    None (the result's verdict is then made anew)."""
-    verdict = assess(state.template, state.x, target.vertices, target.faces,
-                     start_positions=start_positions,
-                     target_bvh=target.correspondences.target_bvh)
+    """The verdict of the levels' result; with ``schedule.reseed``, the bones it finds not
+    in their place or not their shape re-seeded (:func:`.reseed.reseed_captured`), each
+    hypothesis refitted by the last ``schedule.reseed_levels`` levels and kept only when
+    their verdict improves (the kept rows marked ``reseeded``). Returns the verdict."""
+    def verdict_of(x: np.ndarray):
+        return assess(state.template, x, target.vertices, target.faces,
+                      start_positions=start_positions,
+                      target_bvh=target.correspondences.target_bvh)
+
+    verdict = verdict_of(state.x)
     if not state.schedule["reseed"]:
         return verdict
-    state.x, moved = reseed_captured(state.template, state.x, target.vertices, target.faces,
-                                     verdict, target_bvh=target.correspondences.target_bvh)
-    if not moved:
-        return verdict
-    state.take_rest(1.0)
-    n_rows = len(history)
-    spec = state.config["levels"][-1]
-    run(LEVELS[spec["kind"]](spec), len(state.config["levels"]) - 1)
-    for row in history[n_rows:]:
-        row["reseeded"] = moved
-    return None
+    levels = state.config["levels"]
+    last = range(max(len(levels) - int(state.schedule["reseed_levels"]), 0), len(levels))
+
+    def refit(positions: np.ndarray):
+        saved = (state.x, state.xr, state.work, state.aligned, state.pose_result, len(history))
+        state.x = positions
+        state.take_rest(1.0)
+        for li in last:
+            run(LEVELS[levels[li]["kind"]](levels[li]), li)
+        done = (state.x, state.xr, state.work, state.aligned, state.pose_result,
+                history[saved[-1]:])
+        state.x, state.xr, state.work, state.aligned, state.pose_result = saved[:5]
+        del history[saved[-1]:]
+
+        def commit() -> None:
+            state.x, state.xr, state.work, state.aligned, state.pose_result, rows = done
+            for row in rows:
+                row["reseeded"] = True
+            history.extend(rows)
+
+        return done[0], verdict_of(done[0]), commit
+
+    _, verdict, moved = reseed_captured(
+        state.template, state.x, target.vertices, target.faces, verdict, refit=refit,
+        target_bvh=target.correspondences.target_bvh)
+    for row in history:
+        if row.get("reseeded") is True:
+            row["reseeded"] = moved
+    return verdict
 
 
 def _contact_refine(state: RegistrationState, target: Target, history: list[dict]) -> bool:
