@@ -187,7 +187,7 @@ def improved(before: Verdict, after: Verdict, group: list[int], min_gain: float 
     with ``matched + coverage - overlap`` summed over the group up by ``min_gain``."""
     rank = [STATUSES.index(bv.status) for bv in before.bones]
     new = [STATUSES.index(bv.status) for bv in after.bones]
-    if any(n > r for n, r in zip(new, rank)):
+    if any(n > r for n, r in zip(new, rank, strict=True)):
         return False
     r0, r1 = sum(rank[b] for b in group), sum(new[b] for b in group)
     return r1 < r0 or (r1 == r0 and _quality(after, group) >= _quality(before, group) + min_gain)
