@@ -25,12 +25,13 @@ calcaneus). For a group ``G`` (lengths mm, ``tol`` the verdict's match tolerance
             + mean_{p in place} min(d(p, G), c)
 
    (far template, template on a neighbour, uncovered target each cost up to ``c``);
-5. the best hypothesis is kept when it costs less than ``G`` where it is and the verdict
-   measures of ``G`` improve: ``matched + coverage - overlap`` summed over its bones up
-   by ``min_gain``, no bone of ``G`` rated worse.
+5. the cheapest hypothesis is refitted — the registration's last ``schedule.reseed_levels``
+   levels run again from it (:func:`skelmorph.registration.driver.register`; without a
+   ``refit``, taken as it is) — and kept only when the verdict of the result rates the
+   bones better (:func:`improved`); else the registration stays where it was.
 
-The registration then runs its last level(s) again from there (``schedule.reseed_levels``;
-:func:`skelmorph.registration.driver.register`).
+Only a local failure is re-seeded: when more than a quarter of the bones (and more
+than two) are flagged, the run diverged as a whole and nothing moves.
 """
 
 from __future__ import annotations
@@ -208,7 +209,7 @@ def reseed_captured(template: Template, x: np.ndarray, tv: np.ndarray, tf: np.nd
                     verdict: Verdict, *, refit: Refit | None = None, reach: float = 3.0,
                     min_area: float = 0.3, chain_size: float = 3.0, clusters: int = 4,
                     iterations: int = 15, trim: float = 0.8, cap: float = 3.0,
-                    n_points: int = 600, min_gain: float = 0.05,
+                    n_points: int = 600, min_gain: float = 0.05, max_share: float = 0.25,
                     target_bvh: TriangleBVH | None = None
                     ) -> tuple[np.ndarray, Verdict, list[str]]:
     """The bones of ``verdict`` that are not ok for their place or shape re-seeded (module
@@ -216,13 +217,14 @@ def reseed_captured(template: Template, x: np.ndarray, tv: np.ndarray, tf: np.nd
 
     Each group's best hypothesis goes through ``refit`` (None: taken as it is) and is kept
     (``commit``) when :func:`improved`; a bone whose own re-seeding leaves it not ok is
-    tried again with its chain."""
+    tried again with its chain. More than ``max_share`` of the bones (and more than 2)
+    flagged is a run that diverged as a whole: nothing is re-seeded."""
     x = np.asarray(x, dtype=float).copy()
     tv = np.asarray(tv, dtype=float)
     candidates = reseed_candidates(verdict)
     moved: list[str] = []
-    if not candidates:
-        return x, verdict, moved
+    if not candidates or len(candidates) > max(2.0, max_share * template.n_bones):
+        return x, verdict, moved  # none, or a diverged run: nothing local to recover
     target_tree = cKDTree(tv)
     stretched = template.rest @ global_stretch(template.rest, x, template.vertex_bone).T
     for b in candidates:
