@@ -68,6 +68,11 @@ THRESHOLDS = {
 
 STATUSES = ("ok", "suspect", "failed")
 
+#: A re-seeded bone whose mean distance to the target exceeds this x the median bone's is
+#: ``suspect`` (:func:`assess`; ICL_MRI -> JIA_MRI, posture draw 2: a talus put back from
+#: 5.3 to 1.4 mm of its place, 18 % mislabelled, at 3.4 x; development draws only).
+RESEEDED_RATIO = 2.5
+
 
 @dataclass
 class BoneVerdict:
@@ -206,8 +211,15 @@ def other_bone_contact(template: Template, positions: np.ndarray, reach_mm: floa
 def assess(template: Template, positions: np.ndarray, target_vertices: np.ndarray,
            target_faces: np.ndarray, *, start_positions: np.ndarray | None = None,
            target_bvh: TriangleBVH | None = None, tol_factor: float = 2.0,
-           min_tol_mm: float = 0.5, overlap_mm: float = 0.5) -> Verdict:
+           min_tol_mm: float = 0.5, overlap_mm: float = 0.5,
+           reseeded: tuple[str, ...] = ()) -> Verdict:
     """The verdict of the template at ``positions`` (N, 3) mm on the target surface.
+
+    ``reseeded``: bones the registration found off their place and re-seeded
+    (:mod:`skelmorph.registration.reseed`); each is ``suspect`` unless its mean distance to
+    the target is within :data:`RESEEDED_RATIO` x the median bone's, or 0.25 ``tol`` (a
+    bone put back only part of the way fits its place worse than the bones that never
+    left theirs).
 
     ``start_positions``: where the registration started (after the initial alignment);
     a result whose symmetric distance to the target exceeds the start's fails.
@@ -256,6 +268,15 @@ def assess(template: Template, positions: np.ndarray, target_vertices: np.ndarra
                       if len(partner) else None)))
     for bv in bones:
         _rate(bv, tol)
+    median = float(np.median([bv.to_target_mean for bv in bones])) if bones else 0.0
+    for bv in bones:
+        if bv.bone in reseeded and bv.to_target_mean > max(RESEEDED_RATIO * median,
+                                                           0.25 * tol):
+            bv.reasons.append(
+                f"re-seeded after a capture, it fits the target "
+                f"{bv.to_target_mean / max(median, 1e-9):.1f} x worse than the median bone "
+                f"({bv.to_target_mean:.2f} vs {median:.2f} mm): put back only part of the way?")
+            bv.status = STATUSES[max(STATUSES.index(bv.status), 1)]
 
     symmetric = 0.5 * (float(d_fwd.mean()) + float(d_back.mean()))
     verdict = Verdict(

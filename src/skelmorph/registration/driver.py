@@ -177,10 +177,10 @@ def _reseed(state: RegistrationState, target: Target, start_positions: np.ndarra
     in their place or not their shape re-seeded (:func:`.reseed.reseed_captured`), each
     hypothesis refitted by the last ``schedule.reseed_levels`` levels and kept only when
     their verdict improves (the kept rows marked ``reseeded``). Returns the verdict."""
-    def verdict_of(x: np.ndarray):
+    def verdict_of(x: np.ndarray, reseeded: tuple[str, ...] = ()):
         return assess(state.template, x, target.vertices, target.faces,
                       start_positions=start_positions,
-                      target_bvh=target.correspondences.target_bvh)
+                      target_bvh=target.correspondences.target_bvh, reseeded=reseeded)
 
     verdict = verdict_of(state.x)
     if not state.schedule["reseed"]:
@@ -188,7 +188,7 @@ def _reseed(state: RegistrationState, target: Target, start_positions: np.ndarra
     levels = state.config["levels"]
     last = range(max(len(levels) - int(state.schedule["reseed_levels"]), 0), len(levels))
 
-    def refit(positions: np.ndarray):
+    def refit(positions: np.ndarray, group: tuple[str, ...]):
         saved = (state.x, state.xr, state.work, state.aligned, state.pose_result, len(history))
         state.x = positions
         state.take_rest(1.0)
@@ -205,7 +205,7 @@ def _reseed(state: RegistrationState, target: Target, start_positions: np.ndarra
                 row["reseeded"] = True
             history.extend(rows)
 
-        return done[0], verdict_of(done[0]), commit
+        return done[0], verdict_of(done[0], group), commit
 
     _, verdict, moved = reseed_captured(
         state.template, state.x, target.vertices, target.faces, verdict, refit=refit,
@@ -213,6 +213,7 @@ def _reseed(state: RegistrationState, target: Target, start_positions: np.ndarra
     for row in history:
         if row.get("reseeded") is True:
             row["reseeded"] = moved
+    state.reseeded = tuple(moved)
     return verdict
 
 
@@ -251,7 +252,8 @@ def _result(state: RegistrationState, start: Any, start_positions: np.ndarray, t
     if target.has_surface and verdict is None:
         verdict = assess(template, x, target.vertices, target.faces,
                          start_positions=start_positions,
-                         target_bvh=target.correspondences.target_bvh)
+                         target_bvh=target.correspondences.target_bvh,
+                         reseeded=state.reseeded)
     if verdict is not None and start.mirrored and refuse_mirrored:
         verdict.reasons.append(f"{start.mirrored}: register a template of the same side "
                                "(initial.mirror = 'auto' mirrors it)")

@@ -47,6 +47,7 @@ class RegistrationState:
     config : the configuration (:func:`skelmorph.registration.load_config`).
     searcher : builds (once) the joint search on the target surface; None without one.
     pose_result : the last constrained pose (:class:`skelmorph.pose.PoseResult`).
+    reseeded : the bones re-seeded after the levels (:mod:`.reseed`), named to the verdict.
     """
 
     template: Template
@@ -59,6 +60,7 @@ class RegistrationState:
     config: dict
     searcher: Callable[[], Any] | None = None
     pose_result: Any = None
+    reseeded: tuple[str, ...] = ()
 
     @property
     def schedule(self) -> dict:

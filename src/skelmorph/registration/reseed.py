@@ -199,10 +199,12 @@ def _quality(verdict: Verdict, group: list[int]) -> float:
                for b in group)
 
 
-#: ``refit(positions) -> (positions, verdict, commit)``: the registration's last level(s)
-#: run again from ``positions`` without changing its state, the verdict of their result,
-#: and a callable that makes that result the registration's state.
-Refit = Callable[[np.ndarray], tuple[np.ndarray, Verdict, Callable[[], None]]]
+#: ``refit(positions, reseeded) -> (positions, verdict, commit)``: the registration's last
+#: level(s) run again from ``positions`` without changing its state, the verdict of their
+#: result (the bones ``reseeded`` named to it) and a callable that makes that result the
+#: registration's state.
+Refit = Callable[[np.ndarray, tuple[str, ...]],
+                 tuple[np.ndarray, Verdict, Callable[[], None]]]
 
 
 def reseed_captured(template: Template, x: np.ndarray, tv: np.ndarray, tf: np.ndarray,
@@ -238,11 +240,14 @@ def reseed_captured(template: Template, x: np.ndarray, tv: np.ndarray, tf: np.nd
                                   cap=cap, n_points=n_points)
             if trial is None:
                 continue
+            names = tuple(template.bone_names[g] for g in group + [
+                template.bone_index(n) for n in moved if template.bone_index(n) not in group])
             if refit is None:
-                y, after = trial, assess(template, trial, tv, tf, target_bvh=target_bvh)
+                y, after = trial, assess(template, trial, tv, tf, target_bvh=target_bvh,
+                                         reseeded=names)
                 commit = None
             else:
-                y, after, commit = refit(trial)
+                y, after, commit = refit(trial, names)
             if not improved(verdict, after, group, min_gain):
                 continue
             if commit is not None:
