@@ -51,6 +51,7 @@ class RegistrationState:
         (:meth:`~skelmorph.correspond.surface.SurfaceCorrespondences.bone_target_parts`);
         None without a target surface.
     pose_result : the last constrained pose (:class:`skelmorph.pose.PoseResult`).
+    reseeded : the bones re-seeded after the levels (:mod:`.reseed`), named to the verdict.
     """
 
     template: Template
@@ -64,6 +65,7 @@ class RegistrationState:
     searcher: Callable[[], Any] | None = None
     pose_result: Any = None
     bone_target_parts: Callable[[np.ndarray], np.ndarray] | None = None
+    reseeded: tuple[str, ...] = ()
 
     @property
     def schedule(self) -> dict:
