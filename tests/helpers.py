@@ -156,6 +156,29 @@ def make_target(b: str, bones: tuple[str, ...], root: str = str(LOWERLIMB_DATA)
     return np.concatenate(verts), np.concatenate(faces)
 
 
+LIMB = ("pelvis", "femur_r", "tibia_r", "patella_r", "talus_r", "calcn_r")
+
+
+def stretched_limb(n_vertices: int = 3000) -> tuple[Template, np.ndarray]:
+    """LHDL_CT's bones (``n_vertices``) and the same bones in other proportions and
+    posture: ``rest`` stretched by ``Q diag(1.15, 0.85, 1.15) Q^T`` (a subject 15 % longer
+    along two axes, shorter along the third), then each bone turned 6 deg about its
+    centroid (the truth positions; a target is their surface)."""
+    from scipy.spatial.transform import Rotation
+
+    template = make_template("LHDL_CT", LIMB, n_vertices=n_vertices)
+    Q = Rotation.random(random_state=6).as_matrix()
+    x = template.rest @ (Q @ np.diag([1.15, 0.85, 1.15]) @ Q.T).T
+    rng = np.random.default_rng(3)
+    for b in range(template.n_bones):
+        sel = template.vertex_bone == b
+        c = x[sel].mean(axis=0)
+        axis = rng.normal(size=3)
+        R = Rotation.from_rotvec(np.radians(6.0) * axis / np.linalg.norm(axis)).as_matrix()
+        x[sel] = (x[sel] - c) @ R.T + c
+    return template, x
+
+
 def frame_table(frames: dict, reference: dict) -> dict:
     """Errors of the evaluated joint frames: ``{joint}_mm`` and ``{joint}_deg`` (z axis)."""
     out = {}

@@ -7,13 +7,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from helpers import make_template
+from helpers import stretched_limb
 from scipy.spatial.transform import Rotation
 
 from skelmorph.registration.reseed import chain_of, improved, reseed_captured
 from skelmorph.verdict import assess
-
-LIMB = ("pelvis", "femur_r", "tibia_r", "patella_r", "talus_r", "calcn_r")
 
 
 @pytest.mark.parametrize("bone, onto", [("3distph_r", "3midph_r"),
@@ -48,20 +46,8 @@ def test_nothing_moves_on_the_true_bones(small_hand, fused_subject):
 
 @pytest.fixture(scope="module")
 def limb(lowerlimb):
-    """LHDL_CT's bones (3k vertices) and the same bones in other proportions and posture:
-    ``rest`` stretched by ``Q diag(1.15, 0.85, 1.15) Q^T``, then each bone turned 6 deg
-    about its centroid (the truth positions; the target is their surface)."""
-    template = make_template("LHDL_CT", LIMB, n_vertices=3000)
-    Q = Rotation.random(random_state=6).as_matrix()
-    x = template.rest @ (Q @ np.diag([1.15, 0.85, 1.15]) @ Q.T).T
-    rng = np.random.default_rng(3)
-    for b in range(template.n_bones):
-        sel = template.vertex_bone == b
-        c = x[sel].mean(axis=0)
-        axis = rng.normal(size=3)
-        R = Rotation.from_rotvec(np.radians(6.0) * axis / np.linalg.norm(axis)).as_matrix()
-        x[sel] = (x[sel] - c) @ R.T + c
-    return template, x
+    """:func:`helpers.stretched_limb`: LHDL_CT's bones in other proportions and posture."""
+    return stretched_limb()
 
 
 def test_a_talus_captured_after_a_poor_start_goes_back(limb):

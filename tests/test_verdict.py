@@ -101,28 +101,12 @@ def test_a_bone_stretched_beyond_a_similarity_is_flagged(small_hand, fused_subje
     assert bv.status != "ok" and any("shape changed" in r for r in bv.reasons), bv.reasons
 
 
-LIMB = ("pelvis", "femur_r", "tibia_r", "patella_r", "talus_r", "calcn_r")
-
-
 @pytest.fixture(scope="module")
 def limb(lowerlimb):
-    """LHDL_CT's bones (3k vertices) in other proportions and posture: ``rest`` stretched
-    by ``Q diag(1.15, 0.85, 1.15) Q^T`` (a subject 15 % longer along two axes, shorter
-    along the third), then each bone turned 6 deg about its centroid."""
-    from helpers import make_template
-    from scipy.spatial.transform import Rotation
+    """:func:`helpers.stretched_limb`: LHDL_CT's bones in other proportions and posture."""
+    from helpers import stretched_limb
 
-    template = make_template("LHDL_CT", LIMB, n_vertices=3000)
-    Q = Rotation.random(random_state=6).as_matrix()
-    x = template.rest @ (Q @ np.diag([1.15, 0.85, 1.15]) @ Q.T).T
-    rng = np.random.default_rng(3)
-    for b in range(template.n_bones):
-        sel = template.vertex_bone == b
-        c = x[sel].mean(axis=0)
-        axis = rng.normal(size=3)
-        R = Rotation.from_rotvec(np.radians(6.0) * axis / np.linalg.norm(axis)).as_matrix()
-        x[sel] = (x[sel] - c) @ R.T + c
-    return template, x
+    return stretched_limb()
 
 
 def _beyond_similarity(template, x, b) -> float:
