@@ -92,6 +92,7 @@ class BoneVerdict:
     status: str = "ok"
     reasons: list[str] = field(default_factory=list)
     failed_checks: list[str] = field(default_factory=list)  # THRESHOLDS keys past "fail"
+    flagged_checks: list[str] = field(default_factory=list)  # ... past "suspect" or "fail"
 
 
 @dataclass
@@ -362,6 +363,7 @@ def _rate(bv: BoneVerdict, tol: float) -> None:
         if bad_fail or bad_suspect:
             level = max(level, 2 if bad_fail else 1)
             bv.reasons.append(message)
+            bv.flagged_checks.append(key)
         if bad_fail:
             bv.failed_checks.append(key)
     bv.status = STATUSES[level]

@@ -50,15 +50,12 @@ from ..verdict import STATUSES, Verdict, assess, global_stretch
 
 #: Verdict checks whose warning means "not in its place or not its shape": re-seeded.
 RESEED_CHECKS = ("overlap", "coverage", "deformation", "matched")
-#: Reason fragments of those checks (:func:`skelmorph.verdict._rate`'s messages).
-_REASON_OF = {"overlap": "lie on or inside bone", "coverage": "nearest bone to only",
-              "deformation": "shape changed", "matched": "lie on the target"}
 
 
 def reseed_candidates(verdict: Verdict) -> list[int]:
     """Indices of the bones rated suspect or failed for a reason of :data:`RESEED_CHECKS`."""
-    return [b for b, bv in enumerate(verdict.bones) if bv.status != "ok" and any(
-        _REASON_OF[k] in r for k in RESEED_CHECKS for r in bv.reasons)]
+    return [b for b, bv in enumerate(verdict.bones)
+            if bv.status != "ok" and set(bv.flagged_checks) & set(RESEED_CHECKS)]
 
 
 def chain_of(template: Template, bone: int, chain_size: float = 3.0) -> list[int]:
