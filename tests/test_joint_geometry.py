@@ -307,7 +307,7 @@ def test_the_tibial_plafond_faces_the_talus(lowerlimb, name):
 def test_the_distal_tibia_carries_the_ankle_pivot_where_the_whole_bone_does_not():
     """gait2392's tibia stretched 1.1x along its length from the knee (an affine: the truth
     of where its ankle pivot goes is known): the rigid fit of the vertices within
-    :data:`jg.TROCHLEA_REACH_MM` of the pivot (:func:`jg._rigid_near`) puts it within the
+    :data:`jg.TROCHLEA_REACH_MM` of the pivot (:func:`jg._rigid` with a centre) puts it within the
     stretch of the patch (2.0 mm), the whole bone's rigid fit about half the 43 mm
     lengthening off (what put the
     trochlea search 20-24 mm off on JIA_MRI and TLEM2_CT); both against Kabsch of the same
@@ -343,7 +343,7 @@ def test_the_distal_tibia_carries_the_ankle_pivot_where_the_whole_bone_does_not(
         return R, cb - R @ ca
 
     near = vid[np.linalg.norm(t.rest[vid] - p, axis=1) <= jg.TROCHLEA_REACH_MM]
-    T = jg._rigid_near(t, X, ["tibia_r", "fibula"], p, jg.TROCHLEA_REACH_MM)
+    T = jg._rigid(t, X, ["tibia_r", "fibula"], p, jg.TROCHLEA_REACH_MM)
     R, s = svd_kabsch(t.rest[near], X[near])
     assert np.allclose(T[:3, :3], R, atol=1e-9) and np.allclose(T[:3, 3], s, atol=1e-6)
     # the local fit errs by the stretch between the patch's centroid and the pivot

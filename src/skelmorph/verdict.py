@@ -71,6 +71,10 @@ THRESHOLDS = {
 
 STATUSES = ("ok", "suspect", "failed")
 
+#: Share of a bone's vertices on a neighbour off the target that the neighbour's reasons
+#: report (:func:`_overlap_of_unplaced_partners`).
+HOSTED_REPORTED = 0.05
+
 #: A re-seeded bone whose mean distance to the target exceeds this x the median bone's is
 #: ``suspect`` (:func:`assess`; ICL_MRI -> JIA_MRI, posture draw 2: a talus put back from
 #: 5.3 to 1.4 mm of its place, 18 % mislabelled, at 3.4 x; development draws only).
@@ -319,7 +323,9 @@ def _overlap_of_unplaced_partners(overlapping: np.ndarray, other: np.ndarray,
     part the registration can only extrapolate) while ``a`` is on its place (matched and
     coverage at least ``suspect``), the overlap is ``c``'s hidden part on ``a``, not ``a``
     captured by ``c`` (a cropped tibia's extrapolated plafond sinking into a right talus).
-    ``c`` is already flagged for being off the target, so the run's status cannot drop."""
+    ``c`` is already flagged for being off the target, so the run's status cannot drop.
+    A pair is reported on ``c`` when it holds at least :data:`HOSTED_REPORTED` of ``a``'s
+    vertices (below, it could not have flagged ``a``: the overlap thresholds are 0.25+)."""
     t = THRESHOLDS
     unplaced = matched < t["matched"]["suspect"]
     placed = (matched >= t["matched"]["suspect"]) & (coverage >= t["coverage"]["suspect"])
@@ -331,7 +337,8 @@ def _overlap_of_unplaced_partners(overlapping: np.ndarray, other: np.ndarray,
     count = np.maximum(np.bincount(vertex_bone, minlength=B), 1)
     pair = np.bincount(vertex_bone[given] * B + partner[given], minlength=B * B).reshape(B, B)
     hosted = [(int(c), int(a), float(pair[a, c] / count[a]))
-              for a, c in zip(*np.nonzero(pair >= 0.05 * count[:, None]), strict=True)]
+              for a, c in zip(*np.nonzero(pair >= HOSTED_REPORTED * count[:, None]),
+                              strict=True)]
     return overlapping & ~given, hosted
 
 

@@ -252,25 +252,19 @@ def condyle_vertices(template: Template, femur: str, gaps: np.ndarray) -> np.nda
     return template.bone_vertices(femur)[near]
 
 
-def _rigid(template: Template, positions: np.ndarray, bones: list[str]) -> np.ndarray:
-    """The rigid fit (4, 4) of ``bones`` from the template to ``positions``."""
+def _rigid(template: Template, positions: np.ndarray, bones: list[str],
+           centre: np.ndarray | None = None, radius: float = np.inf) -> np.ndarray:
+    """The rigid fit (4, 4) of ``bones`` from the template to ``positions``; with
+    ``centre`` (template rest, mm), of their vertices within ``radius`` (mm) of it only
+    (all of them when fewer than 10 are). Local: a long bone's fit as a whole misplaces
+    its ends by half the difference in length (gait2392's ankle pivot, carried with the
+    whole tibia: 20-24 mm off)."""
     from ..geometry.rigid import kabsch
 
     vid = np.concatenate([template.bone_vertices(b) for b in bones])
-    return kabsch(template.rest[vid], positions[vid])
-
-
-def _rigid_near(template: Template, positions: np.ndarray, bones: list[str],
-                centre: np.ndarray, radius: float) -> np.ndarray:
-    """The rigid fit (4, 4) from the template to ``positions`` of the vertices of ``bones``
-    within ``radius`` (mm) of ``centre`` (template rest, mm); all of them when fewer than
-    10 are. Local: a long bone's fit as a whole misplaces its ends by half the difference
-    in length (gait2392's ankle pivot, carried with the whole tibia: 20-24 mm off)."""
-    from ..geometry.rigid import kabsch
-
-    vid = np.concatenate([template.bone_vertices(b) for b in bones])
-    near = vid[np.linalg.norm(template.rest[vid] - centre, axis=1) <= radius]
-    vid = near if len(near) >= 10 else vid
+    if centre is not None:
+        near = vid[np.linalg.norm(template.rest[vid] - centre, axis=1) <= radius]
+        vid = near if len(near) >= 10 else vid
     return kabsch(template.rest[vid], positions[vid])
 
 
@@ -341,7 +335,7 @@ def geometric_joints(template: Template, tj: TemplateJoints, positions: np.ndarr
     Knee: the femur's target vertices whose nearest face lies mostly on the template's
     condyle surface (barycentric weight >= 1/2).
     Ankle: the target vertices off the tibia's body, within :data:`TROCHLEA_REACH_MM` of
-    the template's ankle pivot carried rigidly with the distal tibia (:func:`_rigid_near`),
+    the template's ankle pivot carried rigidly with the distal tibia (:func:`_rigid`),
     facing the tibia bone (normal within 60 deg of the direction to its nearest point and
     of the tibia's long axis) on the connected component the plafond faces
     (:func:`_plafond_component`: the talus), gap at most :data:`GAP_FACTOR` x their
@@ -394,7 +388,7 @@ def geometric_joints(template: Template, tj: TemplateJoints, positions: np.ndarr
 
         up = _rotation(template, X, nb) @ (tj.anchors["knee"] - tj.anchors["ankle"])
         up /= np.linalg.norm(up)
-        T = _rigid_near(template, X, nb, tj.anchors["ankle"], TROCHLEA_REACH_MM)
+        T = _rigid(template, X, nb, tj.anchors["ankle"], TROCHLEA_REACH_MM)
         pivot = T[:3, :3] @ tj.anchors["ankle"] + T[:3, 3]
         cand = np.flatnonzero(~on(nb) & (np.linalg.norm(V - pivot, axis=1) <= TROCHLEA_REACH_MM))
         cand = cand[nv[cand] @ up >= FACING_COS]  # normals up, along the tibia's long axis
