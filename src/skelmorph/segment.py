@@ -15,8 +15,10 @@ ground-truth label volume (any grid: resampled onto the target's in physical spa
 Dice per bone and surface distances.
 
 Features that carry across scans (issue 15): for a CT template from a scan of another
-voxel size the default (``feature = "auto"``, :func:`learnt_features_carry`) is an
-intensity model, not a learnt feature: the outward
+voxel size, or of a bone edge contrast unlike the target's (label-free on the target:
+the band's ``p95 - p50`` in HU around the template's known surface in its scan and
+around the start in the target), the default (``feature = "auto"``,
+:func:`learnt_features_carry`) is an intensity model, not a learnt feature: the outward
 ``edge_level_hu`` crossing nearest each vertex
 (:class:`skelmorph.correspond.image.HounsfieldEdgeFeatures`; traced on real 1.5 mm CT of
 other people, the learnt moments' goals lay 1.4-2.3 mm from the truth even with the
@@ -91,7 +93,11 @@ SEGMENT_DEFAULTS: dict[str, Any] = {
     "feature": "auto",            # "moments" (paper), "profiles" (SOFA's NCC profiles),
                                   # "edges" (CT: the level_hu crossing, nothing learnt), or
                                   # "auto": edges for a CT template from a scan of another
-                                  # voxel size (learnt_features_carry), else moments
+                                  # voxel size or bone edge contrast
+                                  # (learnt_features_carry), else moments
+    "carry_contrast_ratio": 1.2,  # auto: learnt features carry between two CT scans of one
+                                  # voxel size if the band's p95 - p50 (HU) agree within
+                                  # this factor (learnt_features_carry)
     "edge_level_hu": 200.0,       # edges: the bone edge's Hounsfield level
     "sigma0_mm": 1.0,             # histogram moments: ball radii (1, 2.5, 4.5) * sigma0,
                                   # sigma0 raised to the coarsest voxel size (>= 2 voxels wide)
@@ -183,6 +189,9 @@ def image_config(config: str | Path | Mapping | None = None, template: Template 
         if seg[key] not in choices:
             raise TemplateError(f"segment.{key} = {seg[key]!r} unknown: use one of "
                                 f"{', '.join(map(repr, choices))}")
+    if not seg["carry_contrast_ratio"] >= 1.0:
+        raise TemplateError("segment.carry_contrast_ratio must be >= 1 (a factor), got "
+                            f"{seg['carry_contrast_ratio']}")
     if not 0 < seg["scale_min"] <= 1.0 <= seg["scale_max"]:
         raise TemplateError("segment.scale_min must be in (0, 1] and scale_max >= 1 "
                             f"(got {seg['scale_min']}, {seg['scale_max']})")
@@ -213,6 +222,7 @@ def image_config(config: str | Path | Mapping | None = None, template: Template 
     if "levels" in user:
         schedule = "given levels"
     seg["image_schedule"] = schedule
+    seg["initial_scale_given"] = "scale" in user.get("initial", {})  # the user chose it
     return load_config(user, base=base), seg
 
 
@@ -549,16 +559,70 @@ def same_scan(a: Volume, b: Volume) -> bool:
                                                           np.asarray(b.data)))
 
 
-def learnt_features_carry(reference: Volume, target: Volume) -> bool:
-    """Whether per-vertex features learnt in ``reference`` can be compared in ``target``:
-    one scan, or two scans of the same voxel size (within 0.05 mm per axis, in any axis
-    order). Across voxel sizes they cannot: the features are ball statistics at the
-    coarser voxel and the partial-volume blur differs (issue 15, real CT at 3 -> 1.5 mm:
-    with the template laid onto the truth, the learnt moments' goals fell 1.4-2.3 mm from
-    it; the 1 mm CT phantoms of two subjects, one voxel size, keep the moments: 0.43 mm,
-    the edges 0.45-0.64)."""
-    return same_scan(reference, target) or bool(np.allclose(
-        np.sort(reference.spacing), np.sort(target.spacing), atol=0.05))
+def band_contrast(image: Volume, positions: np.ndarray, faces: np.ndarray,
+                  band_mm: float) -> float:
+    """The bone edge's contrast around a placed template (intensity units, HU for CT):
+    ``p95 - p50`` of the intensities in the band of ``band_mm`` along the vertex normals
+    (:func:`band_samples`, read from a crop of the band alone): the cortex's level above
+    the band's middle (soft tissue, marrow and cortex mixed)."""
+    box = crop_volume(image, positions, float(band_mm) + 2.0 * float(image.spacing.max()))
+    vals = band_samples(box, positions, faces, band_mm)
+    if len(vals) < 10:
+        return float("nan")
+    p50, p95 = np.percentile(vals, [50.0, 95.0])
+    return float(p95 - p50)
+
+
+def learnt_features_carry(reference: Volume, target: Volume, *,
+                          reference_positions: np.ndarray | None = None,
+                          start: np.ndarray | None = None, faces: np.ndarray | None = None,
+                          band_mm: float = 8.0, contrast_ratio: float = 1.2,
+                          mode: str = "ct") -> dict:
+    """Whether per-vertex features learnt in ``reference`` can be compared in ``target``,
+    label-free on the target: ``{"carries": bool, "why": str, "contrast_reference",
+    "contrast_target", "contrast_ratio"}``.
+
+    They carry for one scan (:func:`same_scan`); otherwise only if both hold:
+
+    * the same voxel size (within 0.05 mm per axis, in any axis order): the features are
+      ball statistics at the coarser voxel and the partial-volume blur differs (issue 15,
+      real CT at 3 -> 1.5 mm: with the template laid onto the truth the learnt moments'
+      goals fell 1.4-2.3 mm from it, the edges' 0.4-0.7);
+    * for CT (``mode``; Hounsfield units, absolute, so levels compare as they are) given
+      the template's ``reference_positions`` (on its label surface in ``reference``, where
+      the surface is known), its ``start`` in the target and the ``faces``: the bone
+      edge's contrast ``C = p95 - p50`` of the band intensities (:func:`band_contrast`) is
+      alike in both, ``1 / contrast_ratio <= C_target / C_reference <= contrast_ratio``.
+      The moments compare absolute levels and spreads in balls, normalised by the
+      reference band's ranges, so a cortex ``c`` times brighter moves each order-0 / 1
+      feature by about ``(c - 1)`` x its share of that range and the best match off the
+      surface. Measured (issue 15 development cases, start 3 mm off, ``|ln ratio|``):
+      two subjects' 1 mm CT phantoms 0.07, two vertebrae of one real scan 0.02-0.06
+      (moments 0.43 mm / good), another person's real CT 0.33-0.80 (both 1.5 mm crops
+      0.33 / 0.41, where the moments ended 2.1-2.4 mm and the edges 1.4-1.5); the tolerance
+      ``ln 1.2 = 0.18`` lies between. The target's band is read around the start (no
+      labels): 3 mm more start error changed ``|ln ratio|`` by <= 0.1 there.
+    """
+    out: dict = {"carries": True, "why": "one scan", "contrast_reference": None,
+                 "contrast_target": None, "contrast_ratio": None}
+    if same_scan(reference, target):
+        return out
+    if not np.allclose(np.sort(reference.spacing), np.sort(target.spacing), atol=0.05):
+        out.update(carries=False, why="voxel sizes differ")
+        return out
+    out["why"] = "same voxel size"
+    if mode == "ct" and reference_positions is not None and start is not None \
+            and faces is not None:
+        c_ref = band_contrast(reference, reference_positions, faces, band_mm)
+        c_tgt = band_contrast(target, start, faces, band_mm)
+        ratio = c_tgt / c_ref if c_ref > 0 else float("nan")
+        out.update(contrast_reference=round(c_ref, 1), contrast_target=round(c_tgt, 1),
+                   contrast_ratio=round(ratio, 3))
+        if not (np.isfinite(ratio) and 1.0 / contrast_ratio <= ratio <= contrast_ratio):
+            out.update(carries=False, why=f"bone edge contrast differs (x {ratio:.2f})")
+        else:
+            out["why"] = "same voxel size and bone edge contrast"
+    return out
 
 
 def evaluate(template: Template, positions: np.ndarray, labels: Volume, truth: Volume,
@@ -727,7 +791,6 @@ def segment(template: Template, reference_image: Volume | str | Path,
     from .geometry.mesh import vertex_normals
     from .geometry.rigid import apply
     from .registration import register
-    from .registration.config import read_config
     from .registration.target import bone_scale
 
     times: dict[str, float] = {}
@@ -804,25 +867,34 @@ def segment(template: Template, reference_image: Volume | str | Path,
     if mode_ref != mode_tgt:
         raise ImageError(f"the reference image looks like {mode_ref.upper()} and the target "
                          f"like {mode_tgt.upper()}; set [segment] intensity to compare them")
-    opts["feature"] = choose_feature(opts["feature"], mode_tgt,
-                                     learnt_features_carry(ref_img, tgt_img))
+    band = float(opts["band_mm"])
+    carry = learnt_features_carry(ref_img, tgt_img, reference_positions=ref_pos, start=start,
+                                  faces=template.faces, band_mm=band,
+                                  contrast_ratio=float(opts["carry_contrast_ratio"]),
+                                  mode=mode_tgt)
+    opts["feature"] = choose_feature(opts["feature"], mode_tgt, carry["carries"])
     edges = opts["feature"] == "edges"  # read in the target alone: its voxel sets the scale
-    if edges and "scale" not in read_config(config).get("initial", {}):
+    if edges and not opts["initial_scale_given"]:
         cfg["initial"]["scale"] = True  # goals on the target's own edges: scale is safe
     voxel = float(tgt_img.spacing.max() if edges
                   else max(ref_img.spacing.max(), tgt_img.spacing.max()))
     opts["sigma0_mm"] = max(float(opts["sigma0_mm"]), voxel)
-    band = float(opts["band_mm"])
     same = tgt_img is ref_img and np.allclose(T0, np.eye(4))  # one image, one feature box
     margin = (float(opts["range_start_mm"]) + 7.0 * float(opts["sigma0_mm"])
               + 0.5 * float(opts["profile_length_mm"]) + band)
-    box_pts = np.concatenate([ref_pos, start]) if same else ref_pos
-    ref_c = crop_volume(ref_img, box_pts, margin) if opts["crop"] else ref_img
-    tgt_c = (ref_c if same else crop_volume(tgt_img, start, margin)) if opts["crop"] else tgt_img
-    ref_n, how_ref = normalise_intensity(ref_c, mode_ref, ref_pos, template.faces, band)
-    tgt_n, how_tgt = (ref_n, how_ref) if same else normalise_intensity(
-        tgt_c, mode_tgt, start, template.faces, band)
-    ref_feat = make_features(tgt_n if edges else ref_n, opts)
+    if edges:  # an intensity model read in the target alone: the reference is not prepared
+        tgt_n = crop_volume(tgt_img, start, margin) if opts["crop"] else tgt_img
+        how_ref, how_tgt = {"intensity": "not read (edges)"}, {"intensity": mode_tgt}
+        ref_feat = make_features(tgt_n, opts)
+    else:
+        box_pts = np.concatenate([ref_pos, start]) if same else ref_pos
+        ref_c = crop_volume(ref_img, box_pts, margin) if opts["crop"] else ref_img
+        tgt_c = ((ref_c if same else crop_volume(tgt_img, start, margin)) if opts["crop"]
+                 else tgt_img)
+        ref_n, how_ref = normalise_intensity(ref_c, mode_ref, ref_pos, template.faces, band)
+        tgt_n, how_tgt = (ref_n, how_ref) if same else normalise_intensity(
+            tgt_c, mode_tgt, start, template.faces, band)
+        ref_feat = make_features(ref_n, opts)
     normals = vertex_normals(ref_pos, template.faces)
     if hasattr(ref_feat, "learn_ranges"):
         ref_feat.learn_ranges(ref_pos, normals, band)
@@ -902,7 +974,8 @@ def segment(template: Template, reference_image: Volume | str | Path,
     bone_verdicts = [c[0] for c in checks]
     corr_ms = [h["correspondences_ms"] for h in reg.history]
     metrics: dict = {
-        "feature": opts["feature"], "image_schedule": opts["image_schedule"],
+        "feature": opts["feature"], "feature_choice": carry,
+        "image_schedule": opts["image_schedule"],
         "n_vertices": template.n_vertices,
         "n_bones": template.n_bones, "iterations": len(reg.history),
         "correspondences_ms_median": float(np.median(corr_ms)) if corr_ms else float("nan"),
