@@ -18,7 +18,9 @@ mean surface distances (mm, evaluation.md):
 * ``image``: ``segment`` with default settings (the benchmark's row; ``--feature`` to
   force one) and ``calls``: at every image-correspondence call the goals' mean distance
   to the truth surface, from the current positions and from the oracle's
-  (``oracle_goal``: what the features say where the answer is known).
+  (``oracle_goal``: what the features say where the answer is known), what the gate and
+  the leash keep (``kept``, ``kept_goal``), and ``levels``: the same per level
+  (:func:`per_level`: is the error the goals, the search or the deformation's).
 
 Run ``python benchmarks/trace_cross_scan.py [--json OUT] [--pairs 0,3] [--no-image]``.
 """
@@ -71,6 +73,21 @@ def cut_face_share(labels, label_id: int, verts: np.ndarray) -> tuple[float, np.
     return float(near.mean()), near
 
 
+def per_level(calls: list[dict]) -> list[dict]:
+    """Per level of the schedule: iterations, search half-range, the distance to the truth
+    at its first and last call (``at_x``), and the means over its calls of the goals'
+    distance to the truth (``goal``: all found; ``kept_goal``: what the gate and leash
+    keep), of the shares found / kept, and of the goals at the oracle (``oracle_goal``)."""
+    out = []
+    for level in sorted({c["level"] for c in calls if c.get("level") is not None}):
+        rows = [c for c in calls if c.get("level") == level]
+        mean = {k: round(float(np.mean([r[k] for r in rows if k in r])), 3)
+                for k in ("goal", "kept_goal", "valid", "kept", "oracle_goal")}
+        out.append({"level": level, "iterations": len(rows), "range_mm": rows[0]["range_mm"],
+                    "at_x_first": rows[0]["at_x"], "at_x_last": rows[-1]["at_x"], **mean})
+    return out
+
+
 def trace_pair(scans: dict, a: str, ia: int, b: str, ib: int, image: bool = True,
                feature: str | None = None) -> dict:
     from skelmorph.formats.images import labels_to_meshes
@@ -109,10 +126,19 @@ def trace_pair(scans: dict, a: str, ia: int, b: str, ib: int, image: bool = True
     out["oracle_register"] = ssd(reg.template.rest, template.faces)
     if image:
         from skelmorph.correspond.image import ImageCorrespondences
-        from skelmorph.segment import segment
+        from skelmorph.segment import RobustCorrespondences, segment
 
         calls: list[dict] = []
         plain = ImageCorrespondences.__call__
+        gated = RobustCorrespondences.__call__
+
+        def recorded_gate(self, positions, progress=0.0):
+            """What the gate and the leash keep of the last call's goals."""
+            m = gated(self, positions, progress)
+            calls[-1]["kept"] = round(float(m.valid.mean()), 3)
+            calls[-1]["kept_goal"] = round(float(bvh.query(
+                positions[m.valid] + m.displacement[m.valid]).distance.mean()), 3)
+            return m
 
         def recorded(self, positions, progress=0.0):
             """The search's goals, scored against the truth surface, here and at the
@@ -120,6 +146,8 @@ def trace_pair(scans: dict, a: str, ia: int, b: str, ib: int, image: bool = True
             m = plain(self, positions, progress)
             o = plain(self, reg.template.rest, progress)
             row = {"progress": round(float(progress), 3),
+                   "level": (self.range_fn.level(progress) if self.range_fn is not None
+                             else None),
                    "range_mm": round(self.range_at(progress), 2),
                    "at_x": round(float(bvh.query(positions).distance.mean()), 3),
                    "valid": round(float(m.valid.mean()), 3),
@@ -133,12 +161,15 @@ def trace_pair(scans: dict, a: str, ia: int, b: str, ib: int, image: bool = True
             return m
 
         ImageCorrespondences.__call__ = recorded
+        RobustCorrespondences.__call__ = recorded_gate
         try:
             res = segment(template, img_a, img_b, initial_transform=T0, feature=feature,
                           ground_truth=lab_b, truth_ids={ib: "vertebra"})
         finally:
             ImageCorrespondences.__call__ = plain
+            RobustCorrespondences.__call__ = gated
         out["calls"] = calls
+        out["levels"] = per_level(calls)
         out["image"] = round(float(res.metrics["mean_distance"]), 3)
         out["image_verdict"] = res.metrics["verdict"]
         out["image_feature"] = res.metrics["feature"]
@@ -168,7 +199,8 @@ def main() -> None:
         key = f"{a}:{bs.FINE_NAMES[a, ia]}->{b}:{bs.FINE_NAMES[b, ib]}"
         rows[key] = trace_pair(scans, a, ia, b, ib, image=not args.no_image,
                                feature=args.feature)
-        print(key, json.dumps(rows[key]), flush=True)
+        brief = {k: v for k, v in rows[key].items() if k != "calls"}
+        print(key, json.dumps(brief), flush=True)
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
 

@@ -142,6 +142,12 @@ def test_image_config_defaults():
     assert opts["feature"] == "profiles" and cfg["schedule"]["max_iterations"] == 3
     # the other defaults stay
     assert cfg["schedule"]["tolerance"] == load_config()["schedule"]["tolerance"]
+    # whether the user set [initial] scale travels in the options (segment frees the
+    # edges' skeleton scale only when the user did not choose)
+    assert not opts["initial_scale_given"]
+    assert image_config({"initial": {"scale": False}})[1]["initial_scale_given"]
+    with pytest.raises(TemplateError, match="carry_contrast_ratio"):
+        image_config({"segment": {"carry_contrast_ratio": 0.9}})
 
 
 def test_image_schedule_follows_the_bone_size(phantoms):
@@ -478,7 +484,8 @@ def test_auto_feature_reads_edges_across_ct_scans(shared_data: Path):
     target = fine.like(np.rint(ct.sample(pts)).astype(np.int16).reshape(fine.shape))
     truth = resample_labels(labels, fine)
     assert same_scan(ct, ct.like(np.asarray(ct.data).copy())) and not same_scan(ct, box)
-    assert learnt_features_carry(ct, box) and not learnt_features_carry(ct, target)
+    assert learnt_features_carry(ct, box)["carries"]
+    assert not learnt_features_carry(ct, target)["carries"]
     assert choose_feature("auto", "ct", False) == "edges"
     assert choose_feature("auto", "ct", True) == "moments"
     assert choose_feature("auto", "mri", False) == "moments"
@@ -495,3 +502,64 @@ def test_auto_feature_reads_edges_across_ct_scans(shared_data: Path):
     # measured 2.36 -> 1.05 mm (feature = "moments": 1.03; a resampled copy of one scan)
     assert res.metrics["mean_distance"] < 0.55 * start, (start, res.metrics["mean_distance"])
     assert res.metrics["verdict"] != "failed"
+
+
+def _l3_on_l2(shared_data: Path):
+    """(3 mm CT, labels, L3's label template, its 3 mm-off start on L2)."""
+    ct = load_image(shared_data / "ct" / "example_ct.nii.gz")
+    labels = load_image(shared_data / "ct" / "example_ct_totalseg.nii.gz")
+    meshes = labels_to_meshes(labels, {29: "vertebra", 30: "L2"})
+    template = Template.from_bones([("vertebra", *meshes["vertebra"])])
+    start = template.rest + (meshes["L2"][0].mean(0) - template.rest.mean(0)
+                             + np.array([2.0, -2.0, 1.0]))
+    return ct, labels, template, start
+
+
+def test_band_contrast_matches_map_coordinates(shared_data: Path):
+    """The band contrast (read from a crop of the band) equals p95 - p50 of the same band
+    points interpolated in the whole volume by scipy (an independent trilinear)."""
+    from scipy import ndimage
+
+    from skelmorph.geometry.mesh import vertex_normals
+    from skelmorph.segment import band_contrast
+
+    ct, _, template, _ = _l3_on_l2(shared_data)
+    v, f = template.rest, template.faces
+    n = vertex_normals(v, f)
+    n = n / np.linalg.norm(n, axis=1)[:, None]
+    pts = (v[:, None, :] + np.linspace(-8.0, 8.0, 9)[None, :, None] * n[:, None, :])
+    idx = ct.world_to_index(pts.reshape(-1, 3)).T
+    vals = ndimage.map_coordinates(np.asarray(ct.data, np.float64), idx, order=1,
+                                   mode="constant", cval=np.nan)
+    p50, p95 = np.percentile(vals[np.isfinite(vals)], [50, 95])
+    assert band_contrast(ct, v, f, 8.0) == pytest.approx(p95 - p50, abs=1e-3)
+
+
+def test_learnt_features_carry_only_with_the_same_edge_contrast(shared_data: Path):
+    """Label-free on the target: real 3 mm CT, L3's template on its label surface, the
+    start 3 mm off L2. Another "scan" of one voxel size with its own noise (the scan +
+    Gaussian noise, sigma 15 HU) keeps the contrast (carries: the moments); one whose
+    bone reads 1.6 x brighter above 0 HU (another scanner's cortex) does not (the edges),
+    and ``segment`` names the choice."""
+    from skelmorph.segment import choose_feature, learnt_features_carry
+
+    ct, labels, template, start = _l3_on_l2(shared_data)
+    data = np.asarray(ct.data, np.float64)
+    noisy = ct.like(data + np.random.default_rng(3).normal(0.0, 15.0, data.shape))
+    bright = ct.like(np.where(data > 0, 1.6 * data, data))
+    kw = {"reference_positions": template.rest, "start": start, "faces": template.faces}
+    same = learnt_features_carry(ct, noisy, **kw)
+    other = learnt_features_carry(ct, bright, **kw)
+    assert same["carries"] and 1 / 1.2 < same["contrast_ratio"] < 1.2, same
+    assert not other["carries"] and other["contrast_ratio"] > 1.3, other
+    assert learnt_features_carry(ct, bright, **kw, mode="mri")["carries"]  # HU only
+    assert not learnt_features_carry(ct, bright, **kw, contrast_ratio=1.2)["carries"]
+    assert learnt_features_carry(ct, bright, **kw, contrast_ratio=3.0)["carries"]
+    assert choose_feature("auto", "ct", other["carries"]) == "edges"
+    T0 = np.eye(4)
+    T0[:3, 3] = start[0] - template.rest[0]
+    cfg = {"schedule": {"max_iterations": 2}}
+    res = segment(template, ct, bright, initial_transform=T0, config=cfg)
+    assert res.metrics["feature"] == "edges"
+    assert res.metrics["feature_choice"]["carries"] is False
+    assert res.metrics["intensity"]["reference"] == {"intensity": "not read (edges)"}
