@@ -129,6 +129,9 @@ SEGMENT_DEFAULTS: dict[str, Any] = {
                                   # the search cannot walk onto a neighbouring bone
     "leash_relative": 0.05,       # ... plus this x the vertex's distance from its bone's
                                   # centroid at the start (a start's error grows with it)
+    "fill_unmatched": 10,         # an unmatched (or rejected) vertex moves with its
+                                  # neighbours: this many sweeps of their mean
+                                  # (fill_unmatched; 0: it stays, pinning its cluster)
     "scale_min": 0.7,             # whole-skeleton level: its scale is kept in
     "scale_max": 1.4,             # [scale_min, scale_max] of the start's
     "crop": True,                 # features only in a box around the template (+ margin)
@@ -656,6 +659,30 @@ def evaluate(template: Template, positions: np.ndarray, labels: Volume, truth: V
     return metrics, meshes, truth_b
 
 
+def fill_unmatched(displacement: np.ndarray, valid: np.ndarray, adjacency,
+                   iterations: int) -> np.ndarray:
+    """Displacements (N, 3) mm with each unmatched vertex's (``valid`` false) replaced by
+    the mean of its mesh neighbours', ``iterations`` Jacobi sweeps of
+    ``d_i <- sum_j A_ij d_j / sum_j A_ij`` over the unmatched vertices only, from 0 (the
+    matched ones fixed; ``adjacency`` (N, N) sparse, :func:`skelmorph.geometry.mesh.
+    vertex_adjacency`): a harmonic fill-in that reaches ``iterations`` rings and fades
+    towards 0 (stay) beyond. The clusters levels' shape matching fits every vertex's goal
+    with its mass (the validity does not weigh it, :class:`skelmorph.registration.levels.
+    ClustersLevel`), so an unmatched vertex left at 0 pins its cluster where it is; on the
+    1.5 mm CT pairs a quarter of the vertices found no edge or were gated, and the fine
+    levels crept (issue 15 trace: goals 0.6-0.8 mm from the truth, the surface still
+    1.05-1.13 mm from it after 30 iterations per level)."""
+    d = np.where(np.asarray(valid)[:, None], np.asarray(displacement, float), 0.0)
+    free = ~np.asarray(valid, bool)
+    if iterations <= 0 or not free.any() or free.all():
+        return d
+    deg = np.asarray(adjacency.sum(axis=1)).ravel()
+    rows = free & (deg > 0)
+    for _ in range(int(iterations)):
+        d[rows] = (adjacency @ d)[rows] / deg[rows, None]
+    return d
+
+
 class RobustCorrespondences:
     """Wrap a correspondences callable: outlier rejection and a scale guard.
 
@@ -685,8 +712,11 @@ class RobustCorrespondences:
                  masses: np.ndarray | None = None, start: np.ndarray | None = None,
                  scale_bounds: tuple[float, float] | None = None, guard=None,
                  leash_mm: float | np.ndarray = 0.0, reject=None,
-                 groups: np.ndarray | None = None) -> None:
+                 groups: np.ndarray | None = None, adjacency=None,
+                 fill_iterations: int = 0) -> None:
         self.inner = inner
+        self.adjacency = adjacency
+        self.fill_iterations = int(fill_iterations)
         self.groups = None if groups is None else np.asarray(groups, np.int64)
         self.reject = reject
         self.leash_mm = np.asarray(leash_mm, float)
@@ -717,6 +747,8 @@ class RobustCorrespondences:
         if (self.scale_bounds is not None and self.guard is not None and self.guard(progress)
                 and ok.sum() > 3):
             disp = self._guard_scale(np.asarray(positions, float), disp, ok)
+        if self.adjacency is not None and self.fill_iterations > 0:
+            disp = fill_unmatched(disp, ok, self.adjacency, self.fill_iterations)
         return ImageMatches(disp, ok, np.asarray(m.similarity))
 
     def _guard_scale(self, x: np.ndarray, disp: np.ndarray, ok: np.ndarray) -> np.ndarray:
@@ -788,7 +820,7 @@ def segment(template: Template, reference_image: Volume | str | Path,
         ``"threshold"`` (:func:`threshold_start`), or None (``[segment] start``).
     """
     from .correspond.image import ImageCorrespondences
-    from .geometry.mesh import vertex_normals
+    from .geometry.mesh import vertex_adjacency, vertex_normals
     from .geometry.rigid import apply
     from .registration import register
     from .registration.target import bone_scale
@@ -931,7 +963,9 @@ def segment(template: Template, reference_image: Volume | str | Path,
         leash_mm=leash_radii(start, template.vertex_bone, template.n_bones, leash,
                              float(opts["leash_relative"])),
         reject=lambda p: level_of(p, n_lv) in gated,
-        groups=template.vertex_bone if opts["gate_per_bone"] else None)
+        groups=template.vertex_bone if opts["gate_per_bone"] else None,
+        adjacency=vertex_adjacency(template.faces, template.n_vertices),
+        fill_iterations=int(opts["fill_unmatched"]))
     t0 = time.perf_counter()
     reg = register(template, None, cfg, correspondences=corr, initial_transform=T0,
                    progress=progress)
