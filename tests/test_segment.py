@@ -563,3 +563,45 @@ def test_learnt_features_carry_only_with_the_same_edge_contrast(shared_data: Pat
     assert res.metrics["feature"] == "edges"
     assert res.metrics["feature_choice"]["carries"] is False
     assert res.metrics["intensity"]["reference"] == {"intensity": "not read (edges)"}
+
+
+def test_fill_unmatched_matches_a_loop_and_moves_with_the_neighbours():
+    """The harmonic fill-in equals a vertex-by-vertex Jacobi loop; matched vertices keep
+    their displacement; on a mesh where only one end is matched with a uniform shift, the
+    unmatched vertices next to it take nearly that shift (not 0: no pinning), farther ones
+    less; no sweeps (or nothing matched) leaves the unmatched at 0."""
+    from skelmorph.geometry.mesh import vertex_adjacency
+    from skelmorph.segment import fill_unmatched
+
+    n_x, n_y = 12, 3  # a strip of triangles
+    grid = np.arange(n_x * n_y).reshape(n_x, n_y)
+    faces = np.concatenate([np.stack([grid[:-1, :-1].ravel(), grid[1:, :-1].ravel(),
+                                      grid[:-1, 1:].ravel()], 1),
+                            np.stack([grid[1:, :-1].ravel(), grid[1:, 1:].ravel(),
+                                      grid[:-1, 1:].ravel()], 1)])
+    n = n_x * n_y
+    rng = np.random.default_rng(0)
+    disp = rng.normal(size=(n, 3))
+    valid = rng.random(n) < 0.6
+    A = vertex_adjacency(faces, n)
+    fast = fill_unmatched(disp, valid, A, 7)
+    slow = np.where(valid[:, None], disp, 0.0)
+    neighbours = [set() for _ in range(n)]
+    for a, b, c in faces:
+        for i, j in ((a, b), (b, c), (c, a)):
+            neighbours[i].add(j)
+            neighbours[j].add(i)
+    for _ in range(7):
+        prev = slow.copy()
+        for i in range(n):
+            if not valid[i]:
+                slow[i] = np.mean([prev[j] for j in neighbours[i]], axis=0)
+    assert np.allclose(fast, slow, atol=1e-12)
+    assert np.array_equal(fast[valid], disp[valid])
+    end = np.zeros(n, bool)
+    end[grid[:3].ravel()] = True  # the first three rows matched, shifted by (1, 0, 0)
+    shift = np.where(end[:, None], [1.0, 0.0, 0.0], 0.0)
+    filled = fill_unmatched(shift, end, A, 10)[:, 0].reshape(n_x, n_y).mean(1)
+    assert filled[3] > 0.6 and np.all(np.diff(filled[3:]) < 0) and filled[-1] >= 0
+    assert np.array_equal(fill_unmatched(shift, end, A, 0), shift)
+    assert not fill_unmatched(disp, np.zeros(n, bool), A, 10).any()

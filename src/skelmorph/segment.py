@@ -192,6 +192,9 @@ def image_config(config: str | Path | Mapping | None = None, template: Template 
         if seg[key] not in choices:
             raise TemplateError(f"segment.{key} = {seg[key]!r} unknown: use one of "
                                 f"{', '.join(map(repr, choices))}")
+    if not (isinstance(seg["fill_unmatched"], int) and seg["fill_unmatched"] >= 0):
+        raise TemplateError("segment.fill_unmatched must be an integer >= 0 (sweeps), got "
+                            f"{seg['fill_unmatched']!r}")
     if not seg["carry_contrast_ratio"] >= 1.0:
         raise TemplateError("segment.carry_contrast_ratio must be >= 1 (a factor), got "
                             f"{seg['carry_contrast_ratio']}")
