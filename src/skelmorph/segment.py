@@ -903,11 +903,12 @@ def segment(template: Template, reference_image: Volume | str | Path,
         raise ImageError(f"the reference image looks like {mode_ref.upper()} and the target "
                          f"like {mode_tgt.upper()}; set [segment] intensity to compare them")
     band = float(opts["band_mm"])
-    carry = learnt_features_carry(ref_img, tgt_img, reference_positions=ref_pos, start=start,
-                                  faces=template.faces, band_mm=band,
-                                  contrast_ratio=float(opts["carry_contrast_ratio"]),
-                                  mode=mode_tgt)
-    opts["feature"] = choose_feature(opts["feature"], mode_tgt, carry["carries"])
+    carry = (learnt_features_carry(ref_img, tgt_img, reference_positions=ref_pos,
+                                   start=start, faces=template.faces, band_mm=band,
+                                   contrast_ratio=float(opts["carry_contrast_ratio"]),
+                                   mode=mode_tgt)
+             if opts["feature"] == "auto" else {"carries": None, "why": "feature given"})
+    opts["feature"] = choose_feature(opts["feature"], mode_tgt, bool(carry["carries"]))
     edges = opts["feature"] == "edges"  # read in the target alone: its voxel sets the scale
     if edges and not opts["initial_scale_given"]:
         cfg["initial"]["scale"] = True  # goals on the target's own edges: scale is safe
