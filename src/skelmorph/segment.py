@@ -131,7 +131,9 @@ SEGMENT_DEFAULTS: dict[str, Any] = {
                                   # centroid at the start (a start's error grows with it)
     "fill_unmatched": 10,         # an unmatched (or rejected) vertex moves with its
                                   # neighbours: this many sweeps of their mean
-                                  # (fill_unmatched; 0: it stays, pinning its cluster)
+                                  # (fill_unmatched; 0: it stays, pinning its cluster) ...
+    "fill_max_voxel_mm": 2.0,     # ... where the features' voxel is at most this (mm): at
+                                  # 3 mm a vertebra's thin parts are one voxel, unchecked
     "scale_min": 0.7,             # whole-skeleton level: its scale is kept in
     "scale_max": 1.4,             # [scale_min, scale_max] of the start's
     "crop": True,                 # features only in a box around the template (+ margin)
@@ -674,7 +676,10 @@ def fill_unmatched(displacement: np.ndarray, valid: np.ndarray, adjacency,
     ClustersLevel`), so an unmatched vertex left at 0 pins its cluster where it is; on the
     1.5 mm CT pairs a quarter of the vertices found no edge or were gated, and the fine
     levels crept (issue 15 trace: goals 0.6-0.8 mm from the truth, the surface still
-    1.05-1.13 mm from it after 30 iterations per level)."""
+    1.05-1.13 mm from it after 30 iterations per level). :func:`segment` fills only where
+    the features' voxel is at most ``[segment] fill_max_voxel_mm`` (2 mm): on the 3 mm CT
+    and MRI vertebra pairs the unmatched vertices are the thin parts the image does not
+    resolve, and the template's own shape there (pinned) was the better guess."""
     d = np.where(np.asarray(valid)[:, None], np.asarray(displacement, float), 0.0)
     free = ~np.asarray(valid, bool)
     if iterations <= 0 or not free.any() or free.all():
@@ -969,7 +974,8 @@ def segment(template: Template, reference_image: Volume | str | Path,
         reject=lambda p: level_of(p, n_lv) in gated,
         groups=template.vertex_bone if opts["gate_per_bone"] else None,
         adjacency=vertex_adjacency(template.faces, template.n_vertices),
-        fill_iterations=int(opts["fill_unmatched"]))
+        fill_iterations=(int(opts["fill_unmatched"])
+                         if voxel <= float(opts["fill_max_voxel_mm"]) else 0))
     t0 = time.perf_counter()
     reg = register(template, None, cfg, correspondences=corr, initial_transform=T0,
                    progress=progress)
@@ -1024,6 +1030,7 @@ def segment(template: Template, reference_image: Volume | str | Path,
         "feature_band": _band_stats(ref_feat, tgt_feat),
         "intensity": {"reference": how_ref, "target": how_tgt},
         "search_ranges_mm": (range_fn.ranges if range_fn is not None else None),
+        "fill_unmatched_sweeps": corr.fill_iterations,
         "verdicts": dict(zip(template.bone_names, bone_verdicts, strict=True)),
         "verdict_reasons": {n: c[1] for n, c in zip(template.bone_names, checks, strict=True)
                             if c[0] != "ok"},
