@@ -498,6 +498,7 @@ def test_auto_feature_reads_edges_across_ct_scans(shared_data: Path):
     res = segment(template, ct, target, initial_transform=T0, config=cfg,
                   ground_truth=truth, truth_ids={30: "vertebra"})
     assert res.metrics["feature"] == "edges"
+    assert res.metrics["fill_unmatched_sweeps"] == 10  # the target's 1.5 mm voxels
     start = res.metrics["bones"][0]["start_mean"]
     # measured 2.36 -> 1.05 mm (feature = "moments": 1.03; a resampled copy of one scan)
     assert res.metrics["mean_distance"] < 0.55 * start, (start, res.metrics["mean_distance"])
@@ -563,6 +564,7 @@ def test_learnt_features_carry_only_with_the_same_edge_contrast(shared_data: Pat
     assert res.metrics["feature"] == "edges"
     assert res.metrics["feature_choice"]["carries"] is False
     assert res.metrics["intensity"]["reference"] == {"intensity": "not read (edges)"}
+    assert res.metrics["fill_unmatched_sweeps"] == 0  # 3 mm voxels: no fill-in
 
 
 def test_fill_unmatched_matches_a_loop_and_moves_with_the_neighbours():
