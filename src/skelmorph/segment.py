@@ -605,11 +605,11 @@ def learnt_features_carry(reference: Volume, target: Volume, *,
       reference band's ranges, so a cortex ``c`` times brighter moves each order-0 / 1
       feature by about ``(c - 1)`` x its share of that range and the best match off the
       surface. Measured (issue 15 development cases, start 3 mm off, ``|ln ratio|``):
-      two subjects' 1 mm CT phantoms 0.07, two vertebrae of one real scan 0.02-0.06
-      (moments 0.43 mm / good), another person's real CT 0.33-0.80 (both 1.5 mm crops
-      0.33 / 0.41, where the moments ended 2.1-2.4 mm and the edges 1.4-1.5); the tolerance
-      ``ln 1.2 = 0.18`` lies between. The target's band is read around the start (no
-      labels): 3 mm more start error changed ``|ln ratio|`` by <= 0.1 there.
+      two subjects' 1 mm CT phantoms 0.07 (the moments: 0.43 mm, the edges 0.45-0.64),
+      two vertebrae of one real 3 mm scan 0.02-0.06, another person's real CT 0.33-0.80
+      (the two 1.5 mm crops 0.33 / 0.41, where the moments ended 2.1-2.4 mm and the edges
+      1.4-1.5); the tolerance ``ln 1.2 = 0.18`` lies between. The target's band is read
+      around the start (no labels): moving it 4.7 mm more changed ``|ln ratio|`` by <= 0.1.
     """
     out: dict = {"carries": True, "why": "one scan", "contrast_reference": None,
                  "contrast_target": None, "contrast_ratio": None}
