@@ -684,10 +684,13 @@ def fill_unmatched(displacement: np.ndarray, valid: np.ndarray, adjacency,
     free = ~np.asarray(valid, bool)
     if iterations <= 0 or not free.any() or free.all():
         return d
-    deg = np.asarray(adjacency.sum(axis=1)).ravel()
-    rows = free & (deg > 0)
+    adjacency = adjacency.tocsr()
+    deg = np.diff(adjacency.indptr)  # the entries of a row (weights 1: its neighbours)
+    rows = np.flatnonzero(free & (deg > 0))
+    sub = adjacency[rows]  # only the unmatched rows are updated
+    weight = 1.0 / np.asarray(sub.sum(axis=1)).ravel()[:, None]
     for _ in range(int(iterations)):
-        d[rows] = (adjacency @ d)[rows] / deg[rows, None]
+        d[rows] = (sub @ d) * weight
     return d
 
 
