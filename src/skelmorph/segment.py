@@ -39,6 +39,8 @@ a leash (no goal farther than ``leash_mm`` + ``leash_relative`` x the lever arm 
 vertex's start, :func:`leash_radii`), and a rigid whole-skeleton level (``[initial]
 scale = false`` by default: the start carries the scale; free by default with the edges
 feature) whose scale, if freed, is held in ``[scale_min, scale_max]`` of the start's.
+A vertex without a kept match moves with its matched neighbours (:func:`fill_unmatched`,
+at voxels <= ``fill_max_voxel_mm``) rather than pinning its shape-matching cluster.
 Each bone gets a label-free verdict
 (:func:`skelmorph.verdict.image_bone_checks`: ``ok`` / ``suspect`` / ``failed``, with
 a ground truth also ``failed`` when worse than the start) in
