@@ -37,7 +37,9 @@ Cases (real bone geometry from ``../shared/data``; the phantoms' truth is exact)
   TotalSegmentator's aorta-report test crop (T12), read from the repositories' git
   snapshots into the benchmark cache (:func:`fine_ct_data`; absent: one line says how to get
   them, and the case is skipped). Default settings, the given placement above, both
-  baselines; every pair is held out (nothing was chosen on them).
+  baselines. These seven pairs were issue 15's development pairs (the Hounsfield edges,
+  the carry check and the fill-in were built on them); **cross_scan_ct_held_out** (four
+  other template vertebrae onto the same targets) is scored once after each change.
 
 Run ``python benchmarks/bench_segment.py [--json OUT] [--cases a,b]``; ``run() -> dict``.
 """
@@ -398,7 +400,7 @@ def _scan(data: dict, image: str, labels: str):
 
 # (template scan, its label id, target scan, its label id): scans "ts3" = TotalSegmentator's
 # 3 mm example CT (S1..T11 = 26..33), "tpt" = TPTBox's 1.5 mm crop, "aor" = the aorta report's
-# 1.5 mm crop. All held out: nothing was chosen on them.
+# 1.5 mm crop. Issue 15's development pairs (the edges and the fill-in were built on them).
 FINE_PAIRS = [("ts3", 29, "tpt", 22),   # L3 -> L3 (another person, 3 mm -> 1.5 mm)
               ("ts3", 30, "tpt", 22),   # L2 -> L3
               ("ts3", 28, "tpt", 22),   # L4 -> L3
