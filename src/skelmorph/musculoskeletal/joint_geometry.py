@@ -13,15 +13,15 @@ Modenese & Renault 2021, J Biomech) fit analytical shapes to the articular surfa
 The surfaces are the **subject's own** (the dense target mesh; the registered template
 when none is given), found through the registration's vertex correspondence
 (:func:`geometric_joints`): each target vertex takes the bone of the registered
-template's nearest face. The condyles are selected **once, on the template**
-(:func:`template_joints`): the femur vertices that come within :data:`CONTACT_MM` of the
-tibia as the template's knee flexes over its range (:func:`swept_distance`), carried to
-the subject by correspondence. The trochlea is where the subject's talus faces its tibia
-(normals towards the tibia -- the tibia bone alone, not a fibula on the same body -- and
-along its long axis, on the target component the tibial plafond faces, gap within
-:data:`GAP_FACTOR` x the median: the plafond's cover; MyoLeg's 99-vertex talus is too
-coarse to carry it). No
-vertex ids by hand; nothing is fitted to the expert frames. Fits (mm):
+template's nearest face. The condyles are found **on the subject's femur by its
+geometry** (:func:`condyle_surface`): the template gives only its knee's kinematics (the
+directions its tibia takes over flexion, :func:`tibia_directions`), not vertices, so a
+coarse template (gait2392's, Rajagopal's) finds the same surface as a dense one. The
+trochlea is where the subject's talus faces its tibia (normals towards the tibia -- the
+tibia bone alone, not a fibula on the same body -- and along its long axis, on the
+target component the tibial plafond faces, gap within :data:`GAP_FACTOR` x the median:
+the plafond's cover; MyoLeg's 99-vertex talus is too coarse to carry it). No vertex
+ids by hand; nothing is fitted to the expert frames. Fits (mm):
 
 * sphere: algebraic ``|x|^2 = 2 c.x + k`` least squares, then the geometric residuals
   ``|x - c| - r`` by Levenberg-Marquardt (``scipy.optimize.least_squares``);
@@ -46,11 +46,11 @@ from ..geometry.mesh import vertex_normals
 from ..model import Template, TemplateError
 from .data import MusculoskeletalModel
 
-__all__ = ["CONTACT_MM", "GAP_FACTOR", "JOINTS", "TROCHLEA_REACH_MM", "Cylinder",
-           "GeometricJoint", "TemplateJoints", "bones_on", "condyle_vertices", "fit_circle",
-           "fit_cylinder", "fit_sphere", "geometric_joints", "geometric_placement",
-           "orthonormal", "place_joints", "swept_distance", "swept_gaps", "template_joints",
-           "trimmed_cylinder"]
+__all__ = ["CONDYLE_DEPTH_MM", "CONDYLE_REACH_MM", "GAP_FACTOR", "JOINTS",
+           "TROCHLEA_REACH_MM", "Cylinder", "GeometricJoint", "TemplateJoints", "bones_on",
+           "condyle_surface", "convex_hull_depth", "fit_circle", "fit_cylinder", "fit_sphere",
+           "geometric_joints", "geometric_placement", "orthonormal", "place_joints",
+           "template_joints", "tibia_directions", "trimmed_cylinder"]
 
 @dataclass
 class Cylinder:
@@ -155,12 +155,16 @@ SNAP_MM = 3.0
 #: Normals "agree" / "face" within 60 deg (STAPLE's talus: trochlea normals within 60 deg
 #: of the tibia's axis).
 FACING_COS = 0.5
-#: Knee, template side: a femur vertex is on the condyles' tibial articular surface when,
-#: at some angle of the template's knee flexion over its range, it comes within this
-#: distance (mm) of the tibia beyond the joint's closest gap at that angle
-#: (:func:`condyle_vertices`; MyoLeg's bones carry no cartilage; their closest gap at the
-#: ankle is 2.8 mm). Chosen on LHDL_CT and ICL_MRI; JIA_MRI and TLEM2_CT held out.
-CONTACT_MM = 3.0
+#: Knee, subject side: a femur vertex is on the condyles' articular surface only when it
+#: lies within this depth (mm, on a femur of the template's size: scaled with the femur)
+#: of the femur's convex hull (:func:`condyle_surface`; the intercondylar notch and the
+#: popliteal surface lie deeper). Chosen looking at all four lower-limb subjects (1, 2,
+#: 3 mm tried; 2 and 3 within 0.6 mm of each other).
+CONDYLE_DEPTH_MM = 2.0
+#: Knee, subject side: the condyles are looked for within this distance (mm, scaled with
+#: the femur) of the knee pivot (first pass: the template's carried with the distal femur;
+#: second: the first fit's centre); it keeps the femoral head, also on the hull, out.
+CONDYLE_REACH_MM = 60.0
 #: Ankle, subject side: a talus vertex facing the tibia is on the trochlea when its gap to
 #: the tibia is at most this times the median gap of the facing vertices (the subject's own
 #: joint space: ~3 mm on CT, ~5 mm on MRI). Chosen on LHDL_CT and ICL_MRI.
@@ -196,13 +200,14 @@ class GeometricJoint:
 class TemplateJoints:
     """What the template tells once (mm, world, reference pose): per label of
     :data:`JOINTS` the bones of the fitted and the neighbouring body, the joint's anchor and
-    hinge axis; the femur vertices (global ids) of the condyles' articular surface
-    (:func:`swept_distance` <= :data:`CONTACT_MM`)."""
+    hinge axis; ``tibia`` (S, 3): the unit directions its tibia's long axis takes, seen
+    from the femur at its reference pose, as the knee flexes over its range
+    (:func:`tibia_directions`)."""
 
     bones: dict[str, tuple[list[str], list[str]]]
     anchors: dict[str, np.ndarray]
     axes: dict[str, np.ndarray]
-    condyles: np.ndarray
+    tibia: np.ndarray
 
 
 def bones_on(template: Template, body: str) -> list[str]:
@@ -236,20 +241,93 @@ def template_joints(template: Template, m, model: MusculoskeletalModel,
     lo, hi = m.jnt_range[m.joint(JOINTS["knee"][2]).id]
     W = _mujoco_frames(m, template, fem, tib, JOINTS["knee"][2], np.linspace(lo, hi, angles))
     return TemplateJoints(bones, out_anchor, axes,
-                          condyle_vertices(template, fem, swept_gaps(template, fem, tib, W)))
+                          tibia_directions(W, out_anchor["ankle"] - out_anchor["knee"]))
 
 
-def condyle_vertices(template: Template, femur: str, gaps: np.ndarray) -> np.ndarray:
-    """Global ids of the ``femur`` bone's vertices on the condyles' tibial surface: those
-    within :data:`CONTACT_MM` of the tibia beyond the closest gap at the same angle,
-    ``d_i(q) <= min_j d_j(q) + CONTACT_MM`` at some ``q`` (``gaps`` (S, n) mm:
-    :func:`swept_gaps`). A template whose kinematics keep the bones apart (gait2392's: its
-    coarse tibia 0.3-5 mm from the femur, 9 vertices within 3 mm over the whole flexion)
-    still gets each angle's contact patch, the distal condyles at extension and the
-    posterior ones in flexion; MyoLeg's (closest gap 0.01-0.2 mm) hardly changes."""
-    g = np.asarray(gaps, dtype=float)
-    near = (g <= g.min(axis=1, keepdims=True) + CONTACT_MM).any(axis=0)
-    return template.bone_vertices(femur)[near]
+def tibia_directions(W: np.ndarray, down: np.ndarray) -> np.ndarray:
+    """Unit directions (S, 3) of the tibia's long axis ``down`` (3,) (knee to ankle, world,
+    reference pose) seen from the femur held at its reference pose, at each of the poses
+    ``W`` (S + 1, 2, 4, 4): the world transforms (mm) of the femur's and the tibia's bodies,
+    ``W[0]`` at the reference pose, ``W[1:]`` over the knee's flexion:
+    ``R_f(0) R_f(q)^-1 R_t(q) R_t(0)^-1 down`` (the template's own kinematics, whatever its
+    flexion sign or range)."""
+    W = np.asarray(W, dtype=float)
+    M = W[0, 0, :3, :3] @ np.linalg.inv(W[1:, 0, :3, :3]) @ W[1:, 1, :3, :3] @ np.linalg.inv(
+        W[0, 1, :3, :3])
+    d = M @ (np.asarray(down, dtype=float) / np.linalg.norm(down))
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def convex_hull_depth(points: np.ndarray, query: np.ndarray) -> np.ndarray:
+    """Depth (mm, >= 0 up to rounding) of each ``query`` point (k, 3) inside the convex hull
+    of ``points`` (n, 3): ``-max_f (n_f . x + d_f)`` over the hull's facet planes (outward
+    unit normals ``n_f``); 0 on the hull."""
+    from scipy.spatial import ConvexHull
+
+    E = ConvexHull(np.asarray(points, dtype=float)).equations
+    Q = np.asarray(query, dtype=float).reshape(-1, 3)
+    out = np.empty(len(Q))
+    for i in range(0, len(Q), 2048):  # (chunk, facets) at a time
+        out[i:i + 2048] = -(Q[i:i + 2048] @ E[:, :3].T + E[:, 3]).max(axis=1)
+    return out
+
+
+def _angles_about(v: np.ndarray, axis: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """Signed angles (rad, in (-pi, pi]) about unit ``axis`` from ``ref`` (3,) to each of
+    ``v`` (k, 3), both projected onto the plane normal to ``axis``."""
+    B = orthonormal(axis)
+    p, r = np.asarray(v, dtype=float) @ B.T, B @ np.asarray(ref, dtype=float)
+    return np.angle((p[:, 0] + 1j * p[:, 1]) * (r[0] - 1j * r[1]))
+
+
+def condyle_surface(V: np.ndarray, normals: np.ndarray, pivot: np.ndarray, axis: np.ndarray,
+                    tibia: np.ndarray, scale: float = 1.0, passes: int = 2
+                    ) -> GeometricJoint | None:
+    """The knee from the femoral condyles found on the femur's own geometry (mm).
+
+    V, normals : the subject's femur vertices (n, 3) and unit outward normals.
+    pivot, axis : the template's knee pivot and hinge axis carried to the subject (a start).
+    tibia : the tibia's directions over the knee's flexion, in the same frame
+        (:func:`tibia_directions` turned with the femur).
+    scale : the femur's size over the template's (scales the thresholds in mm).
+
+    The tibial plateau is nearly a plane normal to the tibia's long axis ``d(q)``; as the
+    knee flexes it rolls around the condyles, so the articular surface is where the distal
+    femur meets its **supporting planes** in the directions ``d(q)``: vertices (1) within
+    :data:`CONDYLE_DEPTH_MM` of the femur's convex hull (:func:`convex_hull_depth`; the
+    intercondylar notch and the popliteal surface lie inside it; two convex condyles side
+    by side are both on it), (2) whose normal, turned about the hinge axis, lies in the
+    sector of angles the directions ``d(q)`` sweep over the template's range (the distal
+    condyles at extension to the posterior ones at full flexion; the patellar groove faces
+    the other way), (3) within 60 deg of the plane normal to the axis (not the epicondyles'
+    sides, :data:`FACING_COS`) and (4) within :data:`CONDYLE_REACH_MM` of the pivot (not the
+    femoral head). A trimmed cylinder (:func:`_centred`) through them gives the axis and the
+    centre midway between the condyles; ``passes`` - 1 more selections start from the
+    previous fit's centre and axis (a carried pivot 10-15 mm off changes the selection
+    little after one). Nothing depends on the template's mesh density. None with fewer than
+    10 vertices."""
+    V = np.asarray(V, dtype=float).reshape(-1, 3)
+    nv = np.asarray(normals, dtype=float).reshape(-1, 3)
+    depth = None
+    g = None
+    c, a = np.asarray(pivot, dtype=float), np.asarray(axis, dtype=float) / np.linalg.norm(axis)
+    for _ in range(passes):
+        ref = tibia[0]
+        sweep = _angles_about(tibia, a, ref)
+        turn = _angles_about(nv, a, ref)
+        cand = ((np.abs(nv @ a) <= FACING_COS) & (turn >= sweep.min()) & (turn <= sweep.max())
+                & (np.linalg.norm(V - c, axis=1) <= CONDYLE_REACH_MM * scale))
+        if depth is None:
+            depth = np.full(len(V), np.inf)
+        todo = cand & ~np.isfinite(depth)
+        if todo.any():
+            depth[todo] = convex_hull_depth(V, V[todo])
+        sel = cand & (depth <= CONDYLE_DEPTH_MM * scale)
+        if sel.sum() < 10:
+            return g
+        g = _centred(V[sel], a)
+        c, a = g.centre, g.axis
+    return g
 
 
 def _rigid(template: Template, positions: np.ndarray, bones: list[str],
@@ -332,8 +410,12 @@ def geometric_joints(template: Template, tj: TemplateJoints, positions: np.ndarr
     Every target vertex is given the bone of the registered template's face nearest it
     (within :data:`SNAP_MM`, normals agreeing; without a target, each vertex its own), and
     a connected component of the target that is mostly one bone is all that bone.
-    Knee: the femur's target vertices whose nearest face lies mostly on the template's
-    condyle surface (barycentric weight >= 1/2).
+    Knee: :func:`condyle_surface` on the femur's target vertices, started from the
+    template's pivot carried rigidly with the distal femur (:func:`_rigid`, its vertices
+    within :data:`CONDYLE_REACH_MM`) and its axis and tibia directions turned with the whole
+    femur, the
+    thresholds scaled by the femur's size (RMS spread of its registered vertices over the
+    template's).
     Ankle: the target vertices off the tibia's body, within :data:`TROCHLEA_REACH_MM` of
     the template's ankle pivot carried rigidly with the distal tibia (:func:`_rigid`),
     facing the tibia bone (normal within 60 deg of the direction to its nearest point and
@@ -348,11 +430,9 @@ def geometric_joints(template: Template, tj: TemplateJoints, positions: np.ndarr
     V, F = (X, template.faces) if target is None else (np.asarray(target[0], dtype=float),
                                                        np.asarray(target[1]))
     faces = template.faces
-    inside = np.zeros(len(X))
-    inside[tj.condyles] = 1.0
     nv = vertex_normals(V, F)
     if target is None:  # the registered template itself: each vertex is its own
-        bone, weight = template.vertex_bone.copy(), inside
+        bone = template.vertex_bone.copy()
     else:
         cp = TriangleBVH(X, faces).query(V, max_distance=SNAP_MM)
         ok = cp.face >= 0
@@ -361,20 +441,24 @@ def geometric_joints(template: Template, tj: TemplateJoints, positions: np.ndarr
         bone = np.full(len(V), -1)
         bone[ok] = template.vertex_bone[faces[cp.face[ok], 0]]
         bone = _whole_components(bone, F, len(template.bone_names))
-        weight = np.zeros(len(V))  # barycentric weight of the condyle vertices
-        weight[ok] = np.einsum("ij,ij->i", cp.barycentric[ok], inside[faces[cp.face[ok]]])
     index = {b: i for i, b in enumerate(template.bone_names)}
 
     def on(bones: list[str]) -> np.ndarray:
         return np.isin(bone, [index[b] for b in bones])
 
     out = {}
-    # knee: the condyles
+    # knee: the condyles, on the femur's geometry, from the template's knee kinematics
     own, _ = tj.bones["knee"]
-    sel = on(own) & (weight >= 0.5)
-    a0 = _rotation(template, X, own) @ tj.axes["knee"]
-    if sel.sum() >= 10:
-        out["knee"] = _centred(V[sel], a0)
+    fem = on(own)
+    if fem.sum() >= 10:
+        T = _rigid(template, X, own, tj.anchors["knee"], CONDYLE_REACH_MM)
+        R = _rotation(template, X, own)
+        vid = np.concatenate([template.bone_vertices(b) for b in own])
+        size = float(np.sqrt(X[vid].var(axis=0).sum() / template.rest[vid].var(axis=0).sum()))
+        g = condyle_surface(V[fem], nv[fem], T[:3, :3] @ tj.anchors["knee"] + T[:3, 3],
+                            R @ tj.axes["knee"], tj.tibia @ R.T, size)
+        if g is not None:
+            out["knee"] = g
     # ankle: the trochlea, where the talus faces the tibial plafond: off the tibia, within
     # TROCHLEA_REACH_MM of the ankle pivot carried rigidly with the distal tibia, on the
     # target component the plafond faces (not by the talus's label: gait2392's 99-vertex
@@ -519,31 +603,3 @@ def _mujoco_frames(m, template: Template, bone: str, other: str, joint: str,
             W[i, k, :3, :3] = d.xmat[b].reshape(3, 3)
             W[i, k, :3, 3] = d.xpos[b] * scale
     return W
-
-
-def swept_distance(m, template: Template, bone: str, other: str, joint: str,
-                   angles: np.ndarray) -> np.ndarray:
-    """Per vertex of ``bone`` (its template order), the smallest distance (mm) to the
-    surface of ``other`` as the MuJoCo model ``m`` (the template's, reference pose = the
-    template's rest) moves ``joint`` over ``angles`` (rad; coupled joints follow): the
-    minimum over the angles of :func:`swept_gaps`."""
-    return swept_gaps(template, bone, other,
-                      _mujoco_frames(m, template, bone, other, joint, angles)).min(axis=0)
-
-
-def swept_gaps(template: Template, bone: str, other: str, W: np.ndarray) -> np.ndarray:
-    """Distances (S, n) mm from each vertex of ``bone`` to the surface of ``other`` at each
-    of the poses ``W`` (S + 1, 2, 4, 4): the world transforms (mm) of ``bone``'s and
-    ``other``'s bodies, ``W[0]`` at the template's reference pose (its rest), ``W[1:]`` the
-    swept poses; ``x' = W_o(0) W_o(q)^-1 W_b(q) W_b(0)^-1 x`` takes the bone's vertices
-    into ``other``'s reference frame (MuJoCo: :func:`swept_distance`; OpenSim templates:
-    :func:`.osim_template.osim_template_joints`)."""
-    from ..geometry.closest import TriangleBVH
-
-    W = np.asarray(W, dtype=float)
-    x = template.bone_mesh(bone)[0]
-    vo, fo = template.bone_mesh(other)
-    tree = TriangleBVH(vo, fo)
-    M = W[0, 1] @ np.linalg.inv(W[1:, 1]) @ W[1:, 0] @ np.linalg.inv(W[0, 0])  # (S, 4, 4)
-    moved = np.einsum("sij,nj->sni", M[:, :3, :3], x) + M[:, None, :3, 3]
-    return tree.query(moved.reshape(-1, 3)).distance.reshape(len(M), len(x))

@@ -39,7 +39,7 @@ translation and its translation functions (the knee's roll-back) are scaled by t
 parent's size ratio ``s = det(A_p)^(1/3)`` (a joint to ground: ``G'_p`` = ground).
 With ``joints`` (``personalise``'s default, ``joint_centres="geometry"``) the knee's and
 ankle's offset frames are instead moved to the subject's articular surfaces
-(:mod:`.joint_geometry`: the template's condyle vertices from its own knee kinematics,
+(:mod:`.joint_geometry`: the condyles on the subject's femur from the template's knee kinematics,
 :func:`osim_template_joints`) by :func:`placed_offsets`: both frames turn by the smallest
 rotation taking the coordinate's axis to the fitted one (same sign), the child frame's
 origin is the fitted centre on the child body and the parent's is put so that the joint's
@@ -667,8 +667,8 @@ def osim_template_joints(src: OsimMusculoskeletal, template: Template, angles: i
     """:class:`.joint_geometry.TemplateJoints` of an OpenSim template ``src`` (``template``:
     its bones as registered, e.g. a :meth:`~skelmorph.model.Template.select_bones` subset):
     per label of :data:`.joint_geometry.JOINTS` the bones, the joint's anchor and its world
-    axis (:func:`flexion_axis_world`); the femur vertices near the tibia
-    (:func:`.joint_geometry.condyle_vertices`) as the knee flexes over its range
+    axis (:func:`flexion_axis_world`); the tibia's directions seen from the femur
+    (:func:`.joint_geometry.tibia_directions`) as the knee flexes over its range
     (``angles`` values; the parent held, the child at ``Bp P X(q) C^-1``, the model's own
     translation functions). None when the template lacks a knee or ankle (or their bones)."""
     from ..formats.opensim import joint_motion
@@ -676,8 +676,7 @@ def osim_template_joints(src: OsimMusculoskeletal, template: Template, angles: i
         JOINTS,
         TemplateJoints,
         bones_on,
-        condyle_vertices,
-        swept_gaps,
+        tibia_directions,
     )
 
     om = src.template.metadata["opensim"]
@@ -706,9 +705,8 @@ def osim_template_joints(src: OsimMusculoskeletal, template: Template, angles: i
     parent = np.repeat(Bp[None], len(qs), axis=0)
     femur_is_parent = j["parent_body"] == JOINTS["knee"][0]
     W = np.stack([parent, child] if femur_is_parent else [child, parent], axis=1)
-    fem, tib = bones["knee"][0][0], bones["knee"][1][0]
     return TemplateJoints(bones, out_anchor, axes,
-                          condyle_vertices(template, fem, swept_gaps(template, fem, tib, W)))
+                          tibia_directions(W, out_anchor["ankle"] - out_anchor["knee"]))
 
 
 def _carry_curves(src, sub, moving, fit, offsets, B0, B1, to_mm, joint_motion) -> set[int]:
