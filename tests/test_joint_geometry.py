@@ -101,44 +101,51 @@ def myoleg():
     return t, spec, msk, compile_spec(spec)
 
 
-def test_swept_distance_equals_a_slow_reference(myoleg):
-    """Femur vertices' distance to the tibia over knee flexion: the vectorised sweep against
-    posing the model angle by angle and the brute-force closest points."""
+def test_tibia_directions_equal_a_slow_reference(myoleg):
+    """The tibia's long axis seen from the femur over knee flexion: the vectorised sweep
+    against posing the model angle by angle and mapping MuJoCo's own knee and ankle joint
+    anchors into the femur's reference frame."""
     import mujoco
 
-    from skelmorph.geometry.closest import closest_points_reference
     from skelmorph.musculoskeletal.mjcf_model import apply_couplings, reference_qpos
 
     t, _, _, m = myoleg
-    angles = np.radians([0.0, 45.0, 110.0])
-    fast = jg.swept_distance(m, t, "r_femur", "r_tibia", "knee_angle_r", angles)
-    fem = t.bone_mesh("r_femur")[0]
-    tib, tf = t.bone_mesh("r_tibia")
-    sub = np.arange(0, len(fem), 7)
+    angles = np.radians([-100.0, -45.0, 0.0, 5.0])
+    W = jg._mujoco_frames(m, t, "r_femur", "r_tibia", "knee_angle_r", angles)
     d = mujoco.MjData(m)
+    q0 = reference_qpos(m)
 
-    def world(q, body):
+    def pose(q):
         d.qpos[:] = q
         mujoco.mj_kinematics(m, d)
-        W = np.eye(4)
-        W[:3, :3] = d.xmat[m.body(body).id].reshape(3, 3)
-        W[:3, 3] = d.xpos[m.body(body).id] * 1000.0
-        return W
+        F = np.eye(4)
+        F[:3, :3] = d.xmat[m.body("femur_r").id].reshape(3, 3)
+        F[:3, 3] = d.xpos[m.body("femur_r").id]
+        return F, np.array(d.xanchor[m.joint("knee_angle_r").id]), np.array(
+            d.xanchor[m.joint("ankle_angle_r").id])
 
-    q0 = reference_qpos(m)
-    slow = np.full(len(sub), np.inf)
-    for a in angles:
+    F0, k0, a0 = pose(q0)
+    fast = jg.tibia_directions(W, a0 - k0)
+    for i, a in enumerate(angles):
         q = q0.copy()
         q[m.jnt_qposadr[m.joint("knee_angle_r").id]] = a
-        q = apply_couplings(m, q[None])[0]
-        # the tibia moved by the knee, seen from the femur (fixed at its reference pose)
-        M = world(q0, "femur_r") @ np.linalg.inv(world(q, "femur_r")) @ world(
-            q, "tibia_r") @ np.linalg.inv(world(q0, "tibia_r"))
-        moved = tib @ M[:3, :3].T + M[:3, 3]
-        for i, j in enumerate(sub):
-            slow[i] = min(slow[i], closest_points_reference(fem[j][None], moved, tf).distance[0])
-    assert np.allclose(fast[sub], slow, atol=1e-6)
-    assert (fast <= jg.CONTACT_MM).sum() >= 20  # both condyles, distal and posterior
+        F, k, an = pose(apply_couplings(m, q[None])[0])
+        M = F0 @ np.linalg.inv(F)  # the world at angle a into the femur's reference frame
+        v = M[:3, :3] @ (an - k)
+        assert np.linalg.norm(fast[i] - v / np.linalg.norm(v)) < 1e-9
+    # 100 deg of flexion turns the tibia by about as much (MyoLeg's knee rotations coupled to
+    # flexion add some: measured 109 deg)
+    turn = np.degrees(np.arccos(np.clip(fast[0] @ fast[2], -1, 1)))
+    assert 95.0 < turn < 115.0
+
+
+def test_convex_hull_depth_of_a_box():
+    """Depth inside the hull of a box's corners and a few points inside: exact planes."""
+    corners = np.array([[x, y, z] for x in (0, 10) for y in (0, 20) for z in (0, 30)], float)
+    inner = np.random.default_rng(3).uniform([1, 1, 1], [9, 19, 29], (50, 3))
+    q = np.array([[2.0, 10.0, 15.0], [5.0, 19.5, 15.0], [10.0, 5.0, 5.0]])
+    depth = jg.convex_hull_depth(np.vstack([corners, inner]), q)
+    assert np.allclose(depth, [2.0, 0.5, 0.0], atol=1e-9)
 
 
 def test_identity_gives_the_template_geometry_and_keeps_flexion_signs(myoleg):
@@ -238,6 +245,30 @@ def test_on_a_real_subject_the_geometric_knee_and_ankle_are_near_the_experts(low
         ax = invert(res.alignment)[:3, :3] @ _world_axis(res.model, j)
         assert np.degrees(np.arccos(min(1.0, abs(ax @ expert[k].matrix[:3, 2])))) < 4.0, k
     assert res.check["finite"]
+    # the condyles are found on the subject's femur, not on the template's mesh: the same
+    # registration seen through a template decimated to a half and a quarter of its
+    # vertices (each carried where the registration moves its nearest point of the full
+    # template) gives the same knee (measured 2026-12-22 on the full schedule's LHDL_CT and
+    # ICL_MRI registrations, MyoLeg and gait2392: identical)
+    from skelmorph.geometry.closest import TriangleBVH
+    from skelmorph.musculoskeletal.mjcf_model import compile_spec, read_mjcf_model
+
+    t = res.registration.source
+    spec = datasets.myoleg_spec()
+    Yw = apply(res.alignment, res.registration.template.rest)
+    target = (apply(res.alignment, auto.rest), auto.faces)
+    full = jg.geometric_joints(t, jg.template_joints(
+        t, compile_spec(spec), read_mjcf_model(spec, t.metadata["bone_body"])), Yw, target)
+    for share in (0.5, 0.25):
+        t2 = datasets.decimate(t, int(share * t.n_vertices))
+        assert t2.n_vertices < 0.6 * t.n_vertices
+        cp = TriangleBVH(t.rest, t.faces).query(t2.rest)
+        Y2 = np.einsum("ij,ijk->ik", cp.barycentric, Yw[t.faces[cp.face]])
+        tj2 = jg.template_joints(t2, compile_spec(spec),
+                                 read_mjcf_model(spec, t2.metadata["bone_body"]))
+        coarse = jg.geometric_joints(t2, tj2, Y2, target)
+        assert np.linalg.norm(coarse["knee"].centre - full["knee"].centre) < 0.1, share
+        assert abs(coarse["knee"].axis @ full["knee"].axis) > np.cos(np.radians(0.1)), share
 
 
 def _world_axis(m, joint: str) -> np.ndarray:
