@@ -63,6 +63,37 @@ def test_points_follow_any_affine_exactly_and_flat_patches_fall_back_to_the_simi
     assert np.abs(moved - [0.0, 0.0, 12.0]).max() < 1e-6
 
 
+def test_sites_stay_on_the_registered_surface_and_equal_a_slow_reference():
+    """:func:`carry_sites` against the brute-force closest point and the formula written
+    out; exact under an affine; a point on a coarse mesh's long triangle lands on the moved
+    triangle at the same barycentric place, where the 16-vertex fit alone misses it."""
+    from scipy.spatial import ConvexHull
+
+    from skelmorph.geometry.closest import closest_points_reference
+
+    rng = np.random.default_rng(5)
+    V = rng.normal(size=(42, 3))
+    V /= np.linalg.norm(V, axis=1, keepdims=True)
+    F = ConvexHull(V).simplices  # 42 vertices: a coarse closed mesh
+    X = V * [20.0, 20.0, 150.0]  # long triangles, as a coarse femur's shaft
+    Y = X + 4.0 * np.sin(X[:, [2, 0, 1]] / 30.0) + 0.02 * X ** 2 / 50.0
+    P = X[F[:12]].mean(axis=1) + rng.normal(0.0, 3.0, (12, 3))  # near the surface
+    got = carry_mod.carry_sites(X, Y, [F[:40], F[40:]], P)
+    A, _ = carry_mod.local_affines(X, Y, P)
+    ref = closest_points_reference(P, X, F)
+    for i in range(len(P)):
+        y = sum(ref.barycentric[i, j] * Y[F[ref.face[i], j]] for j in range(3))
+        assert np.allclose(got[i], y + A[i] @ (P[i] - ref.points[i]), atol=1e-8)
+    M = np.array([[1.1, 0.1, 0.0], [-0.05, 0.9, 0.2], [0.0, 0.1, 1.2]])
+    affine = carry_mod.carry_sites(X, X @ M.T + 7.0, [F], P)
+    assert np.abs(affine - (P @ M.T + 7.0)).max() < 1e-6
+    b = np.array([0.2, 0.3, 0.5])
+    on = np.einsum("j,njk->nk", b, X[F[:5]])  # points on five faces
+    moved = carry_mod.carry_sites(X, Y, [F], on)
+    assert np.abs(moved - np.einsum("j,njk->nk", b, Y[F[:5]])).max() < 1e-9
+    assert np.abs(carry_mod.carry_points(X, Y, on) - moved).max() > 0.1  # the fit alone
+
+
 def test_frames_rotate_with_the_polar_rotation_and_radii_scale_along_their_axes():
     rng = np.random.default_rng(1)
     X = rng.normal(size=(400, 3)) * 30.0

@@ -14,7 +14,9 @@ a patch of surface seen along its normal) the affine falls back to the similarit
 to the identity; elsewhere ``Λ = 0`` and the fit is the plain weighted affine. The point
 moves to ``p' = c_y + A (p - c_x)``: exact for any affine deformation, a point on the
 surface stays on it to the fit's accuracy, and a point off it keeps its offset in the
-bone's local deformation. A frame follows the rotation of the polar decomposition
+bone's local deformation; a site is also corrected by the fit's residual on the surface
+nearest it (:func:`carry_sites`: on a coarse mesh the fit alone misses the surface). A
+frame follows the rotation of the polar decomposition
 ``A = R P`` and a radius along a frame axis ``e`` is scaled by ``|A e|``. Everything is
 vectorised over the points (no Python loop over them).
 """
@@ -28,7 +30,8 @@ from ..geometry.polar import polar_rotations
 from ..geometry.rigid import affine_fit
 from .data import MusculoskeletalModel
 
-__all__ = ["body_affine", "carry_frames", "carry_model", "carry_points", "local_affines",
+__all__ = ["body_affine", "carry_frames", "carry_model", "carry_points", "carry_sites",
+           "local_affines",
            "mesh_volume", "pivot_body", "scaled_size", "winding_number"]
 
 #: Neighbours of each local fit (capped at the bone's vertex count).
@@ -96,6 +99,29 @@ def carry_points(source: np.ndarray, target: np.ndarray, points: np.ndarray,
     """``points`` (m, 3) mm moved by the bone's local affine deformation at each of them."""
     A, t = local_affines(source, target, points, k)
     return np.einsum("nij,nj->ni", A, np.asarray(points, dtype=float).reshape(-1, 3)) + t
+
+
+def carry_sites(source: np.ndarray, target: np.ndarray, faces: list[np.ndarray],
+                points: np.ndarray, k: int = NEIGHBOURS) -> np.ndarray:
+    """``points`` (m, 3) mm moved by the bone's local affine, corrected by that affine's
+    residual on the bone's surface nearest each point: with ``c`` the closest point of the
+    source surface (``faces``: one array per bone, indices into ``source``; barycentric
+    ``b`` on its face ``f``) and ``y(c) = sum_i b_i target[f_i]`` where the registration puts
+    it, ``p' = y(c) + A (p - c)``, i.e. ``A p + t + (y(c) - A c - t)``. A point on the surface
+    stays on the registered surface, at the same barycentric place; a point off it keeps its
+    offset through the local affine. On a coarse mesh the ``k`` nearest vertices span a large
+    patch (Rajagopal's 132-vertex femur: 136 mm along the shaft at the biceps femoris short
+    head's origin), whose affine alone misses the surface by up to 2 mm."""
+    from ..geometry.closest import TriangleBVH
+
+    X = np.asarray(source, dtype=float).reshape(-1, 3)
+    Y = np.asarray(target, dtype=float).reshape(-1, 3)
+    P = np.asarray(points, dtype=float).reshape(-1, 3)
+    A, _ = local_affines(X, Y, P, k)
+    F = np.concatenate([np.asarray(f).reshape(-1, 3) for f in faces])
+    cp = TriangleBVH(X, F).query(P)
+    on = np.einsum("nj,njk->nk", cp.barycentric, Y[F[cp.face]])
+    return on + np.einsum("nij,nj->ni", A, P - cp.points)
 
 
 def carry_frames(source: np.ndarray, target: np.ndarray, frames: np.ndarray,
@@ -178,11 +204,12 @@ def carry_model(model: MusculoskeletalModel, bones: dict[str, tuple[np.ndarray, 
       tibia's mortise the ankle's; the child's own whole-bone rotation turned LHDL_CT's
       knee axis 19 deg off the experts', this 4 deg), or for a root the polar rotation of
       the body's whole affine fit ``(A, t)`` (:func:`body_affine`);
-    * sites and joint anchors: points by the local affine (:func:`carry_points`; a joint
-      anchor by the bones of whichever of its two bodies encloses it -- the femoral head
-      around the hip centre -- else lies nearer: the knee's pivot sits in the femoral
-      condyles, not on the tibia); geoms (wrap objects,
-      contacts): frames and sizes by :func:`carry_frames`;
+    * sites: by the local affine corrected on the nearest surface (:func:`carry_sites`: a
+      point on a bone stays on it); joint anchors: by the local affine
+      (:func:`carry_points`; by the bones of whichever of its two bodies encloses it --
+      the femoral head around the hip centre -- else lies nearer: the knee's pivot sits in
+      the femoral condyles, not on the tibia); geoms (wrap objects, contacts): frames and
+      sizes by :func:`carry_frames`;
     * mass ``m' = m V' / V`` (volumes of its closed bone meshes: the template's density);
       centre of mass ``A c + t``; second moment ``C' = (m'/m) A C A^T`` with
       ``C = tr(I)/2 E - I``, so ``I' = tr(C') E - C'`` (kg mm^2).
@@ -255,8 +282,8 @@ def carry_model(model: MusculoskeletalModel, bones: dict[str, tuple[np.ndarray, 
     for body in fits:
         ks = [k for k, a in enumerate(model.attachments) if a.body == body and a.kind == "site"]
         if ks:
-            P = carry_points(fits[body][0], fits[body][1],
-                             np.array([model.attachments[k].frame[:3, 3] for k in ks]))
+            P = carry_sites(fits[body][0], fits[body][1], fits[body][5],
+                            np.array([model.attachments[k].frame[:3, 3] for k in ks]))
             sites.update(zip(ks, P, strict=True))
     for k, a in enumerate(model.attachments):
         new = out.attachments[k]
