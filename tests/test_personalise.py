@@ -63,10 +63,11 @@ def test_points_follow_any_affine_exactly_and_flat_patches_fall_back_to_the_simi
     assert np.abs(moved - [0.0, 0.0, 12.0]).max() < 1e-6
 
 
-def test_sites_stay_on_the_registered_surface_and_equal_a_slow_reference():
-    """:func:`carry_sites` against the brute-force closest point and the formula written
-    out; exact under an affine; a point on a coarse mesh's long triangle lands on the moved
-    triangle at the same barycentric place, where the 16-vertex fit alone misses it."""
+def test_sites_follow_the_finer_of_surface_and_fit_and_equal_a_slow_reference():
+    """:func:`carry_sites` against the brute-force closest point, the sorted neighbour
+    distances and the formula written out; exact under an affine; a point on a face smaller
+    than the fit's neighbourhood lands on the moved face at the same barycentric place,
+    where the 16-vertex fit alone misses it."""
     from scipy.spatial import ConvexHull
 
     from skelmorph.geometry.closest import closest_points_reference
@@ -77,21 +78,34 @@ def test_sites_stay_on_the_registered_surface_and_equal_a_slow_reference():
     F = ConvexHull(V).simplices  # 42 vertices: a coarse closed mesh
     X = V * [20.0, 20.0, 150.0]  # long triangles, as a coarse femur's shaft
     Y = X + 4.0 * np.sin(X[:, [2, 0, 1]] / 30.0) + 0.02 * X ** 2 / 50.0
-    P = X[F[:12]].mean(axis=1) + rng.normal(0.0, 3.0, (12, 3))  # near the surface
+    P = X[F].mean(axis=1) + rng.normal(0.0, 3.0, (len(F), 3))  # near the surface
     got = carry_mod.carry_sites(X, Y, [F[:40], F[40:]], P)
-    A, _ = carry_mod.local_affines(X, Y, P)
+    A, t = carry_mod.local_affines(X, Y, P)
     ref = closest_points_reference(P, X, F)
-    for i in range(len(P)):
-        y = sum(ref.barycentric[i, j] * Y[F[ref.face[i], j]] for j in range(3))
-        assert np.allclose(got[i], y + A[i] @ (P[i] - ref.points[i]), atol=1e-8)
+    took_surface = 0
+    for i, p in enumerate(P):
+        f = F[ref.face[i]]
+        edge = max(np.linalg.norm(X[f[a]] - X[f[b]]) for a, b in ((0, 1), (1, 2), (2, 0)))
+        reach = np.sort(np.linalg.norm(X - p, axis=1))[15]
+        if edge < reach:
+            took_surface += 1
+            y = sum(ref.barycentric[i, j] * Y[f[j]] for j in range(3))
+            want = y + A[i] @ (p - ref.points[i])
+        else:
+            want = A[i] @ p + t[i]
+        assert np.allclose(got[i], want, atol=1e-8)
+    assert 0 < took_surface < len(P)
     M = np.array([[1.1, 0.1, 0.0], [-0.05, 0.9, 0.2], [0.0, 0.1, 1.2]])
     affine = carry_mod.carry_sites(X, X @ M.T + 7.0, [F], P)
     assert np.abs(affine - (P @ M.T + 7.0)).max() < 1e-6
     b = np.array([0.2, 0.3, 0.5])
-    on = np.einsum("j,njk->nk", b, X[F[:5]])  # points on five faces
+    on = np.einsum("j,njk->nk", b, X[F])  # a point on every face
     moved = carry_mod.carry_sites(X, Y, [F], on)
-    assert np.abs(moved - np.einsum("j,njk->nk", b, Y[F[:5]])).max() < 1e-9
-    assert np.abs(carry_mod.carry_points(X, Y, on) - moved).max() > 0.1  # the fit alone
+    fine = np.array([np.linalg.norm(X[f] - np.roll(X[f], 1, axis=0), axis=1).max()
+                     < np.sort(np.linalg.norm(X - q, axis=1))[15] for f, q in zip(F, on, strict=True)])
+    assert fine.sum() >= 10
+    assert np.abs(moved[fine] - np.einsum("j,njk->nk", b, Y[F[fine]])).max() < 1e-9
+    assert np.abs(carry_mod.carry_points(X, Y, on[fine]) - moved[fine]).max() > 0.1
 
 
 def test_frames_rotate_with_the_polar_rotation_and_radii_scale_along_their_axes():

@@ -14,8 +14,8 @@ a patch of surface seen along its normal) the affine falls back to the similarit
 to the identity; elsewhere ``Λ = 0`` and the fit is the plain weighted affine. The point
 moves to ``p' = c_y + A (p - c_x)``: exact for any affine deformation, a point on the
 surface stays on it to the fit's accuracy, and a point off it keeps its offset in the
-bone's local deformation; a site is also corrected by the fit's residual on the surface
-nearest it (:func:`carry_sites`: on a coarse mesh the fit alone misses the surface). A
+bone's local deformation; a site where the surface is finer than the fit's neighbourhood
+follows the surface instead (:func:`carry_sites`: on a coarse mesh the fit alone misses it). A
 frame follows the rotation of the polar decomposition
 ``A = R P`` and a radius along a frame axis ``e`` is scaled by ``|A e|``. Everything is
 vectorised over the points (no Python loop over them).
@@ -103,25 +103,33 @@ def carry_points(source: np.ndarray, target: np.ndarray, points: np.ndarray,
 
 def carry_sites(source: np.ndarray, target: np.ndarray, faces: list[np.ndarray],
                 points: np.ndarray, k: int = NEIGHBOURS) -> np.ndarray:
-    """``points`` (m, 3) mm moved by the bone's local affine, corrected by that affine's
-    residual on the bone's surface nearest each point: with ``c`` the closest point of the
-    source surface (``faces``: one array per bone, indices into ``source``; barycentric
-    ``b`` on its face ``f``) and ``y(c) = sum_i b_i target[f_i]`` where the registration puts
-    it, ``p' = y(c) + A (p - c)``, i.e. ``A p + t + (y(c) - A c - t)``. A point on the surface
-    stays on the registered surface, at the same barycentric place; a point off it keeps its
-    offset through the local affine. On a coarse mesh the ``k`` nearest vertices span a large
-    patch (Rajagopal's 132-vertex femur: 136 mm along the shaft at the biceps femoris short
-    head's origin), whose affine alone misses the surface by up to 2 mm."""
+    """``points`` (m, 3) mm moved by the bone's local affine ``(A, t)`` or, where the bone's
+    surface is finer than that fit's neighbourhood, by the surface. With ``c`` the closest
+    point of the source surface (``faces``: one array per bone, indices into ``source``;
+    barycentric ``b`` on its face ``f``) and ``y(c) = sum_i b_i target[f_i]`` where the
+    registration puts it: ``p' = y(c) + A (p - c)`` when that face's longest edge is shorter
+    than the distance to the farthest of the ``k`` neighbours of the fit, else
+    ``p' = A p + t``. Both are exact under an affine; each errs as its own scale squared (a
+    linear interpolation over the face, a linear fit over the neighbourhood), so the more
+    local is taken: on Rajagopal's 132-vertex femur the 16 neighbours of the biceps femoris
+    short head's origin reach 136 mm along the shaft, its face 93 mm (the fit alone missed
+    the surface by 2 mm); gait2392's fibula has faces of ~100 mm beside 30-45 mm
+    neighbourhoods. Then a point on the surface stays on the registered surface."""
     from ..geometry.closest import TriangleBVH
 
     X = np.asarray(source, dtype=float).reshape(-1, 3)
     Y = np.asarray(target, dtype=float).reshape(-1, 3)
     P = np.asarray(points, dtype=float).reshape(-1, 3)
-    A, _ = local_affines(X, Y, P, k)
+    A, t = local_affines(X, Y, P, k)
     F = np.concatenate([np.asarray(f).reshape(-1, 3) for f in faces])
     cp = TriangleBVH(X, F).query(P)
+    tri = X[F[cp.face]]  # (m, 3, 3)
+    edge = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
+    reach = cKDTree(X).query(P, k=int(min(k, len(X))))[0].reshape(len(P), -1).max(axis=1)
     on = np.einsum("nj,njk->nk", cp.barycentric, Y[F[cp.face]])
-    return on + np.einsum("nij,nj->ni", A, P - cp.points)
+    surface = on + np.einsum("nij,nj->ni", A, P - cp.points)
+    fitted = np.einsum("nij,nj->ni", A, P) + t
+    return np.where((edge < reach)[:, None], surface, fitted)
 
 
 def carry_frames(source: np.ndarray, target: np.ndarray, frames: np.ndarray,
@@ -204,8 +212,8 @@ def carry_model(model: MusculoskeletalModel, bones: dict[str, tuple[np.ndarray, 
       tibia's mortise the ankle's; the child's own whole-bone rotation turned LHDL_CT's
       knee axis 19 deg off the experts', this 4 deg), or for a root the polar rotation of
       the body's whole affine fit ``(A, t)`` (:func:`body_affine`);
-    * sites: by the local affine corrected on the nearest surface (:func:`carry_sites`: a
-      point on a bone stays on it); joint anchors: by the local affine
+    * sites: by the local affine or, where the surface is finer, by the surface
+      (:func:`carry_sites`); joint anchors: by the local affine
       (:func:`carry_points`; by the bones of whichever of its two bodies encloses it --
       the femoral head around the hip centre -- else lies nearer: the knee's pivot sits in
       the femoral condyles, not on the tibia); geoms (wrap objects, contacts): frames and
