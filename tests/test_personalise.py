@@ -102,7 +102,8 @@ def test_sites_follow_the_finer_of_surface_and_fit_and_equal_a_slow_reference():
     on = np.einsum("j,njk->nk", b, X[F])  # a point on every face
     moved = carry_mod.carry_sites(X, Y, [F], on)
     fine = np.array([np.linalg.norm(X[f] - np.roll(X[f], 1, axis=0), axis=1).max()
-                     < np.sort(np.linalg.norm(X - q, axis=1))[15] for f, q in zip(F, on, strict=True)])
+                     < np.sort(np.linalg.norm(X - q, axis=1))[15]
+                     for f, q in zip(F, on, strict=True)])
     assert fine.sum() >= 10
     assert np.abs(moved[fine] - np.einsum("j,njk->nk", b, Y[F[fine]])).max() < 1e-9
     assert np.abs(carry_mod.carry_points(X, Y, on[fine]) - moved[fine]).max() > 0.1
