@@ -308,17 +308,15 @@ def condyle_surface(V: np.ndarray, normals: np.ndarray, pivot: np.ndarray, axis:
     10 vertices."""
     V = np.asarray(V, dtype=float).reshape(-1, 3)
     nv = np.asarray(normals, dtype=float).reshape(-1, 3)
-    depth = None
+    depth = np.full(len(V), np.inf)  # computed where first needed
     g = None
     c, a = np.asarray(pivot, dtype=float), np.asarray(axis, dtype=float) / np.linalg.norm(axis)
     for _ in range(passes):
-        ref = tibia[0]
-        sweep = _angles_about(tibia, a, ref)
-        turn = _angles_about(nv, a, ref)
+        # angles from the range's first direction (a knee's range is under 180 deg)
+        sweep = _angles_about(tibia, a, tibia[0])
+        turn = _angles_about(nv, a, tibia[0])
         cand = ((np.abs(nv @ a) <= FACING_COS) & (turn >= sweep.min()) & (turn <= sweep.max())
                 & (np.linalg.norm(V - c, axis=1) <= CONDYLE_REACH_MM * scale))
-        if depth is None:
-            depth = np.full(len(V), np.inf)
         todo = cand & ~np.isfinite(depth)
         if todo.any():
             depth[todo] = convex_hull_depth(V, V[todo])
