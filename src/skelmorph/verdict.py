@@ -27,6 +27,13 @@ keep a small residual over its last 5 % of pairs. The verdict therefore looks at
   - ``coverage``: the target area claimed by the bone (its surface the nearest, within
     ``tol``) over its own area — a bone on its neighbour's place claims little (a fused
     target hides the faces at the joints: true bones claim 0.6-1.0 of their area);
+  - ``dislocation``: how far its moving joints came apart (:func:`joint_dislocations`):
+    where the parent's and the child's similarities (those of ``deformation``) put the
+    child's joint centre, beyond the joint's allowed shift, over the larger bone's
+    diagonal, counted on the smaller bone of the joint — a phalanx slid along a fused
+    finger lies on the target (~1 mm) and claims its share of it, but its hinge no longer
+    meets its neighbour's (posed MyoHand draws: true joints <= 0.042, slid phalanges
+    0.06-0.23);
 * overall: the symmetric distance over all vertices and all target points, the share of
   target area farther than ``tol`` from the result (``uncovered``: extra anatomy, or
   bones that missed their place) and, given the start, whether the result got worse.
@@ -53,18 +60,22 @@ import numpy as np
 from .geometry.closest import TriangleBVH
 from .geometry.mesh import face_areas, face_normals, median_edge_length
 from .geometry.rigid import apply, kabsch
+from .limits import active_axes, joint_arrays
 from .model import Template
 
 #: Status thresholds. A bone is ``failed`` past a ``fail`` value, ``suspect`` past a
 #: ``suspect`` value (lengths in multiples of ``tol``). Chosen on the MyoHand demo and
 #: ``near`` results, simulated captures and one lower-limb pair; ``deformation`` after the
-#: first robustness run's extra-anatomy cases (``benchmarks/robustness.py`` measures them
-#: on held-out cases: lower limbs, the dog, partial and mirrored targets).
+#: first robustness run's extra-anatomy cases; ``dislocation`` on posed MyoHand draws
+#: 0-11 and 23-35 (386 moving joints between right bones: at most 0.042)
+#: (``benchmarks/robustness.py`` measures them on held-out cases: lower limbs, the dog,
+#: partial and mirrored targets).
 THRESHOLDS = {
     "matched": {"suspect": 0.8, "fail": 0.5},          # share of vertices on the target
     "overlap": {"suspect": 0.25, "fail": 0.4},         # share on or inside another bone
     "coverage": {"suspect": 0.55, "fail": 0.4},        # target area claimed / own area
     "deformation": {"suspect": 0.04, "fail": 0.08},    # non-similar change / bone size
+    "dislocation": {"suspect": 0.06, "fail": 0.2},     # joint centre gap / bone size
     "to_target_mean": {"suspect": 1.0, "fail": 3.0},   # x tol
     "to_target_p95": {"suspect": 4.0, "fail": 10.0},   # x tol
 }
@@ -93,6 +104,8 @@ class BoneVerdict:
     coverage: float
     deformation: float
     overlaps: str | None
+    dislocation: float = 0.0
+    dislocated_from: str | None = None  # the joint's other bone
     status: str = "ok"
     reasons: list[str] = field(default_factory=list)
     failed_checks: list[str] = field(default_factory=list)  # THRESHOLDS keys past "fail"
@@ -181,6 +194,30 @@ def global_stretch(rest: np.ndarray, positions: np.ndarray, labels: np.ndarray) 
     return total / weight if weight else np.eye(3)
 
 
+def joint_dislocations(template: Template, similarities: np.ndarray, stretch: np.ndarray,
+                       diagonals: np.ndarray) -> np.ndarray:
+    """(J,) per joint, how far it came apart (dimensionless): with ``S_b`` the similarity
+    (4x4) of bone ``b``'s template shape stretched by ``stretch`` (``P``, 3x3) onto its
+    result and ``o`` the child's joint frame origin at rest (mm),
+
+        dislocation = max(0, |S_p(P o) - S_c(P o)| - t_max) / max(d_p, d_c)
+
+    — the parent and the child disagree on where the joint is (a rotation about it moves
+    no joint centre; ``t_max`` the joint's allowed shift, ``d`` the bones' diagonals at
+    the result, mm). 0 for welded joints (no active axis): the registration does not hold
+    a welded group's bones at their joints."""
+    if not template.joints:
+        return np.zeros(0)
+    jp, jc, _, Fc, _, shift_max = joint_arrays(template)
+    o = Fc[:, :3, 3] @ np.asarray(stretch, dtype=float).T
+    S = np.asarray(similarities, dtype=float)
+    by_parent = np.einsum("jik,jk->ji", S[jp, :3, :3], o) + S[jp, :3, 3]
+    by_child = np.einsum("jik,jk->ji", S[jc, :3, :3], o) + S[jc, :3, 3]
+    gap = np.maximum(np.linalg.norm(by_parent - by_child, axis=1) - shift_max, 0.0)
+    size = np.maximum(np.maximum(diagonals[jp], diagonals[jc]), 1e-9)
+    return np.where(active_axes(template).any(axis=1), gap / size, 0.0)
+
+
 def other_bone_contact(template: Template, positions: np.ndarray, reach_mm: float
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per vertex, against the surfaces of the *other* bones (mm): the distance to the
@@ -260,13 +297,21 @@ def assess(template: Template, positions: np.ndarray, target_vertices: np.ndarra
     overlapping, hosted = _overlap_of_unplaced_partners(overlapping, other, vb, matched_b,
                                                          coverage_b)
     overlap_b = np.bincount(vb, weights=overlapping, minlength=B) / count
-    stretched = template.rest @ global_stretch(template.rest, x, vb).T
+    P = global_stretch(template.rest, x, vb)
+    stretched = template.rest @ P.T
+    similarity = np.tile(np.eye(4), (B, 1, 1))
+    diagonal = np.ones(B)
+    for b in range(B):
+        sel = vb == b
+        if sel.any():
+            similarity[b] = kabsch(stretched[sel], x[sel], scale=True)
+            diagonal[b] = float(np.linalg.norm(np.ptp(x[sel], axis=0)))
+    dislocation, dislocated_from = _dislocation_of_bones(
+        template, joint_dislocations(template, similarity, P, diagonal), diagonal)
     bones = []
     for b, name in enumerate(template.bone_names):
         sel = vb == b
-        S = kabsch(stretched[sel], x[sel], scale=True)
-        residual = np.linalg.norm(apply(S, stretched[sel]) - x[sel], axis=1)
-        diagonal = float(np.linalg.norm(np.ptp(x[sel], axis=0))) if sel.any() else 1.0
+        residual = np.linalg.norm(apply(similarity[b], stretched[sel]) - x[sel], axis=1)
         partner = other[sel & overlapping]
         partner = partner[partner >= 0]
         bones.append(BoneVerdict(
@@ -274,9 +319,12 @@ def assess(template: Template, positions: np.ndarray, target_vertices: np.ndarra
             to_target_p95=float(np.percentile(d_fwd[sel], 95)) if sel.any() else 0.0,
             matched=float(matched_b[b]), overlap=float(overlap_b[b]),
             coverage=float(coverage_b[b]),
-            deformation=float(np.sqrt((residual ** 2).mean()) / max(diagonal, 1e-9)),
+            deformation=float(np.sqrt((residual ** 2).mean()) / max(diagonal[b], 1e-9)),
             overlaps=(template.bone_names[int(np.bincount(partner).argmax())]
-                      if len(partner) else None)))
+                      if len(partner) else None),
+            dislocation=float(dislocation[b]),
+            dislocated_from=(template.bone_names[dislocated_from[b]]
+                             if dislocated_from[b] >= 0 else None)))
     for bv in bones:
         _rate(bv, tol)
     for b, a, share in hosted:
@@ -309,6 +357,25 @@ def assess(template: Template, positions: np.ndarray, target_vertices: np.ndarra
     worst = max((STATUSES.index(b.status) for b in bones), default=0)
     verdict.status = "failed" if verdict.reasons else STATUSES[worst]
     return verdict
+
+
+def _dislocation_of_bones(template: Template, per_joint: np.ndarray, diagonals: np.ndarray
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """Per bone (B,), the largest dislocation of the joints it is the smaller bone of (a
+    phalanx slides along its finger, the metacarpal does not), and that joint's other
+    bone (-1: none)."""
+    B = template.n_bones
+    worst, other = np.zeros(B), np.full(B, -1, dtype=np.int64)
+    if len(per_joint) == 0:
+        return worst, other
+    jp, jc = joint_arrays(template)[:2]
+    child_smaller = diagonals[jc] <= diagonals[jp]
+    bone = np.where(child_smaller, jc, jp)
+    partner = np.where(child_smaller, jp, jc)
+    for k in np.argsort(per_joint):  # ascending: the largest is written last
+        if per_joint[k] > 0:
+            worst[bone[k]], other[bone[k]] = per_joint[k], partner[k]
+    return worst, other
 
 
 def _overlap_of_unplaced_partners(overlapping: np.ndarray, other: np.ndarray,
@@ -357,6 +424,10 @@ def _rate(bv: BoneVerdict, tol: float) -> None:
         ("deformation", bv.deformation, True,
          f"its shape changed by {100 * bv.deformation:.1f} % of its size beyond a similarity "
          "of the skeleton's stretch (stretched onto anatomy the template lacks?)"),
+        ("dislocation", bv.dislocation, True,
+         f"its joint with bone {bv.dislocated_from} came apart by "
+         f"{100 * bv.dislocation:.0f} % of the larger bone's size (slid along a fused "
+         "target onto its neighbour's part?)"),
         ("to_target_mean", bv.to_target_mean / tol, True,
          f"mean distance to the target {bv.to_target_mean:.2f} mm"),
         ("to_target_p95", bv.to_target_p95 / tol, True,
