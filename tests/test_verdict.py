@@ -122,12 +122,15 @@ def _beyond_similarity(template, x, b) -> float:
 def test_a_subject_in_other_proportions_is_no_stretched_bone(limb):
     """A whole limb stretched 15 % along two axes: beyond a plain similarity the patella
     changed by 4.2 % (past the suspect threshold: the false alarm of the posture runs);
-    beyond a similarity of the skeleton's stretch, by nothing, and every bone is ok."""
+    beyond a similarity of the skeleton's stretch, by nothing, and no bone is flagged for
+    its shape or place. (The 6 deg turns about each bone's *centroid* do pull its joints
+    apart — the knee by 8 % of the femur, 35 mm —, which the dislocation check reports.)"""
     template, x = limb
     plain = max(_beyond_similarity(template, x, b) for b in range(template.n_bones))
     assert plain > THRESHOLDS["deformation"]["suspect"], plain
     v = assess(template, x, x, template.faces)
-    assert v.status == "ok", v.lines()
+    assert all(set(b.flagged_checks) <= {"dislocation"} for b in v.bones), v.lines()
+    assert not v.reasons, v.lines()
     assert max(b.deformation for b in v.bones) < 1e-6
 
 
