@@ -39,7 +39,8 @@ Cases (``--seeds N`` random draws each; the first lower-limb cases of each kind)
 subjects, ``1000 + i`` of the lower-limb perturbations).
 
 Lower-limb cases use the shipped preset ``lowerlimb`` (``--default`` for the default
-schedule). Run ``python benchmarks/robustness.py [--seeds N] [--only KIND] [--json F]``.
+schedule; ``--reseed``: ``schedule.reseed`` on everywhere). Run
+``python benchmarks/robustness.py [--seeds N] [--only KIND] [--reseed] [--json F]``.
 """
 
 from __future__ import annotations
@@ -57,7 +58,7 @@ from scipy.spatial.transform import Rotation
 from skelmorph import datasets
 from skelmorph.metrics import per_bone_surface_metrics, surface_distances
 from skelmorph.model import TemplateError
-from skelmorph.registration import register
+from skelmorph.registration import load_config, register
 from skelmorph.simulate import synthetic_subject
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
@@ -276,7 +277,7 @@ def peer_rows(name: str, kind: str, template, target, truth, partial) -> list[di
 
 
 def run(kinds=KINDS, seeds: int = 1, default: bool = False, verbose: bool = True,
-        peers: bool = False, first_seed: int = 0) -> dict:
+        peers: bool = False, first_seed: int = 0, reseed: bool = False) -> dict:
     rows, peer_results = [], []
     for kind in kinds:
         cases = (lowerlimb_cases(kind, seeds, first_seed) if kind.startswith("lowerlimb")
@@ -284,6 +285,9 @@ def run(kinds=KINDS, seeds: int = 1, default: bool = False, verbose: bool = True
         config = None if (default or not kind.startswith("lowerlimb")) else "lowerlimb"
         if kind == "dog-posed":
             config = {"schedule": {"max_iterations": 8}}
+        if reseed:  # schedule.reseed on over the chosen schedule
+            config = load_config(config)
+            config["schedule"]["reseed"] = True
         for name, template, target, truth, partial in cases:
             t0 = time.perf_counter()
             try:
@@ -309,7 +313,8 @@ def run(kinds=KINDS, seeds: int = 1, default: bool = False, verbose: bool = True
                       f"{row['worst_mean_mm']:7.2f} mm {100 * row['worst_mislabelled']:5.1f} % "
                       f"verdict {row['verdict']:8s} {row['time_s']:5.1f} s", flush=True)
     return {"rows": rows, "detection": detection(rows), "peers": peer_results,
-            "config": "default" if default else "lowerlimb preset for lower limbs"}
+            "config": ("default" if default else "lowerlimb preset for lower limbs")
+            + (", schedule.reseed on" if reseed else "")}
 
 
 def detection(rows: list[dict]) -> dict:
@@ -369,10 +374,13 @@ def main(argv=None) -> int:
     p.add_argument("--default", action="store_true", help="the default schedule everywhere")
     p.add_argument("--peers", action="store_true",
                    help="also the fast peers on the lower-limb runs")
+    p.add_argument("--reseed", action="store_true",
+                   help="schedule.reseed on (the re-seeding of captured bones) everywhere")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
     kinds = args.only.split(",") if args.only else KINDS
-    result = run(kinds, args.seeds, args.default, peers=args.peers, first_seed=args.first_seed)
+    result = run(kinds, args.seeds, args.default, peers=args.peers, first_seed=args.first_seed,
+                 reseed=args.reseed)
     print_tables(result)
     if args.json:
         args.json.write_text(json.dumps(result, indent=1, default=float))

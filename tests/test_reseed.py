@@ -99,3 +99,36 @@ def test_a_reseed_is_kept_only_when_the_verdict_improves(limb):
     assert improved(bad, good, [t])
     assert not improved(good, bad, [t])
     assert not improved(good, bad, [tib])
+
+
+def test_a_reseed_that_moves_its_joint_apart_is_not_kept(small_hand, fused_subject):
+    """The index distal phalanx captured by its middle one (its centroid on it), then
+    put on its place turned 180 deg about its second principal axis (as re-seeding put
+    posed draw 8's): both are failed, and the turned one lies better on the target
+    (matched + coverage - overlap up by more than the 0.05 gain), but its joint is
+    further apart — not an improvement. Put back right, it is one."""
+    from scipy.spatial.transform import Rotation
+
+    t, vb = small_hand, small_hand.vertex_bone
+    tv, tf = fused_subject.target_vertices, fused_subject.target_faces
+    b, c = t.bone_index("2distph_r"), t.bone_index("2midph_r")
+    truth = fused_subject.truth_positions
+    captured = truth.copy()
+    captured[vb == b] += truth[vb == c].mean(axis=0) - truth[vb == b].mean(axis=0)
+    sel = vb == b
+    centre = truth[sel].mean(axis=0)
+    axis = np.linalg.svd(truth[sel] - centre, full_matrices=False)[2][1]
+    turned = truth.copy()
+    turned[sel] = (truth[sel] - centre) @ Rotation.from_rotvec(np.pi * axis).as_matrix().T \
+        + centre
+    before = assess(t, captured, tv, tf)
+    after = assess(t, turned, tv, tf)
+    assert before.bones[b].status == after.bones[b].status == "failed"
+
+    def quality(v):
+        return v.bones[b].matched + v.bones[b].coverage - v.bones[b].overlap
+
+    assert quality(after) > quality(before) + 0.05
+    assert after.bones[b].dislocation > before.bones[b].dislocation
+    assert not improved(before, after, [b])
+    assert improved(before, assess(t, truth, tv, tf), [b])

@@ -2,8 +2,9 @@
 
 A small bone that slid onto its neighbour (a distal phalanx on the middle one, a talus on
 the tibia after a poor start) leaves its own place on the target uncovered; one fitted
-across two places is deformed. Each bone the verdict (:mod:`skelmorph.verdict`) does not
-rate ``ok`` for its place or its shape (a reason from :data:`RESEED_CHECKS`) is re-seeded
+across two places is deformed; one slid along a fused target has its joint come apart.
+Each bone the verdict (:mod:`skelmorph.verdict`) does not rate ``ok`` for its place, its
+shape or its joint (a reason from :data:`RESEED_CHECKS`) is re-seeded
 as a *group*: the bone alone, then, when that does not make it ``ok``, its *chain* — the
 bone with its joint neighbours no larger than ``chain_size`` x it (the talus with the
 calcaneus). For a group ``G`` (lengths mm, ``tol`` the verdict's match tolerance):
@@ -28,7 +29,8 @@ calcaneus). For a group ``G`` (lengths mm, ``tol`` the verdict's match tolerance
 5. the cheapest hypothesis is refitted — the registration's last ``schedule.reseed_levels``
    levels run again from it (:func:`skelmorph.registration.driver.register`; without a
    ``refit``, taken as it is) — and kept only when the verdict of the result rates the
-   bones better (:func:`improved`); else the registration stays where it was.
+   bones better and no joint of the group further apart (:func:`improved`); else the
+   registration stays where it was.
 
 Only a local failure is re-seeded: when more than a quarter of the bones (and more
 than two) are flagged, the run diverged as a whole and nothing moves.
@@ -48,8 +50,12 @@ from ..geometry.rigid import apply, kabsch
 from ..model import Template
 from ..verdict import STATUSES, Verdict, assess, global_stretch
 
-#: Verdict checks whose warning means "not in its place or not its shape": re-seeded.
-RESEED_CHECKS = ("overlap", "coverage", "deformation", "matched")
+#: Verdict checks whose warning means "not in its place, its shape or its joint":
+#: re-seeded. Not ``matched`` alone: a bone largely off the target that still claims its
+#: share of it (coverage) and lies on no neighbour is cut by the field of view (a
+#: forearm's shafts at a hand scan's edge; re-seeding them slid them along themselves:
+#: posed MyoHand draws 0, 5, 11, 24, radius 3.6 -> 7.1 % mislabelled on draw 24).
+RESEED_CHECKS = ("overlap", "coverage", "deformation", "dislocation")
 
 
 def reseed_candidates(verdict: Verdict) -> list[int]:
@@ -181,11 +187,18 @@ def _reseed_group(template: Template, x: np.ndarray, tv: np.ndarray, verdict: Ve
 def improved(before: Verdict, after: Verdict, group: list[int], min_gain: float = 0.05
              ) -> bool:
     """Whether ``after`` rates the bones of ``group`` better than ``before`` (module
-    docstring, step 5): no bone rated worse, and the group's statuses better, or the same
-    with ``matched + coverage - overlap`` summed over the group up by ``min_gain``."""
+    docstring, step 5): no bone rated worse, the group's largest joint dislocation
+    (:func:`skelmorph.verdict.joint_dislocations`) not larger, and the group's statuses
+    better, or the same with ``matched + coverage - overlap`` summed over the group up by
+    ``min_gain``. (Without the dislocation, posed MyoHand draw 5's ring distal phalanx,
+    rated failed for an overlap while 6 % mislabelled, went to a place 24 % on its
+    neighbour, its joint apart by 9 % of the middle phalanx, rated only suspect.)"""
     rank = [STATUSES.index(bv.status) for bv in before.bones]
     new = [STATUSES.index(bv.status) for bv in after.bones]
     if any(n > r for n, r in zip(new, rank, strict=True)):
+        return False
+    if (max(after.bones[b].dislocation for b in group)
+            > max(before.bones[b].dislocation for b in group)):
         return False
     r0, r1 = sum(rank[b] for b in group), sum(new[b] for b in group)
     return r1 < r0 or (r1 == r0 and _quality(after, group) >= _quality(before, group) + min_gain)
