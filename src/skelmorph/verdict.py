@@ -32,8 +32,8 @@ keep a small residual over its last 5 % of pairs. The verdict therefore looks at
     child's joint centre, beyond the joint's allowed shift, over the larger bone's
     diagonal, counted on the smaller bone of the joint — a phalanx slid along a fused
     finger lies on the target (~1 mm) and claims its share of it, but its hinge no longer
-    meets its neighbour's (posed MyoHand draws: true joints <= 0.042, slid phalanges
-    0.06-0.23);
+    meets its neighbour's (posed MyoHand dev draws: right bones beside right partners
+    <= 0.031, slid or captured phalanges up to 0.37);
 * overall: the symmetric distance over all vertices and all target points, the share of
   target area farther than ``tol`` from the result (``uncovered``: extra anatomy, or
   bones that missed their place) and, given the start, whether the result got worse.
@@ -67,7 +67,8 @@ from .model import Template
 #: ``suspect`` value (lengths in multiples of ``tol``). Chosen on the MyoHand demo and
 #: ``near`` results, simulated captures and one lower-limb pair; ``deformation`` after the
 #: first robustness run's extra-anatomy cases; ``dislocation`` on posed MyoHand draws
-#: 0-11 and 23-35 (386 moving joints between right bones: at most 0.042)
+#: 0-11 and 23-35 (675 right bones with a right partner: at most 0.031; 12 of 37 wrong
+#: bones past 0.06)
 #: (``benchmarks/robustness.py`` measures them on held-out cases: lower limbs, the dog,
 #: partial and mirrored targets).
 THRESHOLDS = {
