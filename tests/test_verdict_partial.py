@@ -97,3 +97,38 @@ def test_a_talus_captured_beside_a_cropped_tibia_still_fails(cropped_ankle):
     x[vb == ta] += x[vb == ca].mean(axis=0) - x[vb == ta].mean(axis=0)
     talus = _bone(assess(template, x, tv, tf), "talus_r")
     assert talus.status == "failed", talus
+
+
+def test_a_cropped_bones_hidden_part_does_not_dislocate_its_neighbour(cropped_ankle):
+    """The tibia's hidden distal half swung 20 deg about its centroid (an extrapolation
+    gone astray): the tibia's similarity puts the ankle's centre far from the talus's
+    (past the ``suspect`` threshold), but the tibia is largely off the target and the
+    talus on its place: the talus is not called dislocated; the tibia is flagged."""
+    from scipy.spatial.transform import Rotation
+
+    from skelmorph.geometry.rigid import kabsch
+    from skelmorph.verdict import global_stretch, joint_dislocations
+
+    template, target, _, hidden = cropped_ankle
+    vb = template.vertex_bone
+    tib, tal = template.bone_index("tibia_r"), template.bone_index("talus_r")
+    x = template.rest.copy()
+    c = x[vb == tib].mean(axis=0)
+    long_axis = np.linalg.svd(x[vb == tib] - c, full_matrices=False)[2][0]
+    across = np.cross(long_axis, [1.0, 0.0, 0.0])
+    R = Rotation.from_rotvec(np.radians(20) * across / np.linalg.norm(across)).as_matrix()
+    x[hidden] = (x[hidden] - c) @ R.T + c
+    P = global_stretch(template.rest, x, vb)
+    S = np.stack([kabsch(template.rest[vb == b] @ P.T, x[vb == b], scale=True)
+                  for b in range(template.n_bones)])
+    diagonal = np.array([np.linalg.norm(np.ptp(x[vb == b], axis=0))
+                         for b in range(template.n_bones)])
+    ankle = next(k for k, j in enumerate(template.joints) if {j.parent, j.child} ==
+                 {"tibia_r", "talus_r"})
+    raw = joint_dislocations(template, S, P, diagonal)[ankle]
+    assert raw > THRESHOLDS["dislocation"]["suspect"], raw
+    v = assess(template, x, *target)
+    talus = v.bones[tal]
+    assert talus.dislocated_from != "tibia_r" and talus.status == "ok", v.lines()
+    assert talus.dislocation < 0.1 * THRESHOLDS["dislocation"]["suspect"], talus
+    assert v.bones[tib].status != "ok"

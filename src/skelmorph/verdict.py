@@ -308,7 +308,8 @@ def assess(template: Template, positions: np.ndarray, target_vertices: np.ndarra
             similarity[b] = kabsch(stretched[sel], x[sel], scale=True)
             diagonal[b] = float(np.linalg.norm(np.ptp(x[sel], axis=0)))
     dislocation, dislocated_from = _dislocation_of_bones(
-        template, joint_dislocations(template, similarity, P, diagonal), diagonal)
+        template, joint_dislocations(template, similarity, P, diagonal), diagonal,
+        matched_b, coverage_b)
     bones = []
     for b, name in enumerate(template.bone_names):
         sel = vb == b
@@ -360,21 +361,33 @@ def assess(template: Template, positions: np.ndarray, target_vertices: np.ndarra
     return verdict
 
 
-def _dislocation_of_bones(template: Template, per_joint: np.ndarray, diagonals: np.ndarray
+def _dislocation_of_bones(template: Template, per_joint: np.ndarray, diagonals: np.ndarray,
+                          matched: np.ndarray, coverage: np.ndarray
                           ) -> tuple[np.ndarray, np.ndarray]:
     """Per bone (B,), the largest dislocation of the joints it is the smaller bone of (a
     phalanx slides along its finger, the metacarpal does not), and that joint's other
-    bone (-1: none)."""
+    bone (-1: none).
+
+    A joint whose other bone is largely off the target (matched below the ``suspect``
+    threshold: cut by the field of view) while this bone is on its place (matched and
+    coverage at least ``suspect``) does not count: the other bone's similarity is fitted
+    to a hidden part the registration only extrapolates (a femur cropped to its knee half
+    put the hip centre 9 % of its size from the pelvis's; that bone is flagged already),
+    as :func:`_overlap_of_unplaced_partners` gives such an overlap to the partner."""
     B = template.n_bones
     worst, other = np.zeros(B), np.full(B, -1, dtype=np.int64)
     if len(per_joint) == 0:
         return worst, other
+    t = THRESHOLDS
+    unplaced = matched < t["matched"]["suspect"]
+    placed = (matched >= t["matched"]["suspect"]) & (coverage >= t["coverage"]["suspect"])
     jp, jc = joint_arrays(template)[:2]
     child_smaller = diagonals[jc] <= diagonals[jp]
     bone = np.where(child_smaller, jc, jp)
     partner = np.where(child_smaller, jp, jc)
+    counted = (per_joint > 0) & ~(unplaced[partner] & placed[bone])
     for k in np.argsort(per_joint):  # ascending: the largest is written last
-        if per_joint[k] > 0:
+        if counted[k]:
             worst[bone[k]], other[bone[k]] = per_joint[k], partner[k]
     return worst, other
 
