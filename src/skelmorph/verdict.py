@@ -15,7 +15,11 @@ keep a small residual over its last 5 % of pairs. The verdict therefore looks at
     joint keep a gap. An overlap with a neighbour that is itself largely off the target
     (cut by the field of view) while this bone is on its place is the neighbour's: its
     hidden part, which nothing on the target places, lies on this bone (it is counted
-    there, as a reason of a bone already flagged);
+    there, as a reason of a bone already flagged). An overlap with a neighbour that lies
+    on the target but claims little of it (``coverage`` below ``suspect``) while this bone
+    is on its place is the neighbour's too: the neighbour sits on this bone's place, not
+    its own (a femur stretched over a pelvis the template lacks, its grown condyles over
+    a right patella); it is rated on the neighbour like its own overlap;
   - ``deformation``: the RMS distance of its vertices from the best similarity, per bone,
     of the template's bone *stretched by the skeleton's stretch* (x -> s R P x + t, ``P``
     the bones' mean stretch, :func:`global_stretch`) over its diagonal — how much its shape changed
@@ -44,8 +48,12 @@ point-to-triangle ones, and a coarse target's chords stray from the surface they
 by only ``e^2 / 8 R`` (0.2 mm for 4 mm edges at a 10 mm radius), so the tolerance stops
 growing with the edge at 1.5 mm (a 4 mm-edge MRI mesh gave 8.5 mm, and a femur 3.4 mm off
 its bone passed as ok). Each bone gets ``ok``, ``suspect``
-or ``failed`` with its reasons (:data:`THRESHOLDS`); the run is ``failed`` when any bone
-failed or the result is worse than the start, ``suspect`` when any bone is suspect.
+or ``failed`` with its reasons (:data:`THRESHOLDS`); a bone past ``suspect`` both on
+``overlap`` and on ``coverage`` — it lies on a neighbour and claims little target of its
+own — is ``failed`` (captured, or a bone the target lacks: each measure alone may sit just
+short of ``fail``, 37 % and 52 % for a talus the target lacks, laid on the calcaneus). The
+run is ``failed`` when any bone failed or the result is worse than the start,
+``suspect`` when any bone is suspect.
 
 Image registrations (no target surface) are rated by :func:`image_verdicts`, from the
 image similarity at the start and at the result.
@@ -329,10 +337,8 @@ def assess(template: Template, positions: np.ndarray, target_vertices: np.ndarra
                              if dislocated_from[b] >= 0 else None)))
     for bv in bones:
         _rate(bv, tol)
-    for b, a, share in hosted:
-        bones[b].reasons.append(
-            f"{100 * share:.0f} % of bone {template.bone_names[a]}'s vertices lie on or inside "
-            "it where it is off the target (its hidden part, not that bone, is misplaced)")
+    for b, a, share, displaced in hosted:
+        _rate_hosted(bones[b], template.bone_names[a], share, displaced)
     median = float(np.median([bv.to_target_mean for bv in bones])) if bones else 0.0
     for bv in bones:
         if bv.bone in reseeded and bv.to_target_mean > max(RESEEDED_RATIO * median,
@@ -395,32 +401,64 @@ def _dislocation_of_bones(template: Template, per_joint: np.ndarray, diagonals: 
 def _overlap_of_unplaced_partners(overlapping: np.ndarray, other: np.ndarray,
                                   vertex_bone: np.ndarray, matched: np.ndarray,
                                   coverage: np.ndarray
-                                  ) -> tuple[np.ndarray, list[tuple[int, int, float]]]:
+                                  ) -> tuple[np.ndarray, list[tuple[int, int, float, bool]]]:
     """The overlapping vertices (N,) that count against their own bone, and the overlaps
-    given to the partner instead: ``(partner, bone, share of bone's vertices)``.
+    given to the partner instead: ``(partner, bone, share of bone's vertices, displaced)``.
 
-    Where bone ``a`` lies on or inside bone ``c`` and ``c`` is itself largely off the target
-    (matched below the ``suspect`` threshold: a bone cut by the field of view, whose hidden
-    part the registration can only extrapolate) while ``a`` is on its place (matched and
-    coverage at least ``suspect``), the overlap is ``c``'s hidden part on ``a``, not ``a``
-    captured by ``c`` (a cropped tibia's extrapolated plafond sinking into a right talus).
-    ``c`` is already flagged for being off the target, so the run's status cannot drop.
-    A pair is reported on ``c`` when it holds at least :data:`HOSTED_REPORTED` of ``a``'s
-    vertices (below, it could not have flagged ``a``: the overlap thresholds are 0.25+)."""
+    Where bone ``a`` is on its place (matched and coverage at least ``suspect``) and lies
+    on or inside bone ``c`` that is not, the overlap is ``c``'s:
+
+    * ``c`` largely off the target (matched below ``suspect``: a bone cut by the field of
+      view, whose hidden part the registration can only extrapolate): ``c``'s hidden part
+      on ``a`` (a cropped tibia's extrapolated plafond sinking into a right talus);
+      ``displaced`` False — ``c`` is already flagged for being off the target, the share
+      is only reported;
+    * ``c`` on the target but claiming little of it (matched at least, coverage below
+      ``suspect``): ``c`` sits on ``a``'s place, not on its own (a femur grown over a
+      pelvis the template lacks, its condyles over a right patella); ``displaced`` True —
+      the share is rated on ``c`` as its own overlap (:func:`_rate_hosted`).
+
+    A pair is returned when it holds at least :data:`HOSTED_REPORTED` of ``a``'s vertices
+    (below, it could not have flagged ``a``: the overlap thresholds are 0.25+)."""
     t = THRESHOLDS
-    unplaced = matched < t["matched"]["suspect"]
-    placed = (matched >= t["matched"]["suspect"]) & (coverage >= t["coverage"]["suspect"])
+    on_target = matched >= t["matched"]["suspect"]
+    claims = coverage >= t["coverage"]["suspect"]
+    placed = on_target & claims
     partner = np.maximum(other, 0)
-    given = overlapping & (other >= 0) & unplaced[partner] & placed[vertex_bone]
+    given = overlapping & (other >= 0) & ~placed[partner] & placed[vertex_bone]
     if not given.any():
         return overlapping, []
     B = len(matched)
     count = np.maximum(np.bincount(vertex_bone, minlength=B), 1)
     pair = np.bincount(vertex_bone[given] * B + partner[given], minlength=B * B).reshape(B, B)
-    hosted = [(int(c), int(a), float(pair[a, c] / count[a]))
+    hosted = [(int(c), int(a), float(pair[a, c] / count[a]), bool(on_target[c]))
               for a, c in zip(*np.nonzero(pair >= HOSTED_REPORTED * count[:, None]),
                               strict=True)]
     return overlapping & ~given, hosted
+
+
+def _rate_hosted(bv: BoneVerdict, bone: str, share: float, displaced: bool) -> None:
+    """Add to ``bv`` (the partner ``c`` of :func:`_overlap_of_unplaced_partners`) the
+    ``share`` of bone ``bone``'s vertices that lie on or inside it; when ``displaced``,
+    rated as its own overlap: its coverage is past ``suspect`` already, so a share past
+    the overlap's ``suspect`` fails it (on a neighbour and claiming little of its own,
+    as in :func:`_rate`)."""
+    if not displaced:
+        bv.reasons.append(
+            f"{100 * share:.0f} % of bone {bone}'s vertices lie on or inside it where it is "
+            "off the target (its hidden part, not that bone, is misplaced)")
+        return
+    t = THRESHOLDS["overlap"]
+    level = 2 if share > t["suspect"] else 0
+    bv.reasons.append(
+        f"{100 * share:.0f} % of bone {bone}'s vertices, on their place, lie on or inside it "
+        f"while it claims only {100 * bv.coverage:.0f} % of its own area of target: it sits "
+        f"on bone {bone}'s place, not its own")
+    if level:
+        bv.flagged_checks.append("overlap")
+        bv.status = STATUSES[max(STATUSES.index(bv.status), level)]
+    if level == 2:
+        bv.failed_checks.append("overlap")
 
 
 def _rate(bv: BoneVerdict, tol: float) -> None:
@@ -458,6 +496,10 @@ def _rate(bv: BoneVerdict, tol: float) -> None:
             bv.flagged_checks.append(key)
         if bad_fail:
             bv.failed_checks.append(key)
+    if {"overlap", "coverage"} <= set(bv.flagged_checks) and level < 2:
+        level = 2  # on a neighbour and claiming little of its own: module docstring
+        bv.reasons.append("it lies on another bone and claims little target of its own: "
+                          "captured, or a bone the target lacks")
     bv.status = STATUSES[level]
 
 
