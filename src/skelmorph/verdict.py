@@ -448,17 +448,14 @@ def _rate_hosted(bv: BoneVerdict, bone: str, share: float, displaced: bool) -> N
             f"{100 * share:.0f} % of bone {bone}'s vertices lie on or inside it where it is "
             "off the target (its hidden part, not that bone, is misplaced)")
         return
-    t = THRESHOLDS["overlap"]
-    level = 2 if share > t["suspect"] else 0
     bv.reasons.append(
         f"{100 * share:.0f} % of bone {bone}'s vertices, on their place, lie on or inside it "
         f"while it claims only {100 * bv.coverage:.0f} % of its own area of target: it sits "
         f"on bone {bone}'s place, not its own")
-    if level:
+    if share > THRESHOLDS["overlap"]["suspect"]:
         bv.flagged_checks.append("overlap")
-        bv.status = STATUSES[max(STATUSES.index(bv.status), level)]
-    if level == 2:
         bv.failed_checks.append("overlap")
+        bv.status = "failed"
 
 
 def _rate(bv: BoneVerdict, tol: float) -> None:
