@@ -66,7 +66,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from .geometry.closest import TriangleBVH
-from .geometry.mesh import face_areas, face_normals, median_edge_length
+from .geometry.mesh import face_areas, face_normals, median_edge_length, winding_numbers
 from .geometry.rigid import apply, kabsch
 from .limits import active_axes, joint_arrays
 from .model import Template
@@ -227,14 +227,17 @@ def joint_dislocations(template: Template, similarities: np.ndarray, stretch: np
     return np.where(active_axes(template).any(axis=1), gap / size, 0.0)
 
 
-def other_bone_contact(template: Template, positions: np.ndarray, reach_mm: float
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def other_bone_contact(template: Template, positions: np.ndarray, reach_mm: float,
+                       deep: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per vertex, against the surfaces of the *other* bones (mm): the distance to the
     nearest one (inf beyond ``reach_mm``), how deep the vertex lies inside it (0 when
     outside; the side from the normal of the closest face), and that bone (-1).
 
     One BVH per bone, queried with the other bones' vertices inside its box widened by
-    ``reach_mm``."""
+    ``reach_mm``. With ``deep``, a vertex farther than ``reach_mm`` from a bone's surface
+    but inside it (closest face's normal away from it, confirmed by a winding number
+    > 1/2: :func:`~skelmorph.geometry.mesh.winding_numbers`) gets that depth and, when
+    no surface is within reach, that bone: a bone engulfed by a grown neighbour."""
     x = np.asarray(positions, dtype=float)
     vb = template.vertex_bone
     face_bone = vb[template.faces[:, 0]]
@@ -250,11 +253,19 @@ def other_bone_contact(template: Template, positions: np.ndarray, reach_mm: floa
         cand = np.flatnonzero(~own & np.all((x > lo) & (x < hi), axis=1))
         if len(cand) == 0:
             continue
-        hit = TriangleBVH(x, fc).query(x[cand], max_distance=reach_mm)
-        ok = np.isfinite(hit.distance)
-        cand, d = cand[ok], hit.distance[ok]
-        side = np.einsum("ij,ij->i", x[cand] - hit.points[ok],
-                         face_normals(x, fc)[hit.face[ok]])
+        hit = TriangleBVH(x, fc).query(x[cand], max_distance=np.inf if deep else reach_mm)
+        normals = face_normals(x, fc)
+        d = hit.distance
+        ok = d <= reach_mm
+        if deep:  # every point has its closest face here
+            side = np.einsum("ij,ij->i", x[cand] - hit.points, normals[hit.face])
+            far = np.flatnonzero(~ok & (side < 0))
+            sel = far[winding_numbers(x, fc, x[cand[far]]) > 0.5]
+            inside = cand[sel]
+            depth[inside] = np.maximum(depth[inside], d[sel])
+            bone[inside[bone[inside] < 0]] = c
+        side = np.einsum("ij,ij->i", x[cand[ok]] - hit.points[ok], normals[hit.face[ok]])
+        cand, d = cand[ok], d[ok]
         nearer = d < dist[cand]
         dist[cand[nearer]] = d[nearer]
         bone[cand[nearer]] = c
@@ -287,7 +298,8 @@ def assess(template: Template, positions: np.ndarray, target_vertices: np.ndarra
     bvh = target_bvh or TriangleBVH(tv, tf)
     d_fwd = bvh.query(x).distance
     on_target = d_fwd <= tol
-    d_other, depth, other = other_bone_contact(template, x, max(2.0 * overlap_mm, tol))
+    d_other, depth, other = other_bone_contact(template, x, max(2.0 * overlap_mm, tol),
+                                               deep=True)
     overlapping = (d_other < overlap_mm) | (depth > overlap_mm)
     # target points are claimed by the bone whose surface is nearest
     result_bvh = TriangleBVH(x, faces)

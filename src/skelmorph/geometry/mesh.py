@@ -28,6 +28,7 @@ __all__ = [
     "vertex_adjacency",
     "sample_surface",
     "remove_degenerate_faces",
+    "winding_numbers",
 ]
 
 
@@ -319,3 +320,33 @@ def remove_degenerate_faces(
     keep = ~repeated & (area > eps * edge2)
     idx = np.flatnonzero(keep)
     return f[idx], idx
+
+
+def winding_numbers(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
+                    chunk_elements: int = 500_000) -> np.ndarray:
+    """Generalised winding numbers (P,) of a triangle mesh about ``points`` (P, 3) mm:
+    ``w(p) = |sum_f Omega_f(p)| / 4 pi``, with each triangle's solid angle seen from ``p``
+    (Van Oosterom & Strackee 1983; ``a, b, c`` its corners relative to ``p``)
+
+        tan(Omega / 2) = a . (b x c) / (|a||b||c| + (a.b)|c| + (b.c)|a| + (c.a)|b|)
+
+    ~1 inside a closed mesh, ~0 outside, in between near the holes of an open one
+    (Jacobson et al. 2013). Vectorised over points x faces, ``chunk_elements`` pairs at a
+    time."""
+    V = np.asarray(vertices, dtype=float)
+    F = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    P = np.asarray(points, dtype=float).reshape(-1, 3)
+    out = np.zeros(len(P))
+    if len(F) == 0 or len(P) == 0:
+        return out
+    step = max(1, chunk_elements // len(F))
+    corners = V[F]  # (m, 3, 3)
+    for i in range(0, len(P), step):  # chunks of points, not a loop over vertices
+        r = corners[None] - P[i:i + step, None, None, :]  # (k, m, 3, 3)
+        a, b, c = r[:, :, 0], r[:, :, 1], r[:, :, 2]
+        la, lb, lc = (np.linalg.norm(x, axis=2) for x in (a, b, c))
+        num = np.einsum("kmi,kmi->km", a, np.cross(b, c))
+        den = (la * lb * lc + np.einsum("kmi,kmi->km", a, b) * lc
+               + np.einsum("kmi,kmi->km", b, c) * la + np.einsum("kmi,kmi->km", c, a) * lb)
+        out[i:i + step] = np.abs(2.0 * np.arctan2(num, den).sum(axis=1)) / (4.0 * np.pi)
+    return out

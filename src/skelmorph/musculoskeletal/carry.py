@@ -26,6 +26,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..geometry.mesh import winding_numbers
 from ..geometry.polar import polar_rotations
 from ..geometry.rigid import affine_fit
 from .data import MusculoskeletalModel
@@ -173,15 +174,10 @@ def scaled_size(kind: str | None, size: np.ndarray, stretch: np.ndarray) -> np.n
 
 
 def winding_number(vertices: np.ndarray, faces: np.ndarray, point: np.ndarray) -> float:
-    """Generalised winding number of a triangle mesh about ``point``: the solid angles of its
-    triangles (Van Oosterom & Strackee) over 4 pi; ~1 inside a closed mesh, ~0 outside,
-    in between near the holes of an open one."""
-    a, b, c = (np.asarray(vertices, dtype=float)[faces[:, i]] - point for i in range(3))
-    la, lb, lc = (np.linalg.norm(x, axis=1) for x in (a, b, c))
-    num = np.einsum("ij,ij->i", a, np.cross(b, c))
-    den = (la * lb * lc + np.einsum("ij,ij->i", a, b) * lc + np.einsum("ij,ij->i", b, c) * la
-           + np.einsum("ij,ij->i", c, a) * lb)
-    return float(abs(2.0 * np.arctan2(num, den).sum()) / (4.0 * np.pi))
+    """Generalised winding number of a triangle mesh about one ``point``
+    (:func:`skelmorph.geometry.mesh.winding_numbers`): ~1 inside a closed mesh, ~0
+    outside."""
+    return float(winding_numbers(vertices, faces, np.asarray(point, dtype=float)[None])[0])
 
 
 def pivot_body(candidates: dict[str, tuple[np.ndarray, list[np.ndarray]]],
