@@ -27,17 +27,25 @@ def test_the_true_pose_is_not_dislocated(small_hand, fused_subject):
     assert worst < 0.25 * THRESHOLDS["dislocation"]["suspect"], worst
 
 
-def test_a_phalanx_slid_along_its_fused_finger_is_flagged(small_hand, fused_subject):
+def test_a_phalanx_slid_along_its_fused_finger_is_flagged(small_hand, fused_subject,
+                                                        monkeypatch):
     """The index middle phalanx slid 20 % of its length toward the wrist (5.6 mm, onto
     the proximal phalanx's part of the fused finger), as on posed draw 30: it stays on
-    the target (matched, coverage, overlap and distances all pass), only its hinge no
-    longer meets its neighbour's."""
+    the target (matched, coverage and distances pass), only its hinge no longer meets its
+    neighbour's. Held still, the proximal phalanx now holds a quarter of it deeper than
+    the contact reach, which the overlap's inside test also sees (on draw 30 the
+    neighbour had moved too); with the overlap not counted, the dislocation alone flags
+    it."""
     s = fused_subject
     vb = small_hand.vertex_bone
     b = small_hand.bone_index("2midph_r")
     a, c = _joint_centres(small_hand, s.truth, "2midph_r")
     x = s.truth_positions.copy()
     x[vb == b] -= 0.2 * (c - a)
+    bv = assess(small_hand, x, s.target_vertices, s.target_faces).bones[b]
+    assert set(bv.flagged_checks) == {"overlap", "dislocation"}, bv.reasons
+    monkeypatch.setitem(THRESHOLDS["overlap"], "suspect", 0.99)
+    monkeypatch.setitem(THRESHOLDS["overlap"], "fail", 0.999)
     bv = assess(small_hand, x, s.target_vertices, s.target_faces).bones[b]
     assert bv.flagged_checks == ["dislocation"], (bv.flagged_checks, bv.reasons)
     assert bv.status == "suspect" and bv.dislocated_from in ("2proxph_r", "2distph_r")
