@@ -257,14 +257,16 @@ def other_bone_contact(template: Template, positions: np.ndarray, reach_mm: floa
         normals = face_normals(x, fc)
         d = hit.distance
         ok = d <= reach_mm
-        if deep:  # every point has its closest face here
-            side = np.einsum("ij,ij->i", x[cand] - hit.points, normals[hit.face])
+        look = slice(None) if deep else ok  # deep: every point has its closest face
+        side = np.einsum("ij,ij->i", x[cand[look]] - hit.points[look],
+                         normals[hit.face[look]])
+        if deep:
             far = np.flatnonzero(~ok & (side < 0))
             sel = far[winding_numbers(x, fc, x[cand[far]]) > 0.5]
             inside = cand[sel]
             depth[inside] = np.maximum(depth[inside], d[sel])
             bone[inside[bone[inside] < 0]] = c
-        side = np.einsum("ij,ij->i", x[cand[ok]] - hit.points[ok], normals[hit.face[ok]])
+            side = side[ok]
         cand, d = cand[ok], d[ok]
         nearer = d < dist[cand]
         dist[cand[nearer]] = d[nearer]
@@ -379,6 +381,13 @@ def assess(template: Template, positions: np.ndarray, target_vertices: np.ndarra
     return verdict
 
 
+def _placement(matched: np.ndarray, coverage: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per bone (B,): on the target (``matched`` at least its ``suspect`` threshold) and on
+    its place (also ``coverage`` at least its ``suspect`` threshold)."""
+    on_target = matched >= THRESHOLDS["matched"]["suspect"]
+    return on_target, on_target & (coverage >= THRESHOLDS["coverage"]["suspect"])
+
+
 def _dislocation_of_bones(template: Template, per_joint: np.ndarray, diagonals: np.ndarray,
                           matched: np.ndarray, coverage: np.ndarray
                           ) -> tuple[np.ndarray, np.ndarray]:
@@ -396,14 +405,12 @@ def _dislocation_of_bones(template: Template, per_joint: np.ndarray, diagonals: 
     worst, other = np.zeros(B), np.full(B, -1, dtype=np.int64)
     if len(per_joint) == 0:
         return worst, other
-    t = THRESHOLDS
-    unplaced = matched < t["matched"]["suspect"]
-    placed = (matched >= t["matched"]["suspect"]) & (coverage >= t["coverage"]["suspect"])
+    on_target, placed = _placement(matched, coverage)
     jp, jc = joint_arrays(template)[:2]
     child_smaller = diagonals[jc] <= diagonals[jp]
     bone = np.where(child_smaller, jc, jp)
     partner = np.where(child_smaller, jp, jc)
-    counted = (per_joint > 0) & ~(unplaced[partner] & placed[bone])
+    counted = (per_joint > 0) & ~(~on_target[partner] & placed[bone])
     for k in np.argsort(per_joint):  # ascending: the largest is written last
         if counted[k]:
             worst[bone[k]], other[bone[k]] = per_joint[k], partner[k]
@@ -432,10 +439,7 @@ def _overlap_of_unplaced_partners(overlapping: np.ndarray, other: np.ndarray,
 
     A pair is returned when it holds at least :data:`HOSTED_REPORTED` of ``a``'s vertices
     (below, it could not have flagged ``a``: the overlap thresholds are 0.25+)."""
-    t = THRESHOLDS
-    on_target = matched >= t["matched"]["suspect"]
-    claims = coverage >= t["coverage"]["suspect"]
-    placed = on_target & claims
+    on_target, placed = _placement(matched, coverage)
     partner = np.maximum(other, 0)
     given = overlapping & (other >= 0) & ~placed[partner] & placed[vertex_bone]
     if not given.any():
