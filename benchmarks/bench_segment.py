@@ -39,7 +39,9 @@ Cases (real bone geometry from ``../shared/data``; the phantoms' truth is exact)
   them, and the case is skipped). Default settings, the given placement above, both
   baselines. These seven pairs were issue 15's development pairs (the Hounsfield edges,
   the carry check and the fill-in were built on them); **cross_scan_ct_held_out** (four
-  other template vertebrae onto the same targets) is scored once after each change.
+  other template vertebrae onto the same targets) was scored once after each of two
+  changes and is now development too; **cross_scan_ct_held_out2** (the three remaining
+  combinations, from another start error) is the held-out set of the two-way edges.
 
 Run ``python benchmarks/bench_segment.py [--json OUT] [--cases a,b]``; ``run() -> dict``.
 """
@@ -248,10 +250,12 @@ def baselines(template, target_image, level: float, T0: np.ndarray, truth_meshes
 
 
 def _cross_case(image, labels, ref_id: int, tgt_id: int, level: float, sigma0: float | None,
-                feature: str, config: dict | None, target=None) -> dict:
+                feature: str, config: dict | None, target=None,
+                start_error=START_ERROR_MM) -> dict:
     """Template = label ``ref_id``'s surface in (``image``, ``labels``); target = label
     ``tgt_id`` in ``target`` = (image, labels) (default: the same scan). ``sigma0`` None:
-    the default (raised to the coarsest voxel of the two images)."""
+    the default (raised to the coarsest voxel of the two images). Start: the template's
+    centroid on the target label's plus ``start_error`` (mm)."""
     from skelmorph.formats.images import labels_to_meshes
     from skelmorph.geometry.rigid import apply
     from skelmorph.metrics import per_bone_surface_metrics
@@ -261,7 +265,7 @@ def _cross_case(image, labels, ref_id: int, tgt_id: int, level: float, sigma0: f
     template = _label_template(labels, ref_id)
     truth = labels_to_meshes(tgt_labels, {int(tgt_id): "vertebra"})
     T0 = np.eye(4)
-    T0[:3, 3] = (truth["vertebra"][0].mean(0) - template.rest.mean(0)) + START_ERROR_MM
+    T0[:3, 3] = (truth["vertebra"][0].mean(0) - template.rest.mean(0)) + start_error
     cfg = {} if sigma0 is None else {"segment": {"sigma0_mm": sigma0}}
     for k, v in (config or {}).items():
         cfg.setdefault(k, {}).update(v)
@@ -415,13 +419,21 @@ FINE_HELD_OUT = [("ts3", 27, "tpt", 22),   # L5 -> L3
                  ("ts3", 31, "tpt", 22),   # L1 -> L3
                  ("ts3", 30, "aor", 1),    # L2 -> T12
                  ("ts3", 29, "aor", 1)]    # L3 -> T12
+# A second held-out set (issue 15's session 11, defined before its code changed and not
+# looked at until that code was final; FINE_HELD_OUT, scored twice, became development):
+# the template / target combinations of ts3 not used above, from another start error
+# (drawn once: each centroid offset by START_ERROR_HELD_OUT2_MM instead of START_ERROR_MM).
+FINE_HELD_OUT2 = [("ts3", 28, "aor", 1),    # L4 -> T12
+                  ("ts3", 27, "aor", 1),    # L5 -> T12
+                  ("ts3", 32, "tpt", 22)]   # T12 -> L3
+START_ERROR_HELD_OUT2_MM = np.array([-1.5, 2.0, -2.0])
 FINE_NAMES = {("ts3", 26): "S1", ("ts3", 27): "L5", ("ts3", 28): "L4", ("ts3", 29): "L3",
               ("ts3", 30): "L2", ("ts3", 31): "L1", ("ts3", 32): "T12", ("ts3", 33): "T11",
               ("tpt", 22): "L3", ("aor", 1): "T12"}
 
 
 def cross_scan_ct(feature: str | None = None, pairs=FINE_PAIRS, config=None,
-                  name: str = "cross_scan_ct") -> dict:
+                  name: str = "cross_scan_ct", start_error=START_ERROR_MM) -> dict:
     """Template = one scan's vertebra label surface, target = a vertebra in *another*
     person's CT at 1.5 mm voxels; default settings (``feature`` None: ``"auto"``), started
     by the given placement of :func:`_cross_case`. :data:`FINE_PAIRS` were issue 15's
@@ -439,13 +451,20 @@ def cross_scan_ct(feature: str | None = None, pairs=FINE_PAIRS, config=None,
     for a, ia, b, ib in pairs:
         key = f"{a}:{FINE_NAMES[a, ia]}->{b}:{FINE_NAMES[b, ib]}"
         rows[key] = _cross_case(*scans[a], ia, ib, 200.0, None, feature, config,
-                                target=scans[b])
+                                target=scans[b], start_error=start_error)
     return _cross_summary(f"{name}_{feature}", rows)
 
 
 def cross_scan_ct_held_out(feature: str | None = None) -> dict:
     """:func:`cross_scan_ct` on the held-out pairs :data:`FINE_HELD_OUT`."""
     return cross_scan_ct(feature, FINE_HELD_OUT, name="cross_scan_ct_held_out")
+
+
+def cross_scan_ct_held_out2(feature: str | None = None) -> dict:
+    """:func:`cross_scan_ct` on the second held-out set :data:`FINE_HELD_OUT2`, started
+    :data:`START_ERROR_HELD_OUT2_MM` off."""
+    return cross_scan_ct(feature, FINE_HELD_OUT2, name="cross_scan_ct_held_out2",
+                         start_error=START_ERROR_HELD_OUT2_MM)
 
 
 PAPER_MS = 350  # the paper's image correspondences per iteration (hand size, 2010 C code)
@@ -533,6 +552,7 @@ CASES = {"ct_lowerlimb": ct_lowerlimb, "mri_lowerlimb": mri_lowerlimb,
          "real_ct_vertebrae": real_ct_vertebrae, "cross_vertebra_ct": cross_vertebra_ct,
          "cross_vertebra_mri": cross_vertebra_mri, "cross_scan_ct": cross_scan_ct,
          "cross_scan_ct_held_out": cross_scan_ct_held_out,
+         "cross_scan_ct_held_out2": cross_scan_ct_held_out2,
          "speed": speed}
 
 

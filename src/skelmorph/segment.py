@@ -101,6 +101,11 @@ SEGMENT_DEFAULTS: dict[str, Any] = {
                                   # voxel size if the band's p95 - p50 (HU) agree within
                                   # this factor (learnt_features_carry)
     "edge_level_hu": 200.0,       # edges: the bone edge's Hounsfield level
+    "edge_blend": 0.5,            # edges: weight beta of the target's own edge points
+                                  # (both ways, TwoWayEdgeCorrespondences; < 0: off, the
+                                  # normal search alone)
+    "edge_normal_min": 0.5,       # ... an edge point pairs only where its outward normal
+                                  # and the template's agree (dot >= this)
     "sigma0_mm": 1.0,             # histogram moments: ball radii (1, 2.5, 4.5) * sigma0,
                                   # sigma0 raised to the coarsest voxel size (>= 2 voxels wide)
     "moments_method": "band",     # exact balls computed lazily in the narrow band the
@@ -199,6 +204,9 @@ def image_config(config: str | Path | Mapping | None = None, template: Template 
     if not (isinstance(seg["fill_unmatched"], int) and seg["fill_unmatched"] >= 0):
         raise TemplateError("segment.fill_unmatched must be an integer >= 0 (sweeps), got "
                             f"{seg['fill_unmatched']!r}")
+    if not (seg["edge_blend"] <= 1.0 and -1.0 <= seg["edge_normal_min"] <= 1.0):
+        raise TemplateError("segment.edge_blend must be <= 1 (< 0: off) and edge_normal_min "
+                            f"in [-1, 1], got {seg['edge_blend']}, {seg['edge_normal_min']}")
     if not seg["carry_contrast_ratio"] >= 1.0:
         raise TemplateError("segment.carry_contrast_ratio must be >= 1 (a factor), got "
                             f"{seg['carry_contrast_ratio']}")
@@ -319,6 +327,23 @@ def isosurface(image: Volume, level: float, *, step: int = 1
                                                constant_values=data.min()),
                                         level, step_size=int(step))
     return image.index_to_world(verts - 1.0), faces.astype(np.int64)
+
+
+def edge_points_near(image: Volume, level: float, start: np.ndarray, faces: np.ndarray,
+                     reach_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """(points, outward normals) of ``image``'s ``level`` iso-surface (marching cubes;
+    :func:`skelmorph.correspond.image.oriented_edge_points`) within ``reach_mm`` of the
+    ``start`` surface (``faces``): the CT bone edge that the two-way edge
+    correspondences may pair with (none when the level is outside the image's range)."""
+    from .correspond.image import oriented_edge_points
+    from .geometry.closest import TriangleBVH
+
+    data = np.asarray(image.data)
+    if data.size == 0 or not (data.min() < level < data.max()):
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    points, normals = oriented_edge_points(image, *isosurface(image, level))
+    near = TriangleBVH(start, faces).query(points, max_distance=reach_mm).face >= 0
+    return points[near], normals[near]
 
 
 def threshold_start(template: Template, image: Volume, level: float, *, scale: bool = True
@@ -832,7 +857,7 @@ def segment(template: Template, reference_image: Volume | str | Path,
     initial_transform : 4x4 similarity of the template into the target (mm), or
         ``"threshold"`` (:func:`threshold_start`), or None (``[segment] start``).
     """
-    from .correspond.image import ImageCorrespondences
+    from .correspond.image import ImageCorrespondences, TwoWayEdgeCorrespondences
     from .geometry.mesh import vertex_adjacency, vertex_normals
     from .geometry.rigid import apply
     from .registration import register
@@ -967,6 +992,13 @@ def segment(template: Template, reference_image: Volume | str | Path,
                                 refine=bool(opts["refine"]))
     n_lv = len(levels)
     leash = float(opts["range_start_mm"]) if opts["leash_mm"] < 0 else float(opts["leash_mm"])
+    leash_mm = leash_radii(start, template.vertex_bone, template.n_bones, leash,
+                           float(opts["leash_relative"]))
+    if edges and float(opts["edge_blend"]) >= 0:
+        corr = TwoWayEdgeCorrespondences(
+            corr, *edge_points_near(tgt_n, float(opts["edge_level_hu"]), start,
+                                    template.faces, float(leash_mm.max())),
+            beta=float(opts["edge_blend"]), normal_min=float(opts["edge_normal_min"]))
     skeleton_levels = {i for i, spec in enumerate(levels) if spec.get("kind") == "skeleton"}
     gated = {i for i, spec in enumerate(levels)
              if opts["kappa_levels"] == "all" or spec.get("kind") != "clusters"}
@@ -974,8 +1006,7 @@ def segment(template: Template, reference_image: Volume | str | Path,
         corr, float(opts["kappa"]), floor_mm=voxel, masses=template.vertex_masses(),
         start=start, scale_bounds=(float(opts["scale_min"]), float(opts["scale_max"])),
         guard=lambda p: level_of(p, n_lv) in skeleton_levels,
-        leash_mm=leash_radii(start, template.vertex_bone, template.n_bones, leash,
-                             float(opts["leash_relative"])),
+        leash_mm=leash_mm,
         reject=lambda p: level_of(p, n_lv) in gated,
         groups=template.vertex_bone if opts["gate_per_bone"] else None,
         adjacency=vertex_adjacency(template.faces, template.n_vertices),

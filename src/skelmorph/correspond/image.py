@@ -983,3 +983,125 @@ class ImageCorrespondences:
         return self.features.search(positions, normals, self.reference_features,
                                     range_mm=self.range_at(progress), n_samples=self.n_samples,
                                     threshold=self.threshold, refine=self.refine)
+
+
+def oriented_edge_points(volume: Volume, vertices: np.ndarray, faces: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """(points (K, 3) mm, unit outward normals (K, 3)) of an iso-surface of ``volume``
+    (marching cubes: ``vertices``, ``faces``), each normal turned to point down the
+    intensity, ``I(p - h m) >= I(p + h m)`` with ``h`` half the finest voxel: out of the
+    bone for a CT level. Points whose mesh normal vanishes are dropped."""
+    from ..geometry.mesh import vertex_normals
+
+    p = _as_points(vertices, "vertices")
+    m = vertex_normals(p, np.asarray(faces, np.int64))
+    ok = np.linalg.norm(m, axis=1) > 0.5
+    p, m = p[ok], m[ok]
+    h = 0.5 * float(volume.spacing.min())
+    down = volume.sample(p - h * m) >= volume.sample(p + h * m)
+    return p, np.where(down[:, None], m, -m)
+
+
+class TwoWayEdgeCorrespondences:
+    """CT edge correspondences both ways, the image analogue of the surface target's
+    two-way closest points (:mod:`skelmorph.correspond.surface`).
+
+    ``inner`` (:class:`ImageCorrespondences` over :class:`HounsfieldEdgeFeatures`) searches
+    each template vertex's normal line; the target's own bone edge, ``points`` ``p_k`` with
+    outward ``normals`` ``m_k`` (:func:`oriented_edge_points` of its ``level_hu``
+    iso-surface), adds what that line cannot see. Per call, ``r`` = the level's half-range
+    (``inner.range_at``), ``n`` the current template's normals:
+
+    * forward ``f_i``: the normal line's crossing; for a vertex without one (its line
+      never leaves bone, or lies in soft tissue: a template process longer than the
+      target's) the closest edge point within ``r`` whose normal agrees,
+      ``m_k . n_i >= normal_min``, as a closest point on a surface would be;
+    * backward ``b_i``: each edge point within ``r`` of the current surface, closest point
+      ``z_k`` on triangle ``t`` (barycentric ``w``), normals agreeing (``m_k . n_t >=
+      normal_min``), gives ``p_k - z_k`` to ``t``'s corners with weights ``w``, averaged
+      per vertex: a target process longer than the template's pulls its tip out;
+    * blend (:func:`skelmorph.correspond.surface.blend_both_ways`): ``(1 - beta) f_i +
+      beta b_i`` where both exist, else the one that does.
+
+    Matches keep ``displacement`` (mm), ``valid``, ``similarity`` (1 matched, 0 not); the
+    gate, leash and fill-in of :class:`skelmorph.segment.RobustCorrespondences` follow.
+    """
+
+    def __init__(self, inner: ImageCorrespondences, points: np.ndarray, normals: np.ndarray,
+                 *, beta: float = 0.5, normal_min: float = 0.5, neighbours: int = 8) -> None:
+        from scipy.spatial import cKDTree
+
+        self.inner = inner
+        self.faces = inner.faces
+        self.points = _as_points(points, "points")
+        self.normals = _as_points(normals, "normals")
+        if self.normals.shape != self.points.shape:
+            raise ImageError(f"edge points {self.points.shape} and normals "
+                             f"{self.normals.shape} differ")
+        self.beta = float(beta)
+        self.normal_min = float(normal_min)
+        self.neighbours = int(neighbours)
+        self.tree = cKDTree(self.points) if len(self.points) else None
+
+    @property
+    def range_fn(self):
+        return self.inner.range_fn
+
+    def range_at(self, progress: float) -> float:
+        return self.inner.range_at(progress)
+
+    def closest_forward(self, positions: np.ndarray, normals: np.ndarray, range_mm: float
+                        ) -> tuple[np.ndarray, np.ndarray]:
+        """(goal (N, 3) mm, found (N,)): each vertex's closest edge point within
+        ``range_mm`` among its ``neighbours`` nearest whose normal agrees."""
+        n = len(positions)
+        goal, found = np.array(positions, float), np.zeros(n, bool)
+        if self.tree is None or n == 0:
+            return goal, found
+        k = min(self.neighbours, len(self.points))
+        dist, idx = self.tree.query(positions, k=k, distance_upper_bound=range_mm)
+        dist, idx = dist.reshape(n, k), idx.reshape(n, k)
+        near = np.isfinite(dist)
+        safe = np.where(near, idx, 0)
+        agree = near & (np.einsum("nkj,nj->nk", self.normals[safe], normals)
+                        >= self.normal_min)
+        found = agree.any(axis=1)
+        first = np.argmax(agree, axis=1)  # nearest first: cKDTree sorts by distance
+        rows = np.arange(n)
+        goal[found] = self.points[safe[rows, first]][found]
+        return goal, found
+
+    def backward(self, positions: np.ndarray, range_mm: float):
+        """Closest points on the current template (faces) of the edge points within
+        ``range_mm`` and ``ok`` (K,): found, and normals agreeing."""
+        from ..geometry.closest import TriangleBVH
+        from ..geometry.mesh import face_normals
+
+        hit = TriangleBVH(positions, self.faces).query(self.points, max_distance=range_mm)
+        fn = face_normals(positions, self.faces)
+        face = np.where(hit.face >= 0, hit.face, 0)
+        ok = (hit.face >= 0) & (np.einsum("kj,kj->k", self.normals, fn[face])
+                                >= self.normal_min)
+        return hit, ok
+
+    def __call__(self, positions: np.ndarray, progress: float = 0.0) -> ImageMatches:
+        from ..geometry.mesh import vertex_normals
+        from .surface import blend_both_ways
+
+        positions = _as_points(positions, "positions")
+        r = self.range_at(progress)
+        m = self.inner(positions, progress)
+        fwd = positions + np.asarray(m.displacement, float)
+        fok = np.asarray(m.valid, bool).copy()
+        miss = ~fok
+        if miss.any():
+            normals = vertex_normals(positions, self.faces)
+            goal, found = self.closest_forward(positions[miss], normals[miss], r)
+            fwd[miss] = goal
+            fok[np.flatnonzero(miss)[found]] = True
+        hit, bok = self.backward(positions, r)
+        bary = np.where(bok[:, None], hit.barycentric, 0.0)
+        disp, valid = blend_both_ways(positions, fwd, fok, self.points, hit.points,
+                                      np.where(bok, hit.face, 0), bary, bok, self.faces,
+                                      self.beta)
+        return ImageMatches(disp, valid, valid.astype(float))

@@ -288,10 +288,13 @@ def _claimed_tests(fok, fwd_face, fwd_bary, bwd_face, bwd_bary, target_faces, te
 
 
 @nb.njit(cache=True)
-def _blend(positions, fwd_points, fok, target_vertices, bwd_points, bwd_face, bwd_bary, bok,
-           template_faces, beta):
+def blend_both_ways(positions, fwd_points, fok, target_vertices, bwd_points, bwd_face,
+                    bwd_bary, bok, template_faces, beta):
     """Scatter ``y_k - z_k`` to the hit triangles' corners with weights ``w`` (ascending k,
-    as ``np.bincount`` sums), average per vertex, blend with the forward vectors."""
+    as ``np.bincount`` sums), average per vertex, blend with the forward vectors:
+    ``(1 - beta) f_i + beta b_i`` where both exist, ``f_i`` or ``b_i`` where one does
+    (displacements (N, 3) mm, valid (N,)). Shared by the surface and the CT edge targets
+    (:class:`skelmorph.correspond.image.TwoWayEdgeCorrespondences`)."""
     n = positions.shape[0]
     acc = np.zeros((n, 3))
     wsum = np.zeros(n)
@@ -682,7 +685,7 @@ class SurfaceCorrespondences:
                     fok, fwd.face, fwd.barycentric, bwd.face, bwd.barycentric,
                     self.target_faces, self.template_faces, self.vertex_bone,
                 )  # fmt: skip
-        disp, valid = _blend(
+        disp, valid = blend_both_ways(
             positions, fwd_points, fok, self.target_vertices, bwd.points, bwd.face,
             bwd.barycentric, bok, self.template_faces, float(self.options.blend),
         )  # fmt: skip
