@@ -16,6 +16,7 @@ from skelmorph.correspond.image import (
     ImageCorrespondences,
     ImageFeatures,
     IntensityProfileFeatures,
+    TwoWayEdgeCorrespondences,
     histogram_moments_reference,
     normalised_cross_correlation,
     sample_lines,
@@ -477,3 +478,115 @@ def test_edges_bring_a_real_vertebra_back_to_its_label_surface(shared_data: Path
     goal = TriangleBVH(v, f).query(moved[m.valid] + m.displacement[m.valid]).distance
     assert np.median(goal) < 0.75, np.median(goal)  # from 2 mm; measured 0.58
     assert goal.mean() < 0.9, goal.mean()  # measured 0.71
+
+
+def _edge_cloud(shared_data: Path, label: int = 29):
+    """Real 3 mm CT, label ``label``'s surface (v, f) and the scan's 200 HU edge points
+    within 12 mm of it (:func:`skelmorph.segment.edge_points_near`)."""
+    from skelmorph.segment import crop_volume, edge_points_near
+
+    ct, v, f, _ = _vertebra(shared_data, label)
+    box = crop_volume(ct, v, 15.0)
+    return ct, v, f, edge_points_near(box, 200.0, v, f, 12.0)
+
+
+def test_edge_points_face_out_of_the_bone(shared_data: Path):
+    """Real 3 mm CT: the 200 HU iso-surface's points, normals turned down the intensity:
+    one voxel inside is brighter than one voxel outside at each point, and at the L3 label
+    surface the nearest edge point's normal agrees with the label surface's."""
+    from scipy.spatial import cKDTree
+
+    from skelmorph.geometry.mesh import vertex_normals
+
+    ct, v, f, (p, m) = _edge_cloud(shared_data)
+    assert len(p) > 1000
+    assert np.allclose(np.linalg.norm(m, axis=1), 1.0)
+    h = 0.5 * float(ct.spacing.min())
+    assert np.all(ct.sample(p - h * m) >= ct.sample(p + h * m))
+    d, k = cKDTree(p).query(v)
+    near = d < 1.5
+    agree = np.einsum("ij,ij->i", m[k[near]], vertex_normals(v, f)[near])
+    assert near.mean() > 0.5 and np.median(agree) > 0.8, (near.mean(), np.median(agree))
+
+
+def _two_way_reference(corr: TwoWayEdgeCorrespondences, x: np.ndarray, progress: float):
+    """Slow reference of :meth:`TwoWayEdgeCorrespondences.__call__`: one vertex and one
+    edge point at a time (the closest points on the template from the tested BVH)."""
+    from skelmorph.geometry.closest import TriangleBVH
+    from skelmorph.geometry.mesh import face_normals, vertex_normals
+
+    r = corr.range_at(progress)
+    m = corr.inner(x, progress)
+    n = vertex_normals(x, corr.faces)
+    fwd = {}
+    for i in range(len(x)):
+        if m.valid[i]:
+            fwd[i] = m.displacement[i]
+            continue
+        if not corr.closest:
+            continue
+        d = np.linalg.norm(corr.points - x[i], axis=1)
+        for k in np.argsort(d, kind="stable")[:corr.neighbours]:
+            if d[k] <= r and corr.normals[k] @ n[i] >= corr.normal_min:
+                fwd[i] = corr.points[k] - x[i]
+                break
+    hit = TriangleBVH(x, corr.faces).query(corr.points)
+    fn = face_normals(x, corr.faces)
+    acc, wsum = np.zeros((len(x), 3)), np.zeros(len(x))
+    for k in range(len(corr.points) if corr.beta is not None else 0):
+        if hit.distance[k] <= r and corr.normals[k] @ fn[hit.face[k]] >= corr.normal_min:
+            for c in range(3):
+                i = corr.faces[hit.face[k], c]
+                acc[i] += hit.barycentric[k, c] * (corr.points[k] - hit.points[k])
+                wsum[i] += hit.barycentric[k, c]
+    disp, valid = np.zeros((len(x), 3)), np.zeros(len(x), bool)
+    for i in range(len(x)):
+        b = acc[i] / wsum[i] if wsum[i] > 1e-12 else None
+        if i in fwd:
+            valid[i] = True
+            disp[i] = fwd[i] if b is None else (1 - corr.beta) * fwd[i] + corr.beta * b
+        elif b is not None:
+            valid[i], disp[i] = True, b
+    return disp, valid
+
+
+@pytest.mark.parametrize(("closest", "beta"), [(True, None), (True, 0.5), (False, 0.0)])
+def test_two_way_edges_match_a_loop(shared_data: Path, closest: bool, beta: float | None):
+    """Real 3 mm CT, L3's label surface moved 3 mm out and shrunk 10 %: the vectorised
+    edge correspondences (the closest-edge fallback, the backward term, or both) equal
+    the loop reference, and add matches to the normal search's."""
+    ct, v, f, (p, m) = _edge_cloud(shared_data)
+    c = v.mean(0)
+    x = c + 0.9 * (v - c) + np.array([3.0, 0.0, 0.0])
+    inner = ImageCorrespondences(HounsfieldEdgeFeatures(ct), np.zeros((len(v), 0)), f,
+                                 range_fn=lambda progress: 4.0)
+    corr = TwoWayEdgeCorrespondences(inner, p, m, closest=closest, beta=beta,
+                                     normal_min=0.5)
+    got = corr(x, 0.5)
+    disp, valid = _two_way_reference(corr, x, 0.5)
+    assert np.array_equal(got.valid, valid)
+    assert np.abs(got.displacement - disp).max() < 1e-9
+    plain = inner(x, 0.5).valid
+    assert got.valid.sum() > plain.sum() + 50, (got.valid.sum(), plain.sum())
+    assert np.array_equal(got.similarity, valid.astype(float))
+
+
+def test_two_way_edges_draw_an_overhang_onto_the_bone(shared_data: Path):
+    """Real 3 mm CT: L3's label surface grown 12 % about its centroid, so its processes
+    reach into soft tissue; where the normal search finds no crossing, the two-way goals
+    lie near the label surface (the closest bone edge), nearer than the vertices were."""
+    from skelmorph.geometry.closest import TriangleBVH
+
+    ct, v, f, (p, m) = _edge_cloud(shared_data)
+    c = v.mean(0)
+    x = c + 1.12 * (v - c)
+    inner = ImageCorrespondences(HounsfieldEdgeFeatures(ct), np.zeros((len(v), 0)), f,
+                                 range_fn=lambda progress: 6.0)
+    miss = ~inner(x, 0.0).valid
+    got = TwoWayEdgeCorrespondences(inner, p, m)(x, 0.0)  # the default: closest, no backward
+    new = miss & got.valid
+    assert new.sum() > 0.3 * miss.sum(), (new.sum(), miss.sum())
+    truth = TriangleBVH(v, f)
+    before = truth.query(x[new]).distance
+    after = truth.query(x[new] + got.displacement[new]).distance
+    assert np.median(after) < 0.5 * np.median(before), (np.median(after), np.median(before))

@@ -39,7 +39,11 @@ a leash (no goal farther than ``leash_mm`` + ``leash_relative`` x the lever arm 
 vertex's start, :func:`leash_radii`), and a rigid whole-skeleton level (``[initial]
 scale = false`` by default: the start carries the scale; free by default with the edges
 feature) whose scale, if freed, is held in ``[scale_min, scale_max]`` of the start's.
-A vertex without a kept match moves with its matched neighbours (:func:`fill_unmatched`,
+With the edges, a vertex whose normal line has no crossing (a template process longer
+than the target's, in soft tissue) takes the closest agreeing edge point of the target's
+iso-surface within the level's range (``edge_closest``,
+:class:`skelmorph.correspond.image.TwoWayEdgeCorrespondences`), as a surface's closest
+point would. A vertex without a kept match moves with its matched neighbours (:func:`fill_unmatched`,
 at voxels <= ``fill_max_voxel_mm``) rather than pinning its shape-matching cluster.
 Each bone gets a label-free verdict
 (:func:`skelmorph.verdict.image_bone_checks`: ``ok`` / ``suspect`` / ``failed``, with
@@ -101,9 +105,11 @@ SEGMENT_DEFAULTS: dict[str, Any] = {
                                   # voxel size if the band's p95 - p50 (HU) agree within
                                   # this factor (learnt_features_carry)
     "edge_level_hu": 200.0,       # edges: the bone edge's Hounsfield level
-    "edge_blend": 0.5,            # edges: weight beta of the target's own edge points
-                                  # (both ways, TwoWayEdgeCorrespondences; < 0: off, the
-                                  # normal search alone)
+    "edge_closest": True,         # edges: a vertex whose normal line has no crossing takes
+                                  # the closest edge point of the target within the search
+                                  # range (TwoWayEdgeCorrespondences; false: none)
+    "edge_blend": -1.0,           # edges: >= 0: also the target's edge points -> template
+                                  # (backward), weight beta where both exist; < 0: off
     "edge_normal_min": 0.5,       # ... an edge point pairs only where its outward normal
                                   # and the template's agree (dot >= this)
     "sigma0_mm": 1.0,             # histogram moments: ball radii (1, 2.5, 4.5) * sigma0,
@@ -994,11 +1000,14 @@ def segment(template: Template, reference_image: Volume | str | Path,
     leash = float(opts["range_start_mm"]) if opts["leash_mm"] < 0 else float(opts["leash_mm"])
     leash_mm = leash_radii(start, template.vertex_bone, template.n_bones, leash,
                            float(opts["leash_relative"]))
-    if edges and float(opts["edge_blend"]) >= 0:
+    backward = float(opts["edge_blend"]) >= 0
+    if edges and (opts["edge_closest"] or backward):
         corr = TwoWayEdgeCorrespondences(
             corr, *edge_points_near(tgt_n, float(opts["edge_level_hu"]), start,
                                     template.faces, float(leash_mm.max())),
-            beta=float(opts["edge_blend"]), normal_min=float(opts["edge_normal_min"]))
+            closest=bool(opts["edge_closest"]),
+            beta=float(opts["edge_blend"]) if backward else None,
+            normal_min=float(opts["edge_normal_min"]))
     skeleton_levels = {i for i, spec in enumerate(levels) if spec.get("kind") == "skeleton"}
     gated = {i for i, spec in enumerate(levels)
              if opts["kappa_levels"] == "all" or spec.get("kind") != "clusters"}

@@ -1003,32 +1003,37 @@ def oriented_edge_points(volume: Volume, vertices: np.ndarray, faces: np.ndarray
 
 
 class TwoWayEdgeCorrespondences:
-    """CT edge correspondences both ways, the image analogue of the surface target's
-    two-way closest points (:mod:`skelmorph.correspond.surface`).
+    """CT edge correspondences from the target's own bone edge as well, the image analogue
+    of the surface target's closest points (:mod:`skelmorph.correspond.surface`).
 
     ``inner`` (:class:`ImageCorrespondences` over :class:`HounsfieldEdgeFeatures`) searches
-    each template vertex's normal line; the target's own bone edge, ``points`` ``p_k`` with
+    each template vertex's normal line; the target's bone edge, ``points`` ``p_k`` with
     outward ``normals`` ``m_k`` (:func:`oriented_edge_points` of its ``level_hu``
     iso-surface), adds what that line cannot see. Per call, ``r`` = the level's half-range
     (``inner.range_at``), ``n`` the current template's normals:
 
-    * forward ``f_i``: the normal line's crossing; for a vertex without one (its line
-      never leaves bone, or lies in soft tissue: a template process longer than the
-      target's) the closest edge point within ``r`` whose normal agrees,
-      ``m_k . n_i >= normal_min``, as a closest point on a surface would be;
-    * backward ``b_i``: each edge point within ``r`` of the current surface, closest point
-      ``z_k`` on triangle ``t`` (barycentric ``w``), normals agreeing (``m_k . n_t >=
-      normal_min``), gives ``p_k - z_k`` to ``t``'s corners with weights ``w``, averaged
-      per vertex: a target process longer than the template's pulls its tip out;
-    * blend (:func:`skelmorph.correspond.surface.blend_both_ways`): ``(1 - beta) f_i +
-      beta b_i`` where both exist, else the one that does.
+    * forward ``f_i``: the normal line's crossing; with ``closest``, for a vertex without
+      one (its line lies in soft tissue: a template process longer than the target's, or
+      never leaves bone) the closest edge point within ``r`` whose normal agrees,
+      ``m_k . n_i >= normal_min`` (among the ``neighbours`` nearest), as a closest point
+      on a surface would be: an overhanging process is drawn back onto the bone;
+    * backward ``b_i`` (``beta`` not None): each edge point within ``r`` of the current
+      surface, closest point ``z_k`` on triangle ``t`` (barycentric ``w``), normals
+      agreeing (``m_k . n_t >= normal_min``), gives ``p_k - z_k`` to ``t``'s corners with
+      weights ``w``, averaged per vertex; blended by
+      :func:`skelmorph.correspond.surface.blend_both_ways`: ``(1 - beta) f_i + beta b_i``
+      where both exist, else the one that does. Off by default in :func:`skelmorph.
+      segment.segment` (``[segment] edge_blend < 0``): on the 1.5 mm CT pairs with a T12
+      target its edge points on the ribs beside the processes pulled the template onto
+      them (issue 15, session 11: ts3 L1 -> T12 0.94 -> 1.69 mm with it, 0.82 without).
 
     Matches keep ``displacement`` (mm), ``valid``, ``similarity`` (1 matched, 0 not); the
     gate, leash and fill-in of :class:`skelmorph.segment.RobustCorrespondences` follow.
     """
 
     def __init__(self, inner: ImageCorrespondences, points: np.ndarray, normals: np.ndarray,
-                 *, beta: float = 0.5, normal_min: float = 0.5, neighbours: int = 8) -> None:
+                 *, closest: bool = True, beta: float | None = None, normal_min: float = 0.5,
+                 neighbours: int = 8) -> None:
         from scipy.spatial import cKDTree
 
         self.inner = inner
@@ -1038,7 +1043,8 @@ class TwoWayEdgeCorrespondences:
         if self.normals.shape != self.points.shape:
             raise ImageError(f"edge points {self.points.shape} and normals "
                              f"{self.normals.shape} differ")
-        self.beta = float(beta)
+        self.closest = bool(closest)
+        self.beta = None if beta is None else float(beta)
         self.normal_min = float(normal_min)
         self.neighbours = int(neighbours)
         self.tree = cKDTree(self.points) if len(self.points) else None
@@ -1094,11 +1100,14 @@ class TwoWayEdgeCorrespondences:
         fwd = positions + np.asarray(m.displacement, float)
         fok = np.asarray(m.valid, bool).copy()
         miss = ~fok
-        if miss.any():
+        if self.closest and miss.any():
             normals = vertex_normals(positions, self.faces)
             goal, found = self.closest_forward(positions[miss], normals[miss], r)
             fwd[miss] = goal
             fok[np.flatnonzero(miss)[found]] = True
+        if self.beta is None:
+            disp = np.where(fok[:, None], fwd - positions, 0.0)
+            return ImageMatches(disp, fok, fok.astype(float))
         hit, bok = self.backward(positions, r)
         bary = np.where(bok[:, None], hit.barycentric, 0.0)
         disp, valid = blend_both_ways(positions, fwd, fok, self.points, hit.points,
