@@ -148,6 +148,10 @@ def test_image_config_defaults():
     assert image_config({"initial": {"scale": False}})[1]["initial_scale_given"]
     with pytest.raises(TemplateError, match="carry_contrast_ratio"):
         image_config({"segment": {"carry_contrast_ratio": 0.9}})
+    assert opts["edge_closest"] and opts["edge_blend"] < 0  # backward term off
+    for bad in ({"edge_blend": 1.5}, {"edge_normal_min": 2.0}):
+        with pytest.raises(TemplateError, match="edge_blend"):
+            image_config({"segment": bad})
 
 
 def test_image_schedule_follows_the_bone_size(phantoms):
@@ -499,6 +503,7 @@ def test_auto_feature_reads_edges_across_ct_scans(shared_data: Path):
                   ground_truth=truth, truth_ids={30: "vertebra"})
     assert res.metrics["feature"] == "edges"
     assert res.metrics["fill_unmatched_sweeps"] == 10  # the target's 1.5 mm voxels
+    assert res.metrics["edge_points"] > 1000  # the target's 200 HU edge near the start
     start = res.metrics["bones"][0]["start_mean"]
     # measured 2.36 -> 1.05 mm (feature = "moments": 1.03; a resampled copy of one scan)
     assert res.metrics["mean_distance"] < 0.55 * start, (start, res.metrics["mean_distance"])

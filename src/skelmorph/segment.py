@@ -43,8 +43,8 @@ With the edges, a vertex whose normal line has no crossing (a template process l
 than the target's, in soft tissue) takes the closest agreeing edge point of the target's
 iso-surface within the level's range (``edge_closest``,
 :class:`skelmorph.correspond.image.TwoWayEdgeCorrespondences`), as a surface's closest
-point would. A vertex without a kept match moves with its matched neighbours (:func:`fill_unmatched`,
-at voxels <= ``fill_max_voxel_mm``) rather than pinning its shape-matching cluster.
+point would. A vertex without a kept match moves with its matched neighbours
+(:func:`fill_unmatched`, at voxels <= ``fill_max_voxel_mm``) rather than pinning its shape-matching cluster.
 Each bone gets a label-free verdict
 (:func:`skelmorph.verdict.image_bone_checks`: ``ok`` / ``suspect`` / ``failed``, with
 a ground truth also ``failed`` when worse than the start) in
@@ -1076,6 +1076,9 @@ def segment(template: Template, reference_image: Volume | str | Path,
         "intensity": {"reference": how_ref, "target": how_tgt},
         "search_ranges_mm": (range_fn.ranges if range_fn is not None else None),
         "fill_unmatched_sweeps": corr.fill_iterations,
+        "edge_points": (len(corr.inner.points) if isinstance(corr.inner,
+                                                            TwoWayEdgeCorrespondences)
+                        else 0),
         "verdicts": dict(zip(template.bone_names, bone_verdicts, strict=True)),
         "verdict_reasons": {n: c[1] for n, c in zip(template.bone_names, checks, strict=True)
                             if c[0] != "ok"},
