@@ -44,7 +44,8 @@ than the target's, in soft tissue) takes the closest agreeing edge point of the 
 iso-surface within the level's range (``edge_closest``,
 :class:`skelmorph.correspond.image.TwoWayEdgeCorrespondences`), as a surface's closest
 point would. A vertex without a kept match moves with its matched neighbours
-(:func:`fill_unmatched`, at voxels <= ``fill_max_voxel_mm``) rather than pinning its shape-matching cluster.
+(:func:`fill_unmatched`, at voxels <= ``fill_max_voxel_mm``) rather than pinning its
+shape-matching cluster.
 Each bone gets a label-free verdict
 (:func:`skelmorph.verdict.image_bone_checks`: ``ok`` / ``suspect`` / ``failed``, with
 a ground truth also ``failed`` when worse than the start) in
