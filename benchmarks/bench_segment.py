@@ -100,6 +100,7 @@ def _summary(result, case: dict) -> dict:
         "mean_distance_mm": round(result.metrics["mean_distance"], 3),
         "start_mean_distance_mm": round(float(np.mean([r["mean"] for r in start_rows])), 3),
         "mean_dice": round(result.metrics["mean_dice"], 3),
+        "feature": result.metrics["feature"],
         "iterations": len(hist),
         "correspondences_ms_median": round(float(np.median(
             [h["correspondences_ms"] for h in hist])), 1),
