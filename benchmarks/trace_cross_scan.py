@@ -20,7 +20,9 @@ mean surface distances (mm, evaluation.md):
   to the truth surface, from the current positions and from the oracle's
   (``oracle_goal``: what the features say where the answer is known), what the gate and
   the leash keep (``kept``, ``kept_goal``), and ``levels``: the same per level
-  (:func:`per_level`: is the error the goals, the search or the deformation's).
+  (:func:`per_level`: is the error the goals, the search or the deformation's), and
+  ``one_sided`` (:func:`one_sided`: is it a template part beyond the truth or a truth part
+  not reached).
 
 Run ``python benchmarks/trace_cross_scan.py [--json OUT] [--pairs 0,3] [--no-image]``.
 """
@@ -86,6 +88,21 @@ def per_level(calls: list[dict]) -> list[dict]:
         out.append({"level": level, "iterations": len(rows), "range_mm": rows[0]["range_mm"],
                     "at_x_first": rows[0]["at_x"], "at_x_last": rows[-1]["at_x"], **mean})
     return out
+
+
+def one_sided(x: np.ndarray, faces: np.ndarray, tv: np.ndarray, tf: np.ndarray,
+              far_mm: float = 4.0) -> dict:
+    """Each side of the symmetric distance (mm, over vertices): ``result_to_truth`` (a
+    template part beyond the truth: a longer process) and ``truth_to_result`` (a truth part
+    the result does not reach), with the shares farther than ``far_mm``."""
+    from skelmorph.geometry.closest import TriangleBVH
+
+    a = TriangleBVH(tv, tf).query(x).distance
+    b = TriangleBVH(x, faces).query(tv).distance
+    return {"result_to_truth": round(float(a.mean()), 3),
+            "result_far_share": round(float(np.mean(a > far_mm)), 3),
+            "truth_to_result": round(float(b.mean()), 3),
+            "truth_far_share": round(float(np.mean(b > far_mm)), 3)}
 
 
 def trace_pair(scans: dict, a: str, ia: int, b: str, ib: int, image: bool = True,
@@ -171,6 +188,7 @@ def trace_pair(scans: dict, a: str, ia: int, b: str, ib: int, image: bool = True
         out["calls"] = calls
         out["levels"] = per_level(calls)
         out["image"] = round(float(res.metrics["mean_distance"]), 3)
+        out["one_sided"] = one_sided(res.template.rest, template.faces, tv, tf)
         out["image_verdict"] = res.metrics["verdict"]
         out["image_feature"] = res.metrics["feature"]
     return out
