@@ -12,13 +12,18 @@ with ``C_xx = V diag(e) V^T`` and ``S = s R`` the weighted similarity (Procruste
 the same vertices: along directions where the neighbourhood is flat (``e_i < tau e_mean``,
 a patch of surface seen along its normal) the affine falls back to the similarity instead of
 to the identity; elsewhere ``Λ = 0`` and the fit is the plain weighted affine. The point
-moves to ``p' = c_y + A (p - c_x)``: exact for any affine deformation, a point on the
-surface stays on it to the fit's accuracy, and a point off it keeps its offset in the
-bone's local deformation; a site where the surface is finer than the fit's neighbourhood
-follows the surface instead (:func:`carry_sites`: on a coarse mesh the fit alone misses it). A
-frame follows the rotation of the polar decomposition
-``A = R P`` and a radius along a frame axis ``e`` is scaled by ``|A e|``. Everything is
-vectorised over the points (no Python loop over them).
+moves to ``p' = c_y + A (p - c_x)``: exact for any affine deformation. It carries joint
+anchors and body frames (:func:`carry_points`; the joint axes turn by a wider patch's fit).
+
+What is attached off or on the surface -- sites (path points, markers) and geoms (wrap
+objects, contacts) -- is carried by the body's :class:`SmoothField`: the polyharmonic
+spline that interpolates the registered vertices, the smoothest field that moves them so.
+A local affine is exact to first order only, so a point ``d`` mm off the bone misses by the
+field's curvature over its lever arm, ``|D^2 y| d^2 / 2`` (1-2 mm at 50-60 mm under the
+known-truth warp); the spline carries that curvature (it reproduces any cubic field) and is
+exact at the vertices. A frame follows the rotation of the polar decomposition of the
+field's Jacobian ``J = R P`` at its origin and a radius along a frame axis ``e`` is scaled
+by ``|J e|``. Everything is vectorised over the points (no Python loop over them).
 """
 
 from __future__ import annotations
@@ -179,7 +184,9 @@ class SmoothField:
         M = np.zeros((n + p, n + p))
         M[:n, :n] = np.linalg.norm(U[:, None] - U[None], axis=2) ** 5
         M[:n, n:], M[n:, :n] = Pm, Pm.T
-        sol = np.linalg.solve(M, np.vstack([Y, np.zeros((p, 3))]))
+        # least squares (SVD): nodes on a quadric (an ellipsoid, a cylinder) leave a cubic
+        # that vanishes on all of them; its coefficient is then set to zero
+        sol = np.linalg.lstsq(M, np.vstack([Y, np.zeros((p, 3))]), rcond=None)[0]
         return cls(c, L, U, sol[:n], _CUBIC, sol[n:])
 
     def _normalised(self, points: np.ndarray) -> np.ndarray:
