@@ -1,7 +1,7 @@
 """Issue 17: a subject-specific musculoskeletal model (MyoLeg, OpenSim's) onto the subjects.
 
-    python benchmarks/bench_personalise.py [--subjects LHDL_CT,...] [--seeds 3] [--json F]
-        [--pictures DIR] [--template myoleg|gait2392|rajagopal2016]
+    python benchmarks/bench_personalise.py [--subjects LHDL_CT,...] [--seeds 3 | --seed-list 9,10,11]
+        [--json F] [--pictures DIR] [--template myoleg|gait2392|rajagopal2016]
 
 ``--template gait2392`` / ``rajagopal2016`` (OpenSim's models with muscles, from a local
 copy of opensim-models: :func:`skelmorph.datasets.opensim_model`) gives the same rows for
@@ -696,7 +696,8 @@ def run_osim(subjects=("LHDL_CT", "ICL_MRI", "JIA_MRI", "TLEM2_CT"), seeds=(0, 1
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--subjects", default="LHDL_CT,ICL_MRI,JIA_MRI,TLEM2_CT")
-    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--seeds", type=int, default=3, help="known-truth seeds 0 .. N-1")
+    ap.add_argument("--seed-list", help="known-truth seeds, e.g. 9,10,11 (instead of --seeds)")
     ap.add_argument("--template", choices=("myoleg", *OSIM_TEMPLATES), default="myoleg",
                     help="gait2392, rajagopal2016: OpenSim's models, from a local copy of "
                          "opensim-models (skelmorph.datasets.opensim_model)")
@@ -704,11 +705,13 @@ def main(argv=None) -> int:
     ap.add_argument("--pictures", help="folder for the pictures")
     args = ap.parse_args(argv)
     subjects = tuple(s for s in args.subjects.split(",") if s)
+    seeds = (tuple(int(s) for s in args.seed_list.split(",")) if args.seed_list
+             else tuple(range(args.seeds)))
     if args.template in OSIM_TEMPLATES:
-        out = run_osim(subjects, tuple(range(args.seeds)), template=args.template,
+        out = run_osim(subjects, seeds, template=args.template,
                        pictures_dir=Path(args.pictures) if args.pictures else None)
     else:
-        out = run(subjects, tuple(range(args.seeds)),
+        out = run(subjects, seeds,
                   Path(args.pictures) if args.pictures else None)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
