@@ -1,6 +1,6 @@
 """Issue 17: a subject-specific musculoskeletal model (MyoLeg, OpenSim's) onto the subjects.
 
-    python benchmarks/bench_personalise.py [--subjects LHDL_CT,...] [--seeds 3 | --seed-list 9,10,11]
+    python benchmarks/bench_personalise.py [--subjects LHDL_CT,...] [--seeds 3 | --seed-list 9,10]
         [--json F] [--pictures DIR] [--template myoleg|gait2392|rajagopal2016]
 
 ``--template gait2392`` / ``rajagopal2016`` (OpenSim's models with muscles, from a local
