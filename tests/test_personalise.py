@@ -63,83 +63,50 @@ def test_points_follow_any_affine_exactly_and_flat_patches_fall_back_to_the_simi
     assert np.abs(moved - [0.0, 0.0, 12.0]).max() < 1e-6
 
 
-def _slow_smooth_field(X, Y, p):
-    """One point, the spline's system written out from the formula (unnormalised, in mm:
-    ``r^5`` and monomials of ``x`` itself; the same interpolant) and solved directly."""
-    mono = [(a, b, c) for a in range(4) for b in range(4) for c in range(4) if a + b + c <= 3]
-    n, m = len(X), len(mono)
-    M = np.zeros((n + m, n + m))
-    for i in range(n):
-        for j in range(n):
-            M[i, j] = np.linalg.norm(X[i] - X[j]) ** 5
-        for k, e in enumerate(mono):
-            M[i, n + k] = M[n + k, i] = np.prod(X[i] ** np.array(e))
-    sol = np.linalg.solve(M, np.vstack([Y, np.zeros((m, 3))]))
-    y = sum(sol[j] * np.linalg.norm(p - X[j]) ** 5 for j in range(n))
-    return y + sum(sol[n + k] * np.prod(p ** np.array(e)) for k, e in enumerate(mono))
-
-
-def _bent_shaft(seed: int = 5):
-    """A coarse closed mesh shaped as a long bone, bent by a smooth non-polynomial field."""
+def test_sites_follow_the_finer_of_surface_and_fit_and_equal_a_slow_reference():
+    """:func:`carry_sites` against the brute-force closest point, the sorted neighbour
+    distances and the formula written out; exact under an affine; a point on a face smaller
+    than the fit's neighbourhood lands on the moved face at the same barycentric place,
+    where the 16-vertex fit alone misses it."""
     from scipy.spatial import ConvexHull
 
-    rng = np.random.default_rng(seed)
-    V = rng.normal(size=(120, 3))
+    from skelmorph.geometry.closest import closest_points_reference
+
+    rng = np.random.default_rng(5)
+    V = rng.normal(size=(42, 3))
     V /= np.linalg.norm(V, axis=1, keepdims=True)
-    X = V * [20.0, 20.0, 150.0] * (1.0 + 0.2 * np.sin(3.0 * V[:, [2]]) + 0.1 * V[:, [0]] ** 3)
-    Y = 1.05 * X + 4.0 * np.sin(X[:, [2, 0, 1]] / 60.0) + [3.0, -2.0, 1.0]
-    return X, Y, ConvexHull(V).simplices, rng
-
-
-def test_smooth_field_equals_the_slow_reference_and_scipys_spline():
-    """The vectorised, normalised spline against the system written out point by point and
-    against scipy's ``RBFInterpolator`` (quintic kernel, cubic polynomial: the same
-    interpolant); its analytic Jacobian against central differences."""
-    from scipy.interpolate import RBFInterpolator
-
-    X, Y, _, rng = _bent_shaft()
-    P = rng.normal(size=(25, 3)) * [40.0, 40.0, 120.0]  # on, in and 50+ mm off the shaft
-    field = carry_mod.SmoothField.fit(X, Y)
-    got = field(P)
-    for i in range(5):
-        assert np.allclose(got[i], _slow_smooth_field(X, Y, P[i]), atol=1e-6)
-    ref = RBFInterpolator(X, Y, kernel="quintic", degree=3)(P)
-    assert np.abs(got - ref).max() < 1e-6
-    assert np.abs(field(X) - Y).max() < 1e-8  # it interpolates the vertices
-    h = 1e-3
-    fd = np.stack([(field(P + h * e) - field(P - h * e)) / (2 * h) for e in np.eye(3)], axis=2)
-    assert np.abs(field.jacobian(P) - fd).max() < 1e-6
-
-
-def test_smooth_field_reproduces_cubics_and_carries_far_points_better_than_an_affine():
-    """Any cubic field is reproduced exactly (off the bone too); under a smooth bend points
-    50-80 mm off the shaft follow it far closer than by the local affine's tangent
-    extrapolation; a bone finer than FIELD_NODES is thinned and still reproduces an affine."""
-    X, _, _, rng = _bent_shaft()
-
-    def cubic(x):
-        return x + 1e-5 * np.c_[x[:, 0] * x[:, 2] ** 2, x[:, 1] ** 3 / 10, x[:, 0] * x[:, 1]]
-
-    P = np.c_[rng.uniform(50, 80, 20) * rng.choice([-1, 1], 20), rng.normal(0, 10, 20),
-              rng.uniform(-100, 100, 20)]
-    assert np.abs(carry_mod.SmoothField.fit(X, cubic(X))(P) - cubic(P)).max() < 1e-6
-
-    def bend(x):  # 3 mm, wavelength 630 mm, oblique to the shaft
-        return x + 3.0 * np.sin(x @ np.array([[0.6, 0.0, 0.8], [0.0, 1.0, 0.0],
-                                                [-0.8, 0.0, 0.6]]).T / 100.0)
-
-    far_field = np.linalg.norm(carry_mod.SmoothField.fit(X, bend(X))(P) - bend(P), axis=1)
-    far_affine = np.linalg.norm(carry_mod.carry_points(X, bend(X), P) - bend(P), axis=1)
-    # measured: 0.03 / 0.07 mm (mean / max) against the affine's 0.15 / 0.50 mm
-    assert far_field.mean() < 0.3 * far_affine.mean()
-    assert far_field.max() < 0.3 * far_affine.max()
-    dense = rng.normal(size=(5000, 3)) * [20.0, 20.0, 150.0]
+    F = ConvexHull(V).simplices  # 42 vertices: a coarse closed mesh
+    X = V * [20.0, 20.0, 150.0]  # long triangles, as a coarse femur's shaft
+    Y = X + 4.0 * np.sin(X[:, [2, 0, 1]] / 30.0) + 0.02 * X ** 2 / 50.0
+    P = X[F].mean(axis=1) + rng.normal(0.0, 3.0, (len(F), 3))  # near the surface
+    got = carry_mod.carry_sites(X, Y, [F[:40], F[40:]], P)
+    A, t = carry_mod.local_affines(X, Y, P)
+    ref = closest_points_reference(P, X, F)
+    took_surface = 0
+    for i, p in enumerate(P):
+        f = F[ref.face[i]]
+        edge = max(np.linalg.norm(X[f[a]] - X[f[b]]) for a, b in ((0, 1), (1, 2), (2, 0)))
+        reach = np.sort(np.linalg.norm(X - p, axis=1))[15]
+        if edge < reach:
+            took_surface += 1
+            y = sum(ref.barycentric[i, j] * Y[f[j]] for j in range(3))
+            want = y + A[i] @ (p - ref.points[i])
+        else:
+            want = A[i] @ p + t[i]
+        assert np.allclose(got[i], want, atol=1e-8)
+    assert 0 < took_surface < len(P)
     M = np.array([[1.1, 0.1, 0.0], [-0.05, 0.9, 0.2], [0.0, 0.1, 1.2]])
-    thin = carry_mod.SmoothField.fit(dense, dense @ M.T + 7.0, most=300)
-    assert len(thin.nodes) <= 300
-    assert np.abs(thin(P) - (P @ M.T + 7.0)).max() < 1e-6
-    few = carry_mod.SmoothField.fit(X[:20], X[:20] @ M.T + 7.0)  # too few: the affine
-    assert len(few.nodes) == 0 and np.abs(few(P) - (P @ M.T + 7.0)).max() < 1e-9
+    affine = carry_mod.carry_sites(X, X @ M.T + 7.0, [F], P)
+    assert np.abs(affine - (P @ M.T + 7.0)).max() < 1e-6
+    b = np.array([0.2, 0.3, 0.5])
+    on = np.einsum("j,njk->nk", b, X[F])  # a point on every face
+    moved = carry_mod.carry_sites(X, Y, [F], on)
+    fine = np.array([np.linalg.norm(X[f] - np.roll(X[f], 1, axis=0), axis=1).max()
+                     < np.sort(np.linalg.norm(X - q, axis=1))[15]
+                     for f, q in zip(F, on, strict=True)])
+    assert fine.sum() >= 10
+    assert np.abs(moved[fine] - np.einsum("j,njk->nk", b, Y[F[fine]])).max() < 1e-9
+    assert np.abs(carry_mod.carry_points(X, Y, on[fine]) - moved[fine]).max() > 0.1
 
 
 def test_frames_rotate_with_the_polar_rotation_and_radii_scale_along_their_axes():
@@ -151,7 +118,7 @@ def test_frames_rotate_with_the_polar_rotation_and_radii_scale_along_their_axes(
     Y = X @ (R @ S).T
     F = np.eye(4)[None].repeat(2, axis=0)
     F[1, :3, 3] = [5.0, 1.0, -2.0]
-    out, stretch = carry_mod.carry_frames(carry_mod.SmoothField.fit(X, Y), F)
+    out, stretch = carry_mod.carry_frames(X, Y, F)
     assert np.allclose(out[:, :3, :3], R, atol=1e-9)
     assert np.allclose(stretch, [1.2, 1.0, 0.8], atol=1e-9)
     assert np.allclose(out[1, :3, 3], R @ S @ F[1, :3, 3], atol=1e-9)

@@ -12,23 +12,16 @@ with ``C_xx = V diag(e) V^T`` and ``S = s R`` the weighted similarity (Procruste
 the same vertices: along directions where the neighbourhood is flat (``e_i < tau e_mean``,
 a patch of surface seen along its normal) the affine falls back to the similarity instead of
 to the identity; elsewhere ``Λ = 0`` and the fit is the plain weighted affine. The point
-moves to ``p' = c_y + A (p - c_x)``: exact for any affine deformation. It carries joint
-anchors and body frames (:func:`carry_points`; the joint axes turn by a wider patch's fit).
-
-What is attached off or on the surface -- sites (path points, markers) and geoms (wrap
-objects, contacts) -- is carried by the body's :class:`SmoothField`: the polyharmonic
-spline that interpolates the registered vertices, the smoothest field that moves them so.
-A local affine is exact to first order only, so a point ``d`` mm off the bone misses by the
-field's curvature over its lever arm, ``|D^2 y| d^2 / 2`` (1-2 mm at 50-60 mm under the
-known-truth warp); the spline carries that curvature (it reproduces any cubic field) and is
-exact at the vertices. A frame follows the rotation of the polar decomposition of the
-field's Jacobian ``J = R P`` at its origin and a radius along a frame axis ``e`` is scaled
-by ``|J e|``. Everything is vectorised over the points (no Python loop over them).
+moves to ``p' = c_y + A (p - c_x)``: exact for any affine deformation, a point on the
+surface stays on it to the fit's accuracy, and a point off it keeps its offset in the
+bone's local deformation; a site where the surface is finer than the fit's neighbourhood
+follows the surface instead (:func:`carry_sites`: on a coarse mesh the fit alone misses it). A
+frame follows the rotation of the polar decomposition
+``A = R P`` and a radius along a frame axis ``e`` is scaled by ``|A e|``. Everything is
+vectorised over the points (no Python loop over them).
 """
 
 from __future__ import annotations
-
-from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -38,7 +31,7 @@ from ..geometry.polar import polar_rotations
 from ..geometry.rigid import affine_fit
 from .data import MusculoskeletalModel
 
-__all__ = ["SmoothField", "body_affine", "carry_frames", "carry_model", "carry_points",
+__all__ = ["body_affine", "carry_frames", "carry_model", "carry_points", "carry_sites",
            "local_affines",
            "mesh_volume", "pivot_body", "scaled_size", "winding_number"]
 
@@ -109,121 +102,49 @@ def carry_points(source: np.ndarray, target: np.ndarray, points: np.ndarray,
     return np.einsum("nij,nj->ni", A, np.asarray(points, dtype=float).reshape(-1, 3)) + t
 
 
-#: Most nodes of a body's :class:`SmoothField` (a finer body is thinned on a voxel grid).
-FIELD_NODES = 2000
-#: Fewer distinct vertices than this: the field is the body's least-squares affine (a
-#: cubic's 20 coefficients need well more nodes than that).
-FIELD_MIN_NODES = 40
-_CUBIC = np.array([(a, b, c) for a in range(4) for b in range(4) for c in range(4)
-                   if a + b + c <= 3])  # (20, 3) exponents of the monomials of degree <= 3
+def carry_sites(source: np.ndarray, target: np.ndarray, faces: list[np.ndarray],
+                points: np.ndarray, k: int = NEIGHBOURS) -> np.ndarray:
+    """``points`` (m, 3) mm moved by the bone's local affine ``(A, t)`` or, where the bone's
+    surface is finer than that fit's neighbourhood, by the surface. With ``c`` the closest
+    point of the source surface (``faces``: one array per bone, indices into ``source``;
+    barycentric ``b`` on its face ``f``) and ``y(c) = sum_i b_i target[f_i]`` where the
+    registration puts it: ``p' = y(c) + A (p - c)`` when that face's longest edge is shorter
+    than the distance to the farthest of the ``k`` neighbours of the fit, else
+    ``p' = A p + t``. Both are exact under an affine; each errs as its own scale squared (a
+    linear interpolation over the face, a linear fit over the neighbourhood), so the more
+    local is taken: on Rajagopal's 132-vertex femur the 16 neighbours of the biceps femoris
+    short head's origin reach 136 mm along the shaft, its face 93 mm (the fit alone missed
+    the surface by 2 mm); gait2392's fibula has faces of ~100 mm beside 30-45 mm
+    neighbourhoods. Then a point on the surface stays on the registered surface."""
+    from ..geometry.closest import TriangleBVH
+
+    X = np.asarray(source, dtype=float).reshape(-1, 3)
+    Y = np.asarray(target, dtype=float).reshape(-1, 3)
+    P = np.asarray(points, dtype=float).reshape(-1, 3)
+    A, t = local_affines(X, Y, P, k)
+    F = np.concatenate([np.asarray(f).reshape(-1, 3) for f in faces])
+    cp = TriangleBVH(X, F).query(P)
+    tri = X[F[cp.face]]  # (m, 3, 3)
+    edge = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
+    reach = cKDTree(X).query(P, k=int(min(k, len(X))))[0].reshape(len(P), -1).max(axis=1)
+    on = np.einsum("nj,njk->nk", cp.barycentric, Y[F[cp.face]])
+    surface = on + np.einsum("nij,nj->ni", A, P - cp.points)
+    fitted = np.einsum("nij,nj->ni", A, P) + t
+    return np.where((edge < reach)[:, None], surface, fitted)
 
 
-def _monomials(U: np.ndarray, E: np.ndarray) -> np.ndarray:
-    """``u^e = u_x^e_x u_y^e_y u_z^e_z`` (m, len(E)) for points ``U`` (m, 3)."""
-    return np.prod(U[:, None, :] ** E[None], axis=2)
-
-
-def _thinned(X: np.ndarray, Y: np.ndarray, most: int) -> tuple[np.ndarray, np.ndarray]:
-    """Distinct source positions (a duplicated vertex: its targets averaged), then, while
-    more than ``most``, one vertex per cell of a voxel grid whose cell grows by 1.25."""
-    Xu, inv = np.unique(X, axis=0, return_inverse=True)
-    inv = inv.reshape(-1)
-    count = np.bincount(inv, minlength=len(Xu)).astype(float)
-    Yu = np.stack([np.bincount(inv, Y[:, i], minlength=len(Xu)) for i in range(3)], 1)
-    Yu /= count[:, None]
-    cell = float(np.ptp(Xu, axis=0).max()) / np.sqrt(most) if len(Xu) > most else 0.0
-    while len(Xu) > most:
-        keep = np.unique(np.floor(Xu / cell).astype(np.int64), axis=0, return_index=True)[1]
-        if len(keep) <= most:
-            Xu, Yu = Xu[keep], Yu[keep]
-        cell *= 1.25
-    return Xu, Yu
-
-
-@dataclass(frozen=True)
-class SmoothField:
-    """The smoothest deformation of space that moves a bone's vertices as registered: a
-    polyharmonic (Duchon) spline. In normalised coordinates ``u = (x - c) / L`` (``c`` the
-    nodes' centroid, ``L`` their largest distance to it, mm)
-
-        y(x) = sum_j w_j |u - u_j|^5 + sum_{|e| <= 3} a_e u^e,     sum_j w_j u_j^e = 0,
-
-    interpolating ``y(x_j) = y_j`` at the nodes (the bone's distinct vertices, thinned to
-    :data:`FIELD_NODES`): of all fields that do, the one of least ``int |D^4 y|^2`` over
-    space (``r^(2k-3)`` with polynomials of degree ``< k`` is that minimiser in 3-D,
-    ``k = 4``). It reproduces any cubic field exactly, and a point off the bone is carried
-    with the deformation's curvature over its lever arm, not only its slope at the foot
-    point (a local affine errs as ``|D^2 y| d^2 / 2`` at ``d`` mm off the surface: 1-2 mm
-    at 50 mm under the known-truth warp). The Jacobian, analytic:
-    ``J = (sum_j 5 w_j |u - u_j|^3 (u - u_j)^T + sum_e a_e grad u^e) / L``.
-    Under :data:`FIELD_MIN_NODES` distinct vertices the field is the least-squares affine.
-    """
-
-    centre: np.ndarray  # (3,) mm
-    scale: float  # L, mm
-    nodes: np.ndarray  # (n, 3) normalised
-    weights: np.ndarray  # (n, 3)
-    exponents: np.ndarray  # (p, 3)
-    coefficients: np.ndarray  # (p, 3)
-
-    @classmethod
-    def fit(cls, source: np.ndarray, target: np.ndarray,
-            most: int = FIELD_NODES) -> SmoothField:
-        """The spline through ``source`` (n, 3) mm -> ``target`` (n, 3) mm."""
-        X, Y = _thinned(np.asarray(source, dtype=float).reshape(-1, 3),
-                        np.asarray(target, dtype=float).reshape(-1, 3), most)
-        c = X.mean(axis=0)
-        L = max(float(np.linalg.norm(X - c, axis=1).max()), 1e-9)
-        U = (X - c) / L
-        if len(U) < FIELD_MIN_NODES:
-            E = _CUBIC[_CUBIC.sum(axis=1) <= 1]
-            a = np.linalg.lstsq(_monomials(U, E), Y, rcond=None)[0]
-            return cls(c, L, np.zeros((0, 3)), np.zeros((0, 3)), E, a)
-        Pm = _monomials(U, _CUBIC)
-        n, p = Pm.shape
-        M = np.zeros((n + p, n + p))
-        M[:n, :n] = np.linalg.norm(U[:, None] - U[None], axis=2) ** 5
-        M[:n, n:], M[n:, :n] = Pm, Pm.T
-        # least squares (SVD): nodes on a quadric (an ellipsoid, a cylinder) leave a cubic
-        # that vanishes on all of them; its coefficient is then set to zero
-        sol = np.linalg.lstsq(M, np.vstack([Y, np.zeros((p, 3))]), rcond=None)[0]
-        return cls(c, L, U, sol[:n], _CUBIC, sol[n:])
-
-    def _normalised(self, points: np.ndarray) -> np.ndarray:
-        return (np.asarray(points, dtype=float).reshape(-1, 3) - self.centre) / self.scale
-
-    def __call__(self, points: np.ndarray) -> np.ndarray:
-        """Where ``points`` (m, 3) mm go (mm)."""
-        U = self._normalised(points)
-        r = np.linalg.norm(U[:, None] - self.nodes[None], axis=2)
-        return r ** 5 @ self.weights + _monomials(U, self.exponents) @ self.coefficients
-
-    def jacobian(self, points: np.ndarray) -> np.ndarray:
-        """``dy/dx`` (m, 3, 3) at ``points`` (m, 3) mm (dimensionless)."""
-        U = self._normalised(points)
-        D = U[:, None] - self.nodes[None]  # (m, n, 3)
-        r = np.linalg.norm(D, axis=2)
-        J = np.einsum("mn,mnk,ni->mik", 5.0 * r ** 3, D, self.weights)
-        E = self.exponents
-        for k in range(3):  # d u^e / d u_k = e_k u^(e - 1_k)
-            lower = E - np.eye(3, dtype=E.dtype)[k]
-            grad = E[:, k] * _monomials(U, np.maximum(lower, 0))  # (m, p)
-            J[:, :, k] += grad @ self.coefficients
-        return J / self.scale
-
-
-def carry_frames(field: SmoothField, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Frames (m, 4, 4) mm carried by a bone's :class:`SmoothField`: origin ``y(o)``, axes
-    rotated by the polar rotation ``R`` of the Jacobian ``J = R P`` there. Also returns each
-    frame axis's stretch ``|J e_i|`` (m, 3), by which radii along that axis scale (a wrap's
-    centre, 20-60 mm off its bone, moves with the field's curvature, not its slope at the
-    surface alone)."""
+def carry_frames(source: np.ndarray, target: np.ndarray, frames: np.ndarray,
+                 k: int = NEIGHBOURS) -> tuple[np.ndarray, np.ndarray]:
+    """Frames (m, 4, 4) mm carried by the local deformation at their origins: origin moved
+    as a point, axes rotated by the polar rotation ``R`` of ``A``. Also returns each
+    frame axis's stretch ``|A e_i|`` (m, 3), by which radii along that axis scale."""
     F = np.asarray(frames, dtype=float).reshape(-1, 4, 4)
-    J = field.jacobian(F[:, :3, 3])
+    A, t = local_affines(source, target, F[:, :3, 3], k)
     out = F.copy()
-    out[:, :3, 3] = field(F[:, :3, 3])
-    out[:, :3, :3] = polar_rotations(J) @ F[:, :3, :3]
-    return out, np.linalg.norm(J @ F[:, :3, :3], axis=1)
+    out[:, :3, 3] = np.einsum("nij,nj->ni", A, F[:, :3, 3]) + t
+    out[:, :3, :3] = polar_rotations(A) @ F[:, :3, :3]
+    stretch = np.linalg.norm(A @ F[:, :3, :3], axis=1)
+    return out, stretch
 
 
 def mesh_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
@@ -287,12 +208,12 @@ def carry_model(model: MusculoskeletalModel, bones: dict[str, tuple[np.ndarray, 
       tibia's mortise the ankle's; the child's own whole-bone rotation turned LHDL_CT's
       knee axis 19 deg off the experts', this 4 deg), or for a root the polar rotation of
       the body's whole affine fit ``(A, t)`` (:func:`body_affine`);
-    * sites: by the body's :class:`SmoothField` (exact at its vertices; off the bone with
-      the field's curvature); joint anchors: by the local affine
+    * sites: by the local affine or, where the surface is finer, by the surface
+      (:func:`carry_sites`); joint anchors: by the local affine
       (:func:`carry_points`; by the bones of whichever of its two bodies encloses it --
       the femoral head around the hip centre -- else lies nearer: the knee's pivot sits in
       the femoral condyles, not on the tibia); geoms (wrap objects, contacts): frames and
-      sizes by :func:`carry_frames` (the same field);
+      sizes by :func:`carry_frames`;
     * mass ``m' = m V' / V`` (volumes of its closed bone meshes: the template's density);
       centre of mass ``A c + t``; second moment ``C' = (m'/m) A C A^T`` with
       ``C = tr(I)/2 E - I``, so ``I' = tr(C') E - C'`` (kg mm^2).
@@ -319,7 +240,7 @@ def carry_model(model: MusculoskeletalModel, bones: dict[str, tuple[np.ndarray, 
             offsets = np.cumsum([0] + [len(bones[b][0]) for b in own])
             faces = [bones[b][2] + o for b, o in zip(own, offsets[:-1], strict=True)]
             fits[name] = (X, Y, A, t, vol1 / vol0 if vol0 > 0 else float(np.linalg.det(A)),
-                          faces, SmoothField.fit(X, Y))
+                          faces)
     rigid: dict[str, np.ndarray] = {}  # body -> world change of a body without bones
     rotation: dict[str, np.ndarray] = {}  # body -> rotation of its frame (and joint axes)
     pivots = {a.body: a.frame[:3, 3] for a in reversed(model.attachments)
@@ -327,7 +248,7 @@ def carry_model(model: MusculoskeletalModel, bones: dict[str, tuple[np.ndarray, 
     for name, bs in model.bodies.items():
         new = out.bodies[name]
         if name in fits:
-            X, Y, A, t, ratio, _, _ = fits[name]
+            X, Y, A, t, ratio, _ = fits[name]
             R = polar_rotations(A[None])[0]
             pivot = pivots.get(name)
             if pivot is not None and bs.parent in fits:  # the parent's surfaces set the axes
@@ -347,7 +268,7 @@ def carry_model(model: MusculoskeletalModel, bones: dict[str, tuple[np.ndarray, 
             continue
         parent = bs.parent
         if parent in fits:
-            X, Y, A, _, _, _, _ = fits[parent]
+            X, Y, A, _, _, _ = fits[parent]
             F = bs.frame.copy()
             F[:3, 3] = carry_points(X, Y, bs.frame[:3, 3])[0]
             F[:3, :3] = polar_rotations(A[None])[0] @ bs.frame[:3, :3]
@@ -360,30 +281,26 @@ def carry_model(model: MusculoskeletalModel, bones: dict[str, tuple[np.ndarray, 
         G = rigid[name]
         new.com = G[:3, :3] @ bs.com + G[:3, 3]
         new.inertia = G[:3, :3] @ bs.inertia @ G[:3, :3].T
-    # sites and geoms: one batched evaluation of each body's field
+    # sites: one batched local fit per body (the same per-point fits, fewer calls)
     sites: dict[int, np.ndarray] = {}
-    geoms: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     for body in fits:
-        field = fits[body][6]
         ks = [k for k, a in enumerate(model.attachments) if a.body == body and a.kind == "site"]
         if ks:
-            P = np.array([model.attachments[k].frame[:3, 3] for k in ks])
-            sites.update(zip(ks, field(P), strict=True))
-        ks = [k for k, a in enumerate(model.attachments) if a.body == body and a.kind == "geom"]
-        if ks:
-            F, stretch = carry_frames(field, np.array([model.attachments[k].frame for k in ks]))
-            geoms.update(zip(ks, zip(F, stretch, strict=True), strict=True))
+            P = carry_sites(fits[body][0], fits[body][1], fits[body][5],
+                            np.array([model.attachments[k].frame[:3, 3] for k in ks]))
+            sites.update(zip(ks, P, strict=True))
     for k, a in enumerate(model.attachments):
         new = out.attachments[k]
         if a.body in fits:
-            X, Y = fits[a.body][:2]
+            X, Y, A, _, _, _ = fits[a.body]
             if a.kind == "site":
                 new.frame = a.frame.copy()
                 new.frame[:3, 3] = sites[k]
                 new.frame[:3, :3] = rotation[a.body] @ a.frame[:3, :3]
             elif a.kind == "geom":
-                new.frame, stretch = geoms[k]
-                new.size = scaled_size(a.geom_type, a.size, stretch)
+                F, stretch = carry_frames(X, Y, a.frame[None])
+                new.frame = F[0]
+                new.size = scaled_size(a.geom_type, a.size, stretch[0])
             else:
                 if a.kind == "joint":  # the bone around the pivot, else the nearer, carries it
                     pair = [a.body, model.bodies[a.body].parent]

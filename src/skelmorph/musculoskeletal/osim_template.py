@@ -11,11 +11,10 @@ the default pose), remembering the XML element of each:
   NaturalCubicSpline, GCVSpline, PiecewiseLinearFunction, Constant, or a
   MultiplierFunction of one) are sampled at the union ``q_k`` of the knots of those that
   follow one coordinate: the 3-D points ``p(q_k)`` (a component on another coordinate at
-  that one's default) are carried together by the bone's smooth field
-  (:class:`.carry.SmoothField`: one smooth map for all knots keeps the curve smooth, where
-  point-by-point local fits off the bone bent ICL_MRI's quadriceps insertion by 15 mm
-  between knots; one local affine at their centroid missed the known truth by up to
-  0.6 mm), and each component is re-set to the spline through the carried
+  that one's default) are carried together by one local affine of the bone at their
+  centroid (:data:`.carry.AXIS_NEIGHBOURS` vertices: an affine keeps the curve smooth,
+  where point-by-point fits off the bone bent ICL_MRI's quadriceps insertion by 15 mm
+  between knots), and each component is re-set to the spline through the carried
   points' components in the subject body frame (a Constant among splines becomes a
   SimmSpline on their knots; alone, it is carried at the default pose);
 * wrap objects (``WrapSphere`` r, ``WrapCylinder`` r and length along z, ``WrapEllipsoid``
@@ -712,8 +711,8 @@ def osim_template_joints(src: OsimMusculoskeletal, template: Template, angles: i
 
 def _carry_curves(src, sub, moving, fit, offsets, B0, B1, to_mm, joint_motion) -> set[int]:
     """The knots of each moving point's curve, carried together (in ``sub``, in place) by
-    the smooth field (:class:`.carry.SmoothField`) of the bone they lie nearest over the
-    joint's motion: its own body's, or -- posed at each
+    one local affine (:data:`.carry.AXIS_NEIGHBOURS` vertices at their centroid) of the
+    bone they lie nearest over the joint's motion: its own body's, or -- posed at each
     knot's angle -- its joint parent's (the quadriceps' insertion on the tibia rides over
     the femoral condyles: carried by the femur, it stays on them). A knot carried by the
     parent is brought into the subject's body frame at that angle, through the subject
@@ -721,7 +720,7 @@ def _carry_curves(src, sub, moving, fit, offsets, B0, B1, to_mm, joint_motion) -
     curve's element (the others, on bodies without bones, move rigidly with them)."""
     from scipy.spatial import cKDTree
 
-    from .carry import SmoothField
+    from .carry import AXIS_NEIGHBOURS, local_affines
 
     om = src.template.metadata["opensim"]
     defaults = {c: v["default"] for j in om["joints"].values() for c, v in
@@ -754,7 +753,9 @@ def _carry_curves(src, sub, moving, fit, offsets, B0, B1, to_mm, joint_motion) -
         if carrier not in fit:
             continue
         done.add(id(el))
-        moved = SmoothField.fit(fit[carrier][0], fit[carrier][1])(posed)
+        A, t = local_affines(fit[carrier][0], fit[carrier][1], posed.mean(axis=0)[None],
+                             AXIS_NEIGHBOURS)
+        moved = posed @ A[0].T + t[0]
         if carrier != body:  # back into the subject body's frame at each knot's angle
             P1, C1, s = offsets[joint]
             for k, x in enumerate(X):
