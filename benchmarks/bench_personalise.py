@@ -1,7 +1,7 @@
 """Issue 17: a subject-specific musculoskeletal model (MyoLeg, OpenSim's) onto the subjects.
 
     python benchmarks/bench_personalise.py [--subjects LHDL_CT,...] [--seeds 3 | --seed-list 9,10]
-        [--json F] [--pictures DIR] [--template myoleg|gait2392|rajagopal2016]
+        [--json F] [--pictures DIR] [--template myoleg|gait2392|rajagopal2016] [--slide-mm S]
 
 ``--template gait2392`` / ``rajagopal2016`` (OpenSim's models with muscles, from a local
 copy of opensim-models: :func:`skelmorph.datasets.opensim_model`) gives the same rows for
@@ -12,7 +12,10 @@ geometric ones (the default) beside the template's carried, their axes as each m
 writes them (:func:`osim_axis_errors`), the moment arms are OpenSim's, and the personalised
 model's OpenSim check (``initSystem``, the largest second difference of a muscle length
 over each coordinate's sweep) is reported. ``--pictures DIR``: the first subject's moment
-arms in ``DIR/personalise_moment_arms_<template>.png``; ``--seeds 0``: no known truth.
+arms in ``DIR/personalise_moment_arms_<template>.png``; ``--seeds 0``: no known truth;
+``--slide-mm S``: the known truth's vertices also slid along the surface (S mm rms), the
+freedom a real registration leaves them
+(:func:`skelmorph.musculoskeletal.synthetic.known_deformation`).
 
 (a) **Known truth** (``synthetic``): MyoLeg's bones warped by a known smooth deformation
     and per-bone anisotropic scaling (:mod:`skelmorph.musculoskeletal.synthetic`); what is
@@ -83,8 +86,9 @@ GROUPS = {"hip_flexion": {"hip flexors": ("iliacus_r", "psoas_r", "recfem_r", "s
                     "dorsiflexors": ("tibant_r", "edl_r", "ehl_r")}}
 
 
-def synthetic(seeds=(0, 1, 2)) -> dict:
-    """(a): errors of everything carried under a known deformation, per seed."""
+def synthetic(seeds=(0, 1, 2), slide_mm: float = 0.0) -> dict:
+    """(a): errors of everything carried under a known deformation, per seed (``slide_mm``:
+    the vertices also slid along the surface, :func:`known_deformation`)."""
     from skelmorph.musculoskeletal.mjcf_model import read_mjcf_model
     from skelmorph.musculoskeletal.personalise import carry_registered
     from skelmorph.musculoskeletal.synthetic import carry_errors, known_deformation
@@ -93,7 +97,7 @@ def synthetic(seeds=(0, 1, 2)) -> dict:
     msk = read_mjcf_model(spec, {b: t.metadata["bone_body"][b] for b in t.bone_names})
     rows = []
     for seed in seeds:
-        Y, truth = known_deformation(t, msk, seed=seed)
+        Y, truth = known_deformation(t, msk, seed=seed, slide_mm=slide_mm)
         out = carry_registered(t, spec, Y, align=False, poses=100, joint_centres="carried")
         err = carry_errors(t, msk, out.subject_model, truth)
         rows.append({"seed": seed, "finite": out.check["finite"],
@@ -323,7 +327,7 @@ OSIM_TEMPLATES = {
 }
 
 
-def synthetic_osim(seeds=(0, 1, 2), template: str = "gait2392") -> dict:
+def synthetic_osim(seeds=(0, 1, 2), template: str = "gait2392", slide_mm: float = 0.0) -> dict:
     """(a) for an OpenSim template: the carried path points, wrap objects, joint anchors
     (not the ground joint's) and -- from OpenSim, in the femur frame over the knee's range
     -- gait2392's quadriceps' moving points against the known truth."""
@@ -341,7 +345,7 @@ def synthetic_osim(seeds=(0, 1, 2), template: str = "gait2392") -> dict:
     t = t.select_bones(spec["bones"])
     rows = []
     for seed in seeds:
-        Y, truth = known_deformation(t, src.model, seed=seed)
+        Y, truth = known_deformation(t, src.model, seed=seed, slide_mm=slide_mm)
         # the carry against the truth: the wrap fit off (the per-bone scaling pulls a joint's
         # bones apart, and the truth's own points enter its wraps: counted below)
         out = carry_registered_osim(t, src, Y, align=False, poses=100, refit_wraps=False,
@@ -663,8 +667,8 @@ def _print_synthetic(rows: list[dict], prefix: str) -> None:
 
 
 def run(subjects=("LHDL_CT", "ICL_MRI", "JIA_MRI", "TLEM2_CT"), seeds=(0, 1, 2),
-        pictures_dir: Path | None = None, verbose: bool = True) -> dict:
-    out = {"synthetic": synthetic(seeds)}
+        pictures_dir: Path | None = None, verbose: bool = True, slide_mm: float = 0.0) -> dict:
+    out = {"synthetic": synthetic(seeds, slide_mm)}
     if verbose:
         _print_synthetic(out["synthetic"]["rows"], "")
     real_out = real(subjects, verbose)
@@ -678,11 +682,11 @@ def run(subjects=("LHDL_CT", "ICL_MRI", "JIA_MRI", "TLEM2_CT"), seeds=(0, 1, 2),
 
 def run_osim(subjects=("LHDL_CT", "ICL_MRI", "JIA_MRI", "TLEM2_CT"), seeds=(0, 1, 2),
              verbose: bool = True, template: str = "gait2392",
-             pictures_dir: Path | None = None) -> dict:
+             pictures_dir: Path | None = None, slide_mm: float = 0.0) -> dict:
     """An OpenSim template's rows (a copy of opensim-models is needed: skelmorph.datasets);
     with ``pictures_dir``, the first subject's moment arms in
     ``personalise_moment_arms_<template>.png`` there. ``seeds=()``: no known-truth rows."""
-    out = {"synthetic": synthetic_osim(seeds, template) if seeds else {"rows": []}}
+    out = {"synthetic": synthetic_osim(seeds, template, slide_mm) if seeds else {"rows": []}}
     if verbose:
         _print_synthetic(out["synthetic"]["rows"], f"{template} ")
     out["real"] = real_osim(subjects, verbose, template)["rows"]
@@ -698,6 +702,9 @@ def main(argv=None) -> int:
     ap.add_argument("--subjects", default="LHDL_CT,ICL_MRI,JIA_MRI,TLEM2_CT")
     ap.add_argument("--seeds", type=int, default=3, help="known-truth seeds 0 .. N-1")
     ap.add_argument("--seed-list", help="known-truth seeds, e.g. 9,10,11 (instead of --seeds)")
+    ap.add_argument("--slide-mm", type=float, default=0.0,
+                    help="known truth: slide the vertices along the surface by this rms (mm), "
+                         "as a real registration may")
     ap.add_argument("--template", choices=("myoleg", *OSIM_TEMPLATES), default="myoleg",
                     help="gait2392, rajagopal2016: OpenSim's models, from a local copy of "
                          "opensim-models (skelmorph.datasets.opensim_model)")
@@ -709,10 +716,11 @@ def main(argv=None) -> int:
              else tuple(range(args.seeds)))
     if args.template in OSIM_TEMPLATES:
         out = run_osim(subjects, seeds, template=args.template,
-                       pictures_dir=Path(args.pictures) if args.pictures else None)
+                       pictures_dir=Path(args.pictures) if args.pictures else None,
+                       slide_mm=args.slide_mm)
     else:
         out = run(subjects, seeds,
-                  Path(args.pictures) if args.pictures else None)
+                  Path(args.pictures) if args.pictures else None, slide_mm=args.slide_mm)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(out, indent=1, default=float))

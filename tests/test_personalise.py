@@ -289,6 +289,34 @@ def test_known_deformation_is_carried_within_half_a_millimetre(myoleg):
     assert out.check["finite"]
 
 
+def test_known_deformation_can_slide_the_vertices_along_the_surface(myoleg):
+    """``slide_mm``: each vertex moves in its deformed surface's tangent plane (against the
+    normals computed here), by about ``sqrt(2) slide_mm`` rms, and leaves the unslid mesh by
+    far less than it moves (measured: median 0.12 of 0.60 mm on MyoLeg's coarse femur, set
+    by the facets' angles); the attached points' truth is the same deformation."""
+    from skelmorph.geometry.closest import TriangleBVH
+    from skelmorph.musculoskeletal.synthetic import known_deformation
+
+    t, _, msk = myoleg
+    Y, truth = known_deformation(t, msk, seed=2)
+    Ys, truth_s = known_deformation(t, msk, seed=2, slide_mm=0.5)
+    assert np.array_equal(truth.K, truth_s.K) and np.array_equal(truth.phase, truth_s.phase)
+    for b in ("r_femur", "r_tibia"):
+        vid = t.bone_vertices(b)
+        faces = t.bone_mesh(b)[1]
+        tri = Y[vid][faces]
+        n = np.zeros((len(vid), 3))
+        for f, c in zip(faces, np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]),
+                        strict=True):
+            n[f] += c
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        step = Ys[vid] - Y[vid]
+        assert np.abs(np.einsum("ij,ij->i", step, n)).max() < 1e-9
+        assert 0.6 < np.sqrt((step ** 2).sum(axis=1).mean()) < 0.8
+        off = TriangleBVH(Y[vid], faces).query(Ys[vid]).distance
+        assert np.median(off) < 0.3 * np.median(np.linalg.norm(step, axis=1))
+
+
 # ------------------------------------------------------------------ real subject, CLI
 def test_personalise_cli_on_a_real_subject(lowerlimb, tmp_path, capsys):
     import mujoco

@@ -6,6 +6,12 @@ field ``w(x) = x + a sin(K x + phi)`` (per axis ``i``: ``w_i = x_i + a sin(k_i .
 ``|k_i| = 2 pi / wavelength``). A point attached to body ``b`` truly moves to
 ``w(c_b + S_b (x - c_b))``; a frame there follows the polar rotation of the Jacobian
 ``J = (I + a cos(K y + phi) K) S_b`` and its radii scale by ``|J e|``.
+
+With ``slide_mm > 0`` each vertex is then slid along its bone's deformed surface by
+``r - (r . n) n``, ``r ~ N(0, slide_mm^2 I)`` (``n`` the unit vertex normal there): the
+surface stays about where the truth puts it (up to the mesh's facets), what changes is
+which vertex lands where -- the freedom a real registration leaves its vertices along the
+surface, which the truth of the attached points does not share.
 """
 
 from __future__ import annotations
@@ -58,10 +64,12 @@ class KnownDeformation:
 
 def known_deformation(template: Template, model: MusculoskeletalModel, seed: int = 0,
                       scale_range: tuple[float, float] = (0.9, 1.15),
-                      amplitude_mm: float = 3.0, wavelength_mm: float = 400.0
-                      ) -> tuple[np.ndarray, KnownDeformation]:
+                      amplitude_mm: float = 3.0, wavelength_mm: float = 400.0,
+                      slide_mm: float = 0.0) -> tuple[np.ndarray, KnownDeformation]:
     """The template's vertices moved by a known deformation (module docstring), and the
-    deformation. Bodies of ``model`` without template bones get the identity scaling."""
+    deformation. Bodies of ``model`` without template bones get the identity scaling.
+    ``slide_mm``: rms (per axis, before the projection) of each vertex's slide along the
+    deformed surface (module docstring; drawn after the deformation, from the same seed)."""
     from scipy.spatial.transform import Rotation
 
     rng = np.random.default_rng(seed)
@@ -82,6 +90,14 @@ def known_deformation(template: Template, model: MusculoskeletalModel, seed: int
     for b in template.bone_names:
         vid = template.bone_vertices(b)
         positions[vid] = deformation.points(body_of[b], template.rest[vid])
+    if slide_mm > 0:
+        from ..geometry.mesh import vertex_normals
+
+        for b in template.bone_names:
+            vid = template.bone_vertices(b)
+            n = vertex_normals(positions[vid], template.bone_mesh(b)[1])
+            r = rng.normal(0.0, slide_mm, (len(vid), 3))
+            positions[vid] += r - np.einsum("ij,ij->i", r, n)[:, None] * n
     return positions, deformation
 
 
