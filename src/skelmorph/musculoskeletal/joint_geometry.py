@@ -49,7 +49,7 @@ from .data import MusculoskeletalModel
 __all__ = ["CONDYLE_DEPTH_MM", "CONDYLE_REACH_MM", "GAP_FACTOR", "JOINTS",
            "TROCHLEA_REACH_MM", "Cylinder", "GeometricJoint", "TemplateJoints", "bones_on",
            "condyle_surface", "convex_hull_depth", "fit_circle", "fit_cylinder", "fit_sphere",
-           "geometric_joints", "geometric_placement", "orthonormal", "place_joints",
+           "flexion_angles", "geometric_joints", "geometric_placement", "orthonormal", "place_joints",
            "template_joints", "tibia_directions", "trimmed_cylinder"]
 
 @dataclass
@@ -201,7 +201,8 @@ class TemplateJoints:
     """What the template tells once (mm, world, reference pose): per label of
     :data:`JOINTS` the bones of the fitted and the neighbouring body, the joint's anchor and
     hinge axis; ``tibia`` (S, 3): the unit directions its tibia's long axis takes, seen
-    from the femur at its reference pose, as the knee flexes over its range
+    from the femur at its reference pose, as the knee flexes from extension to full flexion
+    (:func:`flexion_angles`)
     (:func:`tibia_directions`)."""
 
     bones: dict[str, tuple[list[str], list[str]]]
@@ -218,7 +219,8 @@ def bones_on(template: Template, body: str) -> list[str]:
 def template_joints(template: Template, m, model: MusculoskeletalModel,
                     angles: int = 13) -> TemplateJoints | None:
     """:class:`TemplateJoints` of a template and its compiled MuJoCo model ``m`` (the
-    knee's flexion sampled at ``angles`` values over its range); None when the template
+    knee's flexion sampled at ``angles`` values from extension to full flexion,
+    :func:`flexion_angles`); None when the template
     lacks a knee or ankle of :data:`JOINTS` (or their bones)."""
     import mujoco
 
@@ -238,10 +240,25 @@ def template_joints(template: Template, m, model: MusculoskeletalModel,
         out_anchor[label] = anchors[joint].copy()
         axes[label] = np.array(d.xaxis[m.joint(joint).id])
     fem, tib = bones["knee"][0][0], bones["knee"][1][0]
-    lo, hi = m.jnt_range[m.joint(JOINTS["knee"][2]).id]
-    W = _mujoco_frames(m, template, fem, tib, JOINTS["knee"][2], np.linspace(lo, hi, angles))
+    k = m.joint(JOINTS["knee"][2]).id
+    q0 = reference_qpos(m)[m.jnt_qposadr[k]]
+    W = _mujoco_frames(m, template, fem, tib, JOINTS["knee"][2],
+                       flexion_angles(*m.jnt_range[k], q0, angles))
     return TemplateJoints(bones, out_anchor, axes,
                           tibia_directions(W, out_anchor["ankle"] - out_anchor["knee"]))
+
+
+def flexion_angles(lo: float, hi: float, q0: float, n: int) -> np.ndarray:
+    """``n`` knee angles (rad) from the reference pose's ``q0`` (full extension: a model's
+    zero, clipped into its range ``[lo, hi]``) to the end of the range farther from it (full
+    flexion), whatever the model's flexion sign. The tibia bears on the femoral condyles
+    from extension into flexion; a range's few degrees past the reference on the other side
+    (gait2392's 10 deg of hyperextension, -120..+10 deg) are a kinematic allowance that
+    would add the anterior-distal condyles (the extension facet's flatter arc) to the
+    surface the knee's cylinder is fitted to (:func:`condyle_surface`)."""
+    q0 = float(np.clip(q0, lo, hi))
+    end = lo if abs(lo - q0) >= abs(hi - q0) else hi
+    return np.linspace(q0, end, n)
 
 
 def tibia_directions(W: np.ndarray, down: np.ndarray) -> np.ndarray:

@@ -668,14 +668,15 @@ def osim_template_joints(src: OsimMusculoskeletal, template: Template, angles: i
     its bones as registered, e.g. a :meth:`~skelmorph.model.Template.select_bones` subset):
     per label of :data:`.joint_geometry.JOINTS` the bones, the joint's anchor and its world
     axis (:func:`flexion_axis_world`); the tibia's directions seen from the femur
-    (:func:`.joint_geometry.tibia_directions`) as the knee flexes over its range
-    (``angles`` values; the parent held, the child at ``Bp P X(q) C^-1``, the model's own
+    (:func:`.joint_geometry.tibia_directions`) as the knee flexes from extension to full
+    flexion (``angles`` values, :func:`.joint_geometry.flexion_angles`; the parent held, the child at ``Bp P X(q) C^-1``, the model's own
     translation functions). None when the template lacks a knee or ankle (or their bones)."""
     from ..formats.opensim import joint_motion
     from .joint_geometry import (
         JOINTS,
         TemplateJoints,
         bones_on,
+        flexion_angles,
         tibia_directions,
     )
 
@@ -699,7 +700,8 @@ def osim_template_joints(src: OsimMusculoskeletal, template: Template, angles: i
                 jj["coordinates"].items()}
     Bp = src.model.bodies[j["parent_body"]].frame
     P, C = np.asarray(j["parent_offset"]), np.asarray(j["child_offset"])
-    qs = np.r_[defaults[coord], np.linspace(*j["coordinates"][coord]["range"], angles)]
+    qs = np.r_[defaults[coord], flexion_angles(*j["coordinates"][coord]["range"],
+                                               defaults[coord], angles)]
     child = np.array([Bp @ P @ joint_motion(j["axes"], {**defaults, coord: q}, to_mm)
                       @ np.linalg.inv(C) for q in qs])
     parent = np.repeat(Bp[None], len(qs), axis=0)
