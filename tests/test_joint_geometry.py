@@ -382,3 +382,51 @@ def test_the_distal_tibia_carries_the_ankle_pivot_where_the_whole_bone_does_not(
     assert local <= 0.1 * np.linalg.norm(t.rest[near].mean(axis=0) - p) + 0.5 and local < 3.0
     W = jg._rigid(t, X, ["tibia_r", "fibula"])
     assert np.linalg.norm(W[:3, :3] @ p + W[:3, 3] - truth) > 15.0
+
+
+def test_flexion_angles_run_from_the_reference_to_the_farther_end():
+    """From the reference pose's angle (clipped into the range) to the range's end farther
+    from it, either flexion sign: gait2392's -120..+10 deg knee from 0 to -120 deg (its 10
+    deg of hyperextension left out), Rajagopal's 0..120 deg from 0 to 120 deg."""
+    lo, hi = np.radians([-120.0, 10.0])
+    got = jg.flexion_angles(lo, hi, 0.0, 13)
+    assert got[0] == 0.0 and got[-1] == lo and len(got) == 13 and np.all(np.diff(got) < 0)
+    got = jg.flexion_angles(0.0, np.radians(120.0), 0.0, 5)
+    assert np.allclose(got, np.radians([0.0, 30.0, 60.0, 90.0, 120.0]))
+    # a reference outside the range is clipped into it
+    assert np.allclose(jg.flexion_angles(0.1, 2.0, -0.3, 3), [0.1, 1.05, 2.0])
+
+
+def test_the_condyles_sector_is_swept_from_extension_to_full_flexion(myoleg):
+    """The tibia's directions that set the condyles' sector (:func:`jg.template_joints`,
+    :func:`osim_template_joints`) start at the reference pose's tibia (knee to ankle) and
+    turn about the knee's axis to one side only, by the range's flexion end: gait2392's
+    120 deg, not the 130 deg of its whole range (its +10 deg of hyperextension added the
+    anterior-distal condyles: TLEM2_CT's knee 4.5 mm off the experts, 2026-12-22); MyoLeg's
+    the same (its range has no hyperextension)."""
+    import os
+
+    from skelmorph import datasets
+    from skelmorph.musculoskeletal.osim_template import osim_template_joints, read_osim_msk
+
+    def sweep(tj):
+        down = tj.anchors["ankle"] - tj.anchors["knee"]
+        assert np.linalg.norm(tj.tibia[0] - down / np.linalg.norm(down)) < 1e-9
+        return np.degrees(jg._angles_about(tj.tibia, tj.axes["knee"], tj.tibia[0]))
+
+    t, _, msk, m = myoleg
+    lo, hi = np.degrees(m.jnt_range[m.joint("knee_angle_r").id])
+    ang = sweep(jg.template_joints(t, m, msk))
+    flexion = max(abs(lo), abs(hi))
+    assert np.all(ang <= 1e-6) or np.all(ang >= -1e-6)
+    assert abs(np.abs(ang).max() - flexion) < 3.0  # coupled rotations add some: 120.7 deg
+    try:
+        path = datasets.opensim_model("gait2392")
+    except TemplateError as exc:
+        if os.environ.get("SKELMORPH_REQUIRE_OPENSIM_MODELS") == "1":
+            pytest.fail(str(exc))
+        pytest.skip(str(exc))
+    src = read_osim_msk(path)
+    ang = sweep(osim_template_joints(src, src.template))
+    assert np.all(ang <= 1e-6) or np.all(ang >= -1e-6)
+    assert abs(np.abs(ang).max() - 120.0) < 0.5  # a pure hinge: the range's -120 deg end

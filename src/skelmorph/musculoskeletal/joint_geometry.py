@@ -49,8 +49,8 @@ from .data import MusculoskeletalModel
 __all__ = ["CONDYLE_DEPTH_MM", "CONDYLE_REACH_MM", "GAP_FACTOR", "JOINTS",
            "TROCHLEA_REACH_MM", "Cylinder", "GeometricJoint", "TemplateJoints", "bones_on",
            "condyle_surface", "convex_hull_depth", "fit_circle", "fit_cylinder", "fit_sphere",
-           "flexion_angles", "geometric_joints", "geometric_placement", "orthonormal", "place_joints",
-           "template_joints", "tibia_directions", "trimmed_cylinder"]
+           "flexion_angles", "geometric_joints", "geometric_placement", "orthonormal",
+           "place_joints", "template_joints", "tibia_directions", "trimmed_cylinder"]
 
 @dataclass
 class Cylinder:

@@ -669,8 +669,9 @@ def osim_template_joints(src: OsimMusculoskeletal, template: Template, angles: i
     per label of :data:`.joint_geometry.JOINTS` the bones, the joint's anchor and its world
     axis (:func:`flexion_axis_world`); the tibia's directions seen from the femur
     (:func:`.joint_geometry.tibia_directions`) as the knee flexes from extension to full
-    flexion (``angles`` values, :func:`.joint_geometry.flexion_angles`; the parent held, the child at ``Bp P X(q) C^-1``, the model's own
-    translation functions). None when the template lacks a knee or ankle (or their bones)."""
+    flexion (``angles`` values, :func:`.joint_geometry.flexion_angles`; the parent held, the
+    child at ``Bp P X(q) C^-1``, the model's own translation functions). None when the
+    template lacks a knee or ankle (or their bones)."""
     from ..formats.opensim import joint_motion
     from .joint_geometry import (
         JOINTS,
