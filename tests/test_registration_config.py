@@ -48,6 +48,8 @@ def test_defaults_and_presets_load():
      ["levels[1]", "'clusters'", "known"]),
     ({"levels": [{"kind": "articulated", "poses": "joints"}]}, ["levels[0]", "'poses'"]),
     ({"levels": [{"kind": "bones", "pose": 1}]}, ["levels[0].pose", "true or false"]),
+    ({"levels": [{"kind": "bones", "exclusive": "yes"}]},
+     ["levels[0].exclusive", "true or false"]),
     ({"levels": [{"kind": "skeleton", "transform": "rigid"}]}, ["transform", "affine"]),
     ({"levels": ["skeleton"]}, ["levels[0]", "table"]),
 ])

@@ -316,11 +316,13 @@ def _target(template: Template, target: Any, correspondences: Callable | None,
 
 
 def _level_correspondences(corr: Any, base: CorrespondenceOptions | None, level: Level) -> None:
-    """A level's own ``kappa`` and ``blend`` over ``base``, the ``[correspondences]`` of the
-    surface correspondences built by :func:`register` (None: a caller's own, left as is)."""
+    """A level's own ``kappa``, ``blend`` and ``exclusive`` over ``base``, the
+    ``[correspondences]`` of the surface correspondences built by :func:`register` (None: a
+    caller's own, left as is)."""
     if base is not None:
         corr.options = dataclasses.replace(base, **{
-            key: float(level.spec.get(key, getattr(base, key))) for key in ("kappa", "blend")})
+            key: float(level.spec.get(key, getattr(base, key))) for key in ("kappa", "blend")},
+            exclusive=bool(level.spec.get("exclusive", base.exclusive)))
 
 
 def _searcher(template: Template, target: Target, scale_mm: float, cfg: dict

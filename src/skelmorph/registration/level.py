@@ -110,11 +110,11 @@ class Level:
     needs_joints: ClassVar[bool] = False
     timing_key: ClassVar[str] = "deformation_ms"
 
-    #: keys every level may set, with their types: kappa and blend (the surface
+    #: keys every level may set, with their types: kappa, blend and exclusive (the surface
     #: correspondences of this level; default ``[correspondences]``), max_iterations
     #: (default ``[schedule]``), pose (the constrained pose after it; default the kind's).
-    COMMON: ClassVar[dict[str, type]] = {"kappa": float, "blend": float, "max_iterations": int,
-                                         "pose": bool}
+    COMMON: ClassVar[dict[str, type]] = {"kappa": float, "blend": float, "exclusive": bool,
+                                         "max_iterations": int, "pose": bool}
 
     def __init__(self, spec: dict) -> None:
         self.spec = spec
