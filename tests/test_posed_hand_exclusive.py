@@ -1,5 +1,6 @@
 """Where a fused target closes a joint of a posed hand (issue 14): the exclusive target
-points of the clusters levels (``exclusive = true`` on them in the default schedule).
+points of the levels after the joint search (``exclusive = true`` on them in the default
+schedule).
 
 Draw 45 of ``benchmarks/robustness.py --only hand-posed`` (a development draw): the
 trapezoid's vertices facing the second metacarpal hit target points the metacarpal claims;
@@ -24,8 +25,10 @@ def test_posed_hand_trapezoid_leaves_its_neighbour(small_hand):
                           target_vertices=8000)
     target, truth = (s.target_vertices, s.target_faces), s.truth_bones()
     default = load_config({"schedule": {"max_iterations": 8}})
+    kinds = [lv["kind"] for lv in default["levels"]]
+    placed = max(i for i, kind in enumerate(kinds) if kind == "search")
     assert [lv.get("exclusive", False) for lv in default["levels"]] == [
-        lv["kind"] == "clusters" for lv in default["levels"]]
+        i > placed for i in range(len(kinds))]  # on once the joint search placed the bones
     off = load_config({"schedule": {"max_iterations": 8}})
     for level in off["levels"]:
         level["exclusive"] = False
