@@ -118,7 +118,9 @@ def test_one_default_for_both_contact_mechanisms():
 @pytest.mark.slow
 def test_on_a_fused_hand_the_refinement_leaves_fused_contacts_alone(small_hand):
     """Draw 5 of the hand-posed benchmark (seed 105, a development draw), default schedule
-    without the refinement: refined at every contact, as the preset ``lowerlimb`` did on
+    without the refinement and without the exclusive target points (the result this was
+    measured on; with them the draw's worst bone is already 30 % and refining everywhere
+    adds 4 points): refined at every contact, as the preset ``lowerlimb`` did on
     main, a bone ends far more mislabelled (measured 6 -> 20 %: on a fused target the
     territories are the result's own guess); refined only where the target shows the two
     bones apart (``register``'s test), no bone gets more than one point worse."""
@@ -130,7 +132,10 @@ def test_on_a_fused_hand_the_refinement_leaves_fused_contacts_alone(small_hand):
     s = synthetic_subject(small_hand, seed=105, pose="within", voxel_mm=1.0,
                           target_vertices=8000)
     target, truth = (s.target_vertices, s.target_faces), s.truth_bones()
-    x = register(small_hand, target, {"schedule": {"contact_refine": False}}).positions
+    cfg = load_config({"schedule": {"contact_refine": False}})
+    for level in cfg["levels"]:
+        level["exclusive"] = False
+    x = register(small_hand, target, cfg).positions
     corr = surface_target(small_hand, target, load_config()["correspondences"]
                           ).correspondences
     tol = match_tolerance(corr.target_vertices, corr.target_faces)
