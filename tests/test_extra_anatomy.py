@@ -90,3 +90,55 @@ def test_a_target_cut_by_the_field_of_view(lowerlimb):
         assert rated[n].status != "ok" and rated[n].matched < 0.8
     for n in ("patella_r", "talus_r", "calcn_r"):
         assert rated[n].status == "ok", rated[n].reasons
+
+
+def test_overlap_pairs_match_a_loop_reference():
+    """:func:`overlap_pairs` keeps the m shortest distances, m minimising
+    RMSD(m) / (m / n)^3 over m >= 0.4 n, written out here one m at a time; a set with a far
+    part (30 % at 20-40 mm) drops that part, a set without one keeps nearly all."""
+    from skelmorph.registration.align import overlap_pairs
+
+    rng = np.random.default_rng(3)
+    near = np.abs(rng.normal(0.0, 1.0, 700))
+    for d in (np.concatenate([near, rng.uniform(20.0, 40.0, 300)]), near):
+        n = len(d)
+        s = np.sort(d)
+        cost = [np.sqrt(np.mean(s[:m] ** 2)) / (m / n) ** 3 if m >= 0.4 * n else np.inf
+                for m in range(1, n + 1)]
+        m = int(np.argmin(cost)) + 1
+        keep = overlap_pairs(d)
+        assert keep.sum() == m and np.all(d[keep] <= s[m - 1])
+    assert overlap_pairs(np.concatenate([near, rng.uniform(20.0, 40.0, 300)])).sum() <= 700
+    assert overlap_pairs(near).mean() > 0.9
+
+
+def test_a_template_without_the_pelvis_starts_at_its_size(lowerlimb):
+    """JIA_MRI's bones without the pelvis onto ICL_MRI's with it, the rigid start alone:
+    with each ICP direction trimmed to its own overlap the start's scale is within 3 % of
+    the bones' true size ratio (sqrt of their areas' ratio; measured 1.164 vs 1.153) and the
+    femur's centroid within 30 mm (22 mm); the pooled 90 % quantile grew it 1.340 x and left
+    the femur 107 mm off (the levels then stretched it over the pelvis: the test can fail)."""
+    from skelmorph.geometry.mesh import face_areas
+    from skelmorph.geometry.rigid import apply
+    from skelmorph.registration.align import align_skeleton
+    from skelmorph.registration.start import SHIFTS
+
+    a, b = "JIA_MRI", "ICL_MRI"
+    bones = tuple(pair_bones(a, b))
+    template = make_template(a, bones).select_bones([n for n in bones if n != "pelvis"])
+    s = load_subject(b)
+    tv, tf = make_target(b, bones)
+    truth_scale = np.sqrt(sum(face_areas(*s.bones[n]).sum() for n in template.bone_names)
+                          / face_areas(template.rest, template.faces).sum())
+    femur = template.vertex_bone == template.bone_index("femur_r")
+
+    def start(overlap: bool) -> tuple[float, float]:
+        al = align_skeleton(template.rest, template.faces, tv, tf, iterations=8,
+                            shifts=SHIFTS, overlap=overlap)
+        off = apply(al.matrix, template.rest)[femur].mean(0) - s.bones["femur_r"][0].mean(0)
+        return float(np.cbrt(np.linalg.det(al.matrix[:3, :3]))), float(np.linalg.norm(off))
+
+    scale, femur_off = start(True)
+    assert abs(scale / truth_scale - 1) < 0.03 and femur_off < 30.0, (scale, femur_off)
+    scale, femur_off = start(False)
+    assert scale / truth_scale - 1 > 0.1 and femur_off > 60.0, (scale, femur_off)

@@ -9,7 +9,12 @@ similarity transform ``x -> s R x + t`` of the whole skeleton:
 3. each candidate refined by a short similarity ICP with closest points both ways, from
    the centroids and from starts shifted along the target's long axis (``shifts`` x its
    length: a target with anatomy the template lacks, or cut by the field of view, has
-   its centroid elsewhere);
+   its centroid elsewhere). Each direction keeps only the pairs of its own estimated
+   overlap (:func:`overlap_pairs`): the target's pelvis that a pelvis-less template
+   lacks is left out of the backward pairs, a bone the target lacks out of the forward
+   ones, so neither drags the scale (a shared 90 % quantile grew such a template 1.34 x,
+   truth ~1.1 x, and left its femur 107 mm off: ``benchmarks/robustness.py``,
+   ``lowerlimb-extra``);
 4. the candidate with the smallest *median* symmetric distance wins (``score``: robust to
    up to half of either surface having no counterpart).
 
@@ -79,12 +84,42 @@ def inertia_candidates(
     return out
 
 
+#: Overlap estimate of :func:`overlap_pairs`: the exponent of the fractional RMSD (Phillips,
+#: Liu & Tomasi's value) and the least overlap share it may choose.
+FRMSD_LAMBDA = 3.0
+LEAST_OVERLAP = 0.4
+
+
+def overlap_pairs(d: np.ndarray, lam: float = FRMSD_LAMBDA,
+                  least: float = LEAST_OVERLAP) -> np.ndarray:
+    """Mask of the pairs (distances ``d``, mm) in the estimated overlap of two surfaces.
+
+    The ``f n`` shortest distances are kept, ``f`` in ``[least, 1]`` minimising the
+    fractional RMSD ``FRMSD(f) = RMSD(f) / f^lam`` (Phillips, Liu & Tomasi, "Outlier
+    robust ICP for minimizing fractional RMSD", 3DIM 2007): dropping pairs pays only
+    while the RMSD falls faster than ``f^lam``, so a surface wholly matched keeps nearly
+    all, one with a part the other lacks drops that part's far pairs.
+    """
+    d = np.asarray(d, float)
+    n = len(d)
+    order = np.argsort(d, kind="stable")
+    k = np.arange(1, n + 1)
+    f = k / n
+    frmsd = np.sqrt(np.cumsum(d[order] ** 2) / k) / f ** lam
+    frmsd[f < least] = np.inf
+    keep = np.zeros(n, bool)
+    keep[order[: int(np.argmin(frmsd)) + 1]] = True
+    return keep
+
+
 def similarity_icp(
     src_v: np.ndarray, src_f: np.ndarray, dst_bvh: TriangleBVH, dst_v: np.ndarray,
     start: np.ndarray, *, iterations: int = 15, scale: bool = True, trim: float = 0.9,
-    max_points: int | None = 4000,
+    max_points: int | None = 4000, overlap: bool = False,
 ) -> Alignment:
-    """Refine a similarity transform with closest points both ways (trimmed).
+    """Refine a similarity transform with closest points both ways (trimmed: the pooled
+    pairs up to their ``trim`` quantile or, with ``overlap``, each direction's pairs in
+    its own estimated overlap, :func:`overlap_pairs`).
 
     With ``max_points``, at most that many evenly strided source vertices and target
     vertices are queried each way (the surfaces themselves stay whole): the start only
@@ -107,8 +142,11 @@ def similarity_icp(
         # Pairs (template point -> target point): forward and backward, trimmed.
         a_src = np.concatenate([x[sub], bwd.points])
         a_dst = np.concatenate([fwd.points, dst_v])
-        d = np.concatenate([fwd.distance, bwd.distance])
-        keep = d <= np.quantile(d, trim)
+        if overlap:
+            keep = np.concatenate([overlap_pairs(fwd.distance), overlap_pairs(bwd.distance)])
+        else:
+            d = np.concatenate([fwd.distance, bwd.distance])
+            keep = d <= np.quantile(d, trim)
         step = kabsch(a_src[keep], a_dst[keep], scale=scale)
         T = step @ T
     x = apply(T, src_v)
@@ -123,7 +161,7 @@ def align_skeleton(
     src_v: np.ndarray, src_f: np.ndarray, dst_v: np.ndarray, dst_f: np.ndarray,
     *, allow_reflection: bool = False, scale: bool = True, iterations: int = 15,
     dst_bvh: TriangleBVH | None = None, check_mirror: bool = True,
-    shifts: tuple[float, ...] = (),
+    shifts: tuple[float, ...] = (), overlap: bool = True,
 ) -> Alignment:
     """Best similarity transform of the whole template onto the target (see module doc).
 
@@ -133,6 +171,8 @@ def align_skeleton(
     ``shifts``: also start each candidate moved by these fractions of the target's length
     along its long axis (:data:`skelmorph.registration.start.SHIFTS`); the best by
     ``score`` wins. ``candidate_matrices`` (the joint search's starts) are unshifted.
+    ``overlap``: each ICP direction trimmed to its estimated overlap (module doc, step 3;
+    False: the pooled 90 % quantile of the distances both ways).
     """
     bvh = dst_bvh or TriangleBVH(dst_v, dst_f)
     _, cov = surface_moments(dst_v, dst_f)
@@ -147,7 +187,8 @@ def align_skeleton(
         reflected = np.linalg.det(T0[:3, :3]) < 0
         if reflected and not (allow_reflection or check_mirror):
             continue
-        a = similarity_icp(src_v, src_f, bvh, dst_v, T0, iterations=iterations, scale=scale)
+        a = similarity_icp(src_v, src_f, bvh, dst_v, T0, iterations=iterations, scale=scale,
+                           overlap=overlap)
         if reflected and not allow_reflection:
             mirrored = a.residual if mirrored is None else min(mirrored, a.residual)
             continue
@@ -157,7 +198,7 @@ def align_skeleton(
             T = T0.copy()
             T[:3, 3] += shift * length * evec[:, -1]
             b = similarity_icp(src_v, src_f, bvh, dst_v, T, iterations=iterations,
-                               scale=scale)
+                               scale=scale, overlap=overlap)
             a = b if b.score < a.score else a
         if best is None or a.score < best.score:
             best = a
