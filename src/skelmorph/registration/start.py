@@ -3,10 +3,13 @@
 ``[initial] method`` (method.md section 7):
 
 * ``"inertia"``: one similarity of the whole skeleton — centroids and principal axes of
-  inertia, their sign flips, each refined by a short similarity ICP both ways
+  inertia, their sign flips, each refined by a short similarity ICP both ways, each
+  direction trimmed to its own estimated overlap
   (:func:`skelmorph.registration.align.align_skeleton`);
-* ``"search"`` (default): the inertia start, then the sampled joint search within the
-  limits (:mod:`skelmorph.registration.pose_search`), so a posed subject starts posed;
+* ``"search"`` (default): the inertia start (its ICP trimmed at the pooled 90 % quantile:
+  on a posed hand the overlap trim read the fingers' pose as missing anatomy and started
+  MyoHand draw 0 worse, 2.9 -> 5.3 mm after three levels), then the sampled joint search
+  within the limits (:mod:`skelmorph.registration.pose_search`), so a posed subject starts posed;
   templates without joints fall back to ``"inertia"``;
 * ``"identity"``: the template as it is (same physical frame; image correspondences);
 * ``"none"``: as ``"identity"``, after checking that template and target overlap.
@@ -85,7 +88,8 @@ def initial_placement(template: Template, target: Target, initial: dict,
         template.rest, template.faces, tv, tf, allow_reflection=initial["allow_reflection"],
         scale=initial["scale"], iterations=initial["icp_iterations"],
         dst_bvh=target.correspondences.target_bvh,
-        shifts=() if search else SHIFTS)  # the joint search starts from the unshifted ones
+        shifts=() if search else SHIFTS,  # the joint search starts from the unshifted ones
+        overlap=not search)  # posed: the misfit is the pose, not anatomy one side lacks
     m, proper = alignment.mirrored_residual, min(alignment.candidates)
     mirrored = None
     if m is not None and m < MIRROR_RATIO * proper:
