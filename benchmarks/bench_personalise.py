@@ -2,6 +2,7 @@
 
     python benchmarks/bench_personalise.py [--subjects LHDL_CT,...] [--seeds 3 | --seed-list 9,10]
         [--json F] [--pictures DIR] [--template myoleg|gait2392|rajagopal2016] [--slide-mm S]
+        [--carry-only]
 
 ``--template gait2392`` / ``rajagopal2016`` (OpenSim's models with muscles, from a local
 copy of opensim-models: :func:`skelmorph.datasets.opensim_model`) gives the same rows for
@@ -15,7 +16,9 @@ over each coordinate's sweep) is reported. ``--pictures DIR``: the first subject
 arms in ``DIR/personalise_moment_arms_<template>.png``; ``--seeds 0``: no known truth;
 ``--slide-mm S``: the known truth's vertices also slid along the surface (S mm rms), the
 freedom a real registration leaves them
-(:func:`skelmorph.musculoskeletal.synthetic.known_deformation`).
+(:func:`skelmorph.musculoskeletal.synthetic.known_deformation`). ``--carry-only``: the known
+truth of the carry alone (:func:`carry_only`: :func:`~skelmorph.musculoskeletal.carry.
+carry_model`, no OpenSim, no wrap fit, no check; about a second a seed), no subjects.
 
 (a) **Known truth** (``synthetic``): MyoLeg's bones warped by a known smooth deformation
     and per-bone anisotropic scaling (:mod:`skelmorph.musculoskeletal.synthetic`); what is
@@ -371,6 +374,43 @@ def synthetic_osim(seeds=(0, 1, 2), template: str = "gait2392", slide_mm: float 
     return {"rows": rows}
 
 
+def carry_only(seeds=(0, 1, 2), template: str = "myoleg", slide_mm: float = 0.0) -> dict:
+    """(a) for the carry alone: :func:`~skelmorph.musculoskeletal.carry.carry_model` of the
+    template's model (an OpenSim template's moving points' knots left out) under the known
+    deformation, against its truth (:func:`carry_errors`), per seed."""
+    from skelmorph.musculoskeletal.carry import carry_model
+    from skelmorph.musculoskeletal.synthetic import carry_errors, known_deformation
+
+    if template in OSIM_TEMPLATES:
+        from skelmorph.musculoskeletal.personalise import load_msk_template
+
+        t, src = load_msk_template(template)
+        t = t.select_bones(OSIM_TEMPLATES[template]["bones"])
+        msk = src.model
+        keep = [k for k, (kind, _) in enumerate(src.refs) if kind != "knot"]
+    else:
+        from skelmorph.musculoskeletal.mjcf_model import read_mjcf_model
+
+        t, spec = datasets.myoleg(), datasets.myoleg_spec()
+        msk = read_mjcf_model(spec, {b: t.metadata["bone_body"][b] for b in t.bone_names})
+        keep = list(range(len(msk.attachments)))
+    rows = []
+    for seed in seeds:
+        Y, truth = known_deformation(t, msk, seed=seed, slide_mm=slide_mm)
+        bones = {b: (t.rest[t.bone_vertices(b)], Y[t.bone_vertices(b)], t.bone_mesh(b)[1])
+                 for b in t.bone_names}
+        carried = carry_model(msk, bones)
+        err = carry_errors(t, *(replace(m, attachments=[m.attachments[k] for k in keep])
+                                for m in (msk, carried)), truth)
+        if template in OSIM_TEMPLATES:
+            err["joint_anchor"] = err["joint_anchor"][1:]  # the ground joint's: no leg pivot
+        rows.append({"seed": seed, **{k: {"n": len(v), "mean": float(np.mean(v)),
+                                          "p95": float(np.percentile(v, 95)),
+                                          "max": float(np.max(v))}
+                                      for k, v in err.items() if len(v)}})
+    return {"rows": rows}
+
+
 def _osim_moment_scores(sweeps_T: dict, sweeps_X: dict, muscles: list[str],
                         factors: dict, groups: dict) -> dict:
     """:func:`_moment_scores` from OpenSim's moment arms (``check_osim`` sweeps)."""
@@ -708,13 +748,18 @@ def main(argv=None) -> int:
     ap.add_argument("--template", choices=("myoleg", *OSIM_TEMPLATES), default="myoleg",
                     help="gait2392, rajagopal2016: OpenSim's models, from a local copy of "
                          "opensim-models (skelmorph.datasets.opensim_model)")
+    ap.add_argument("--carry-only", action="store_true",
+                    help="known truth of the carry alone (no OpenSim, no subjects)")
     ap.add_argument("--json")
     ap.add_argument("--pictures", help="folder for the pictures")
     args = ap.parse_args(argv)
     subjects = tuple(s for s in args.subjects.split(",") if s)
     seeds = (tuple(int(s) for s in args.seed_list.split(",")) if args.seed_list
              else tuple(range(args.seeds)))
-    if args.template in OSIM_TEMPLATES:
+    if args.carry_only:
+        out = {"carry": carry_only(seeds, args.template, args.slide_mm)}
+        _print_synthetic(out["carry"]["rows"], f"{args.template} carry ")
+    elif args.template in OSIM_TEMPLATES:
         out = run_osim(subjects, seeds, template=args.template,
                        pictures_dir=Path(args.pictures) if args.pictures else None,
                        slide_mm=args.slide_mm)

@@ -33,12 +33,19 @@ from .data import MusculoskeletalModel
 
 __all__ = ["body_affine", "carry_frames", "carry_model", "carry_points", "carry_sites",
            "local_affines",
-           "mesh_volume", "pivot_body", "scaled_size", "winding_number"]
+           "mesh_volume", "pivot_body", "scaled_size", "slide_free_targets", "winding_number"]
 
 #: Neighbours of each local fit (capped at the bone's vertex count).
 NEIGHBOURS = 16
 #: Neighbours of the fit that turns a joint's axes (a wider patch of the joint's surfaces).
 AXIS_NEIGHBOURS = 48
+#: Slide-free targets (:func:`slide_free_targets`): neighbours of each vertex's quadratic fit,
+#: the most its Gaussian width may reach (mm), and how many passes.
+SLIDE_NEIGHBOURS = 96
+SLIDE_WIDTH_MM = 45.0
+SLIDE_PASSES = 3
+#: Ridges of that fit, relative to ``tr(G) / 10``: its linear and its quadratic terms.
+SLIDE_RIDGE = (1e-6, 1e-3)
 #: ``tau``: a direction whose spread is below ``tau`` x the mean spread of the neighbours
 #: falls back to the similarity.
 FLAT = 0.05
@@ -200,7 +207,8 @@ def carry_model(model: MusculoskeletalModel, bones: dict[str, tuple[np.ndarray, 
 
     ``bones``: bone name -> ``(template vertices (n, 3), subject vertices (n, 3), faces)``,
     both in the model's world frame (mm). A body with bones (``BodyState.bones`` among
-    ``bones``) deforms by all their vertices together:
+    ``bones``) deforms by all their vertices together, each vertex's slide along the
+    registered surface smoothed out first (:func:`slide_free_targets`):
 
     * its frame: origin by the local affine there; axes -- and with them its joints' axes
       -- by the polar rotation of the *parent's* local affine at the body's joint pivot
@@ -232,13 +240,13 @@ def carry_model(model: MusculoskeletalModel, bones: dict[str, tuple[np.ndarray, 
         own = [b for b in bs.bones if b in bones]
         if own:
             X = np.concatenate([bones[b][0] for b in own])
-            Y = np.concatenate([bones[b][1] for b in own])
-            A, t = body_affine(X, Y)
-            vol0 = sum(mesh_volume(bones[b][0], bones[b][2]) for b in own)
-            vol1 = sum(mesh_volume(bones[b][1], bones[b][2]) for b in own)
             # faces re-indexed into the body's concatenated vertices, one array per bone
             offsets = np.cumsum([0] + [len(bones[b][0]) for b in own])
             faces = [bones[b][2] + o for b, o in zip(own, offsets[:-1], strict=True)]
+            Y = slide_free_targets(X, np.concatenate([bones[b][1] for b in own]), faces)
+            A, t = body_affine(X, Y)
+            vol0 = sum(mesh_volume(bones[b][0], bones[b][2]) for b in own)
+            vol1 = sum(mesh_volume(bones[b][1], bones[b][2]) for b in own)
             fits[name] = (X, Y, A, t, vol1 / vol0 if vol0 > 0 else float(np.linalg.det(A)),
                           faces)
     rigid: dict[str, np.ndarray] = {}  # body -> world change of a body without bones
@@ -320,3 +328,70 @@ def carry_model(model: MusculoskeletalModel, bones: dict[str, tuple[np.ndarray, 
         if c.translation and src is not None:
             c.coefficients = c.coefficients * float(np.cbrt(np.linalg.det(fits[src][2])))
     return out
+
+
+def _quadratic_basis(z: np.ndarray) -> np.ndarray:
+    """Monomials ``[1, z_1, z_2, z_3, z_1^2, z_1 z_2, z_1 z_3, z_2^2, z_2 z_3, z_3^2]`` of
+    ``z`` (..., 3) -> (..., 10)."""
+    iu = np.triu_indices(3)
+    return np.concatenate([np.ones(z.shape[:-1] + (1,)), z, z[..., iu[0]] * z[..., iu[1]]],
+                          axis=-1)
+
+
+def slide_free_targets(source: np.ndarray, target: np.ndarray, faces: list[np.ndarray],
+                       k: int = SLIDE_NEIGHBOURS, width_mm: float = SLIDE_WIDTH_MM,
+                       passes: int = SLIDE_PASSES) -> np.ndarray:
+    """``target`` (n, 3) mm with each vertex's slide along the registered surface smoothed
+    out: the same surface, with the correspondence a smooth deformation would give.
+
+    A registration fixes where the surface goes (a vertex's displacement ``u = y - x`` along
+    the normal) but leaves each vertex free to slide along it; a local affine fit of 16
+    neighbours amplifies that tangential noise at a point off them (``A``'s error times the
+    lever arm). Each pass fits, about every vertex ``x_j``, a weighted quadratic of the
+    displacement over its ``k`` nearest ``source`` vertices ``x_i``:
+
+        z_i = (x_i - x_j) / h_j,   h_j = min(mean_i |x_i - x_j|, width_mm),
+        w_i = exp(-|x_i - x_j|^2 / h_j^2),
+        c_j = argmin_c  sum_i w_i |u_i - c^T m(z_i)|^2 + c^T D c,
+
+    ``m`` the 10 monomials of degree <= 2 (:func:`_quadratic_basis`), ``D`` a ridge on the
+    linear and quadratic terms (:data:`SLIDE_RIDGE` x ``tr(G) / 10``, ``G`` the weighted
+    Gram matrix), and moves the vertex in its tangent plane only, to the fit's value there:
+
+        y_j <- y_j + P_j (x_j + c_j[0] - y_j),   P_j = I - n_j n_j^T
+
+    (``n_j``: the unit normal of the registered surface at ``y_j``, computed once). Any
+    quadratic displacement field -- an affine one included -- is a fixed point up to the
+    ridge, so exact correspondences stay (to the fit's third-order residual); a vertex's
+    normal displacement is kept, so the surface stays (up to ``kappa delta^2 / 2`` for a
+    slide ``delta`` across curvature ``kappa``). The width's cap leaves a coarse mesh's
+    far-apart vertices (Rajagopal's femoral shaft: 16 neighbours over 130 mm) nearly as
+    registered: a quadratic over that reach misses the deformation's curvature.
+    ``faces``: one array per bone, indices into ``source``. Vectorised over the vertices
+    (one batched 10 x 10 solve per pass)."""
+    from ..geometry.mesh import vertex_normals
+
+    X = np.asarray(source, dtype=float).reshape(-1, 3)
+    Y = np.array(target, dtype=float).reshape(-1, 3)
+    if len(X) < 2 or passes < 1:
+        return Y
+    F = np.concatenate([np.asarray(f).reshape(-1, 3) for f in faces])
+    n = vertex_normals(Y, F)
+    P = np.eye(3) - n[:, :, None] * n[:, None, :]
+    P[np.linalg.norm(n, axis=1) == 0] = 0.0  # no surface there: the vertex stays
+    k = int(min(k, len(X)))
+    d, idx = cKDTree(X).query(X, k=k)
+    d, idx = d.reshape(len(X), k), idx.reshape(len(X), k)
+    h = np.minimum(np.maximum(d.mean(axis=1, keepdims=True), 1e-9), width_mm)
+    w = np.exp(-(d / h) ** 2)
+    M = _quadratic_basis((X[idx] - X[:, None]) / h[:, :, None])  # (n, k, 10)
+    G = np.einsum("nk,nka,nkb->nab", w, M, M)
+    ridge = np.r_[0.0, np.full(3, SLIDE_RIDGE[0]), np.full(6, SLIDE_RIDGE[1])]
+    G += np.trace(G, axis1=1, axis2=2)[:, None, None] / 10 * np.diag(ridge)
+    # the fit's value at z = 0 is its constant term: row 0 of G^-1 applied to M^T W u
+    row = np.linalg.solve(G, np.broadcast_to(np.eye(10)[0], (len(X), 10))[..., None])[..., 0]
+    hat = np.einsum("na,nka,nk->nk", row, M, w)  # (n, k): c_j[0] = sum_i hat_ji u_i
+    for _ in range(int(passes)):
+        fit = X + np.einsum("nk,nkj->nj", hat, Y[idx] - X[idx])
+        Y = Y + np.einsum("nij,nj->ni", P, fit - Y)
+    return Y
