@@ -289,6 +289,26 @@ def test_known_deformation_is_carried_within_half_a_millimetre(myoleg):
     assert out.check["finite"]
 
 
+def test_a_carry_of_slid_vertices_follows_the_surface_not_the_slide(myoleg):
+    """The known deformation with every vertex slid 0.5 mm rms along the surface (what a
+    registration leaves free): the carry (:func:`carry.carry_model`, which smooths the
+    slide out first: :func:`carry.slide_free_targets`) keeps path points within 10 mm of
+    the bone to 0.8 mm, wrap centres to 0.8 mm and their axes to 1.5 deg."""
+    from skelmorph.musculoskeletal.synthetic import carry_errors, known_deformation
+
+    t, _, msk = myoleg
+    Y, truth = known_deformation(t, msk, seed=0, slide_mm=0.5)
+    bones = {b: (t.rest[t.bone_vertices(b)], Y[t.bone_vertices(b)], t.bone_mesh(b)[1])
+             for b in t.bone_names}
+    err = carry_errors(t, msk, carry_mod.carry_model(msk, bones), truth)
+    # measured 2026-12-22 (seed 0): near max 0.57 mm, wraps 0.45 mm, axes 0.66 deg; the
+    # local fits on the slid vertices as registered: 1.24 mm, 2.23 mm, 4.47 deg
+    assert len(err["site_near"]) > 100 and err["site_near"].max() <= 0.8
+    assert err["geom_centre"].max() <= 0.8
+    assert err["geom_axis_deg"].max() <= 1.5
+
+
+
 def test_known_deformation_can_slide_the_vertices_along_the_surface(myoleg):
     """``slide_mm``: each vertex moves in its deformed surface's tangent plane (against the
     normals computed here), by about ``sqrt(2) slide_mm`` rms, and leaves the unslid mesh by
@@ -315,6 +335,89 @@ def test_known_deformation_can_slide_the_vertices_along_the_surface(myoleg):
         assert 0.6 < np.sqrt((step ** 2).sum(axis=1).mean()) < 0.8
         off = TriangleBVH(Y[vid], faces).query(Ys[vid]).distance
         assert np.median(off) < 0.3 * np.median(np.linalg.norm(step, axis=1))
+
+
+
+def _slow_slide_free(X, Y, F, k, width, passes, cap):
+    """:func:`carry.slide_free_targets` written out: the bone's affine by least squares, per
+    vertex the sorted neighbours, the weighted quadratic least squares of the rest with its
+    ridge (``np.linalg.lstsq`` on the stacked
+    rows), the tangent-plane step and the cap on the total step, in plain loops."""
+    n = np.zeros((len(X), 3))
+    for f in F:
+        c = np.cross(Y[f[1]] - Y[f[0]], Y[f[2]] - Y[f[0]])
+        for v in f:
+            n[v] += c
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    lin, quad = carry_mod.SLIDE_RIDGE
+    Bb = np.linalg.lstsq(np.c_[X, np.ones(len(X))], Y, rcond=None)[0]  # the bone's affine
+    base = np.c_[X, np.ones(len(X))] @ Bb
+    Y0, Y = Y.copy(), Y.copy()
+    for _ in range(passes):
+        new = Y.copy()
+        for j in range(len(X)):
+            d = np.linalg.norm(X - X[j], axis=1)
+            idx = np.argsort(d, kind="stable")[:k]
+            h = min(d[idx].mean(), width)
+            rows, rhs = [], []
+            for i in idx:
+                z = (X[i] - X[j]) / h
+                m = [1.0, *z] + [z[a] * z[b] for a in range(3) for b in range(a, 3)]
+                sw = np.sqrt(np.exp(-(d[i] / h) ** 2))
+                rows.append(sw * np.array(m))
+                rhs.append(sw * (Y[i] - base[i]))
+            rows, rhs = np.array(rows), np.array(rhs)
+            tr = np.trace(rows.T @ rows) / 10
+            for a in range(1, 10):
+                r = np.zeros(10)
+                r[a] = np.sqrt((lin if a < 4 else quad) * tr)
+                rows = np.vstack([rows, r])
+                rhs = np.vstack([rhs, np.zeros(3)])
+            c = np.linalg.lstsq(rows, rhs, rcond=None)[0]
+            step = base[j] + c[0] - Y[j]
+            new[j] = Y[j] + step - (step @ n[j]) * n[j]
+            total = new[j] - Y0[j]
+            if np.linalg.norm(total) > cap:
+                new[j] = Y0[j] + total * cap / np.linalg.norm(total)
+        Y = new
+    return Y
+
+
+def test_slide_free_targets_equal_the_slow_reference_and_keep_an_affine():
+    """The vectorised tangential smoothing against :func:`_slow_slide_free` (two bones'
+    faces, a coarse ellipsoid-like mesh, a width cap that binds for some vertices, a step
+    cap that binds or not); an
+    affine deformation is an exact fixed point; a slide along the surface is mostly
+    undone."""
+    from scipy.spatial import ConvexHull
+
+    rng = np.random.default_rng(7)
+    V = rng.normal(size=(120, 3))
+    V /= np.linalg.norm(V, axis=1, keepdims=True)
+    F = ConvexHull(V).simplices
+    X = V * [25.0, 25.0, 120.0]
+    Y = X + 3.0 * np.sin(X[:, [2, 0, 1]] / 60.0)
+    for cap in (10.0, 0.01):  # a cap that does not bind, one that does
+        got = carry_mod.slide_free_targets(X, Y, [F[:100], F[100:]], k=40, width_mm=40.0,
+                                           passes=2, cap_mm=cap)
+        want = _slow_slide_free(X, Y, F, 40, 40.0, 2, cap)
+        assert np.abs(got - want).max() < 1e-8
+        assert np.abs(got - Y).max() > 1e-3 * min(cap, 1.0)  # something moved: can fail
+    M = np.array([[1.1, 0.1, 0.0], [-0.05, 0.9, 0.2], [0.0, 0.1, 1.2]])
+    affine = X @ M.T + 7.0
+    assert np.abs(carry_mod.slide_free_targets(X, affine, [F]) - affine).max() < 1e-9
+    n = np.zeros_like(X)
+    tri = affine[F]
+    np.add.at(n, F, np.repeat(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])[:, None],
+                              3, axis=1))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    r = rng.normal(0.0, 0.5, X.shape)
+    slid = affine + r - np.einsum("ij,ij->i", r, n)[:, None] * n
+    back = carry_mod.slide_free_targets(X, slid, [F])
+    before = np.linalg.norm(slid - affine, axis=1)
+    after = np.linalg.norm(back - affine, axis=1)
+    # measured: rms 0.70 -> 0.16 mm
+    assert np.sqrt((after ** 2).mean()) < 0.5 * np.sqrt((before ** 2).mean())
 
 
 # ------------------------------------------------------------------ real subject, CLI

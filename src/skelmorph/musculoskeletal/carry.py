@@ -44,6 +44,10 @@ AXIS_NEIGHBOURS = 48
 SLIDE_NEIGHBOURS = 96
 SLIDE_WIDTH_MM = 45.0
 SLIDE_PASSES = 3
+#: ... and the most it moves a vertex in all (mm): a registration's slide is sub-mm (the
+#: known truth's 0.7 mm rms); a larger disagreement with the quadratic is the subject's
+#: shape (on the real subjects' registrations the uncapped step is 1-3 mm mean, up to 10).
+SLIDE_CAP_MM = 1.5
 #: Ridges of that fit, relative to ``tr(G) / 10``: its linear and its quadratic terms.
 SLIDE_RIDGE = (1e-6, 1e-3)
 #: ``tau``: a direction whose spread is below ``tau`` x the mean spread of the neighbours
@@ -340,7 +344,8 @@ def _quadratic_basis(z: np.ndarray) -> np.ndarray:
 
 def slide_free_targets(source: np.ndarray, target: np.ndarray, faces: list[np.ndarray],
                        k: int = SLIDE_NEIGHBOURS, width_mm: float = SLIDE_WIDTH_MM,
-                       passes: int = SLIDE_PASSES) -> np.ndarray:
+                       passes: int = SLIDE_PASSES, cap_mm: float = SLIDE_CAP_MM
+                       ) -> np.ndarray:
     """``target`` (n, 3) mm with each vertex's slide along the registered surface smoothed
     out: the same surface, with the correspondence a smooth deformation would give.
 
@@ -348,25 +353,30 @@ def slide_free_targets(source: np.ndarray, target: np.ndarray, faces: list[np.nd
     the normal) but leaves each vertex free to slide along it; a local affine fit of 16
     neighbours amplifies that tangential noise at a point off them (``A``'s error times the
     lever arm). Each pass fits, about every vertex ``x_j``, a weighted quadratic of the
-    displacement over its ``k`` nearest ``source`` vertices ``x_i``:
+    displacement from the bone's own affine ``r = y - (B x + b)`` (:func:`body_affine`,
+    fitted once) over its ``k`` nearest ``source`` vertices ``x_i``:
 
         z_i = (x_i - x_j) / h_j,   h_j = min(mean_i |x_i - x_j|, width_mm),
         w_i = exp(-|x_i - x_j|^2 / h_j^2),
-        c_j = argmin_c  sum_i w_i |u_i - c^T m(z_i)|^2 + c^T D c,
+        c_j = argmin_c  sum_i w_i |r_i - c^T m(z_i)|^2 + c^T D c,
 
     ``m`` the 10 monomials of degree <= 2 (:func:`_quadratic_basis`), ``D`` a ridge on the
     linear and quadratic terms (:data:`SLIDE_RIDGE` x ``tr(G) / 10``, ``G`` the weighted
     Gram matrix), and moves the vertex in its tangent plane only, to the fit's value there:
 
-        y_j <- y_j + P_j (x_j + c_j[0] - y_j),   P_j = I - n_j n_j^T
+        y_j <- y_j + P_j (B x_j + b + c_j[0] - y_j),   P_j = I - n_j n_j^T
 
-    (``n_j``: the unit normal of the registered surface at ``y_j``, computed once). Any
-    quadratic displacement field -- an affine one included -- is a fixed point up to the
-    ridge, so exact correspondences stay (to the fit's third-order residual); a vertex's
+    (``n_j``: the unit normal of the registered surface at ``y_j``, computed once). An
+    affine deformation (a rigid motion included) is an exact fixed point, any quadratic
+    one a fixed point up to the ridge, so exact correspondences stay (to the fit's
+    third-order residual); a vertex's
     normal displacement is kept, so the surface stays (up to ``kappa delta^2 / 2`` for a
     slide ``delta`` across curvature ``kappa``). The width's cap leaves a coarse mesh's
     far-apart vertices (Rajagopal's femoral shaft: 16 neighbours over 130 mm) nearly as
-    registered: a quadratic over that reach misses the deformation's curvature.
+    registered: a quadratic over that reach misses the deformation's curvature. After each
+    pass a vertex's total step ``y_j - y_j(0)`` is shortened to at most ``cap_mm``
+    (:data:`SLIDE_CAP_MM`): uncapped, the real subjects' rougher registrations moved sites
+    up to 21 mm and let one muscle point into a wrap (JIA_MRI, Rajagopal's).
     ``faces``: one array per bone, indices into ``source``. Vectorised over the vertices
     (one batched 10 x 10 solve per pass)."""
     from ..geometry.mesh import vertex_normals
@@ -391,7 +401,13 @@ def slide_free_targets(source: np.ndarray, target: np.ndarray, faces: list[np.nd
     # the fit's value at z = 0 is its constant term: row 0 of G^-1 applied to M^T W u
     row = np.linalg.solve(G, np.broadcast_to(np.eye(10)[0], (len(X), 10))[..., None])[..., 0]
     hat = np.einsum("na,nka,nk->nk", row, M, w)  # (n, k): c_j[0] = sum_i hat_ji u_i
+    Ab, tb = body_affine(X, Y)
+    base = X @ Ab.T + tb  # the bone's own affine: what the ridge leaves the fit to
+    Y0 = Y.copy()
     for _ in range(int(passes)):
-        fit = X + np.einsum("nk,nkj->nj", hat, Y[idx] - X[idx])
+        fit = base + np.einsum("nk,nkj->nj", hat, Y[idx] - base[idx])
         Y = Y + np.einsum("nij,nj->ni", P, fit - Y)
+        step = Y - Y0  # in the tangent plane: shortened to cap_mm, it stays there
+        Y = Y0 + step * np.minimum(1.0, cap_mm / np.maximum(
+            np.linalg.norm(step, axis=1, keepdims=True), 1e-300))
     return Y
