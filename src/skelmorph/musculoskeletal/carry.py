@@ -15,7 +15,9 @@ to the identity; elsewhere ``Λ = 0`` and the fit is the plain weighted affine. 
 moves to ``p' = c_y + A (p - c_x)``: exact for any affine deformation, a point on the
 surface stays on it to the fit's accuracy, and a point off it keeps its offset in the
 bone's local deformation; a site where the surface is finer than the fit's neighbourhood
-follows the surface instead (:func:`carry_sites`: on a coarse mesh the fit alone misses it). A
+follows the surface instead (:func:`carry_sites`: on a coarse mesh the fit alone misses it).
+:func:`carry_model` first smooths each vertex's slide along the registered surface out
+(:func:`slide_free_targets`), which the fit would amplify at a point off the vertices. A
 frame follows the rotation of the polar decomposition
 ``A = R P`` and a radius along a frame axis ``e`` is scaled by ``|A e|``. Everything is
 vectorised over the points (no Python loop over them).
@@ -369,16 +371,16 @@ def slide_free_targets(source: np.ndarray, target: np.ndarray, faces: list[np.nd
     (``n_j``: the unit normal of the registered surface at ``y_j``, computed once). An
     affine deformation (a rigid motion included) is an exact fixed point, any quadratic
     one a fixed point up to the ridge, so exact correspondences stay (to the fit's
-    third-order residual); a vertex's
-    normal displacement is kept, so the surface stays (up to ``kappa delta^2 / 2`` for a
-    slide ``delta`` across curvature ``kappa``). The width's cap leaves a coarse mesh's
-    far-apart vertices (Rajagopal's femoral shaft: 16 neighbours over 130 mm) nearly as
-    registered: a quadratic over that reach misses the deformation's curvature. After each
-    pass a vertex's total step ``y_j - y_j(0)`` is shortened to at most ``cap_mm``
-    (:data:`SLIDE_CAP_MM`): uncapped, the real subjects' rougher registrations moved sites
-    up to 21 mm and let one muscle point into a wrap (JIA_MRI, Rajagopal's).
+    third-order residual); a vertex's normal displacement is kept, so the surface stays
+    (up to ``kappa delta^2 / 2`` for a slide ``delta`` across curvature ``kappa``). The
+    width's cap leaves a coarse mesh's far-apart vertices (Rajagopal's femoral shaft: 16
+    neighbours over 130 mm) nearly as registered: a quadratic over that reach misses the
+    deformation's curvature. After each pass a vertex's total step ``y_j - y_j(0)`` is
+    shortened to at most ``cap_mm`` (:data:`SLIDE_CAP_MM`): uncapped, the real subjects'
+    rougher registrations moved sites up to 21 mm and let one muscle point into a wrap
+    (JIA_MRI, Rajagopal's).
     ``faces``: one array per bone, indices into ``source``. Vectorised over the vertices
-    (one batched 10 x 10 solve per pass)."""
+    (one batched 10 x 10 solve: each pass applies the same linear smoother)."""
     from ..geometry.mesh import vertex_normals
 
     X = np.asarray(source, dtype=float).reshape(-1, 3)
@@ -398,9 +400,9 @@ def slide_free_targets(source: np.ndarray, target: np.ndarray, faces: list[np.nd
     G = np.einsum("nk,nka,nkb->nab", w, M, M)
     ridge = np.r_[0.0, np.full(3, SLIDE_RIDGE[0]), np.full(6, SLIDE_RIDGE[1])]
     G += np.trace(G, axis1=1, axis2=2)[:, None, None] / 10 * np.diag(ridge)
-    # the fit's value at z = 0 is its constant term: row 0 of G^-1 applied to M^T W u
+    # the fit's value at z = 0 is its constant term: row 0 of G^-1 applied to M^T W r
     row = np.linalg.solve(G, np.broadcast_to(np.eye(10)[0], (len(X), 10))[..., None])[..., 0]
-    hat = np.einsum("na,nka,nk->nk", row, M, w)  # (n, k): c_j[0] = sum_i hat_ji u_i
+    hat = np.einsum("na,nka,nk->nk", row, M, w)  # (n, k): c_j[0] = sum_i hat_ji r_i
     Ab, tb = body_affine(X, Y)
     base = X @ Ab.T + tb  # the bone's own affine: what the ridge leaves the fit to
     Y0 = Y.copy()
