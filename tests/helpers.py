@@ -385,3 +385,18 @@ def fast_personalise_config(folder: Path) -> Path:
                    + "".join(f'[[levels]]\nkind = "clusters"\ncluster_size_relative = {c}\n'
                              for c in (0.3, 0.1, 0.04)))
     return cfg
+
+
+def opensim_model_or_skip(name: str) -> Path:
+    """The path of OpenSim's model ``name`` (:func:`skelmorph.datasets.opensim_model`), or
+    the test skips (fails with ``SKELMORPH_REQUIRE_OPENSIM_MODELS=1``) when it is not at hand."""
+    import pytest
+
+    from skelmorph import datasets
+
+    try:
+        return datasets.opensim_model(name)
+    except TemplateError as exc:
+        if os.environ.get("SKELMORPH_REQUIRE_OPENSIM_MODELS") == "1":
+            pytest.fail(str(exc))
+        pytest.skip(str(exc))

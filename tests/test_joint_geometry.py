@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import opensim_model_or_skip
 
 from skelmorph.model import TemplateError
 from skelmorph.musculoskeletal import joint_geometry as jg
@@ -343,17 +344,10 @@ def test_the_distal_tibia_carries_the_ankle_pivot_where_the_whole_bone_does_not(
     lengthening off (what put the
     trochlea search 20-24 mm off on JIA_MRI and TLEM2_CT); both against Kabsch of the same
     vertices done here by SVD."""
-    import os
 
-    from skelmorph import datasets
     from skelmorph.musculoskeletal.osim_template import read_osim_msk
 
-    try:
-        path = datasets.opensim_model("gait2392")
-    except TemplateError as exc:
-        if os.environ.get("SKELMORPH_REQUIRE_OPENSIM_MODELS") == "1":
-            pytest.fail(str(exc))
-        pytest.skip(str(exc))
+    path = opensim_model_or_skip("gait2392")
     src = read_osim_msk(path)
     t = src.template
     knee = next(a for a in src.model.attachments if a.kind == "joint" and a.name == "knee_r")
@@ -404,9 +398,7 @@ def test_the_condyles_sector_is_swept_from_extension_to_full_flexion(myoleg):
     120 deg, not the 130 deg of its whole range (its +10 deg of hyperextension added the
     anterior-distal condyles: TLEM2_CT's knee 4.5 mm off the experts, 2026-12-22); MyoLeg's
     the same (its range has no hyperextension)."""
-    import os
 
-    from skelmorph import datasets
     from skelmorph.musculoskeletal.osim_template import osim_template_joints, read_osim_msk
 
     def sweep(tj):
@@ -420,12 +412,7 @@ def test_the_condyles_sector_is_swept_from_extension_to_full_flexion(myoleg):
     flexion = max(abs(lo), abs(hi))
     assert np.all(ang <= 1e-6) or np.all(ang >= -1e-6)
     assert abs(np.abs(ang).max() - flexion) < 3.0  # coupled rotations add some: 120.7 deg
-    try:
-        path = datasets.opensim_model("gait2392")
-    except TemplateError as exc:
-        if os.environ.get("SKELMORPH_REQUIRE_OPENSIM_MODELS") == "1":
-            pytest.fail(str(exc))
-        pytest.skip(str(exc))
+    path = opensim_model_or_skip("gait2392")
     src = read_osim_msk(path)
     ang = sweep(osim_template_joints(src, src.template))
     assert np.all(ang <= 1e-6) or np.all(ang >= -1e-6)

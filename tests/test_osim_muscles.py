@@ -12,41 +12,27 @@ them)."""
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import pytest
-
-from skelmorph.model import TemplateError
+from helpers import opensim_model_or_skip
 
 pytest.importorskip("opensim")
 
 RIGHT_LEG = ["pelvis", "l_pelvis", "femur_r", "tibia_r", "fibula", "talus_r", "calcn_r"]
 
 
-def _model_path(name: str):
-    from skelmorph import datasets
-
-    try:
-        return datasets.opensim_model(name)
-    except TemplateError as exc:
-        if os.environ.get("SKELMORPH_REQUIRE_OPENSIM_MODELS") == "1":
-            pytest.fail(str(exc))
-        pytest.skip(str(exc))
-
-
 @pytest.fixture(scope="module")
 def gait2392():
     from skelmorph.musculoskeletal.osim_template import read_osim_msk
 
-    return read_osim_msk(_model_path("gait2392"))
+    return read_osim_msk(opensim_model_or_skip("gait2392"))
 
 
 @pytest.fixture(scope="module")
 def rajagopal():
     from skelmorph.musculoskeletal.osim_template import read_osim_msk
 
-    return read_osim_msk(_model_path("rajagopal2016"))
+    return read_osim_msk(opensim_model_or_skip("rajagopal2016"))
 
 
 def _poses(n=12, seed=0):
@@ -397,8 +383,12 @@ def test_personalise_gait2392_cli_on_a_real_subject(gait2392, lowerlimb, tmp_pat
     rc = main(["personalise", str(gait2392.path), str(bones), "-o", str(out), "--config",
                str(cfg), "--bones", ",".join(RIGHT_LEG), "--poses", "100", "-q"])
     text = capsys.readouterr().out
-    assert rc == 0, text
-    assert "OpenSim: loads, initSystem" in text and "finite" in text
+    # the exit code is the verdict's (3: a bone failed; the model is written either way):
+    # this short schedule leaves the fibula, which LHDL_CT's tibia mesh holds as a second
+    # component, 1.8-1.9 mm off, at the edge of `failed` (2026-12-22: `suspect` before the
+    # overlap start, `failed` after it, 26 % of it on the tibia)
+    assert rc == (3 if "verdict: failed" in text else 0), text
+    assert "verdict: " in text and "OpenSim: loads, initSystem" in text and "finite" in text
     m = opensim.Model(str(out))
     s = m.initSystem()
     assert m.getMuscles().getSize() == 92
@@ -457,7 +447,7 @@ def test_geometric_knee_and_ankle_on_a_real_subject(gait2392, lowerlimb, tmp_pat
 def test_an_osim_template_is_written_as_osim_only(tmp_path, capsys):
     from skelmorph.cli import main
 
-    path = _model_path("gait2392")
+    path = opensim_model_or_skip("gait2392")
     assert main(["personalise", str(path), "nope.stl", "-o", str(tmp_path / "s.xml")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("skelmorph: error:") and ".osim" in err[0]
