@@ -9,12 +9,13 @@ similarity transform ``x -> s R x + t`` of the whole skeleton:
 3. each candidate refined by a short similarity ICP with closest points both ways, from
    the centroids and from starts shifted along the target's long axis (``shifts`` x its
    length: a target with anatomy the template lacks, or cut by the field of view, has
-   its centroid elsewhere). Each direction keeps only the pairs of its own estimated
-   overlap (:func:`overlap_pairs`): the target's pelvis that a pelvis-less template
-   lacks is left out of the backward pairs, a bone the target lacks out of the forward
-   ones, so neither drags the scale (a shared 90 % quantile grew such a template 1.34 x,
-   truth ~1.1 x, and left its femur 107 mm off: ``benchmarks/robustness.py``,
-   ``lowerlimb-extra``);
+   its centroid elsewhere). With ``overlap`` (the rigid start's; the joint search's
+   candidates keep the pooled 90 % quantile, :mod:`skelmorph.registration.start`) each
+   direction keeps only the pairs of its own estimated overlap (:func:`overlap_pairs`):
+   the target's pelvis that a pelvis-less template lacks is left out of the backward
+   pairs, a bone the target lacks out of the forward ones, so neither drags the scale
+   (the pooled quantile grew such a template 1.34 x, its bones' area ratio 1.15 x, and
+   left its femur 107 mm off: ``benchmarks/robustness.py``, ``lowerlimb-extra``);
 4. the candidate with the smallest *median* symmetric distance wins (``score``: robust to
    up to half of either surface having no counterpart).
 
